@@ -1,0 +1,68 @@
+"""Helpers shared by the benchmarks: the paper's scenario and timing statistics."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from precoder.config import LerSite, load_config, resolve_lers
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_CONFIG = ROOT / "config" / "paper.yaml"
+PAPER_USER_WL = (2200.0, -200.0)
+
+
+def paper_site() -> LerSite:
+    """Return the paper's LER ``room-a`` from config/paper.yaml."""
+    return resolve_lers(load_config(PAPER_CONFIG))["room-a"]
+
+
+def user_positions(
+    site: LerSite, count: int, seed: int = 0, margin_wl: float = 1500.0
+) -> np.ndarray:
+    """Return ``count`` random user positions (wavelengths) around the LER, none inside it."""
+    rng = np.random.default_rng(seed)
+    x0, x1, y0, y1 = site.region.bounds
+    out: list[np.ndarray] = []
+    while sum(len(o) for o in out) < count:
+        pts = np.column_stack(
+            [
+                rng.uniform(max(x0 - margin_wl, 50.0), x1 + margin_wl, count),
+                rng.uniform(y0 - margin_wl, y1 + margin_wl, count),
+            ]
+        )
+        out.append(pts[~site.region.contains(pts, tolerance_wl=site.sampling_step_wl)])
+    return np.concatenate(out)[:count]
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Latency statistics, in milliseconds."""
+
+    median_ms: float
+    p99_ms: float
+    mean_ms: float
+    count: int
+
+    def __str__(self) -> str:
+        return (
+            f"median {self.median_ms:.3f} ms, p99 {self.p99_ms:.3f} ms, "
+            f"mean {self.mean_ms:.3f} ms (n={self.count})"
+        )
+
+
+def time_each(func: Callable[[np.ndarray], object], inputs: np.ndarray, warmup: int = 20) -> Timing:
+    """Return the latency of ``func(x)`` over every ``x`` in ``inputs`` (after a warm-up)."""
+    for x in inputs[:warmup]:
+        func(x)
+    samples = np.empty(len(inputs))
+    for i, x in enumerate(inputs):
+        start = time.perf_counter()
+        func(x)
+        samples[i] = time.perf_counter() - start
+    ms = samples * 1e3
+    return Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms))

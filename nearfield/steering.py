@@ -1,0 +1,89 @@
+"""Steering vectors of near-field positions, vectorised over positions.
+
+``[a(r)]_n = exp(-j*2*pi*||r - x_n||) / sqrt(N)`` with distances in wavelengths
+(CONTRACT.md). Each column of :func:`steering_matrix` has unit norm, so MRT
+towards ``r`` (``w = a(r)``) gives ``P(r) = |w^H a(r)|^2 = 1`` (0 dB).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+_CHUNK_POINTS = 256
+"""Points per chunk: keeps each chunk's temporaries in cache (about 4x faster than one pass)."""
+
+
+def distances_wl(elements_wl: NDArray[np.float64], points_wl: ArrayLike) -> NDArray[np.float64]:
+    """Return ``||r_p - x_n||`` in wavelengths, shape ``(N, P)``."""
+    pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
+    dx = pts[None, :, 0] - elements_wl[:, 0, None]
+    dy = pts[None, :, 1] - elements_wl[:, 1, None]
+    dx *= dx
+    dy *= dy
+    dx += dy
+    return np.sqrt(dx, out=dx)
+
+
+def _phase_fraction(elements_wl: NDArray[np.float64], points_wl: NDArray[np.float64]) -> NDArray:
+    """Return ``-2*pi*(d - round(d))`` for the distances ``d``, shape ``(N, P)``, float64."""
+    frac = distances_wl(elements_wl, points_wl)
+    frac -= np.rint(frac)
+    frac *= -2.0 * np.pi
+    return frac
+
+
+def steering_matrix(
+    elements_wl: NDArray[np.float64],
+    points_wl: ArrayLike,
+    dtype: type[np.complexfloating] = np.complex128,
+) -> NDArray[np.complexfloating]:
+    """Return the steering vectors of ``points_wl`` as the columns of an ``(N, P)`` matrix.
+
+    Parameters
+    ----------
+    elements_wl : ndarray, shape (N, 2)
+        Antenna positions, in wavelengths.
+    points_wl : array_like, shape (P, 2)
+        Positions, in wavelengths.
+    dtype : {numpy.complex128, numpy.complex64}
+        Output precision.
+
+    Notes
+    -----
+    The phase is reduced to ``d - round(d)`` (a fraction of a wavelength) in
+    float64 before the complex exponential, so that the complex64 variant
+    loses nothing to the size of ``d``: its entries are then accurate to about
+    3e-7 (float32 rounding of a phase below pi), which is what the fine-grid
+    verifier relies on.
+    """
+    if dtype not in (np.complex128, np.complex64):
+        raise ValueError(f"dtype must be numpy.complex128 or numpy.complex64, got {dtype!r}")
+    pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
+    n_elements = elements_wl.shape[0]
+    out = np.empty((n_elements, pts.shape[0]), dtype=dtype)
+    for start in range(0, pts.shape[0], _CHUNK_POINTS):
+        stop = min(start + _CHUNK_POINTS, pts.shape[0])
+        phase = _phase_fraction(elements_wl, pts[start:stop])
+        if dtype == np.complex64:
+            phase32 = phase.astype(np.float32)
+            block = out[:, start:stop]
+            np.cos(phase32, out=block.real)
+            np.sin(phase32, out=block.imag)
+        else:
+            out[:, start:stop] = np.exp(1j * phase)
+    out *= dtype(1.0 / np.sqrt(n_elements))
+    return out
+
+
+def steering_vector(
+    elements_wl: NDArray[np.float64], point_wl: ArrayLike
+) -> NDArray[np.complex128]:
+    """Return the unit-norm steering vector ``a(r)`` of one position, shape ``(N,)``.
+
+    Bit for bit the column :func:`steering_matrix` gives for the same position.
+    """
+    phase = _phase_fraction(elements_wl, np.asarray(point_wl, dtype=np.float64).reshape(1, 2))
+    out = np.exp(1j * phase[:, 0])
+    out *= 1.0 / np.sqrt(elements_wl.shape[0])
+    return out

@@ -1,0 +1,35 @@
+"""Shared fixtures: the paper's scenario, built once per test session."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nearfield.basis import LerBasis, build_basis
+from nearfield.steering import steering_matrix
+from precoder.config import LerSite, load_config, resolve_lers
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER_CONFIG = ROOT / "config" / "paper.yaml"
+PAPER_USER_WL = (2200.0, -200.0)
+PAPER_T = 1e-8  # -80 dB
+
+
+@pytest.fixture(scope="session")
+def paper_site() -> LerSite:
+    """The paper's LER ``room-a``, resolved from config/paper.yaml."""
+    return resolve_lers(load_config(PAPER_CONFIG))["room-a"]
+
+
+@pytest.fixture(scope="session")
+def paper_basis(paper_site: LerSite) -> LerBasis:
+    """The paper's basis, built with the default (randomized) builder."""
+    return build_basis(paper_site.array.positions_wl, paper_site.points_wl)
+
+
+@pytest.fixture(scope="session")
+def paper_A(paper_site: LerSite) -> np.ndarray:
+    """The paper's steering matrix A (1000 x 10201), built independently of any basis."""
+    return steering_matrix(paper_site.array.positions_wl, paper_site.points_wl)

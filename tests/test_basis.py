@@ -1,0 +1,65 @@
+import numpy as np
+import pytest
+
+from nearfield.basis import basis_fingerprint, build_basis, truncation_rank
+from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.steering import steering_matrix
+
+
+def small_case(n=48, side=30.0, distance=60.0, step=1.5):
+    elements = ArrayGeometry.ula(n, 0.5, "y").positions_wl
+    points = Rectangle(distance, distance + side, -side / 2, side / 2).sample(step)
+    return elements, points
+
+
+@pytest.mark.parametrize("method", ["randomized", "svd"])
+def test_basis_reproduces_A_and_is_orthonormal(method):
+    elements, points = small_case()
+    basis = build_basis(elements, points, method=method)
+    A = steering_matrix(elements, points)
+    assert basis.rank < basis.n_elements
+    np.testing.assert_allclose(basis.B.conj().T @ basis.B, np.eye(basis.rank), atol=1e-12)
+    np.testing.assert_allclose(basis.S, basis.B.conj().T @ A, atol=1e-12)
+    sigma = np.linalg.svd(A, compute_uv=False)
+    # ||A - B S||_2 is the first discarded singular value, below 1e-10 sigma_1.
+    err = np.linalg.norm(A - basis.B @ basis.S, 2)
+    assert err <= 1e-10 * sigma[0] * 1.01
+    assert basis.residual == pytest.approx(
+        np.max(np.linalg.norm(A - basis.B @ basis.S, axis=0)), rel=1e-6
+    )
+    assert basis.rank == truncation_rank(sigma, 1e-10)
+
+
+def test_randomized_and_full_svd_span_the_same_subspace():
+    elements, points = small_case(n=64, side=40.0, step=1.0)
+    fast = build_basis(elements, points, method="randomized")
+    full = build_basis(elements, points, method="svd")
+    assert fast.rank == full.rank
+    for k in (fast.rank // 2, fast.rank - 10):
+        P_fast = fast.B[:, :k] @ fast.B[:, :k].conj().T
+        P_full = full.B[:, :k] @ full.B[:, :k].conj().T
+        assert np.max(np.abs(P_fast - P_full)) < 1e-9
+    sigma1 = full.singular_values[0]
+    np.testing.assert_allclose(
+        fast.singular_values[: fast.rank],
+        full.singular_values[: full.rank],
+        rtol=0,
+        atol=1e-13 * sigma1,
+    )
+
+
+def test_fingerprint_changes_with_any_input():
+    elements, points = small_case()
+    base = basis_fingerprint(elements, points)
+    assert base == basis_fingerprint(elements.copy(), points.copy())
+    moved = points.copy()
+    moved[3, 0] += 1e-9
+    assert basis_fingerprint(elements, moved) != base
+    assert basis_fingerprint(elements[:-1], points) != base
+    assert basis_fingerprint(elements, points, 1e-9) != base
+
+
+def test_empty_sample_set_is_refused():
+    elements, _ = small_case()
+    with pytest.raises(ValueError, match="no sample points"):
+        build_basis(elements, np.empty((0, 2)))

@@ -1,0 +1,153 @@
+"""DoSP against a brute force that evaluates every k from the definition."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from nearfield.basis import build_basis
+from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.solvers import SOLVERS, solve
+from nearfield.steering import steering_matrix, steering_vector
+
+TIE_MARGIN = 1e-6
+
+
+def brute_force(B, A, a_us, t):
+    """Return (k_decreasing, k_exhaustive, weights by k, max power by k) from the definition.
+
+    For every k, w_k = normalise(a_us - B_k B_k^H a_us) and its power is evaluated
+    on every sample with the steering matrix A itself (no basis shortcut).
+    """
+    r = B.shape[1]
+    weights, max_power = {}, {}
+    for k in range(r + 1):
+        Bk = B[:, :k]
+        a_proj = a_us - Bk @ (Bk.conj().T @ a_us)
+        w = a_proj / np.linalg.norm(a_proj)
+        weights[k] = w
+        max_power[k] = float(np.max(np.abs(w.conj() @ A) ** 2))
+    feasible = {k: max_power[k] <= t for k in max_power}
+    k_dec = r
+    while k_dec > 0 and feasible[k_dec - 1]:
+        k_dec -= 1
+    k_exh = min(k for k in feasible if feasible[k])
+    return k_dec, k_exh, weights, max_power
+
+
+def random_case(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(12, 64))
+    if rng.random() < 0.5:
+        elements = ArrayGeometry.ula(n, 0.5, "y").positions_wl
+    else:
+        elements = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-n / 4, n / 4, n)])
+    side = rng.uniform(5, 25)
+    x0 = rng.uniform(10, 60)
+    y0 = rng.uniform(-30, 10)
+    points = Rectangle(x0, x0 + side, y0, y0 + side).sample(rng.uniform(0.6, 2.0))
+    user = np.array([rng.uniform(5, 100), rng.uniform(-60, 60)])
+    while Rectangle(x0 - 2, x0 + side + 2, y0 - 2, y0 + side + 2).contains(user[None])[0]:
+        user = np.array([rng.uniform(5, 100), rng.uniform(-60, 60)])
+    t = 10 ** (rng.uniform(-60, -15) / 10)
+    return elements, points, user, t
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_dosp_equals_brute_force_on_random_geometries(seed):
+    elements, points, user, t = random_case(seed)
+    basis = build_basis(elements, points)
+    A = steering_matrix(elements, points)
+    a_us = steering_vector(elements, user)
+    k_dec, k_exh, weights, max_power = brute_force(basis.B, A, a_us, t)
+    if any(abs(p - t) <= TIE_MARGIN * t for p in max_power.values()):
+        pytest.skip("a k sits within 1e-6 of the threshold: not decidable in floating point")
+    dosp = solve("dosp", basis, a_us, t)
+    exhaustive = solve("dosp-exhaustive", basis, a_us, t)
+    assert dosp.k == k_dec
+    assert exhaustive.k == k_exh
+    np.testing.assert_allclose(dosp.weights, weights[k_dec], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(exhaustive.weights, weights[k_exh], rtol=0, atol=1e-12)
+    assert dosp.max_ler_power == pytest.approx(max_power[k_dec], rel=1e-6, abs=1e-15)
+    assert exhaustive.user_power >= dosp.user_power
+
+
+def test_every_k_below_k_opt_was_infeasible_or_skipped_by_the_definition():
+    # The decreasing search stops at the FIRST violation even if a smaller k is
+    # feasible again; the exhaustive variant finds that smaller k.
+    for seed in range(40):
+        elements, points, user, t = random_case(seed)
+        basis = build_basis(elements, points)
+        a_us = steering_vector(elements, user)
+        A = steering_matrix(elements, points)
+        k_dec, k_exh, _, max_power = brute_force(basis.B, A, a_us, t)
+        if k_exh < k_dec and all(abs(p - t) > TIE_MARGIN * t for p in max_power.values()):
+            assert solve("dosp", basis, a_us, t).k == k_dec
+            assert solve("dosp-exhaustive", basis, a_us, t).k == k_exh
+            return
+    pytest.skip("no non-monotone case among the seeds")
+
+
+@pytest.fixture(scope="module")
+def small_scene():
+    elements = ArrayGeometry.ula(40, 0.5, "y").positions_wl
+    region = Rectangle(30, 45, -5, 10)
+    points = region.sample(1.0)
+    return (
+        elements,
+        region,
+        points,
+        build_basis(elements, points),
+        steering_matrix(elements, points),
+    )
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    x=st.floats(1.0, 120.0),
+    y=st.floats(-80.0, 80.0),
+    threshold_db=st.floats(-100.0, -3.0),
+    method=st.sampled_from(sorted(SOLVERS)),
+)
+def test_every_precoder_is_unit_norm_and_meets_t_on_every_sample(
+    small_scene, x, y, threshold_db, method
+):
+    elements, _, _, basis, A = small_scene
+    t = 10 ** (threshold_db / 10)
+    a_us = steering_vector(elements, (x, y))
+    p = solve(method, basis, a_us, t)
+    assert np.linalg.norm(p.weights) == pytest.approx(1.0, abs=1e-12)
+    direct = np.abs(p.weights.conj() @ A) ** 2
+    assert direct.max() <= t * (1 + 1e-9)
+    assert direct.max() <= p.max_ler_power * (1 + 1e-9)
+    assert p.user_power == pytest.approx(abs(np.vdot(p.weights, a_us)) ** 2, rel=1e-12)
+
+
+def test_user_inside_the_ler_gets_a_valid_w_and_a_warning(small_scene):
+    elements, _, _points, basis, A = small_scene
+    a_us = steering_vector(elements, (37.0, 2.0))
+    p = solve("dosp", basis, a_us, 1e-6)
+    assert np.abs(p.weights.conj() @ A).max() ** 2 <= 1e-6 * (1 + 1e-9)
+    assert p.user_power <= 1e-6
+    assert any("does not exceed the threshold" in w for w in p.warnings)
+
+
+def test_loose_threshold_gives_mrt():
+    elements = ArrayGeometry.ula(16, 0.5, "y").positions_wl
+    points = Rectangle(40, 44, 30, 34).sample(1.0)
+    basis = build_basis(elements, points)
+    a_us = steering_vector(elements, (40.0, -30.0))
+    p = solve("dosp", basis, a_us, 1.0)
+    assert p.k == 0
+    np.testing.assert_allclose(p.weights, a_us, atol=1e-14)
+    assert p.user_power == pytest.approx(1.0)
+
+
+def test_unknown_method_names_the_known_ones(small_scene):
+    elements, _, _, basis, _ = small_scene
+    with pytest.raises(KeyError, match="dosp"):
+        solve("magic", basis, steering_vector(elements, (50.0, 0.0)), 1e-6)
