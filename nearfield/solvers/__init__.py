@@ -51,4 +51,20 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
     return finalize(basis, a_us, solver(basis, a_us, t_linear), t_linear, method)
 
 
-__all__ = ["SOLVERS", "Precoder", "Solution", "solve"]
+def solve_many(
+    method: str, basis: LerBasis, a_users: NDArray[np.complex128], t_linear: float
+) -> list[Precoder]:
+    """Return the certified precoders of ``method`` for many users at once, in order.
+
+    Parameters
+    ----------
+    a_users : ndarray, shape (N, U), complex128
+        The users' steering vectors, one per column.
+
+    Other parameters as :func:`solve`. Each result equals ``solve(method, basis,
+    a_users[:, u], t_linear)``.
+    """
+    return [solve(method, basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
+
+
+__all__ = ["SOLVERS", "Precoder", "Solution", "solve", "solve_many"]
