@@ -15,6 +15,7 @@ directory) and :mod:`precoder.store.redis` (``redis://host:port/db``);
 from __future__ import annotations
 
 import abc
+import time
 from collections.abc import Iterator, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
@@ -129,10 +130,24 @@ class BasisStore(abc.ABC):
     def watch(self, poll_interval_s: float = 1.0) -> Iterator[tuple[str, str]]:
         """Yield ``(ler_id, version)`` whenever an LER's current version changes (blocking).
 
-        The default polls :meth:`current` for every known LER; implementations
-        may push (Redis pub/sub) instead.
+        The default polls :meth:`current` for every known LER every
+        ``poll_interval_s`` seconds; implementations may push (Redis pub/sub)
+        instead. It first yields the current version of every LER that has one,
+        so a consumer that loaded versions before watching misses nothing (it
+        ignores versions it already has). Store errors propagate.
         """
-        raise NotImplementedError
+        seen: dict[str, str] = {}
+        while True:
+            yield from self._changed_versions(seen)
+            time.sleep(poll_interval_s)
+
+    def _changed_versions(self, seen: dict[str, str]) -> Iterator[tuple[str, str]]:
+        """Yield ``(ler_id, version)`` for each LER whose current version is not ``seen``'s."""
+        for ler_id in self.ler_ids():
+            info = self.current(ler_id)
+            if info is not None and seen.get(ler_id) != info.version:
+                seen[ler_id] = info.version
+                yield ler_id, info.version
 
     def close(self) -> None:  # noqa: B027 - optional hook, nothing to release by default
         """Release connections and file handles (idempotent)."""

@@ -1,0 +1,376 @@
+"""The record format both stores write: one self-checking byte string per basis version.
+
+Layout (all integers little-endian)::
+
+    offset  size  content
+    0       8     magic b"LERBASIS"
+    8       4     format version (uint32), FORMAT_VERSION
+    12      4     header length H (uint32), in bytes
+    16      4     CRC-32 of the header bytes (uint32)
+    20      4     reserved, zero
+    24      H     header: UTF-8 JSON (see below)
+    ...           zero padding up to the next multiple of 64
+    P       ...   payload: the arrays' raw bytes, each starting on a multiple of 64
+
+The header holds the :class:`~precoder.store.base.VersionInfo` fields
+(``ler_id``, ``version``, ``created_at``, ``fingerprint``, ``rank``,
+``n_elements``, ``n_samples``, ``metadata``), the basis' scalars
+(``method``, ``sigma_rel_threshold``, ``residual``), the payload's length and
+SHA-256, and one entry per array: ``name``, ``dtype`` (numpy string, always
+little-endian: ``<f8``, ``<c16``), ``shape``, ``order`` (``C`` or ``F``),
+``offset`` (from the payload start) and ``nbytes``. The record's length must be
+exactly ``P + payload_bytes``.
+
+:func:`decode` checks all of it (magic, format version, header CRC, JSON,
+expected arrays with the expected dtypes and mutually consistent shapes,
+length, payload SHA-256) and raises :class:`~precoder.store.base.CorruptRecord`
+naming the first failed check, so a damaged record is never served.
+:func:`decode_info` checks only the prefix and the header (cheap listings).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import struct
+import zlib
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from nearfield.basis import LerBasis
+from precoder.store.base import CorruptRecord, VersionInfo
+
+MAGIC = b"LERBASIS"
+FORMAT_VERSION = 1
+ALIGNMENT = 64
+_PREFIX = struct.Struct("<8sIII4x")
+PREFIX_BYTES = _PREFIX.size
+"""Bytes before the header; ``PREFIX_BYTES + header length`` bytes give the header."""
+
+
+@dataclass(frozen=True)
+class _ArraySpec:
+    """An array of the format: its name, dtype, memory order and symbolic shape."""
+
+    name: str
+    dtype: str
+    order: str
+    shape: tuple[str, ...]  # symbols: N, Q, r, m, or a literal integer as text
+
+
+_ARRAYS: tuple[_ArraySpec, ...] = (
+    _ArraySpec("elements_wl", "<f8", "C", ("N", "2")),
+    _ArraySpec("points_wl", "<f8", "C", ("Q", "2")),
+    _ArraySpec("singular_values", "<f8", "C", ("m",)),
+    _ArraySpec("B", "<c16", "F", ("N", "r")),
+    _ArraySpec("S", "<c16", "C", ("r", "Q")),
+)
+
+
+def _align(n: int) -> int:
+    return -(-n // ALIGNMENT) * ALIGNMENT
+
+
+def _info_fields(info: VersionInfo) -> dict[str, Any]:
+    """Return the fields of ``info`` as a JSON-friendly dict (the inverse of ``_info_of``)."""
+    return {
+        "ler_id": info.ler_id,
+        "version": info.version,
+        "created_at": info.created_at,
+        "fingerprint": info.fingerprint,
+        "rank": info.rank,
+        "n_elements": info.n_elements,
+        "n_samples": info.n_samples,
+        "metadata": dict(info.metadata),
+    }
+
+
+def _header_for(info: VersionInfo, basis: LerBasis) -> tuple[dict[str, Any], list[np.ndarray]]:
+    """Return the header (without payload checksum) and the arrays, in payload order."""
+    arrays: list[np.ndarray] = []
+    entries: list[dict[str, Any]] = []
+    offset = 0
+    for spec in _ARRAYS:
+        value = np.asarray(getattr(basis, spec.name))
+        arr = (
+            np.asfortranarray(value, dtype=spec.dtype)
+            if spec.order == "F"
+            else np.ascontiguousarray(value, dtype=spec.dtype)
+        )
+        entries.append(
+            {
+                "name": spec.name,
+                "dtype": spec.dtype,
+                "order": spec.order,
+                "shape": list(arr.shape),
+                "offset": offset,
+                "nbytes": arr.nbytes,
+            }
+        )
+        arrays.append(arr)
+        offset = _align(offset + arr.nbytes)
+    header = {
+        "format": "ler-basis",
+        "format_version": FORMAT_VERSION,
+        **_info_fields(info),
+        "method": basis.method,
+        "sigma_rel_threshold": basis.sigma_rel_threshold,
+        "residual": basis.residual,
+        "arrays": entries,
+        "payload_bytes": offset,
+    }
+    return header, arrays
+
+
+def encode(info: VersionInfo, basis: LerBasis) -> bytes:
+    """Return the record of ``basis`` stored as version ``info``, as bytes.
+
+    Parameters
+    ----------
+    info : VersionInfo
+        The version's identity and metadata (must be JSON-serialisable).
+    basis : LerBasis
+        The basis; its arrays are written raw, little-endian, bit for bit.
+    """
+    if (info.rank, info.n_elements, info.n_samples) != (
+        basis.rank,
+        basis.n_elements,
+        basis.n_samples,
+    ):
+        raise ValueError(
+            f"VersionInfo says r={info.rank}, N={info.n_elements}, Q={info.n_samples} but the "
+            f"basis has r={basis.rank}, N={basis.n_elements}, Q={basis.n_samples}"
+        )
+    header, arrays = _header_for(info, basis)
+    payload_bytes = header["payload_bytes"]
+    payload = np.zeros(payload_bytes, dtype=np.uint8)
+    for entry, arr in zip(header["arrays"], arrays, strict=True):
+        start = entry["offset"]
+        # ravel(order="K") is a view in memory order, C or F: the raw bytes as they are.
+        payload[start : start + arr.nbytes] = arr.ravel(order="K").view(np.uint8)
+    header["payload_sha256"] = hashlib.sha256(payload).hexdigest()
+    try:
+        header_bytes = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"record metadata must be finite JSON values: {exc}") from None
+    prefix = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header_bytes), zlib.crc32(header_bytes))
+    head = prefix + header_bytes
+    return b"".join((head, bytes(_align(len(head)) - len(head)), payload.data))
+
+
+def _parse_header(prefix_and_header: bytes | memoryview, where: str) -> dict[str, Any]:
+    """Return the checked header of a record whose first bytes are given."""
+    data = memoryview(prefix_and_header)
+    if len(data) < PREFIX_BYTES:
+        raise CorruptRecord(
+            f"{where}: truncated record: {len(data)} bytes, shorter than its "
+            f"{PREFIX_BYTES}-byte prefix; rebuild it with python -m precompute --force"
+        )
+    magic, fmt, header_len, header_crc = _PREFIX.unpack_from(data)
+    if magic != MAGIC:
+        raise CorruptRecord(f"{where}: not an LER basis record (bad magic {bytes(magic)!r})")
+    if fmt != FORMAT_VERSION:
+        raise CorruptRecord(
+            f"{where}: record format version {fmt}, this program reads version "
+            f"{FORMAT_VERSION}; rebuild it with python -m precompute --force"
+        )
+    end = PREFIX_BYTES + header_len
+    if len(data) < end:
+        raise CorruptRecord(
+            f"{where}: truncated record: {len(data)} bytes, its header alone needs {end}"
+        )
+    header_bytes = data[PREFIX_BYTES:end]
+    if zlib.crc32(header_bytes) != header_crc:
+        raise CorruptRecord(f"{where}: header checksum mismatch (the header bytes are damaged)")
+    try:
+        header = json.loads(bytes(header_bytes))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CorruptRecord(f"{where}: header is not valid JSON: {exc}") from None
+    if not isinstance(header, dict) or header.get("format") != "ler-basis":
+        raise CorruptRecord(f"{where}: header does not describe an LER basis record")
+    return header
+
+
+def header_length(prefix: bytes | memoryview) -> int:
+    """Return how many leading bytes of a record hold its prefix and header.
+
+    ``prefix`` must hold at least :data:`PREFIX_BYTES` bytes; its magic is not checked here.
+    """
+    if len(prefix) < PREFIX_BYTES:
+        raise CorruptRecord(f"truncated record: {len(prefix)} bytes, shorter than its prefix")
+    return PREFIX_BYTES + int(_PREFIX.unpack_from(prefix)[2])
+
+
+def _info_of(header: Mapping[str, Any], where: str) -> VersionInfo:
+    try:
+        info = VersionInfo(
+            ler_id=str(header["ler_id"]),
+            version=str(header["version"]),
+            created_at=str(header["created_at"]),
+            fingerprint=str(header["fingerprint"]),
+            rank=int(header["rank"]),
+            n_elements=int(header["n_elements"]),
+            n_samples=int(header["n_samples"]),
+            metadata=dict(header["metadata"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptRecord(f"{where}: header lacks or garbles field {exc}") from None
+    return info
+
+
+def decode_info(prefix_and_header: bytes | memoryview, where: str = "record") -> VersionInfo:
+    """Return the :class:`VersionInfo` in a record's header (arrays not read nor checked).
+
+    Parameters
+    ----------
+    prefix_and_header : bytes
+        At least the record's first :func:`header_length` bytes.
+    where : str
+        Names the record in error messages (a path, a Redis key).
+    """
+    return _info_of(_parse_header(prefix_and_header, where), where)
+
+
+def info_to_json(info: VersionInfo) -> bytes:
+    """Return ``info`` as compact UTF-8 JSON (the stores' small pointer records)."""
+    return json.dumps(_info_fields(info), allow_nan=False, separators=(",", ":")).encode()
+
+
+def info_from_json(data: bytes | str, where: str = "pointer") -> VersionInfo:
+    """Return the :class:`VersionInfo` of :func:`info_to_json`'s output, or raise CorruptRecord."""
+    try:
+        header = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CorruptRecord(f"{where}: not valid JSON: {exc}") from None
+    if not isinstance(header, dict):
+        raise CorruptRecord(f"{where}: expected a JSON object")
+    return _info_of(header, where)
+
+
+def _check_arrays(header: Mapping[str, Any], where: str) -> dict[str, dict[str, Any]]:
+    """Return the header's array entries by name, checked against the format."""
+    entries = header.get("arrays")
+    if not isinstance(entries, list):
+        raise CorruptRecord(f"{where}: header has no array table")
+    by_name = {e.get("name"): e for e in entries if isinstance(e, dict)}
+    expected = {spec.name for spec in _ARRAYS}
+    if set(by_name) != expected or len(entries) != len(expected):
+        raise CorruptRecord(
+            f"{where}: arrays {sorted(map(str, by_name))}, expected {sorted(expected)}"
+        )
+    sizes = {
+        "N": header.get("n_elements"),
+        "Q": header.get("n_samples"),
+        "r": header.get("rank"),
+        "m": None,
+    }
+    for spec in _ARRAYS:
+        entry = by_name[spec.name]
+        if entry.get("dtype") != spec.dtype:
+            raise CorruptRecord(
+                f"{where}: array {spec.name} has dtype {entry.get('dtype')!r}, expected "
+                f"{spec.dtype!r}"
+            )
+        if entry.get("order") != spec.order:
+            raise CorruptRecord(
+                f"{where}: array {spec.name} has order {entry.get('order')!r}, expected "
+                f"{spec.order!r}"
+            )
+        shape = entry.get("shape")
+        if (
+            not isinstance(shape, list)
+            or len(shape) != len(spec.shape)
+            or not all(isinstance(n, int) and n >= 0 for n in shape)
+        ):
+            raise CorruptRecord(f"{where}: array {spec.name} has an invalid shape {shape!r}")
+        for symbol, n in zip(spec.shape, shape, strict=True):
+            want = int(symbol) if symbol.isdigit() else sizes[symbol]
+            if want is None:
+                sizes[symbol] = n
+            elif n != want:
+                raise CorruptRecord(
+                    f"{where}: array {spec.name} has shape {tuple(shape)}, inconsistent with "
+                    f"{symbol}={want}"
+                )
+        itemsize = np.dtype(spec.dtype).itemsize
+        if entry.get("nbytes") != math.prod(shape) * itemsize:
+            raise CorruptRecord(f"{where}: array {spec.name} has a wrong byte count")
+        offset = entry.get("offset")
+        if not isinstance(offset, int) or offset < 0 or offset % ALIGNMENT:
+            raise CorruptRecord(f"{where}: array {spec.name} has an invalid offset {offset!r}")
+        if offset + entry["nbytes"] > header.get("payload_bytes", -1):
+            raise CorruptRecord(f"{where}: array {spec.name} runs past the payload")
+    if sizes["m"] is not None and sizes["r"] is not None and sizes["m"] < sizes["r"]:
+        raise CorruptRecord(f"{where}: fewer singular values than the rank")
+    return by_name
+
+
+def decode(
+    record: bytes | bytearray | memoryview, where: str = "record"
+) -> tuple[VersionInfo, LerBasis]:
+    """Return ``(info, basis)`` of a record, after checking every byte of it.
+
+    The arrays are read-only views into ``record`` (no copy), bit for bit what
+    was encoded.
+
+    Parameters
+    ----------
+    record : bytes-like
+        The whole record, as :func:`encode` returned it.
+    where : str
+        Names the record in error messages (a path, a Redis key).
+
+    Raises
+    ------
+    CorruptRecord
+        Naming the failed check: magic, format version, header checksum or
+        JSON, an unexpected array, dtype, order or shape, truncation or extra
+        bytes, payload checksum.
+    """
+    data = memoryview(record)
+    header = _parse_header(data, where)
+    info = _info_of(header, where)
+    entries = _check_arrays(header, where)
+    payload_start = _align(header_length(data))
+    payload_bytes = header["payload_bytes"]
+    if not isinstance(payload_bytes, int) or payload_bytes < 0:
+        raise CorruptRecord(f"{where}: invalid payload length {payload_bytes!r}")
+    expected = payload_start + payload_bytes
+    if len(data) != expected:
+        state = "truncated" if len(data) < expected else "longer than its header says"
+        raise CorruptRecord(
+            f"{where}: record {state}: {len(data)} bytes, expected {expected}; rebuild it with "
+            f"python -m precompute --force"
+        )
+    payload = data[payload_start:]
+    if hashlib.sha256(payload).hexdigest() != header.get("payload_sha256"):
+        raise CorruptRecord(f"{where}: payload checksum mismatch (the array bytes are damaged)")
+    arrays: dict[str, np.ndarray] = {}
+    for spec in _ARRAYS:
+        entry = entries[spec.name]
+        arr = np.frombuffer(
+            payload,
+            dtype=np.dtype(spec.dtype),
+            count=math.prod(entry["shape"]),
+            offset=entry["offset"],
+        ).reshape(entry["shape"], order=spec.order)
+        arrays[spec.name] = arr
+    try:
+        basis = LerBasis(
+            elements_wl=arrays["elements_wl"],
+            points_wl=arrays["points_wl"],
+            B=arrays["B"],
+            S=arrays["S"],
+            singular_values=arrays["singular_values"],
+            sigma_rel_threshold=float(header["sigma_rel_threshold"]),
+            residual=float(header["residual"]),
+            fingerprint=info.fingerprint,
+            method=str(header["method"]),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CorruptRecord(f"{where}: record does not form a valid basis: {exc}") from None
+    return info, basis

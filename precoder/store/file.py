@@ -1,0 +1,423 @@
+"""The embedded store: a directory, one immutable file per basis version.
+
+Layout under the root directory (default ``./.precoder-store``)::
+
+    <ler_id>/
+        <version>.lerb     one record per version (format: precoder.store.codec)
+        current.json       the current version's VersionInfo (small JSON)
+        .write.lock        flock()ed by the writer holding the LER's write lock
+        .pointer.lock      flock()ed for the instant the current pointer is switched
+
+Atomicity: a record is written to a temporary name in the same directory,
+fsynced, renamed to ``<version>.lerb`` and the directory fsynced; only then is
+``current.json`` replaced the same way (write, fsync, rename, fsync). A crash
+at any point leaves the previous ``current.json`` and its record intact (and
+at worst a temporary file, removed by the next write). Readers open the file
+``current.json`` names and check its whole content (codec), so they see the
+old version or the new one, never a mix. :meth:`FileStore.current` reads only
+``current.json``.
+
+Retention: after each write the oldest versions beyond ``retention`` are
+deleted (never the current one). A reader that has opened a file keeps reading
+it even if it is deleted meanwhile (POSIX), and :meth:`FileStore.get` retries
+if the pointer moved between reading it and opening the record.
+
+Locks use ``fcntl.flock``: released by the kernel when the holder dies, even
+by SIGKILL, so a crashed writer never blocks the next one. (flock is not
+reliable on some network file systems; use Redis for several hosts.)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import logging
+import os
+import socket
+import time
+from collections.abc import Iterator, Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+
+from nearfield.basis import LerBasis
+from precoder.store import codec
+from precoder.store.base import (
+    BasisNotFound,
+    BasisStore,
+    CorruptRecord,
+    StoredBasis,
+    StoreLocked,
+    StoreUnavailable,
+    VersionInfo,
+)
+from precoder.store.versioning import (
+    DEFAULT_RETENTION,
+    check_ler_id,
+    is_ler_id,
+    is_version,
+    new_version_info,
+    pause_for_tests,
+    process_alive,
+)
+
+DEFAULT_DIRECTORY = ".precoder-store"
+"""The default store: this directory, relative to the working directory."""
+
+RECORD_SUFFIX = ".lerb"
+CURRENT_FILE = "current.json"
+_TMP_MARK = ".tmp-"
+_STALE_TMP_AGE_S = 24 * 3600.0
+_LOCK_POLL_S = 0.05
+_GET_ATTEMPTS = 5
+
+log = logging.getLogger(__name__)
+
+
+def _fsync_directory(path: Path) -> None:
+    """Make a rename in ``path`` durable."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_durably(path: Path, chunks: list[memoryview], pause_midway: bool = False) -> None:
+    """Write ``chunks`` to a new file ``path`` (must not exist) and fsync it."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+    try:
+        total = sum(len(c) for c in chunks)
+        written = 0
+        for chunk in chunks:
+            view = chunk
+            while view:
+                n = os.write(fd, view[: 1 << 24])
+                view = view[n:]
+                written += n
+                if pause_midway and written >= total // 2:
+                    pause_midway = False
+                    pause_for_tests()
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class FileStore(BasisStore):
+    """A :class:`BasisStore` in a local directory.
+
+    Parameters
+    ----------
+    root : str or path
+        The store's directory; created (with parents) by the first write.
+    retention : int
+        Versions kept per LER, at least 1 (the current one is always kept).
+    """
+
+    def __init__(self, root: str | os.PathLike[str], retention: int = DEFAULT_RETENTION) -> None:
+        if retention < 1:
+            raise ValueError(f"retention must be >= 1, got {retention}")
+        self.root = Path(root)
+        self.retention = retention
+        self.url = f"file://{self.root}"
+
+    def __repr__(self) -> str:
+        return f"FileStore({str(self.root)!r}, retention={self.retention})"
+
+    # -- paths -------------------------------------------------------------------------------
+
+    def _ler_dir(self, ler_id: str) -> Path:
+        return self.root / check_ler_id(ler_id)
+
+    def record_path(self, ler_id: str, version: str) -> Path:
+        """Return the file that holds version ``version`` of ``ler_id``."""
+        if not is_version(version):
+            raise BasisNotFound(f"LER {ler_id!r} has no version {version!r} (not a version id)")
+        return self._ler_dir(ler_id) / f"{version}{RECORD_SUFFIX}"
+
+    def _stored_versions(self, ler_dir: Path) -> list[str]:
+        """Return the version ids with a record file in ``ler_dir``, oldest first."""
+        try:
+            names = os.listdir(ler_dir)
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot list the store directory {ler_dir}: {exc}") from None
+        found = (n[: -len(RECORD_SUFFIX)] for n in names if n.endswith(RECORD_SUFFIX))
+        return sorted(v for v in found if is_version(v))
+
+    # -- reads -------------------------------------------------------------------------------
+
+    def current(self, ler_id: str) -> VersionInfo | None:
+        """Return the current version of ``ler_id`` from ``current.json``, or None if none."""
+        if not is_ler_id(ler_id):
+            return None
+        path = self.root / ler_id / CURRENT_FILE
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot read {path}: {exc}") from None
+        info = codec.info_from_json(data, str(path))
+        if info.ler_id != ler_id:
+            raise CorruptRecord(f"{path}: names LER {info.ler_id!r}, expected {ler_id!r}")
+        return info
+
+    def _read_record(self, path: Path) -> bytearray:
+        with open(path, "rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            buffer = bytearray(size)
+            got = handle.readinto(buffer)
+        if got != size:
+            raise CorruptRecord(f"{path}: read {got} of its {size} bytes (changed while read?)")
+        return buffer
+
+    def get(self, ler_id: str, version: str | None = None) -> StoredBasis:
+        """Return version ``version`` (default: the current one) of ``ler_id``, checked.
+
+        Raises
+        ------
+        BasisNotFound
+            If the LER has no basis, or not that version (deleted by retention?).
+        CorruptRecord
+            If the record fails any check of :func:`precoder.store.codec.decode`.
+        StoreUnavailable
+            If the directory cannot be read.
+        """
+        if not is_ler_id(ler_id):
+            raise BasisNotFound(f"no basis stored for LER {ler_id!r} in {self.root}")
+        for _attempt in range(_GET_ATTEMPTS):
+            wanted = version
+            if wanted is None:
+                info = self.current(ler_id)
+                if info is None:
+                    raise BasisNotFound(
+                        f"no basis stored for LER {ler_id!r} in {self.root}; build it with "
+                        f"python -m precompute --store {self.root}"
+                    )
+                wanted = info.version
+            path = self.record_path(ler_id, wanted)
+            try:
+                buffer = self._read_record(path)
+            except FileNotFoundError:
+                if version is None:
+                    continue  # the pointer moved and retention removed what it named: re-read
+                raise BasisNotFound(
+                    f"LER {ler_id!r} has no stored version {version!r} in {self.root}"
+                ) from None
+            except OSError as exc:
+                raise StoreUnavailable(f"cannot read {path}: {exc}") from None
+            info, basis = codec.decode(buffer, str(path))
+            if info.ler_id != ler_id or info.version != wanted:
+                raise CorruptRecord(
+                    f"{path}: holds {info.ler_id!r} version {info.version!r}, not its file name"
+                )
+            return StoredBasis(info=info, basis=basis)
+        raise CorruptRecord(
+            f"{self.root / ler_id / CURRENT_FILE} names a version whose record file is missing; "
+            f"rebuild with python -m precompute --force --ler {ler_id}"
+        )
+
+    def versions(self, ler_id: str) -> list[VersionInfo]:
+        """Return the stored versions of ``ler_id``, oldest first (damaged records skipped)."""
+        if not is_ler_id(ler_id):
+            return []
+        ler_dir = self.root / ler_id
+        out: list[VersionInfo] = []
+        for version in self._stored_versions(ler_dir):
+            path = ler_dir / f"{version}{RECORD_SUFFIX}"
+            try:
+                with open(path, "rb") as handle:
+                    head = handle.read(codec.PREFIX_BYTES)
+                    head += handle.read(max(0, codec.header_length(head) - len(head)))
+                out.append(codec.decode_info(head, str(path)))
+            except FileNotFoundError:
+                continue  # deleted by retention meanwhile
+            except CorruptRecord as exc:
+                log.warning("skipping a damaged record: %s", exc)
+            except OSError as exc:
+                raise StoreUnavailable(f"cannot read {path}: {exc}") from None
+        return out
+
+    def ler_ids(self) -> list[str]:
+        """Return every LER with a current version in this store, sorted."""
+        try:
+            names = os.listdir(self.root)
+        except FileNotFoundError:
+            return []
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot list the store directory {self.root}: {exc}") from None
+        return sorted(n for n in names if is_ler_id(n) and (self.root / n / CURRENT_FILE).exists())
+
+    def ping(self) -> None:
+        """Return if the directory is usable (or can be created); raise StoreUnavailable if not."""
+        probe = self.root
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if not probe.is_dir():
+            raise StoreUnavailable(
+                f"the store path {self.root} is not a directory ({probe} is a file); pass a "
+                f"directory with --store or PRECODER_STORE"
+            )
+        mode = os.R_OK | os.X_OK | (os.W_OK if probe != self.root else 0)
+        if not os.access(probe, mode):
+            raise StoreUnavailable(
+                f"the store directory {probe} is not accessible (permissions); pass another "
+                f"directory with --store or PRECODER_STORE"
+            )
+
+    # -- writes ------------------------------------------------------------------------------
+
+    def _make_ler_dir(self, ler_id: str) -> Path:
+        ler_dir = self._ler_dir(ler_id)
+        try:
+            ler_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise StoreUnavailable(
+                f"cannot create the store directory {ler_dir}: {exc}; pass a writable directory "
+                f"with --store or PRECODER_STORE"
+            ) from None
+        return ler_dir
+
+    def put(
+        self, ler_id: str, basis: LerBasis, metadata: Mapping[str, object] | None = None
+    ) -> VersionInfo:
+        """Write ``basis`` as a new version of ``ler_id`` and make it current, atomically.
+
+        Writers should hold :meth:`write_lock`; without it, concurrent puts are
+        still safe (the pointer only ever moves to a newer version).
+
+        Raises
+        ------
+        StoreUnavailable
+            If the directory cannot be written; what was stored stays intact.
+        """
+        ler_dir = self._make_ler_dir(ler_id)
+        existing = self._stored_versions(ler_dir)
+        info = new_version_info(ler_id, basis, metadata, existing[-1] if existing else None)
+        record = codec.encode(info, basis)
+        final = ler_dir / f"{info.version}{RECORD_SUFFIX}"
+        tmp = ler_dir / f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
+        try:
+            _write_durably(tmp, [memoryview(record)], pause_midway=True)
+            os.replace(tmp, final)
+            _fsync_directory(ler_dir)
+            with _pointer_lock(ler_dir):
+                current = self.current(ler_id)
+                if current is None or current.version < info.version:
+                    self._write_pointer(ler_dir, info)
+                self._prune(ler_dir)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise StoreUnavailable(f"cannot write {final}: {exc}") from None
+        return info
+
+    def _write_pointer(self, ler_dir: Path, info: VersionInfo) -> None:
+        path = ler_dir / CURRENT_FILE
+        tmp = ler_dir / f".{CURRENT_FILE}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        _write_durably(tmp, [memoryview(codec.info_to_json(info))])
+        os.replace(tmp, path)
+        _fsync_directory(ler_dir)
+
+    def _prune(self, ler_dir: Path) -> None:
+        """Delete versions beyond the retention count and temporary files of dead writers."""
+        pointer = self.current(ler_dir.name)
+        keep = set(self._stored_versions(ler_dir)[-self.retention :])
+        if pointer is not None:
+            keep.add(pointer.version)
+        for version in self._stored_versions(ler_dir):
+            if version not in keep:
+                with contextlib.suppress(FileNotFoundError):
+                    (ler_dir / f"{version}{RECORD_SUFFIX}").unlink()
+        host = socket.gethostname()
+        for name in os.listdir(ler_dir):
+            if _TMP_MARK not in name:
+                continue
+            writer = name.rsplit(_TMP_MARK, 1)[1]
+            writer_host, _, pid = writer.rpartition("-")
+            path = ler_dir / name
+            with contextlib.suppress(FileNotFoundError, ValueError):
+                dead = writer_host == host and not process_alive(int(pid))
+                if dead or time.time() - path.stat().st_mtime > _STALE_TMP_AGE_S:
+                    path.unlink()
+
+    @contextlib.contextmanager
+    def write_lock(self, ler_id: str, timeout_s: float = 0.0) -> Iterator[None]:
+        """Hold ``ler_id``'s exclusive write lock (a flock, released if the holder dies).
+
+        Raises
+        ------
+        StoreLocked
+            If another writer (process or thread) holds it for longer than ``timeout_s``.
+        StoreUnavailable
+            If the directory cannot be created.
+        """
+        ler_dir = self._make_ler_dir(ler_id)
+        path = ler_dir / ".write.lock"
+        try:
+            fd = _acquire_flock(path, timeout_s)
+        except BlockingIOError:
+            raise StoreLocked(
+                f"LER {ler_id!r} is being written by another precompute "
+                f"({_describe_holder(path)}); wait for it to finish, or run again later"
+            ) from None
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot lock {path}: {exc}") from None
+        try:
+            holder = {
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "since": datetime.now(UTC).isoformat(timespec="seconds"),
+            }
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(holder).encode(), 0)
+            yield
+        finally:
+            os.close(fd)  # releases the flock
+
+
+@contextlib.contextmanager
+def _pointer_lock(ler_dir: Path) -> Iterator[None]:
+    """Hold the (briefly held) lock that serialises switches of ``ler_dir``'s pointer."""
+    fd = _acquire_flock(ler_dir / ".pointer.lock", timeout_s=None)
+    try:
+        yield
+    finally:
+        os.close(fd)
+
+
+def _acquire_flock(path: Path, timeout_s: float | None) -> int:
+    """Return an fd of ``path`` holding its exclusive flock (close it to release).
+
+    ``timeout_s`` None waits as long as it takes; otherwise BlockingIOError after it.
+    """
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        if timeout_s is None:
+            fcntl.flock(fd, fcntl.LOCK_EX)
+            return fd
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return fd
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    raise
+                time.sleep(_LOCK_POLL_S)
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def _describe_holder(path: Path) -> str:
+    """Return who holds a lock file, from what its holder wrote in it."""
+    try:
+        holder = json.loads(path.read_text())
+        return f"pid {holder['pid']} on {holder['host']}, since {holder['since']}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return f"lock file {path}"

@@ -1,0 +1,130 @@
+"""What both stores share besides the record format: LER ids, versions, retention, a test hook."""
+
+from __future__ import annotations
+
+import os
+import re
+import secrets
+import time
+from collections.abc import Mapping
+from datetime import UTC, datetime, timedelta
+
+from nearfield.basis import LerBasis
+from precoder.store.base import VersionInfo
+
+DEFAULT_RETENTION = 3
+"""Versions kept per LER (the current one always among them); older ones are deleted."""
+
+PAUSE_ENV = "PRECODER_STORE_TEST_PAUSE_S"
+"""Test hook: seconds a ``put`` sleeps in the middle of writing a record (unset: no pause).
+
+It lets the crash test SIGKILL a writer reliably inside the window where the
+record is partly written (file store: half of the temporary file on disk;
+Redis: the record key written, the pointer not yet switched). Nothing else
+reads it.
+"""
+
+_LER_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+_VERSION = re.compile(r"^\d{8}T\d{6}\.\d{6}Z-[0-9a-f]{8}$")
+_STAMP = "%Y%m%dT%H%M%S.%fZ"
+
+
+def check_ler_id(ler_id: str) -> str:
+    """Return ``ler_id`` if it is a valid LER identifier (the config's pattern), else raise.
+
+    Raises
+    ------
+    ValueError
+        If it is not 1-64 characters of letters, digits, ``_.-`` starting with a
+        letter or digit (stores use it in file names and keys).
+    """
+    if not isinstance(ler_id, str) or not _LER_ID.match(ler_id):
+        raise ValueError(
+            f"invalid LER id {ler_id!r}: expected 1-64 letters, digits, '_', '.' or '-', "
+            f"starting with a letter or digit"
+        )
+    return ler_id
+
+
+def is_ler_id(ler_id: str) -> bool:
+    """Return whether ``ler_id`` is a valid LER identifier."""
+    return isinstance(ler_id, str) and bool(_LER_ID.match(ler_id))
+
+
+def is_version(version: str) -> bool:
+    """Return whether ``version`` has the form :func:`new_version_info` gives."""
+    return isinstance(version, str) and bool(_VERSION.match(version))
+
+
+def new_version_info(
+    ler_id: str,
+    basis: LerBasis,
+    metadata: Mapping[str, object] | None,
+    after: str | None = None,
+) -> VersionInfo:
+    """Return the identity of a new version of ``ler_id``, newer than ``after``.
+
+    The version is ``YYYYmmddTHHMMSS.ffffffZ-<8 hex>`` (UTC creation time, then
+    random bits), so versions sort by creation time; if the clock says a time
+    not after ``after``'s, the new one is ``after``'s time plus 1 microsecond.
+    The metadata is the caller's, plus the basis' ``method``,
+    ``sigma_rel_threshold`` and ``residual``.
+    """
+    now = datetime.now(UTC)
+    if after is not None and is_version(after):
+        last = datetime.strptime(after[:23], _STAMP).replace(tzinfo=UTC)
+        now = max(now, last + timedelta(microseconds=1))
+    version = f"{now.strftime(_STAMP)}-{secrets.token_hex(4)}"
+    extras = dict(metadata or {})
+    extras.update(
+        method=basis.method,
+        sigma_rel_threshold=basis.sigma_rel_threshold,
+        residual=basis.residual,
+    )
+    return VersionInfo(
+        ler_id=ler_id,
+        version=version,
+        created_at=now.isoformat(timespec="microseconds").replace("+00:00", "Z"),
+        fingerprint=basis.fingerprint,
+        rank=basis.rank,
+        n_elements=basis.n_elements,
+        n_samples=basis.n_samples,
+        metadata=extras,
+    )
+
+
+def parse_retention(raw: str | int | None) -> int:
+    """Return a retention count (versions kept per LER, >= 1), default :data:`DEFAULT_RETENTION`.
+
+    Raises
+    ------
+    ValueError
+        If ``raw`` is not an integer >= 1.
+    """
+    if raw is None or raw == "":
+        return DEFAULT_RETENTION
+    try:
+        value = int(raw)
+    except ValueError:
+        raise ValueError(f"retention must be an integer >= 1, got {raw!r}") from None
+    if value < 1:
+        raise ValueError(f"retention must be an integer >= 1, got {raw!r}")
+    return value
+
+
+def pause_for_tests() -> None:
+    """Sleep :data:`PAUSE_ENV` seconds if that variable is set (the crash test's window)."""
+    raw = os.environ.get(PAUSE_ENV)
+    if raw:
+        time.sleep(float(raw))
+
+
+def process_alive(pid: int) -> bool:
+    """Return whether a process ``pid`` exists on this host."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
