@@ -13,13 +13,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers import dosp
+from nearfield.solvers import dosp, rzf
 from nearfield.solvers.base import Precoder, Solution, SolverFunction, finalize
 
 SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
     {
         "dosp": dosp.solve,
         "dosp-exhaustive": dosp.solve_exhaustive,
+        "rzf": rzf.solve,
     }
 )
 

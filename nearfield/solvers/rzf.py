@@ -1,0 +1,331 @@
+"""RZF: regularised zero-forcing with the regularisation ``mu`` searched for the threshold.
+
+What is implemented
+-------------------
+The paper's baseline ([RZF_SOPC] in its bibliography) could not be identified
+from its citation key, so this module implements the textbook RZF precoder of
+DESIGN.md, with its one parameter chosen for the LER constraint:
+
+``w(mu) = v(mu) / ||v(mu)||``, ``v(mu) ∝ (A A^H + mu I)^-1 a_us``.
+
+With the thin SVD ``A = B Sigma V^H`` (the basis keeps the ``r`` components
+above ``sigma_th``; the rest are numerically nil) and ``c = B^H a_us``, scaling
+by ``mu`` gives the closed form
+
+``v(mu) = B (f * c) + a_perp``, ``f_j = mu / (sigma_j^2 + mu)``, ``a_perp = a_us - B c``,
+
+so that
+
+- ``v^H a_us = sum_j f_j |c_j|^2 + p_perp`` (real, ``p_perp = ||a_perp||^2``),
+- ``||v||^2 = sum_j f_j^2 |c_j|^2 + p_perp``,
+- LER amplitude ``v^H a_q = sum_j conj(f_j c_j) S[j, q]`` (plus ``a_perp^H`` of
+  the discarded tail, at most ``||v|| * basis.residual``: the certificate counts it),
+
+``P_us(mu) = (v^H a_us)^2 / ||v||^2``. ``mu -> 0`` is zero-forcing onto the
+basis' orthogonal complement (``P_us = p_perp``), ``mu -> inf`` is MRT (``P_us = 1``).
+
+``P_us`` is monotone (non-decreasing) in ``mu``. With ``F = sum f_j x_j + p``
+and ``G = sum f_j^2 x_j + p`` (``x_j = |c_j|^2``), ``P_us = F^2 / G`` and the
+sign of ``d log P_us / d mu`` is that of
+``(1/2) sum_{j,k} x_j x_k (f_k - f_j)(f'_j f_k - f'_k f_j) + p sum_j f'_j x_j (1 - f_j)``;
+``f' = sigma^2 / (sigma^2 + mu)^2 >= 0``, ``f <= 1``, and
+``f'_j f_k - f'_k f_j = (f_j f_k / mu)(s_j/(s_j+mu) - s_k/(s_k+mu))`` has the
+sign of ``s_j - s_k`` (``s = sigma^2``), as has ``f_k - f_j``: every term is
+``>= 0``. (``tests/test_rzf.py`` checks it numerically.) The largest feasible
+``mu`` therefore gives the largest user power.
+
+The search. ``h(s) = log(max_q P_q(e^s) / t)`` with ``s = log mu`` is, on the
+paper's scenario, increasing and close to linear in ``s`` (about 10 dB per
+decade near the crossing), so a secant step is accurate:
+
+1. ``s_0 = log(sigma_1^2 sqrt(t))``; ``s_1 = s_0 - h(s_0)`` (slope-1 step). Both
+   are full passes over the ``Q`` samples (complex64 copy of ``S``, cached per
+   basis: 4x faster than complex128; entries and products are accurate to
+   ~1e-7 relative, measured on the paper's LER, far below the 1e-4 margin used
+   below). The ``_CANDIDATES`` strongest samples of each pass become candidates.
+2. On the candidates only, ``h`` is evaluated exactly (complex128, O(r K)):
+   the bracket ``[s_lo, s_hi]`` (``h(s_lo) <= 0 < h(s_hi)``) is found by secant
+   extrapolation (steps at least doubling), then shrunk by the Illinois
+   variant of regula falsi until ``h(s_lo) >= log(1 - _POWER_TOLERANCE)``
+   (the max power is within 1e-6 relative below ``t``) or the bracket is
+   narrower than ``_S_TOLERANCE``.
+3. A full pass at ``s_lo`` checks the samples outside the candidates: any above
+   ``t (1 - 1e-4)`` joins the candidates and step 2 resumes. Otherwise ``w(e^s_lo)``
+   is returned; :func:`nearfield.solvers.base.finalize` then certifies it on
+   every sample in complex128, as for any solver.
+
+Limits: if even ``mu -> 0`` violates ``t`` (user inside the LER or in its
+shadow), the smallest ``mu`` tried is returned and the certificate scales it;
+if MRT already meets ``t``, MRT is returned. The max LER power is not proven
+monotone in ``mu`` (it was on the paper's scenario over 35 decades), so the
+result is the best ``mu`` of the bracket found, not a global guarantee.
+
+Cost on the paper's LER: 3 full complex64 passes (~0.25 ms each) and ~6
+candidate evaluations, plus the weights (one N x r product).
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nearfield.basis import LerBasis
+from nearfield.solvers.base import Solution
+from nearfield.solvers.dosp import _projection
+
+#: Strongest samples of each full pass kept as candidates of the exact search.
+_CANDIDATES = 256
+#: Accept when the max candidate power is within this relative amount below the target.
+_POWER_TOLERANCE = 1e-4
+#: The target is this much (relative) below t, against complex64 rounding (~1e-7 measured).
+_TARGET_MARGIN = 1e-5
+#: The certificate's tail term ||w|| * residual is subtracted from sqrt(t), inflated by this.
+_RESIDUAL_SLACK = 1.01
+#: ... or when the bracket in log(mu) is this narrow.
+_S_TOLERANCE = 1e-9
+#: A non-candidate sample above target (1 - margin) in the final pass joins the candidates.
+_VERIFY_MARGIN = 1e-3
+#: Search range of mu relative to sigma_r^2 (below) and sigma_1^2 (above).
+_MU_FLOOR, _MU_CEIL = 1e-6, 1e8
+_MAX_ITERATIONS = 100
+
+_ST64_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
+    """Return ``S^T`` (``Q x r``, C-ordered) as complex64, cached per basis.
+
+    Half the memory of ``S``; one sample's coefficients are contiguous, so
+    gathering candidates is cheap. Built on the first RZF call for a basis.
+    """
+    cached = _ST64_CACHE.get(basis)
+    if cached is None:
+        cached = np.ascontiguousarray(basis.S.T, dtype=np.complex64)
+        cached.setflags(write=False)
+        _ST64_CACHE[basis] = cached
+    return cached
+
+
+class _RzfProblem:
+    """``h(s)`` and the weights of one user, counting the evaluations."""
+
+    def __init__(self, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> None:
+        self.basis = basis
+        self.a_us = a_us
+        # The certificate adds ||w|| * residual to every amplitude: aim below it.
+        limit = max(math.sqrt(t_linear) - _RESIDUAL_SLACK * basis.residual, 0.0)
+        self.t = max(limit * limit * (1.0 - _TARGET_MARGIN), 1e-300)
+        self.ST64 = _columns_complex64(basis)
+        c_conj, a_perp, user_power_by_k = _projection(basis, a_us)
+        self.c_conj = c_conj
+        self.c_power = c_conj.real**2 + c_conj.imag**2
+        self.a_perp = a_perp
+        self.p_perp = float(user_power_by_k[-1])
+        self.sigma2 = basis.singular_values[: basis.rank] ** 2
+        self.candidates = np.zeros(0, dtype=np.intp)
+        self.is_candidate = np.zeros(basis.n_samples, dtype=bool)
+        self.ST_candidates = np.zeros((0, basis.rank), dtype=np.complex64)
+        self.full_passes = 0
+        self.candidate_evaluations = 0
+
+    def _f(self, s: float) -> NDArray[np.float64]:
+        """Return ``f_j = mu / (sigma_j^2 + mu)`` at ``mu = e^s``."""
+        return 1.0 / (1.0 + self.sigma2 * math.exp(-s))
+
+    def _norm2(self, f: NDArray[np.float64]) -> float:
+        return float(np.dot(f * f, self.c_power)) + self.p_perp
+
+    def full_powers(self, s: float) -> NDArray[np.float32]:
+        """Return ``P_q / t`` on every sample at ``mu = e^s`` (complex64 pass)."""
+        self.full_passes += 1
+        f = self._f(s)
+        amp = self.ST64 @ (self.c_conj * f).astype(np.complex64)
+        power = amp.real**2 + amp.imag**2
+        power *= np.float32(1.0 / (self._norm2(f) * self.t))
+        return power
+
+    def add_candidates(self, power: NDArray[np.float32], above: float | None = None) -> int:
+        """Add the strongest samples of ``power`` (those ``> above`` if given); return how many."""
+        if above is None:
+            count = min(_CANDIDATES, power.size)
+            new = np.argpartition(power, power.size - count)[power.size - count :]
+        else:
+            new = np.flatnonzero(power > above)
+            if new.size > _CANDIDATES:
+                new = new[np.argpartition(power[new], new.size - _CANDIDATES)[-_CANDIDATES:]]
+        new = new[~self.is_candidate[new]]
+        if new.size:
+            self.is_candidate[new] = True
+            self.candidates = np.concatenate([self.candidates, new])
+            self.ST_candidates = np.concatenate([self.ST_candidates, self.ST64[new]])
+        return int(new.size)
+
+    def h(self, s: float) -> float:
+        """Return ``log(max over candidates of P_q / t)`` at ``mu = e^s``."""
+        self.candidate_evaluations += 1
+        f = self._f(s)
+        amp = (self.ST_candidates @ (self.c_conj * f).astype(np.complex64)).astype(np.complex128)
+        peak = float(np.max(amp.real**2 + amp.imag**2)) / (self._norm2(f) * self.t)
+        return math.log(peak) if peak > 0 else -math.inf
+
+    def weights(self, s: float | None) -> NDArray[np.complex128]:
+        """Return ``w(e^s)`` (MRT when ``s`` is None), unit norm."""
+        if s is None:
+            return self.a_us / np.linalg.norm(self.a_us)
+        f = self._f(s)
+        if self.a_perp is None:
+            v = self.a_us - self.basis.B @ np.conj(self.c_conj * (1.0 - f))
+        else:
+            v = self.a_perp + self.basis.B @ np.conj(self.c_conj * f)
+        norm = float(np.linalg.norm(v))
+        return v / norm if norm > 0 else np.zeros_like(v)
+
+    def user_power(self, s: float) -> float:
+        """Return ``P_us(e^s)`` from the closed form, linear."""
+        f = self._f(s)
+        gain = float(np.dot(f, self.c_power)) + self.p_perp
+        return gain * gain / self._norm2(f)
+
+
+def _bracket(
+    problem: _RzfProblem, points: list[tuple[float, float]], s_min: float, s_max: float
+) -> tuple[tuple[float, float] | None, tuple[float, float] | None]:
+    """Return ``((s_lo, h_lo), (s_hi, h_hi))``: a feasible and an infeasible point.
+
+    Extends ``points`` (known ``(s, h)`` pairs) by secant extrapolation with
+    steps at least doubling; either end is None if the range ends first.
+    """
+    points = sorted(points)
+    while True:
+        feasible = [p for p in points if p[1] <= 0.0]
+        infeasible = [p for p in points if p[1] > 0.0]
+        lo = max(feasible) if feasible else None
+        hi = min((p for p in infeasible if lo is None or p[0] > lo[0]), default=None)
+        if lo is not None and hi is not None:
+            return lo, hi
+        if lo is None and points[0][0] <= s_min:
+            return None, points[0]
+        if hi is None and points[-1][0] >= s_max:
+            return points[-1], None
+        # Extrapolate from the (up to) two points nearest the missing side.
+        near = points[:2] if lo is None else points[-2:][::-1]
+        (sa, ha), gap, slope = near[0], 0.0, 1.0
+        if len(near) == 2 and math.isfinite(near[1][1]) and math.isfinite(ha):
+            gap = abs(near[1][0] - sa)
+            slope = max((near[1][1] - ha) / (near[1][0] - sa), 0.1) if gap else 1.0
+        if lo is None:
+            s_new = max(sa - max(ha / slope, 2.0 * gap, 1.0), s_min)
+        else:
+            s_new = min(sa + max(-ha / slope if math.isfinite(ha) else 1.0, 2.0 * gap, 1.0), s_max)
+        points.append((s_new, problem.h(s_new)))
+        points.sort()
+
+
+def _illinois(
+    problem: _RzfProblem, lo: tuple[float, float], hi: tuple[float, float]
+) -> tuple[float, float]:
+    """Return ``(s, h)`` feasible with ``h >= log(1 - tol)``, shrinking ``[lo, hi]``."""
+    (s_lo, h_lo), (s_hi, h_hi) = lo, hi
+    accept = math.log1p(-_POWER_TOLERANCE)
+    side = 0
+    for _ in range(_MAX_ITERATIONS):
+        if h_lo >= accept or s_hi - s_lo <= _S_TOLERANCE:
+            break
+        if math.isfinite(h_lo):
+            s_new = s_lo - h_lo * (s_hi - s_lo) / (h_hi - h_lo)
+        else:
+            s_new = 0.5 * (s_lo + s_hi)
+        # Keep strictly inside the bracket (guards against a stalled end).
+        s_new = min(max(s_new, s_lo + 1e-3 * (s_hi - s_lo)), s_hi - 1e-3 * (s_hi - s_lo))
+        h_new = problem.h(s_new)
+        if h_new <= 0.0:
+            s_lo, h_lo = s_new, h_new
+            if side == -1:
+                h_hi *= 0.5  # Illinois: halve the stale end's value
+            side = -1
+        else:
+            s_hi, h_hi = s_new, h_new
+            if side == 1 and math.isfinite(h_lo):
+                h_lo *= 0.5
+            side = 1
+    # h_lo may have been halved by the Illinois rule: return the true value.
+    return s_lo, problem.h(s_lo)
+
+
+def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Solution:
+    """Return the RZF precoder with the largest ``mu`` meeting ``t_linear`` on the samples.
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    a_us : ndarray, shape (N,), complex128
+        The user's unit-norm steering vector.
+    t_linear : float
+        Threshold ``t`` on ``|w^H a_q|^2``, linear.
+
+    Returns
+    -------
+    Solution
+        ``details`` holds ``mu`` (the regularisation, in the units of
+        ``sigma^2``: the steering vectors have unit norm), ``log10_mu``,
+        ``regime`` (``"rzf"``, ``"mrt"`` or ``"zf-infeasible"``),
+        ``full_passes`` (evaluations on all ``Q`` samples),
+        ``candidate_evaluations`` (exact evaluations on the candidates),
+        ``evaluations`` (their sum) and ``candidates``.
+    """
+    problem = _RzfProblem(basis, a_us, t_linear)
+    sigma2 = problem.sigma2
+    if sigma2.size == 0 or sigma2[0] <= 0:
+        return Solution(weights=problem.weights(None), details={"regime": "mrt", "mu": 0.0})
+    s_min = math.log(_MU_FLOOR * max(float(sigma2[-1]), 1e-300))
+    s_max = math.log(_MU_CEIL * float(sigma2[0]))
+    s0 = min(max(math.log(float(sigma2[0]) * math.sqrt(t_linear)), s_min), s_max)
+
+    power0 = problem.full_powers(s0)
+    problem.add_candidates(power0)
+    h0 = math.log(max(float(power0.max()), 1e-300))
+    s1 = min(max(s0 - h0, s_min), s_max)
+    points = [(s0, problem.h(s0))]
+    if s1 != s0:
+        points.append((s1, problem.h(s1)))
+
+    regime = "rzf"
+    s_best = s0
+    for _ in range(_MAX_ITERATIONS):
+        lo, hi = _bracket(problem, points, s_min, s_max)
+        if lo is None:
+            regime, s_best = "zf-infeasible", s_min
+            break
+        s_best = lo[0] if hi is None else _illinois(problem, lo, hi)[0]
+        # Full check: samples outside the candidates near or above t join them.
+        if problem.add_candidates(problem.full_powers(s_best), above=1.0 - _VERIFY_MARGIN) == 0:
+            regime = "rzf" if hi is not None else "mrt"
+            break
+        points = [(s, problem.h(s)) for s, _h in ([lo] if hi is None else [lo, hi])]
+    weights = problem.weights(s_best)
+    mu = math.exp(s_best)
+    warnings: tuple[str, ...] = ()
+    if regime == "zf-infeasible":
+        warnings = ("even the smallest regularisation violates the threshold on the LER",)
+    return Solution(
+        weights=weights,
+        details={
+            "mu": mu,
+            "log10_mu": math.log10(mu),
+            "regime": regime,
+            "full_passes": problem.full_passes,
+            "candidate_evaluations": problem.candidate_evaluations,
+            "evaluations": problem.full_passes + problem.candidate_evaluations,
+            "candidates": int(problem.candidates.size),
+        },
+        warnings=warnings,
+    )
+
+
+__all__ = ["solve"]
