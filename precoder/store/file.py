@@ -31,13 +31,11 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import json
 import logging
 import os
 import socket
 import time
 from collections.abc import Iterator, Mapping
-from datetime import UTC, datetime
 from pathlib import Path
 
 from nearfield.basis import LerBasis
@@ -54,8 +52,10 @@ from precoder.store.base import (
 from precoder.store.versioning import (
     DEFAULT_RETENTION,
     check_ler_id,
+    describe_lock_holder,
     is_ler_id,
     is_version,
+    lock_holder_value,
     new_version_info,
     pause_for_tests,
     process_alive,
@@ -363,18 +363,14 @@ class FileStore(BasisStore):
         except BlockingIOError:
             raise StoreLocked(
                 f"LER {ler_id!r} is being written by another precompute "
-                f"({_describe_holder(path)}); wait for it to finish, or run again later"
+                f"({describe_lock_holder(_read_quietly(path))}); wait for it to finish, or run "
+                f"again later"
             ) from None
         except OSError as exc:
             raise StoreUnavailable(f"cannot lock {path}: {exc}") from None
         try:
-            holder = {
-                "host": socket.gethostname(),
-                "pid": os.getpid(),
-                "since": datetime.now(UTC).isoformat(timespec="seconds"),
-            }
             os.ftruncate(fd, 0)
-            os.pwrite(fd, json.dumps(holder).encode(), 0)
+            os.pwrite(fd, lock_holder_value(), 0)
             yield
         finally:
             os.close(fd)  # releases the flock
@@ -414,10 +410,9 @@ def _acquire_flock(path: Path, timeout_s: float | None) -> int:
         raise
 
 
-def _describe_holder(path: Path) -> str:
-    """Return who holds a lock file, from what its holder wrote in it."""
+def _read_quietly(path: Path) -> bytes | None:
+    """Return the content of ``path``, or None if it cannot be read."""
     try:
-        holder = json.loads(path.read_text())
-        return f"pid {holder['pid']} on {holder['host']}, since {holder['since']}"
-    except (OSError, ValueError, KeyError, TypeError):
-        return f"lock file {path}"
+        return path.read_bytes()
+    except OSError:
+        return None

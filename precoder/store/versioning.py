@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import secrets
+import socket
 import time
 from collections.abc import Mapping
 from datetime import UTC, datetime, timedelta
@@ -128,3 +130,42 @@ def process_alive(pid: int) -> bool:
     except PermissionError:
         return True
     return True
+
+
+def lock_holder_value() -> bytes:
+    """Return what a write-lock holder records of itself: host, pid, start time, a token (JSON)."""
+    return json.dumps(
+        {
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+            "since": datetime.now(UTC).isoformat(timespec="seconds"),
+            "token": secrets.token_hex(8),
+        }
+    ).encode()
+
+
+def _holder(value: bytes | str | None) -> dict[str, object] | None:
+    try:
+        holder = json.loads(value or b"")
+        int(holder["pid"])
+        return holder if isinstance(holder["host"], str) else None
+    except (ValueError, KeyError, TypeError):
+        return None
+
+
+def describe_lock_holder(value: bytes | str | None) -> str:
+    """Return who holds a write lock, from :func:`lock_holder_value`'s output, for messages."""
+    holder = _holder(value)
+    if holder is None:
+        return "holder unknown"
+    return f"pid {holder['pid']} on {holder['host']}, since {holder.get('since', '?')}"
+
+
+def lock_holder_is_dead(value: bytes | str | None) -> bool:
+    """Return whether a lock value names a process of this host that no longer exists."""
+    holder = _holder(value)
+    return (
+        holder is not None
+        and holder["host"] == socket.gethostname()
+        and not process_alive(int(holder["pid"]))  # type: ignore[call-overload]
+    )

@@ -1,0 +1,391 @@
+"""The Redis store (``redis://host:port/db``): versioned keys, one atomic pointer switch.
+
+Keys, under a prefix ``P`` (default ``precoder``; URL parameter ``prefix``)::
+
+    P:ler:<ler_id>:record:<version>   string: the whole record (precoder.store.codec), binary
+    P:ler:<ler_id>:versions           hash: version -> VersionInfo JSON, one field per version
+    P:ler:<ler_id>:current            string: the current version's VersionInfo JSON
+    P:ler:<ler_id>:lock               string: the write lock's holder, with an expiry
+    P:lers                            set: every LER with a current version
+    P:events                          pub/sub channel: "<ler_id> <version>" on each switch
+
+Atomicity: ``put`` first writes the record key (one SET of the whole record,
+with a one-hour expiry so that a writer dying before the switch leaves no
+permanent orphan), then switches in one MULTI/EXEC (under WATCH of the
+pointer): PERSIST the record, add it to ``versions``, SET ``current``, SADD
+``lers``, PUBLISH. A reader GETs ``current`` then the record it names (each
+one GET of one immutable value) and checks the record whole, so it sees the
+old version or the new one, never a mix.
+
+Retention: after the switch, the versions beyond ``retention`` (oldest first,
+never the current one) are deleted in one MULTI/EXEC; a reader that loses the
+race with a deletion re-reads the pointer.
+
+Write lock: ``SET lock <holder> NX PX 30000``, renewed every 10 s by a daemon
+thread while held, released by a compare-and-delete script. The holder
+(host, pid, token) is in the value: a lock whose holder ran on this host and
+no longer exists (killed) is taken over at once; one held from another host
+expires 30 s after its holder stopped renewing it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+import time
+from collections.abc import Iterator, Mapping
+from urllib.parse import urlsplit, urlunsplit
+
+import redis
+from redis.backoff import ExponentialBackoff
+from redis.retry import Retry
+
+from nearfield.basis import LerBasis
+from precoder.store import codec
+from precoder.store.base import (
+    BasisNotFound,
+    BasisStore,
+    CorruptRecord,
+    StoredBasis,
+    StoreLocked,
+    StoreUnavailable,
+    VersionInfo,
+)
+from precoder.store.versioning import (
+    DEFAULT_RETENTION,
+    check_ler_id,
+    describe_lock_holder,
+    is_ler_id,
+    is_version,
+    lock_holder_is_dead,
+    lock_holder_value,
+    new_version_info,
+    pause_for_tests,
+)
+
+DEFAULT_PREFIX = "precoder"
+LOCK_TTL_S = 30.0
+"""Expiry of the write lock; its holder renews it every third of this."""
+ORPHAN_TTL_S = 3600
+"""Expiry of a record key until its version is switched in (a dead writer's leftover)."""
+_GET_ATTEMPTS = 5
+_LOCK_POLL_S = 0.05
+
+log = logging.getLogger(__name__)
+
+# KEYS[1] the lock; ARGV[1] the holder's value. Delete the lock only if it is still ours.
+_RELEASE = (
+    "if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end return 0"
+)
+# Renew (ARGV[2] ms) only if still ours.
+_RENEW = (
+    "if redis.call('GET', KEYS[1]) == ARGV[1] then "
+    "return redis.call('PEXPIRE', KEYS[1], ARGV[2]) end return 0"
+)
+# Replace a dead holder's value ARGV[1] by ours ARGV[2] (ms ARGV[3]) if it is still there.
+_TAKE_OVER = (
+    "if redis.call('GET', KEYS[1]) == ARGV[1] then "
+    "return redis.call('SET', KEYS[1], ARGV[2], 'PX', ARGV[3]) end return false"
+)
+
+
+def _redact(url: str) -> str:
+    """Return ``url`` without its password, for messages."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    netloc = parts.netloc.rsplit("@", 1)[1]
+    user = f"{parts.username}:***@" if parts.username else ":***@"
+    return urlunsplit(parts._replace(netloc=user + netloc))
+
+
+class RedisStore(BasisStore):
+    """A :class:`BasisStore` on a Redis server (redis-py, binary-safe).
+
+    Parameters
+    ----------
+    url : str
+        ``redis://[user:password@]host:port/db`` or ``rediss://...`` (TLS), no query.
+    retention : int
+        Versions kept per LER, at least 1 (the current one is always kept).
+    prefix : str, optional
+        Prefix of every key (default ``precoder``), so several deployments can share a db.
+    """
+
+    def __init__(
+        self, url: str, retention: int = DEFAULT_RETENTION, prefix: str | None = None
+    ) -> None:
+        if retention < 1:
+            raise ValueError(f"retention must be >= 1, got {retention}")
+        self.url = _redact(url)
+        self.retention = retention
+        self.prefix = prefix or DEFAULT_PREFIX
+        self._client = redis.Redis.from_url(
+            url,
+            decode_responses=False,
+            socket_connect_timeout=5.0,
+            socket_timeout=60.0,
+            health_check_interval=30,
+            retry=Retry(ExponentialBackoff(cap=0.5, base=0.05), retries=2),
+        )
+        self._release = self._client.register_script(_RELEASE)
+        self._renew = self._client.register_script(_RENEW)
+        self._take_over = self._client.register_script(_TAKE_OVER)
+
+    def __repr__(self) -> str:
+        return f"RedisStore({self.url!r}, retention={self.retention}, prefix={self.prefix!r})"
+
+    # -- keys --------------------------------------------------------------------------------
+
+    def _key(self, ler_id: str, *parts: str) -> str:
+        return ":".join((self.prefix, "ler", ler_id, *parts))
+
+    def record_key(self, ler_id: str, version: str) -> str:
+        """Return the key that holds version ``version`` of ``ler_id``."""
+        return self._key(check_ler_id(ler_id), "record", version)
+
+    @property
+    def _lers_key(self) -> str:
+        return f"{self.prefix}:lers"
+
+    @property
+    def events_channel(self) -> str:
+        """Return the pub/sub channel on which each pointer switch is published."""
+        return f"{self.prefix}:events"
+
+    @contextlib.contextmanager
+    def _errors(self, action: str) -> Iterator[None]:
+        """Translate redis-py's errors into StoreUnavailable, naming ``action`` and the server."""
+        try:
+            yield
+        except (redis.ConnectionError, redis.TimeoutError) as exc:
+            raise StoreUnavailable(
+                f"cannot reach Redis at {self.url} to {action}: {exc}; check that the server is "
+                f"running and that the URL's host, port and db are right"
+            ) from None
+        except redis.RedisError as exc:
+            raise StoreUnavailable(f"Redis at {self.url} refused to {action}: {exc}") from None
+
+    # -- reads -------------------------------------------------------------------------------
+
+    def current(self, ler_id: str) -> VersionInfo | None:
+        """Return the current version of ``ler_id`` (one GET), or None if none."""
+        if not is_ler_id(ler_id):
+            return None
+        key = self._key(ler_id, "current")
+        with self._errors(f"read {key}"):
+            raw = self._client.get(key)
+        if raw is None:
+            return None
+        info = codec.info_from_json(raw, key)
+        if info.ler_id != ler_id:
+            raise CorruptRecord(f"{key}: names LER {info.ler_id!r}, expected {ler_id!r}")
+        return info
+
+    def get(self, ler_id: str, version: str | None = None) -> StoredBasis:
+        """Return version ``version`` (default: the current one) of ``ler_id``, checked.
+
+        Raises
+        ------
+        BasisNotFound
+            If the LER has no basis, or not that version (deleted by retention?).
+        CorruptRecord
+            If the record fails any check of :func:`precoder.store.codec.decode`.
+        StoreUnavailable
+            If Redis cannot be reached.
+        """
+        if not is_ler_id(ler_id):
+            raise BasisNotFound(f"no basis stored for LER {ler_id!r} in {self.url}")
+        for _attempt in range(_GET_ATTEMPTS):
+            wanted = version
+            if wanted is None:
+                info = self.current(ler_id)
+                if info is None:
+                    raise BasisNotFound(
+                        f"no basis stored for LER {ler_id!r} in {self.url}; build it with "
+                        f"python -m precompute --store {self.url}"
+                    )
+                wanted = info.version
+            key = self.record_key(ler_id, wanted)
+            with self._errors(f"read {key}"):
+                raw = self._client.get(key) if is_version(wanted) else None
+            if raw is None:
+                if version is None:
+                    continue  # the pointer moved and retention removed what it named: re-read
+                raise BasisNotFound(f"LER {ler_id!r} has no stored version {version!r}")
+            info, basis = codec.decode(raw, key)
+            if info.ler_id != ler_id or info.version != wanted:
+                raise CorruptRecord(
+                    f"{key}: holds {info.ler_id!r} version {info.version!r}, not its key's"
+                )
+            return StoredBasis(info=info, basis=basis)
+        raise CorruptRecord(
+            f"{self._key(ler_id, 'current')} names a version whose record is missing; rebuild "
+            f"with python -m precompute --force --ler {ler_id}"
+        )
+
+    def _version_table(self, ler_id: str) -> dict[str, bytes]:
+        key = self._key(ler_id, "versions")
+        with self._errors(f"read {key}"):
+            table = self._client.hgetall(key)
+        return {k.decode(): v for k, v in table.items()}
+
+    def versions(self, ler_id: str) -> list[VersionInfo]:
+        """Return the stored versions of ``ler_id``, oldest first (damaged entries skipped)."""
+        if not is_ler_id(ler_id):
+            return []
+        out: list[VersionInfo] = []
+        for version, raw in sorted(self._version_table(ler_id).items()):
+            try:
+                out.append(codec.info_from_json(raw, f"{self._key(ler_id, 'versions')}[{version}]"))
+            except CorruptRecord as exc:
+                log.warning("skipping a damaged version entry: %s", exc)
+        return out
+
+    def ler_ids(self) -> list[str]:
+        """Return every LER with a current version in this store, sorted."""
+        with self._errors(f"read {self._lers_key}"):
+            members = self._client.smembers(self._lers_key)
+        return sorted(m.decode() for m in members)
+
+    def ping(self) -> None:
+        """Return if Redis answers; raise StoreUnavailable otherwise."""
+        with self._errors("ping"):
+            self._client.ping()
+
+    # -- writes ------------------------------------------------------------------------------
+
+    def put(
+        self, ler_id: str, basis: LerBasis, metadata: Mapping[str, object] | None = None
+    ) -> VersionInfo:
+        """Write ``basis`` as a new version of ``ler_id`` and make it current, atomically.
+
+        Writers should hold :meth:`write_lock`; without it, concurrent puts are
+        still safe (the pointer only ever moves to a newer version).
+
+        Raises
+        ------
+        StoreUnavailable
+            If Redis cannot be reached or refuses the write (e.g. maxmemory);
+            what was stored stays intact.
+        """
+        check_ler_id(ler_id)
+        table = self._version_table(ler_id)
+        info = new_version_info(ler_id, basis, metadata, max(table) if table else None)
+        record_key = self.record_key(ler_id, info.version)
+        with self._errors(f"write {record_key}"):
+            self._client.set(record_key, codec.encode(info, basis), ex=ORPHAN_TTL_S)
+        pause_for_tests()
+        current_key = self._key(ler_id, "current")
+        versions_key = self._key(ler_id, "versions")
+        info_json = codec.info_to_json(info)
+
+        def switch(pipe: redis.client.Pipeline) -> None:
+            raw = pipe.get(current_key)
+            newer = raw is None or codec.info_from_json(raw, current_key).version < info.version
+            pipe.multi()
+            pipe.persist(record_key)
+            pipe.hset(versions_key, info.version, info_json)
+            if newer:
+                pipe.set(current_key, info_json)
+                pipe.sadd(self._lers_key, ler_id)
+                pipe.publish(self.events_channel, f"{ler_id} {info.version}")
+
+        with self._errors(f"switch {current_key}"):
+            self._client.transaction(switch, current_key)
+            self._prune(ler_id)
+        return info
+
+    def _prune(self, ler_id: str) -> None:
+        """Delete the versions of ``ler_id`` beyond the retention count (never the current)."""
+        current = self.current(ler_id)
+        stored = sorted(self._version_table(ler_id))
+        doomed = [v for v in stored[: -self.retention] if current is None or v != current.version]
+        if doomed:
+            pipe = self._client.pipeline(transaction=True)
+            pipe.delete(*(self.record_key(ler_id, v) for v in doomed))
+            pipe.hdel(self._key(ler_id, "versions"), *doomed)
+            pipe.execute()
+
+    @contextlib.contextmanager
+    def write_lock(self, ler_id: str, timeout_s: float = 0.0) -> Iterator[None]:
+        """Hold ``ler_id``'s exclusive write lock (a Redis key with an expiry, renewed).
+
+        Raises
+        ------
+        StoreLocked
+            If another writer holds it for longer than ``timeout_s``.
+        StoreUnavailable
+            If Redis cannot be reached.
+        """
+        key = self._key(check_ler_id(ler_id), "lock")
+        value = lock_holder_value()
+        ttl_ms = int(LOCK_TTL_S * 1000)
+        with self._errors(f"lock {key}"):
+            self._acquire(key, value, ttl_ms, timeout_s, ler_id)
+        stop = threading.Event()
+        renewer = threading.Thread(
+            target=self._keep_renewing, args=(key, value, ttl_ms, stop), daemon=True
+        )
+        renewer.start()
+        try:
+            yield
+        finally:
+            stop.set()
+            renewer.join()
+            with contextlib.suppress(redis.RedisError):
+                self._release(keys=[key], args=[value])
+
+    def _acquire(self, key: str, value: bytes, ttl_ms: int, timeout_s: float, ler_id: str) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            if self._client.set(key, value, nx=True, px=ttl_ms):
+                return
+            holder = self._client.get(key)
+            if holder is not None and lock_holder_is_dead(holder):
+                if self._take_over(keys=[key], args=[holder, value, ttl_ms]):
+                    log.warning("took over the write lock of a dead writer: %s", holder.decode())
+                    return
+                continue
+            if time.monotonic() >= deadline:
+                ttl = self._client.pttl(key)
+                raise StoreLocked(
+                    f"LER {ler_id!r} is being written by another precompute "
+                    f"({describe_lock_holder(holder)}; the lock expires {max(ttl, 0) / 1000:.0f} s "
+                    f"after its holder stops renewing it); wait for it to finish, or run again "
+                    f"later"
+                )
+            time.sleep(_LOCK_POLL_S)
+
+    def _keep_renewing(self, key: str, value: bytes, ttl_ms: int, stop: threading.Event) -> None:
+        while not stop.wait(LOCK_TTL_S / 3):
+            try:
+                if not self._renew(keys=[key], args=[value, ttl_ms]):
+                    log.error("lost the write lock %s (expired while held)", key)
+                    return
+            except redis.RedisError as exc:
+                log.warning("could not renew the write lock %s: %s", key, exc)
+
+    def watch(self, poll_interval_s: float = 1.0) -> Iterator[tuple[str, str]]:
+        """Yield ``(ler_id, version)`` whenever an LER's current version changes (blocking).
+
+        Woken by the pub/sub channel :attr:`events_channel` as soon as a switch
+        is published, and also polls every ``poll_interval_s`` (nothing is
+        missed while disconnected). First yields every LER's current version.
+        """
+        seen: dict[str, str] = {}
+        pubsub = self._client.pubsub(ignore_subscribe_messages=True)
+        try:
+            with self._errors(f"subscribe to {self.events_channel}"):
+                pubsub.subscribe(self.events_channel)
+            while True:
+                yield from self._changed_versions(seen)
+                with self._errors(f"listen on {self.events_channel}"):
+                    pubsub.get_message(timeout=poll_interval_s)
+        finally:
+            pubsub.close()
+
+    def close(self) -> None:
+        """Close the connection pool (idempotent)."""
+        self._client.close()

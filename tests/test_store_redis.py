@@ -1,0 +1,176 @@
+"""The Redis store, against the real Redis server (``PRECODER_TEST_REDIS_URL``, db 10 by default).
+
+Every test works under its own key prefix and deletes its keys afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import signal
+import subprocess
+import sys
+
+import pytest
+import redis
+
+from precoder.store import InvalidStoreUrl, StoreLocked, StoreUnavailable, open_store
+from precoder.store.redis import RedisStore
+from tests.conftest import ROOT
+from tests.store_contract import StoreContract, small_basis
+
+REDIS_URL = os.environ.get("PRECODER_TEST_REDIS_URL", "redis://127.0.0.1:6379/10")
+
+
+@pytest.fixture(scope="module")
+def redis_client():
+    client = redis.Redis.from_url(REDIS_URL)
+    try:
+        client.ping()
+    except redis.ConnectionError as exc:
+        pytest.fail(
+            f"these tests need a Redis server at {REDIS_URL} ({exc}); start one with "
+            f"redis-server --daemonize yes --bind 127.0.0.1 --port 6379 --save '' or set "
+            f"PRECODER_TEST_REDIS_URL"
+        )
+    yield client
+    client.close()
+
+
+class _Factory:
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+        self.count = 0
+        self.opened: list[RedisStore] = []
+
+    def __call__(self, retention: int = 3) -> RedisStore:
+        self.count += 1
+        return self._open(f"{self.prefix}-{self.count}", retention)
+
+    def _open(self, prefix: str, retention: int) -> RedisStore:
+        store = RedisStore(REDIS_URL, retention=retention, prefix=prefix)
+        self.opened.append(store)
+        return store
+
+    def reopen(self, store: RedisStore) -> RedisStore:
+        return self._open(store.prefix, store.retention)
+
+
+@pytest.fixture
+def make_store(redis_client):
+    factory = _Factory(f"test-precoder-{secrets.token_hex(4)}")
+    yield factory
+    for store in factory.opened:
+        store.close()
+    for key in redis_client.scan_iter(match=f"{factory.prefix}-*"):
+        redis_client.delete(key)
+
+
+@pytest.fixture
+def read_raw(redis_client):
+    def read(store: RedisStore, ler_id: str, version: str) -> bytes | None:
+        return redis_client.get(store.record_key(ler_id, version))
+
+    return read
+
+
+@pytest.fixture
+def write_raw(redis_client):
+    def write(store: RedisStore, ler_id: str, version: str, data: bytes) -> None:
+        redis_client.set(store.record_key(ler_id, version), data)
+
+    return write
+
+
+class TestRedisStore(StoreContract):
+    """The shared contract, on the Redis store."""
+
+
+def test_keys_are_versioned_and_the_switch_leaves_no_expiry(make_store, redis_client):
+    store = make_store(retention=2)
+    infos = [store.put("room-a", small_basis()) for _ in range(3)]
+    keys = sorted(k.decode() for k in redis_client.scan_iter(match=f"{store.prefix}:*"))
+    records = [store.record_key("room-a", i.version) for i in infos[1:]]
+    assert keys == sorted(
+        [
+            *records,
+            f"{store.prefix}:ler:room-a:current",
+            f"{store.prefix}:ler:room-a:versions",
+            f"{store.prefix}:lers",
+        ]
+    )
+    for key in records:
+        assert redis_client.ttl(key) == -1  # persisted by the switch
+
+
+def test_record_of_a_writer_that_died_before_the_switch_is_invisible(make_store, redis_client):
+    store = make_store()
+    first = store.put("room-a", small_basis())
+    # A writer dead between its SET and its MULTI/EXEC leaves an expiring record, unlisted.
+    orphan = store.record_key("room-a", "29990101T000000.000000Z-0badf00d")
+    redis_client.set(orphan, b"partial", ex=3600)
+    assert store.current("room-a") == first
+    assert [v.version for v in store.versions("room-a")] == [first.version]
+    assert store.get("room-a").info == first
+    assert 0 < redis_client.ttl(orphan) <= 3600
+
+
+def _lock_holder(prefix: str) -> subprocess.Popen:
+    code = (
+        "import sys; from precoder.store.redis import RedisStore\n"
+        f"with RedisStore({REDIS_URL!r}, prefix={prefix!r}).write_lock('room-a'):\n"
+        "    print('held', flush=True); sys.stdin.readline()\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        text=True,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+    )
+    assert holder.stdout.readline().strip() == "held"
+    return holder
+
+
+def test_write_lock_excludes_another_process(make_store):
+    store = make_store()
+    holder = _lock_holder(store.prefix)
+    try:
+        with pytest.raises(StoreLocked, match=rf"pid {holder.pid} on"), store.write_lock("room-a"):
+            pass
+    finally:
+        holder.communicate("\n", timeout=10)
+    with store.write_lock("room-a"):
+        pass
+
+
+def test_write_lock_of_a_killed_holder_is_taken_over(make_store, redis_client):
+    store = make_store()
+    holder = _lock_holder(store.prefix)
+    holder.send_signal(signal.SIGKILL)
+    holder.wait(timeout=10)
+    lock_key = f"{store.prefix}:ler:room-a:lock"
+    assert redis_client.exists(lock_key)  # left behind, with its expiry
+    with store.write_lock("room-a"):
+        assert str(os.getpid()).encode() in redis_client.get(lock_key)
+    assert not redis_client.exists(lock_key)
+
+
+def test_unreachable_server_is_reported():
+    store = open_store("redis://127.0.0.1:1/0")
+    with pytest.raises(StoreUnavailable, match=r"cannot reach Redis at redis://127.0.0.1:1/0"):
+        store.ping()
+    with pytest.raises(StoreUnavailable, match="cannot reach Redis"):
+        store.current("room-a")
+    store.close()
+
+
+def test_open_store_redis_urls():
+    store = open_store("redis://:secret@127.0.0.1:6379/10?retention=5&prefix=elsewhere")
+    assert isinstance(store, RedisStore)
+    assert (store.retention, store.prefix) == (5, "elsewhere")
+    assert "secret" not in store.url
+    assert "secret" not in repr(store)
+    store.close()
+    with pytest.raises(InvalidStoreUrl, match="unknown parameter"):
+        open_store("redis://127.0.0.1:6379/0?colour=red")
