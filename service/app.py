@@ -1,0 +1,122 @@
+"""The app factory: :func:`create_app` builds the FastAPI app; its lifespan opens the store.
+
+At startup the lifespan loads the configuration, opens the store, loads the
+current basis of every configured LER (an LER without one answers 503 until
+the precompute writes it), starts the reloader thread and prepares the
+heavy-solver pool; at shutdown it stops and closes them. The OpenAPI
+document does not depend on the settings, so ``openapi.yaml`` is the same
+for every deployment.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
+from threadpoolctl import threadpool_limits
+
+from precoder.config import load_config, resolve_lers
+from precoder.store import open_store
+from service import metrics
+from service.cache import BasisCache
+from service.engine import Engine
+from service.errors import install_error_handlers
+from service.heavy import HeavyPool
+from service.limits import BodySizeLimitMiddleware
+from service.routes import health, protected
+from service.settings import Settings
+
+log = logging.getLogger("service")
+
+API_VERSION = "1.0.0"
+
+DESCRIPTION = """\
+Real-time near-field precoder with low exposure regions (DoSP), after Defraigne et al.
+
+Every weight vector returned is certified against the LER's sample points before it
+leaves: the power on every sample stays at or below the threshold.
+
+* Positions are in the access point's unit of the LER (`unit` in `GET /lers`).
+* Weights are JSON `{"re": [...], "im": [...]}` by default; `Accept: application/octet-stream`
+  gives raw little-endian complex128 with the metadata in `X-Precoder-*` headers.
+* Errors are `{"error": {"code": "...", "message": "..."}}`.
+* When the server sets `PRECODER_API_KEYS`, every route but `/healthz` and `/readyz` needs
+  a valid `X-API-Key` header (401 missing, 403 wrong).
+* Limits (server settings): `PRECODER_MAX_BODY_BYTES` (default 1 MiB, 413),
+  `PRECODER_MAX_BATCH` (default 1000 users, 422), `PRECODER_HEAVY_TIMEOUT_S` (default 60 s,
+  504), `PRECODER_HEAVY_CONCURRENCY` (default 1 heavy solve at a time per worker) and
+  `PRECODER_HEAVY_QUEUE` (default 8 waiting, 429).
+"""
+
+
+def _document_optional_api_key(app: FastAPI) -> None:
+    """Make the X-API-Key requirement optional in the OpenAPI document.
+
+    Keys are needed only when PRECODER_API_KEYS is set, so each protected
+    operation lists "no security" (``{}``) as an alternative, as OpenAPI
+    spells an optional requirement.
+    """
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = generate()
+            for path_item in schema.get("paths", {}).values():
+                for operation in path_item.values():
+                    if operation.get("security"):
+                        operation["security"] = [{}, *operation["security"]]
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """Return the service's FastAPI app (settings from ``PRECODER_*`` env vars by default)."""
+    settings = settings if settings is not None else Settings()  # type: ignore[call-arg]
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        threadpool_limits(settings.blas_threads)
+        config = load_config(settings.config)
+        sites = resolve_lers(config)
+        store = open_store(settings.store)
+        cache = BasisCache(sites, store, settings.poll_interval_s)
+        heavy = HeavyPool(
+            settings.heavy_concurrency,
+            settings.heavy_timeout_s,
+            settings.heavy_queue,
+            settings.blas_threads,
+        )
+        await run_in_threadpool(cache.refresh)
+        cache.start()
+        app.state.engine = Engine(settings, sites, cache, heavy)
+        states = ", ".join(f"{k}: {s.status}" for k, s in cache.states().items())
+        log.info("serving %s from %s (%s)", settings.config, settings.store, states)
+        try:
+            yield
+        finally:
+            cache.stop()
+            await run_in_threadpool(heavy.close)
+            store.close()
+            metrics.mark_worker_dead()
+
+    app = FastAPI(
+        title="ler-precoder",
+        version=API_VERSION,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    _document_optional_api_key(app)
+    install_error_handlers(app)
+    app.include_router(protected)
+    app.include_router(health)
+    # The last added middleware runs first: metrics see every answer, 413s included.
+    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(metrics.MetricsMiddleware)
+    return app

@@ -1,0 +1,213 @@
+"""Each worker's in-memory bases, and the thread that keeps them in step with the store.
+
+A :class:`BasisCache` holds, per configured LER, one immutable
+:class:`LerState`: its status and the :class:`ServedBasis` (site, version
+info, arrays) being served. A request reads the state once and computes with
+that one object from start to end, so it always uses, and reports, a single
+version. The reloader thread polls ``store.current(ler_id)`` every
+``poll_interval_s`` (1 s by default) and, when the current version changes,
+reads the new record, checks it and swaps the state in with one assignment.
+
+What happens when things go wrong:
+
+- store unreachable: every loaded basis keeps being served; ``store_ok`` is
+  False (``/readyz`` 503) until a poll succeeds again;
+- no basis stored yet: ``not_built`` (requests answer 503 with Retry-After);
+  a basis that disappears from the store later (e.g. Redis restarted empty)
+  keeps being served, with a message;
+- the stored basis' fingerprint differs from the configured LER's (the
+  configuration changed and the precompute was not rerun, or was run with
+  another configuration): ``stale``, and it is NOT served (503 ``basis_stale``)
+  whatever was loaded before: the store's current version is the truth, and
+  disagreeing with it means the LER the service protects is not the one the
+  basis describes;
+- a record that fails its checks (:class:`~precoder.store.base.CorruptRecord`):
+  refused, reported in the LER's message; the previously loaded version keeps
+  being served, and the bad version is not read again.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+from nearfield.basis import LerBasis
+from precoder.config import LerSite
+from precoder.store.base import BasisStore, CorruptRecord, StoreError, VersionInfo
+from service import metrics
+from service.schemas import LerStatus
+
+log = logging.getLogger("service.cache")
+
+
+@dataclass(frozen=True, eq=False)
+class ServedBasis:
+    """One loaded version of an LER's basis, with the configured site it was checked against."""
+
+    site: LerSite
+    info: VersionInfo
+    basis: LerBasis
+
+    @property
+    def version(self) -> str:
+        """The basis version, as the store names it."""
+        return self.info.version
+
+
+@dataclass(frozen=True, eq=False)
+class LerState:
+    """What a worker can serve for one LER, swapped as a whole."""
+
+    status: LerStatus
+    served: ServedBasis | None = None
+    message: str = ""
+
+
+class BasisCache:
+    """The bases of every configured LER, kept current by a background poll of the store."""
+
+    def __init__(
+        self,
+        sites: Mapping[str, LerSite],
+        store: BasisStore,
+        poll_interval_s: float = 1.0,
+    ) -> None:
+        self.sites = dict(sites)
+        self.store = store
+        self.poll_interval_s = poll_interval_s
+        self._states: dict[str, LerState] = {
+            ler_id: LerState("not_built", message="not loaded yet") for ler_id in self.sites
+        }
+        self._refused: dict[str, str] = {}  # ler_id -> version that failed its checks
+        self.store_ok = False
+        self.store_message = "store not polled yet"
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._refresh_lock = threading.Lock()
+
+    def state(self, ler_id: str) -> LerState:
+        """Return the current state of a configured LER (KeyError if not configured)."""
+        return self._states[ler_id]
+
+    def states(self) -> dict[str, LerState]:
+        """Return a snapshot of every LER's state."""
+        return dict(self._states)
+
+    @property
+    def ready(self) -> bool:
+        """True when the store answers and every LER has a basis served."""
+        return self.store_ok and all(s.status == "ready" for s in self._states.values())
+
+    def refresh(self) -> None:
+        """Poll the store once for every LER and swap in any new valid version."""
+        with self._refresh_lock:
+            try:
+                for ler_id in self.sites:
+                    self._refresh_one(ler_id)
+                self.store.ping()
+            except StoreError as exc:
+                if self.store_ok:
+                    log.warning("store %s unreachable: %s", self.store.url, exc)
+                self.store_ok = False
+                self.store_message = f"store {self.store.url} unreachable: {exc}"
+            else:
+                if not self.store_ok:
+                    log.info("store %s reachable", self.store.url)
+                self.store_ok = True
+                self.store_message = ""
+            metrics.STORE_UP.set(1 if self.store_ok else 0)
+
+    def _set(self, ler_id: str, new: LerState) -> None:
+        old = self._states[ler_id]
+        old_version = old.served.version if old.served else None
+        new_version = new.served.version if new.served else None
+        self._states[ler_id] = new  # one assignment: readers see the old state or the new
+        if old_version != new_version:
+            metrics.note_basis_swap(ler_id, old_version, new_version)
+            log.info("LER %s: now serving %s (was %s)", ler_id, new_version, old_version)
+
+    def _refresh_one(self, ler_id: str) -> None:
+        """Bring one LER up to date; StoreUnavailable propagates (the store is down)."""
+        site = self.sites[ler_id]
+        state = self._states[ler_id]
+        info = self.store.current(ler_id)
+        if info is None:
+            if state.served is not None:
+                message = (
+                    f"the store holds no basis for {ler_id!r} any more; serving the loaded "
+                    f"version {state.served.version}"
+                )
+                self._set(ler_id, LerState("ready", state.served, message))
+            else:
+                self._set(ler_id, LerState("not_built", message=_not_built_message(site)))
+            return
+        if state.served is not None and state.served.version == info.version:
+            if state.message:
+                self._set(ler_id, LerState("ready", state.served))
+            return
+        if info.fingerprint != site.fingerprint:
+            self._set(ler_id, LerState("stale", message=_stale_message(site, info)))
+            return
+        if self._refused.get(ler_id) == info.version:
+            return
+        try:
+            stored = self.store.get(ler_id, info.version)
+        except CorruptRecord as exc:
+            self._refused[ler_id] = info.version
+            log.error("LER %s: refused version %s: %s", ler_id, info.version, exc)
+            message = f"version {info.version} refused: {exc}"
+            if state.served is not None:
+                message += f"; serving the previous version {state.served.version}"
+                self._set(ler_id, LerState("ready", state.served, message))
+            else:
+                self._set(ler_id, LerState("unavailable", message=message))
+            return
+        basis = stored.basis
+        if (
+            basis.fingerprint != site.fingerprint
+            or basis.n_elements != site.n_elements
+            or basis.n_samples != site.n_samples
+        ):
+            self._set(ler_id, LerState("stale", message=_stale_message(site, stored.info)))
+            return
+        self._set(ler_id, LerState("ready", ServedBasis(site, stored.info, basis)))
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.poll_interval_s):
+            try:
+                self.refresh()
+            except Exception:  # the reloader must never die; the next poll retries
+                log.exception("basis reload failed")
+
+    def start(self) -> None:
+        """Start the background reloader (a daemon thread)."""
+        if self._thread is None:
+            self._stop.clear()
+            self._thread = threading.Thread(target=self._run, name="basis-reloader", daemon=True)
+            self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the reloader and wait for it."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+
+
+def _not_built_message(site: LerSite) -> str:
+    return (
+        f"the basis of LER {site.ler_id!r} is not built yet; run "
+        f"`python -m precompute --config FILE --ler {site.ler_id}` (the service picks it up "
+        f"without a restart)"
+    )
+
+
+def _stale_message(site: LerSite, info: VersionInfo) -> str:
+    return (
+        f"basis stale: the stored basis {info.version} of LER {site.ler_id!r} was built for "
+        f"another configuration (fingerprint {info.fingerprint[:12]}, configured "
+        f"{site.fingerprint[:12]}); rerun `python -m precompute` with the service's "
+        f"configuration"
+    )

@@ -1,0 +1,83 @@
+"""Typed FastAPI dependencies and the JSON-parsing route class of the service.
+
+- :data:`EngineDep`: the app's :class:`~service.engine.Engine` (built by the lifespan).
+- :func:`require_api_key`: when ``PRECODER_API_KEYS`` is set, a valid ``X-API-Key``
+  header (401 when missing, 403 when wrong); every route but the health ones uses it.
+- :class:`JsonRoute`: parses request bodies with orjson, which refuses
+  ``NaN``, ``Infinity``, numbers that overflow to infinity (``1e309``) and
+  nesting deeper than 1024 as invalid JSON (422), where the standard library
+  would accept the first three and fail on the last with a 500-prone
+  RecursionError.
+
+Dependencies are ``async`` on purpose: FastAPI runs synchronous ones in a
+thread, which would cost the real-time path tens of microseconds each.
+"""
+
+from __future__ import annotations
+
+import hmac
+from collections.abc import Awaitable, Callable
+from typing import Annotated, Any
+
+import orjson
+from fastapi import Depends, Request, Security
+from fastapi.routing import APIRoute
+from fastapi.security import APIKeyHeader
+from starlette.responses import Response
+
+from service.engine import Engine
+from service.errors import Forbidden, Unauthorized
+from service.settings import Settings
+
+
+class _OrjsonRequest(Request):
+    async def json(self) -> Any:
+        if not hasattr(self, "_json"):
+            self._json = orjson.loads(await self.body())
+        return self._json
+
+
+class JsonRoute(APIRoute):
+    """An APIRoute whose request bodies are parsed by orjson (strict JSON)."""
+
+    def get_route_handler(self) -> Callable[[Request], Awaitable[Response]]:
+        """Return the route's handler, fed with orjson-parsing requests."""
+        handler = super().get_route_handler()
+
+        async def orjson_handler(request: Request) -> Response:
+            return await handler(_OrjsonRequest(request.scope, request.receive))
+
+        return orjson_handler
+
+
+async def get_settings(request: Request) -> Settings:
+    """Return the app's settings."""
+    return request.app.state.settings
+
+
+async def get_engine(request: Request) -> Engine:
+    """Return the app's engine (set up by the lifespan)."""
+    return request.app.state.engine
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+api_key_header = APIKeyHeader(
+    name="X-API-Key",
+    auto_error=False,
+    description="needed only when the server sets PRECODER_API_KEYS",
+)
+
+
+async def require_api_key(
+    settings: SettingsDep, key: Annotated[str | None, Security(api_key_header)]
+) -> None:
+    """Return if API keys are off or ``key`` is one of them; raise 401/403 otherwise."""
+    keys = settings.api_key_set
+    if not keys:
+        return
+    if not key:
+        raise Unauthorized("this server needs an API key: send it in the X-API-Key header")
+    if not any(hmac.compare_digest(key.encode(), k.encode()) for k in keys):
+        raise Forbidden("the X-API-Key header does not hold a valid API key")

@@ -1,0 +1,146 @@
+"""How results leave the service: JSON (default), raw complex128, ``.npy``.
+
+- JSON: :func:`precoder_json` builds the CONTRACT.md object; weights as
+  ``{"re": [...], "im": [...]}``. Encoded with orjson (numpy arrays directly).
+- ``Accept: application/octet-stream`` on the single-user endpoints: the body
+  is the ``N`` weights as raw little-endian complex128 (16 bytes each: real
+  then imaginary float64, in steering-vector order; numpy:
+  ``np.frombuffer(body, "<c16")``), and the metadata is in ``X-Precoder-*``
+  headers (:data:`BINARY_HEADERS`).
+- ``Accept: application/x-npy`` on ``GET /ler/{ler_id}/basis``: one matrix
+  as a ``.npy`` file (``numpy.load(io.BytesIO(body))``).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import orjson
+from starlette.responses import Response
+
+from nearfield.units import linear_to_db
+from service.engine import Computed
+
+JSON = "application/json"
+OCTET_STREAM = "application/octet-stream"
+NPY = "application/x-npy"
+
+#: Headers of a binary precoder response, and what each holds.
+BINARY_HEADERS: Mapping[str, str] = {
+    "X-Precoder-Ler-Id": "the LER id",
+    "X-Precoder-Method": "the method",
+    "X-Precoder-Elements": "N, the number of complex128 values in the body",
+    "X-Precoder-K": "DoSP's k (empty for other methods)",
+    "X-Precoder-Rank": "basis rank r (empty for non-DoSP methods)",
+    "X-Precoder-User-Power": "user power, linear",
+    "X-Precoder-User-Power-Db": "user power, dB",
+    "X-Precoder-Max-Ler-Power-Db": "certified max LER power, dB",
+    "X-Precoder-Threshold-Db": "threshold, dB",
+    "X-Precoder-Basis-Version": "basis version",
+    "X-Precoder-Compute-Ms": "solver compute time, ms",
+    "X-Precoder-Scale": "factor the certificate applied to w",
+    "X-Precoder-Warnings": "the warnings, as a JSON array (ASCII)",
+}
+
+
+def _q_values(accept: str) -> dict[str, float]:
+    """Return ``{media range: q}`` of an Accept header (malformed q counts as 0)."""
+    out: dict[str, float] = {}
+    for part in accept.split(","):
+        fields = [f.strip() for f in part.split(";")]
+        media = fields[0].lower()
+        if not media:
+            continue
+        q = 1.0
+        for param in fields[1:]:
+            name, _, value = param.partition("=")
+            if name.strip().lower() == "q":
+                try:
+                    q = float(value)
+                except ValueError:
+                    q = 0.0
+        out[media] = max(out.get(media, 0.0), q)
+    return out
+
+
+def prefers(accept: str | None, media_type: str) -> bool:
+    """Return True if ``accept`` names ``media_type`` explicitly and ranks it above JSON.
+
+    JSON stays the answer for a missing header, wildcards only (``*/*``) and
+    ties with an explicit ``application/json``; an explicit media type beats
+    a wildcard (RFC 9110 precedence).
+    """
+    if not accept or media_type not in accept.lower():
+        return False
+    q = _q_values(accept)
+    wanted = q.get(media_type, 0.0)
+    if wanted <= 0.0:
+        return False
+    json_q = q.get(JSON)
+    return json_q is None or wanted > json_q
+
+
+def json_response(content: Any, status_code: int = 200) -> Response:
+    """Return ``content`` as a JSON response (orjson; numpy arrays allowed)."""
+    body = orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
+    return Response(body, status_code=status_code, media_type=JSON)
+
+
+def precoder_json(result: Computed) -> dict[str, Any]:
+    """Return the CONTRACT.md precoder object of ``result``."""
+    p = result.precoder
+    w = p.weights
+    return {
+        "ler_id": result.served.site.ler_id,
+        "method": p.method,
+        "weights": {"re": np.ascontiguousarray(w.real), "im": np.ascontiguousarray(w.imag)},
+        "k": p.k,
+        "rank": p.rank,
+        "user_power": p.user_power,
+        "user_power_db": p.user_power_db,
+        "max_ler_power_db": p.max_ler_power_db,
+        "threshold_db": result.threshold_db,
+        "basis_version": result.served.version,
+        "compute_ms": result.compute_ms,
+        "warnings": list(result.warnings),
+        "elements": int(w.shape[0]),
+        "scale": p.scale,
+        "details": dict(p.details),
+    }
+
+
+def precoder_binary(result: Computed) -> Response:
+    """Return ``result`` as raw little-endian complex128 weights, metadata in headers."""
+    p = result.precoder
+    headers = {
+        "X-Precoder-Ler-Id": result.served.site.ler_id,
+        "X-Precoder-Method": p.method,
+        "X-Precoder-Elements": str(p.weights.shape[0]),
+        "X-Precoder-K": "" if p.k is None else str(p.k),
+        "X-Precoder-Rank": "" if p.rank is None else str(p.rank),
+        "X-Precoder-User-Power": repr(p.user_power),
+        "X-Precoder-User-Power-Db": repr(p.user_power_db),
+        "X-Precoder-Max-Ler-Power-Db": repr(linear_to_db(p.max_ler_power)),
+        "X-Precoder-Threshold-Db": repr(result.threshold_db),
+        "X-Precoder-Basis-Version": result.served.version,
+        "X-Precoder-Compute-Ms": repr(result.compute_ms),
+        "X-Precoder-Scale": repr(p.scale),
+        "X-Precoder-Warnings": json.dumps(list(result.warnings), ensure_ascii=True),
+    }
+    body = np.ascontiguousarray(p.weights, dtype="<c16").tobytes()
+    return Response(body, media_type=OCTET_STREAM, headers=headers)
+
+
+def npy_response(array: np.ndarray, filename: str) -> Response:
+    """Return ``array`` as a ``.npy`` file."""
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=False)
+    return Response(
+        buffer.getvalue(),
+        media_type=NPY,
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )

@@ -1,0 +1,257 @@
+"""What a precoder request does, between the HTTP layer and the solvers.
+
+:class:`Engine` checks a request against the configuration (LER, threshold,
+method), takes one :class:`~service.cache.ServedBasis` for the whole
+computation, converts the user position to wavelengths, and runs the solver
+named by the request through ``nearfield.solvers`` (the registry): inline in
+a thread of the server's pool for the real-time methods, in the heavy-solver
+process pool (:mod:`service.heavy`) for ``PRECODER_HEAVY_METHODS``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from starlette.concurrency import run_in_threadpool
+
+from nearfield.solvers import SOLVERS, Precoder, solve, solve_many
+from nearfield.steering import steering_matrix, steering_vector
+from nearfield.units import db_to_linear
+from precoder.config import LerSite
+from service import metrics
+from service.cache import BasisCache, ServedBasis
+from service.errors import (
+    BasisNotBuilt,
+    BasisStale,
+    BasisUnavailable,
+    BatchTooLarge,
+    InvalidRequest,
+    MethodNotImplemented,
+    PositionNotComputable,
+    ThresholdTooLoose,
+    UnknownLer,
+)
+from service.heavy import HeavyJob, HeavyPool
+from service.schemas import METHODS
+from service.settings import Settings
+
+DEFAULT_METHOD = "dosp"
+_ID_IN_MESSAGES = 64
+
+
+@dataclass(frozen=True, eq=False)
+class Computed:
+    """One certified precoder and everything its response reports.
+
+    Attributes
+    ----------
+    precoder : Precoder
+        The solver's certified result.
+    served : ServedBasis
+        The basis version it was computed with.
+    threshold_db : float
+        The threshold asked for (or the LER's), dB.
+    compute_ms : float
+        Solver compute time, ms (steering vector, solve and certificate; a
+        batch's time is shared equally among its users).
+    warnings : tuple of str
+        The precoder's warnings plus the service's (user inside the LER).
+    """
+
+    precoder: Precoder
+    served: ServedBasis
+    threshold_db: float
+    compute_ms: float
+    warnings: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class _Plan:
+    """A checked request: which basis, method and threshold, users in wavelengths."""
+
+    served: ServedBasis
+    method: str
+    threshold_db: float
+    t_linear: float
+    users_wl: np.ndarray  # (U, 2)
+
+
+class Engine:
+    """Check and run precoder requests for the configured LERs."""
+
+    def __init__(
+        self,
+        settings: Settings,
+        sites: Mapping[str, LerSite],
+        cache: BasisCache,
+        heavy: HeavyPool,
+    ) -> None:
+        self.settings = settings
+        self.sites = dict(sites)
+        self.cache = cache
+        self.heavy = heavy
+        self.heavy_methods = settings.heavy_method_set
+        self._retry_after = {"Retry-After": str(settings.retry_after_s)}
+
+    # --- checks ------------------------------------------------------------------------
+
+    def site(self, ler_id: str) -> LerSite:
+        """Return the configured LER ``ler_id``, or raise UnknownLer (404)."""
+        site = self.sites.get(ler_id)
+        if site is None:
+            shown = ler_id if len(ler_id) <= _ID_IN_MESSAGES else ler_id[:_ID_IN_MESSAGES] + "..."
+            known = ", ".join(sorted(self.sites))
+            raise UnknownLer(f"unknown LER {shown!r} (configured: {known})")
+        return site
+
+    def served(self, ler_id: str) -> ServedBasis:
+        """Return the basis served for ``ler_id`` now, or raise the fitting 404/503 error."""
+        self.site(ler_id)
+        state = self.cache.state(ler_id)
+        if state.served is not None and state.status == "ready":
+            return state.served
+        if state.status == "stale":
+            raise BasisStale(state.message, self._retry_after)
+        if state.status == "unavailable":
+            raise BasisUnavailable(state.message, self._retry_after)
+        raise BasisNotBuilt(state.message, self._retry_after)
+
+    @staticmethod
+    def method(implied: str | None, requested: str | None) -> str:
+        """Return the method to run, or raise InvalidRequest (422) / MethodNotImplemented (501).
+
+        ``implied`` is the endpoint's (``/precoder/rzf`` implies ``rzf``), ``requested``
+        the body's ``method``; they must agree when both are given.
+        """
+        if implied is not None and requested is not None and requested != implied:
+            raise InvalidRequest(
+                f"method {requested!r} conflicts with the endpoint's method {implied!r}; omit "
+                f"`method` or use POST /precoder"
+            )
+        method = implied or requested or DEFAULT_METHOD
+        if method not in METHODS:
+            raise InvalidRequest(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+        if method not in SOLVERS:
+            available = ", ".join(sorted(SOLVERS))
+            raise MethodNotImplemented(
+                f"method {method!r} is not implemented yet: no solver is registered for it "
+                f"(available: {available})"
+            )
+        return method
+
+    @staticmethod
+    def threshold(site: LerSite, threshold_db: float | None) -> tuple[float, float]:
+        """Return ``(threshold_db, t_linear)``, or raise ThresholdTooLoose (422)."""
+        if threshold_db is None:
+            return site.threshold_db, site.threshold_linear
+        if threshold_db > site.threshold_db:
+            raise ThresholdTooLoose(
+                f"threshold_db {threshold_db:g} dB is looser than the limit configured for LER "
+                f"{site.ler_id!r} ({site.threshold_db:g} dB); a request may only make it stricter"
+            )
+        return float(threshold_db), db_to_linear(threshold_db)
+
+    def _plan(
+        self,
+        ler_id: str,
+        users: Sequence[tuple[float, float]],
+        threshold_db: float | None,
+        implied: str | None,
+        requested: str | None,
+    ) -> _Plan:
+        site = self.site(ler_id)
+        method = self.method(implied, requested)
+        threshold_db, t_linear = self.threshold(site, threshold_db)
+        served = self.served(ler_id)
+        users_wl = np.asarray(users, dtype=np.float64).reshape(-1, 2) * site.wavelengths_per_unit
+        return _Plan(served, method, threshold_db, t_linear, users_wl)
+
+    # --- computing ---------------------------------------------------------------------
+
+    def _finish(self, plan: _Plan, precoder: Precoder, user_wl: np.ndarray, ms: float) -> Computed:
+        figures = (precoder.user_power, precoder.max_ler_power, precoder.scale)
+        if not all(math.isfinite(v) for v in figures):
+            raise PositionNotComputable(
+                f"no finite precoder for user position {tuple(user_wl.tolist())} (wavelengths)"
+            )
+        warnings = precoder.warnings
+        site = plan.served.site
+        if bool(site.region.contains(user_wl.reshape(1, 2))[0]):
+            warnings = (
+                f"the user is inside LER {site.ler_id!r}: the power it can receive is limited "
+                f"by the threshold",
+                *warnings,
+            )
+        return Computed(precoder, plan.served, plan.threshold_db, ms, warnings)
+
+    def _solve_inline(self, plan: _Plan) -> list[Computed]:
+        """Run a real-time method in this thread; return the results in user order."""
+        basis = plan.served.basis
+        start = time.perf_counter()
+        if plan.users_wl.shape[0] == 1:
+            a_us = steering_vector(basis.elements_wl, plan.users_wl[0])
+            precoders = [solve(plan.method, basis, a_us, plan.t_linear)]
+        else:
+            a_users = steering_matrix(basis.elements_wl, plan.users_wl)
+            precoders = solve_many(plan.method, basis, a_users, plan.t_linear)
+        elapsed = time.perf_counter() - start
+        metrics.SOLVER_SECONDS.labels(plan.method).observe(elapsed)
+        ms = elapsed * 1e3 / len(precoders)
+        return [self._finish(plan, p, u, ms) for p, u in zip(precoders, plan.users_wl, strict=True)]
+
+    async def _solve_heavy(self, plan: _Plan) -> list[Computed]:
+        """Run a heavy method in the process pool; return the results in user order."""
+        served = plan.served
+        job = HeavyJob(
+            store_url=self.settings.store,
+            ler_id=served.site.ler_id,
+            version=served.version,
+            fingerprint=served.info.fingerprint,
+            method=plan.method,
+            users_wl=plan.users_wl,
+            t_linear=plan.t_linear,
+        )
+        result = await self.heavy.run(job)
+        metrics.SOLVER_SECONDS.labels(plan.method).observe(result.compute_ms / 1e3)
+        ms = result.compute_ms / len(result.precoders)
+        return [
+            self._finish(plan, p, u, ms)
+            for p, u in zip(result.precoders, plan.users_wl, strict=True)
+        ]
+
+    async def _run(self, plan: _Plan) -> list[Computed]:
+        if plan.method in self.heavy_methods:
+            return await self._solve_heavy(plan)
+        return await run_in_threadpool(self._solve_inline, plan)
+
+    async def precoder(
+        self,
+        ler_id: str,
+        user: tuple[float, float],
+        threshold_db: float | None,
+        requested_method: str | None,
+        implied_method: str | None = None,
+    ) -> Computed:
+        """Return the certified precoder for one user (position in the LER's AP unit)."""
+        plan = self._plan(ler_id, [user], threshold_db, implied_method, requested_method)
+        return (await self._run(plan))[0]
+
+    async def batch(
+        self,
+        ler_id: str,
+        users: Sequence[tuple[float, float]],
+        threshold_db: float | None,
+        requested_method: str | None,
+    ) -> list[Computed]:
+        """Return the certified precoders of many users of one LER, in order."""
+        if len(users) > self.settings.max_batch:
+            raise BatchTooLarge(
+                f"batch of {len(users)} users exceeds the limit of {self.settings.max_batch} "
+                f"(PRECODER_MAX_BATCH); split it"
+            )
+        plan = self._plan(ler_id, users, threshold_db, None, requested_method)
+        return await self._run(plan)

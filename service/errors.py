@@ -1,0 +1,241 @@
+"""Every error the API answers, and the one place that maps exceptions to HTTP.
+
+Routes and the layers under them raise :class:`ApiError` subclasses (or let
+store and validation errors through); :func:`install_error_handlers` turns
+each into ``{"error": {"code": "...", "message": "..."}}`` with its status,
+the CONTRACT.md shape. Nothing else builds an error response:
+the body-size middleware calls :func:`error_response` too.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from typing import Any, ClassVar
+
+import orjson
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+from precoder.store.base import BasisNotFound, CorruptRecord, StoreError, StoreUnavailable
+
+log = logging.getLogger("service")
+
+
+class ApiError(Exception):
+    """An error with its HTTP status, a stable machine code and a message a user can act on."""
+
+    status: ClassVar[int] = 400
+    code: ClassVar[str] = "bad_request"
+
+    def __init__(self, message: str, headers: Mapping[str, str] | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.headers = dict(headers or {})
+
+
+class InvalidRequest(ApiError):
+    """The body or a parameter is malformed (422)."""
+
+    status = 422
+    code = "invalid_request"
+
+
+class ThresholdTooLoose(ApiError):
+    """The request asks for a threshold above the LER's configured one (422)."""
+
+    status = 422
+    code = "threshold_too_loose"
+
+
+class BatchTooLarge(ApiError):
+    """A batch holds more users than ``PRECODER_MAX_BATCH`` (422)."""
+
+    status = 422
+    code = "batch_too_large"
+
+
+class PositionNotComputable(ApiError):
+    """The user position gives no finite steering vector or result (422)."""
+
+    status = 422
+    code = "position_not_computable"
+
+
+class Unauthorized(ApiError):
+    """No ``X-API-Key`` header while API keys are configured (401)."""
+
+    status = 401
+    code = "missing_api_key"
+
+
+class Forbidden(ApiError):
+    """An ``X-API-Key`` that is not one of the configured keys (403)."""
+
+    status = 403
+    code = "invalid_api_key"
+
+
+class UnknownLer(ApiError):
+    """The LER id is not in the configuration (404)."""
+
+    status = 404
+    code = "unknown_ler"
+
+
+class NotAcceptable(ApiError):
+    """No representation matches the ``Accept`` header (406)."""
+
+    status = 406
+    code = "not_acceptable"
+
+
+class BodyTooLarge(ApiError):
+    """The request body exceeds ``PRECODER_MAX_BODY_BYTES`` (413)."""
+
+    status = 413
+    code = "body_too_large"
+
+
+class SolverBusy(ApiError):
+    """Too many heavy solves are already waiting (429, with Retry-After)."""
+
+    status = 429
+    code = "solver_busy"
+
+
+class MethodNotImplemented(ApiError):
+    """The method is part of the API but no solver is registered for it yet (501)."""
+
+    status = 501
+    code = "method_not_implemented"
+
+
+class BasisNotBuilt(ApiError):
+    """The LER has no stored basis yet (503, with Retry-After)."""
+
+    status = 503
+    code = "basis_not_built"
+
+
+class BasisStale(ApiError):
+    """The stored basis was built for another configuration of the LER (503, with Retry-After)."""
+
+    status = 503
+    code = "basis_stale"
+
+
+class BasisUnavailable(ApiError):
+    """The LER's basis cannot be read (store down or record corrupt) and none is loaded (503)."""
+
+    status = 503
+    code = "basis_unavailable"
+
+
+class SolverFailed(ApiError):
+    """The heavy-solver process failed (crashed, or its store read failed) (503)."""
+
+    status = 503
+    code = "solver_failed"
+
+
+class SolverTimeout(ApiError):
+    """A heavy solve did not finish within ``PRECODER_HEAVY_TIMEOUT_S`` (504)."""
+
+    status = 504
+    code = "solver_timeout"
+
+
+#: Statuses the routes document; the OpenAPI document lists these for each route.
+ERROR_DESCRIPTIONS: Mapping[int, str] = {
+    401: "missing X-API-Key (only when PRECODER_API_KEYS is set)",
+    403: "invalid X-API-Key (only when PRECODER_API_KEYS is set)",
+    404: "unknown LER",
+    406: "no acceptable representation for the Accept header",
+    413: "request body larger than PRECODER_MAX_BODY_BYTES",
+    422: "invalid body: malformed JSON, NaN/Infinity, wrong shapes or types, unknown method, "
+    "threshold looser than the LER's, batch too large",
+    429: "too many heavy solves waiting (Retry-After)",
+    501: "method not implemented yet (no solver registered)",
+    503: "basis not built yet, stale or unreadable (Retry-After)",
+    504: "heavy solve exceeded PRECODER_HEAVY_TIMEOUT_S",
+}
+
+
+def error_response(
+    status: int, code: str, message: str, headers: Mapping[str, str] | None = None
+) -> Response:
+    """Return the CONTRACT.md error response ``{"error": {"code", "message"}}``."""
+    body = orjson.dumps({"error": {"code": code, "message": message}})
+    return Response(body, status_code=status, media_type="application/json", headers=headers)
+
+
+def _location(loc: Sequence[Any]) -> str:
+    parts = [str(p) for p in loc if p != "body"] if len(loc) > 1 else [str(p) for p in loc]
+    return ".".join(parts) or "body"
+
+
+def _validation_message(exc: RequestValidationError) -> str:
+    messages = []
+    for item in exc.errors():
+        if item.get("type") == "json_invalid":
+            reason = (item.get("ctx") or {}).get("error", "")
+            messages.append(f"body is not valid JSON: {reason}".rstrip(": "))
+            continue
+        messages.append(f"{_location(item.get('loc', ()))}: {item.get('msg', 'invalid')}")
+    return "; ".join(messages[:10]) or "invalid request"
+
+
+_STATUS_CODES: Mapping[int, str] = {
+    400: "bad_request",
+    404: "not_found",
+    405: "method_not_allowed",
+    413: "body_too_large",
+    415: "unsupported_media_type",
+}
+
+
+async def _handle_api_error(_request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, ApiError)
+    return error_response(exc.status, exc.code, exc.message, exc.headers)
+
+
+async def _handle_validation(_request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, RequestValidationError)
+    return error_response(422, InvalidRequest.code, _validation_message(exc))
+
+
+async def _handle_http(_request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StarletteHTTPException)
+    code = _STATUS_CODES.get(exc.status_code, "http_error")
+    if exc.status_code == 400:
+        # FastAPI's answer to a body it could not even parse (e.g. absurd nesting).
+        return error_response(422, InvalidRequest.code, f"body could not be parsed: {exc.detail}")
+    return error_response(exc.status_code, code, str(exc.detail), exc.headers)
+
+
+async def _handle_store(_request: Request, exc: Exception) -> Response:
+    assert isinstance(exc, StoreError)
+    if isinstance(exc, BasisNotFound):
+        code = BasisNotBuilt.code
+    elif isinstance(exc, CorruptRecord | StoreUnavailable):
+        code = BasisUnavailable.code
+    else:
+        code = "store_error"
+    return error_response(503, code, str(exc), {"Retry-After": "5"})
+
+
+async def _handle_unexpected(_request: Request, exc: Exception) -> Response:
+    log.exception("unexpected error", exc_info=exc)
+    return error_response(500, "internal_error", "internal error; the server logged the details")
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Register the exception-to-HTTP mapping on ``app`` (the only one in the service)."""
+    app.add_exception_handler(ApiError, _handle_api_error)
+    app.add_exception_handler(RequestValidationError, _handle_validation)
+    app.add_exception_handler(StarletteHTTPException, _handle_http)
+    app.add_exception_handler(StoreError, _handle_store)
+    app.add_exception_handler(Exception, _handle_unexpected)

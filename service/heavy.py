@@ -1,0 +1,228 @@
+"""The heavy-solver pool: long solves (``optimal``, 1-20 s) in separate processes.
+
+The real-time path must keep its latency while an exact optimum is computed,
+so heavy methods (``PRECODER_HEAVY_METHODS``, default ``optimal``) never run
+in the server process. Each of ``PRECODER_HEAVY_CONCURRENCY`` *slots* is a
+one-process ``multiprocessing`` pool (spawned on first use). A job carries
+only names: the LER id, the basis version and its fingerprint, the method,
+the users (wavelengths) and ``t``; the worker process reads that version
+from the store itself (``open_store(PRECODER_STORE)``) and keeps the last
+two bases it used in memory, so repeated solves do not reload 50 MB.
+
+Limits: a request waits for a free slot and its solve within one deadline,
+``PRECODER_HEAVY_TIMEOUT_S`` (504 past it, and the slot's process is killed
+so that it stops burning CPU; a fresh one replaces it on next use); at most
+``PRECODER_HEAVY_QUEUE`` requests wait for a slot (429 beyond).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import multiprocessing
+import multiprocessing.pool
+import threading
+import time
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nearfield.basis import LerBasis
+from nearfield.solvers import Precoder, solve_many
+from nearfield.steering import steering_matrix
+from precoder.store.base import BasisStore
+from service import metrics
+from service.errors import SolverBusy, SolverFailed, SolverTimeout
+
+_BASES_KEPT = 2
+
+
+@dataclass(frozen=True)
+class HeavyJob:
+    """What a worker process needs to run one heavy solve (small: no arrays but the users)."""
+
+    store_url: str
+    ler_id: str
+    version: str
+    fingerprint: str
+    method: str
+    users_wl: NDArray[np.float64]
+    t_linear: float
+
+
+@dataclass(frozen=True, eq=False)
+class HeavyResult:
+    """The certified precoders of a job, in user order, and their compute time (ms)."""
+
+    precoders: list[Precoder]
+    compute_ms: float
+
+
+# --- in the worker process ----------------------------------------------------------------
+
+_worker_store: BasisStore | None = None
+_worker_bases: OrderedDict[tuple[str, str], LerBasis] = OrderedDict()
+
+
+def _init_worker(blas_threads: int) -> None:
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(blas_threads)
+
+
+def _worker_basis(job: HeavyJob) -> LerBasis:
+    """Return the job's basis version, from this process' small cache or the store."""
+    global _worker_store
+    key = (job.ler_id, job.version)
+    basis = _worker_bases.get(key)
+    if basis is not None:
+        _worker_bases.move_to_end(key)
+        return basis
+    if _worker_store is None or _worker_store.url != job.store_url:
+        from precoder.store import open_store
+
+        _worker_store = open_store(job.store_url)
+    basis = _worker_store.get(job.ler_id, job.version).basis
+    if basis.fingerprint != job.fingerprint:
+        raise ValueError(
+            f"basis {job.ler_id}/{job.version} has fingerprint {basis.fingerprint[:12]}, "
+            f"expected {job.fingerprint[:12]}"
+        )
+    _worker_bases[key] = basis
+    while len(_worker_bases) > _BASES_KEPT:
+        _worker_bases.popitem(last=False)
+    return basis
+
+
+def run_job(job: HeavyJob) -> HeavyResult:
+    """Return the certified precoders of ``job`` (runs in a worker process)."""
+    basis = _worker_basis(job)
+    start = time.perf_counter()
+    a_users = steering_matrix(basis.elements_wl, job.users_wl)
+    precoders = solve_many(job.method, basis, a_users, job.t_linear)
+    return HeavyResult(precoders, (time.perf_counter() - start) * 1e3)
+
+
+# --- in the server process ----------------------------------------------------------------
+
+
+class _Slot:
+    """One worker process, created on first use and killed on timeout."""
+
+    def __init__(self, blas_threads: int) -> None:
+        self._blas_threads = blas_threads
+        self._pool: multiprocessing.pool.Pool | None = None
+        self._lock = threading.Lock()
+
+    def pool(self) -> multiprocessing.pool.Pool:
+        with self._lock:
+            if self._pool is None:
+                context = multiprocessing.get_context("spawn")
+                self._pool = context.Pool(1, _init_worker, (self._blas_threads,))
+            return self._pool
+
+    def kill(self) -> None:
+        """Terminate the process (blocking, about 0.1 s); the next use spawns a new one."""
+        with self._lock:
+            pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+
+
+class HeavyPool:
+    """Run heavy jobs in worker processes, with a deadline and bounded concurrency and queue."""
+
+    def __init__(
+        self, concurrency: int, timeout_s: float, queue_limit: int, blas_threads: int = 1
+    ) -> None:
+        self.timeout_s = timeout_s
+        self.queue_limit = queue_limit
+        self._all = [_Slot(blas_threads) for _ in range(concurrency)]
+        self._free: asyncio.Queue[_Slot] | None = None
+        self._waiting = 0
+        self._inflight = 0
+
+    def _queue(self) -> asyncio.Queue[_Slot]:
+        # Created lazily, inside the running event loop.
+        if self._free is None:
+            self._free = asyncio.Queue()
+            for slot in self._all:
+                self._free.put_nowait(slot)
+        return self._free
+
+    async def run(self, job: HeavyJob) -> HeavyResult:
+        """Return the result of ``job``, or raise SolverBusy, SolverTimeout or SolverFailed."""
+        free = self._queue()
+        if free.empty() and self._waiting >= self.queue_limit:
+            raise SolverBusy(
+                f"{self._waiting} heavy solves are already waiting for the "
+                f"{len(self._all)} heavy-solver process(es) (PRECODER_HEAVY_QUEUE); retry later",
+                headers={"Retry-After": str(max(1, round(self.timeout_s / 4)))},
+            )
+        deadline = time.monotonic() + self.timeout_s
+        self._inflight += 1
+        metrics.HEAVY_INFLIGHT.set(self._inflight)
+        try:
+            self._waiting += 1
+            try:
+                slot = await asyncio.wait_for(free.get(), timeout=self.timeout_s)
+            except TimeoutError:
+                raise self._timeout(job, "waiting for a free heavy-solver process") from None
+            finally:
+                self._waiting -= 1
+            try:
+                return await self._run_in(slot, job, deadline)
+            finally:
+                free.put_nowait(slot)
+        finally:
+            self._inflight -= 1
+            metrics.HEAVY_INFLIGHT.set(self._inflight)
+
+    async def _run_in(self, slot: _Slot, job: HeavyJob, deadline: float) -> HeavyResult:
+        loop = asyncio.get_running_loop()
+        future: asyncio.Future[HeavyResult] = loop.create_future()
+
+        def resolve(result: HeavyResult) -> None:
+            loop.call_soon_threadsafe(_settle, future, result, None)
+
+        def reject(error: BaseException) -> None:
+            loop.call_soon_threadsafe(_settle, future, None, error)
+
+        pool = await asyncio.to_thread(slot.pool)  # spawning blocks for a moment
+        pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
+        try:
+            return await asyncio.wait_for(future, timeout=max(deadline - time.monotonic(), 0))
+        except TimeoutError:
+            await asyncio.to_thread(slot.kill)
+            raise self._timeout(job, "solving") from None
+        except Exception as exc:
+            raise SolverFailed(
+                f"the {job.method} solver process failed for LER {job.ler_id!r}: "
+                f"{type(exc).__name__}: {exc}"
+            ) from exc
+
+    def _timeout(self, job: HeavyJob, stage: str) -> SolverTimeout:
+        return SolverTimeout(
+            f"the {job.method} solve for LER {job.ler_id!r} did not finish within "
+            f"{self.timeout_s:g} s ({stage}; PRECODER_HEAVY_TIMEOUT_S); use POST /precoder "
+            f"(DoSP) for real-time answers"
+        )
+
+    def close(self) -> None:
+        """Terminate every worker process."""
+        for slot in self._all:
+            slot.kill()
+
+
+def _settle(
+    future: asyncio.Future[HeavyResult], result: HeavyResult | None, error: BaseException | None
+) -> None:
+    if future.done():
+        return
+    if error is not None:
+        future.set_exception(error)
+    else:
+        assert result is not None
+        future.set_result(result)

@@ -1,0 +1,301 @@
+"""The HTTP routes of CONTRACT.md: thin, they parse, call the engine and encode.
+
+``POST /precoder`` and its method-implying siblings ``/precoder/optimal`` and
+``/precoder/rzf`` are one endpoint function, registered once per method
+(:data:`IMPLIED_METHOD_PATHS`); the method picks the solver in
+``nearfield.solvers.SOLVERS``. Errors are raised, never built here
+(:mod:`service.errors` maps them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request
+from starlette.concurrency import run_in_threadpool
+from starlette.responses import Response
+
+from service.deps import EngineDep, JsonRoute, require_api_key
+from service.encoding import (
+    BINARY_HEADERS,
+    NPY,
+    OCTET_STREAM,
+    json_response,
+    npy_response,
+    precoder_binary,
+    precoder_json,
+    prefers,
+)
+from service.engine import Computed
+from service.errors import ERROR_DESCRIPTIONS
+from service.metrics import render_metrics
+from service.schemas import (
+    BasisMetadata,
+    BatchRequest,
+    BatchResponse,
+    ErrorResponse,
+    Health,
+    LerInfo,
+    LersResponse,
+    PrecoderRequest,
+    PrecoderResponse,
+    Readiness,
+)
+
+#: Endpoints whose path implies the method (same body and response as POST /precoder).
+IMPLIED_METHOD_PATHS: dict[str, str] = {"optimal": "/precoder/optimal", "rzf": "/precoder/rzf"}
+
+#: Matrices GET /ler/{ler_id}/basis returns as .npy.
+BasisMatrix = Literal["B", "S", "singular_values", "elements", "points"]
+MATRICES: tuple[str, ...] = ("B", "S", "singular_values", "elements", "points")
+
+
+def _errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    return {s: {"model": ErrorResponse, "description": ERROR_DESCRIPTIONS[s]} for s in statuses}
+
+
+_AUTH = (401, 403)
+_PRECODER_ERRORS = (*_AUTH, 404, 413, 422, 429, 501, 503, 504)
+
+_BINARY_200: dict[str, Any] = {
+    "description": "The certified precoder. JSON by default; with `Accept: "
+    "application/octet-stream`, the N weights as raw little-endian complex128 (16 bytes each: "
+    "real then imaginary float64, steering-vector order; numpy: "
+    "`np.frombuffer(body, '<c16')`) with the metadata in the X-Precoder-* headers.",
+    "content": {OCTET_STREAM: {"schema": {"type": "string", "format": "binary"}}},
+    "headers": {
+        name: {"description": f"(binary answer only) {text}", "schema": {"type": "string"}}
+        for name, text in BINARY_HEADERS.items()
+    },
+}
+
+protected = APIRouter(route_class=JsonRoute, dependencies=[Depends(require_api_key)])
+health = APIRouter(route_class=JsonRoute, tags=["health"])
+
+
+def _precoder_response(result: Computed, request: Request) -> Response:
+    if prefers(request.headers.get("accept"), OCTET_STREAM):
+        return precoder_binary(result)
+    return json_response(precoder_json(result))
+
+
+@protected.post(
+    "/precoder",
+    response_model=PrecoderResponse,
+    responses={200: _BINARY_200, **_errors(*_PRECODER_ERRORS)},
+    summary="Precoder for one user (DoSP, the real-time path)",
+    operation_id="post_precoder",
+    tags=["precoder"],
+)
+async def post_precoder(body: PrecoderRequest, engine: EngineDep, request: Request) -> Response:
+    """Return the certified precoder of one user of an LER.
+
+    `user` is in the LER's access-point unit. `method` defaults to `dosp`;
+    `dosp-exhaustive` gives the smallest feasible k over all k (never less
+    user power); `rzf` and `optimal` are also accepted here. A threshold above
+    the LER's configured one is refused (422).
+    """
+    result = await engine.precoder(body.ler_id, body.user, body.threshold_db, body.method)
+    return _precoder_response(result, request)
+
+
+def _implied_method_endpoint(method: str) -> Callable[..., Awaitable[Response]]:
+    async def endpoint(body: PrecoderRequest, engine: EngineDep, request: Request) -> Response:
+        result = await engine.precoder(
+            body.ler_id, body.user, body.threshold_db, body.method, implied_method=method
+        )
+        return _precoder_response(result, request)
+
+    endpoint.__doc__ = (
+        f"Return the certified `{method}` precoder of one user; same body as POST /precoder "
+        f"(`method` may be omitted; another value is refused). 501 while no `{method}` "
+        f"solver is registered."
+    )
+    return endpoint
+
+
+for _method, _path in IMPLIED_METHOD_PATHS.items():
+    protected.add_api_route(
+        _path,
+        _implied_method_endpoint(_method),
+        methods=["POST"],
+        response_model=PrecoderResponse,
+        responses={200: _BINARY_200, **_errors(*_PRECODER_ERRORS)},
+        summary=f"Precoder for one user, method {_method}",
+        operation_id=f"post_precoder_{_method.replace('-', '_')}",
+        tags=["precoder"],
+    )
+
+
+@protected.post(
+    "/precoder/batch",
+    response_model=BatchResponse,
+    responses=_errors(*_PRECODER_ERRORS),
+    summary="Precoders for many users of one LER",
+    operation_id="post_precoder_batch",
+    tags=["precoder"],
+)
+async def post_precoder_batch(body: BatchRequest, engine: EngineDep) -> Response:
+    """Return one certified precoder per user, in order, all from one basis version.
+
+    At most PRECODER_MAX_BATCH users (default 1000; 422 above). JSON only.
+    """
+    results = await engine.batch(body.ler_id, body.users, body.threshold_db, body.method)
+    return json_response(
+        {
+            "ler_id": body.ler_id,
+            "method": results[0].precoder.method,
+            "basis_version": results[0].served.version,
+            "compute_ms": sum(r.compute_ms for r in results),
+            "results": [precoder_json(r) for r in results],
+        }
+    )
+
+
+@protected.get(
+    "/ler/{ler_id}/basis",
+    response_model=BasisMetadata,
+    responses={
+        200: {
+            "description": "The basis' metadata as JSON; with `Accept: application/x-npy`, "
+            "the matrix named by `matrix` as a .npy file (`numpy.load(io.BytesIO(body))`): "
+            "B (N x r complex128, orthonormal columns), S = B^H A (r x Q complex128), "
+            "singular_values (float64), elements (N x 2, wavelengths), points (Q x 2, "
+            "wavelengths).",
+            "content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
+        },
+        **_errors(*_AUTH, 404, 503),
+    },
+    summary="Inspect the basis served for an LER",
+    operation_id="get_ler_basis",
+    tags=["lers"],
+)
+async def get_ler_basis(
+    ler_id: str,
+    engine: EngineDep,
+    request: Request,
+    matrix: Annotated[
+        BasisMatrix, Query(description="matrix of a .npy answer (Accept: application/x-npy)")
+    ] = "B",
+) -> Response:
+    """Return the metadata of the basis being served, or one of its matrices as .npy."""
+    served = engine.served(ler_id)
+    basis, info, site = served.basis, served.info, served.site
+    if prefers(request.headers.get("accept"), NPY):
+        arrays: dict[str, np.ndarray] = {
+            "B": basis.B,
+            "S": basis.S,
+            "singular_values": basis.singular_values,
+            "elements": basis.elements_wl,
+            "points": basis.points_wl,
+        }
+        filename = f"{ler_id}-{served.version}-{matrix}.npy"
+        return await run_in_threadpool(npy_response, arrays[matrix], filename)
+    return json_response(
+        {
+            "ler_id": ler_id,
+            "access_point": site.access_point_id,
+            "unit": site.unit,
+            "elements": basis.n_elements,
+            "samples": basis.n_samples,
+            "rank": basis.rank,
+            "singular_values": basis.singular_values,
+            "sigma_rel_threshold": basis.sigma_rel_threshold,
+            "residual": basis.residual,
+            "fingerprint": basis.fingerprint,
+            "version": info.version,
+            "created_at": info.created_at,
+            "build_method": basis.method,
+            "metadata": dict(info.metadata),
+            "matrices": list(MATRICES),
+        }
+    )
+
+
+@protected.get(
+    "/lers",
+    response_model=LersResponse,
+    responses=_errors(*_AUTH),
+    summary="Every configured LER and its basis status",
+    operation_id="get_lers",
+    tags=["lers"],
+)
+async def get_lers(engine: EngineDep) -> Response:
+    """Return every configured LER with the status of its basis in this worker."""
+    states = engine.cache.states()
+    lers = []
+    for ler_id, site in engine.sites.items():
+        state = states[ler_id]
+        served = state.served
+        lers.append(
+            LerInfo(
+                ler_id=ler_id,
+                access_point=site.access_point_id,
+                unit=site.unit,
+                elements=site.n_elements,
+                samples=site.n_samples,
+                threshold_db=site.threshold_db,
+                status=state.status,
+                basis_version=served.version if served else None,
+                created_at=served.info.created_at if served else None,
+                rank=served.basis.rank if served else None,
+                message=state.message,
+            ).model_dump()
+        )
+    return json_response({"lers": lers})
+
+
+@protected.get(
+    "/metrics",
+    response_class=Response,
+    responses={
+        200: {
+            "description": "Prometheus text exposition format",
+            "content": {"text/plain": {"schema": {"type": "string"}}},
+        },
+        **_errors(*_AUTH),
+    },
+    summary="Prometheus metrics",
+    operation_id="get_metrics",
+    tags=["health"],
+)
+async def get_metrics() -> Response:
+    """Return the Prometheus metrics (every worker's, aggregated, with several workers)."""
+    body, content_type = await run_in_threadpool(render_metrics)
+    return Response(body, media_type=content_type)
+
+
+@health.get(
+    "/healthz",
+    response_model=Health,
+    summary="Liveness",
+    operation_id="get_healthz",
+)
+async def get_healthz() -> Response:
+    """Return 200 while the process answers."""
+    return json_response({"status": "ok"})
+
+
+@health.get(
+    "/readyz",
+    response_model=Readiness,
+    responses={503: {"model": Readiness, "description": "store unreachable or a basis missing"}},
+    summary="Readiness: store reachable and every LER's basis loaded",
+    operation_id="get_readyz",
+)
+async def get_readyz(engine: EngineDep) -> Response:
+    """Return 200 when the store answers and every LER's basis is served, else 503."""
+    cache = engine.cache
+    states = cache.states()
+    problems = [f"{ler_id}: {s.message}" for ler_id, s in states.items() if s.status != "ready"]
+    if not cache.store_ok:
+        problems.insert(0, cache.store_message)
+    body = {
+        "status": "ready" if cache.ready else "not_ready",
+        "store": "ok" if cache.store_ok else "unreachable",
+        "lers": {ler_id: s.status for ler_id, s in states.items()},
+        "problems": problems,
+    }
+    return json_response(body, status_code=200 if cache.ready else 503)

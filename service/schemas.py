@@ -1,0 +1,321 @@
+"""Request and response bodies of the HTTP API (CONTRACT.md), with their OpenAPI examples.
+
+Requests are validated strictly: numbers must be finite JSON numbers (no
+NaN, Infinity, strings or booleans), positions are ``[x, y]`` pairs in the
+LER's access-point unit, unknown fields are refused (a misspelt
+``threshold_db`` must not silently fall back to a looser default).
+
+The precoder responses are encoded by :mod:`service.encoding` straight from
+the solver's result; the response models here document their shape.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, Strict
+
+#: Methods of the API. Each is dispatched through ``nearfield.solvers.SOLVERS``;
+#: one that is not registered (yet) answers 501.
+Method = Literal["dosp", "dosp-exhaustive", "rzf", "optimal"]
+METHODS: tuple[str, ...] = ("dosp", "dosp-exhaustive", "rzf", "optimal")
+
+#: Largest coordinate magnitude accepted, in the AP's unit.
+MAX_ABS_COORDINATE = 1e9
+#: Lowest threshold accepted, dB (the API's power floor).
+MIN_THRESHOLD_DB = -300.0
+
+Coordinate = Annotated[
+    float,
+    Strict(),
+    Field(
+        ge=-MAX_ABS_COORDINATE,
+        le=MAX_ABS_COORDINATE,
+        description="a coordinate in the access point's unit (wavelength or m)",
+    ),
+]
+Position = Annotated[
+    tuple[Coordinate, Coordinate],
+    Field(description="[x, y] in the access point's unit (the LER's `unit` in GET /lers)"),
+]
+ThresholdDb = Annotated[
+    float,
+    Strict(),
+    Field(
+        ge=MIN_THRESHOLD_DB,
+        le=0.0,
+        description="exposure limit in dB relative to MRT; default the LER's, which it may "
+        "only make stricter (lower)",
+    ),
+]
+LerId = Annotated[str, Strict(), Field(description="an LER id of the configuration")]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+PRECODER_REQUEST_EXAMPLE = {
+    "ler_id": "room-a",
+    "user": [2200, -200],
+    "threshold_db": -85,
+    "method": "dosp",
+}
+
+
+class PrecoderRequest(_Request):
+    """Body of ``POST /precoder`` (and of ``/precoder/optimal``, ``/precoder/rzf``)."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [PRECODER_REQUEST_EXAMPLE]})
+
+    ler_id: LerId
+    user: Position
+    threshold_db: ThresholdDb | None = None
+    method: Method | None = Field(
+        None,
+        description="solver; default `dosp` (on /precoder/optimal and /precoder/rzf the path "
+        "implies it, and a different value here is refused)",
+    )
+
+
+BATCH_REQUEST_EXAMPLE = {"ler_id": "room-a", "users": [[2200, -200], [1500, 800]]}
+
+
+class BatchRequest(_Request):
+    """Body of ``POST /precoder/batch``: many users of one LER."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [BATCH_REQUEST_EXAMPLE]})
+
+    ler_id: LerId
+    users: list[Position] = Field(
+        min_length=1,
+        description="user positions, each [x, y]; at most PRECODER_MAX_BATCH (default 1000)",
+    )
+    threshold_db: ThresholdDb | None = None
+    method: Method | None = Field(None, description="solver; default `dosp`")
+
+
+class Weights(BaseModel):
+    """The paper's ``w`` (not its conjugate), ``||w|| <= 1``: real and imaginary parts."""
+
+    re: list[float] = Field(description="real parts, N floats, in steering-vector order")
+    im: list[float] = Field(description="imaginary parts, N floats")
+
+
+PRECODER_RESPONSE_EXAMPLE = {
+    "ler_id": "room-a",
+    "method": "dosp",
+    "weights": {"re": [0.0123, -0.0311, 0.0275], "im": [0.029, 0.0052, -0.0187]},
+    "k": 134,
+    "rank": 152,
+    "user_power": 0.98471,
+    "user_power_db": -0.0668,
+    "max_ler_power_db": -88.49,
+    "threshold_db": -80.0,
+    "basis_version": "20250101T120000.000000Z-3f2a1b2c",
+    "compute_ms": 0.41,
+    "warnings": [],
+    "elements": 3,
+    "scale": 1.0,
+    "details": {},
+}
+
+
+class PrecoderResponse(BaseModel):
+    """A certified precoder: weights, powers, the basis version it was computed with."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [PRECODER_RESPONSE_EXAMPLE]})
+
+    ler_id: str
+    method: str
+    weights: Weights = Field(description="N values each (the example is abridged to 3)")
+    k: int | None = Field(description="DoSP's basis vectors kept (null for other methods)")
+    rank: int | None = Field(description="basis rank r (null for non-DoSP methods)")
+    user_power: float = Field(description="|w^H a(r_user)|^2, linear, relative to MRT")
+    user_power_db: float = Field(description="user power, dB relative to MRT")
+    max_ler_power_db: float = Field(
+        description="certified max of |w^H a(r_q)|^2 over the LER's samples, dB (>= -300)"
+    )
+    threshold_db: float = Field(description="the threshold it was computed for, dB")
+    basis_version: str = Field(description="version of the basis used, start to end")
+    compute_ms: float = Field(
+        description="solver compute time (steering vector, solve, certificate), ms"
+    )
+    warnings: list[str] = Field(description="user inside the LER, weights scaled, ...")
+    elements: int = Field(description="N, the number of weights")
+    scale: float = Field(description="factor the exposure certificate applied to w (1: none)")
+    details: dict[str, float | int | str] = Field(description="solver-specific figures")
+
+
+class BatchResponse(BaseModel):
+    """Answer of ``POST /precoder/batch``: one result per user, in order."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "ler_id": "room-a",
+                    "method": "dosp",
+                    "basis_version": "20250101T120000.000000Z-3f2a1b2c",
+                    "compute_ms": 0.9,
+                    "results": [PRECODER_RESPONSE_EXAMPLE],
+                }
+            ]
+        }
+    )
+
+    ler_id: str
+    method: str
+    basis_version: str
+    compute_ms: float = Field(description="solver compute time of the whole batch, ms")
+    results: list[PrecoderResponse]
+
+
+LerStatus = Literal["ready", "not_built", "stale", "unavailable"]
+
+
+class LerInfo(BaseModel):
+    """One configured LER and the state of its basis in this worker."""
+
+    ler_id: str
+    access_point: str
+    unit: str = Field(description="unit of request coordinates for this LER: wavelength or m")
+    elements: int = Field(description="N")
+    samples: int = Field(description="Q")
+    threshold_db: float = Field(description="configured exposure limit, dB")
+    status: LerStatus = Field(
+        description="ready: served; not_built: run the precompute; stale: the stored basis is "
+        "for another configuration, rerun the precompute; unavailable: store unreadable and "
+        "nothing loaded"
+    )
+    basis_version: str | None = None
+    created_at: str | None = None
+    rank: int | None = None
+    message: str = Field("", description="why it is not ready, or the last reload problem")
+
+
+class LersResponse(BaseModel):
+    """Answer of ``GET /lers``."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "lers": [
+                        {
+                            "ler_id": "room-a",
+                            "access_point": "ap-wall",
+                            "unit": "wavelength",
+                            "elements": 1000,
+                            "samples": 10201,
+                            "threshold_db": -80.0,
+                            "status": "ready",
+                            "basis_version": "20250101T120000.000000Z-3f2a1b2c",
+                            "created_at": "2025-01-01T12:00:00.000000Z",
+                            "rank": 152,
+                            "message": "",
+                        }
+                    ]
+                }
+            ]
+        }
+    )
+
+    lers: list[LerInfo]
+
+
+class BasisMetadata(BaseModel):
+    """Answer of ``GET /ler/{ler_id}/basis`` as JSON."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "ler_id": "room-a",
+                    "access_point": "ap-wall",
+                    "unit": "wavelength",
+                    "elements": 1000,
+                    "samples": 10201,
+                    "rank": 152,
+                    "singular_values": [58.1, 57.9, 57.2],
+                    "sigma_rel_threshold": 1e-10,
+                    "residual": 3.1e-11,
+                    "fingerprint": "9c1d...",
+                    "version": "20250101T120000.000000Z-3f2a1b2c",
+                    "created_at": "2025-01-01T12:00:00.000000Z",
+                    "build_method": "randomized",
+                    "metadata": {},
+                    "matrices": ["B", "S", "singular_values", "elements", "points"],
+                }
+            ]
+        }
+    )
+
+    ler_id: str
+    access_point: str
+    unit: str
+    elements: int = Field(description="N")
+    samples: int = Field(description="Q")
+    rank: int = Field(description="r, basis vectors kept")
+    singular_values: list[float] = Field(description="every singular value computed, decreasing")
+    sigma_rel_threshold: float = Field(description="kept: sigma_j > this * sigma_1")
+    residual: float = Field(description="max_q ||a_q - B S[:, q]||")
+    fingerprint: str
+    version: str
+    created_at: str
+    build_method: str
+    metadata: dict[str, object] = Field(description="what the precompute stored with it")
+    matrices: list[str] = Field(
+        description="values of the `matrix` query parameter for Accept: application/x-npy"
+    )
+
+
+class Health(BaseModel):
+    """Answer of ``GET /healthz``."""
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"status": "ok"}]})
+
+    status: Literal["ok"]
+
+
+class Readiness(BaseModel):
+    """Answer of ``GET /readyz`` (200 when ready, 503 otherwise, same shape)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {"status": "ready", "store": "ok", "lers": {"room-a": "ready"}, "problems": []}
+            ]
+        }
+    )
+
+    status: Literal["ready", "not_ready"]
+    store: Literal["ok", "unreachable"]
+    lers: dict[str, LerStatus]
+    problems: list[str]
+
+
+class ErrorDetail(BaseModel):
+    """The error itself: a stable machine code and a message a user can act on."""
+
+    code: str = Field(description="e.g. unknown_ler, invalid_request, basis_not_built")
+    message: str
+
+
+class ErrorResponse(BaseModel):
+    """Every error answer (CONTRACT.md)."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "error": {
+                        "code": "unknown_ler",
+                        "message": "unknown LER 'room-z' (configured: room-a)",
+                    }
+                }
+            ]
+        }
+    )
+
+    error: ErrorDetail

@@ -1,0 +1,72 @@
+"""The service's settings: one pydantic-settings class, from ``PRECODER_*`` env vars and flags.
+
+Every field is read from the environment variable ``PRECODER_<FIELD>`` (for
+example ``PRECODER_CONFIG``, ``PRECODER_STORE``, ``PRECODER_API_KEYS``);
+``python -m service`` turns its flags into those variables so that every
+uvicorn worker process reads the same settings.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_STORE = ".precoder-store"
+
+
+class Settings(BaseSettings):
+    """Settings of one service process (all workers of a server share them)."""
+
+    model_config = SettingsConfigDict(env_prefix="PRECODER_", extra="ignore", frozen=True)
+
+    config: Path = Field(description="the YAML configuration file (CONTRACT.md)")
+    store: str = Field(
+        DEFAULT_STORE,
+        description="store URL: redis://host:port/db, a directory or file://DIR",
+    )
+    host: str = Field("127.0.0.1", description="interface to listen on")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port")
+    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
+    api_keys: SecretStr = Field(
+        SecretStr(""),
+        description="comma-separated API keys; when set, every route but the health ones "
+        "needs a valid X-API-Key header",
+    )
+    max_body_bytes: int = Field(
+        1_048_576, gt=0, description="largest request body accepted, bytes (413 above)"
+    )
+    max_batch: int = Field(1000, gt=0, description="most users in one POST /precoder/batch")
+    heavy_methods: str = Field(
+        "optimal",
+        description="comma-separated methods run in the heavy-solver process pool, not inline",
+    )
+    heavy_timeout_s: float = Field(
+        60.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"
+    )
+    heavy_concurrency: int = Field(
+        1, ge=1, le=64, description="heavy solves running at once per worker (one process each)"
+    )
+    heavy_queue: int = Field(
+        8, ge=0, description="heavy solves allowed to wait for a free process (429 beyond)"
+    )
+    poll_interval_s: float = Field(
+        1.0, gt=0, le=60, description="how often each worker polls the store for new versions, s"
+    )
+    retry_after_s: int = Field(5, ge=1, description="Retry-After of 503 answers, seconds")
+    blas_threads: int = Field(1, ge=1, description="BLAS threads per process (threadpoolctl)")
+    access_log: bool = Field(False, description="uvicorn access log (costs ~0.1 ms a request)")
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    @property
+    def api_key_set(self) -> frozenset[str]:
+        """Return the configured API keys (empty: no key needed)."""
+        raw = self.api_keys.get_secret_value()
+        return frozenset(key.strip() for key in raw.split(",") if key.strip())
+
+    @property
+    def heavy_method_set(self) -> frozenset[str]:
+        """Return the methods that run in the heavy-solver pool."""
+        return frozenset(m.strip() for m in self.heavy_methods.split(",") if m.strip())
