@@ -1,7 +1,9 @@
 """What every BasisStore must do, written once and run against each real store.
 
 A test module subclasses :class:`StoreContract` and provides three fixtures:
-``make_store(retention=...)`` (a fresh, empty store), ``read_raw(store, ler_id,
+``make_store(retention=...)`` (a fresh, empty store; ``make_store.reopen(store)``
+another instance of the same store, ``make_store.url_of(store)`` its URL for
+another process), ``read_raw(store, ler_id,
 version)`` and ``write_raw(store, ler_id, version, data)`` (the record's bytes as
 stored, to damage them). No fakes: the stores are the real file system and the
 real Redis server.
@@ -10,9 +12,14 @@ real Redis server.
 from __future__ import annotations
 
 import json
+import os
+import signal
 import struct
+import subprocess
+import sys
 import threading
 import zlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +28,7 @@ from nearfield.basis import LerBasis, build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from precoder.store import BasisNotFound, CorruptRecord, StoreLocked, codec
 
+ROOT = Path(__file__).resolve().parents[1]
 ARRAY_NAMES = ("elements_wl", "points_wl", "B", "S", "singular_values")
 
 
@@ -64,6 +72,27 @@ def rewrite_header(record: bytes, mutate) -> bytes:
     head = prefix + header_bytes
     pad = bytes(-(-len(head) // codec.ALIGNMENT) * codec.ALIGNMENT - len(head))
     return head + pad + payload
+
+
+def hold_write_lock_in_subprocess(url: str, ler_id: str = "room-a") -> subprocess.Popen:
+    """Return a process that holds ``ler_id``'s write lock of the store at ``url``.
+
+    It holds it until a line is written to its stdin; it has the lock when this returns.
+    """
+    code = (
+        "import sys; from precoder.store import open_store\n"
+        f"with open_store({url!r}).write_lock({ler_id!r}):\n"
+        "    print('held', flush=True); sys.stdin.readline()\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code],
+        cwd=ROOT,
+        text=True,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+    )
+    assert holder.stdout.readline().strip() == "held"
+    return holder
 
 
 def _entry(header: dict, name: str) -> dict:
@@ -245,6 +274,27 @@ class StoreContract:
                 pass
         with other.write_lock("room-a"):
             pass
+
+    def test_write_lock_excludes_another_process(self, make_store):
+        store = make_store()
+        holder = hold_write_lock_in_subprocess(make_store.url_of(store))
+        try:
+            locked = pytest.raises(StoreLocked, match=rf"pid {holder.pid} on")
+            with locked, store.write_lock("room-a"):
+                pass
+        finally:
+            holder.communicate("\n", timeout=10)
+        with store.write_lock("room-a"):
+            pass
+
+    def test_write_lock_of_a_killed_holder_is_free_at_once(self, make_store):
+        store = make_store()
+        holder = hold_write_lock_in_subprocess(make_store.url_of(store))
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait(timeout=10)
+        with store.write_lock("room-a", timeout_s=0.0):
+            store.put("room-a", small_basis())
+        assert store.current("room-a") is not None
 
     def test_watch_reports_new_versions(self, make_store):
         store = make_store()

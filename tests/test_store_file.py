@@ -10,12 +10,10 @@ import pytest
 
 from precoder.store import (
     InvalidStoreUrl,
-    StoreLocked,
     StoreUnavailable,
     open_store,
 )
 from precoder.store.file import CURRENT_FILE, FileStore
-from tests.conftest import ROOT
 from tests.store_contract import StoreContract, assert_same_bits, small_basis
 
 
@@ -31,6 +29,10 @@ class _Factory:
     @staticmethod
     def reopen(store: FileStore) -> FileStore:
         return FileStore(store.root, retention=store.retention)
+
+    @staticmethod
+    def url_of(store: FileStore) -> str:
+        return f"file://{store.root}?retention={store.retention}"
 
 
 @pytest.fixture
@@ -88,30 +90,6 @@ def test_leftover_temporary_file_of_a_dead_writer_is_ignored_then_removed(tmp_pa
     second = store.put("room-a", small_basis(distance=45.0))
     assert not leftover.exists()
     assert store.current("room-a") == second
-
-
-def test_write_lock_excludes_another_process(tmp_path):
-    store = FileStore(tmp_path)
-    code = (
-        "import sys; from precoder.store.file import FileStore\n"
-        f"with FileStore({str(tmp_path)!r}).write_lock('room-a'):\n"
-        "    print('held', flush=True); sys.stdin.readline()\n"
-    )
-    holder = subprocess.Popen(
-        [sys.executable, "-c", code],
-        cwd=ROOT,
-        text=True,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-    )
-    try:
-        assert holder.stdout.readline().strip() == "held"
-        with pytest.raises(StoreLocked, match=rf"pid {holder.pid} on"), store.write_lock("room-a"):
-            pass
-    finally:
-        holder.communicate("\n", timeout=10)
-    with store.write_lock("room-a"):
-        pass
 
 
 def test_unusable_directory_is_reported(tmp_path):

@@ -7,16 +7,12 @@ from __future__ import annotations
 
 import os
 import secrets
-import signal
-import subprocess
-import sys
 
 import pytest
 import redis
 
-from precoder.store import InvalidStoreUrl, StoreLocked, StoreUnavailable, open_store
+from precoder.store import InvalidStoreUrl, StoreUnavailable, open_store
 from precoder.store.redis import RedisStore
-from tests.conftest import ROOT
 from tests.store_contract import StoreContract, small_basis
 
 REDIS_URL = os.environ.get("PRECODER_TEST_REDIS_URL", "redis://127.0.0.1:6379/10")
@@ -54,6 +50,10 @@ class _Factory:
 
     def reopen(self, store: RedisStore) -> RedisStore:
         return self._open(store.prefix, store.retention)
+
+    @staticmethod
+    def url_of(store: RedisStore) -> str:
+        return f"{REDIS_URL}?prefix={store.prefix}&retention={store.retention}"
 
 
 @pytest.fixture
@@ -113,47 +113,6 @@ def test_record_of_a_writer_that_died_before_the_switch_is_invisible(make_store,
     assert [v.version for v in store.versions("room-a")] == [first.version]
     assert store.get("room-a").info == first
     assert 0 < redis_client.ttl(orphan) <= 3600
-
-
-def _lock_holder(prefix: str) -> subprocess.Popen:
-    code = (
-        "import sys; from precoder.store.redis import RedisStore\n"
-        f"with RedisStore({REDIS_URL!r}, prefix={prefix!r}).write_lock('room-a'):\n"
-        "    print('held', flush=True); sys.stdin.readline()\n"
-    )
-    holder = subprocess.Popen(
-        [sys.executable, "-c", code],
-        cwd=ROOT,
-        text=True,
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-    )
-    assert holder.stdout.readline().strip() == "held"
-    return holder
-
-
-def test_write_lock_excludes_another_process(make_store):
-    store = make_store()
-    holder = _lock_holder(store.prefix)
-    try:
-        with pytest.raises(StoreLocked, match=rf"pid {holder.pid} on"), store.write_lock("room-a"):
-            pass
-    finally:
-        holder.communicate("\n", timeout=10)
-    with store.write_lock("room-a"):
-        pass
-
-
-def test_write_lock_of_a_killed_holder_is_taken_over(make_store, redis_client):
-    store = make_store()
-    holder = _lock_holder(store.prefix)
-    holder.send_signal(signal.SIGKILL)
-    holder.wait(timeout=10)
-    lock_key = f"{store.prefix}:ler:room-a:lock"
-    assert redis_client.exists(lock_key)  # left behind, with its expiry
-    with store.write_lock("room-a"):
-        assert str(os.getpid()).encode() in redis_client.get(lock_key)
-    assert not redis_client.exists(lock_key)
 
 
 def test_unreachable_server_is_reported():

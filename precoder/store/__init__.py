@@ -25,7 +25,7 @@ from precoder.store.base import (
     StoreUnavailable,
     VersionInfo,
 )
-from precoder.store.versioning import parse_retention
+from precoder.store.common import parse_retention
 
 __all__ = [
     "DEFAULT_STORE_URL",

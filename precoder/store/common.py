@@ -1,7 +1,13 @@
-"""What both stores share besides the record format: LER ids, versions, retention, a test hook."""
+"""What both stores share besides the record format.
+
+LER ids, version ids, retention, write-lock holders, the crash-test hook, and
+:class:`RecordStore`: ``current`` and ``get`` written once on top of two
+primitive reads each store provides.
+"""
 
 from __future__ import annotations
 
+import abc
 import json
 import os
 import re
@@ -12,7 +18,8 @@ from collections.abc import Mapping
 from datetime import UTC, datetime, timedelta
 
 from nearfield.basis import LerBasis
-from precoder.store.base import VersionInfo
+from precoder.store import codec
+from precoder.store.base import BasisNotFound, BasisStore, CorruptRecord, StoredBasis, VersionInfo
 
 DEFAULT_RETENTION = 3
 """Versions kept per LER (the current one always among them); older ones are deleted."""
@@ -26,6 +33,7 @@ Redis: the record key written, the pointer not yet switched). Nothing else
 reads it.
 """
 
+_GET_ATTEMPTS = 5
 _LER_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 _VERSION = re.compile(r"^\d{8}T\d{6}\.\d{6}Z-[0-9a-f]{8}$")
 _STAMP = "%Y%m%dT%H%M%S.%fZ"
@@ -169,3 +177,73 @@ def lock_holder_is_dead(value: bytes | str | None) -> bool:
         and holder["host"] == socket.gethostname()
         and not process_alive(int(holder["pid"]))  # type: ignore[call-overload]
     )
+
+
+class RecordStore(BasisStore):
+    """A :class:`BasisStore` of codec records and JSON pointers: ``current`` and ``get`` for it.
+
+    Subclasses provide :meth:`_read_pointer` and :meth:`_read_record` (one
+    read of one immutable value each) plus the writes.
+    """
+
+    @abc.abstractmethod
+    def _read_pointer(self, ler_id: str) -> tuple[bytes | None, str]:
+        """Return the raw current pointer of ``ler_id`` (None if none) and where it is."""
+
+    @abc.abstractmethod
+    def _read_record(self, ler_id: str, version: str) -> tuple[bytes | bytearray | None, str]:
+        """Return the raw record of a version (None if absent) and where it is."""
+
+    def current(self, ler_id: str) -> VersionInfo | None:
+        """Return the current version of ``ler_id`` (one small read, no arrays), or None."""
+        if not is_ler_id(ler_id):
+            return None
+        raw, where = self._read_pointer(ler_id)
+        if raw is None:
+            return None
+        info = codec.info_from_json(raw, where)
+        if info.ler_id != ler_id:
+            raise CorruptRecord(f"{where}: names LER {info.ler_id!r}, expected {ler_id!r}")
+        return info
+
+    def get(self, ler_id: str, version: str | None = None) -> StoredBasis:
+        """Return version ``version`` (default: the current one) of ``ler_id``, checked.
+
+        Raises
+        ------
+        BasisNotFound
+            If the LER has no basis, or not that version (deleted by retention?).
+        CorruptRecord
+            If the record fails any check of :func:`precoder.store.codec.decode`.
+        StoreUnavailable
+            If the store cannot be read.
+        """
+        if not is_ler_id(ler_id):
+            raise BasisNotFound(f"no basis stored for LER {ler_id!r} in {self.url}")
+        for _attempt in range(_GET_ATTEMPTS):
+            wanted = version
+            if wanted is None:
+                info = self.current(ler_id)
+                if info is None:
+                    raise BasisNotFound(
+                        f"no basis stored for LER {ler_id!r} in {self.url}; build it with "
+                        f"python -m precompute --store {self.url}"
+                    )
+                wanted = info.version
+            raw, where = self._read_record(ler_id, wanted) if is_version(wanted) else (None, "")
+            if raw is None:
+                if version is None:
+                    continue  # the pointer moved and retention removed what it named: re-read
+                raise BasisNotFound(
+                    f"LER {ler_id!r} has no stored version {version!r} in {self.url}"
+                )
+            info, basis = codec.decode(raw, where)
+            if info.ler_id != ler_id or info.version != wanted:
+                raise CorruptRecord(
+                    f"{where}: holds {info.ler_id!r} version {info.version!r}, not {wanted!r}"
+                )
+            return StoredBasis(info=info, basis=basis)
+        raise CorruptRecord(
+            f"the current pointer of LER {ler_id!r} in {self.url} names a version whose record "
+            f"is missing; rebuild it with python -m precompute --force --ler {ler_id}"
+        )

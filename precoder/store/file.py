@@ -42,15 +42,14 @@ from nearfield.basis import LerBasis
 from precoder.store import codec
 from precoder.store.base import (
     BasisNotFound,
-    BasisStore,
     CorruptRecord,
-    StoredBasis,
     StoreLocked,
     StoreUnavailable,
     VersionInfo,
 )
-from precoder.store.versioning import (
+from precoder.store.common import (
     DEFAULT_RETENTION,
+    RecordStore,
     check_ler_id,
     describe_lock_holder,
     is_ler_id,
@@ -69,7 +68,6 @@ CURRENT_FILE = "current.json"
 _TMP_MARK = ".tmp-"
 _STALE_TMP_AGE_S = 24 * 3600.0
 _LOCK_POLL_S = 0.05
-_GET_ATTEMPTS = 5
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +101,7 @@ def _write_durably(path: Path, chunks: list[memoryview], pause_midway: bool = Fa
         os.close(fd)
 
 
-class FileStore(BasisStore):
+class FileStore(RecordStore):
     """A :class:`BasisStore` in a local directory.
 
     Parameters
@@ -148,76 +146,29 @@ class FileStore(BasisStore):
 
     # -- reads -------------------------------------------------------------------------------
 
-    def current(self, ler_id: str) -> VersionInfo | None:
-        """Return the current version of ``ler_id`` from ``current.json``, or None if none."""
-        if not is_ler_id(ler_id):
-            return None
+    def _read_pointer(self, ler_id: str) -> tuple[bytes | None, str]:
         path = self.root / ler_id / CURRENT_FILE
         try:
-            data = path.read_bytes()
+            return path.read_bytes(), str(path)
         except FileNotFoundError:
-            return None
+            return None, str(path)
         except OSError as exc:
             raise StoreUnavailable(f"cannot read {path}: {exc}") from None
-        info = codec.info_from_json(data, str(path))
-        if info.ler_id != ler_id:
-            raise CorruptRecord(f"{path}: names LER {info.ler_id!r}, expected {ler_id!r}")
-        return info
 
-    def _read_record(self, path: Path) -> bytearray:
-        with open(path, "rb") as handle:
-            size = os.fstat(handle.fileno()).st_size
-            buffer = bytearray(size)
-            got = handle.readinto(buffer)
+    def _read_record(self, ler_id: str, version: str) -> tuple[bytearray | None, str]:
+        path = self.record_path(ler_id, version)
+        try:
+            with open(path, "rb") as handle:
+                size = os.fstat(handle.fileno()).st_size
+                buffer = bytearray(size)
+                got = handle.readinto(buffer)
+        except FileNotFoundError:
+            return None, str(path)
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot read {path}: {exc}") from None
         if got != size:
             raise CorruptRecord(f"{path}: read {got} of its {size} bytes (changed while read?)")
-        return buffer
-
-    def get(self, ler_id: str, version: str | None = None) -> StoredBasis:
-        """Return version ``version`` (default: the current one) of ``ler_id``, checked.
-
-        Raises
-        ------
-        BasisNotFound
-            If the LER has no basis, or not that version (deleted by retention?).
-        CorruptRecord
-            If the record fails any check of :func:`precoder.store.codec.decode`.
-        StoreUnavailable
-            If the directory cannot be read.
-        """
-        if not is_ler_id(ler_id):
-            raise BasisNotFound(f"no basis stored for LER {ler_id!r} in {self.root}")
-        for _attempt in range(_GET_ATTEMPTS):
-            wanted = version
-            if wanted is None:
-                info = self.current(ler_id)
-                if info is None:
-                    raise BasisNotFound(
-                        f"no basis stored for LER {ler_id!r} in {self.root}; build it with "
-                        f"python -m precompute --store {self.root}"
-                    )
-                wanted = info.version
-            path = self.record_path(ler_id, wanted)
-            try:
-                buffer = self._read_record(path)
-            except FileNotFoundError:
-                if version is None:
-                    continue  # the pointer moved and retention removed what it named: re-read
-                raise BasisNotFound(
-                    f"LER {ler_id!r} has no stored version {version!r} in {self.root}"
-                ) from None
-            except OSError as exc:
-                raise StoreUnavailable(f"cannot read {path}: {exc}") from None
-            info, basis = codec.decode(buffer, str(path))
-            if info.ler_id != ler_id or info.version != wanted:
-                raise CorruptRecord(
-                    f"{path}: holds {info.ler_id!r} version {info.version!r}, not its file name"
-                )
-            return StoredBasis(info=info, basis=basis)
-        raise CorruptRecord(
-            f"{self.root / ler_id / CURRENT_FILE} names a version whose record file is missing; "
-            f"rebuild with python -m precompute --force --ler {ler_id}"
-        )
+        return buffer, str(path)
 
     def versions(self, ler_id: str) -> list[VersionInfo]:
         """Return the stored versions of ``ler_id``, oldest first (damaged records skipped)."""

@@ -44,20 +44,17 @@ from redis.retry import Retry
 from nearfield.basis import LerBasis
 from precoder.store import codec
 from precoder.store.base import (
-    BasisNotFound,
-    BasisStore,
     CorruptRecord,
-    StoredBasis,
     StoreLocked,
     StoreUnavailable,
     VersionInfo,
 )
-from precoder.store.versioning import (
+from precoder.store.common import (
     DEFAULT_RETENTION,
+    RecordStore,
     check_ler_id,
     describe_lock_holder,
     is_ler_id,
-    is_version,
     lock_holder_is_dead,
     lock_holder_value,
     new_version_info,
@@ -69,7 +66,6 @@ LOCK_TTL_S = 30.0
 """Expiry of the write lock; its holder renews it every third of this."""
 ORPHAN_TTL_S = 3600
 """Expiry of a record key until its version is switched in (a dead writer's leftover)."""
-_GET_ATTEMPTS = 5
 _LOCK_POLL_S = 0.05
 
 log = logging.getLogger(__name__)
@@ -100,7 +96,7 @@ def _redact(url: str) -> str:
     return urlunsplit(parts._replace(netloc=user + netloc))
 
 
-class RedisStore(BasisStore):
+class RedisStore(RecordStore):
     """A :class:`BasisStore` on a Redis server (redis-py, binary-safe).
 
     Parameters
@@ -169,61 +165,15 @@ class RedisStore(BasisStore):
 
     # -- reads -------------------------------------------------------------------------------
 
-    def current(self, ler_id: str) -> VersionInfo | None:
-        """Return the current version of ``ler_id`` (one GET), or None if none."""
-        if not is_ler_id(ler_id):
-            return None
+    def _read_pointer(self, ler_id: str) -> tuple[bytes | None, str]:
         key = self._key(ler_id, "current")
         with self._errors(f"read {key}"):
-            raw = self._client.get(key)
-        if raw is None:
-            return None
-        info = codec.info_from_json(raw, key)
-        if info.ler_id != ler_id:
-            raise CorruptRecord(f"{key}: names LER {info.ler_id!r}, expected {ler_id!r}")
-        return info
+            return self._client.get(key), key
 
-    def get(self, ler_id: str, version: str | None = None) -> StoredBasis:
-        """Return version ``version`` (default: the current one) of ``ler_id``, checked.
-
-        Raises
-        ------
-        BasisNotFound
-            If the LER has no basis, or not that version (deleted by retention?).
-        CorruptRecord
-            If the record fails any check of :func:`precoder.store.codec.decode`.
-        StoreUnavailable
-            If Redis cannot be reached.
-        """
-        if not is_ler_id(ler_id):
-            raise BasisNotFound(f"no basis stored for LER {ler_id!r} in {self.url}")
-        for _attempt in range(_GET_ATTEMPTS):
-            wanted = version
-            if wanted is None:
-                info = self.current(ler_id)
-                if info is None:
-                    raise BasisNotFound(
-                        f"no basis stored for LER {ler_id!r} in {self.url}; build it with "
-                        f"python -m precompute --store {self.url}"
-                    )
-                wanted = info.version
-            key = self.record_key(ler_id, wanted)
-            with self._errors(f"read {key}"):
-                raw = self._client.get(key) if is_version(wanted) else None
-            if raw is None:
-                if version is None:
-                    continue  # the pointer moved and retention removed what it named: re-read
-                raise BasisNotFound(f"LER {ler_id!r} has no stored version {version!r}")
-            info, basis = codec.decode(raw, key)
-            if info.ler_id != ler_id or info.version != wanted:
-                raise CorruptRecord(
-                    f"{key}: holds {info.ler_id!r} version {info.version!r}, not its key's"
-                )
-            return StoredBasis(info=info, basis=basis)
-        raise CorruptRecord(
-            f"{self._key(ler_id, 'current')} names a version whose record is missing; rebuild "
-            f"with python -m precompute --force --ler {ler_id}"
-        )
+    def _read_record(self, ler_id: str, version: str) -> tuple[bytes | None, str]:
+        key = self.record_key(ler_id, version)
+        with self._errors(f"read {key}"):
+            return self._client.get(key), key
 
     def _version_table(self, ler_id: str) -> dict[str, bytes]:
         key = self._key(ler_id, "versions")
