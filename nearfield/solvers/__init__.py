@@ -14,7 +14,14 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.solvers import dosp, rzf
-from nearfield.solvers.base import Precoder, Solution, SolverFunction, finalize
+from nearfield.solvers.base import (
+    BatchSolverFunction,
+    Precoder,
+    Solution,
+    SolverFunction,
+    finalize,
+    finalize_many,
+)
 
 SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
     {
@@ -22,6 +29,11 @@ SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
         "dosp-exhaustive": dosp.solve_exhaustive,
         "rzf": rzf.solve,
     }
+)
+
+#: Methods with a vectorised-over-users solver, used by :func:`solve_many`.
+BATCH_SOLVERS: MappingProxyType[str, BatchSolverFunction] = MappingProxyType(
+    {"dosp": dosp.solve_batch}
 )
 
 
@@ -44,12 +56,17 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
     KeyError
         If ``method`` is not a registered solver.
     """
+    solver = _solver(method)
+    return finalize(basis, a_us, solver(basis, a_us, t_linear), t_linear, method)
+
+
+def _solver(method: str) -> SolverFunction:
+    """Return ``SOLVERS[method]``, or raise KeyError naming the known methods."""
     try:
-        solver = SOLVERS[method]
+        return SOLVERS[method]
     except KeyError:
         known = ", ".join(sorted(SOLVERS))
         raise KeyError(f"unknown method {method!r}; expected one of {known}") from None
-    return finalize(basis, a_us, solver(basis, a_us, t_linear), t_linear, method)
 
 
 def solve_many(
@@ -63,9 +80,18 @@ def solve_many(
         The users' steering vectors, one per column.
 
     Other parameters as :func:`solve`. Each result equals ``solve(method, basis,
-    a_users[:, u], t_linear)``.
+    a_users[:, u], t_linear)``: methods in :data:`BATCH_SOLVERS` (DoSP) solve
+    all users at once with the same ``k`` and ``w`` to rounding, and the
+    certificate runs vectorised over users
+    (:func:`nearfield.solvers.base.finalize_many`, same semantics).
     """
-    return [solve(method, basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
+    solver = _solver(method)
+    batch = BATCH_SOLVERS.get(method)
+    if batch is not None:
+        solutions = batch(basis, a_users, t_linear)
+    else:
+        solutions = [solver(basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
+    return finalize_many(basis, a_users, solutions, t_linear, method)
 
 
-__all__ = ["SOLVERS", "Precoder", "Solution", "solve", "solve_many"]
+__all__ = ["BATCH_SOLVERS", "SOLVERS", "Precoder", "Solution", "solve", "solve_many"]

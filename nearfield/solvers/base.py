@@ -25,7 +25,7 @@ maximum found (on the paper's LER, 2 blocks of 20 for a typical DoSP ``w``).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,6 +127,8 @@ class Precoder:
 
 
 SolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], Solution]
+#: ``solve_batch(basis, a_users (N, U), t_linear) -> list of U Solutions``.
+BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], list[Solution]]
 
 
 def certified_max_power(
@@ -176,6 +178,15 @@ def finalize(
       giving the factor. A returned ``w`` therefore always meets ``t`` on every
       sample, whatever the solver did.
     """
+    w, warnings, scale = _checked_weights(basis, solution, method)
+    bound = certified_max_power(basis, w, solution.orthogonal_rows)
+    return _certified(basis, a_us, solution, w, warnings, scale, bound, t_linear, method)
+
+
+def _checked_weights(
+    basis: LerBasis, solution: Solution, method: str
+) -> tuple[NDArray[np.complex128], list[str], float]:
+    """Return ``(w, warnings, scale)``: the solver's ``w`` made finite and ``||w|| <= 1``."""
     w = np.asarray(solution.weights, dtype=np.complex128)
     warnings = list(solution.warnings)
     scale = 1.0
@@ -186,7 +197,21 @@ def finalize(
     if norm > 1.0:
         scale /= norm
         w = w / norm
-    bound = certified_max_power(basis, w, solution.orthogonal_rows)
+    return w, warnings, scale
+
+
+def _certified(
+    basis: LerBasis,
+    a_us: NDArray[np.complex128],
+    solution: Solution,
+    w: NDArray[np.complex128],
+    warnings: list[str],
+    scale: float,
+    bound: float,
+    t_linear: float,
+    method: str,
+) -> Precoder:
+    """Return the :class:`Precoder` of checked weights ``w`` whose certified bound is ``bound``."""
     if bound > t_linear:
         factor = math.sqrt(t_linear / bound) * _SCALE_MARGIN
         w = w * factor
@@ -215,3 +240,116 @@ def finalize(
         details=dict(solution.details),
         warnings=tuple(warnings),
     )
+
+
+def sorted_groups(keys: NDArray[np.intp], size: int) -> list[NDArray[np.intp]]:
+    """Return the indices of ``keys`` sorted by key, cut into groups of ``size``.
+
+    Batched code evaluates users with similar row ranges in one BLAS call:
+    grouping them by their first row keeps the zero-padded rows few.
+    """
+    order = np.argsort(keys, kind="stable")
+    return [order[start : start + size] for start in range(0, order.size, size)]
+
+
+#: Users whose certificate blocks share one BLAS call.
+_CERTIFICATE_GROUP = 32
+
+
+def certified_max_power_many(
+    basis: LerBasis, weights: NDArray[np.complex128], orthogonal_rows: NDArray[np.intp]
+) -> NDArray[np.float64]:
+    """Return :func:`certified_max_power` of every row of ``weights``, vectorised, linear.
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    weights : ndarray, shape (U, N), complex128
+        One ``w`` per row.
+    orthogonal_rows : array_like of int, shape (U,)
+        ``h`` of each ``w``.
+
+    Notes
+    -----
+    The same bound, computed with matrix products over users: ``x = B^H w``
+    for all rows at once, then the same branch and bound over blocks in
+    lock-step rounds (round ``i`` evaluates each user's ``i``-th strongest
+    block if its bound still exceeds the maximum found). Equal to the
+    one-by-one value to rounding (~1e-15 relative).
+    """
+    r = basis.rank
+    h = np.clip(np.asarray(orthogonal_rows, dtype=np.intp), 0, r)
+    x_conj = np.conj(weights) @ basis.B  # (U, r)
+    in_tail = np.arange(r)[None, :] >= h[:, None]
+    tail = np.where(in_tail, x_conj, 0.0)
+    head = np.sqrt(np.sum(np.where(in_tail, 0.0, x_conj.real**2 + x_conj.imag**2), axis=1))
+    n_users = weights.shape[0]
+    tail_max = np.zeros(n_users)
+    if r:
+        upper = (np.abs(tail) @ basis.block_row_max) * _BOUND_SLACK  # (U, G)
+        order = np.argsort(-upper, axis=1)
+        active = np.arange(n_users)
+        for position in range(upper.shape[1]):
+            block = order[active, position]
+            go = upper[active, block] > tail_max[active]
+            active, block = active[go], block[go]
+            if not active.size:
+                break
+            for g in np.unique(block):
+                users = active[block == g]
+                for group in sorted_groups(h[users], _CERTIFICATE_GROUP):
+                    members = users[group]
+                    j0 = int(h[members].min())
+                    amp = tail[members, j0:] @ basis.S_blocks[g, j0:]
+                    peak = np.sqrt(np.max(amp.real**2 + amp.imag**2, axis=1))
+                    tail_max[members] = np.maximum(tail_max[members], peak)
+    norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=1))
+    bound = tail_max + head + norms * basis.residual
+    return bound * bound
+
+
+def finalize_many(
+    basis: LerBasis,
+    a_users: NDArray[np.complex128],
+    solutions: Sequence[Solution],
+    t_linear: float,
+    method: str,
+) -> list[Precoder]:
+    """Return :func:`finalize` of every solution, with the certificate vectorised over users.
+
+    Parameters
+    ----------
+    a_users : ndarray, shape (N, U), complex128
+        The users' steering vectors, one per column, in the order of ``solutions``.
+
+    Other parameters as :func:`finalize`; the semantics are its own, user by user.
+    """
+    if a_users.shape[1] != len(solutions):
+        raise ValueError(f"{a_users.shape[1]} users but {len(solutions)} solutions")
+    if not solutions:
+        return []
+    n = basis.n_elements
+    shaped = [np.asarray(solution.weights) for solution in solutions]
+    weights = np.zeros((len(solutions), n), dtype=np.complex128)
+    fine = np.array([w.shape == (n,) for w in shaped])
+    if fine.any():
+        weights[fine] = np.stack([w for w, ok in zip(shaped, fine, strict=True) if ok])
+    fine &= np.isfinite(weights).all(axis=1)
+    fine &= np.sum(weights.real**2 + weights.imag**2, axis=1) <= 1.0
+    # Rows already finite with ||w|| <= 1 pass unchanged; the others get finalize's treatment.
+    checked = [
+        (weights[u], list(solution.warnings), 1.0)
+        if fine[u]
+        else _checked_weights(basis, solution, method)
+        for u, solution in enumerate(solutions)
+    ]
+    for u in np.flatnonzero(~fine):
+        weights[u] = checked[u][0]
+    rows = np.array([solution.orthogonal_rows for solution in solutions], dtype=np.intp)
+    bounds = certified_max_power_many(basis, weights, rows)
+    users = np.ascontiguousarray(a_users.T)
+    return [
+        _certified(basis, users[u], solution, w, notes, scale, float(bounds[u]), t_linear, method)
+        for u, (solution, (w, notes, scale)) in enumerate(zip(solutions, checked, strict=True))
+    ]

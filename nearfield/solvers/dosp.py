@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers.base import Solution, max_abs
+from nearfield.solvers.base import Solution, max_abs, sorted_groups
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
@@ -198,3 +198,201 @@ def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: fl
         orthogonal_rows=k,
         details={"k_init": basis.rank},
     )
+
+
+# --- Batched DoSP: many users at once, the same k and w as solve() one by one. ---
+
+#: Users solved together; bounds arrays are (r + 1) x blocks x users floats.
+BATCH_USERS = 128
+#: Users whose exact block updates share one BLAS call (sorted by their row range).
+_GEMM_GROUP = 32
+#: Steps scanned per window when looking for the next step the bounds cannot decide.
+_SCAN_WINDOW = 16
+
+
+def _projection_batch(
+    basis: LerBasis, a_users: NDArray[np.complex128]
+) -> tuple[NDArray[np.complex128], NDArray[np.bool_], NDArray[np.float64]]:
+    """Return ``(conj(c), cancelled, P_us(k))`` for the columns of ``a_users``.
+
+    ``conj(c)`` and ``P_us(k)`` have one column per user (shapes ``(r, U)`` and
+    ``(r + 1, U)``). ``cancelled`` flags the users whose ``1 - ||c||^2`` is below
+    the cancellation floor: :func:`_projection` computes their ``a_perp``
+    exactly, and their ``w`` is so sensitive to rounding (``||a_proj||`` can
+    be 1e-12) that :func:`solve_batch` hands them to :func:`solve` itself.
+    """
+    c_conj = basis.B.T @ np.conj(a_users)
+    c_power = c_conj.real**2 + c_conj.imag**2
+    tail = np.cumsum(c_power[::-1], axis=0)[::-1]
+    norms = np.sum(a_users.real**2 + a_users.imag**2, axis=0)
+    p_perp = norms - tail[0] if tail.shape[0] else norms
+    user_power_by_k = np.empty((basis.rank + 1, a_users.shape[1]))
+    user_power_by_k[-1] = p_perp
+    user_power_by_k[:-1] = p_perp + tail
+    return c_conj, p_perp < _CANCELLATION_FLOOR, user_power_by_k
+
+
+def _masked_rows(
+    coefficients: NDArray[np.complex128], j0: int, lo: NDArray[np.intp], hi: NDArray[np.intp]
+) -> NDArray[np.complex128]:
+    """Return ``coefficients`` (rows ``j0..``, one column per user) zeroed outside ``[lo, hi)``."""
+    rows = np.arange(j0, j0 + coefficients.shape[0])[:, None]
+    return np.where((rows >= lo[None, :]) & (rows < hi[None, :]), coefficients, 0.0)
+
+
+def _highest_undecided(
+    tail_bound: NDArray[np.float64],
+    limit: NDArray[np.float64],
+    offset: NDArray[np.float64],
+    users: NDArray[np.intp],
+    k_now: NDArray[np.intp],
+) -> NDArray[np.intp]:
+    """Return, per user, the highest step ``< k_now`` whose bound exceeds the limit (-1: none).
+
+    The bound of block ``g`` at step ``k'`` is ``tail_bound[k', g] + offset[g]``
+    (see :func:`decreasing_search`). Steps are scanned downwards in windows of
+    :data:`_SCAN_WINDOW` rows, since the answer is usually a few steps below.
+    """
+    step = np.full(users.size, -1, dtype=np.intp)
+    top = k_now.copy()
+    pending = np.flatnonzero(top > 0)
+    below = np.arange(_SCAN_WINDOW)[:, None]
+    while pending.size:
+        rows = top[pending][None, :] - 1 - below  # (W, P), decreasing
+        rows_clipped = np.maximum(rows, 0)
+        cols = users[pending]
+        bounds = tail_bound[rows_clipped, :, cols] + offset[:, pending].T[None]  # (W, P, G)
+        over = (bounds > limit[rows_clipped, cols][..., None]).any(axis=2) & (rows >= 0)
+        hit = over.any(axis=0)
+        step[pending[hit]] = rows[np.argmax(over[:, hit], axis=0), np.flatnonzero(hit)]
+        top[pending] -= _SCAN_WINDOW
+        pending = pending[~hit & (top[pending] > 0)]
+    return step
+
+
+def decreasing_search_batch(
+    basis: LerBasis,
+    c_conj: NDArray[np.complex128],
+    user_power_by_k: NDArray[np.float64],
+    t_linear: float,
+) -> NDArray[np.intp]:
+    """Return ``k_opt`` of :func:`decreasing_search` for every user (column) at once.
+
+    The same algorithm, run for all users in lock-step rounds: each round
+    finds every user's highest step its bounds cannot prove feasible, brings
+    the flagged blocks up to date with one BLAS call per (block, group of
+    users with similar rows), and settles the users whose exact maximum
+    exceeds the limit. A step is declared infeasible only from an exact
+    evaluation, so each user's ``k_opt`` is the one-by-one search's.
+
+    Parameters
+    ----------
+    c_conj : ndarray, shape (r, U)
+        ``conj(B^H a_u)`` for each user.
+    user_power_by_k : ndarray, shape (r + 1, U)
+        ``P_us(k)`` for each user, linear.
+
+    Other parameters as :func:`decreasing_search`.
+    """
+    r, n_users = c_conj.shape
+    n_blocks, _, width = basis.S_blocks.shape
+    limit = np.sqrt(t_linear * user_power_by_k)  # (r + 1, U)
+    tail_bound = np.zeros((r + 1, n_blocks, n_users))
+    if r:
+        terms = np.abs(c_conj)[:, None, :] * (basis.block_row_max * _BOUND_SLACK)[:, :, None]
+        np.cumsum(terms[::-1], axis=0, out=tail_bound[r - 1 :: -1])
+    evaluated_at = np.full((n_blocks, n_users), r, dtype=np.intp)
+    exact_max = np.zeros((n_blocks, n_users))
+    # Running amplitudes of block g for every user, allocated when g is first evaluated.
+    amplitudes: dict[int, NDArray[np.complex128]] = {}
+    k_now = np.full(n_users, r, dtype=np.intp)
+    k_opt = np.zeros(n_users, dtype=np.intp)
+    active = np.flatnonzero(k_now > 0)
+    block_index = np.arange(n_blocks)[:, None]
+    while active.size:
+        offset = exact_max[:, active] - tail_bound[evaluated_at[:, active], block_index, active]
+        step = _highest_undecided(tail_bound, limit, offset, active, k_now[active])
+        # No step left to decide: every k >= 0 is feasible (k_opt = 0, already set).
+        keep = step >= 0
+        active, step, offset = active[keep], step[keep], offset[:, keep]
+        if not active.size:
+            break
+        flagged = tail_bound[step, :, active].T + offset > limit[step, active]  # (G, A)
+        for g in np.flatnonzero(flagged.any(axis=1)):
+            members = np.flatnonzero(flagged[g])
+            users = active[members]
+            lo, hi = step[members], evaluated_at[g, users]
+            for group in sorted_groups(lo, _GEMM_GROUP):
+                j0, j1 = int(lo[group].min()), int(hi[group].max())
+                coef = _masked_rows(c_conj[j0:j1, users[group]], j0, lo[group], hi[group])
+                running = amplitudes.setdefault(g, np.zeros((n_users, width), np.complex128))
+                running[users[group]] += coef.T @ basis.S_blocks[g, j0:j1]
+            block = amplitudes[g][users]
+            exact_max[g, users] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
+            evaluated_at[g, users] = lo
+        violated = (flagged & (exact_max[:, active] > limit[step, active])).any(axis=0)
+        k_opt[active[violated]] = step[violated] + 1
+        k_now[active] = step
+        active = active[~violated & (step > 0)]
+    return k_opt
+
+
+def _weights_batch(
+    basis: LerBasis,
+    a_users: NDArray[np.complex128],
+    c_conj: NDArray[np.complex128],
+    k: NDArray[np.intp],
+) -> NDArray[np.complex128]:
+    """Return the users' ``w`` as the rows of a ``(U, N)`` array (see :func:`_weights`)."""
+    kept = np.arange(basis.rank)[:, None] < k[None, :]
+    weights = a_users - basis.B @ np.where(kept, np.conj(c_conj), 0.0)
+    norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=0))
+    weights = np.divide(weights, norms, out=np.zeros_like(weights), where=norms > 0)
+    return np.ascontiguousarray(weights.T)
+
+
+def solve_batch(
+    basis: LerBasis, a_users: NDArray[np.complex128], t_linear: float
+) -> list[Solution]:
+    """Return DoSP's precoders for many users at once, in order (vectorised over users).
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis (``k_init = r``).
+    a_users : ndarray, shape (N, U), complex128
+        The users' unit-norm steering vectors, one per column.
+    t_linear : float
+        Threshold ``t``, linear.
+
+    Returns
+    -------
+    list of Solution
+        ``U`` solutions; each has the ``k`` of ``solve(basis, a_users[:, u],
+        t_linear)`` and its ``w`` to rounding (~1e-15): the projections, the
+        search and the weights are the same computations, done as matrix
+        products over users (:data:`BATCH_USERS` at a time) instead of
+        vector products.
+    """
+    a_users = np.asarray(a_users, dtype=np.complex128)
+    if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
+        raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
+    solutions: list[Solution] = []
+    details = {"k_init": basis.rank}
+    for start in range(0, a_users.shape[1], BATCH_USERS):
+        chunk = a_users[:, start : start + BATCH_USERS]
+        c_conj, cancelled, user_power_by_k = _projection_batch(basis, chunk)
+        batched = np.flatnonzero(~cancelled)
+        k = decreasing_search_batch(
+            basis, c_conj[:, batched], user_power_by_k[:, batched], t_linear
+        )
+        weights = _weights_batch(basis, chunk[:, batched], c_conj[:, batched], k)
+        chunk_solutions: list[Solution | None] = [None] * chunk.shape[1]
+        for i, u in enumerate(batched):
+            chunk_solutions[u] = Solution(
+                weights=weights[i], k=int(k[i]), orthogonal_rows=int(k[i]), details=details
+            )
+        for u in np.flatnonzero(cancelled):
+            chunk_solutions[u] = solve(basis, chunk[:, u], t_linear)
+        solutions.extend(s for s in chunk_solutions if s is not None)
+    return solutions

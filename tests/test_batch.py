@@ -1,0 +1,118 @@
+"""Batched DoSP and the batched certificate equal their one-by-one versions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nearfield.basis import build_basis
+from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.solvers import dosp, solve, solve_many
+from nearfield.solvers.base import Solution, certified_max_power, finalize, finalize_many
+from nearfield.steering import steering_matrix
+from tests.conftest import PAPER_T
+
+
+def assert_same_precoders(many, one_by_one):
+    assert len(many) == len(one_by_one)
+    for m, r in zip(many, one_by_one, strict=True):
+        assert m.k == r.k
+        assert m.rank == r.rank
+        np.testing.assert_allclose(m.weights, r.weights, rtol=0, atol=1e-12)
+        assert m.user_power == pytest.approx(r.user_power, rel=1e-9, abs=1e-18)
+        assert m.max_ler_power == pytest.approx(r.max_ler_power, rel=1e-9, abs=1e-24)
+        assert m.scale == pytest.approx(r.scale, rel=1e-12)
+        assert m.warnings == r.warnings
+
+
+@pytest.fixture(scope="module")
+def scene():
+    elements = ArrayGeometry.ula(64, 0.5, "y").positions_wl
+    region = Rectangle(40, 60, -10, 10)
+    points = region.sample(0.8)
+    return elements, region, build_basis(elements, points)
+
+
+def grid_users(region, count, seed):
+    """Users all around the LER, including inside it and in its shadow behind it."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(2, 120, count), rng.uniform(-70, 70, count)])
+
+
+@pytest.mark.parametrize("threshold_db", [-90.0, -60.0, -30.0, -5.0])
+def test_batched_dosp_equals_one_by_one(scene, threshold_db):
+    elements, region, basis = scene
+    t = 10 ** (threshold_db / 10)
+    users = grid_users(region, 300, seed=int(-threshold_db))
+    a_users = steering_matrix(elements, users)
+    # 300 users span three chunks of dosp.BATCH_USERS.
+    assert a_users.shape[1] > 2 * dosp.BATCH_USERS
+    many = solve_many("dosp", basis, a_users, t)
+    one_by_one = [solve("dosp", basis, a_users[:, u].copy(), t) for u in range(a_users.shape[1])]
+    assert_same_precoders(many, one_by_one)
+    # The users inside the LER (handed to solve() one by one) are covered too.
+    assert any(region.contains(users)[u] for u in range(len(users)))
+
+
+def test_batched_dosp_equals_one_by_one_on_the_paper_scenario(paper_site, paper_basis):
+    rng = np.random.default_rng(5)
+    users = np.column_stack([rng.uniform(100, 4000, 200), rng.uniform(-1500, 2000, 200)])
+    a_users = steering_matrix(paper_site.array.positions_wl, users)
+    many = solve_many("dosp", paper_basis, a_users, PAPER_T)
+    one_by_one = [solve("dosp", paper_basis, a_users[:, u].copy(), PAPER_T) for u in range(200)]
+    assert_same_precoders(many, one_by_one)
+    assert len({p.k for p in many}) > 5  # a spread of k, not one easy case
+
+
+def test_solve_many_of_other_methods_equals_solve(scene):
+    elements, region, basis = scene
+    a_users = steering_matrix(elements, grid_users(region, 20, seed=3))
+    many = solve_many("rzf", basis, a_users, 1e-6)
+    one_by_one = [solve("rzf", basis, a_users[:, u].copy(), 1e-6) for u in range(20)]
+    assert_same_precoders(many, one_by_one)
+
+
+def test_batched_certificate_equals_one_by_one_and_keeps_finalize_semantics(scene):
+    elements, region, basis = scene
+    rng = np.random.default_rng(11)
+    n = basis.n_elements
+    a_users = steering_matrix(elements, grid_users(region, 6, seed=4))
+    bad = np.full(n, np.nan, dtype=complex)
+    solutions = [
+        Solution(weights=rng.standard_normal(n) + 1j * rng.standard_normal(n)),  # norm >> 1
+        Solution(weights=bad),  # non-finite
+        Solution(weights=np.ones(3)),  # wrong shape
+        Solution(weights=a_users[:, 3] * 0.5, orthogonal_rows=0),
+        Solution(weights=np.zeros(n)),
+        Solution(weights=a_users[:, 5], orthogonal_rows=0, warnings=("kept",)),
+    ]
+    many = finalize_many(basis, a_users, solutions, 1e-4, "test")
+    one_by_one = [finalize(basis, a_users[:, u], s, 1e-4, "test") for u, s in enumerate(solutions)]
+    assert_same_precoders(many, one_by_one)
+    assert "invalid weights" in many[1].warnings[0]
+    assert many[5].warnings[0] == "kept"
+
+
+def test_batched_certificate_bounds_match_direct_evaluation(scene):
+    elements, region, basis = scene
+    A = steering_matrix(elements, region.sample(0.8))
+    a_users = steering_matrix(elements, grid_users(region, 50, seed=8))
+    solutions = dosp.solve_batch(basis, a_users, 1e-7)
+    precoders = finalize_many(basis, a_users, solutions, 1e-7, "dosp")
+    for s, p in zip(solutions, precoders, strict=True):
+        direct = float(np.max(np.abs(p.weights.conj() @ A) ** 2))
+        assert direct <= p.max_ler_power * (1 + 1e-9) + 1e-24
+        assert p.max_ler_power == pytest.approx(
+            certified_max_power(basis, p.weights, s.orthogonal_rows), rel=1e-9, abs=1e-24
+        )
+
+
+def test_solve_batch_rejects_a_wrong_shape(scene):
+    _, _, basis = scene
+    with pytest.raises(ValueError, match="shape"):
+        dosp.solve_batch(basis, np.zeros((3, 2), dtype=complex), 1e-6)
+
+
+def test_empty_batch(scene):
+    _, _, basis = scene
+    assert solve_many("dosp", basis, np.zeros((basis.n_elements, 0), dtype=complex), 1e-6) == []
