@@ -112,6 +112,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.api_keys = frozenset(k.encode() for k in settings.api_key_set)
     _document_optional_api_key(app)
     install_error_handlers(app)
     app.include_router(protected)

@@ -27,7 +27,6 @@ from starlette.responses import Response
 
 from service.engine import Engine
 from service.errors import Forbidden, Unauthorized
-from service.settings import Settings
 
 
 class _OrjsonRequest(Request):
@@ -50,17 +49,11 @@ class JsonRoute(APIRoute):
         return orjson_handler
 
 
-async def get_settings(request: Request) -> Settings:
-    """Return the app's settings."""
-    return request.app.state.settings
-
-
 async def get_engine(request: Request) -> Engine:
     """Return the app's engine (set up by the lifespan)."""
     return request.app.state.engine
 
 
-SettingsDep = Annotated[Settings, Depends(get_settings)]
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 api_key_header = APIKeyHeader(
@@ -71,13 +64,15 @@ api_key_header = APIKeyHeader(
 
 
 async def require_api_key(
-    settings: SettingsDep, key: Annotated[str | None, Security(api_key_header)]
+    request: Request, key: Annotated[str | None, Security(api_key_header)]
 ) -> None:
     """Return if API keys are off or ``key`` is one of them; raise 401/403 otherwise."""
-    keys = settings.api_key_set
+    keys: frozenset[bytes] = request.app.state.api_keys
     if not keys:
         return
     if not key:
         raise Unauthorized("this server needs an API key: send it in the X-API-Key header")
-    if not any(hmac.compare_digest(key.encode(), k.encode()) for k in keys):
+    given = key.encode("utf-8", "replace")
+    # Compare with every key, in constant time each, so timing reveals nothing.
+    if not sum(hmac.compare_digest(given, k) for k in keys):
         raise Forbidden("the X-API-Key header does not hold a valid API key")
