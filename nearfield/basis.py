@@ -21,18 +21,27 @@ Two builders give the same basis:
   truncation ``sigma_th``. The sketch grows (doubling ``l``) until at least
   ``oversampling`` of its values fall below ``sigma_th``; at ``l = N`` it is
   exact. On the paper's LER it keeps rank 152, like the full SVD.
+
+Both run their LAPACK factorisations (QR, SVD) with one BLAS thread and their
+matrix products with all of them: OpenBLAS's threaded factorisations
+synchronise their threads at every panel, and when the cores are shared with
+other processes (the 2-core machines this runs on) each synchronisation can
+wait for a time slice: measured 5-50x slower than one thread, while the
+products keep their speed-up.
 """
 
 from __future__ import annotations
 
 import hashlib
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from functools import cache
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import NDArray
+from threadpoolctl import ThreadpoolController
 
 from nearfield.steering import steering_matrix
 
@@ -224,7 +233,8 @@ def build_basis(
     A = steering_matrix(elements_wl, points_wl)
     notify("decompose")
     if method == "svd":
-        U, sigma, Vh = np.linalg.svd(A, full_matrices=False)
+        with _one_blas_thread():
+            U, sigma, Vh = np.linalg.svd(A, full_matrices=False)
         r = truncation_rank(sigma, sigma_rel_threshold)
         B = U[:, :r]
         S = sigma[:r, None] * Vh[:r]
@@ -247,10 +257,20 @@ def build_basis(
     )
 
 
+@cache
+def _blas_controller() -> ThreadpoolController:
+    return ThreadpoolController()
+
+
+def _one_blas_thread() -> AbstractContextManager[object]:
+    """Return a context in which BLAS/LAPACK calls use one thread (see the module notes)."""
+    return _blas_controller().limit(limits=1, user_api="blas")
+
+
 def _orthonormal(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
-    """Return an orthonormal basis of the columns of ``Y`` (Householder QR)."""
-    Q, _ = scipy.linalg.qr(Y, mode="economic", check_finite=False)
-    return Q
+    """Return an orthonormal basis of the columns of ``Y`` (Householder QR, one thread)."""
+    with _one_blas_thread():
+        return np.linalg.qr(Y, mode="reduced")[0]
 
 
 def _randomized_basis(
@@ -260,16 +280,19 @@ def _randomized_basis(
     n, q = A.shape
     size = min(n, q, _RANDOMIZED_START)
     while True:
-        omega = rng.standard_normal((q, size)) + 1j * rng.standard_normal((q, size))
+        # Complex Gaussian sketch: pairs of standard normals viewed as (re, im).
+        omega = rng.standard_normal((q, 2 * size)).view(np.complex128)
         basis = _orthonormal(A @ omega)
         # One step of subspace iteration, re-orthonormalised so that small
         # singular values are not lost to rounding (Halko et al., alg. 4.4).
-        basis = _orthonormal(A @ _orthonormal(A.conj().T @ basis))
+        # A^H basis is formed as (basis^H A)^H: no conjugated copy of A.
+        basis = _orthonormal(A @ _orthonormal((basis.conj().T @ A).conj().T))
         projected = basis.conj().T @ A
         # SVD of the l x Q projection through the R factor of its transpose:
         # the same singular values and left vectors, at a fraction of the cost.
-        R = scipy.linalg.qr(projected.conj().T, mode="r", check_finite=False)[0]
-        U_small, sigma, _ = np.linalg.svd(R[:size].conj().T)
+        with _one_blas_thread():
+            R = np.linalg.qr(projected.conj().T, mode="r")
+            U_small, sigma, _ = np.linalg.svd(R[:size].conj().T)
         r = truncation_rank(sigma, sigma_rel_threshold)
         if r + _OVERSAMPLING <= size or size >= min(n, q):
             break
