@@ -37,7 +37,7 @@ import scipy.fft
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
-from nearfield.geometry import Polygon, Rectangle, RegionUnion
+from nearfield.geometry import Polygon, Rectangle, RegionUnion, _axis_points
 from nearfield.steering import steering_matrix
 from nearfield.units import linear_to_db
 
@@ -158,12 +158,6 @@ class GridMaximum:
 
 def _shapes(region: Region) -> tuple[Shape, ...]:
     return region.shapes if isinstance(region, RegionUnion) else (region,)
-
-
-def _axis_points(start: float, stop: float, step: float) -> NDArray[np.float64]:
-    """Return ``start + i*step`` for ``i = 0 .. floor((stop - start)/step)`` (geometry's rule)."""
-    count = math.floor((stop - start) / step + _EDGE_TOLERANCE) + 1
-    return start + step * np.arange(count, dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -405,20 +399,41 @@ def _update(
 def power_map(
     weights: ArrayLike,
     elements_wl: NDArray[np.float64],
-    x_wl: NDArray[np.float64],
-    y_wl: NDArray[np.float64],
+    x_wl: ArrayLike,
+    y_wl: ArrayLike,
     *,
     workers: int | None = None,
 ) -> NDArray[np.float64]:
     """Return ``P(x, y)`` on the grid ``x_wl`` x ``y_wl``, linear, shape ``([W,] ny, nx)``.
 
-    For figures (``imshow(..., origin="lower")``). Evaluated directly in
-    complex128 (a few hundred thousand points are enough for a figure).
+    For figures (``imshow(..., origin="lower")``): row ``i`` is ``y_wl[i]``,
+    column ``j`` is ``x_wl[j]``. Uses the FFT rows of :func:`max_power_on_grid`
+    when the array is linear along an axis whose grid coordinates are
+    uniformly spaced and commensurate with the elements (float64, exact to
+    rounding), the direct complex128 evaluation otherwise.
     """
-    xs, ys = np.meshgrid(np.asarray(x_wl, float), np.asarray(y_wl, float))
-    pts = np.column_stack([xs.ravel(), ys.ravel()])
-    power = received_power(weights, elements_wl, pts, workers=workers)
-    return power.reshape(*power.shape[:-1], ys.shape[0], xs.shape[1])
+    w = _as_weights(weights, elements_wl.shape[0])
+    xs, ys = np.asarray(x_wl, dtype=np.float64), np.asarray(y_wl, dtype=np.float64)
+    out: NDArray[np.float64] | None = None
+    for axis, along, across in ((1, ys, xs), (0, xs, ys)):
+        if along.size < 2 or not np.allclose(np.diff(along), along[1] - along[0], rtol=1e-9):
+            continue
+        lattice = _lattice(elements_wl, float(along[1] - along[0]))
+        if lattice is None or lattice.axis != axis:
+            continue
+        power = np.empty((w.shape[0], across.size, along.size))
+        rows = _fft_rows(
+            np.conj(w), lattice, elements_wl.shape[0], across, along, workers or _default_workers()
+        )
+        for first, block in rows:
+            power[:, first : first + block.shape[1]] = block
+        out = np.swapaxes(power, 1, 2) if axis == 1 else power
+        break
+    if out is None:
+        grid_x, grid_y = np.meshgrid(xs, ys)
+        pts = np.column_stack([grid_x.ravel(), grid_y.ravel()])
+        out = received_power(w, elements_wl, pts, workers=workers).reshape(-1, ys.size, xs.size)
+    return out[0] if np.ndim(weights) == 1 else out
 
 
 __all__ = ["GridMaximum", "max_power_on_grid", "power_map", "received_power"]

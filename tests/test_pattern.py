@@ -143,6 +143,18 @@ def test_received_power_and_power_map_shapes():
         received_power(np.ones(3), elements, [(1.0, 1.0)])
 
 
+@pytest.mark.parametrize("axis", ["x", "y"])
+def test_power_map_fft_rows_equal_the_definition(axis):
+    elements = ArrayGeometry.ula(16, 0.5, axis, (0.0, 0.0)).positions_wl
+    w = random_weights(16, 2, seed=9)
+    xs, ys = np.linspace(3.0, 12.0, 19), np.linspace(-4.0, 6.0, 21)  # steps 0.5 and 0.5
+    maps = power_map(w, elements, xs, ys)
+    for i in (0, 7, 20):
+        for j in (0, 5, 18):
+            expected = direct_power(w[0], elements, [(xs[j], ys[i])])[0]
+            assert maps[0, i, j] == pytest.approx(expected, rel=1e-10, abs=1e-15)
+
+
 def test_paper_dosp_stays_below_t_on_the_quarter_wavelength_grid(paper_site, paper_basis):
     # Issue 5: at lambda/4 over the 25 m^2 LER, DoSP about -87.7 dB, RZF about -80.0 dB.
     elements = paper_site.array.positions_wl

@@ -327,8 +327,27 @@ def finalize_many(
     """
     if a_users.shape[1] != len(solutions):
         raise ValueError(f"{a_users.shape[1]} users but {len(solutions)} solutions")
-    if not solutions:
-        return []
+    precoders: list[Precoder] = []
+    for start in range(0, len(solutions), _FINALIZE_CHUNK):
+        stop = start + _FINALIZE_CHUNK
+        precoders.extend(
+            _finalize_chunk(basis, a_users[:, start:stop], solutions[start:stop], t_linear, method)
+        )
+    return precoders
+
+
+#: Users certified together by :func:`finalize_many` (bounds the memory of its copies).
+_FINALIZE_CHUNK = 256
+
+
+def _finalize_chunk(
+    basis: LerBasis,
+    a_users: NDArray[np.complex128],
+    solutions: Sequence[Solution],
+    t_linear: float,
+    method: str,
+) -> list[Precoder]:
+    """Return :func:`finalize_many` of one chunk of users."""
     n = basis.n_elements
     shaped = [np.asarray(solution.weights) for solution in solutions]
     weights = np.zeros((len(solutions), n), dtype=np.complex128)
