@@ -1,0 +1,62 @@
+"""Smoke test of the figure and table scripts on a small scenario (seconds, not minutes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bench import figures, table1
+from nearfield.basis import build_basis
+from nearfield.solvers import solve
+from nearfield.steering import steering_vector
+from precoder.config import parse_config, resolve_lers
+
+SMALL = {
+    "access_points": {
+        "ap": {"unit": "wavelength", "array": {"kind": "ula", "elements": 64, "spacing": 0.5}}
+    },
+    "lers": {
+        "room": {
+            "access_point": "ap",
+            "regions": [{"kind": "rectangle", "x": [2000, 2040], "y": [0, 40]}],
+            "sampling_step": 4,
+            "threshold_db": -60,
+        }
+    },
+}
+
+
+@pytest.fixture(scope="module")
+def small():
+    site = resolve_lers(parse_config(SMALL))["room"]
+    return site, build_basis(site.array.positions_wl, site.points_wl)
+
+
+def test_figures_draw_pngs(small, tmp_path):
+    site, basis = small
+    assert "r = " in figures.fig2_singular_values(site, basis, tmp_path)
+    assert "k_opt" in figures.fig3_power_vs_k(site, basis, tmp_path)
+    assert "maps" in figures.fig4_beam_patterns(site, basis, tmp_path, step_wl=50.0)
+    _summary, table = figures.fig6_fine_grid_vs_t(site, basis, tmp_path, [-70.0, -60.0])
+    assert "| -60 |" in table
+    for name in (
+        "fig2_singular_values",
+        "fig3_power_vs_k",
+        "fig4_beam_patterns",
+        "fig6_fine_grid_vs_t",
+    ):
+        png = tmp_path / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_table1_markdown_has_both_numbers(small):
+    site, basis = small
+    a_us = steering_vector(site.array.positions_wl, figures.PAPER_USER_WL)
+    precoder = solve("dosp", basis, a_us, site.threshold_linear)
+    measured = {"dosp": table1.Measured(precoder, [1e-3, 2e-3, 3e-3], -70.0)}
+    text = table1.markdown_table(measured, 1.5, ["a note"])
+    assert "98.5 % / **" in text
+    assert "0.7 s / **2.00 ms**" in text
+    assert "1 h / (not run)" in text
+    assert "- a note" in text
+    assert np.isfinite(precoder.user_power)
