@@ -1,0 +1,6 @@
+"""The offline half of ler-precoder: build every LER's basis and write it to the store.
+
+Run it as ``python -m precompute --config FILE [--store URL] [--ler ID ...]
+[--force] [--jobs N]`` (:mod:`precompute.cli`); the work itself is
+:func:`precompute.job.run`.
+"""

@@ -1,0 +1,187 @@
+"""``python -m precompute``: build and store the basis of every (or each named) LER.
+
+Exit status: 0 every LER built or already up to date; 1 a build failed; 2 bad
+usage, configuration or store URL; 3 the store is unreachable or not
+writable; 4 another run holds an LER's write lock (that LER was not built);
+130 interrupted. Errors are one message on stderr, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    from precompute.job import Outcome
+
+EXIT_OK = 0
+EXIT_BUILD_FAILED = 1
+EXIT_USAGE = 2
+EXIT_STORE = 3
+EXIT_LOCKED = 4
+EXIT_INTERRUPTED = 130
+
+CONFIG_ENV = "PRECODER_CONFIG"
+STORE_ENV = "PRECODER_STORE"
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the command line parser (flags as in CONTRACT.md, plus --jobs)."""
+    parser = argparse.ArgumentParser(
+        prog="python -m precompute",
+        description=(
+            "Build the SVD basis of every (or each named) LER of a configuration and write it to "
+            "the basis store as a new version. An LER whose stored basis already matches its "
+            "configuration (same fingerprint) is skipped unless --force."
+        ),
+        epilog=(
+            "exit status: 0 done, 1 a build failed, 2 bad usage/config/store URL, 3 store "
+            "unreachable or not writable, 4 another run holds an LER's lock, 130 interrupted"
+        ),
+    )
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=os.environ.get(CONFIG_ENV) or None,
+        help=f"the YAML configuration (default: ${CONFIG_ENV})",
+    )
+    parser.add_argument(
+        "--store",
+        metavar="URL",
+        default=os.environ.get(STORE_ENV) or None,
+        help=(
+            f"redis://host:port/db, file://DIR or a directory (default: ${STORE_ENV}, else "
+            f"./.precoder-store)"
+        ),
+    )
+    parser.add_argument(
+        "--ler",
+        metavar="ID",
+        nargs="+",
+        action="extend",
+        dest="ler_ids",
+        help="build only these LERs (repeatable; default: every LER of the config)",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="write a new version even if the basis is unchanged"
+    )
+    parser.add_argument(
+        "--jobs",
+        metavar="N",
+        type=_positive_int,
+        default=1,
+        help="build up to N LERs at once, in separate processes (default 1)",
+    )
+    parser.add_argument(
+        "--method",
+        choices=("randomized", "svd"),
+        default="randomized",
+        help="basis builder (default randomized; svd is numpy's full SVD, slower, same basis)",
+    )
+    return parser
+
+
+def _fail(stderr: TextIO, code: int, message: str) -> int:
+    stderr.write(f"precompute: error: {message}\n")
+    stderr.flush()
+    return code
+
+
+def summary_line(outcome: Outcome) -> str:
+    """Return the one-line summary of an LER's outcome (N, Q, rank, time, version)."""
+    from precompute.job import Status
+
+    sizes = f"N={outcome.n_elements} Q={outcome.n_samples}"
+    if outcome.status is Status.BUILT:
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in outcome.stage_seconds.items())
+        return (
+            f"{outcome.ler_id}: built {sizes} rank={outcome.rank} in {outcome.seconds:.2f} s "
+            f"({stages}), version {outcome.version}"
+        )
+    if outcome.status is Status.UNCHANGED:
+        return (
+            f"{outcome.ler_id}: unchanged {sizes} rank={outcome.rank}, version "
+            f"{outcome.version} kept ({outcome.message}; --force rebuilds)"
+        )
+    return f"{outcome.ler_id}: {outcome.status.value.upper()} {sizes}: {outcome.message}"
+
+
+def main(
+    argv: Sequence[str] | None = None, stdout: TextIO | None = None, stderr: TextIO | None = None
+) -> int:
+    """Run the precompute command; return its exit status (see the module docstring)."""
+    out = stdout or sys.stdout
+    err = stderr or sys.stderr
+    args = build_parser().parse_args(argv)
+    if not args.config:
+        return _fail(err, EXIT_USAGE, f"no configuration: pass --config FILE or set {CONFIG_ENV}")
+    try:
+        return _run(args, out, err)
+    except KeyboardInterrupt:
+        return _fail(
+            err, EXIT_INTERRUPTED, "interrupted; the store still serves the previous versions"
+        )
+
+
+def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
+    # Imported here so that --help and usage errors answer at once.
+    from precoder.config import ConfigError, load_config, resolve_lers
+    from precoder.store import InvalidStoreUrl, StoreUnavailable, open_store
+    from precompute.job import BuildTask, Status, run
+    from precompute.progress import make_progress
+
+    try:
+        config = load_config(args.config)
+        sites = resolve_lers(config, args.ler_ids, source=repr(args.config))
+    except ConfigError as exc:
+        return _fail(err, EXIT_USAGE, str(exc))
+    try:
+        store = open_store(args.store)
+        store.ping()
+    except InvalidStoreUrl as exc:
+        return _fail(err, EXIT_USAGE, str(exc))
+    except StoreUnavailable as exc:
+        return _fail(err, EXIT_STORE, f"{exc} (nothing was built)")
+
+    tasks = [BuildTask.from_site(site) for site in sites.values()]
+    progress = make_progress(err)
+    for task in tasks:
+        progress.begin(task.ler_id, len(task.elements_wl), len(task.points_wl))
+    try:
+        outcomes = run(
+            store,
+            args.store,
+            tasks,
+            force=args.force,
+            jobs=args.jobs,
+            method=args.method,
+            progress=progress.stage,
+            on_outcome=progress.done,
+        )
+    finally:
+        progress.close()
+        store.close()
+    for outcome in outcomes:
+        out.write(summary_line(outcome) + "\n")
+    out.flush()
+    statuses = {o.status for o in outcomes}
+    if Status.STORE_ERROR in statuses:
+        return EXIT_STORE
+    if Status.FAILED in statuses:
+        return EXIT_BUILD_FAILED
+    if Status.LOCKED in statuses:
+        return EXIT_LOCKED
+    return EXIT_OK

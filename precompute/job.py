@@ -1,0 +1,332 @@
+"""The precompute job: decide which LERs need a basis, build them, write them to the store.
+
+One LER's work is :func:`build_one`: skip it if the store's current version
+has the same fingerprint (and its record reads back intact) unless forced;
+otherwise take the LER's write lock, build the basis
+(:func:`nearfield.basis.build_basis`), write it as a new version and report
+an :class:`Outcome`. :func:`run` does that for every LER, in this process or
+in ``jobs`` worker processes, and never raises for one LER's failure: each
+outcome says what happened.
+"""
+
+from __future__ import annotations
+
+import enum
+import os
+import platform
+import queue
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from nearfield.basis import BuildMethod, build_basis
+from precoder.config import LerSite
+from precoder.store import (
+    BasisNotFound,
+    BasisStore,
+    CorruptRecord,
+    StoreLocked,
+    StoreUnavailable,
+    open_store,
+)
+
+STAGES = ("steering", "decompose", "residual", "write")
+"""Stages of one LER's build, in order (the first three are build_basis')."""
+
+ProgressSink = Callable[[str, str], None]
+"""Called with ``(ler_id, stage)`` as each stage of an LER starts."""
+
+
+class Status(enum.Enum):
+    """What happened to one LER."""
+
+    BUILT = "built"
+    UNCHANGED = "unchanged"
+    LOCKED = "locked"
+    STORE_ERROR = "store error"
+    FAILED = "failed"
+
+
+@dataclass(frozen=True)
+class BuildTask:
+    """Everything a (possibly separate) process needs to build one LER's basis.
+
+    Attributes
+    ----------
+    ler_id, access_point_id : str
+        Identifiers from the config.
+    elements_wl : ndarray, shape (N, 2)
+        Antenna positions, in wavelengths.
+    points_wl : ndarray, shape (Q, 2)
+        LER sample points, in wavelengths.
+    fingerprint : str
+        The basis fingerprint the config gives (compared with the stored one).
+    metadata : dict
+        Written with the basis (unit, sampling step, threshold, ...).
+    """
+
+    ler_id: str
+    access_point_id: str
+    elements_wl: np.ndarray
+    points_wl: np.ndarray
+    fingerprint: str
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_site(cls, site: LerSite) -> BuildTask:
+        """Return the task of a resolved LER."""
+        return cls(
+            ler_id=site.ler_id,
+            access_point_id=site.access_point_id,
+            elements_wl=np.asarray(site.array.positions_wl),
+            points_wl=np.asarray(site.points_wl),
+            fingerprint=site.fingerprint,
+            metadata={
+                "access_point": site.access_point_id,
+                "unit": site.unit,
+                "wavelengths_per_unit": site.wavelengths_per_unit,
+                "sampling_step_wl": site.sampling_step_wl,
+                "threshold_db": site.threshold_db,
+            },
+        )
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What :func:`build_one` did for one LER.
+
+    Attributes
+    ----------
+    ler_id : str
+        The LER.
+    status : Status
+        Built, unchanged (skipped), locked by another writer, store error, or failed.
+    n_elements, n_samples : int
+        N and Q.
+    rank : int or None
+        r of the stored basis (None if there is none).
+    version : str or None
+        The version now current (None if there is none).
+    seconds : float
+        Wall time spent on this LER, in seconds.
+    stage_seconds : dict
+        Seconds per stage of :data:`STAGES` (built only).
+    message : str
+        Why, for every status but built.
+    """
+
+    ler_id: str
+    status: Status
+    n_elements: int
+    n_samples: int
+    rank: int | None = None
+    version: str | None = None
+    seconds: float = 0.0
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+    message: str = ""
+
+
+def _stored_and_intact(store: BasisStore, task: BuildTask) -> tuple[int, str] | None:
+    """Return ``(rank, version)`` of the current version if it matches ``task`` and reads back."""
+    info = store.current(task.ler_id)
+    if info is None or info.fingerprint != task.fingerprint:
+        return None
+    try:
+        stored = store.get(task.ler_id, info.version)  # checks every byte: rebuild if damaged
+    except (CorruptRecord, BasisNotFound):
+        return None
+    return stored.info.rank, stored.info.version
+
+
+def build_one(
+    store: BasisStore,
+    task: BuildTask,
+    *,
+    force: bool = False,
+    method: BuildMethod = "randomized",
+    progress: ProgressSink | None = None,
+) -> Outcome:
+    """Return the outcome of bringing ``task``'s LER up to date in ``store``.
+
+    Never raises for the LER's own problems (lock held elsewhere, store
+    error, failed build): they are the outcome's status and message.
+    """
+    notify = progress or (lambda _ler, _stage: None)
+    start = time.perf_counter()
+    sizes = {"n_elements": len(task.elements_wl), "n_samples": len(task.points_wl)}
+
+    def finish(status: Status, message: str = "", **extra: Any) -> Outcome:
+        return Outcome(
+            task.ler_id,
+            status,
+            seconds=time.perf_counter() - start,
+            message=message,
+            **sizes,
+            **extra,
+        )
+
+    try:
+        if not force and (kept := _stored_and_intact(store, task)) is not None:
+            return finish(Status.UNCHANGED, "fingerprint matches", rank=kept[0], version=kept[1])
+        with store.write_lock(task.ler_id):
+            # Another run may have written it while we waited for the lock.
+            if not force and (kept := _stored_and_intact(store, task)) is not None:
+                return finish(Status.UNCHANGED, "written meanwhile", rank=kept[0], version=kept[1])
+            stamps: list[tuple[str, float]] = []
+
+            def stage(name: str) -> None:
+                stamps.append((name, time.perf_counter()))
+                notify(task.ler_id, name)
+
+            try:
+                basis = build_basis(task.elements_wl, task.points_wl, method=method, progress=stage)
+            except MemoryError:
+                return finish(
+                    Status.FAILED,
+                    f"not enough memory to build the basis of N={sizes['n_elements']} x "
+                    f"Q={sizes['n_samples']} (a larger sampling_step needs less)",
+                )
+            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+                return finish(Status.FAILED, f"the basis build failed: {exc}")
+            build_seconds = time.perf_counter() - stamps[0][1]
+            stage("write")
+            metadata = {
+                **task.metadata,
+                "build_seconds": round(build_seconds, 4),
+                "stage_seconds": dict(_durations(stamps[:-1], stamps[-1][1])),
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "numpy": np.__version__,
+                "python": platform.python_version(),
+            }
+            info = store.put(task.ler_id, basis, metadata)
+            stamps.append(("end", time.perf_counter()))
+            return finish(
+                Status.BUILT,
+                rank=info.rank,
+                version=info.version,
+                stage_seconds=dict(_durations(stamps[:-1], stamps[-1][1])),
+            )
+    except StoreLocked as exc:
+        return finish(Status.LOCKED, str(exc))
+    except StoreUnavailable as exc:
+        return finish(Status.STORE_ERROR, str(exc))
+
+
+def _durations(stamps: Sequence[tuple[str, float]], end: float) -> list[tuple[str, float]]:
+    """Return ``(stage, seconds)`` from stage start times and the end time."""
+    ends = [t for _, t in stamps[1:]] + [end]
+    return [(name, round(stop - t, 4)) for (name, t), stop in zip(stamps, ends, strict=True)]
+
+
+# -- parallel runs ------------------------------------------------------------------------------
+
+_worker_state: dict[str, Any] = {}
+
+
+def _init_worker(events: Any, store_url: str | None, blas_threads: int) -> None:
+    """Set up a worker process: its store, its progress channel, its BLAS threads."""
+    from threadpoolctl import threadpool_limits
+
+    _worker_state["limits"] = threadpool_limits(blas_threads)  # kept for the process' life
+    _worker_state["events"] = events
+    _worker_state["store"] = open_store(store_url)
+
+
+def _build_in_worker(task: BuildTask, force: bool, method: BuildMethod) -> Outcome:
+    events = _worker_state["events"]
+    return build_one(
+        _worker_state["store"],
+        task,
+        force=force,
+        method=method,
+        progress=lambda ler, stage: events.put((ler, stage)),
+    )
+
+
+def run(
+    store: BasisStore,
+    store_url: str | None,
+    tasks: Sequence[BuildTask],
+    *,
+    force: bool = False,
+    jobs: int = 1,
+    method: BuildMethod = "randomized",
+    progress: ProgressSink | None = None,
+    on_outcome: Callable[[Outcome], None] | None = None,
+) -> list[Outcome]:
+    """Return the outcome of every task, in order; ``jobs`` > 1 builds in worker processes.
+
+    Parameters
+    ----------
+    store : BasisStore
+        Used when ``jobs`` is 1.
+    store_url : str or None
+        The same store's URL, which each worker process opens for itself.
+    jobs : int
+        Processes building at once (capped at the number of tasks); each gets
+        ``cpu_count // jobs`` BLAS threads (at least 1).
+    on_outcome : callable, optional
+        Called with each outcome as soon as it is known.
+    """
+    report = on_outcome or (lambda _outcome: None)
+    jobs = max(1, min(jobs, len(tasks)))
+    if jobs == 1:
+        outcomes = []
+        for task in tasks:
+            outcomes.append(build_one(store, task, force=force, method=method, progress=progress))
+            report(outcomes[-1])
+        return outcomes
+
+    import multiprocessing
+
+    # spawn, not fork: forking a process whose BLAS has started threads can deadlock.
+    context = multiprocessing.get_context("spawn")
+    events = context.Queue()
+    blas_threads = max(1, (os.cpu_count() or 1) // jobs)
+    done = threading.Event()
+
+    def relay() -> None:
+        while not done.is_set():
+            try:
+                ler_id, stage = events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            if progress is not None:
+                progress(ler_id, stage)
+
+    relay_thread = threading.Thread(target=relay, daemon=True)
+    relay_thread.start()
+    try:
+        with ProcessPoolExecutor(
+            max_workers=jobs,
+            mp_context=context,
+            initializer=_init_worker,
+            initargs=(events, store_url, blas_threads),
+        ) as pool:
+            futures = [pool.submit(_build_in_worker, task, force, method) for task in tasks]
+            outcomes = []
+            for task, future in zip(tasks, futures, strict=True):
+                try:
+                    outcome = future.result()
+                except Exception as exc:  # a worker died (killed, out of memory): say so
+                    outcome = Outcome(
+                        task.ler_id,
+                        Status.FAILED,
+                        len(task.elements_wl),
+                        len(task.points_wl),
+                        message=f"the worker process building it died: {exc!r}",
+                    )
+                report(outcome)
+                outcomes.append(outcome)
+    finally:
+        done.set()
+        relay_thread.join()
+        events.close()
+    return outcomes
