@@ -32,6 +32,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Rectangle as RectanglePatch
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from bench._common import PAPER_USER_WL, ROOT, paper_site
@@ -243,7 +244,7 @@ def fig6_fine_grid_vs_t(
             peaks[m].append(float(p))
     fig, ax = plt.subplots(figsize=(6.4, 4.4))
     ts = np.asarray(thresholds_db)
-    ax.plot(ts, ts, color="tab:red", lw=1.5, label="t (threshold)")
+    ax.plot(ts, ts, color="tab:red", lw=2.5, ls="--", zorder=5, label="t (threshold)")
     ax.plot(ts, ts + 10, color="tab:red", lw=0.8, ls=":", label=r"$\alpha$ = 10 t")
     for m in methods:
         name, color, marker = METHOD_STYLE[m]
@@ -304,7 +305,9 @@ def main(argv: list[str] | None = None) -> None:
     tables = []
     for number in args.fig:
         start = time.perf_counter()
-        result = jobs[number]()
+        # One BLAS thread: threaded OpenBLAS is many times slower on shared cores.
+        with threadpool_limits(1):
+            result = jobs[number]()
         elapsed = time.perf_counter() - start
         summary, table = result if isinstance(result, tuple) else (result, None)
         line = f"Fig. {number}: {elapsed:.1f} s; {summary}"
