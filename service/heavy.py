@@ -140,47 +140,59 @@ class HeavyPool:
         self.timeout_s = timeout_s
         self.queue_limit = queue_limit
         self._all = [_Slot(blas_threads) for _ in range(concurrency)]
-        self._free: asyncio.Queue[_Slot] | None = None
+        self._free = list(self._all)
+        self._slots: asyncio.Semaphore | None = None
         self._waiting = 0
         self._inflight = 0
 
-    def _queue(self) -> asyncio.Queue[_Slot]:
+    def _semaphore(self) -> asyncio.Semaphore:
         # Created lazily, inside the running event loop.
-        if self._free is None:
-            self._free = asyncio.Queue()
-            for slot in self._all:
-                self._free.put_nowait(slot)
-        return self._free
+        if self._slots is None:
+            self._slots = asyncio.Semaphore(len(self._all))
+        return self._slots
+
+    @property
+    def saturated(self) -> bool:
+        """True while every heavy-solver process is taken."""
+        return self._semaphore().locked()
+
+    def _release(self, slot: _Slot) -> None:
+        self._free.append(slot)
+        self._semaphore().release()
+
+    def _kill_and_release(self, slot: _Slot) -> None:
+        slot.kill()
+        self._release(slot)
 
     async def run(self, job: HeavyJob) -> HeavyResult:
         """Return the result of ``job``, or raise SolverBusy, SolverTimeout or SolverFailed."""
-        free = self._queue()
-        if free.empty() and self._waiting >= self.queue_limit:
+        slots = self._semaphore()
+        if self.saturated and self._waiting >= self.queue_limit:
             raise SolverBusy(
                 f"{self._waiting} heavy solves are already waiting for the "
                 f"{len(self._all)} heavy-solver process(es) (PRECODER_HEAVY_QUEUE); retry later",
                 headers={"Retry-After": str(max(1, round(self.timeout_s / 4)))},
             )
-        deadline = time.monotonic() + self.timeout_s
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.timeout_s
         self._inflight += 1
         metrics.HEAVY_INFLIGHT.set(self._inflight)
         try:
             self._waiting += 1
             try:
-                slot = await asyncio.wait_for(free.get(), timeout=self.timeout_s)
+                async with asyncio.timeout_at(deadline):
+                    await slots.acquire()
             except TimeoutError:
                 raise self._timeout(job, "waiting for a free heavy-solver process") from None
             finally:
                 self._waiting -= 1
-            try:
-                return await self._run_in(slot, job, deadline)
-            finally:
-                free.put_nowait(slot)
+            return await self._run_in(self._free.pop(), job, deadline)
         finally:
             self._inflight -= 1
             metrics.HEAVY_INFLIGHT.set(self._inflight)
 
     async def _run_in(self, slot: _Slot, job: HeavyJob, deadline: float) -> HeavyResult:
+        """Run ``job`` in ``slot``'s process; the slot is released whatever happens."""
         loop = asyncio.get_running_loop()
         future: asyncio.Future[HeavyResult] = loop.create_future()
 
@@ -190,18 +202,28 @@ class HeavyPool:
         def reject(error: BaseException) -> None:
             loop.call_soon_threadsafe(_settle, future, None, error)
 
-        pool = await asyncio.to_thread(slot.pool)  # spawning blocks for a moment
-        pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
         try:
-            return await asyncio.wait_for(future, timeout=max(deadline - time.monotonic(), 0))
+            pool = await asyncio.to_thread(slot.pool)  # spawning blocks for a moment
+            pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
+            async with asyncio.timeout_at(deadline):
+                result = await asyncio.shield(future)
         except TimeoutError:
-            await asyncio.to_thread(slot.kill)
+            # The process would go on burning a core for nobody: kill it (a new one
+            # replaces it on next use).
+            await asyncio.to_thread(self._kill_and_release, slot)
             raise self._timeout(job, "solving") from None
+        except asyncio.CancelledError:
+            # The request went away (server shutdown): free the process for the next one.
+            loop.run_in_executor(None, self._kill_and_release, slot)
+            raise
         except Exception as exc:
+            self._release(slot)
             raise SolverFailed(
                 f"the {job.method} solver process failed for LER {job.ler_id!r}: "
                 f"{type(exc).__name__}: {exc}"
             ) from exc
+        self._release(slot)
+        return result
 
     def _timeout(self, job: HeavyJob, stage: str) -> SolverTimeout:
         return SolverTimeout(

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import asyncio
 import io
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import httpx
 import numpy as np
 import orjson
 import pytest
@@ -355,6 +357,30 @@ def test_heavy_solve_past_its_deadline_is_504(tiny_config, tiny_store):
         body = assert_error(response, 504, "solver_timeout")
         assert "PRECODER_HEAVY_TIMEOUT_S" in body["error"]["message"]
         assert c.get("/healthz").status_code == 200
+
+
+def test_heavy_requests_beyond_the_queue_get_429(tiny_config, tiny_store):
+    settings = Settings(config=tiny_config, store=tiny_store, heavy_methods="dosp", heavy_queue=0)
+    app = create_app(settings)
+    body = {"ler_id": "box", "user": USER}
+
+    async def two_at_once() -> tuple[httpx.Response, httpx.Response]:
+        async with app.router.lifespan_context(app):
+            transport = httpx.ASGITransport(app=app)
+            async with httpx.AsyncClient(transport=transport, base_url="http://test") as client:
+                first = asyncio.create_task(client.post("/precoder", json=body))
+                heavy = app.state.engine.heavy
+                for _ in range(60_000):  # until the first holds the only process (spawning)
+                    if heavy.saturated:
+                        break
+                    await asyncio.sleep(0.001)
+                second = await client.post("/precoder", json=body)
+                return await first, second
+
+    first, second = asyncio.run(two_at_once())
+    assert first.status_code == 200, first.text
+    assert_error(second, 429, "solver_busy")
+    assert int(second.headers["retry-after"]) >= 1
 
 
 METRE_CONFIG = """\

@@ -6,6 +6,7 @@ the server runs in a subprocess on a free port; requests go over loopback HTTP.
 
 from __future__ import annotations
 
+import concurrent.futures
 import http.client
 
 import httpx
@@ -161,3 +162,30 @@ def test_basis_lers_readiness_metrics_and_openapi(api):
     assert f'precoder_basis_loaded{{ler_id="room-a",version="{info["version"]}"}} 1.0' in metrics
     served = api.get("/openapi.json").json()
     assert served == yaml.safe_load((ROOT / "openapi.yaml").read_text(encoding="utf-8"))
+
+
+def test_optimal_runs_aside_while_the_real_time_path_answers(
+    api, paper_server, paper_site, paper_A
+):
+    if "optimal" not in SOLVERS:
+        assert api.post("/precoder/optimal", json=PAPER_BODY).status_code == 501
+        return
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        optimal = pool.submit(
+            httpx.post, f"{paper_server.url}/precoder/optimal", json=PAPER_BODY, timeout=300
+        )
+        answered_meanwhile = 0
+        while not optimal.done():
+            assert api.post("/precoder", json=PAPER_BODY).status_code == 200
+            answered_meanwhile += 1
+        response = optimal.result()
+    assert response.status_code == 200, response.text
+    assert answered_meanwhile > 0
+    body = response.json()
+    assert body["method"] == "optimal"
+    user_power, max_ler_db = check_from_first_principles(
+        body, list(PAPER_USER_WL), paper_site, paper_A
+    )
+    assert max_ler_db <= -80.0 + 1e-9
+    assert body["user_power"] == pytest.approx(user_power, rel=1e-9)
+    assert user_power == pytest.approx(0.9930, abs=5e-4)  # the exact optimum, 99.30 % of MRT
