@@ -355,10 +355,13 @@ def _finalize_chunk(
     if fine.any():
         weights[fine] = np.stack([w for w, ok in zip(shaped, fine, strict=True) if ok])
     fine &= np.isfinite(weights).all(axis=1)
-    fine &= np.sum(weights.real**2 + weights.imag**2, axis=1) <= 1.0
-    # Rows already finite with ||w|| <= 1 pass unchanged; the others get finalize's treatment.
+    # Finite rows of the right shape get finalize's normalisation here, vectorised; the
+    # others (zero weights and a warning) go through _checked_weights itself.
+    norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=1))
+    scales = np.where(fine & (norms > 1.0), 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
+    weights *= scales[:, None]
     checked = [
-        (weights[u], list(solution.warnings), 1.0)
+        (weights[u], list(solution.warnings), float(scales[u]))
         if fine[u]
         else _checked_weights(basis, solution, method)
         for u, solution in enumerate(solutions)

@@ -303,8 +303,9 @@ def decreasing_search_batch(
         np.cumsum(terms[::-1], axis=0, out=tail_bound[r - 1 :: -1])
     evaluated_at = np.full((n_blocks, n_users), r, dtype=np.intp)
     exact_max = np.zeros((n_blocks, n_users))
-    # Running amplitudes of block g for every user, allocated when g is first evaluated.
+    # Running amplitudes of block g: rows of amplitudes[g], user u at row slot[g][u] (-1: none).
     amplitudes: dict[int, NDArray[np.complex128]] = {}
+    slot: dict[int, NDArray[np.intp]] = {}
     k_now = np.full(n_users, r, dtype=np.intp)
     k_opt = np.zeros(n_users, dtype=np.intp)
     active = np.flatnonzero(k_now > 0)
@@ -322,12 +323,19 @@ def decreasing_search_batch(
             members = np.flatnonzero(flagged[g])
             users = active[members]
             lo, hi = step[members], evaluated_at[g, users]
+            rows = slot.setdefault(g, np.full(n_users, -1, dtype=np.intp))
+            new = users[rows[users] < 0]
+            if new.size:
+                start = amplitudes[g].shape[0] if g in amplitudes else 0
+                rows[new] = np.arange(start, start + new.size)
+                fresh = np.zeros((new.size, width), dtype=np.complex128)
+                amplitudes[g] = np.concatenate([amplitudes[g], fresh]) if start else fresh
+            running = amplitudes[g]
             for group in sorted_groups(lo, _GEMM_GROUP):
                 j0, j1 = int(lo[group].min()), int(hi[group].max())
                 coef = _masked_rows(c_conj[j0:j1, users[group]], j0, lo[group], hi[group])
-                running = amplitudes.setdefault(g, np.zeros((n_users, width), np.complex128))
-                running[users[group]] += coef.T @ basis.S_blocks[g, j0:j1]
-            block = amplitudes[g][users]
+                running[rows[users[group]]] += coef.T @ basis.S_blocks[g, j0:j1]
+            block = running[rows[users]]
             exact_max[g, users] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
             evaluated_at[g, users] = lo
         violated = (flagged & (exact_max[:, active] > limit[step, active])).any(axis=0)
