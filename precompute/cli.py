@@ -134,6 +134,13 @@ def main(
         return _fail(
             err, EXIT_INTERRUPTED, "interrupted; the store still serves the previous versions"
         )
+    except Exception as exc:  # a bug, not a user error: still one message, with what to report
+        return _fail(
+            err,
+            EXIT_BUILD_FAILED,
+            f"unexpected {type(exc).__name__}: {exc}; the store still serves the previous "
+            f"versions (please report this with the command you ran)",
+        )
 
 
 def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:

@@ -31,8 +31,8 @@ from precoder.store import (
     BasisNotFound,
     BasisStore,
     CorruptRecord,
+    StoreError,
     StoreLocked,
-    StoreUnavailable,
     open_store,
 )
 
@@ -134,10 +134,10 @@ class Outcome:
 
 def _stored_and_intact(store: BasisStore, task: BuildTask) -> tuple[int, str] | None:
     """Return ``(rank, version)`` of the current version if it matches ``task`` and reads back."""
-    info = store.current(task.ler_id)
-    if info is None or info.fingerprint != task.fingerprint:
-        return None
     try:
+        info = store.current(task.ler_id)
+        if info is None or info.fingerprint != task.fingerprint:
+            return None
         stored = store.get(task.ler_id, info.version)  # checks every byte: rebuild if damaged
     except (CorruptRecord, BasisNotFound):
         return None
@@ -192,8 +192,8 @@ def build_one(
                     f"not enough memory to build the basis of N={sizes['n_elements']} x "
                     f"Q={sizes['n_samples']} (a larger sampling_step needs less)",
                 )
-            except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
-                return finish(Status.FAILED, f"the basis build failed: {exc}")
+            except Exception as exc:  # any failure of the maths is this LER's outcome
+                return finish(Status.FAILED, f"the basis build failed: {_describe(exc)}")
             build_seconds = time.perf_counter() - stamps[0][1]
             stage("write")
             metadata = {
@@ -215,8 +215,15 @@ def build_one(
             )
     except StoreLocked as exc:
         return finish(Status.LOCKED, str(exc))
-    except StoreUnavailable as exc:
+    except StoreError as exc:
         return finish(Status.STORE_ERROR, str(exc))
+
+
+def _describe(exc: BaseException) -> str:
+    """Return an exception as a message: its own for ValueError, else prefixed by its type."""
+    if isinstance(exc, ValueError) and str(exc):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
 
 
 def _durations(stamps: Sequence[tuple[str, float]], end: float) -> list[tuple[str, float]]:
@@ -321,7 +328,7 @@ def run(
                         Status.FAILED,
                         len(task.elements_wl),
                         len(task.points_wl),
-                        message=f"the worker process building it died: {exc!r}",
+                        message=f"the worker process building it failed: {_describe(exc)}",
                     )
                 report(outcome)
                 outcomes.append(outcome)

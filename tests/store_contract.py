@@ -3,7 +3,8 @@
 A test module subclasses :class:`StoreContract` and provides three fixtures:
 ``make_store(retention=...)`` (a fresh, empty store; ``make_store.reopen(store)``
 another instance of the same store, ``make_store.url_of(store)`` its URL for
-another process), ``read_raw(store, ler_id,
+another process, ``make_store.damage_pointer(store, ler_id)`` garbles its
+current pointer), ``read_raw(store, ler_id,
 version)`` and ``write_raw(store, ler_id, version, data)`` (the record's bytes as
 stored, to damage them). No fakes: the stores are the real file system and the
 real Redis server.
@@ -263,6 +264,18 @@ class StoreContract:
         assert store.get("room-a").info == new
         with pytest.raises(CorruptRecord):
             store.get("room-a", old.version)
+
+    def test_damaged_pointer_is_refused_then_repaired_by_the_next_write(self, make_store):
+        store = make_store()
+        store.put("room-a", small_basis())
+        make_store.damage_pointer(store, "room-a")
+        with pytest.raises(CorruptRecord, match="not valid JSON"):
+            store.current("room-a")
+        with pytest.raises(CorruptRecord):
+            store.get("room-a")
+        repaired = store.put("room-a", small_basis(distance=45.0))
+        assert store.current("room-a") == repaired
+        assert_same_bits(store.get("room-a").basis, small_basis(distance=45.0))
 
     def test_write_lock_is_exclusive(self, make_store):
         store = make_store()

@@ -195,6 +195,16 @@ def test_damaged_stored_record_is_rebuilt_not_skipped(tmp_path, config):
     store.get("room-a")  # intact again
 
 
+def test_damaged_current_pointer_is_rebuilt_and_repaired(tmp_path, config):
+    store_dir = tmp_path / "store"
+    assert run_main("--config", str(config), "--store", str(store_dir), "--ler", "room-a")[0] == 0
+    (store_dir / "room-a" / "current.json").write_text("{")
+    code, out, err = run_main("--config", str(config), "--store", str(store_dir), "--ler", "room-a")
+    assert code == 0, err
+    assert "room-a: built" in out
+    assert FileStore(store_dir).get("room-a").info.fingerprint
+
+
 def test_jobs_build_in_parallel_processes(tmp_path, config):
     process = start_process("--config", str(config), "--store", str(tmp_path / "s"), "--jobs", "2")
     out, err = process.communicate(timeout=120)

@@ -34,6 +34,10 @@ class _Factory:
     def url_of(store: FileStore) -> str:
         return f"file://{store.root}?retention={store.retention}"
 
+    @staticmethod
+    def damage_pointer(store: FileStore, ler_id: str) -> None:
+        (store.root / ler_id / CURRENT_FILE).write_bytes(b'{"ler_id": "room-a", "vers')
+
 
 @pytest.fixture
 def make_store(tmp_path):

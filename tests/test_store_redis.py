@@ -55,6 +55,12 @@ class _Factory:
     def url_of(store: RedisStore) -> str:
         return f"{REDIS_URL}?prefix={store.prefix}&retention={store.retention}"
 
+    @staticmethod
+    def damage_pointer(store: RedisStore, ler_id: str) -> None:
+        client = redis.Redis.from_url(REDIS_URL)
+        client.set(f"{store.prefix}:ler:{ler_id}:current", b'{"ler_id": "room-a", "vers')
+        client.close()
+
 
 @pytest.fixture
 def make_store(redis_client):

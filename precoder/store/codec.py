@@ -129,6 +129,16 @@ def _header_for(info: VersionInfo, basis: LerBasis) -> tuple[dict[str, Any], lis
 def encode(info: VersionInfo, basis: LerBasis) -> bytes:
     """Return the record of ``basis`` stored as version ``info``, as bytes.
 
+    The same bytes as :func:`encode_parts` joined.
+    """
+    return b"".join(encode_parts(info, basis))
+
+
+def encode_parts(info: VersionInfo, basis: LerBasis) -> list[memoryview]:
+    """Return the record of ``basis`` stored as version ``info``, as consecutive parts.
+
+    Writing the parts one after the other saves joining them (a copy of the arrays).
+
     Parameters
     ----------
     info : VersionInfo
@@ -159,7 +169,8 @@ def encode(info: VersionInfo, basis: LerBasis) -> bytes:
         raise ValueError(f"record metadata must be finite JSON values: {exc}") from None
     prefix = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header_bytes), zlib.crc32(header_bytes))
     head = prefix + header_bytes
-    return b"".join((head, bytes(_align(len(head)) - len(head)), payload.data))
+    head += bytes(_align(len(head)) - len(head))
+    return [memoryview(head), memoryview(payload.data)]
 
 
 def _parse_header(prefix_and_header: bytes | memoryview, where: str) -> dict[str, Any]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import abc
 import json
+import logging
 import os
 import re
 import secrets
@@ -34,6 +35,7 @@ reads it.
 """
 
 _GET_ATTEMPTS = 5
+log = logging.getLogger(__name__)
 _LER_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 _VERSION = re.compile(r"^\d{8}T\d{6}\.\d{6}Z-[0-9a-f]{8}$")
 _STAMP = "%Y%m%dT%H%M%S.%fZ"
@@ -177,6 +179,21 @@ def lock_holder_is_dead(value: bytes | str | None) -> bool:
         and holder["host"] == socket.gethostname()
         and not process_alive(int(holder["pid"]))  # type: ignore[call-overload]
     )
+
+
+def pointer_is_older(raw: bytes | None, where: str, version: str) -> bool:
+    """Return whether a raw current pointer names a version older than ``version``.
+
+    An absent pointer is older; so is a damaged one (logged), which the new
+    version then replaces: a write repairs the pointer instead of failing on it.
+    """
+    if raw is None:
+        return True
+    try:
+        return codec.info_from_json(raw, where).version < version
+    except CorruptRecord as exc:
+        log.warning("replacing a damaged current pointer: %s", exc)
+        return True
 
 
 class RecordStore(BasisStore):

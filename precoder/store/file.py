@@ -57,6 +57,7 @@ from precoder.store.common import (
     lock_holder_value,
     new_version_info,
     pause_for_tests,
+    pointer_is_older,
     process_alive,
 )
 
@@ -247,16 +248,15 @@ class FileStore(RecordStore):
         ler_dir = self._make_ler_dir(ler_id)
         existing = self._stored_versions(ler_dir)
         info = new_version_info(ler_id, basis, metadata, existing[-1] if existing else None)
-        record = codec.encode(info, basis)
+        record = codec.encode_parts(info, basis)
         final = ler_dir / f"{info.version}{RECORD_SUFFIX}"
         tmp = ler_dir / f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
         try:
-            _write_durably(tmp, [memoryview(record)], pause_midway=True)
+            _write_durably(tmp, record, pause_midway=True)
             os.replace(tmp, final)
             _fsync_directory(ler_dir)
             with _pointer_lock(ler_dir):
-                current = self.current(ler_id)
-                if current is None or current.version < info.version:
+                if pointer_is_older(*self._read_pointer(ler_id), info.version):
                     self._write_pointer(ler_dir, info)
                 self._prune(ler_dir)
         except OSError as exc:

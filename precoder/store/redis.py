@@ -59,6 +59,7 @@ from precoder.store.common import (
     lock_holder_value,
     new_version_info,
     pause_for_tests,
+    pointer_is_older,
 )
 
 DEFAULT_PREFIX = "precoder"
@@ -232,8 +233,7 @@ class RedisStore(RecordStore):
         info_json = codec.info_to_json(info)
 
         def switch(pipe: redis.client.Pipeline) -> None:
-            raw = pipe.get(current_key)
-            newer = raw is None or codec.info_from_json(raw, current_key).version < info.version
+            newer = pointer_is_older(pipe.get(current_key), current_key, info.version)
             pipe.multi()
             pipe.persist(record_key)
             pipe.hset(versions_key, info.version, info_json)
