@@ -179,7 +179,7 @@ paths:
         content:
           application/json:
             schema:
-              $ref: '#/components/schemas/PrecoderRequest'
+              $ref: '#/components/schemas/OptimalPrecoderRequest'
         required: true
       responses:
         '200':
@@ -321,7 +321,7 @@ paths:
         content:
           application/json:
             schema:
-              $ref: '#/components/schemas/PrecoderRequest'
+              $ref: '#/components/schemas/RzfPrecoderRequest'
         required: true
       responses:
         '200':
@@ -598,18 +598,19 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid body: malformed JSON, NaN/Infinity, wrong shapes or
+            types, unknown method, threshold looser than the LER''s, batch too large'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '503':
           description: basis not built yet, stale or unreadable (Retry-After)
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '422':
-          description: Validation Error
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/HTTPValidationError'
   /lers:
     get:
       tags:
@@ -960,15 +961,6 @@ components:
       - error:
           code: unknown_ler
           message: 'unknown LER ''room-z'' (configured: room-a)'
-    HTTPValidationError:
-      properties:
-        detail:
-          items:
-            $ref: '#/components/schemas/ValidationError'
-          type: array
-          title: Detail
-      type: object
-      title: HTTPValidationError
     Health:
       properties:
         status:
@@ -1073,6 +1065,58 @@ components:
           status: ready
           threshold_db: -80.0
           unit: wavelength
+    OptimalPrecoderRequest:
+      properties:
+        ler_id:
+          type: string
+          title: Ler Id
+          description: an LER id of the configuration
+        user:
+          prefixItems:
+          - type: number
+            maximum: 1000000000.0
+            minimum: -1000000000.0
+            description: a coordinate in the access point's unit (wavelength or m)
+          - type: number
+            maximum: 1000000000.0
+            minimum: -1000000000.0
+            description: a coordinate in the access point's unit (wavelength or m)
+          type: array
+          maxItems: 2
+          minItems: 2
+          title: User
+          description: '[x, y] in the access point''s unit (the LER''s `unit` in GET
+            /lers)'
+        threshold_db:
+          anyOf:
+          - type: number
+            maximum: 0.0
+            minimum: -300.0
+            description: exposure limit in dB relative to MRT; default the LER's,
+              which it may only make stricter (lower)
+          - type: 'null'
+          title: Threshold Db
+        method:
+          anyOf:
+          - type: string
+            const: optimal
+          - type: 'null'
+          title: Method
+          description: may be omitted; if given, must be `optimal`
+      additionalProperties: false
+      type: object
+      required:
+      - ler_id
+      - user
+      title: OptimalPrecoderRequest
+      description: 'Body of ``POST /precoder/optimal``: as POST /precoder''s, the
+        method implied.'
+      examples:
+      - ler_id: room-a
+        threshold_db: -85
+        user:
+        - 2200
+        - -200
     PrecoderRequest:
       properties:
         ler_id:
@@ -1290,32 +1334,58 @@ components:
         problems: []
         status: ready
         store: ok
-    ValidationError:
+    RzfPrecoderRequest:
       properties:
-        loc:
-          items:
-            anyOf:
-            - type: string
-            - type: integer
+        ler_id:
+          type: string
+          title: Ler Id
+          description: an LER id of the configuration
+        user:
+          prefixItems:
+          - type: number
+            maximum: 1000000000.0
+            minimum: -1000000000.0
+            description: a coordinate in the access point's unit (wavelength or m)
+          - type: number
+            maximum: 1000000000.0
+            minimum: -1000000000.0
+            description: a coordinate in the access point's unit (wavelength or m)
           type: array
-          title: Location
-        msg:
-          type: string
-          title: Message
-        type:
-          type: string
-          title: Error Type
-        input:
-          title: Input
-        ctx:
-          type: object
-          title: Context
+          maxItems: 2
+          minItems: 2
+          title: User
+          description: '[x, y] in the access point''s unit (the LER''s `unit` in GET
+            /lers)'
+        threshold_db:
+          anyOf:
+          - type: number
+            maximum: 0.0
+            minimum: -300.0
+            description: exposure limit in dB relative to MRT; default the LER's,
+              which it may only make stricter (lower)
+          - type: 'null'
+          title: Threshold Db
+        method:
+          anyOf:
+          - type: string
+            const: rzf
+          - type: 'null'
+          title: Method
+          description: may be omitted; if given, must be `rzf`
+      additionalProperties: false
       type: object
       required:
-      - loc
-      - msg
-      - type
-      title: ValidationError
+      - ler_id
+      - user
+      title: RzfPrecoderRequest
+      description: 'Body of ``POST /precoder/rzf``: as POST /precoder''s, the method
+        implied.'
+      examples:
+      - ler_id: room-a
+        threshold_db: -85
+        user:
+        - 2200
+        - -200
     Weights:
       properties:
         re:

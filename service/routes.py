@@ -42,6 +42,7 @@ from service.schemas import (
     PrecoderRequest,
     PrecoderResponse,
     Readiness,
+    implied_method_request,
 )
 
 #: Endpoints whose path implies the method (same body and response as POST /precoder).
@@ -102,12 +103,15 @@ async def post_precoder(body: PrecoderRequest, engine: EngineDep, request: Reque
 
 
 def _implied_method_endpoint(method: str) -> Callable[..., Awaitable[Response]]:
+    body_model = implied_method_request(method)
+
     async def endpoint(body: PrecoderRequest, engine: EngineDep, request: Request) -> Response:
         result = await engine.precoder(
             body.ler_id, body.user, body.threshold_db, body.method, implied_method=method
         )
         return _precoder_response(result, request)
 
+    endpoint.__annotations__["body"] = body_model  # the body schema says which method
     endpoint.__doc__ = (
         f"Return the certified `{method}` precoder of one user; same body as POST /precoder "
         f"(`method` may be omitted; another value is refused). 501 while no `{method}` "
@@ -166,7 +170,7 @@ async def post_precoder_batch(body: BatchRequest, engine: EngineDep) -> Response
             "wavelengths).",
             "content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
         },
-        **_errors(*_AUTH, 404, 503),
+        **_errors(*_AUTH, 404, 422, 503),
     },
     summary="Inspect the basis served for an LER",
     operation_id="get_ler_basis",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, Strict
+from pydantic import BaseModel, ConfigDict, Field, Strict, create_model
 
 #: Methods of the API. Each is dispatched through ``nearfield.solvers.SOLVERS``;
 #: one that is not registered (yet) answers 501.
@@ -76,6 +76,23 @@ class PrecoderRequest(_Request):
         description="solver; default `dosp` (on /precoder/optimal and /precoder/rzf the path "
         "implies it, and a different value here is refused)",
     )
+
+
+def implied_method_request(method: str) -> type[PrecoderRequest]:
+    """Return the body model of ``POST /precoder/<method>``: ``method`` omitted or equal to it."""
+    example = {k: v for k, v in PRECODER_REQUEST_EXAMPLE.items() if k != "method"}
+    model = create_model(
+        f"{method.replace('-', '_').title()}PrecoderRequest",
+        __base__=PrecoderRequest,
+        __doc__=f"Body of ``POST /precoder/{method}``: as POST /precoder's, the method implied.",
+        method=(
+            Literal[method] | None,  # type: ignore[valid-type]
+            Field(None, description=f"may be omitted; if given, must be `{method}`"),
+        ),
+    )
+    model.model_config["json_schema_extra"] = {"examples": [example]}
+    model.model_rebuild(force=True)
+    return model
 
 
 BATCH_REQUEST_EXAMPLE = {"ler_id": "room-a", "users": [[2200, -200], [1500, 800]]}
