@@ -6,7 +6,7 @@ import os
 import sys
 import threading
 import time
-from typing import TextIO
+from typing import Any, TextIO
 
 from precompute.job import STAGES, Outcome, Status
 
@@ -50,7 +50,7 @@ class BarProgress:
         self._tqdm = tqdm
         self._stream = stream
         self._ncols, self._nrows = _terminal_size(stream)
-        self._bars: dict[str, object] = {}
+        self._bars: dict[str, Any] = {}
         self._lock = threading.Lock()
 
     def begin(self, ler_id: str, n_elements: int, n_samples: int) -> None:

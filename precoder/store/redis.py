@@ -158,8 +158,8 @@ class RedisStore(RecordStore):
             yield
         except (redis.ConnectionError, redis.TimeoutError) as exc:
             raise StoreUnavailable(
-                f"cannot reach Redis at {self.url} to {action}: {exc}; check that the server is "
-                f"running and that the URL's host, port and db are right"
+                f"cannot reach Redis at {self.url} to {action}: {str(exc).rstrip('.')}; check "
+                f"that the server is running and that the URL's host, port and db are right"
             ) from None
         except redis.RedisError as exc:
             raise StoreUnavailable(f"Redis at {self.url} refused to {action}: {exc}") from None
