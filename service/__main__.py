@@ -28,6 +28,7 @@ import tempfile
 from pydantic import ValidationError
 
 from precoder.config import ConfigError, load_config
+from precoder.store import InvalidStoreUrl, open_store
 from service.metrics import MULTIPROC_ENV
 from service.settings import Settings
 
@@ -73,13 +74,13 @@ def main(argv: list[str] | None = None) -> int:
             f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors()
         )
         print(
-            f"error: invalid settings ({problems}); give --config FILE or set PRECODER_CONFIG",
-            file=sys.stderr,
+            f"error: invalid settings: {problems} (see python -m service --help)", file=sys.stderr
         )
         return 2
     try:
         load_config(settings.config)
-    except ConfigError as exc:
+        open_store(settings.store).close()  # checks the URL; does not connect
+    except (ConfigError, InvalidStoreUrl) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     for name in _BLAS_ENV:
