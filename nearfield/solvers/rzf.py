@@ -34,34 +34,40 @@ sign of ``s_j - s_k`` (``s = sigma^2``), as has ``f_k - f_j``: every term is
 ``>= 0``. (``tests/test_rzf.py`` checks it numerically.) The largest feasible
 ``mu`` therefore gives the largest user power.
 
-The search. ``h(s) = log(max_q P_q(e^s) / t)`` with ``s = log mu`` is, on the
-paper's scenario, increasing and close to linear in ``s`` (about 10 dB per
-decade near the crossing), so a secant step is accurate:
+The search. The target is ``t' = (sqrt(t) - 1.01 rho)^2 (1 - 1e-5)`` with ``rho``
+the basis' tail residual, so that the certificate (which adds ``||w|| rho`` to
+every amplitude) finds ``w`` below ``t`` and never has to scale it.
+``h(s) = log(max_q P_q(e^s) / t')`` with ``s = log mu`` is, on the paper's
+scenario, increasing and close to linear in ``s`` (about 10 dB per decade near
+the crossing), so secant steps are accurate:
 
-1. ``s_0 = log(sigma_1^2 sqrt(t))``; ``s_1 = s_0 - h(s_0)`` (slope-1 step). Both
-   are full passes over the ``Q`` samples (complex64 copy of ``S``, cached per
-   basis: 4x faster than complex128; entries and products are accurate to
-   ~1e-7 relative, measured on the paper's LER, far below the 1e-4 margin used
-   below). The ``_CANDIDATES`` strongest samples of each pass become candidates.
-2. On the candidates only, ``h`` is evaluated exactly (complex128, O(r K)):
-   the bracket ``[s_lo, s_hi]`` (``h(s_lo) <= 0 < h(s_hi)``) is found by secant
-   extrapolation (steps at least doubling), then shrunk by the Illinois
-   variant of regula falsi until ``h(s_lo) >= log(1 - _POWER_TOLERANCE)``
-   (the max power is within 1e-6 relative below ``t``) or the bracket is
-   narrower than ``_S_TOLERANCE``.
+1. ``s_0 = log(sigma_1^2 sqrt(t))``: one full pass over the ``Q`` samples
+   (a complex64 copy of ``S^T``, cached per basis: half the memory traffic of
+   complex128; its amplitudes are accurate to ~2e-7 relative, measured on the
+   paper's LER, against the 1e-5 margin above). Its ``_CANDIDATES`` (256)
+   strongest samples become the candidates.
+2. On the candidates only (O(r K) per evaluation), the bracket ``[s_lo, s_hi]``
+   (``h(s_lo) <= 0 < h(s_hi)``) is found from ``s_0`` and the slope-1 step
+   ``s_0 - h(s_0)`` by secant extrapolation (steps at least doubling), then
+   shrunk by the Illinois variant of regula falsi until ``h(s_lo) >=
+   log(1 - 1e-4)`` (the max candidate power is within 1e-4 relative below
+   ``t'``) or the bracket is narrower than 1e-9 in ``log mu``.
 3. A full pass at ``s_lo`` checks the samples outside the candidates: any above
-   ``t (1 - 1e-4)`` joins the candidates and step 2 resumes. Otherwise ``w(e^s_lo)``
-   is returned; :func:`nearfield.solvers.base.finalize` then certifies it on
-   every sample in complex128, as for any solver.
+   ``t' (1 - 1e-3)`` joins the candidates and step 2 resumes from the bracket.
+   Otherwise ``w(e^s_lo)`` is returned; :func:`nearfield.solvers.base.finalize`
+   then certifies it on every sample in complex128, as for any solver.
 
-Limits: if even ``mu -> 0`` violates ``t`` (user inside the LER or in its
-shadow), the smallest ``mu`` tried is returned and the certificate scales it;
-if MRT already meets ``t``, MRT is returned. The max LER power is not proven
-monotone in ``mu`` (it was on the paper's scenario over 35 decades), so the
-result is the best ``mu`` of the bracket found, not a global guarantee.
+Limits: if even ``mu -> 0`` violates ``t`` (``P_us = p_perp = 0`` exactly), the
+smallest ``mu`` searched is returned with a warning and the certificate scales
+it; if the largest ``mu`` searched (``1e8 sigma_1^2``, MRT to 1e-8) meets
+``t``, it is returned (``regime = "mrt"``). The max LER power is not proven
+monotone in ``mu`` (it was increasing on the paper's scenario over 35
+decades), so the result is the best ``mu`` of the bracket found, not a global
+guarantee.
 
-Cost on the paper's LER: 3 full complex64 passes (~0.25 ms each) and ~6
-candidate evaluations, plus the weights (one N x r product).
+Cost on the paper's LER (``details``): 2 full complex64 passes (~0.3 ms each)
+and 7-14 candidate evaluations (~20 us each), plus ``c = B^H a_us`` and the
+weights (two N x r products): about 2 ms, and the certificate about 1 ms more.
 """
 
 from __future__ import annotations
