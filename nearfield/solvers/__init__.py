@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers import dosp, rzf
+from nearfield.solvers import dosp, optimal, rzf
 from nearfield.solvers.base import (
     BatchSolverFunction,
     Precoder,
@@ -28,6 +28,7 @@ SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
         "dosp": dosp.solve,
         "dosp-exhaustive": dosp.solve_exhaustive,
         "rzf": rzf.solve,
+        "optimal": optimal.solve,
     }
 )
 
