@@ -85,13 +85,6 @@ class UnknownLer(ApiError):
     code = "unknown_ler"
 
 
-class NotAcceptable(ApiError):
-    """No representation matches the ``Accept`` header (406)."""
-
-    status = 406
-    code = "not_acceptable"
-
-
 class BodyTooLarge(ApiError):
     """The request body exceeds ``PRECODER_MAX_BODY_BYTES`` (413)."""
 
@@ -153,7 +146,6 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     401: "missing X-API-Key (only when PRECODER_API_KEYS is set)",
     403: "invalid X-API-Key (only when PRECODER_API_KEYS is set)",
     404: "unknown LER",
-    406: "no acceptable representation for the Accept header",
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid body: malformed JSON, NaN/Infinity, wrong shapes or types, unknown method, "
     "threshold looser than the LER's, batch too large",
@@ -216,15 +208,16 @@ async def _handle_http(_request: Request, exc: Exception) -> Response:
     return error_response(exc.status_code, code, str(exc.detail), exc.headers)
 
 
-async def _handle_store(_request: Request, exc: Exception) -> Response:
+async def _handle_store(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, StoreError)
+    retry_after = str(request.app.state.settings.retry_after_s)
     if isinstance(exc, BasisNotFound):
         code = BasisNotBuilt.code
     elif isinstance(exc, CorruptRecord | StoreUnavailable):
         code = BasisUnavailable.code
     else:
         code = "store_error"
-    return error_response(503, code, str(exc), {"Retry-After": "5"})
+    return error_response(503, code, str(exc), {"Retry-After": retry_after})
 
 
 async def _handle_unexpected(_request: Request, exc: Exception) -> Response:
