@@ -275,6 +275,7 @@ def solve_clarabel(
     *,
     direct_solve_method: str = "faer",
     tol: float = 1e-8,
+    max_threads: int = 0,
     verbose: bool = False,
 ) -> Solution:
     """Return the optimum of the reduced P2 from Clarabel's direct Python API (the reference).
@@ -287,6 +288,8 @@ def solve_clarabel(
         Clarabel's sparse LDL backend (``mkl``/``panua`` need libraries not bundled).
     tol : float
         Clarabel's ``tol_gap_abs``, ``tol_gap_rel`` and ``tol_feas``.
+    max_threads : int
+        Clarabel's thread limit (0: its own choice).
     verbose : bool
         Print Clarabel's iteration log.
 
@@ -305,6 +308,7 @@ def solve_clarabel(
     settings = clarabel.DefaultSettings()
     settings.verbose = verbose
     settings.direct_solve_method = direct_solve_method
+    settings.max_threads = max_threads
     settings.tol_gap_abs = settings.tol_gap_rel = settings.tol_feas = tol
     P = scipy.sparse.csc_matrix((n, n))
     solver = clarabel.DefaultSolver(P, -problem.objective, A, b, cones, settings)
