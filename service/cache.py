@@ -35,7 +35,13 @@ from dataclasses import dataclass
 
 from nearfield.basis import LerBasis
 from precoder.config import LerSite
-from precoder.store.base import BasisStore, CorruptRecord, StoreError, VersionInfo
+from precoder.store.base import (
+    BasisStore,
+    CorruptRecord,
+    StoreError,
+    StoreUnavailable,
+    VersionInfo,
+)
 from service import metrics
 from service.schemas import LerStatus
 
@@ -103,21 +109,41 @@ class BasisCache:
     def refresh(self) -> None:
         """Poll the store once for every LER and swap in any new valid version."""
         with self._refresh_lock:
-            try:
-                for ler_id in self.sites:
+            down: StoreError | None = None
+            for ler_id in self.sites:
+                try:
                     self._refresh_one(ler_id)
-                self.store.ping()
-            except StoreError as exc:
+                except StoreUnavailable as exc:
+                    down = exc
+                    break
+                except StoreError as exc:  # this LER's pointer or record only
+                    self._note_problem(ler_id, exc)
+            if down is None:
+                try:
+                    self.store.ping()
+                except StoreError as exc:
+                    down = exc
+            if down is not None:
                 if self.store_ok:
-                    log.warning("store %s unreachable: %s", self.store.url, exc)
+                    log.warning("store %s unreachable: %s", self.store.url, down)
                 self.store_ok = False
-                self.store_message = f"store {self.store.url} unreachable: {exc}"
+                self.store_message = f"store {self.store.url} unreachable: {down}"
             else:
                 if not self.store_ok:
                     log.info("store %s reachable", self.store.url)
                 self.store_ok = True
                 self.store_message = ""
             metrics.STORE_UP.set(1 if self.store_ok else 0)
+
+    def _note_problem(self, ler_id: str, exc: StoreError) -> None:
+        """Record a store problem of one LER; keep serving what is loaded."""
+        state = self._states[ler_id]
+        log.error("LER %s: %s", ler_id, exc)
+        if state.served is not None:
+            message = f"{exc}; serving the loaded version {state.served.version}"
+            self._set(ler_id, LerState("ready", state.served, message))
+        else:
+            self._set(ler_id, LerState("unavailable", message=str(exc)))
 
     def _set(self, ler_id: str, new: LerState) -> None:
         old = self._states[ler_id]
@@ -156,13 +182,7 @@ class BasisCache:
             stored = self.store.get(ler_id, info.version)
         except CorruptRecord as exc:
             self._refused[ler_id] = info.version
-            log.error("LER %s: refused version %s: %s", ler_id, info.version, exc)
-            message = f"version {info.version} refused: {exc}"
-            if state.served is not None:
-                message += f"; serving the previous version {state.served.version}"
-                self._set(ler_id, LerState("ready", state.served, message))
-            else:
-                self._set(ler_id, LerState("unavailable", message=message))
+            self._note_problem(ler_id, CorruptRecord(f"version {info.version} refused: {exc}"))
             return
         basis = stored.basis
         if (

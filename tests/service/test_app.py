@@ -320,6 +320,27 @@ def test_a_basis_built_for_another_configuration_is_not_served(tiny_config, tiny
         assert client.post("/precoder", json={"ler_id": "box", "user": USER}).status_code == 200
 
 
+def test_a_corrupt_new_version_is_refused_and_the_loaded_one_kept(tiny_config, tiny_site, tmp_path):
+    store_url = str(tmp_path / "store")
+    store = open_store(store_url)
+    basis = build_basis(tiny_site.array.positions_wl, tiny_site.points_wl)
+    good = store.put("box", basis).version
+    with client_for(tiny_config, store_url) as client:
+        bad = store.put("box", basis).version
+        record = store.record_path("box", bad)
+        data = bytearray(record.read_bytes())
+        data[len(data) // 2] ^= 0xFF  # one flipped byte in the middle of the arrays
+        record.write_bytes(bytes(data))
+        client.app.state.engine.cache.refresh()
+        answer = client.post("/precoder", json={"ler_id": "box", "user": USER})
+        assert answer.status_code == 200
+        assert answer.json()["basis_version"] == good
+        (ler,) = client.get("/lers").json()["lers"]
+        assert ler["status"] == "ready"
+        assert ler["basis_version"] == good
+        assert f"version {bad} refused" in ler["message"]
+
+
 def test_api_keys_guard_every_route_but_health(tiny_config, tiny_store):
     with client_for(tiny_config, tiny_store, api_keys="key-one, key-two") as client:
         body = {"ler_id": "box", "user": USER}
