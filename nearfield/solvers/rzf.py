@@ -42,7 +42,7 @@ scenario, increasing and close to linear in ``s`` (about 10 dB per decade near
 the crossing), so secant steps are accurate:
 
 1. ``s_0 = log(sigma_1^2 sqrt(t))``: one full pass over the ``Q`` samples
-   (a complex64 copy of ``S^T``, cached per basis: half the memory traffic of
+   (a complex64 copy of ``S``, cached per basis: half the memory traffic of
    complex128; its amplitudes are accurate to ~2e-7 relative, measured on the
    paper's LER, against the 1e-5 margin above). Its ``_CANDIDATES`` (256)
    strongest samples become the candidates.
@@ -98,22 +98,21 @@ _VERIFY_MARGIN = 1e-3
 _MU_FLOOR, _MU_CEIL = 1e-6, 1e8
 _MAX_ITERATIONS = 100
 
-_ST64_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
-    weakref.WeakKeyDictionary()
-)
+_S64_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = weakref.WeakKeyDictionary()
 
 
-def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
-    """Return ``S^T`` (``Q x r``, C-ordered) as complex64, cached per basis.
+def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
+    """Return ``S`` (``r x Q``, C-ordered) as complex64, cached per basis.
 
-    Half the memory of ``S``; one sample's coefficients are contiguous, so
-    gathering candidates is cheap. Built on the first RZF call for a basis.
+    Half the memory of ``S`` (12.5 MB on the paper's LER), built on the first
+    RZF call for a basis. ``x @ S64`` is the fastest layout for the full
+    passes (about 0.25 ms here, against 0.3-0.45 ms for ``S64^T`` rows).
     """
-    cached = _ST64_CACHE.get(basis)
+    cached = _S64_CACHE.get(basis)
     if cached is None:
-        cached = np.ascontiguousarray(basis.S.T, dtype=np.complex64)
+        cached = basis.S.astype(np.complex64)
         cached.setflags(write=False)
-        _ST64_CACHE[basis] = cached
+        _S64_CACHE[basis] = cached
     return cached
 
 
@@ -126,7 +125,7 @@ class _RzfProblem:
         # The certificate adds ||w|| * residual to every amplitude: aim below it.
         limit = max(math.sqrt(t_linear) - _RESIDUAL_SLACK * basis.residual, 0.0)
         self.t = max(limit * limit * (1.0 - _TARGET_MARGIN), 1e-300)
-        self.ST64 = _columns_complex64(basis)
+        self.S64 = _rows_complex64(basis)
         c_conj, a_perp, user_power_by_k = _projection(basis, a_us)
         self.c_conj = c_conj
         self.c_power = c_conj.real**2 + c_conj.imag**2
@@ -135,7 +134,7 @@ class _RzfProblem:
         self.sigma2 = basis.singular_values[: basis.rank] ** 2
         self.candidates = np.zeros(0, dtype=np.intp)
         self.is_candidate = np.zeros(basis.n_samples, dtype=bool)
-        self.ST_candidates = np.zeros((0, basis.rank), dtype=np.complex64)
+        self.S_candidates = np.zeros((basis.rank, 0), dtype=np.complex64)
         self.full_passes = 0
         self.candidate_evaluations = 0
 
@@ -150,7 +149,7 @@ class _RzfProblem:
         """Return ``P_q / t`` on every sample at ``mu = e^s`` (complex64 pass)."""
         self.full_passes += 1
         f = self._f(s)
-        amp = self.ST64 @ (self.c_conj * f).astype(np.complex64)
+        amp = (self.c_conj * f).astype(np.complex64) @ self.S64
         power = amp.real**2 + amp.imag**2
         power *= np.float32(1.0 / (self._norm2(f) * self.t))
         return power
@@ -168,14 +167,15 @@ class _RzfProblem:
         if new.size:
             self.is_candidate[new] = True
             self.candidates = np.concatenate([self.candidates, new])
-            self.ST_candidates = np.concatenate([self.ST_candidates, self.ST64[new]])
+            gathered = np.take(self.S64, new, axis=1)
+            self.S_candidates = np.concatenate([self.S_candidates, gathered], axis=1)
         return int(new.size)
 
     def h(self, s: float) -> float:
         """Return ``log(max over candidates of P_q / t)`` at ``mu = e^s``."""
         self.candidate_evaluations += 1
         f = self._f(s)
-        amp = (self.ST_candidates @ (self.c_conj * f).astype(np.complex64)).astype(np.complex128)
+        amp = ((self.c_conj * f).astype(np.complex64) @ self.S_candidates).astype(np.complex128)
         peak = float(np.max(amp.real**2 + amp.imag**2)) / (self._norm2(f) * self.t)
         return math.log(peak) if peak > 0 else -math.inf
 
