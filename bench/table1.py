@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import os
 import platform
 import time
 from dataclasses import dataclass
@@ -50,7 +51,7 @@ class PaperColumn:
 PAPER = (
     PaperColumn("optimal", "Optimal", 99.2, "0 s", "1 h"),
     PaperColumn("dosp", "DoSP", 98.5, "25 s", "0.7 s"),
-    PaperColumn("rzf", "RZF [RZF_SOPC]", 97.5, "0 s", "27 s"),
+    PaperColumn("rzf", "RZF ([RZF_SOPC] / textbook)", 97.5, "0 s", "27 s"),
 )
 
 
@@ -153,8 +154,8 @@ def main(argv: list[str] | None = None) -> None:
         f"N={basis.n_elements}, Q={basis.n_samples}, rank={basis.rank}"
     )
     notes = [
-        f"Measured {datetime.date.today().isoformat()} on {platform.machine()} "
-        f"({platform.processor() or 'cpu'}), 2 cores shared with other jobs: timings are noisy; "
+        f"Measured {datetime.date.today().isoformat()} on {platform.machine()}, "
+        f"{os.cpu_count()} cores shared with other jobs: timings are noisy; "
         "real-time times are medians of repeated solves with one BLAS thread, each including the "
         "user's steering vector and the exposure certificate on all Q samples.",
         f"Precompute is one timed `build_basis` (randomized range finder, rank {basis.rank}). "
