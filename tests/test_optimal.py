@@ -14,6 +14,7 @@ import scipy.sparse
 from nearfield.basis import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import optimal, solve
+from nearfield.solvers.base import finalize
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import PAPER_USER_WL
 
@@ -284,10 +285,11 @@ def test_paper_scenario_reaches_the_full_grid_optimum(paper_site, paper_basis, p
     a_us = steering_vector(paper_site.array.positions_wl, PAPER_USER_WL)
     raw = optimal.solve(paper_basis, a_us, t)
     assert raw.details["status"] == "solved"
-    raw_power = np.abs(raw.weights.conj() @ paper_A) ** 2
-    assert raw_power.max() <= t * (1 + 1e-3)
-    assert abs(np.vdot(raw.weights, a_us)) ** 2 >= 0.9928
-    p = solve("optimal", paper_basis, a_us, t)
+    # Before the certificate: power on the samples from A itself, not the basis.
+    assert (np.abs(raw.weights.conj() @ paper_A) ** 2).max() <= t * (1 + 1e-3)
+    assert abs(np.vdot(raw.weights, a_us)) ** 2 >= 0.9928  # full grid: 99.30 %, paper 99.2 %
+    p = finalize(paper_basis, a_us, raw, t, "optimal")  # what solve("optimal", ...) does
+    assert p.scale == pytest.approx(1.0, abs=1e-15)  # the limit leaves room for the tail
     assert p.user_power >= 0.9928
     assert p.max_ler_power <= t
     assert (np.abs(p.weights.conj() @ paper_A) ** 2).max() <= t

@@ -11,48 +11,54 @@ Every constraint sees ``w`` only through ``B^H w`` (the tail of ``A`` below
 ``a_us - B c``, ``beta = ||a_us - B c||`` and ``alpha >= 0``:
 
     maximise    Re(c^H x) + beta alpha
-    subject to  |x^H S[:, q]| <= sqrt(t)     for q = 1..Q,
+    subject to  |x^H S[:, q]| <= L      for q = 1..Q,
                 ||x||^2 + alpha^2 <= 1,
 
 an SOCP in the ``n = 2r + 1`` real variables ``z = (Re x, Im x, alpha)`` with
-``Q`` second-order cones of dimension 3, ``(1, Re(x^H s_q), Im(x^H s_q)) /
-sqrt(t)``, and one of dimension ``n + 1``, ``(1, z)``. The optimum of P2 has
-``w^H a_us = c^H x + beta alpha`` real and non-negative by itself: any phase
-would be rotated away by the maximisation, so P2's ``Im(w^H a_us) = 0`` is
-not needed.
+``Q`` second-order cones of dimension 3, ``(1, Re(x^H s_q) / L, Im(x^H s_q) /
+L)``, and one of dimension ``n + 1``, ``(1, z)``. The amplitude limit is ``L =
+sqrt(t) - rho`` (less 1e-12, relative and absolute) with ``rho`` the basis'
+tail residual: the exposure certificate adds ``||w|| rho`` to every sample's
+amplitude, so with this ``L`` the certified ``w`` needs no scaling (on the
+paper's LER ``rho / sqrt(t) = 1.7e-6``: the same loss the certificate's
+scaling would cost). P2's ``Im(w^H a_us) = 0`` is not imposed: the
+maximisation makes ``w^H a_us = c^H x + beta alpha`` real by itself.
 
 Two solvers of it:
 
 - :func:`solve` (registered as ``"optimal"``): a dense primal-dual
-  interior-point method, Nesterov-Todd scaling, Mehrotra predictor-corrector.
-  ``z = 0`` is strictly feasible (every cone interior), so it starts there and
-  every iterate stays primal feasible; only the dual residual and the gap
-  have to be driven to zero. Each Newton step is one Cholesky factorisation
-  of the Schur complement ``H = G^T W^-2 G`` (``n x n``). Since each 3-cone's
-  first row of ``G`` is zero, its block of ``W^-2`` enters only through the
-  2 x 2 matrix ``(I + kappa_q v_q v_q^T) / eta_q^2``, and ``H`` is the real
-  form of two complex rank-Q products, ``S D S^H`` (Hermitian, ``zherk``) and
-  ``S E S^T`` (complex symmetric, ``zsyrk``): about 2 GFLOP per iteration on
-  the paper's LER (r = 152, Q = 10201), BLAS-bound.
+  interior-point method with Nesterov-Todd scaling and Mehrotra's
+  predictor-corrector. ``z = 0`` is strictly feasible (every cone interior),
+  so it starts there and every primal iterate stays feasible; the dual
+  starts feasible too, ``y = (1e-5 e, (10, -g))``; primal and dual steps are
+  taken separately (0.99 of the way to the boundary). Each iteration factors
+  the Schur complement ``H = G^T W^-2 G`` (``n x n``) once. A 3-cone's first
+  row of ``G`` is zero, so its ``W^-2`` enters only through the 2 x 2 block
+  ``(I + kappa v v^T) / eta^2`` and ``H`` is the real form of two complex
+  rank-Q products, ``S D S^H`` (``herk``) and ``S E S^T`` (``syrk``), about 2
+  GFLOP. They are formed in mixed precision: the cones of large weight (near
+  active; at most a few thousand, usually a few hundred) in complex128, the
+  bulk in complex64, half the cost. That ``H`` is only the preconditioner:
+  each Newton system is solved by conjugate gradients on the exact float64
+  operator (two O(rQ) products per step; one step usually suffices), and a
+  factorisation that leaves CG short of its tolerance is redone in double
+  precision for the remaining iterations.
 - :func:`solve_clarabel`: the same reduced problem handed to Clarabel's
   direct Python API (sparse CSC data, the same cones): the reference.
 
-Stopping rule and feasibility tolerance (of :func:`solve`)
-----------------------------------------------------------
-Stopping rule: every iterate ``z`` is primal feasible and every dual iterate
-``y`` gives the upper bound ``UB = h^T y + ||G^T y + f||_2`` on the optimal
-user amplitude ``Re(w^H a_us)`` (weak duality with ``||z|| <= 1``). The method
-stops when ``UB - amplitude <= gap_tol * amplitude`` (default ``gap_tol =
-1e-9``), so the returned user power is within a relative ``2 gap_tol`` of the
-optimum of the sampled problem; after ``max_iterations`` (default 60) or a
-step below 1e-10 it stops with a warning giving the bound it reached.
-Feasibility: the final ``x`` is checked on all Q samples, ``max_q |x^H
-S[:, q]|^2``, and ``(x, alpha)`` is scaled down by the square root of any
-excess over ``t`` (rounding; about 1e-9 relative or less), so the returned
-``w`` meets ``t`` on every sample in the basis with no tolerance; the
-certificate of :func:`nearfield.solvers.base.finalize` then adds the tail
-residual. ``details`` gives ``iterations``, ``gap`` (the relative bound
-reached), ``solve_time_s`` and ``status``.
+On the paper's scenario (r = 152, Q = 10201) :func:`solve` takes 21
+iterations, about 1.5 s on one core, 20x faster than Clarabel on the same
+problem (``python -m bench.optimal``), and reaches 99.295 % of MRT.
+
+Stopping rule and feasibility tolerance
+---------------------------------------
+See :data:`STOPPING_RULE`, quoted by the service. In short: primal iterates
+are feasible and dual iterates give a certified upper bound on the user
+amplitude; the solver stops at a relative gap of ``gap_tol`` (1e-9) and
+returns a ``w`` that meets the limit on all Q samples exactly (no tolerance).
+Degenerate problems (a user in the LER or its shadow, achievable power near
+``t``) can stall on rounding at a gap of about 1e-7; the result is then
+returned with a warning giving the gap.
 """
 
 from __future__ import annotations
@@ -73,8 +79,24 @@ from nearfield.solvers.base import Solution
 
 #: Default bound on the relative suboptimality of the user amplitude at which :func:`solve` stops.
 GAP_TOL = 1e-9
+#: What :func:`solve` guarantees, in words the API description quotes.
+STOPPING_RULE = (
+    "The optimum is computed by a primal-dual interior-point method on P2 reduced to the "
+    "LER basis. Every primal iterate is feasible and every dual iterate gives a certified "
+    "upper bound on the user amplitude |w^H a_us|; the method stops when the amplitude is "
+    "within a relative 1e-9 of that bound (user power within 2e-9 of the optimum of the "
+    "sampled problem), or reports the gap it reached in a warning if rounding stalls it "
+    "first (degenerate cases: a user inside the LER or its shadow). Feasibility tolerance: "
+    "none. The returned w is checked on all Q samples and scaled onto the limit if rounding "
+    "left it above; the limit is sqrt(t) minus the basis' tail residual, so the exposure "
+    "certificate (max power on the samples <= t) holds without further scaling."
+)
 #: Default iteration limit of :func:`solve`.
 MAX_ITERATIONS = 60
+#: The dual start (any interior point with G^T y = f would do; these took the fewest
+#: iterations over thresholds and users on the paper's LER).
+_DUAL_START_LER = 1e-5
+_DUAL_START_NORM = 10.0
 #: Fraction of the distance to the cone boundary an interior-point step may cover.
 _STEP_FRACTION = 0.99
 #: Steps shorter than this mean the method has stalled (rounding), so it stops ...
@@ -233,7 +255,7 @@ def _clarabel_data(
     S: NDArray[np.complex128], problem: ReducedProblem
 ) -> tuple[scipy.sparse.csc_matrix, NDArray[np.float64], list[object]]:
     """Return Clarabel's ``(A, b, cones)`` for the reduced problem, ``s = b - A z``."""
-    import clarabel
+    import clarabel  # only the reference needs it
 
     r, q = S.shape
     n = 2 * r + 1
@@ -361,8 +383,8 @@ def _jordan_solve(lam: NDArray[np.float64], d: NDArray[np.float64]) -> NDArray[n
 def _max_step(lam: NDArray[np.float64], delta: NDArray[np.float64]) -> float:
     """Return the largest ``a`` with ``lam + a delta`` in every cone (inf if unbounded).
 
-    ``lam`` interior. The formula works in the frame where ``lam`` is the
-    identity, so it does not lose digits near the boundary (as ECOS does).
+    ``lam`` interior. The formula (ECOS's line search) works in the frame
+    where ``lam`` is the identity, so it does not lose digits near the boundary.
     """
     det = _det(lam)
     if not np.all(det > 0):
@@ -461,9 +483,8 @@ class _Constraints:
     def __init__(self, S: NDArray[np.complex128], amplitude_limit: float) -> None:
         self.S = S
         self.inv_limit = 1.0 / amplitude_limit
-        # The Schur complement is only a preconditioner (see _newton), so it is
-        # formed from a complex64 copy: half the time of complex128, and its
-        # eigenvalues relative to the exact one stay within 1e-3 of 1 here.
+        # The Schur complement is only a preconditioner (see _newton), so its bulk
+        # is formed from a complex64 copy, in half the time of complex128.
         self.S32 = S.astype(np.complex64)
 
     @property
@@ -509,9 +530,14 @@ class _Constraints:
         ``(d, e)`` from :meth:`_NtScaling.tail_block` and ``zeta = v1 - i v2``,
         that is ``(d + e |zeta|^2 / 2) |xi|^2 + (e / 2) Re(zeta^2 xi^2)``:
         ``x^H P x + Re(x^H T conj(x))`` with ``P = S diag(.) S^H`` (``herk``)
-        and ``T = S diag(.) S^T`` (``syrk``). Cones whose weight ``d + e
-        |zeta|^2`` is below ``split`` times the largest go in complex64 (half
-        the time); ``split = 0`` is all double, ``split = inf`` all single.
+        and ``T = S diag(.) S^T`` (``syrk``). A cone goes in complex128 when
+        its weight ``d + e |zeta|^2`` is at least ``split`` times the largest
+        and ``bulk`` times the median, the rest in complex64 (half the time):
+        ``split = bulk = 0`` is all double, ``split = inf`` all single. On
+        the paper's LER, with ``(1e-6, 10)``, the eigenvalues of ``H`` relative
+        to the exact one stay within 2e-5 of 1 at every iteration, while
+        fewer than 2,500 of the 10,201 cones (usually a few hundred) go in
+        double; all in single, they drift to 1e-2 and beyond near the end.
         """
         ler, norm = W
         r = self.rank
@@ -711,8 +737,6 @@ def _interior_point(
     gap_tol: float,
     max_iterations: int,
     *,
-    y_start: float = 1e-5,
-    norm_start: float = 10.0,
     verbose: bool = False,
 ) -> _IpmResult:
     """Return the maximiser of ``g^T z`` over the reduced feasible set (module notes).
@@ -727,10 +751,10 @@ def _interior_point(
     h = _identity(q, n)
     z = np.zeros(n)
     s = _identity(q, n)
-    # Dual start: y = (y_start e, (norm_start, f)) satisfies G^T y = f exactly.
+    # Dual start: y = (_DUAL_START_LER e, (_DUAL_START_NORM, f)) satisfies G^T y = f.
     y = _identity(q, n)
-    y[0][:, 0] = y_start
-    y[1][0, 0] = norm_start
+    y[0][:, 0] = _DUAL_START_LER
+    y[1][0, 0] = _DUAL_START_NORM
     y[1][0, 1:] = f
     best_z, best_amplitude, best_upper = z, 0.0, math.inf
     status, gap, cg_steps, double, since_progress = "max_iterations", math.inf, 0, False, 0
@@ -807,14 +831,16 @@ def solve(
 ) -> Solution:
     """Return the exact optimum of P2 for the user ``a_us`` and the threshold ``t_linear``.
 
-    Stopping rule: the dense interior-point method stops when the duality
-    bound proves the user amplitude ``Re(w^H a_us)`` within a relative
-    ``gap_tol`` (default 1e-9) of the optimum of the sampled problem, so the
-    user power is within ``2 gap_tol``; or after ``max_iterations`` (default
-    60) or a stalled step, with a warning. Feasibility: the result is checked
-    on all Q samples and scaled down by any excess over ``t`` (module notes),
-    so it meets ``t`` on every sample with no tolerance before the tail
-    residual.
+    Stopping rule: the interior-point method stops when the duality bound
+    proves the user amplitude ``|w^H a_us|`` within a relative ``gap_tol``
+    (default 1e-9) of the optimum of the sampled problem, so the user power
+    is within ``2 gap_tol``; or, with a warning giving the gap reached, after
+    ``max_iterations`` (default 60), a step below 1e-10, or 5 iterations in
+    which the gap fell by less than 10 % (rounding in degenerate problems).
+    Feasibility tolerance: none. The result is checked on all Q samples and
+    scaled onto the amplitude limit ``sqrt(t) - rho`` if rounding left it
+    above (:func:`polish`), so the certificate of
+    :func:`nearfield.solvers.base.finalize` holds without scaling.
 
     Parameters
     ----------
