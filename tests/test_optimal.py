@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.sparse
 
 from nearfield.basis import build_basis
@@ -254,9 +255,8 @@ def test_jordan_solve_inverts_the_jordan_product():
     np.testing.assert_allclose(optimal._jordan(lam, optimal._jordan_solve(lam, d)), d, atol=1e-12)
 
 
-def test_schur_complement_equals_the_explicit_product():
-    rng = np.random.default_rng(3)
-    r, q = 5, 40
+def random_constraints(seed, r=5, q=40):
+    rng = np.random.default_rng(seed)
     S = rng.standard_normal((r, q)) + 1j * rng.standard_normal((r, q))
     G = optimal._Constraints(np.ascontiguousarray(S), 0.5)
     n = 2 * r + 1
@@ -264,15 +264,44 @@ def test_schur_complement_equals_the_explicit_product():
         optimal._NtScaling.of(interior(rng, q, 3), interior(rng, q, 3)),
         optimal._NtScaling.of(interior(rng, 1, n + 1), interior(rng, 1, n + 1)),
     )
-    explicit = np.column_stack([G.normal(W, np.eye(n)[j]) for j in range(n)])
-    np.testing.assert_allclose(G.schur(W), explicit, rtol=1e-12, atol=1e-9)
-    # Mixed precision is only a preconditioner: close, not exact.
-    np.testing.assert_allclose(G.schur(W, np.inf, 0.0), explicit, rtol=1e-4, atol=1e-3)
-    np.testing.assert_allclose(
-        G.adjoint(G.forward(np.eye(n)[2])) @ np.eye(n)[2],
-        np.sum(G.forward(np.eye(n)[2])[0] ** 2) + 1,
-        rtol=1e-12,
+    return rng, G, W, n
+
+
+def test_adjoint_is_the_transpose_of_the_constraint_map():
+    rng, G, _, n = random_constraints(4)
+    z = rng.standard_normal(n)
+    v = (rng.standard_normal((40, 3)), rng.standard_normal((1, n + 1)))
+    Gz = G.forward(z)
+    assert np.sum(Gz[0][:, 1:] * v[0][:, 1:]) + np.sum(Gz[1][:, 1:] * v[1][:, 1:]) == (
+        pytest.approx(z @ G.adjoint(v), rel=1e-12)
     )
+    # The LER part is x^H S / limit, as Re and Im.
+    x = z[:5] + 1j * z[5:10]
+    np.testing.assert_allclose(Gz[0][:, 1] + 1j * Gz[0][:, 2], x.conj() @ G.S / 0.5, rtol=1e-12)
+
+
+def test_schur_complement_equals_the_explicit_product():
+    _, G, W, n = random_constraints(3)
+
+    def explicit_column(j):
+        ler, norm = G.forward(np.eye(n)[j])
+        return G.adjoint(
+            (
+                W[0].apply_inverse(W[0].apply_inverse(ler)),
+                W[1].apply_inverse(W[1].apply_inverse(norm)),
+            )
+        )
+
+    explicit = np.column_stack([explicit_column(j) for j in range(n)])
+    np.testing.assert_allclose(G.schur(W), explicit, rtol=1e-12, atol=1e-9)
+    # Single precision is only a preconditioner: close, not exact; CG recovers the rest.
+    single = G.schur(W, np.inf, 0.0)
+    np.testing.assert_allclose(single, explicit, rtol=1e-4, atol=1e-3)
+    rhs = np.arange(1.0, n + 1)
+    x, Gx, _, converged = optimal._pcg(G, W, scipy.linalg.cho_factor(single), rhs)
+    assert converged
+    np.testing.assert_allclose(explicit @ x, rhs, rtol=1e-10)
+    np.testing.assert_allclose(Gx[0], G.forward(x)[0], rtol=1e-10, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------

@@ -65,7 +65,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -512,15 +511,6 @@ class _Constraints:
         out[r : 2 * r] += gx.imag
         return out
 
-    def normal(
-        self, W: tuple[_NtScaling, _NtScaling], v: NDArray[np.float64]
-    ) -> NDArray[np.float64]:
-        """Return ``H v = G^T W^-2 G v``, exactly (float64, every cone)."""
-        Gv = self.forward(v)
-        return self.adjoint(
-            tuple(_tail_inverse_square(Wk, Gk) for Wk, Gk in zip(W, Gv, strict=True))
-        )
-
     def schur(
         self, W: tuple[_NtScaling, _NtScaling], split: float = 0.0, bulk: float = 0.0
     ) -> NDArray[np.float64]:
@@ -618,25 +608,19 @@ def _newton(
     lam: Cones,
     chol: tuple[NDArray[np.float64], bool],
     rd: NDArray[np.float64],
-    rp: Cones,
     target: Cones,
 ) -> _Direction:
     """Return the solution of the linearised KKT system with complementarity target ``target``.
 
-    ``G^T dy = rd``, ``ds = rp + G dz``, ``lam o (W dy + W^-1 ds) = target``;
-    eliminating ``dy`` and ``ds`` leaves ``H dz = G^T W^-1 (lam \\ target - W^-1 rp) - rd``.
-    ``chol`` factors the mixed-precision ``H``; preconditioned conjugate
-    gradients on the exact float64 operator recover the digits it lacks.
+    ``G^T dy = rd``, ``ds = G dz`` (the primal iterate is feasible and stays
+    so), ``lam o (W dy + W^-1 ds) = target``; eliminating ``dy`` and ``ds``
+    leaves ``H dz = G^T W^-1 (lam \\ target) - rd``. ``chol`` factors the
+    mixed-precision ``H``; preconditioned conjugate gradients on the exact
+    float64 operator recover the digits it lacks.
     """
     t1 = (_jordan_solve(lam[0], target[0]), _jordan_solve(lam[1], target[1]))
-    u = tuple(
-        Wk.apply_inverse(t1k - Wk.apply_inverse(rpk))
-        for Wk, t1k, rpk in zip(W, t1, rp, strict=True)
-    )
-    rhs = G.adjoint(u) - rd
-    dz, iterations, converged = _pcg(lambda v: G.normal(W, v), chol, rhs)
-    Gdz = G.forward(dz)
-    ds = (rp[0] + Gdz[0], rp[1] + Gdz[1])
+    rhs = G.adjoint((W[0].apply_inverse(t1[0]), W[1].apply_inverse(t1[1]))) - rd
+    dz, ds, iterations, converged = _pcg(G, W, chol, rhs)
     ds_scaled = (W[0].apply_inverse(ds[0]), W[1].apply_inverse(ds[1]))
     dy_scaled = (t1[0] - ds_scaled[0], t1[1] - ds_scaled[1])
     return _Direction(dz, ds, ds_scaled, dy_scaled, iterations, converged)
@@ -661,33 +645,44 @@ def _factor_schur(
 
 
 def _pcg(
-    operator: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    G: _Constraints,
+    W: tuple[_NtScaling, _NtScaling],
     chol: tuple[NDArray[np.float64], bool],
     rhs: NDArray[np.float64],
-) -> tuple[NDArray[np.float64], int, bool]:
-    """Return ``(x, iterations, converged)`` of preconditioned CG on ``operator x = rhs``.
+) -> tuple[NDArray[np.float64], Cones, int, bool]:
+    """Return ``(x, G x, iterations, converged)``: preconditioned CG on ``H x = rhs``.
 
-    Starts from the preconditioner's solution; stops at a relative residual
-    of ``_PCG_TOL`` or after ``_MAX_PCG`` iterations.
+    ``H = G^T W^-2 G`` exactly (float64, every cone); ``chol`` is the
+    preconditioner. Starts from its solution; stops at a relative residual of
+    ``_PCG_TOL`` or after ``_MAX_PCG`` iterations. ``G x`` is accumulated
+    from the products CG forms anyway.
     """
+
+    def normal(v: NDArray[np.float64]) -> tuple[NDArray[np.float64], Cones]:
+        Gv = G.forward(v)
+        Hv = G.adjoint(tuple(_tail_inverse_square(Wk, Gk) for Wk, Gk in zip(W, Gv, strict=True)))
+        return Hv, Gv
+
     x = scipy.linalg.cho_solve(chol, rhs, check_finite=False)
-    residual = rhs - operator(x)
+    Hx, Gx = normal(x)
+    residual = rhs - Hx
     limit = _PCG_TOL * float(np.linalg.norm(rhs))
     z = scipy.linalg.cho_solve(chol, residual, check_finite=False)
     p = z
     rz = float(residual @ z)
     for iteration in range(_MAX_PCG):
         if float(np.linalg.norm(residual)) <= limit or rz <= 0.0:
-            return x, iteration, True
-        Hp = operator(p)
+            return x, Gx, iteration, True
+        Hp, Gp = normal(p)
         step = rz / float(p @ Hp)
         x = x + step * p
+        Gx = (Gx[0] + step * Gp[0], Gx[1] + step * Gp[1])
         residual = residual - step * Hp
         z = scipy.linalg.cho_solve(chol, residual, check_finite=False)
         rz_next = float(residual @ z)
         p = z + (rz_next / rz) * p
         rz = rz_next
-    return x, _MAX_PCG, float(np.linalg.norm(residual)) <= limit
+    return x, Gx, _MAX_PCG, float(np.linalg.norm(residual)) <= limit
 
 
 def _step_to_boundary(lam: Cones, direction: Cones) -> float:
@@ -701,12 +696,11 @@ def _predictor_corrector(
     lam: Cones,
     chol: tuple[NDArray[np.float64], bool],
     rd: NDArray[np.float64],
-    rp: Cones,
     mu: float,
 ) -> tuple[_Direction, float, float]:
     """Return Mehrotra's combined direction, the affine step and the centring ``sigma``."""
     lam_sq = (-_jordan(lam[0], lam[0]), -_jordan(lam[1], lam[1]))
-    affine = _newton(G, W, lam, chol, rd, rp, lam_sq)
+    affine = _newton(G, W, lam, chol, rd, lam_sq)
     step_affine = min(
         1.0,
         _step_to_boundary(lam, affine.ds_scaled),
@@ -719,7 +713,7 @@ def _predictor_corrector(
     )
     target[0][:, 0] += sigma * mu
     target[1][:, 0] += sigma * mu
-    combined = _newton(G, W, lam, chol, rd, rp, target)
+    combined = _newton(G, W, lam, chol, rd, target)
     combined = _Direction(
         combined.dz,
         combined.ds,
@@ -748,7 +742,6 @@ def _interior_point(
     q = G.S.shape[1]
     n = g.size
     f = -g
-    h = _identity(q, n)
     z = np.zeros(n)
     s = _identity(q, n)
     # Dual start: y = (_DUAL_START_LER e, (_DUAL_START_NORM, f)) satisfies G^T y = f.
@@ -760,8 +753,6 @@ def _interior_point(
     status, gap, cg_steps, double, since_progress = "max_iterations", math.inf, 0, False, 0
     iterations = 0
     for iterations in range(max_iterations + 1):
-        Gz = G.forward(z)
-        rp = (h[0] + Gz[0] - s[0], h[1] + Gz[1] - s[1])
         rd = f - G.adjoint(y)
         amplitude = float(g @ z)
         if amplitude > best_amplitude:
@@ -788,16 +779,14 @@ def _interior_point(
         mu = (float(np.sum(s[0] * y[0])) + float(np.sum(s[1] * y[1]))) / (q + 1)
         W = (_NtScaling.of(s[0], y[0]), _NtScaling.of(s[1], y[1]))
         lam = (W[0].lam, W[1].lam)
-        d, step_affine, sigma = _predictor_corrector(
-            G, W, lam, _factor_schur(G, W, double), rd, rp, mu
-        )
+        d, step_affine, sigma = _predictor_corrector(G, W, lam, _factor_schur(G, W, double), rd, mu)
         cg_steps += d.cg_steps
         if not d.converged and not double:
             # The mixed-precision preconditioner lost too many digits (a
             # degenerate optimum): use double precision from now on.
             double = True
             d, step_affine, sigma = _predictor_corrector(
-                G, W, lam, _factor_schur(G, W, double), rd, rp, mu
+                G, W, lam, _factor_schur(G, W, double), rd, mu
             )
             cg_steps += d.cg_steps
         # Separate primal and dual steps: the primal iterate stays feasible for any
