@@ -47,8 +47,9 @@ Two solvers of it:
   direct Python API (sparse CSC data, the same cones): the reference.
 
 On the paper's scenario (r = 152, Q = 10201) :func:`solve` takes 21
-iterations, about 1.5 s on one core, 20x faster than Clarabel on the same
-problem (``python -m bench.optimal``), and reaches 99.295 % of MRT.
+iterations, 1.2-1.5 s on one core of a shared 2-core machine, about 20x
+faster than Clarabel (faer) on the same problem, 28 s (``python -m
+bench.optimal``), and reaches 99.295 % of MRT, the same to 5e-11.
 
 Stopping rule and feasibility tolerance
 ---------------------------------------
