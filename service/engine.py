@@ -3,9 +3,12 @@
 :class:`Engine` checks a request against the configuration (LER, threshold,
 method), takes one :class:`~service.cache.ServedBasis` for the whole
 computation, converts the user position to wavelengths, and runs the solver
-named by the request through ``nearfield.solvers`` (the registry): inline in
-a thread of the server's pool for the real-time methods, in the heavy-solver
-process pool (:mod:`service.heavy`) for ``PRECODER_HEAVY_METHODS``.
+named by the request through ``nearfield.solvers`` (the registry): on the
+event loop itself for one user of ``PRECODER_INLINE_METHODS`` (DoSP: its
+~0.3 ms of compute is cheaper than the ~0.5 ms a thread-pool hop adds to a
+loopback round trip, measured by ``bench.http_latency``), in a thread of the
+server's pool for the other real-time methods and for batches, and in the
+heavy-solver process pool (:mod:`service.heavy`) for ``PRECODER_HEAVY_METHODS``.
 """
 
 from __future__ import annotations
@@ -95,6 +98,7 @@ class Engine:
         self.cache = cache
         self.heavy = heavy
         self.heavy_methods = settings.heavy_method_set
+        self.inline_methods = settings.inline_method_set
         self._retry_after = {"Retry-After": str(settings.retry_after_s)}
 
     # --- checks ------------------------------------------------------------------------
@@ -189,7 +193,7 @@ class Engine:
         return Computed(precoder, plan.served, plan.threshold_db, ms, warnings)
 
     def _solve_inline(self, plan: _Plan) -> list[Computed]:
-        """Run a real-time method in this thread; return the results in user order."""
+        """Run a real-time method in the calling thread; return the results in user order."""
         basis = plan.served.basis
         start = time.perf_counter()
         if plan.users_wl.shape[0] == 1:
@@ -226,6 +230,8 @@ class Engine:
     async def _run(self, plan: _Plan) -> list[Computed]:
         if plan.method in self.heavy_methods:
             return await self._solve_heavy(plan)
+        if plan.method in self.inline_methods and plan.users_wl.shape[0] == 1:
+            return self._solve_inline(plan)
         return await run_in_threadpool(self._solve_inline, plan)
 
     async def precoder(

@@ -43,6 +43,12 @@ class Settings(BaseSettings):
         "optimal",
         description="comma-separated methods run in the heavy-solver process pool, not inline",
     )
+    inline_methods: str = Field(
+        "dosp",
+        description="comma-separated methods computed on the event loop for a single user: "
+        "their compute (~0.3 ms) is shorter than a hop to the thread pool (~0.5 ms on "
+        "loopback); other methods and batches run in the thread pool",
+    )
     heavy_timeout_s: float = Field(
         60.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"
     )
@@ -65,6 +71,11 @@ class Settings(BaseSettings):
         """Return the configured API keys (empty: no key needed)."""
         raw = self.api_keys.get_secret_value()
         return frozenset(key.strip() for key in raw.split(",") if key.strip())
+
+    @property
+    def inline_method_set(self) -> frozenset[str]:
+        """Return the methods computed on the event loop for a single user."""
+        return frozenset(m.strip() for m in self.inline_methods.split(",") if m.strip())
 
     @property
     def heavy_method_set(self) -> frozenset[str]:
