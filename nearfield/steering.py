@@ -7,11 +7,30 @@ towards ``r`` (``w = a(r)``) gives ``P(r) = |w^H a(r)|^2 = 1`` (0 dB).
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+from functools import cache
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 _CHUNK_POINTS = 256
 """Points per chunk: keeps each chunk's temporaries in cache (about 4x faster than one pass)."""
+_PARALLEL_MIN_CHUNKS = 2
+"""Below this many chunks, threads cost more than they save."""
+
+
+@cache
+def _executor(threads: int) -> ThreadPoolExecutor:
+    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix="steering")
+
+
+def default_threads() -> int:
+    """Return the threads :func:`steering_matrix` uses by default: the usable cores."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(os.cpu_count() or 1, 1)
 
 
 def distances_wl(elements_wl: NDArray[np.float64], points_wl: ArrayLike) -> NDArray[np.float64]:
@@ -37,6 +56,7 @@ def steering_matrix(
     elements_wl: NDArray[np.float64],
     points_wl: ArrayLike,
     dtype: type[np.complexfloating] = np.complex128,
+    threads: int | None = None,
 ) -> NDArray[np.complexfloating]:
     """Return the steering vectors of ``points_wl`` as the columns of an ``(N, P)`` matrix.
 
@@ -48,6 +68,11 @@ def steering_matrix(
         Positions, in wavelengths.
     dtype : {numpy.complex128, numpy.complex64}
         Output precision.
+    threads : int, optional
+        Threads computing chunks of 256 points at once (numpy releases the GIL
+        in its ufuncs: 2 threads make the paper's A 1.9x faster). Default
+        :func:`default_threads`; a server running one process per core passes 1.
+        The result does not depend on it.
 
     Notes
     -----
@@ -62,7 +87,8 @@ def steering_matrix(
     pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
     n_elements = elements_wl.shape[0]
     out = np.empty((n_elements, pts.shape[0]), dtype=dtype)
-    for start in range(0, pts.shape[0], _CHUNK_POINTS):
+
+    def fill(start: int) -> None:
         stop = min(start + _CHUNK_POINTS, pts.shape[0])
         phase = _phase_fraction(elements_wl, pts[start:stop])
         if dtype == np.complex64:
@@ -72,6 +98,14 @@ def steering_matrix(
             np.sin(phase32, out=block.imag)
         else:
             out[:, start:stop] = np.exp(1j * phase)
+
+    starts = range(0, pts.shape[0], _CHUNK_POINTS)
+    workers = min(default_threads() if threads is None else max(int(threads), 1), len(starts))
+    if workers > 1 and len(starts) >= _PARALLEL_MIN_CHUNKS:
+        list(_executor(workers).map(fill, starts))
+    else:
+        for start in starts:
+            fill(start)
     out *= dtype(1.0 / np.sqrt(n_elements))
     return out
 

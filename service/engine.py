@@ -200,7 +200,9 @@ class Engine:
             a_us = steering_vector(basis.elements_wl, plan.users_wl[0])
             precoders = [solve(plan.method, basis, a_us, plan.t_linear)]
         else:
-            a_users = steering_matrix(basis.elements_wl, plan.users_wl)
+            a_users = steering_matrix(
+                basis.elements_wl, plan.users_wl, threads=self.settings.blas_threads
+            )
             precoders = solve_many(plan.method, basis, a_users, plan.t_linear)
         elapsed = time.perf_counter() - start
         metrics.SOLVER_SECONDS.labels(plan.method).observe(elapsed)

@@ -62,7 +62,12 @@ class Settings(BaseSettings):
         1.0, gt=0, le=60, description="how often each worker polls the store for new versions, s"
     )
     retry_after_s: int = Field(5, ge=1, description="Retry-After of 503 answers, seconds")
-    blas_threads: int = Field(1, ge=1, description="BLAS threads per process (threadpoolctl)")
+    blas_threads: int = Field(
+        1,
+        ge=1,
+        description="numerics threads per process: BLAS (threadpoolctl) and batch steering "
+        "vectors; 1 suits one worker per core, a single worker may use the cores",
+    )
     access_log: bool = Field(False, description="uvicorn access log (costs ~0.1 ms a request)")
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
 
