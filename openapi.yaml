@@ -459,7 +459,9 @@ paths:
         basis version.
 
 
-        At most PRECODER_MAX_BATCH users (default 1000; 422 above). JSON only.'
+        At most PRECODER_MAX_BATCH users (default 1000; 422 above). JSON by default;
+
+        `Accept: application/octet-stream` gives the framed binary form.'
       operationId: post_precoder_batch
       requestBody:
         content:
@@ -469,11 +471,29 @@ paths:
         required: true
       responses:
         '200':
-          description: Successful Response
+          description: 'One certified precoder per user, in order. JSON by default.
+            With `Accept: application/octet-stream`: bytes 0-7 hold L, a little-endian
+            uint64; the next L bytes are the JSON answer without the `weights` of
+            each result (space-padded so that 8 + L is a multiple of 16); the rest
+            is the U x N weights as raw little-endian complex128, row u for user u,
+            in steering-vector order. numpy: `L = int.from_bytes(body[:8], ''little'');
+            meta = json.loads(body[8:8 + L]); W = np.frombuffer(body, ''<c16'', offset=8
+            + L).reshape(len(meta[''results'']), meta[''elements''])`. 40 % of the
+            JSON''s size, and no float formatting or parsing on either side.'
+          headers:
+            X-Precoder-Format:
+              description: (binary answer only) `batch-v1`, the framing described
+                here
+              schema:
+                type: string
           content:
             application/json:
               schema:
                 $ref: '#/components/schemas/BatchResponse'
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
         '401':
           description: missing X-API-Key (only when PRECODER_API_KEYS is set)
           content:

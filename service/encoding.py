@@ -7,6 +7,9 @@
   then imaginary float64, in steering-vector order; numpy:
   ``np.frombuffer(body, "<c16")``), and the metadata is in ``X-Precoder-*``
   headers (:data:`BINARY_HEADERS`).
+- ``Accept: application/octet-stream`` on ``POST /precoder/batch``: the
+  framed form of :func:`batch_binary` (the JSON answer without the weights,
+  then all weights as one raw ``U x N`` complex128 block).
 - ``Accept: application/x-npy`` on ``GET /ler/{ler_id}/basis``: one matrix
   as a ``.npy`` file (``numpy.load(io.BytesIO(body))``).
 """
@@ -133,6 +136,42 @@ def precoder_binary(result: Computed) -> Response:
     }
     body = np.ascontiguousarray(p.weights, dtype="<c16").tobytes()
     return Response(body, media_type=OCTET_STREAM, headers=headers)
+
+
+#: Describes the framed binary batch answer (OpenAPI and the docstring below).
+BATCH_BINARY_DESCRIPTION = (
+    "With `Accept: application/octet-stream`: bytes 0-7 hold L, a little-endian uint64; the "
+    "next L bytes are the JSON answer without the `weights` of each result (space-padded so "
+    "that 8 + L is a multiple of 16); the rest is the U x N weights as raw little-endian "
+    "complex128, row u for user u, in steering-vector order. numpy: `L = int.from_bytes(body[:8], "
+    "'little'); meta = json.loads(body[8:8 + L]); W = np.frombuffer(body, '<c16', offset=8 + "
+    "L).reshape(len(meta['results']), meta['elements'])`. 40 % of the JSON's size, and no "
+    "float formatting or parsing on either side."
+)
+
+
+def batch_json(summary: Mapping[str, Any], results: list[Computed]) -> Response:
+    """Return the JSON batch answer: ``summary`` plus one precoder object per result."""
+    return json_response({**summary, "results": [precoder_json(r) for r in results]})
+
+
+def batch_binary(summary: Mapping[str, Any], results: list[Computed]) -> Response:
+    """Return the framed binary batch answer (see :data:`BATCH_BINARY_DESCRIPTION`)."""
+    described = []
+    for result in results:
+        item = precoder_json(result)
+        del item["weights"]
+        described.append(item)
+    n = int(results[0].precoder.weights.shape[0]) if results else 0
+    meta = orjson.dumps(
+        {**summary, "elements": n, "results": described}, option=orjson.OPT_SERIALIZE_NUMPY
+    )
+    meta += b" " * (-(8 + len(meta)) % 16)
+    weights = np.empty((len(results), n), dtype="<c16")
+    for row, result in zip(weights, results, strict=True):
+        row[:] = result.precoder.weights
+    body = len(meta).to_bytes(8, "little") + meta + weights.tobytes()
+    return Response(body, media_type=OCTET_STREAM, headers={"X-Precoder-Format": "batch-v1"})
 
 
 def npy_response(array: np.ndarray, filename: str) -> Response:

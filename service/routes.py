@@ -19,9 +19,12 @@ from starlette.responses import Response
 
 from service.deps import EngineDep, JsonRoute, require_api_key
 from service.encoding import (
+    BATCH_BINARY_DESCRIPTION,
     BINARY_HEADERS,
     NPY,
     OCTET_STREAM,
+    batch_binary,
+    batch_json,
     json_response,
     npy_response,
     precoder_binary,
@@ -136,26 +139,39 @@ for _method, _path in IMPLIED_METHOD_PATHS.items():
 @protected.post(
     "/precoder/batch",
     response_model=BatchResponse,
-    responses=_errors(*_PRECODER_ERRORS),
+    responses={
+        200: {
+            "description": "One certified precoder per user, in order. JSON by default. "
+            + BATCH_BINARY_DESCRIPTION,
+            "content": {OCTET_STREAM: {"schema": {"type": "string", "format": "binary"}}},
+            "headers": {
+                "X-Precoder-Format": {
+                    "description": "(binary answer only) `batch-v1`, the framing described here",
+                    "schema": {"type": "string"},
+                }
+            },
+        },
+        **_errors(*_PRECODER_ERRORS),
+    },
     summary="Precoders for many users of one LER",
     operation_id="post_precoder_batch",
     tags=["precoder"],
 )
-async def post_precoder_batch(body: BatchRequest, engine: EngineDep) -> Response:
+async def post_precoder_batch(body: BatchRequest, engine: EngineDep, request: Request) -> Response:
     """Return one certified precoder per user, in order, all from one basis version.
 
-    At most PRECODER_MAX_BATCH users (default 1000; 422 above). JSON only.
+    At most PRECODER_MAX_BATCH users (default 1000; 422 above). JSON by default;
+    `Accept: application/octet-stream` gives the framed binary form.
     """
     results = await engine.batch(body.ler_id, body.users, body.threshold_db, body.method)
-    return json_response(
-        {
-            "ler_id": body.ler_id,
-            "method": results[0].precoder.method,
-            "basis_version": results[0].served.version,
-            "compute_ms": sum(r.compute_ms for r in results),
-            "results": [precoder_json(r) for r in results],
-        }
-    )
+    summary = {
+        "ler_id": body.ler_id,
+        "method": results[0].precoder.method,
+        "basis_version": results[0].served.version,
+        "compute_ms": sum(r.compute_ms for r in results),
+    }
+    encode = batch_binary if prefers(request.headers.get("accept"), OCTET_STREAM) else batch_json
+    return await run_in_threadpool(encode, summary, results)
 
 
 @protected.get(
