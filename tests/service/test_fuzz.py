@@ -9,7 +9,7 @@ data accepted; unsupported HTTP methods 405 with ``Allow``) and ours:
 
 - every error has exactly the CONTRACT.md shape ``{"error": {"code", "message"}}``
   as JSON, whatever the ``Accept`` header asked for;
-- every 200 precoder answer (JSON or binary, single or batch) carries a ``w``
+- every 200 precoder answer (JSON or binary, single or batch) carries ``w``s
   with ``||w|| <= 1`` whose power ``|w^H a(r_q)|^2``, computed here from first
   principles, stays at or below the answer's threshold on every LER sample.
 
@@ -30,6 +30,7 @@ examples and the coverage phase's boundary cases.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from typing import Any
 
@@ -72,7 +73,13 @@ MAX_EXAMPLES = 100
 #: Relative slack of the first-principles power check (the certificate keeps 1e-9).
 POWER_RTOL = 1e-7
 
-BINARY_OPERATIONS = ["post_precoder", "post_precoder_optimal", "post_precoder_rzf", "get_ler_basis"]
+BINARY_OPERATIONS = [
+    "post_precoder",
+    "post_precoder_optimal",
+    "post_precoder_rzf",
+    "post_precoder_batch",
+    "get_ler_basis",
+]
 
 schema = schemathesis.openapi.from_path(ROOT / "openapi.yaml")
 schema.config.generation.update(max_examples=MAX_EXAMPLES, deterministic=True)
@@ -178,13 +185,27 @@ def _weights(result: dict[str, Any]) -> np.ndarray:
     return np.asarray(result["weights"]["re"]) + 1j * np.asarray(result["weights"]["im"])
 
 
+def _framed_batch(body: bytes) -> tuple[dict[str, Any], np.ndarray]:
+    """Return the JSON part and the U x N weights of a binary batch answer (openapi.yaml)."""
+    length = int.from_bytes(body[:8], "little")
+    meta = json.loads(body[8 : 8 + length])
+    weights = np.frombuffer(body, "<c16", offset=8 + length)
+    return meta, weights.reshape(len(meta["results"]), meta["elements"])
+
+
 def weights_meet_the_threshold(
     _ctx: CheckContext, response: schemathesis.Response, case: schemathesis.Case
 ) -> bool | None:
     """Check from first principles every ``w`` of a 200 precoder answer against ``t``."""
     if response.status_code != 200 or not case.path.startswith("/precoder"):
         return None
-    if _header(response, "content-type").startswith("application/octet-stream"):
+    binary = _header(response, "content-type").startswith("application/octet-stream")
+    if binary and case.path == "/precoder/batch":
+        meta, weights = _framed_batch(response.content)
+        for result, w in zip(meta["results"], weights, strict=True):
+            _assert_meets_threshold(w, result["threshold_db"], result["max_ler_power_db"])
+        return True
+    if binary:
         w = np.frombuffer(response.content, dtype="<c16")
         assert w.shape[0] == int(_header(response, "x-precoder-elements"))
         threshold_db = float(_header(response, "x-precoder-threshold-db"))
