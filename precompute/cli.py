@@ -185,10 +185,21 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         out.write(summary_line(outcome) + "\n")
     out.flush()
     statuses = {o.status for o in outcomes}
+    code = EXIT_OK
     if Status.STORE_ERROR in statuses:
-        return EXIT_STORE
-    if Status.FAILED in statuses:
-        return EXIT_BUILD_FAILED
-    if Status.LOCKED in statuses:
-        return EXIT_LOCKED
-    return EXIT_OK
+        code = EXIT_STORE
+    elif Status.FAILED in statuses:
+        code = EXIT_BUILD_FAILED
+    elif Status.LOCKED in statuses:
+        code = EXIT_LOCKED
+    if code != EXIT_OK:
+        # The per-LER lines above say it on stdout; stderr gets the one error line of the
+        # exit-code table (what a script or an operator greps for).
+        problems = [o for o in outcomes if o.status not in (Status.BUILT, Status.UNCHANGED)]
+        _fail(
+            err,
+            code,
+            "; ".join(f"{o.ler_id}: {o.status.value}: {o.message}" for o in problems)
+            + " (what the store served before is unchanged)",
+        )
+    return code

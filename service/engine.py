@@ -221,7 +221,7 @@ class Engine:
             users_wl=plan.users_wl,
             t_linear=plan.t_linear,
         )
-        result = await self.heavy.run(job)
+        result = await self.heavy.run(job, served.basis)
         metrics.SOLVER_SECONDS.labels(plan.method).observe(result.compute_ms / 1e3)
         ms = result.compute_ms / len(result.precoders)
         return [

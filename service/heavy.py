@@ -7,7 +7,11 @@ one-process ``multiprocessing`` pool (spawned on first use). A job carries
 only names: the LER id, the basis version and its fingerprint, the method,
 the users (wavelengths) and ``t``; the worker process reads that version
 from the store itself (``open_store(PRECODER_STORE)``) and keeps the last
-two bases it used in memory, so repeated solves do not reload 50 MB.
+two bases it used in memory, so repeated solves do not reload 50 MB. If it
+cannot read it (store down, Redis restarted empty, version deleted by
+retention while still served), the job is sent again with the server's
+loaded basis in it (pickled, about 25 MB for the paper's LER): what the
+server serves, the heavy methods serve too.
 
 Limits: a request waits for a free slot and its solve within one deadline,
 ``PRECODER_HEAVY_TIMEOUT_S`` (504 past it, and the slot's process is killed
@@ -18,6 +22,7 @@ so that it stops burning CPU; a fresh one replaces it on next use); at most
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import multiprocessing
 import multiprocessing.pool
 import threading
@@ -31,7 +36,7 @@ from numpy.typing import NDArray
 from nearfield.basis import LerBasis
 from nearfield.solvers import Precoder, solve_many
 from nearfield.steering import steering_matrix
-from precoder.store.base import BasisStore
+from precoder.store.base import BasisStore, StoreError
 from service import metrics
 from service.errors import SolverBusy, SolverFailed, SolverTimeout
 
@@ -40,7 +45,11 @@ _BASES_KEPT = 2
 
 @dataclass(frozen=True)
 class HeavyJob:
-    """What a worker process needs to run one heavy solve (small: no arrays but the users)."""
+    """What a worker process needs to run one heavy solve (small: no arrays but the users).
+
+    ``basis`` is None unless the worker could not read ``version`` from the
+    store: then the job is sent again carrying the server's copy.
+    """
 
     store_url: str
     ler_id: str
@@ -49,6 +58,7 @@ class HeavyJob:
     method: str
     users_wl: NDArray[np.float64]
     t_linear: float
+    basis: LerBasis | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -72,18 +82,24 @@ def _init_worker(blas_threads: int) -> None:
 
 
 def _worker_basis(job: HeavyJob) -> LerBasis:
-    """Return the job's basis version, from this process' small cache or the store."""
+    """Return the job's basis version: this process' small cache, the job's copy or the store.
+
+    Raises StoreError if it has to be read and the store cannot give it.
+    """
     global _worker_store
     key = (job.ler_id, job.version)
     basis = _worker_bases.get(key)
     if basis is not None:
         _worker_bases.move_to_end(key)
         return basis
-    if _worker_store is None or _worker_store.url != job.store_url:
-        from precoder.store import open_store
+    if job.basis is not None:
+        basis = job.basis
+    else:
+        if _worker_store is None or _worker_store.url != job.store_url:
+            from precoder.store import open_store
 
-        _worker_store = open_store(job.store_url)
-    basis = _worker_store.get(job.ler_id, job.version).basis
+            _worker_store = open_store(job.store_url)
+        basis = _worker_store.get(job.ler_id, job.version).basis
     if basis.fingerprint != job.fingerprint:
         raise ValueError(
             f"basis {job.ler_id}/{job.version} has fingerprint {basis.fingerprint[:12]}, "
@@ -164,8 +180,12 @@ class HeavyPool:
         slot.kill()
         self._release(slot)
 
-    async def run(self, job: HeavyJob) -> HeavyResult:
-        """Return the result of ``job``, or raise SolverBusy, SolverTimeout or SolverFailed."""
+    async def run(self, job: HeavyJob, basis: LerBasis | None = None) -> HeavyResult:
+        """Return the result of ``job``, or raise SolverBusy, SolverTimeout or SolverFailed.
+
+        ``basis`` is the server's loaded copy of the job's version, sent to the
+        worker process only if that process cannot read the version from the store.
+        """
         slots = self._semaphore()
         if self.saturated and self._waiting >= self.queue_limit:
             raise SolverBusy(
@@ -186,27 +206,25 @@ class HeavyPool:
                 raise self._timeout(job, "waiting for a free heavy-solver process") from None
             finally:
                 self._waiting -= 1
-            return await self._run_in(self._free.pop(), job, deadline)
+            return await self._run_in(self._free.pop(), job, deadline, basis)
         finally:
             self._inflight -= 1
             metrics.HEAVY_INFLIGHT.set(self._inflight)
 
-    async def _run_in(self, slot: _Slot, job: HeavyJob, deadline: float) -> HeavyResult:
+    async def _run_in(
+        self, slot: _Slot, job: HeavyJob, deadline: float, basis: LerBasis | None
+    ) -> HeavyResult:
         """Run ``job`` in ``slot``'s process; the slot is released whatever happens."""
-        loop = asyncio.get_running_loop()
-        future: asyncio.Future[HeavyResult] = loop.create_future()
-
-        def resolve(result: HeavyResult) -> None:
-            loop.call_soon_threadsafe(_settle, future, result, None)
-
-        def reject(error: BaseException) -> None:
-            loop.call_soon_threadsafe(_settle, future, None, error)
-
         try:
             pool = await asyncio.to_thread(slot.pool)  # spawning blocks for a moment
-            pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
             async with asyncio.timeout_at(deadline):
-                result = await asyncio.shield(future)
+                try:
+                    result = await _submit(pool, job)
+                except StoreError:
+                    if basis is None:
+                        raise
+                    # The store cannot give the version the server serves: send ours.
+                    result = await _submit(pool, dataclasses.replace(job, basis=basis))
         except TimeoutError:
             # The process would go on burning a core for nobody: kill it (a new one
             # replaces it on next use).
@@ -214,7 +232,7 @@ class HeavyPool:
             raise self._timeout(job, "solving") from None
         except asyncio.CancelledError:
             # The request went away (server shutdown): free the process for the next one.
-            loop.run_in_executor(None, self._kill_and_release, slot)
+            asyncio.get_running_loop().run_in_executor(None, self._kill_and_release, slot)
             raise
         except Exception as exc:
             self._release(slot)
@@ -236,6 +254,21 @@ class HeavyPool:
         """Terminate every worker process."""
         for slot in self._all:
             slot.kill()
+
+
+async def _submit(pool: multiprocessing.pool.Pool, job: HeavyJob) -> HeavyResult:
+    """Return the result of ``job`` run in ``pool`` (cancelling the wait leaves it running)."""
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[HeavyResult] = loop.create_future()
+
+    def resolve(result: HeavyResult) -> None:
+        loop.call_soon_threadsafe(_settle, future, result, None)
+
+    def reject(error: BaseException) -> None:
+        loop.call_soon_threadsafe(_settle, future, None, error)
+
+    pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
+    return await asyncio.shield(future)
 
 
 def _settle(

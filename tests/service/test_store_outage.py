@@ -1,13 +1,28 @@
-"""Redis goes away under a running server: loaded bases keep being served, /readyz says so.
+"""Redis killed and restarted under load: loaded bases keep being served, nothing is lost.
 
-Uses a redis-server of its own on a free port (never the shared one), with an
-append-only file so that its data comes back when it restarts.
+A redis-server of the test's own (a free port, never the shared one) serves a
+running ``python -m service`` while client threads post ``POST /precoder``
+back to back. Redis is SIGKILLed while a precompute is half-way through its
+write, and restarted empty (no persistence: the harshest restart). The test
+shows, and prints, that:
+
+- every real-time request is answered 200 from the loaded basis, before,
+  during and after the outage (zero failures), and so is an ``optimal`` one
+  during the outage (its process reads nothing from the store it cannot reach);
+- ``/readyz`` answers 503 during the outage and 200 again after it, by itself;
+- the precompute caught mid-write and one started during the outage both exit
+  3 with one ``precompute: error:`` line and no traceback, and leave nothing
+  served half-written;
+- a precompute rerun after the restart writes a new version that the service
+  picks up without a restart (the store reconnected by itself).
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,89 +32,137 @@ import pytest
 import redis
 
 from precoder.store import open_store
-from service.launch import ServerProcess, free_port
-from tests.conftest import PAPER_CONFIG
+from precoder.store.common import PAUSE_ENV
+from precompute.cli import EXIT_STORE
+from service.launch import ServerProcess
+from tests.conftest import PAPER_CONFIG, ROOT
+from tests.faults import Load, RedisServer, summarize, wait_for
 
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
 
 
-class RedisServer:
-    """A redis-server process on 127.0.0.1:port, data in ``directory``."""
-
-    def __init__(self, directory: Path) -> None:
-        self.directory = directory
-        self.port = free_port()
-        self.process: subprocess.Popen[bytes] | None = None
-
-    @property
-    def url(self) -> str:
-        return f"redis://127.0.0.1:{self.port}/0"
-
-    def start(self) -> None:
-        self.process = subprocess.Popen(
-            ["redis-server", "--port", str(self.port), "--bind", "127.0.0.1",
-             "--dir", str(self.directory), "--appendonly", "yes", "--save", ""],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-        client = redis.Redis(port=self.port)
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                client.ping()
-                return
-            except redis.ConnectionError:
-                assert time.monotonic() < deadline, "redis-server did not start"
-                time.sleep(0.1)
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            self.process.wait(timeout=30)
-
-
 @pytest.fixture
 def own_redis(tmp_path: Path) -> Iterator[RedisServer]:
+    """A redis-server of this test only (restarts empty), stopped at the end."""
     if shutil.which("redis-server") is None:
         pytest.fail("this test needs redis-server on the PATH")
-    server = RedisServer(tmp_path)
+    server = RedisServer(tmp_path, persistent=False)
     server.start()
     yield server
     server.stop()
 
 
 def readiness(url: str) -> int:
+    """Return the status of GET /readyz."""
     return httpx.get(f"{url}/readyz", timeout=30).status_code
 
 
-def wait_for_readiness(url: str, status: int, timeout_s: float = 60) -> None:
-    deadline = time.monotonic() + timeout_s
-    while readiness(url) != status:
-        assert time.monotonic() < deadline, f"/readyz never answered {status}"
-        time.sleep(0.2)
+def precompute(store_url: str, *extra: str, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """Start ``python -m precompute`` on the paper's configuration; return the process."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "precompute", "--config", str(PAPER_CONFIG), "--store", store_url,
+         *extra],
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )  # fmt: skip
 
 
-def precoder_version(url: str) -> str:
-    response = httpx.post(f"{url}/precoder", json=PAPER_BODY, timeout=30)
-    assert response.status_code == 200, response.text
-    return response.json()["basis_version"]
+def finished(process: subprocess.Popen, timeout_s: float = 300) -> tuple[int, str, str]:
+    """Return (exit status, stdout, stderr) of a process once it ends."""
+    out, err = process.communicate(timeout=timeout_s)
+    return process.returncode, out, err
 
 
-def test_bases_are_served_while_redis_is_down(own_redis, paper_file_store):
+def assert_one_clear_error(code: int, err: str, *phrases: str) -> None:
+    """Assert a precompute failed with exit 3 and one ``precompute: error:`` line, no traceback."""
+    assert code == EXIT_STORE, err
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if line.startswith("precompute: error: ")]
+    assert len(errors) == 1, err
+    for phrase in phrases:
+        assert phrase in errors[0], err
+
+
+def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
     built = open_store(paper_file_store).get("room-a")  # built by the precompute CLI
-    version = open_store(own_redis.url).put("room-a", built.basis, built.info.metadata).version
-    with ServerProcess(PAPER_CONFIG, own_redis.url) as server:
-        assert precoder_version(server.url) == version
+    store = open_store(own_redis.url)
+    first = store.put("room-a", built.basis, built.info.metadata).version
+    probe = redis.Redis(port=own_redis.port)
+    marks: dict[str, float] = {}
+    with (
+        ServerProcess(PAPER_CONFIG, own_redis.url) as server,
+        Load(server.port, "/precoder", PAPER_BODY, threads=3) as load,
+    ):
+        wait_for(lambda: len(load.requests()) > 20, what="the load to start")
 
-        own_redis.stop()
-        wait_for_readiness(server.url, 503)
-        body = httpx.get(f"{server.url}/readyz", timeout=30).json()
-        assert body["store"] == "unreachable"
-        for _ in range(5):
-            assert precoder_version(server.url) == version
-        assert httpx.get(f"{server.url}/lers", timeout=30).json()["lers"][0]["status"] == "ready"
+        # A precompute that pauses between writing its record and switching the pointer.
+        writer = precompute(own_redis.url, "--force", env={PAUSE_ENV: "4"})
+        wait_for(
+            lambda: [k for k in probe.keys(b"precoder:ler:room-a:record:*") if first not in str(k)],
+            timeout_s=300,
+            what="the precompute to write its record",
+        )
+        marks["kill"] = time.monotonic()
+        own_redis.kill()
+        wait_for(lambda: readiness(server.url) == 503, what="/readyz 503")
+        marks["503"] = time.monotonic()
+        ready = httpx.get(f"{server.url}/readyz", timeout=30).json()
+        assert ready["store"] == "unreachable", ready
+        (ler,) = httpx.get(f"{server.url}/lers", timeout=30).json()["lers"]
+        assert (ler["status"], ler["basis_version"]) == ("ready", first)
 
+        code, _, err = finished(precompute(own_redis.url, "--force"))
+        assert_one_clear_error(code, err, "cannot reach Redis at", "nothing was built")
+        code, out, err = finished(writer)
+        assert_one_clear_error(code, err, "room-a", "cannot reach Redis at")
+        assert "room-a: STORE ERROR" in out
+
+        optimal = httpx.post(f"{server.url}/precoder/optimal", json=PAPER_BODY, timeout=120)
+        assert optimal.status_code == 200, optimal.text
+        assert optimal.json()["basis_version"] == first
+        wait_for(lambda: time.monotonic() - marks["kill"] > 3, what="3 s of outage")
+
+        marks["restart"] = time.monotonic()
         own_redis.start()
-        wait_for_readiness(server.url, 200)
-        assert precoder_version(server.url) == version
-        assert httpx.get(f"{server.url}/readyz", timeout=30).json()["problems"] == []
+        wait_for(lambda: readiness(server.url) == 200, what="/readyz 200 after the restart")
+        marks["200"] = time.monotonic()
+        (ler,) = httpx.get(f"{server.url}/lers", timeout=30).json()["lers"]
+        assert (ler["status"], ler["basis_version"]) == ("ready", first)
+        assert "holds no basis" in ler["message"]  # restarted empty: the loaded one is kept
+
+        code, out, err = finished(precompute(own_redis.url))
+        assert code == 0, err
+        marks["written"] = time.monotonic()
+        second = open_store(own_redis.url).current("room-a").version
+        assert second != first
+        assert f"version {second}" in out
+        wait_for(
+            lambda: any(r.version == second for r in load.requests(start=marks["written"])),
+            what="the new version to be served",
+        )
+        marks["served"] = time.monotonic()
+        wait_for(lambda: len(load.requests(start=marks["served"] + 1.0)) > 20, what="more load")
+    probe.close()
+    requests = load.stop()
+
+    windows = {
+        "before the kill": load.requests(end=marks["kill"]),
+        "Redis down": load.requests(marks["kill"], marks["restart"]),
+        "after the restart": load.requests(marks["restart"]),
+    }
+    print(
+        f"\nRedis killed under load: {summarize(requests)}\n"
+        + "".join(f"  {name}: {summarize(rs)}\n" for name, rs in windows.items())
+        + f"  /readyz 503 {marks['503'] - marks['kill']:.1f} s after the kill; Redis down "
+        f"{marks['restart'] - marks['kill']:.1f} s; /readyz 200 "
+        f"{marks['200'] - marks['restart']:.1f} s after the restart; new version served "
+        f"{marks['served'] - marks['written']:.1f} s after the precompute rerun ended"
+    )
+    failed = [r for r in requests if not r.ok]
+    assert not failed, f"{len(failed)} real-time requests failed, first: {failed[0]}"
+    assert len(windows["Redis down"]) > 50, "too little load during the outage to show anything"
+    assert {r.version for r in load.requests(end=marks["written"])} == {first}
+    assert {r.version for r in load.requests(start=marks["served"] + 0.5)} == {second}
