@@ -7,11 +7,14 @@ from __future__ import annotations
 
 import os
 import secrets
+import threading
+import time
 
 import pytest
 import redis
 
 from precoder.store import InvalidStoreUrl, StoreUnavailable, open_store
+from precoder.store.common import PAUSE_ENV
 from precoder.store.redis import RedisStore
 from tests.store_contract import StoreContract, small_basis
 
@@ -119,6 +122,39 @@ def test_record_of_a_writer_that_died_before_the_switch_is_invisible(make_store,
     assert [v.version for v in store.versions("room-a")] == [first.version]
     assert store.get("room-a").info == first
     assert 0 < redis_client.ttl(orphan) <= 3600
+    # The next writer removes it as soon as it holds the lock, and only it.
+    with store.write_lock("room-a"):
+        assert not redis_client.exists(orphan)
+    assert store.get("room-a").info == first
+
+
+def test_a_record_gone_before_the_switch_fails_the_write_and_switches_nothing(
+    make_store, redis_client, monkeypatch
+):
+    store = make_store()
+    first = store.put("room-a", small_basis())
+    monkeypatch.setenv(PAUSE_ENV, "1.5")  # the writer pauses between its SET and its switch
+    failures: list[BaseException] = []
+
+    def write() -> None:
+        try:
+            store.put("room-a", small_basis())
+        except StoreUnavailable as exc:
+            failures.append(exc)
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    pattern = f"{store.prefix}:ler:room-a:record:*"
+    deadline = time.monotonic() + 30
+    while len(keys := list(redis_client.scan_iter(match=pattern))) < 2:
+        assert time.monotonic() < deadline, "the writer never wrote its record"
+        time.sleep(0.01)
+    redis_client.delete(*(k for k in keys if not k.decode().endswith(first.version)))  # "expired"
+    writer.join(timeout=30)
+    assert len(failures) == 1
+    assert "disappeared before the pointer switch" in str(failures[0])
+    assert store.current("room-a") == first  # no pointer to a missing record
+    assert store.get("room-a").info == first
 
 
 def test_unreachable_server_is_reported():

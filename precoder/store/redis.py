@@ -21,6 +21,14 @@ Retention: after the switch, the versions beyond ``retention`` (oldest first,
 never the current one) are deleted in one MULTI/EXEC; a reader that loses the
 race with a deletion re-reads the pointer.
 
+A writer killed between its SET and its switch leaves an unlisted record key
+that expires within an hour; the next writer of that LER deletes such keys as
+soon as it holds the write lock (no writer that respects the lock can be
+between its SET and its switch then), so a crash-looping precompute does not
+fill Redis. The switch checks, under WATCH, that its record key still exists:
+a record that expired or was deleted meanwhile fails the write instead of
+leaving a pointer to nothing.
+
 Write lock: ``SET lock <holder> NX PX 30000``, renewed every 10 s by a daemon
 thread while held, released by a compare-and-delete script. The holder
 (host, pid, token) is in the value: a lock whose holder ran on this host and
@@ -32,6 +40,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import threading
 import time
 from collections.abc import Iterator, Mapping
@@ -233,6 +242,12 @@ class RedisStore(RecordStore):
         info_json = codec.info_to_json(info)
 
         def switch(pipe: redis.client.Pipeline) -> None:
+            if not pipe.exists(record_key):
+                raise StoreUnavailable(
+                    f"the record {record_key} disappeared before the pointer switch (it expires "
+                    f"{ORPHAN_TTL_S} s after its write, and a writer holding the LER's lock "
+                    f"removes unswitched records); nothing was switched, write it again"
+                )
             newer = pointer_is_older(pipe.get(current_key), current_key, info.version)
             pipe.multi()
             pipe.persist(record_key)
@@ -243,7 +258,7 @@ class RedisStore(RecordStore):
                 pipe.publish(self.events_channel, f"{ler_id} {info.version}")
 
         with self._errors(f"switch {current_key}"):
-            self._client.transaction(switch, current_key)
+            self._client.transaction(switch, current_key, record_key)
             self._prune(ler_id)
         return info
 
@@ -280,12 +295,32 @@ class RedisStore(RecordStore):
         )
         renewer.start()
         try:
+            with self._errors(f"remove the unswitched records of {ler_id!r}"):
+                self._drop_unswitched_records(ler_id)
             yield
         finally:
             stop.set()
             renewer.join()
             with contextlib.suppress(redis.RedisError):
                 self._release(keys=[key], args=[value])
+
+    def _drop_unswitched_records(self, ler_id: str) -> None:
+        """Delete the record keys of ``ler_id`` that no version lists (writers killed mid-write).
+
+        Call it holding the LER's write lock: then no writer that respects the
+        lock is between its SET and its switch.
+        """
+        listed = set(self._version_table(ler_id))
+        start = self.record_key(ler_id, "")
+        pattern = re.sub(r"([*?\[\]\\])", r"\\\1", start) + "*"
+        unswitched = [
+            key
+            for key in self._client.scan_iter(match=pattern, count=1000)
+            if key.decode()[len(start) :] not in listed
+        ]
+        if unswitched:
+            self._client.delete(*unswitched)
+            log.info("removed %d unswitched record(s) of %s", len(unswitched), ler_id)
 
     def _acquire(self, key: str, value: bytes, ttl_ms: int, timeout_s: float, ler_id: str) -> None:
         deadline = time.monotonic() + timeout_s
