@@ -346,26 +346,30 @@ def test_a_failed_build_is_an_outcome_with_a_message(tmp_path, config):
 # -- concurrency and crashes ----------------------------------------------------------------------
 
 
-def test_two_runs_at_once_one_wins_the_other_reports_the_lock(tmp_path, config):
-    store_dir = tmp_path / "store"
-    args = ("--config", str(config), "--store", str(store_dir), "--ler", "room-a")
-    first = start_process(*args, env={PAUSE_ENV: "3"})
-    try:
-        ler_dir = store_dir / "room-a"
-        wait_for(
-            lambda: ler_dir.exists() and any(".tmp-" in n for n in os.listdir(ler_dir)),
-            what="the first run to start writing",
-        )
-        code, out, err = run_main(*args)
-        assert code == EXIT_LOCKED, err
-        assert out.startswith(
-            f"room-a: LOCKED N=40 Q=441: LER 'room-a' is being written by another precompute "
-            f"(pid {first.pid} on"
-        )
-    finally:
-        out, err = first.communicate(timeout=120)
-    assert first.returncode == 0, err
-    assert "room-a: built" in out
+def test_two_runs_at_once_one_wins_the_other_reports_the_lock(config, crash_store):
+    url, store, _ = crash_store
+    args = ("--config", str(config), "--store", url, "--ler", "room-a")
+    assert run_main(*args)[0] == 0
+    before = store.get("room-a")
+    # Both start at the same moment; whichever takes the lock pauses half-way through its
+    # write, so the other surely finds the lock taken.
+    runs = [start_process(*args, "--force", env={PAUSE_ENV: "4"}) for _ in range(2)]
+    done = [(run.pid, *run.communicate(timeout=120), run.returncode) for run in runs]
+    (winner, won, _, won_code), (_, lost, lost_err, lost_code) = sorted(done, key=lambda d: d[3])
+    assert (won_code, lost_code) == (0, EXIT_LOCKED), done
+    assert "room-a: built" in won
+    assert lost.startswith(
+        f"room-a: LOCKED N=40 Q=441: LER 'room-a' is being written by another precompute "
+        f"(pid {winner} on"
+    )
+    assert "Traceback" not in lost_err
+    assert lost_err.count("precompute: error: room-a: locked: ") == 1
+
+    # No mixed record: exactly one new version, the winner's, whole and bit for bit the build.
+    new = store.current("room-a")
+    assert [v.version for v in store.versions("room-a")] == [before.info.version, new.version]
+    assert new.metadata["pid"] == winner
+    assert_same_bits(store.get("room-a").basis, before.basis)
 
 
 @pytest.fixture(params=["file", "redis"])
