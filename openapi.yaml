@@ -5,16 +5,23 @@ info:
   description: "Real-time near-field precoder with low exposure regions (DoSP), after\
     \ Defraigne et al.\n\nEvery weight vector returned is certified against the LER's\
     \ sample points before it\nleaves: the power on every sample stays at or below\
-    \ the threshold.\n\n* Positions are in the access point's unit of the LER (`unit`\
-    \ in `GET /lers`).\n* Weights are JSON `{\"re\": [...], \"im\": [...]}` by default;\
-    \ `Accept: application/octet-stream`\n  gives raw little-endian complex128 with\
-    \ the metadata in `X-Precoder-*` headers.\n* Errors are `{\"error\": {\"code\"\
-    : \"...\", \"message\": \"...\"}}`.\n* When the server sets `PRECODER_API_KEYS`,\
+    \ the threshold. A solver's `w` that\nwould exceed it is never returned: it is\
+    \ scaled down by sqrt(t / max) (direction kept;\n`scale` < 1 and a warning say\
+    \ so); non-finite weights are replaced by zeros (a warning).\nNo request can loosen\
+    \ an LER's threshold: a `threshold_db` above the LER's is refused\n(422 `threshold_too_loose`).\n\
+    \n* Positions are in the access point's unit of the LER (`unit` in `GET /lers`).\n\
+    * Weights are JSON `{\"re\": [...], \"im\": [...]}` by default; `Accept: application/octet-stream`\n\
+    \  gives raw little-endian complex128 with the metadata in `X-Precoder-*` headers.\n\
+    * Errors are `{\"error\": {\"code\": \"...\", \"message\": \"...\"}}`. Bodies\
+    \ must be JSON\n  (`Content-Type: application/json`); unknown body fields and\
+    \ query parameters are refused\n  (422).\n* When the server sets `PRECODER_API_KEYS`,\
     \ every route but `/healthz` and `/readyz` needs\n  a valid `X-API-Key` header\
     \ (401 missing, 403 wrong).\n* Limits (server settings): `PRECODER_MAX_BODY_BYTES`\
-    \ (default 1 MiB, 413),\n  `PRECODER_MAX_BATCH` (default 1000 users, 422), `PRECODER_HEAVY_TIMEOUT_S`\
-    \ (default 60 s,\n  504), `PRECODER_HEAVY_CONCURRENCY` (default 1 heavy solve\
-    \ at a time per worker) and\n  `PRECODER_HEAVY_QUEUE` (default 8 waiting, 429).\n"
+    \ (default 1 MiB, 413),\n  `PRECODER_MAX_HEADER_BYTES` (request line and headers,\
+    \ default 32 KiB, 431, answered by the\n  HTTP layer), `PRECODER_MAX_BATCH` (default\
+    \ 1000 users, 422), `PRECODER_HEAVY_TIMEOUT_S`\n  (default 60 s, 504), `PRECODER_HEAVY_CONCURRENCY`\
+    \ (default 1 heavy solve at a time per\n  worker) and `PRECODER_HEAVY_QUEUE` (default\
+    \ 8 waiting, 429).\n"
   version: 1.0.0
 paths:
   /precoder:
@@ -133,8 +140,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '422':
-          description: 'invalid body: malformed JSON, NaN/Infinity, wrong shapes or
-            types, unknown method, threshold looser than the LER''s, batch too large'
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large'
           content:
             application/json:
               schema:
@@ -275,8 +283,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '422':
-          description: 'invalid body: malformed JSON, NaN/Infinity, wrong shapes or
-            types, unknown method, threshold looser than the LER''s, batch too large'
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large'
           content:
             application/json:
               schema:
@@ -417,8 +426,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '422':
-          description: 'invalid body: malformed JSON, NaN/Infinity, wrong shapes or
-            types, unknown method, threshold looser than the LER''s, batch too large'
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large'
           content:
             application/json:
               schema:
@@ -519,8 +529,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '422':
-          description: 'invalid body: malformed JSON, NaN/Infinity, wrong shapes or
-            types, unknown method, threshold looser than the LER''s, batch too large'
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large'
           content:
             application/json:
               schema:
@@ -619,8 +630,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '422':
-          description: 'invalid body: malformed JSON, NaN/Infinity, wrong shapes or
-            types, unknown method, threshold looser than the LER''s, batch too large'
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large'
           content:
             application/json:
               schema:
@@ -865,8 +877,10 @@ components:
           - type: number
             maximum: 0.0
             minimum: -300.0
-            description: exposure limit in dB relative to MRT; default the LER's,
-              which it may only make stricter (lower)
+            description: 'exposure limit in dB relative to MRT; default the LER''s,
+              which it may only make stricter (lower): a value above the LER''s `threshold_db`
+              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
+              this schema allows that the server refuses'
           - type: 'null'
           title: Threshold Db
         method:
@@ -1112,8 +1126,10 @@ components:
           - type: number
             maximum: 0.0
             minimum: -300.0
-            description: exposure limit in dB relative to MRT; default the LER's,
-              which it may only make stricter (lower)
+            description: 'exposure limit in dB relative to MRT; default the LER''s,
+              which it may only make stricter (lower): a value above the LER''s `threshold_db`
+              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
+              this schema allows that the server refuses'
           - type: 'null'
           title: Threshold Db
         method:
@@ -1164,8 +1180,10 @@ components:
           - type: number
             maximum: 0.0
             minimum: -300.0
-            description: exposure limit in dB relative to MRT; default the LER's,
-              which it may only make stricter (lower)
+            description: 'exposure limit in dB relative to MRT; default the LER''s,
+              which it may only make stricter (lower): a value above the LER''s `threshold_db`
+              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
+              this schema allows that the server refuses'
           - type: 'null'
           title: Threshold Db
         method:
@@ -1248,7 +1266,8 @@ components:
             type: string
           type: array
           title: Warnings
-          description: user inside the LER, weights scaled, ...
+          description: user inside the LER, weights scaled to meet the threshold,
+            invalid weights replaced by zeros, ...
         elements:
           type: integer
           title: Elements
@@ -1256,7 +1275,8 @@ components:
         scale:
           type: number
           title: Scale
-          description: 'factor the exposure certificate applied to w (1: none)'
+          description: 'factor the exposure certificate applied to the solver''s w
+            (1: none; < 1: scaled down to meet the threshold)'
         details:
           additionalProperties:
             anyOf:
@@ -1285,7 +1305,20 @@ components:
       - details
       title: PrecoderResponse
       description: 'A certified precoder: weights, powers, the basis version it was
-        computed with.'
+        computed with.
+
+
+        Every ``w`` is checked against the LER''s sample points before it leaves:
+        the
+
+        power ``|w^H a(r_q)|^2`` on every sample is at or below the threshold. A
+
+        solver''s ``w`` that would exceed it is never returned: it is scaled down
+        by
+
+        ``sqrt(t / max)`` (direction kept; ``scale`` < 1 and a warning say by how
+
+        much); non-finite weights are replaced by zeros (a warning says so).'
       examples:
       - basis_version: 20250101T120000.000000Z-3f2a1b2c
         compute_ms: 0.41
@@ -1381,8 +1414,10 @@ components:
           - type: number
             maximum: 0.0
             minimum: -300.0
-            description: exposure limit in dB relative to MRT; default the LER's,
-              which it may only make stricter (lower)
+            description: 'exposure limit in dB relative to MRT; default the LER''s,
+              which it may only make stricter (lower): a value above the LER''s `threshold_db`
+              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
+              this schema allows that the server refuses'
           - type: 'null'
           title: Threshold Db
         method:

@@ -101,6 +101,9 @@ def main(argv: list[str] | None = None) -> int:
             workers=settings.workers,
             log_level=settings.log_level,
             access_log=settings.access_log,
+            # httptools with a cap on the request head (uvicorn's own h11 setting for it).
+            http="service.limits:HeaderLimitedHttpToolsProtocol",
+            h11_max_incomplete_event_size=settings.max_header_bytes,
         )
     finally:
         if multiproc_dir is not None:

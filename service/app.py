@@ -38,18 +38,25 @@ DESCRIPTION = """\
 Real-time near-field precoder with low exposure regions (DoSP), after Defraigne et al.
 
 Every weight vector returned is certified against the LER's sample points before it
-leaves: the power on every sample stays at or below the threshold.
+leaves: the power on every sample stays at or below the threshold. A solver's `w` that
+would exceed it is never returned: it is scaled down by sqrt(t / max) (direction kept;
+`scale` < 1 and a warning say so); non-finite weights are replaced by zeros (a warning).
+No request can loosen an LER's threshold: a `threshold_db` above the LER's is refused
+(422 `threshold_too_loose`).
 
 * Positions are in the access point's unit of the LER (`unit` in `GET /lers`).
 * Weights are JSON `{"re": [...], "im": [...]}` by default; `Accept: application/octet-stream`
   gives raw little-endian complex128 with the metadata in `X-Precoder-*` headers.
-* Errors are `{"error": {"code": "...", "message": "..."}}`.
+* Errors are `{"error": {"code": "...", "message": "..."}}`. Bodies must be JSON
+  (`Content-Type: application/json`); unknown body fields and query parameters are refused
+  (422).
 * When the server sets `PRECODER_API_KEYS`, every route but `/healthz` and `/readyz` needs
   a valid `X-API-Key` header (401 missing, 403 wrong).
 * Limits (server settings): `PRECODER_MAX_BODY_BYTES` (default 1 MiB, 413),
-  `PRECODER_MAX_BATCH` (default 1000 users, 422), `PRECODER_HEAVY_TIMEOUT_S` (default 60 s,
-  504), `PRECODER_HEAVY_CONCURRENCY` (default 1 heavy solve at a time per worker) and
-  `PRECODER_HEAVY_QUEUE` (default 8 waiting, 429).
+  `PRECODER_MAX_HEADER_BYTES` (request line and headers, default 32 KiB, 431, answered by the
+  HTTP layer), `PRECODER_MAX_BATCH` (default 1000 users, 422), `PRECODER_HEAVY_TIMEOUT_S`
+  (default 60 s, 504), `PRECODER_HEAVY_CONCURRENCY` (default 1 heavy solve at a time per
+  worker) and `PRECODER_HEAVY_QUEUE` (default 8 waiting, 429).
 """
 
 

@@ -7,7 +7,9 @@
   ``NaN``, ``Infinity``, numbers that overflow to infinity (``1e309``) and
   nesting deeper than 1024 as invalid JSON (422), where the standard library
   would accept the first three and fail on the last with a 500-prone
-  RecursionError.
+  RecursionError. It also refuses query parameters the route does not declare
+  (422): ``POST /precoder?threshold_db=-100`` must not be served silently with
+  the LER's looser default threshold, as a misspelt body field is not either.
 
 Dependencies are ``async`` on purpose: FastAPI runs synchronous ones in a
 thread, which would cost the real-time path tens of microseconds each.
@@ -21,12 +23,13 @@ from typing import Annotated, Any
 
 import orjson
 from fastapi import Depends, Request, Security
+from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import APIKeyHeader
 from starlette.responses import Response
 
 from service.engine import Engine
-from service.errors import Forbidden, Unauthorized
+from service.errors import Forbidden, InvalidRequest, Unauthorized
 
 
 class _OrjsonRequest(Request):
@@ -36,14 +39,36 @@ class _OrjsonRequest(Request):
         return self._json
 
 
+def _query_names(dependant: Dependant) -> frozenset[str]:
+    """Return the query parameters ``dependant`` and its sub-dependencies declare."""
+    names = {param.alias for param in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_names(sub)
+    return frozenset(names)
+
+
+def refuse_unknown_query(request: Request, known: frozenset[str]) -> None:
+    """Return if every query parameter of ``request`` is in ``known``; raise 422 otherwise."""
+    unknown = sorted(set(request.query_params) - known)
+    if unknown:
+        shown = ", ".join(repr(name[:64]) for name in unknown[:5])
+        takes = ", ".join(sorted(known)) or "none"
+        raise InvalidRequest(
+            f"unknown query parameter(s) {shown} for {request.url.path[:64]} (it takes: {takes})"
+        )
+
+
 class JsonRoute(APIRoute):
-    """An APIRoute whose request bodies are parsed by orjson (strict JSON)."""
+    """An APIRoute whose bodies are parsed by orjson (strict JSON), undeclared query refused."""
 
     def get_route_handler(self) -> Callable[[Request], Awaitable[Response]]:
         """Return the route's handler, fed with orjson-parsing requests."""
         handler = super().get_route_handler()
+        known = _query_names(self.dependant)
 
         async def orjson_handler(request: Request) -> Response:
+            if request.scope.get("query_string"):  # the real-time path has none: no cost
+                refuse_unknown_query(request, known)
             return await handler(_OrjsonRequest(request.scope, request.receive))
 
         return orjson_handler

@@ -92,6 +92,13 @@ class BodyTooLarge(ApiError):
     code = "body_too_large"
 
 
+class HeadersTooLarge(ApiError):
+    """The request line and headers exceed ``PRECODER_MAX_HEADER_BYTES`` (431)."""
+
+    status = 431
+    code = "headers_too_large"
+
+
 class SolverBusy(ApiError):
     """Too many heavy solves are already waiting (429, with Retry-After)."""
 
@@ -147,8 +154,9 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     403: "invalid X-API-Key (only when PRECODER_API_KEYS is set)",
     404: "unknown LER",
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
-    422: "invalid body: malformed JSON, NaN/Infinity, wrong shapes or types, unknown method, "
-    "threshold looser than the LER's, batch too large",
+    422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "
+    "unknown fields, methods or query parameters, threshold looser than the LER's, batch too "
+    "large",
     429: "too many heavy solves waiting (Retry-After)",
     501: "method not implemented yet (no solver registered)",
     503: "basis not built yet, stale or unreadable (Retry-After)",
@@ -156,11 +164,16 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
 }
 
 
+def error_body(code: str, message: str) -> bytes:
+    """Return the CONTRACT.md error body ``{"error": {"code", "message"}}`` as JSON bytes."""
+    return orjson.dumps({"error": {"code": code, "message": message}})
+
+
 def error_response(
     status: int, code: str, message: str, headers: Mapping[str, str] | None = None
 ) -> Response:
     """Return the CONTRACT.md error response ``{"error": {"code", "message"}}``."""
-    body = orjson.dumps({"error": {"code": code, "message": message}})
+    body = error_body(code, message)
     return Response(body, status_code=status, media_type="application/json", headers=headers)
 
 
@@ -194,9 +207,22 @@ async def _handle_api_error(_request: Request, exc: Exception) -> Response:
     return error_response(exc.status, exc.code, exc.message, exc.headers)
 
 
-async def _handle_validation(_request: Request, exc: Exception) -> Response:
+def _not_json(request: Request, exc: RequestValidationError) -> str | None:
+    """Return why a body was not read as JSON (its declared media type), or None."""
+    if not any(tuple(item.get("loc", ()))[:1] == ("body",) for item in exc.errors()):
+        return None
+    content_type = request.headers.get("content-type", "")
+    media = content_type.partition(";")[0].strip().lower()
+    if media == "application/json" or media.endswith("+json"):
+        return None
+    got = f"got Content-Type {content_type[:64]!r}" if content_type else "no Content-Type"
+    return f"the body must be JSON sent with Content-Type: application/json ({got})"
+
+
+async def _handle_validation(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, RequestValidationError)
-    return error_response(422, InvalidRequest.code, _validation_message(exc))
+    message = _not_json(request, exc) or _validation_message(exc)
+    return error_response(422, InvalidRequest.code, message)
 
 
 async def _handle_http(_request: Request, exc: Exception) -> Response:

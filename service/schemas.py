@@ -45,7 +45,9 @@ ThresholdDb = Annotated[
         ge=MIN_THRESHOLD_DB,
         le=0.0,
         description="exposure limit in dB relative to MRT; default the LER's, which it may "
-        "only make stricter (lower)",
+        "only make stricter (lower): a value above the LER's `threshold_db` (GET /lers) is "
+        "refused with 422 `threshold_too_loose`, the one value this schema allows that the "
+        "server refuses",
     ),
 ]
 LerId = Annotated[str, Strict(), Field(description="an LER id of the configuration")]
@@ -139,7 +141,14 @@ PRECODER_RESPONSE_EXAMPLE = {
 
 
 class PrecoderResponse(BaseModel):
-    """A certified precoder: weights, powers, the basis version it was computed with."""
+    """A certified precoder: weights, powers, the basis version it was computed with.
+
+    Every ``w`` is checked against the LER's sample points before it leaves: the
+    power ``|w^H a(r_q)|^2`` on every sample is at or below the threshold. A
+    solver's ``w`` that would exceed it is never returned: it is scaled down by
+    ``sqrt(t / max)`` (direction kept; ``scale`` < 1 and a warning say by how
+    much); non-finite weights are replaced by zeros (a warning says so).
+    """
 
     model_config = ConfigDict(json_schema_extra={"examples": [PRECODER_RESPONSE_EXAMPLE]})
 
@@ -158,9 +167,15 @@ class PrecoderResponse(BaseModel):
     compute_ms: float = Field(
         description="solver compute time (steering vector, solve, certificate), ms"
     )
-    warnings: list[str] = Field(description="user inside the LER, weights scaled, ...")
+    warnings: list[str] = Field(
+        description="user inside the LER, weights scaled to meet the threshold, invalid "
+        "weights replaced by zeros, ..."
+    )
     elements: int = Field(description="N, the number of weights")
-    scale: float = Field(description="factor the exposure certificate applied to w (1: none)")
+    scale: float = Field(
+        description="factor the exposure certificate applied to the solver's w (1: none; "
+        "< 1: scaled down to meet the threshold)"
+    )
     details: dict[str, float | int | str] = Field(description="solver-specific figures")
 
 

@@ -38,6 +38,9 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(
         1_048_576, gt=0, description="largest request body accepted, bytes (413 above)"
     )
+    max_header_bytes: int = Field(
+        32_768, ge=1024, description="largest request line plus headers accepted, bytes (431 above)"
+    )
     max_batch: int = Field(1000, gt=0, description="most users in one POST /precoder/batch")
     heavy_methods: str = Field(
         "optimal",

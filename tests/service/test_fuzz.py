@@ -30,7 +30,6 @@ examples and the coverage phase's boundary cases.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from typing import Any
 
@@ -49,6 +48,7 @@ from precoder.config import parse_config, resolve_lers
 from precoder.store import open_store
 from service.launch import ServerProcess
 from tests.conftest import ROOT
+from tests.service.test_batch_binary import decode as decode_batch_binary
 
 #: The fuzzed server's configuration: the document's example LER id, a small array.
 FUZZ_CONFIG = """\
@@ -185,14 +185,6 @@ def _weights(result: dict[str, Any]) -> np.ndarray:
     return np.asarray(result["weights"]["re"]) + 1j * np.asarray(result["weights"]["im"])
 
 
-def _framed_batch(body: bytes) -> tuple[dict[str, Any], np.ndarray]:
-    """Return the JSON part and the U x N weights of a binary batch answer (openapi.yaml)."""
-    length = int.from_bytes(body[:8], "little")
-    meta = json.loads(body[8 : 8 + length])
-    weights = np.frombuffer(body, "<c16", offset=8 + length)
-    return meta, weights.reshape(len(meta["results"]), meta["elements"])
-
-
 def weights_meet_the_threshold(
     _ctx: CheckContext, response: schemathesis.Response, case: schemathesis.Case
 ) -> bool | None:
@@ -201,7 +193,7 @@ def weights_meet_the_threshold(
         return None
     binary = _header(response, "content-type").startswith("application/octet-stream")
     if binary and case.path == "/precoder/batch":
-        meta, weights = _framed_batch(response.content)
+        meta, weights = decode_batch_binary(response.content)
         for result, w in zip(meta["results"], weights, strict=True):
             _assert_meets_threshold(w, result["threshold_db"], result["max_ler_power_db"])
         return True
