@@ -22,8 +22,10 @@ What happens when things go wrong:
   disagreeing with it means the LER the service protects is not the one the
   basis describes;
 - a record that fails its checks (:class:`~precoder.store.base.CorruptRecord`):
-  refused, reported in the LER's message; the previously loaded version keeps
-  being served, and the bad version is not read again.
+  refused, reported in the LER's message (``GET /lers``), in one log line and
+  in ``precoder_basis_refused_total``; the previously loaded version keeps
+  being served, and the bad version is not read again. A damaged current
+  pointer is reported the same way (logged once, not at every poll).
 """
 
 from __future__ import annotations
@@ -138,12 +140,15 @@ class BasisCache:
     def _note_problem(self, ler_id: str, exc: StoreError) -> None:
         """Record a store problem of one LER; keep serving what is loaded."""
         state = self._states[ler_id]
-        log.error("LER %s: %s", ler_id, exc)
         if state.served is not None:
-            message = f"{exc}; serving the loaded version {state.served.version}"
-            self._set(ler_id, LerState("ready", state.served, message))
+            new = LerState(
+                "ready", state.served, f"{exc}; serving the loaded version {state.served.version}"
+            )
         else:
-            self._set(ler_id, LerState("unavailable", message=str(exc)))
+            new = LerState("unavailable", message=str(exc))
+        if new.message != state.message:  # once per problem, not at every poll
+            log.error("LER %s: %s", ler_id, new.message)
+        self._set(ler_id, new)
 
     def _set(self, ler_id: str, new: LerState) -> None:
         old = self._states[ler_id]
@@ -158,7 +163,10 @@ class BasisCache:
         """Bring one LER up to date; StoreUnavailable propagates (the store is down)."""
         site = self.sites[ler_id]
         state = self._states[ler_id]
-        info = self.store.current(ler_id)
+        try:
+            info = self.store.current(ler_id)
+        except CorruptRecord as exc:
+            raise CorruptRecord(f"damaged current pointer, not followed: {exc}") from None
         if info is None:
             if state.served is not None:
                 message = (
@@ -182,6 +190,7 @@ class BasisCache:
             stored = self.store.get(ler_id, info.version)
         except CorruptRecord as exc:
             self._refused[ler_id] = info.version
+            metrics.BASIS_REFUSED.labels(ler_id).inc()
             self._note_problem(ler_id, CorruptRecord(f"version {info.version} refused: {exc}"))
             return
         basis = stored.basis

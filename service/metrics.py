@@ -9,17 +9,22 @@ Metrics (all prefixed ``precoder_``):
 - ``solver_compute_seconds{method}`` (histogram): solver compute time;
 - ``basis_loaded{ler_id, version}``: 1 for the version a worker serves, 0 for
   one it served before;
+- ``basis_refused_total{ler_id}``: stored versions a worker refused because
+  their record failed its checks (each worker counts its own refusal);
 - ``store_up``: 1 while the last store poll succeeded;
 - ``heavy_inflight``: heavy solves running or waiting.
 
 With several uvicorn workers, ``python -m service`` sets
 ``PROMETHEUS_MULTIPROC_DIR`` so that ``/metrics`` (answered by any one
 worker) aggregates every worker's values (prometheus_client's multiprocess
-mode; the gauges then carry a ``pid`` label).
+mode; the gauges then carry a ``pid`` label). A worker that is killed runs
+no shutdown hook, so each scrape drops the live gauges of worker processes
+that no longer exist: ``/metrics`` shows the live workers only.
 """
 
 from __future__ import annotations
 
+import glob
 import os
 import time
 
@@ -34,6 +39,8 @@ from prometheus_client import (
 )
 from prometheus_client import multiprocess as prometheus_multiprocess
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from precoder.store.common import process_alive
 
 MULTIPROC_ENV = "PROMETHEUS_MULTIPROC_DIR"
 
@@ -64,6 +71,11 @@ BASIS_LOADED = Gauge(
     ["ler_id", "version"],
     multiprocess_mode="liveall",
 )
+BASIS_REFUSED = Counter(
+    "precoder_basis_refused_total",
+    "Stored basis versions refused by a worker: their record failed its checks, by LER",
+    ["ler_id"],
+)
 STORE_UP = Gauge(
     "precoder_store_up",
     "1 while the worker's last store poll succeeded, 0 otherwise",
@@ -78,11 +90,21 @@ HEAVY_INFLIGHT = Gauge(
 
 def render_metrics() -> tuple[bytes, str]:
     """Return ``(body, content_type)`` of the Prometheus text exposition."""
-    if os.environ.get(MULTIPROC_ENV):
+    directory = os.environ.get(MULTIPROC_ENV)
+    if directory:
+        _forget_dead_workers(directory)
         registry = CollectorRegistry()
         prometheus_multiprocess.MultiProcessCollector(registry)
         return generate_latest(registry), CONTENT_TYPE_LATEST
     return generate_latest(REGISTRY), CONTENT_TYPE_LATEST
+
+
+def _forget_dead_workers(directory: str) -> None:
+    """Drop the live gauges of the processes of ``directory`` that no longer exist (killed)."""
+    for path in glob.glob(os.path.join(directory, "gauge_live*_*.db")):
+        pid = os.path.basename(path)[: -len(".db")].rsplit("_", 1)[1]
+        if pid.isdigit() and not process_alive(int(pid)):
+            prometheus_multiprocess.mark_process_dead(int(pid), directory)
 
 
 def mark_worker_dead() -> None:

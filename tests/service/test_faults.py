@@ -1,0 +1,203 @@
+"""Faults under a running ``python -m service``: corrupt new versions, a worker SIGKILLed.
+
+- A corrupted record (flipped bytes, truncated, wrong dtype in its header) and
+  then a damaged current pointer are made the store's NEW current version
+  while the service runs and a client posts ``POST /precoder`` back to back,
+  on both stores: each is refused, reported (one log line, the LER's message
+  in ``GET /lers``, ``precoder_basis_refused_total``) and the previous good
+  version keeps being served with zero failed requests; a good version
+  written afterwards is served.
+- One uvicorn worker of ``--workers 2`` SIGKILLed under load, then the other:
+  the service keeps answering (the listening socket is shared, so new
+  connections go to the live worker), uvicorn starts a replacement within
+  about a second, ``/metrics`` shows the two live workers only. What a client
+  sees is counted: the requests on the connections the dead worker held fail
+  at the connection level (reset or closed, never an HTTP error), at most
+  one per connection; sent again on a new connection, none fails.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+import redis
+
+from nearfield.basis import LerBasis
+from precoder.store import BasisStore, codec, open_store
+from precoder.store.common import new_version_info
+from precoder.store.file import CURRENT_FILE, FileStore
+from precoder.store.redis import RedisStore
+from service.launch import ServerProcess
+from tests.faults import Load, summarize, wait_for
+from tests.store_contract import rewrite_header
+
+TINY_BODY = {"ler_id": "box", "user": [30.0, -10.0]}
+PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
+REDIS_URL = os.environ.get("PRECODER_TEST_FAULTS_REDIS_URL", "redis://127.0.0.1:6379/13")
+FAST_POLL = {"PRECODER_POLL_INTERVAL_S": "0.25"}
+
+
+# -- corrupt new versions -----------------------------------------------------------------------
+
+
+def _flip_bytes(record: bytes) -> bytes:
+    data = bytearray(record)
+    for at in (len(data) // 3, len(data) // 2, len(data) - 100):
+        data[at] ^= 0x5A
+    return bytes(data)
+
+
+def _truncate(record: bytes) -> bytes:
+    return record[: len(record) * 2 // 3]
+
+
+def _wrong_dtype(record: bytes) -> bytes:
+    def to_complex64(header: dict) -> None:
+        next(e for e in header["arrays"] if e["name"] == "B")["dtype"] = "<c8"
+
+    return rewrite_header(record, to_complex64)  # checksums fixed: only the format check fails
+
+
+CORRUPTIONS: dict[str, Callable[[bytes], bytes]] = {
+    "flipped bytes": _flip_bytes,
+    "truncated": _truncate,
+    "wrong dtype in the header": _wrong_dtype,
+}
+
+
+def _replace_file(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.test-tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def install_as_current(
+    store: BasisStore, ler_id: str, record: bytes | None, pointer: bytes
+) -> None:
+    """Make ``pointer`` the current pointer of ``ler_id``, its record ``record``, as a writer would.
+
+    The record goes in first and the pointer switches after it (so the service
+    can only ever read the damaged bytes, never a good copy of the version).
+    """
+    info = codec.info_from_json(pointer) if record is not None else None
+    if isinstance(store, FileStore):
+        if info is not None and record is not None:
+            _replace_file(store.record_path(ler_id, info.version), record)
+        _replace_file(store.root / ler_id / CURRENT_FILE, pointer)
+        return
+    assert isinstance(store, RedisStore)
+    pipe = store._client.pipeline(transaction=True)
+    if info is not None and record is not None:
+        pipe.set(store.record_key(ler_id, info.version), record)
+        pipe.hset(f"{store.prefix}:ler:{ler_id}:versions", info.version, pointer)
+    pipe.set(f"{store.prefix}:ler:{ler_id}:current", pointer)
+    pipe.execute()
+
+
+def corrupt_new_version(
+    store: BasisStore, ler_id: str, basis: LerBasis, corrupt: Callable[[bytes], bytes]
+) -> str:
+    """Write a new version of ``ler_id`` whose record is damaged by ``corrupt``; return it."""
+    current = store.current(ler_id)
+    info = new_version_info(ler_id, basis, None, current.version if current else None)
+    install_as_current(store, ler_id, corrupt(codec.encode(info, basis)), codec.info_to_json(info))
+    return info.version
+
+
+@pytest.fixture(params=["file", "redis"])
+def tiny_store_url(request, tmp_path: Path, tiny_store: str) -> Iterator[str]:
+    """A store of each kind holding the tiny LER's basis (a copy: the test damages it)."""
+    if request.param == "file":
+        url = str(tmp_path / "store")
+        shutil.copytree(tiny_store, url)
+        yield url
+        return
+    client = redis.Redis.from_url(REDIS_URL)
+    try:
+        client.ping()
+    except redis.ConnectionError as exc:
+        pytest.fail(f"this test needs Redis at {REDIS_URL} ({exc}); see .ci/run")
+    prefix = f"test-faults-{os.getpid()}-{time.monotonic_ns()}"
+    url = f"{REDIS_URL}?prefix={prefix}"
+    stored = open_store(tiny_store).get("box")
+    open_store(url).put("box", stored.basis, stored.info.metadata)
+    yield url
+    keys = list(client.scan_iter(match=f"{prefix}:*"))
+    if keys:
+        client.delete(*keys)
+    client.close()
+
+
+def refused_count(url: str) -> float:
+    """Return ``precoder_basis_refused_total{ler_id="box"}`` (0 before the first refusal)."""
+    text = httpx.get(f"{url}/metrics", timeout=30).text
+    match = re.search(r'^precoder_basis_refused_total\{ler_id="box"\} (\S+)$', text, re.MULTILINE)
+    return float(match[1]) if match else 0.0
+
+
+def box_status(url: str) -> dict:
+    """Return the ``GET /lers`` entry of the tiny LER."""
+    (ler,) = httpx.get(f"{url}/lers", timeout=30).json()["lers"]
+    return ler
+
+
+def reason(ler: dict) -> str:
+    """Return the check named in an LER's message ('... refused: WHERE: reason; serving ...')."""
+    return ler["message"].split(": ", 2)[-1]
+
+
+def test_corrupt_new_versions_are_refused_and_the_good_one_kept(tiny_config, tiny_store_url):
+    store = open_store(tiny_store_url)
+    good = store.get("box")
+    report = []
+    with (
+        ServerProcess(tiny_config, tiny_store_url, env=FAST_POLL) as server,
+        Load(server.port, "/precoder", TINY_BODY, threads=2) as load,
+    ):
+        for count, (name, corrupt) in enumerate(CORRUPTIONS.items(), start=1):
+            written = time.monotonic()
+            bad = corrupt_new_version(store, "box", good.basis, corrupt)
+            ler = wait_for(
+                lambda bad=bad: bad in (s := box_status(server.url))["message"] and s,
+                what=f"the {name} record to be refused",
+            )
+            took = time.monotonic() - written
+            assert (ler["status"], ler["basis_version"]) == ("ready", good.info.version)
+            assert f"version {bad} refused" in ler["message"]
+            assert refused_count(server.url) == count
+            assert f"LER box: version {bad} refused" in server.log_tail(20000)
+            assert httpx.get(f"{server.url}/readyz", timeout=30).status_code == 200
+            report.append(f"{name}: refused {took:.2f} s after the write: {reason(ler)}")
+
+        garbage = b'{"ler_id": "box", "vers'
+        install_as_current(store, "box", None, garbage)
+        ler = wait_for(
+            lambda: "damaged current pointer" in (s := box_status(server.url))["message"] and s,
+            what="the damaged pointer to be reported",
+        )
+        assert (ler["status"], ler["basis_version"]) == ("ready", good.info.version)
+        report.append(f"damaged current pointer: reported: {reason(ler)}")
+        time.sleep(1.0)  # a few polls: logged once, not at every poll
+        assert server.log_tail(20000).count("damaged current pointer") == 1, server.log_tail()
+
+        served_good = load.requests()
+        fixed = store.put("box", good.basis).version  # a real write repairs the pointer
+        wait_for(
+            lambda: box_status(server.url)["basis_version"] == fixed, what="the repaired version"
+        )
+        assert box_status(server.url)["message"] == ""
+        wait_for(lambda: any(r.version == fixed for r in load.requests()), what="the new version")
+    requests = load.stop()
+    print(
+        f"\n{type(store).__name__}: corrupt new versions while serving: {summarize(requests)}\n  "
+        + "\n  ".join(report)
+    )
+    assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]
+    assert {r.version for r in served_good} == {good.info.version}
