@@ -5,6 +5,8 @@
 - :class:`Load`: client threads posting one body back to back, each on its
   own keep-alive connection (an AP controller), recording every request, so
   a test can count what was answered and what failed in any time window;
+- :func:`shared_redis_prefix`: a key prefix of a test's own on the shared Redis
+  (db 13, ``PRECODER_TEST_FAULTS_REDIS_URL``), its keys deleted afterwards;
 - :func:`wait_for`: poll a condition with a generous deadline (loaded 2-core machine).
 """
 
@@ -13,22 +15,48 @@ from __future__ import annotations
 import contextlib
 import http.client
 import json
+import os
 import re
 import signal
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TypeVar
 
 import numpy as np
+import pytest
 import redis
 
 from service.launch import free_port
 
 T = TypeVar("T")
+
+SHARED_REDIS_URL = os.environ.get("PRECODER_TEST_FAULTS_REDIS_URL", "redis://127.0.0.1:6379/13")
+"""The shared Redis db of the fault tests (only ever under a prefix of their own)."""
+
+
+@contextlib.contextmanager
+def shared_redis_prefix(name: str) -> Iterator[tuple[str, redis.Redis]]:
+    """Yield (store URL under a new key prefix ``name-...``, a client); delete its keys after.
+
+    Fails the test clearly if the shared Redis does not answer.
+    """
+    client = redis.Redis.from_url(SHARED_REDIS_URL)
+    try:
+        client.ping()
+    except redis.ConnectionError as exc:
+        pytest.fail(f"this test needs Redis at {SHARED_REDIS_URL} ({exc}); see .ci/run")
+    prefix = f"{name}-{os.getpid()}-{time.monotonic_ns()}"
+    try:
+        yield f"{SHARED_REDIS_URL}?prefix={prefix}", client
+    finally:
+        keys = list(client.scan_iter(match=f"{prefix}*", count=1000))
+        if keys:
+            client.delete(*keys)
+        client.close()
 
 
 def wait_for(

@@ -40,11 +40,11 @@ from precoder.store import BasisStore, StoredBasis, codec, open_store
 from precoder.store.file import RECORD_SUFFIX, FileStore
 from precoder.store.redis import RedisStore
 from tests.conftest import ROOT
+from tests.faults import shared_redis_prefix
 from tests.store_contract import assert_same_bits
 
 KILLS_PER_STORE = 14
 ANYWHERE_EVERY = 5  # every 5th kill lands anywhere in the run, not only in the write
-REDIS_URL = os.environ.get("PRECODER_TEST_FAULTS_REDIS_URL", "redis://127.0.0.1:6379/13")
 
 MEDIUM = {
     "access_points": {
@@ -106,23 +106,13 @@ def kill_store(request, tmp_path) -> Iterator[tuple[str, BasisStore, Inspector, 
         store = FileStore(tmp_path / "store")
         yield str(store.root), store, _file_inspector(store), FileStore(tmp_path / "scratch")
         return
-    client = redis.Redis.from_url(REDIS_URL)
-    try:
-        client.ping()
-    except redis.ConnectionError as exc:
-        pytest.fail(f"this test needs Redis at {REDIS_URL} ({exc}); see .ci/run")
-    prefix = f"test-kills-{os.getpid()}-{time.monotonic_ns()}"
-    url = f"{REDIS_URL}?prefix={prefix}"
-    store = open_store(url)
-    assert isinstance(store, RedisStore)
-    scratch = open_store(f"{REDIS_URL}?prefix={prefix}-scratch")
-    yield url, store, _redis_inspector(store, client), scratch
-    store.close()
-    scratch.close()
-    keys = list(client.scan_iter(match=f"{prefix}*"))
-    if keys:
-        client.delete(*keys)
-    client.close()
+    with shared_redis_prefix("test-kills") as (url, client):
+        store = open_store(url)
+        assert isinstance(store, RedisStore)
+        scratch = open_store(url.replace("?prefix=", "?prefix=scratch-"))
+        yield url, store, _redis_inspector(store, client), scratch
+        store.close()
+        scratch.close()
 
 
 def _precompute(config: Path, url: str) -> subprocess.Popen:

@@ -27,7 +27,6 @@ from pathlib import Path
 
 import httpx
 import pytest
-import redis
 
 from nearfield.basis import LerBasis
 from precoder.store import BasisStore, codec, open_store
@@ -35,12 +34,11 @@ from precoder.store.common import new_version_info
 from precoder.store.file import CURRENT_FILE, FileStore
 from precoder.store.redis import RedisStore
 from service.launch import ServerProcess
-from tests.faults import Load, summarize, wait_for
+from tests.faults import Load, shared_redis_prefix, summarize, wait_for
 from tests.store_contract import rewrite_header
 
 TINY_BODY = {"ler_id": "box", "user": [30.0, -10.0]}
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
-REDIS_URL = os.environ.get("PRECODER_TEST_FAULTS_REDIS_URL", "redis://127.0.0.1:6379/13")
 FAST_POLL = {"PRECODER_POLL_INTERVAL_S": "0.25"}
 
 
@@ -119,20 +117,10 @@ def tiny_store_url(request, tmp_path: Path, tiny_store: str) -> Iterator[str]:
         shutil.copytree(tiny_store, url)
         yield url
         return
-    client = redis.Redis.from_url(REDIS_URL)
-    try:
-        client.ping()
-    except redis.ConnectionError as exc:
-        pytest.fail(f"this test needs Redis at {REDIS_URL} ({exc}); see .ci/run")
-    prefix = f"test-faults-{os.getpid()}-{time.monotonic_ns()}"
-    url = f"{REDIS_URL}?prefix={prefix}"
-    stored = open_store(tiny_store).get("box")
-    open_store(url).put("box", stored.basis, stored.info.metadata)
-    yield url
-    keys = list(client.scan_iter(match=f"{prefix}:*"))
-    if keys:
-        client.delete(*keys)
-    client.close()
+    with shared_redis_prefix("test-faults") as (url, _client):
+        stored = open_store(tiny_store).get("box")
+        open_store(url).put("box", stored.basis, stored.info.metadata)
+        yield url
 
 
 def refused_count(url: str) -> float:
