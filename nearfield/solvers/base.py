@@ -359,7 +359,8 @@ def _finalize_chunk(
     # others (zero weights and a warning) go through _checked_weights itself.
     norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=1))
     scales = np.where(fine & (norms > 1.0), 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
-    weights *= scales[:, None]
+    with np.errstate(invalid="ignore"):  # inf * 1 in a non-finite row, replaced just below
+        weights *= scales[:, None]
     checked = [
         (weights[u], list(solution.warnings), float(scales[u]))
         if fine[u]
