@@ -18,14 +18,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import shutil
+import signal
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import httpx
+import numpy as np
+import psutil
 import pytest
 
 from nearfield.basis import LerBasis
@@ -34,6 +38,7 @@ from precoder.store.common import new_version_info
 from precoder.store.file import CURRENT_FILE, FileStore
 from precoder.store.redis import RedisStore
 from service.launch import ServerProcess
+from tests.conftest import PAPER_CONFIG
 from tests.faults import Load, shared_redis_prefix, summarize, wait_for
 from tests.store_contract import rewrite_header
 
@@ -189,3 +194,86 @@ def test_corrupt_new_versions_are_refused_and_the_good_one_kept(tiny_config, tin
     )
     assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]
     assert {r.version for r in served_good} == {good.info.version}
+
+
+# -- a worker SIGKILLed under load ------------------------------------------------------------
+
+
+def live_workers(server: ServerProcess) -> list[psutil.Process]:
+    """Return the live uvicorn worker processes of ``server`` (children of its supervisor)."""
+    assert server.process is not None
+    workers = []
+    for child in psutil.Process(server.process.pid).children():
+        with contextlib.suppress(psutil.Error):
+            if child.status() != psutil.STATUS_ZOMBIE and "spawn_main" in " ".join(child.cmdline()):
+                workers.append(child)
+    return workers
+
+
+def metrics_workers(url: str) -> dict[str, str]:
+    """Return {pid: version} of room-a's ``precoder_basis_loaded`` gauges in ``/metrics``."""
+    text = httpx.get(f"{url}/metrics", timeout=30).text
+    loaded = re.findall(
+        r'^precoder_basis_loaded\{ler_id="room-a",pid="(\d+)",version="([^"]+)"\} 1\.0$',
+        text,
+        re.MULTILINE,
+    )
+    return dict(loaded)
+
+
+def test_a_worker_killed_under_load_costs_at_most_its_connections(paper_file_store):
+    version = open_store(paper_file_store).current("room-a").version
+    threads = 4
+    marks: list[tuple[int, float, float]] = []  # (victim pid, killed at, replaced at)
+    with ServerProcess(PAPER_CONFIG, paper_file_store, workers=2) as server:
+        wait_for(lambda: len(metrics_workers(server.url)) == 2, 120, "both workers to load")
+        # Optimal solves give the workers heavy-solver processes, which must not outlive them.
+        for _ in range(2):
+            response = httpx.post(f"{server.url}/precoder/optimal", json=PAPER_BODY, timeout=120)
+            assert response.status_code == 200, response.text
+        originals = live_workers(server)
+        assert len(originals) == 2
+        heavy = [p for w in originals for p in w.children(recursive=True)]
+        with Load(
+            server.port, "/precoder", PAPER_BODY, threads=threads, retry_connection_errors=True
+        ) as load:
+            for victim in originals:
+                calm = marks[-1][2] + 2.0 if marks else 0.0  # 2 s of load since the last recovery
+                wait_for(lambda c=calm: len(load.requests(start=c)) > 100, what="steady load")
+                killed = time.monotonic()
+                victim.send_signal(signal.SIGKILL)
+                wait_for(
+                    lambda v=victim: (
+                        len(ws := live_workers(server)) == 2 and v.pid not in {w.pid for w in ws}
+                    ),
+                    what="uvicorn to start a replacement worker",
+                )
+                wait_for(
+                    lambda v=victim: (
+                        len(m := metrics_workers(server.url)) == 2 and str(v.pid) not in m
+                    ),
+                    what="the replacement to serve (and /metrics to forget the dead worker)",
+                )
+                marks.append((victim.pid, killed, time.monotonic()))
+            wait_for(lambda: len(load.requests(start=marks[-1][2] + 2.0)) > 100, what="load")
+        requests = load.stop()
+        assert set(metrics_workers(server.url).values()) == {version}
+        assert not {w.pid for w in live_workers(server)} & {w.pid for w in originals}
+        wait_for(lambda: not any(p.is_running() for p in heavy), what="the dead workers' helpers")
+
+    lines = [f"\n--workers 2, {threads} keep-alive clients, each worker SIGKILLed in turn: "
+             f"{summarize(requests)}"]  # fmt: skip
+    for (pid, killed, replaced), after in zip(marks, [*marks[1:], (0, np.inf, 0)], strict=True):
+        around = load.requests(killed - 1.0, after[1] - 1.0)  # this kill's, not the next one's
+        first_failed = [r for r in around if r.attempts > 1]
+        lines.append(
+            f"  worker {pid} killed: replacement serving {replaced - killed:.1f} s later; "
+            f"{summarize(around)}; first-attempt failures: "
+            + (", ".join(sorted({r.error.split(":")[0] for r in first_failed})) or "none")
+        )
+        assert len(first_failed) <= threads, first_failed  # at most one per connection
+    lines.append(f"  heavy-solver processes of the killed workers: {len(heavy)}, none left")
+    print("\n".join(lines))
+    assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]  # after one retry
+    assert {r.status for r in requests} == {200}
+    assert {r.version for r in requests} == {version}
