@@ -7,6 +7,11 @@ weights and the exposure certificate: everything ``POST /precoder`` computes)
 for many random user positions around the LER, with the basis prebuilt. The
 baseline, run in the same process on the same users, is the plain incremental
 search of DESIGN.md (one O(Q) row update and one max per step, no bound).
+
+The exposure certificate's share of the real-time path is measured too: the
+same DoSP without ``finalize`` (the raw solver, whose ``w`` is never returned
+by the service), ``finalize`` alone on those raw solutions, and a brute-force
+check of ``max_q |w^H a_q|^2`` over the full steering matrix for comparison.
 """
 
 from __future__ import annotations
@@ -19,8 +24,10 @@ from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_USER_WL, paper_site, time_each, user_positions
 from nearfield.basis import LerBasis, build_basis
-from nearfield.solvers import solve
-from nearfield.steering import steering_vector
+from nearfield.solvers import dosp, solve
+from nearfield.solvers.base import finalize
+from nearfield.steering import steering_matrix, steering_vector
+from precoder.config import LerSite
 
 PAPER_REALTIME_MS = 700.0  # Table I: DoSP real-time compute 0.7 s
 
@@ -78,6 +85,32 @@ def main() -> None:
         f"same k on {agree}/200 users"
     )
     print(f"ratio to the paper's 0.7 s (median): {PAPER_REALTIME_MS / ours.median_ms:,.0f}x faster")
+    with threadpool_limits(args.threads):
+        certificate_cost(basis, site, users, t)
+
+
+def certificate_cost(basis: LerBasis, site: LerSite, users: np.ndarray, t: float) -> None:
+    """Print DoSP's real-time compute with and without the exposure certificate."""
+    elements = site.array.positions_wl
+    a_users = {tuple(u): steering_vector(elements, u) for u in users}
+    raw = {key: dosp.solve(basis, a_us, t) for key, a_us in a_users.items()}
+    without = time_each(lambda u: dosp.solve(basis, steering_vector(elements, u), t), users)
+    alone = time_each(lambda u: finalize(basis, a_users[tuple(u)], raw[tuple(u)], t, "dosp"), users)
+    A = steering_matrix(elements, site.points_wl)
+    brute = time_each(
+        lambda u: np.max(np.abs(raw[tuple(u)].weights.conj() @ A) ** 2), users[:200], warmup=5
+    )
+    with_it = time_each(lambda u: solve("dosp", basis, steering_vector(elements, u), t), users)
+    share = 100 * alone.median_ms / with_it.median_ms
+    print(f"DoSP without the certificate (raw solver):                 {without}")
+    print(f"DoSP with it (what POST /precoder runs):                   {with_it}")
+    print(f"the certificate alone (finalize on the raw solutions):     {alone}")
+    print(f"brute-force max over all Q samples (w^H A), for scale:     {brute}")
+    print(
+        f"certificate cost: {alone.median_ms:.3f} ms median, {share:.0f} % of DoSP's "
+        f"{with_it.median_ms:.3f} ms; {brute.median_ms / alone.median_ms:.0f}x cheaper than "
+        f"the brute-force check"
+    )
 
 
 if __name__ == "__main__":
