@@ -13,6 +13,11 @@ retention while still served), the job is sent again with the server's
 loaded basis in it (pickled, about 25 MB for the paper's LER): what the
 server serves, the heavy methods serve too.
 
+A slot's process that dies while solving (killed by the OOM killer or a
+signal, a crash in native code) is noticed within ``_WATCH_S``: the request
+gets 503 ``solver_failed`` at once, not the 504 of a deadline that a lost job
+would otherwise wait for, and the slot starts a fresh process on next use.
+
 Limits: a request waits for a free slot and its solve within one deadline,
 ``PRECODER_HEAVY_TIMEOUT_S`` (504 past it, and the slot's process is killed
 so that it stops burning CPU; a fresh one replaces it on next use); at most
@@ -41,6 +46,8 @@ from service import metrics
 from service.errors import SolverBusy, SolverFailed, SolverTimeout
 
 _BASES_KEPT = 2
+_WATCH_S = 0.25
+"""How often a waiting request checks that its solver process is still alive, seconds."""
 
 
 @dataclass(frozen=True)
@@ -59,6 +66,10 @@ class HeavyJob:
     users_wl: NDArray[np.float64]
     t_linear: float
     basis: LerBasis | None = None
+
+
+class _ProcessDied(Exception):
+    """The solver process running a job exited before answering."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -132,11 +143,17 @@ class _Slot:
         self._lock = threading.Lock()
 
     def pool(self) -> multiprocessing.pool.Pool:
+        """Return the slot's one-process pool, spawning it if there is none."""
         with self._lock:
             if self._pool is None:
                 context = multiprocessing.get_context("spawn")
                 self._pool = context.Pool(1, _init_worker, (self._blas_threads,))
             return self._pool
+
+    @staticmethod
+    def processes(pool: multiprocessing.pool.Pool) -> list[multiprocessing.process.BaseProcess]:
+        """Return ``pool``'s worker processes (``Pool`` keeps them in ``_pool``, no public API)."""
+        return list(getattr(pool, "_pool", []))
 
     def kill(self) -> None:
         """Terminate the process (blocking, about 0.1 s); the next use spawns a new one."""
@@ -219,12 +236,19 @@ class HeavyPool:
             pool = await asyncio.to_thread(slot.pool)  # spawning blocks for a moment
             async with asyncio.timeout_at(deadline):
                 try:
-                    result = await _submit(pool, job)
+                    result = await _submit(pool, job, slot.processes(pool))
                 except StoreError:
                     if basis is None:
                         raise
                     # The store cannot give the version the server serves: send ours.
-                    result = await _submit(pool, dataclasses.replace(job, basis=basis))
+                    job = dataclasses.replace(job, basis=basis)
+                    result = await _submit(pool, job, slot.processes(pool))
+        except _ProcessDied as exc:
+            await asyncio.to_thread(self._kill_and_release, slot)
+            raise SolverFailed(
+                f"the {job.method} solver process died while solving for LER {job.ler_id!r} "
+                f"({exc}); a new process takes the next request, retry"
+            ) from None
         except TimeoutError:
             # The process would go on burning a core for nobody: kill it (a new one
             # replaces it on next use).
@@ -256,8 +280,16 @@ class HeavyPool:
             slot.kill()
 
 
-async def _submit(pool: multiprocessing.pool.Pool, job: HeavyJob) -> HeavyResult:
-    """Return the result of ``job`` run in ``pool`` (cancelling the wait leaves it running)."""
+async def _submit(
+    pool: multiprocessing.pool.Pool,
+    job: HeavyJob,
+    processes: list[multiprocessing.process.BaseProcess],
+) -> HeavyResult:
+    """Return the result of ``job`` run in ``pool`` (cancelling the wait leaves it running).
+
+    Raises _ProcessDied if one of ``processes`` (the pool's) exits before the
+    answer: ``Pool`` replaces a dead process but loses its job silently.
+    """
     loop = asyncio.get_running_loop()
     future: asyncio.Future[HeavyResult] = loop.create_future()
 
@@ -268,7 +300,13 @@ async def _submit(pool: multiprocessing.pool.Pool, job: HeavyJob) -> HeavyResult
         loop.call_soon_threadsafe(_settle, future, None, error)
 
     pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
-    return await asyncio.shield(future)
+    while True:
+        try:
+            return await asyncio.wait_for(asyncio.shield(future), _WATCH_S)
+        except TimeoutError:
+            dead = [p.exitcode for p in processes if p.exitcode is not None]
+            if dead and not future.done():
+                raise _ProcessDied(f"exit status {dead[0]}") from None
 
 
 def _settle(

@@ -7,6 +7,9 @@
   in ``GET /lers``, ``precoder_basis_refused_total``) and the previous good
   version keeps being served with zero failed requests; a good version
   written afterwards is served.
+- A heavy-solver process SIGKILLed in the middle of an ``optimal`` solve: that
+  request gets 503 ``solver_failed`` within a second (not the 504 of the
+  deadline it would otherwise wait for), the next one is solved by a new process.
 - One uvicorn worker of ``--workers 2`` SIGKILLed under load, then the other:
   the service keeps answering (the listening socket is shared, so new
   connections go to the live worker), uvicorn starts a replacement within
@@ -23,6 +26,7 @@ import os
 import re
 import shutil
 import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -277,3 +281,33 @@ def test_a_worker_killed_under_load_costs_at_most_its_connections(paper_file_sto
     assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]  # after one retry
     assert {r.status for r in requests} == {200}
     assert {r.version for r in requests} == {version}
+
+
+def test_a_heavy_solver_process_killed_mid_solve_fails_that_request_at_once(paper_file_store):
+    with ServerProcess(PAPER_CONFIG, paper_file_store) as server:
+        assert server.process is not None
+        supervisor = psutil.Process(server.process.pid)
+        warm = httpx.post(f"{server.url}/precoder/optimal", json=PAPER_BODY, timeout=120)
+        assert warm.status_code == 200, warm.text
+        solvers = [
+            p for p in supervisor.children() if "spawn_main" in " ".join(p.cmdline())
+        ]  # the heavy-solver process (one slot; this server has no worker processes)
+        assert len(solvers) == 1
+        with httpx.Client(base_url=server.url, timeout=120) as client:
+            started = time.monotonic()
+            killer = threading.Timer(0.3, solvers[0].send_signal, (signal.SIGKILL,))
+            killer.start()
+            response = client.post("/precoder/optimal", json=PAPER_BODY)
+            took = time.monotonic() - started
+            killer.join()
+            assert response.status_code == 503, response.text
+            assert response.json()["error"]["code"] == "solver_failed"
+            assert "died while solving" in response.json()["error"]["message"]
+            assert client.post("/precoder", json=PAPER_BODY).status_code == 200
+            again = client.post("/precoder/optimal", json=PAPER_BODY)
+            assert again.status_code == 200, again.text  # a new process took it
+    print(
+        f"\nheavy-solver process SIGKILLed 0.3 s into a solve: 503 solver_failed {took:.2f} s "
+        f"after the request (not the 60 s deadline); the next optimal request answered 200"
+    )
+    assert took < 10
