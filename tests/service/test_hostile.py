@@ -21,7 +21,9 @@ import orjson
 import pytest
 
 from service.launch import ServerProcess
+from tests.conftest import PAPER_CONFIG
 from tests.service.test_app import USER, assert_error
+from tests.service.test_cli import run_service
 
 #: Generous bound for "answered quickly" (a refusal must not wait for 20 MB to arrive).
 QUICKLY_S = 5.0
@@ -273,6 +275,17 @@ def test_batch_size_limit_is_exact(api):
     assert "PRECODER_MAX_BATCH" in body["error"]["message"]
     huge = api.post("/precoder/batch", json={"ler_id": "box", "users": [USER] * 100_000})
     assert_error(huge, 413, "body_too_large")  # 1.3 MB: the body limit comes first
+
+
+def test_a_configuration_too_large_for_memory_is_refused_at_start():
+    result = run_service(
+        "--config", str(PAPER_CONFIG), env={"PRECODER_MAX_STEERING_BYTES": str(100 * 1024**2)}
+    )
+    assert result.returncode == 2
+    assert "N=1000 x Q=10201" in result.stderr
+    assert "155.7 MiB" in result.stderr  # the memory it would need
+    assert "PRECODER_MAX_STEERING_BYTES" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_a_head_over_the_limit_is_431_even_streamed_slowly(server):
