@@ -11,7 +11,10 @@ reads the new record, checks it and swaps the state in with one assignment.
 What happens when things go wrong:
 
 - store unreachable: every loaded basis keeps being served; ``store_ok`` is
-  False (``/readyz`` 503) until a poll succeeds again;
+  False (``/readyz`` 503) until a poll succeeds again; a store that hangs
+  (a stopped server, a partition dropping packets: the poll waits for its
+  socket timeout, minutes with retries) counts as unreachable once no poll
+  has succeeded for ``stale_after_s`` (5 polls, at least 5 s);
 - no basis stored yet: ``not_built`` (requests answer 503 with Retry-After);
   a basis that disappears from the store later (e.g. Redis restarted empty)
   keeps being served, with a message;
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -89,8 +93,10 @@ class BasisCache:
             ler_id: LerState("not_built", message="not loaded yet") for ler_id in self.sites
         }
         self._refused: dict[str, str] = {}  # ler_id -> version that failed its checks
-        self.store_ok = False
-        self.store_message = "store not polled yet"
+        self.stale_after_s = max(5.0, 5 * poll_interval_s)
+        self._store_ok = False
+        self._store_message = "store not polled yet"
+        self._last_ok = 0.0  # time.monotonic() of the last poll that reached the store
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._refresh_lock = threading.Lock()
@@ -102,6 +108,24 @@ class BasisCache:
     def states(self) -> dict[str, LerState]:
         """Return a snapshot of every LER's state."""
         return dict(self._states)
+
+    def _poll_age_s(self) -> float:
+        return time.monotonic() - self._last_ok
+
+    @property
+    def store_ok(self) -> bool:
+        """True while the last poll reached the store and is recent (a hung store is not ok)."""
+        return self._store_ok and self._poll_age_s() <= self.stale_after_s
+
+    @property
+    def store_message(self) -> str:
+        """Why the store is not ok ('' when it is)."""
+        if self._store_ok and not self.store_ok:
+            return (
+                f"store {self.store.url} has not answered a poll for {self._poll_age_s():.0f} s "
+                f"(hung, or the network drops packets)"
+            )
+        return self._store_message
 
     @property
     def ready(self) -> bool:
@@ -126,16 +150,17 @@ class BasisCache:
                 except StoreError as exc:
                     down = exc
             if down is not None:
-                if self.store_ok:
+                if self._store_ok:
                     log.warning("store %s unreachable: %s", self.store.url, down)
-                self.store_ok = False
-                self.store_message = f"store {self.store.url} unreachable: {down}"
+                self._store_ok = False
+                self._store_message = f"store {self.store.url} unreachable: {down}"
             else:
                 if not self.store_ok:
                     log.info("store %s reachable", self.store.url)
-                self.store_ok = True
-                self.store_message = ""
-            metrics.STORE_UP.set(1 if self.store_ok else 0)
+                self._store_ok = True
+                self._store_message = ""
+                self._last_ok = time.monotonic()
+            metrics.STORE_UP.set(1 if self._store_ok else 0)
 
     def _note_problem(self, ler_id: str, exc: StoreError) -> None:
         """Record a store problem of one LER; keep serving what is loaded."""

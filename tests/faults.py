@@ -1,7 +1,7 @@
 """What the fault-injection tests share: a Redis server of their own, client load, waiting.
 
 - :class:`RedisServer`: a ``redis-server`` process on a free port that a test
-  may SIGKILL and restart (never the shared server on 6379);
+  may SIGKILL and restart, or freeze (never the shared server on 6379);
 - :class:`Load`: client threads posting one body back to back, each on its
   own keep-alive connection (an AP controller), recording every request, so
   a test can count what was answered and what failed in any time window;
@@ -128,9 +128,20 @@ class RedisServer:
             self.process.send_signal(signal.SIGKILL)
             self.process.wait(timeout=30)
 
+    def freeze(self) -> None:
+        """SIGSTOP the server: it keeps its connections open and answers nothing (a hang)."""
+        assert self.process is not None
+        self.process.send_signal(signal.SIGSTOP)
+
+    def thaw(self) -> None:
+        """SIGCONT a frozen server."""
+        assert self.process is not None
+        self.process.send_signal(signal.SIGCONT)
+
     def stop(self) -> None:
         """Stop the server (SIGTERM, SIGKILL if it lingers); safe to call twice."""
         if self.process is not None and self.process.poll() is None:
+            self.process.send_signal(signal.SIGCONT)  # a frozen server cannot handle SIGTERM
             self.process.terminate()
             try:
                 self.process.wait(timeout=30)

@@ -15,6 +15,10 @@ shows, and prints, that:
   served half-written;
 - a precompute rerun after the restart writes a new version that the service
   picks up without a restart (the store reconnected by itself).
+
+And a Redis that hangs (SIGSTOP) instead of dying: requests go on, ``/readyz``
+turns 503 after a few seconds although the poll is still waiting, and 200
+again once Redis answers.
 """
 
 from __future__ import annotations
@@ -166,3 +170,35 @@ def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
     assert len(windows["Redis down"]) > 50, "too little load during the outage to show anything"
     assert {r.version for r in load.requests(end=marks["written"])} == {first}
     assert {r.version for r in load.requests(start=marks["served"] + 0.5)} == {second}
+
+
+def test_a_hung_redis_turns_readiness_off_and_requests_go_on(own_redis, tiny_config, tiny_store):
+    # SIGSTOP: Redis keeps its sockets open and answers nothing, like a partition that drops
+    # packets; a poll then waits for its socket timeout (minutes, with retries).
+    stored = open_store(tiny_store).get("box")
+    open_store(own_redis.url).put("box", stored.basis, stored.info.metadata)
+    body = {"ler_id": "box", "user": [30.0, -10.0]}
+    with (
+        ServerProcess(tiny_config, own_redis.url) as server,
+        Load(server.port, "/precoder", body, threads=2) as load,
+    ):
+        wait_for(lambda: len(load.requests()) > 20, what="the load to start")
+        frozen = time.monotonic()
+        own_redis.freeze()
+        wait_for(lambda: readiness(server.url) == 503, what="/readyz 503 while Redis hangs")
+        noticed = time.monotonic() - frozen
+        ready = httpx.get(f"{server.url}/readyz", timeout=30).json()
+        assert ready["store"] == "unreachable"
+        assert "has not answered a poll" in ready["problems"][0]
+        own_redis.thaw()
+        thawed = time.monotonic()
+        wait_for(lambda: readiness(server.url) == 200, what="/readyz 200 after the thaw")
+        back = time.monotonic() - thawed
+    requests = load.stop()
+    print(
+        f"\nRedis frozen (SIGSTOP) under load: /readyz 503 {noticed:.1f} s after the freeze, 200 "
+        f"{back:.1f} s after the thaw; {summarize(load.requests(frozen, thawed))} while frozen; "
+        f"in all {summarize(requests)}"
+    )
+    assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]
+    assert len(load.requests(frozen, thawed)) > 20
