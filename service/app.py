@@ -88,7 +88,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        threadpool_limits(settings.blas_threads)
+        # Undone at shutdown: an app built in a test process must not change its BLAS threads.
+        blas_limits = threadpool_limits(settings.blas_threads)
         config = load_config(settings.config)
         sites = resolve_lers(config)
         store = open_store(settings.store)
@@ -111,6 +112,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await run_in_threadpool(heavy.close)
             store.close()
             metrics.mark_worker_dead()
+            blas_limits.restore_original_limits()
 
     app = FastAPI(
         title="ler-precoder",
