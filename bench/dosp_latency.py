@@ -33,9 +33,16 @@ PAPER_REALTIME_MS = 700.0  # Table I: DoSP real-time compute 0.7 s
 
 
 def plain_incremental_dosp(basis: LerBasis, a_us: np.ndarray, t: float) -> int:
-    """Return k_opt by DESIGN.md's step-by-step search (the baseline)."""
+    """Return k_opt by DESIGN.md's step-by-step search (the baseline).
+
+    ``P_us(k)`` is summed from ``||a_us - B c||^2`` up, as in nearfield: DESIGN.md's
+    ``1 - sum_{j<k} |c_j|^2`` cancels to rounding noise for users in the LER's
+    "shadow" (``P_us`` ~ 1e-12) and would give those a different k.
+    """
     c = basis.B.conj().T @ a_us
-    user_power = 1.0 - np.concatenate(([0.0], np.cumsum(np.abs(c) ** 2)))
+    p_perp = float(np.linalg.norm(a_us - basis.B @ c) ** 2)
+    tail = np.cumsum((np.abs(c) ** 2)[::-1])[::-1]
+    user_power = p_perp + np.concatenate((tail, [0.0]))
     amp = np.zeros(basis.n_samples, dtype=complex)
     for k in range(basis.rank - 1, -1, -1):
         amp += np.conj(c[k]) * basis.S[k]
