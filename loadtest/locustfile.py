@@ -13,12 +13,21 @@ Environment variables (all optional):
   a warning, as the contract says);
 - ``PRECODER_LOCUST_RZF_SHARE``: fraction of requests sent to ``/precoder/rzf``
   (default 0.05);
+- ``PRECODER_LOCUST_MIX``: the mix of endpoints instead, as relative weights,
+  e.g. ``dosp=94,batch=4,rzf=2,optimal=0.05`` (what ``python -m loadtest.soak``
+  uses); ``batch`` posts ``PRECODER_LOCUST_BATCH_USERS`` users (default 8) to
+  ``/precoder/batch``, ``optimal`` posts to ``/precoder/optimal``;
+- ``PRECODER_LOCUST_RATE``: requests per second of each user, paced at a
+  phase of its own (an AP controller asking at a fixed rate on its own clock;
+  locust's ``constant_throughput`` anchors every user's pace at its creation,
+  so users created together ask together, in bursts); unset, each user asks
+  again 0-10 ms after each answer;
 - ``PRECODER_API_KEY``: sent as ``X-API-Key`` when the server needs one.
 
 Every answer is checked, not only its status: 200, weights of the announced
-size and ``max_ler_power_db <= threshold_db``. The quitting hook sets a
-non-zero exit code when any request failed, so ``locust --headless`` fails
-the run. Only the standard library and locust are needed (the official
+size and ``max_ler_power_db <= threshold_db`` (every result of a batch). The
+quitting hook sets a non-zero exit code when any request failed, so
+``locust --headless`` fails the run. Only the standard library and locust are needed (the official
 ``locustio/locust`` image runs it unchanged, as docker-compose.yml does).
 """
 
@@ -26,6 +35,8 @@ from __future__ import annotations
 
 import os
 import random
+import time
+from collections.abc import Callable
 
 from locust import FastHttpUser, between, events, task
 
@@ -34,9 +45,56 @@ _BOX_TEXT = os.environ.get("PRECODER_LOCUST_BOX", "500,4000,-1500,2000")
 BOX = tuple(float(v) for v in _BOX_TEXT.split(","))
 RZF_SHARE = float(os.environ.get("PRECODER_LOCUST_RZF_SHARE", "0.05"))
 API_KEY = os.environ.get("PRECODER_API_KEY", "")
+BATCH_USERS = int(os.environ.get("PRECODER_LOCUST_BATCH_USERS", "8"))
+RATE = os.environ.get("PRECODER_LOCUST_RATE", "")
+
+# kind: (path, name in the statistics)
+ENDPOINTS = {
+    "dosp": ("/precoder", "POST /precoder"),
+    "rzf": ("/precoder/rzf", "POST /precoder/rzf"),
+    "batch": ("/precoder/batch", "POST /precoder/batch"),
+    "optimal": ("/precoder/optimal", "POST /precoder/optimal"),
+}
 
 if len(BOX) != 4 or not (BOX[0] < BOX[1] and BOX[2] < BOX[3]):
     raise SystemExit(f"PRECODER_LOCUST_BOX must be x0,x1,y0,y1 with x0 < x1, y0 < y1; got {BOX}")
+
+
+def _mix(text: str) -> dict[str, float]:
+    """Return the endpoint weights of ``PRECODER_LOCUST_MIX`` (default: DoSP and RZF_SHARE)."""
+    if not text.strip():
+        return {"dosp": 1.0 - RZF_SHARE, "rzf": RZF_SHARE}
+    weights = {}
+    for part in text.split(","):
+        kind, _, weight = part.partition("=")
+        if kind.strip() not in ENDPOINTS or not weight:
+            raise SystemExit(
+                f"PRECODER_LOCUST_MIX must be kind=weight,... with kinds among "
+                f"{', '.join(ENDPOINTS)}; got {text!r}"
+            )
+        weights[kind.strip()] = float(weight)
+    return weights
+
+
+MIX = _mix(os.environ.get("PRECODER_LOCUST_MIX", ""))
+
+
+def paced(rate: float) -> Callable[[FastHttpUser], float]:
+    """Return a wait_time making each user ask ``rate`` times a second, at a random phase.
+
+    A user that falls behind (slow answers) asks again at once but does not
+    burst to catch up.
+    """
+    period = 1.0 / rate
+
+    def wait(user: FastHttpUser) -> float:
+        now = time.perf_counter()
+        due = getattr(user, "_precoder_due", None)
+        due = now + random.uniform(0.0, period) if due is None else max(due + period, now)
+        user._precoder_due = due
+        return due - now
+
+    return wait
 
 
 def random_user() -> list[float]:
@@ -47,7 +105,7 @@ def random_user() -> list[float]:
 class PrecoderUser(FastHttpUser):
     """An access-point controller asking for precoders back to back."""
 
-    wait_time = between(0.0, 0.01)
+    wait_time = paced(float(RATE)) if RATE else between(0.0, 0.01)
 
     def on_start(self) -> None:
         """Set the API key header, if any."""
@@ -55,8 +113,12 @@ class PrecoderUser(FastHttpUser):
         if API_KEY:
             self.headers["X-API-Key"] = API_KEY
 
-    def _post(self, path: str, name: str) -> None:
-        body = {"ler_id": LER_ID, "user": random_user()}
+    def _post(self, kind: str) -> None:
+        path, name = ENDPOINTS[kind]
+        if kind == "batch":
+            body = {"ler_id": LER_ID, "users": [random_user() for _ in range(BATCH_USERS)]}
+        else:
+            body = {"ler_id": LER_ID, "user": random_user()}
         with self.client.post(
             path, json=body, headers=self.headers, name=name, catch_response=True
         ) as response:
@@ -64,23 +126,32 @@ class PrecoderUser(FastHttpUser):
                 response.failure(f"status {response.status_code}: {response.text[:200]}")
                 return
             data = response.json()
-            if len(data["weights"]["re"]) != data["elements"]:
-                response.failure("weights of the wrong size")
-            elif data["max_ler_power_db"] > data["threshold_db"] + 1e-9:
-                response.failure(
-                    f"exposure limit exceeded: {data['max_ler_power_db']} dB > "
-                    f"{data['threshold_db']} dB"
-                )
+            results = data["results"] if kind == "batch" else [data]
+            problem = _problem(results, BATCH_USERS if kind == "batch" else 1)
+            if problem:
+                response.failure(problem)
             else:
                 response.success()
 
     @task
     def precoder(self) -> None:
-        """POST /precoder (DoSP), or now and then /precoder/rzf."""
-        if random.random() < RZF_SHARE:
-            self._post("/precoder/rzf", "POST /precoder/rzf")
-        else:
-            self._post("/precoder", "POST /precoder")
+        """POST one request, its endpoint drawn from the mix (mostly POST /precoder, DoSP)."""
+        self._post(random.choices(list(MIX), weights=list(MIX.values()))[0])
+
+
+def _problem(results: list[dict], expected: int) -> str:
+    """Return what is wrong with the precoders of an answer ('' if nothing)."""
+    if len(results) != expected:
+        return f"{len(results)} results, expected {expected}"
+    for data in results:
+        if len(data["weights"]["re"]) != data["elements"]:
+            return "weights of the wrong size"
+        if data["max_ler_power_db"] > data["threshold_db"] + 1e-9:
+            return (
+                f"exposure limit exceeded: {data['max_ler_power_db']} dB > "
+                f"{data['threshold_db']} dB"
+            )
+    return ""
 
 
 @events.quitting.add_listener
