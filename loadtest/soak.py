@@ -15,7 +15,9 @@ times a second at a phase of its own, on a mix of endpoints
 some RZF, a little ``optimal``, whose solves take a core for seconds).
 
 It prints, per endpoint: requests, failures, req/s, p50 and p99 (locust's,
-whole milliseconds); the p99 of ``POST /precoder`` against the 25 ms target;
+whole milliseconds); the p99 of ``POST /precoder`` against the 25 ms target,
+and the bucket of the server's own latency histogram that holds its p99
+(the time inside the app, without locust's share of the 2 cores);
 the RSS of each worker (and heavy-solver process) after startup, after the
 warm-up (the first sixth of the run) and at the end; the CPU the server
 used; the load average. Memory is called stable when no worker grew by more
@@ -30,6 +32,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -39,6 +42,7 @@ from contextlib import suppress
 from dataclasses import dataclass
 from pathlib import Path
 
+import httpx
 import psutil
 
 from bench._common import PAPER_CONFIG
@@ -90,6 +94,26 @@ def read_failures(prefix: Path) -> list[str]:
             for row in csv.DictReader(handle)
         ]
     return []
+
+
+def server_p99_bound_ms(metrics_text: str, route: str) -> float | None:
+    """Return the histogram bucket holding the p99 of ``POST route`` in the server, in ms.
+
+    From ``precoder_http_request_duration_seconds`` (time inside the app, all
+    workers, 200 answers): the smallest bucket bound that 99 % of requests
+    stay under; None if there were none.
+    """
+    pattern = (
+        r'^precoder_http_request_duration_seconds_bucket\{le="([^"]+)",method="POST",'
+        rf'route="{re.escape(route)}",status="200"\}} (\S+)$'
+    )
+    buckets = sorted(
+        (float(le), float(count)) for le, count in re.findall(pattern, metrics_text, re.MULTILINE)
+    )
+    if not buckets or buckets[-1][1] == 0:
+        return None
+    total = buckets[-1][1]
+    return next(le * 1e3 for le, count in buckets if count >= 0.99 * total)
 
 
 def server_processes(server: ServerProcess) -> tuple[list[psutil.Process], list[psutil.Process]]:
@@ -231,6 +255,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{args.minutes:g} min after spawning ...", flush=True)  # fmt: skip
             code, locust_cpu = run_locust(server.url, args, prefix)
             ended = time.monotonic()
+            metrics_text = httpx.get(f"{server.url}/metrics", timeout=60).text
             workers_end, heavy_end = server_processes(server)
             cpu_used = cpu_seconds(workers_end + heavy_end) - cpu_start
             at_end = rss.take()
@@ -254,6 +279,13 @@ def main(argv: list[str] | None = None) -> int:
         f"{'met' if p99_ok else 'MISSED'}"
         if precoder is not None
         else "no POST /precoder request was made"
+    )
+    bound = server_p99_bound_ms(metrics_text, "/precoder")
+    lines.append(
+        f"p99 of POST /precoder inside the server (all of the run, histogram bucket): "
+        f"<= {bound:g} ms"
+        if bound is not None
+        else "no server-side figure"
     )
     real_time_failures = sum(by_name[n].failures for n in REAL_TIME if n in by_name)
     lines.append(f"failures on the real-time path: {real_time_failures}")

@@ -30,6 +30,7 @@ import asyncio
 import dataclasses
 import multiprocessing
 import multiprocessing.pool
+import os
 import threading
 import time
 from collections import OrderedDict
@@ -47,6 +48,8 @@ from service.errors import SolverBusy, SolverFailed, SolverTimeout
 
 _BASES_KEPT = 2
 _WATCH_S = 0.25
+HEAVY_NICENESS = 10
+"""How much lower than the server's the solver processes' CPU priority is (``os.nice``)."""
 """How often a waiting request checks that its solver process is still alive, seconds."""
 
 
@@ -90,6 +93,7 @@ def _init_worker(blas_threads: int) -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(blas_threads)
+    os.nice(HEAVY_NICENESS)
 
 
 def _worker_basis(job: HeavyJob) -> LerBasis:
