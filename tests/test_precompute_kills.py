@@ -32,7 +32,6 @@ from pathlib import Path
 
 import pytest
 import redis
-import yaml
 
 from nearfield.basis import LerBasis
 from precoder.config import load_config, resolve_lers
@@ -46,22 +45,19 @@ from tests.store_contract import assert_same_bits
 KILLS_PER_STORE = 14
 ANYWHERE_EVERY = 5  # every 5th kill lands anywhere in the run, not only in the write
 
-MEDIUM = {
-    "access_points": {
-        "ap-wall": {
-            "unit": "wavelength",
-            "array": {"kind": "ula", "elements": 256, "spacing": 0.5, "axis": "y"},
-        }
-    },
-    "lers": {
-        "room-a": {
-            "access_point": "ap-wall",
-            "regions": [{"kind": "rectangle", "x": [150, 210], "y": [-30, 30]}],
-            "sampling_step": 1.0,
-            "threshold_db": -60,
-        }
-    },
-}
+MEDIUM = """\
+access_points:
+  ap-wall:
+    unit: wavelength
+    array: {kind: ula, elements: 256, spacing: 0.5, axis: y}
+lers:
+  room-a:
+    access_point: ap-wall
+    regions:
+      - {kind: rectangle, x: [150, 210], y: [-30, 30]}
+    sampling_step: 1.0
+    threshold_db: -60
+"""
 
 Inspector = Callable[[str, int], str]
 """``inspect(version current before the kill, victim pid)`` -> where the kill landed."""
@@ -181,7 +177,7 @@ def assert_intact(store: BasisStore, good: StoredBasis, floor: str, url: str) ->
 def test_precompute_killed_at_random_points_leaves_a_valid_version(kill_store, tmp_path):
     url, store, inspect, scratch = kill_store
     config = tmp_path / "medium.yaml"
-    config.write_text(yaml.safe_dump(MEDIUM))
+    config.write_text(MEDIUM)
     site = resolve_lers(load_config(config))["room-a"]
 
     first = _precompute(config, url)
