@@ -2,8 +2,9 @@
 
 The real-time path must keep its latency while an exact optimum is computed,
 so heavy methods (``PRECODER_HEAVY_METHODS``, default ``optimal``) never run
-in the server process. Each of ``PRECODER_HEAVY_CONCURRENCY`` *slots* is a
-one-process ``multiprocessing`` pool (spawned on first use). A job carries
+in the server process. Each of ``PRECODER_HEAVY_CONCURRENCY`` *slots* is one
+process (spawned on first use, at niceness ``HEAVY_NICENESS`` so that it yields
+the cores to the real-time path) and a pipe to it. A job carries
 only names: the LER id, the basis version and its fingerprint, the method,
 the users (wavelengths) and ``t``; the worker process reads that version
 from the store itself (``open_store(PRECODER_STORE)``) and keeps the last
@@ -13,10 +14,14 @@ retention while still served), the job is sent again with the server's
 loaded basis in it (pickled, about 25 MB for the paper's LER): what the
 server serves, the heavy methods serve too.
 
-A slot's process that dies while solving (killed by the OOM killer or a
-signal, a crash in native code) is noticed within ``_WATCH_S``: the request
-gets 503 ``solver_failed`` at once, not the 504 of a deadline that a lost job
-would otherwise wait for, and the slot starts a fresh process on next use.
+A slot's process that dies (killed by the OOM killer or a signal, a crash in
+native code) is noticed at once (the request waits on the pipe and on the
+process' sentinel together): a request it was solving gets 503
+``solver_failed``, and the next one starts a fresh process. (A
+``multiprocessing.Pool`` was used before: it loses the job of a process
+killed mid-solve, so the request waited for its deadline, and a process
+killed while idle can die holding the pool's queue lock, which hung every
+later request and the pool's own terminate.)
 
 Limits: a request waits for a free slot and its solve within one deadline,
 ``PRECODER_HEAVY_TIMEOUT_S`` (504 past it, and the slot's process is killed
@@ -29,7 +34,8 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import multiprocessing
-import multiprocessing.pool
+import multiprocessing.connection
+import multiprocessing.process
 import os
 import threading
 import time
@@ -47,10 +53,9 @@ from service import metrics
 from service.errors import SolverBusy, SolverFailed, SolverTimeout
 
 _BASES_KEPT = 2
-_WATCH_S = 0.25
 HEAVY_NICENESS = 10
 """How much lower than the server's the solver processes' CPU priority is (``os.nice``)."""
-"""How often a waiting request checks that its solver process is still alive, seconds."""
+_KILL_GRACE_S = 10.0
 
 
 @dataclass(frozen=True)
@@ -72,7 +77,7 @@ class HeavyJob:
 
 
 class _ProcessDied(Exception):
-    """The solver process running a job exited before answering."""
+    """The solver process exited before answering a job."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,11 +94,27 @@ _worker_store: BasisStore | None = None
 _worker_bases: OrderedDict[tuple[str, str], LerBasis] = OrderedDict()
 
 
-def _init_worker(blas_threads: int) -> None:
+def _serve(conn: multiprocessing.connection.Connection, blas_threads: int) -> None:
+    """Run the jobs received on ``conn`` until it closes (the server process went away)."""
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(blas_threads)
     os.nice(HEAVY_NICENESS)
+    while True:
+        try:
+            job = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            reply: tuple[HeavyResult | None, BaseException | None] = (run_job(job), None)
+        except Exception as exc:  # the server turns it into the request's error
+            reply = (None, exc)
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # an error that does not pickle: send its text
+            conn.send((None, RuntimeError(f"{type(exc).__name__}: {exc}")))
 
 
 def _worker_basis(job: HeavyJob) -> LerBasis:
@@ -139,33 +160,64 @@ def run_job(job: HeavyJob) -> HeavyResult:
 
 
 class _Slot:
-    """One worker process, created on first use and killed on timeout."""
+    """One solver process and the pipe to it: started on first use, killed on timeout."""
 
     def __init__(self, blas_threads: int) -> None:
         self._blas_threads = blas_threads
-        self._pool: multiprocessing.pool.Pool | None = None
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._conn: multiprocessing.connection.Connection | None = None
         self._lock = threading.Lock()
 
-    def pool(self) -> multiprocessing.pool.Pool:
-        """Return the slot's one-process pool, spawning it if there is none."""
+    def _started(
+        self,
+    ) -> tuple[multiprocessing.process.BaseProcess, multiprocessing.connection.Connection]:
+        """Return the live process and its pipe, spawning a new one if there is none."""
         with self._lock:
-            if self._pool is None:
+            if self._process is None or not self._process.is_alive():
+                self._drop()
                 context = multiprocessing.get_context("spawn")
-                self._pool = context.Pool(1, _init_worker, (self._blas_threads,))
-            return self._pool
+                ours, theirs = context.Pipe()
+                process = context.Process(
+                    target=_serve, args=(theirs, self._blas_threads), daemon=True
+                )
+                process.start()
+                theirs.close()
+                self._process, self._conn = process, ours
+            assert self._conn is not None
+            return self._process, self._conn
 
-    @staticmethod
-    def processes(pool: multiprocessing.pool.Pool) -> list[multiprocessing.process.BaseProcess]:
-        """Return ``pool``'s worker processes (``Pool`` keeps them in ``_pool``, no public API)."""
-        return list(getattr(pool, "_pool", []))
+    def solve(self, job: HeavyJob) -> HeavyResult:
+        """Return the result of ``job`` from the slot's process (blocking; call it in a thread).
+
+        Raises the job's own error, or _ProcessDied if the process exits first.
+        """
+        process, conn = self._started()
+        try:
+            conn.send(job)
+            multiprocessing.connection.wait([conn, process.sentinel])
+            result, error = conn.recv()  # an answer, or EOF if the process died
+        except (EOFError, OSError):
+            process.join(_KILL_GRACE_S)
+            raise _ProcessDied(f"exit status {process.exitcode}") from None
+        if error is not None:
+            raise error
+        assert result is not None
+        return result
+
+    def _drop(self) -> None:
+        """Kill and forget the process (the caller holds the lock)."""
+        process, conn = self._process, self._conn
+        self._process = self._conn = None
+        if process is not None:
+            process.kill()
+            process.join(_KILL_GRACE_S)
+        if conn is not None:
+            conn.close()
 
     def kill(self) -> None:
-        """Terminate the process (blocking, about 0.1 s); the next use spawns a new one."""
+        """Kill the process (a solve waiting on it returns at once); the next use spawns anew."""
         with self._lock:
-            pool, self._pool = self._pool, None
-        if pool is not None:
-            pool.terminate()
-            pool.join()
+            self._drop()
 
 
 class HeavyPool:
@@ -237,16 +289,15 @@ class HeavyPool:
     ) -> HeavyResult:
         """Run ``job`` in ``slot``'s process; the slot is released whatever happens."""
         try:
-            pool = await asyncio.to_thread(slot.pool)  # spawning blocks for a moment
             async with asyncio.timeout_at(deadline):
                 try:
-                    result = await _submit(pool, job, slot.processes(pool))
+                    result = await asyncio.to_thread(slot.solve, job)
                 except StoreError:
                     if basis is None:
                         raise
                     # The store cannot give the version the server serves: send ours.
                     job = dataclasses.replace(job, basis=basis)
-                    result = await _submit(pool, job, slot.processes(pool))
+                    result = await asyncio.to_thread(slot.solve, job)
         except _ProcessDied as exc:
             await asyncio.to_thread(self._kill_and_release, slot)
             raise SolverFailed(
@@ -255,7 +306,7 @@ class HeavyPool:
             ) from None
         except TimeoutError:
             # The process would go on burning a core for nobody: kill it (a new one
-            # replaces it on next use).
+            # replaces it on next use; the waiting thread returns at once).
             await asyncio.to_thread(self._kill_and_release, slot)
             raise self._timeout(job, "solving") from None
         except asyncio.CancelledError:
@@ -282,44 +333,3 @@ class HeavyPool:
         """Terminate every worker process."""
         for slot in self._all:
             slot.kill()
-
-
-async def _submit(
-    pool: multiprocessing.pool.Pool,
-    job: HeavyJob,
-    processes: list[multiprocessing.process.BaseProcess],
-) -> HeavyResult:
-    """Return the result of ``job`` run in ``pool`` (cancelling the wait leaves it running).
-
-    Raises _ProcessDied if one of ``processes`` (the pool's) exits before the
-    answer: ``Pool`` replaces a dead process but loses its job silently.
-    """
-    loop = asyncio.get_running_loop()
-    future: asyncio.Future[HeavyResult] = loop.create_future()
-
-    def resolve(result: HeavyResult) -> None:
-        loop.call_soon_threadsafe(_settle, future, result, None)
-
-    def reject(error: BaseException) -> None:
-        loop.call_soon_threadsafe(_settle, future, None, error)
-
-    pool.apply_async(run_job, (job,), callback=resolve, error_callback=reject)
-    while True:
-        try:
-            return await asyncio.wait_for(asyncio.shield(future), _WATCH_S)
-        except TimeoutError:
-            dead = [p.exitcode for p in processes if p.exitcode is not None]
-            if dead and not future.done():
-                raise _ProcessDied(f"exit status {dead[0]}") from None
-
-
-def _settle(
-    future: asyncio.Future[HeavyResult], result: HeavyResult | None, error: BaseException | None
-) -> None:
-    if future.done():
-        return
-    if error is not None:
-        future.set_exception(error)
-    else:
-        assert result is not None
-        future.set_result(result)

@@ -9,7 +9,8 @@
   written afterwards is served.
 - A heavy-solver process SIGKILLed in the middle of an ``optimal`` solve: that
   request gets 503 ``solver_failed`` within a second (not the 504 of the
-  deadline it would otherwise wait for), the next one is solved by a new process.
+  deadline it would otherwise wait for), the next one is solved by a new
+  process; SIGKILLed while idle: the next solve just takes a new process.
 - One uvicorn worker of ``--workers 2`` SIGKILLed under load, then the other:
   the service keeps answering (the listening socket is shared, so new
   connections go to the live worker), uvicorn starts a replacement within
@@ -283,31 +284,55 @@ def test_a_worker_killed_under_load_costs_at_most_its_connections(paper_file_sto
     assert {r.version for r in requests} == {version}
 
 
-def test_a_heavy_solver_process_killed_mid_solve_fails_that_request_at_once(paper_file_store):
-    with ServerProcess(PAPER_CONFIG, paper_file_store) as server:
-        assert server.process is not None
-        supervisor = psutil.Process(server.process.pid)
-        warm = httpx.post(f"{server.url}/precoder/optimal", json=PAPER_BODY, timeout=120)
+def solver_processes(server: ServerProcess) -> list[psutil.Process]:
+    """Return the heavy-solver processes of a one-worker server (its spawned children)."""
+    assert server.process is not None
+    children = psutil.Process(server.process.pid).children()
+    return [p for p in children if "spawn_main" in " ".join(p.cmdline())]
+
+
+def _dead(process: psutil.Process) -> bool:
+    """Return whether ``process`` is gone or a zombie (dead, not yet reaped by its parent)."""
+    try:
+        return process.status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def test_a_heavy_solver_process_killed_mid_solve_or_idle(paper_file_store):
+    with (
+        ServerProcess(PAPER_CONFIG, paper_file_store) as server,
+        httpx.Client(base_url=server.url, timeout=120) as client,
+    ):
+        warm = client.post("/precoder/optimal", json=PAPER_BODY)
         assert warm.status_code == 200, warm.text
-        solvers = [
-            p for p in supervisor.children() if "spawn_main" in " ".join(p.cmdline())
-        ]  # the heavy-solver process (one slot; this server has no worker processes)
-        assert len(solvers) == 1
-        with httpx.Client(base_url=server.url, timeout=120) as client:
-            started = time.monotonic()
-            killer = threading.Timer(0.3, solvers[0].send_signal, (signal.SIGKILL,))
-            killer.start()
-            response = client.post("/precoder/optimal", json=PAPER_BODY)
-            took = time.monotonic() - started
-            killer.join()
-            assert response.status_code == 503, response.text
-            assert response.json()["error"]["code"] == "solver_failed"
-            assert "died while solving" in response.json()["error"]["message"]
-            assert client.post("/precoder", json=PAPER_BODY).status_code == 200
-            again = client.post("/precoder/optimal", json=PAPER_BODY)
-            assert again.status_code == 200, again.text  # a new process took it
+        (solver,) = solver_processes(server)  # one slot
+
+        started = time.monotonic()
+        killer = threading.Timer(0.3, solver.send_signal, (signal.SIGKILL,))
+        killer.start()
+        response = client.post("/precoder/optimal", json=PAPER_BODY)
+        mid_solve = time.monotonic() - started
+        killer.join()
+        assert response.status_code == 503, response.text
+        assert response.json()["error"]["code"] == "solver_failed"
+        assert "died while solving" in response.json()["error"]["message"]
+        assert client.post("/precoder", json=PAPER_BODY).status_code == 200
+        again = client.post("/precoder/optimal", json=PAPER_BODY)
+        assert again.status_code == 200, again.text  # a new process took it
+
+        # Killed while idle (the OOM killer's favourite: it holds a basis): the next solve
+        # is simply run by a new process.
+        (solver,) = solver_processes(server)
+        solver.send_signal(signal.SIGKILL)
+        wait_for(lambda: _dead(solver), what="the idle solver process to die")
+        started = time.monotonic()
+        after_idle = client.post("/precoder/optimal", json=PAPER_BODY)
+        idle_took = time.monotonic() - started
+        assert after_idle.status_code == 200, after_idle.text
     print(
-        f"\nheavy-solver process SIGKILLed 0.3 s into a solve: 503 solver_failed {took:.2f} s "
-        f"after the request (not the 60 s deadline); the next optimal request answered 200"
+        f"\nheavy-solver process SIGKILLed 0.3 s into a solve: 503 solver_failed {mid_solve:.2f} s "
+        f"after the request (not the 60 s deadline), the next optimal request answered 200; "
+        f"killed while idle: the next one answered 200 in {idle_took:.1f} s (a new process)"
     )
-    assert took < 10
+    assert mid_solve < 10
