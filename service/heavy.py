@@ -56,6 +56,7 @@ _BASES_KEPT = 2
 HEAVY_NICENESS = 10
 """How much lower than the server's the solver processes' CPU priority is (``os.nice``)."""
 _KILL_GRACE_S = 10.0
+"""How long to wait for a killed solver process to be reaped, seconds."""
 
 
 @dataclass(frozen=True)
