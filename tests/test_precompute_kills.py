@@ -105,7 +105,7 @@ def kill_store(request, tmp_path) -> Iterator[tuple[str, BasisStore, Inspector, 
     with shared_redis_prefix("test-kills") as (url, client):
         store = open_store(url)
         assert isinstance(store, RedisStore)
-        scratch = open_store(url.replace("?prefix=", "?prefix=scratch-"))
+        scratch = open_store(f"{url}-scratch")  # under the same prefix: deleted with it
         yield url, store, _redis_inspector(store, client), scratch
         store.close()
         scratch.close()
