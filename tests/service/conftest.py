@@ -76,7 +76,7 @@ def redis_prefix(redis_client: redis.Redis) -> Iterator[str]:
     """A key prefix of this session's own; every key under it is deleted at the end."""
     prefix = f"test-service-{secrets.token_hex(4)}"
     yield prefix
-    keys = list(redis_client.scan_iter(match=f"{prefix}:*", count=1000))
+    keys = list(redis_client.scan_iter(match=f"{prefix}*", count=1000))  # -paper too
     if keys:
         redis_client.delete(*keys)
 
