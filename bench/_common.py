@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nearfield.basis import LerBasis, build_basis
 from precoder.config import LerSite, load_config, resolve_lers
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,6 +20,18 @@ PAPER_USER_WL = (2200.0, -200.0)
 def paper_site() -> LerSite:
     """Return the paper's LER ``room-a`` from config/paper.yaml."""
     return resolve_lers(load_config(PAPER_CONFIG))["room-a"]
+
+
+def paper_basis() -> tuple[LerSite, LerBasis]:
+    """Return the paper's LER and its basis (default builder), printing how long the build took."""
+    site = paper_site()
+    start = time.perf_counter()
+    basis = build_basis(site.array.positions_wl, site.points_wl)
+    print(
+        f"basis built in {time.perf_counter() - start:.2f} s: N={basis.n_elements}, "
+        f"Q={basis.n_samples}, rank={basis.rank}, tail residual {basis.residual:.2e}"
+    )
+    return site, basis
 
 
 def user_positions(

@@ -17,8 +17,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench._common import paper_site, user_positions
-from nearfield.basis import build_basis
+from bench._common import paper_basis, user_positions
 from nearfield.solvers import solve, solve_many
 from nearfield.steering import steering_matrix
 
@@ -30,8 +29,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="BLAS threads")
     args = parser.parse_args(argv)
-    site = paper_site()
-    basis = build_basis(site.array.positions_wl, site.points_wl)
+    site, basis = paper_basis()
     users = user_positions(site, args.users, seed=1)
     t = site.threshold_linear
     elements = site.array.positions_wl

@@ -17,13 +17,12 @@ check of ``max_q |w^H a_q|^2`` over the full steering matrix for comparison.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_USER_WL, paper_site, time_each, user_positions
-from nearfield.basis import LerBasis, build_basis
+from bench._common import PAPER_USER_WL, paper_basis, time_each, user_positions
+from nearfield.basis import LerBasis
 from nearfield.solvers import dosp, solve
 from nearfield.solvers.base import finalize
 from nearfield.steering import steering_matrix, steering_vector
@@ -58,13 +57,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="BLAS threads (the service uses 1)")
     args = parser.parse_args()
 
-    site = paper_site()
-    start = time.perf_counter()
-    basis = build_basis(site.array.positions_wl, site.points_wl)
-    print(
-        f"basis built in {time.perf_counter() - start:.2f} s: N={basis.n_elements}, "
-        f"Q={basis.n_samples}, rank={basis.rank}"
-    )
+    site, basis = paper_basis()
     t = site.threshold_linear
     elements = site.array.positions_wl
     users = user_positions(site, args.users)

@@ -35,7 +35,7 @@ from matplotlib.patches import Rectangle as RectanglePatch
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
-from bench._common import PAPER_USER_WL, ROOT, paper_site
+from bench._common import PAPER_USER_WL, ROOT, paper_basis
 from nearfield.basis import LerBasis, build_basis
 from nearfield.geometry import Rectangle
 from nearfield.pattern import max_power_on_grid, power_map
@@ -289,10 +289,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    site = paper_site()
-    start = time.perf_counter()
-    basis = build_basis(site.array.positions_wl, site.points_wl)
-    print(f"basis: rank {basis.rank}, built in {time.perf_counter() - start:.1f} s")
+    site, basis = paper_basis()
     thresholds = [float(t) for t in args.thresholds]
     jobs: dict[int, Callable[[], str | tuple[str, str]]] = {
         2: lambda: fig2_singular_values(site, basis, args.out),

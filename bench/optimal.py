@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_USER_WL, paper_site
-from nearfield.basis import LerBasis, build_basis
+from bench._common import PAPER_USER_WL, paper_basis
+from nearfield.basis import LerBasis
 from nearfield.solvers import optimal
 from nearfield.solvers.base import Solution, finalize
 from nearfield.steering import steering_vector
@@ -92,13 +92,7 @@ def main() -> None:
     )
     args = parser.parse_args()
 
-    site = paper_site()
-    start = time.perf_counter()
-    basis = build_basis(site.array.positions_wl, site.points_wl)
-    print(
-        f"basis built in {time.perf_counter() - start:.2f} s: N={basis.n_elements}, "
-        f"Q={basis.n_samples}, rank={basis.rank}, tail residual {basis.residual:.2e}"
-    )
+    site, basis = paper_basis()
     t = site.threshold_linear
     a_us = steering_vector(site.array.positions_wl, PAPER_USER_WL)
     print(
