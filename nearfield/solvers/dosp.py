@@ -300,7 +300,9 @@ def decreasing_search_batch(
     tail_bound = np.zeros((r + 1, n_blocks, n_users))
     if r:
         terms = np.abs(c_conj)[:, None, :] * (basis.block_row_max * _BOUND_SLACK)[:, :, None]
-        np.cumsum(terms[::-1], axis=0, out=tail_bound[r - 1 :: -1])
+        # Row by row: numpy's cumsum along axis 0 of this (r, G, U) array is ~6x slower.
+        for j in range(r - 1, -1, -1):
+            np.add(tail_bound[j + 1], terms[j], out=tail_bound[j])
     evaluated_at = np.full((n_blocks, n_users), r, dtype=np.intp)
     exact_max = np.zeros((n_blocks, n_users))
     # Running amplitudes of block g: rows of amplitudes[g], user u at row slot[g][u] (-1: none).
