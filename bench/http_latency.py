@@ -11,7 +11,9 @@ connection (``http.client``: the client's own overhead stays small):
    JSON answer read in full; 1000 weights, about 40 kB) -> p50, p99;
 2. sequential ``GET /healthz`` round trips on the same server -> p50, and the
    ratio of the two p50s;
-3. the same ``POST /precoder`` while ``--optimal-clients`` threads keep
+3. ``POST /precoder/batch`` of ``--batch-users`` users (400), JSON and binary
+   answers -> round trip per user (issue 5: well under 0.25 ms);
+4. the same ``POST /precoder`` while ``--optimal-clients`` threads keep
    ``POST /precoder/optimal`` busy (each optimal solve takes seconds in the
    heavy-solver process) -> p99. If the server answers 501 (no ``optimal``
    solver registered), this is said and the step measures nothing more.
@@ -42,6 +44,7 @@ from service.launch import ServerProcess
 TARGET_P50_MS = 2.0
 TARGET_P99_MS = 10.0
 TARGET_RATIO = 4.0
+TARGET_BATCH_MS_PER_USER = 0.25
 
 
 class Client:
@@ -125,6 +128,27 @@ def optimal_load(url: str, ler_id: str, stop: threading.Event, outcome: dict[str
             return
 
 
+def measure_batch(client: Client, ler_id: str, users: int, repeats: int) -> dict[str, float]:
+    """Return the median round trip per user of POST /precoder/batch, by answer format (ms)."""
+    body = orjson.dumps({"ler_id": ler_id, "users": user_positions(paper_site(), users).tolist()})
+    out = {}
+    for accept in ("application/json", "application/octet-stream"):
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            client.conn.request(
+                "POST", "/precoder/batch", body=body,
+                headers={"Content-Type": "application/json", "Accept": accept},
+            )  # fmt: skip
+            response = client.conn.getresponse()
+            data = response.read()
+            times.append(time.perf_counter() - start)
+            if response.status != 200:
+                raise RuntimeError(f"POST /precoder/batch: {response.status} {data[:300]!r}")
+        out[accept] = float(np.median(times)) * 1e3 / users
+    return out
+
+
 def run(url: str, args: argparse.Namespace) -> int:
     """Measure against the server at ``url``; return 0 if every target was met."""
     client = Client(url)
@@ -143,6 +167,14 @@ def run(url: str, args: argparse.Namespace) -> int:
           f"(targets {TARGET_P50_MS} / {TARGET_P99_MS} ms)")  # fmt: skip
     print(f"GET /healthz, sequential, n={len(health)}:   p50 {h50:.3f} ms, p99 {h99:.3f} ms")
     print(f"p50 ratio /precoder : /healthz = {ratio:.2f} (target <= {TARGET_RATIO})")
+
+    if args.batch_users:
+        per_user = measure_batch(client, args.ler, args.batch_users, repeats=7)
+        for accept, ms in per_user.items():
+            print(f"POST /precoder/batch of {args.batch_users} users, {accept} answer: "
+                  f"{ms:.3f} ms per user, round trip (median of 7; target "
+                  f"< {TARGET_BATCH_MS_PER_USER})")  # fmt: skip
+        ok = ok and min(per_user.values()) < TARGET_BATCH_MS_PER_USER
 
     stop = threading.Event()
     outcome: dict[str, list] = {"status": [], "compute_ms": []}
@@ -182,6 +214,9 @@ def main() -> int:
     parser.add_argument("--ler", default="room-a", help="LER id")
     parser.add_argument("--requests", type=int, default=2000, help="round trips per measure")
     parser.add_argument("--warmup", type=int, default=200, help="round trips before measuring")
+    parser.add_argument(
+        "--batch-users", type=int, default=400, help="users of the batch measure (0: skip it)"
+    )
     parser.add_argument("--optimal-clients", type=int, default=1, help="concurrent optimal loops")
     parser.add_argument(
         "--optimal-seconds", type=float, default=20.0, help="how long /precoder is measured "
