@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from nearfield.basis import LerBasis, build_basis
+from nearfield.geometry import ArrayGeometry
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite, load_config, resolve_lers
 
@@ -15,6 +16,13 @@ ROOT = Path(__file__).resolve().parents[1]
 PAPER_CONFIG = ROOT / "config" / "paper.yaml"
 PAPER_USER_WL = (2200.0, -200.0)
 PAPER_T = 1e-8  # -80 dB
+
+
+def random_array(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Return N element positions (wavelengths): a half-wavelength ULA or, as often, random ones."""
+    if rng.random() < 0.5:
+        return ArrayGeometry.ula(n, 0.5, "y").positions_wl
+    return np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-n / 4, n / 4, n)])
 
 
 @pytest.fixture(scope="session")

@@ -11,6 +11,7 @@ from nearfield.basis import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, solve
 from nearfield.steering import steering_matrix, steering_vector
+from tests.conftest import random_array
 
 TIE_MARGIN = 1e-6
 
@@ -40,10 +41,7 @@ def brute_force(B, A, a_us, t):
 def random_case(seed):
     rng = np.random.default_rng(seed)
     n = int(rng.integers(12, 64))
-    if rng.random() < 0.5:
-        elements = ArrayGeometry.ula(n, 0.5, "y").positions_wl
-    else:
-        elements = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-n / 4, n / 4, n)])
+    elements = random_array(rng, n)
     side = rng.uniform(5, 25)
     x0 = rng.uniform(10, 60)
     y0 = rng.uniform(-30, 10)

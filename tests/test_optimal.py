@@ -17,7 +17,7 @@ from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import optimal, solve
 from nearfield.solvers.base import finalize
 from nearfield.steering import steering_matrix, steering_vector
-from tests.conftest import PAPER_USER_WL
+from tests.conftest import PAPER_USER_WL, random_array
 
 POWER_RTOL = 1e-6
 WEIGHTS_ATOL = 1e-4
@@ -79,10 +79,7 @@ def small_case(seed: int):
     """Return ``(elements, points, user, t)``: N in 16..40, Q in 49..289, random geometry."""
     rng = np.random.default_rng(seed)
     n = int(rng.integers(16, 41))
-    if rng.random() < 0.5:
-        elements = ArrayGeometry.ula(n, 0.5, "y").positions_wl
-    else:
-        elements = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-n / 4, n / 4, n)])
+    elements = random_array(rng, n)
     nx, ny = (int(k) for k in rng.integers(7, 18, size=2))
     step = rng.uniform(0.5, 1.5)
     x0, y0 = rng.uniform(8, 40), rng.uniform(-20, 10)
