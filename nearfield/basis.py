@@ -121,6 +121,7 @@ class LerBasis:
     method: str
     S_blocks: NDArray[np.complex128] = field(init=False, repr=False)
     block_row_max: NDArray[np.float64] = field(init=False, repr=False)
+    B_conj: NDArray[np.complex128] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         n, r = self.B.shape
@@ -148,10 +149,15 @@ class LerBasis:
         padded[:, :q] = S
         S_blocks = np.ascontiguousarray(padded.reshape(r, n_blocks, width).transpose(1, 0, 2))
         block_row_max = np.abs(S_blocks).max(axis=2).T.copy()
-        for arr in (S_blocks, block_row_max):
+        # conj(B), for the batched products ``rows @ conj(B)`` (= (B^H a_u)^T for the
+        # users' rows a_u): conjugating the small basis once spares conjugating every
+        # batch of steering vectors or weights (a U x N copy).
+        B_conj = np.conj(B)
+        for arr in (S_blocks, block_row_max, B_conj):
             arr.setflags(write=False)
         object.__setattr__(self, "S_blocks", S_blocks)
         object.__setattr__(self, "block_row_max", block_row_max)
+        object.__setattr__(self, "B_conj", B_conj)
 
     @property
     def n_elements(self) -> int:

@@ -7,30 +7,17 @@ towards ``r`` (``w = a(r)``) gives ``P(r) = |w^H a(r)|^2 = 1`` (0 dB).
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-from functools import cache
+from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
+
+from nearfield.parallel import default_threads, executor
 
 _CHUNK_POINTS = 256
 """Points per chunk: keeps each chunk's temporaries in cache (about 4x faster than one pass)."""
 _PARALLEL_MIN_CHUNKS = 2
 """Below this many chunks, threads cost more than they save."""
-
-
-@cache
-def _executor(threads: int) -> ThreadPoolExecutor:
-    return ThreadPoolExecutor(max_workers=threads, thread_name_prefix="steering")
-
-
-def default_threads() -> int:
-    """Return the threads :func:`steering_matrix` uses by default: the usable cores."""
-    try:
-        return max(len(os.sched_getaffinity(0)), 1)
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(os.cpu_count() or 1, 1)
 
 
 def distances_wl(elements_wl: NDArray[np.float64], points_wl: ArrayLike) -> NDArray[np.float64]:
@@ -44,12 +31,37 @@ def distances_wl(elements_wl: NDArray[np.float64], points_wl: ArrayLike) -> NDAr
     return np.sqrt(dx, out=dx)
 
 
-def _phase_fraction(elements_wl: NDArray[np.float64], points_wl: NDArray[np.float64]) -> NDArray:
-    """Return ``-2*pi*(d - round(d))`` for the distances ``d``, shape ``(N, P)``, float64."""
-    frac = distances_wl(elements_wl, points_wl)
+def _phase_fraction(
+    elements_wl: NDArray[np.float64], points_wl: NDArray[np.float64], points_first: bool = False
+) -> NDArray[np.float64]:
+    """Return ``-2*pi*(d - round(d))`` for the distances ``d``, float64.
+
+    Shape ``(N, P)``, or ``(P, N)`` with ``points_first`` (the same values, bit
+    for bit: every entry is computed by the same operations).
+    """
+    if points_first:
+        dx = points_wl[:, 0, None] - elements_wl[None, :, 0]
+        dy = points_wl[:, 1, None] - elements_wl[None, :, 1]
+        dx *= dx
+        dy *= dy
+        dx += dy
+        frac = np.sqrt(dx, out=dx)
+    else:
+        frac = distances_wl(elements_wl, points_wl)
     frac -= np.rint(frac)
     frac *= -2.0 * np.pi
     return frac
+
+
+def _unit_phasors(phase: NDArray[np.floating], out: NDArray[np.complexfloating]) -> None:
+    """Write ``exp(1j * phase)`` into ``out`` as ``cos`` and ``sin`` of the real phase.
+
+    Twice as fast as ``np.exp(1j * phase)`` (no complex temporary, no complex
+    exponential), and equal to it bit for bit on the phases tried (the same
+    libm cosine and sine).
+    """
+    np.cos(phase, out=out.real)
+    np.sin(phase, out=out.imag)
 
 
 def steering_matrix(
@@ -57,6 +69,7 @@ def steering_matrix(
     points_wl: ArrayLike,
     dtype: type[np.complexfloating] = np.complex128,
     threads: int | None = None,
+    order: Literal["C", "F"] = "C",
 ) -> NDArray[np.complexfloating]:
     """Return the steering vectors of ``points_wl`` as the columns of an ``(N, P)`` matrix.
 
@@ -73,6 +86,11 @@ def steering_matrix(
         in its ufuncs: 2 threads make the paper's A 1.9x faster). Default
         :func:`default_threads`; a server running one process per core passes 1.
         The result does not depend on it.
+    order : {"C", "F"}
+        Memory layout of the result, the values being the same: "C" (rows
+        contiguous) suits products with the sample points (``w^H A``); "F"
+        keeps each steering vector contiguous, as the batched solvers want
+        (``A.T`` is then a C-ordered ``(P, N)`` array, no copy).
 
     Notes
     -----
@@ -84,25 +102,29 @@ def steering_matrix(
     """
     if dtype not in (np.complex128, np.complex64):
         raise ValueError(f"dtype must be numpy.complex128 or numpy.complex64, got {dtype!r}")
+    if order not in ("C", "F"):
+        raise ValueError(f"order must be 'C' or 'F', got {order!r}")
     pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
     n_elements = elements_wl.shape[0]
-    out = np.empty((n_elements, pts.shape[0]), dtype=dtype)
+    rows = order == "F"  # fill the (P, N) C-ordered array whose transpose is returned
+    shape = (pts.shape[0], n_elements) if rows else (n_elements, pts.shape[0])
+    buffer = np.empty(shape, dtype=dtype)
+    out = buffer.T if rows else buffer
 
     def fill(start: int) -> None:
         stop = min(start + _CHUNK_POINTS, pts.shape[0])
-        phase = _phase_fraction(elements_wl, pts[start:stop])
-        if dtype == np.complex64:
-            phase32 = phase.astype(np.float32)
-            block = out[:, start:stop]
-            np.cos(phase32, out=block.real)
-            np.sin(phase32, out=block.imag)
+        if rows:
+            block = buffer[start:stop]
+            phase = _phase_fraction(elements_wl, pts[start:stop], points_first=True)
         else:
-            out[:, start:stop] = np.exp(1j * phase)
+            block = buffer[:, start:stop]
+            phase = _phase_fraction(elements_wl, pts[start:stop])
+        _unit_phasors(phase.astype(np.float32) if dtype == np.complex64 else phase, block)
 
     starts = range(0, pts.shape[0], _CHUNK_POINTS)
     workers = min(default_threads() if threads is None else max(int(threads), 1), len(starts))
     if workers > 1 and len(starts) >= _PARALLEL_MIN_CHUNKS:
-        list(_executor(workers).map(fill, starts))
+        list(executor(workers).map(fill, starts))
     else:
         for start in starts:
             fill(start)
@@ -118,6 +140,7 @@ def steering_vector(
     Bit for bit the column :func:`steering_matrix` gives for the same position.
     """
     phase = _phase_fraction(elements_wl, np.asarray(point_wl, dtype=np.float64).reshape(1, 2))
-    out = np.exp(1j * phase[:, 0])
+    out = np.empty(elements_wl.shape[0], dtype=np.complex128)
+    _unit_phasors(phase[:, 0], out)
     out *= 1.0 / np.sqrt(elements_wl.shape[0])
     return out

@@ -40,6 +40,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 from nearfield.basis import LerBasis
+from nearfield.solvers import prepare
 from precoder.config import LerSite
 from precoder.store.base import (
     BasisStore,
@@ -226,6 +227,7 @@ class BasisCache:
         ):
             self._set(ler_id, LerState("stale", message=_stale_message(site, stored.info)))
             return
+        prepare(basis)  # the solvers' per-basis caches, built here rather than by a request
         self._set(ler_id, LerState("ready", ServedBasis(site, stored.info, basis)))
 
     def _run(self) -> None:

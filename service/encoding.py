@@ -167,11 +167,16 @@ def batch_binary(summary: Mapping[str, Any], results: list[Computed]) -> Respons
         {**summary, "elements": n, "results": described}, option=orjson.OPT_SERIALIZE_NUMPY
     )
     meta += b" " * (-(8 + len(meta)) % 16)
-    weights = np.empty((len(results), n), dtype="<c16")
+    # One buffer, written in place: the weights are copied once, straight into the body.
+    body = bytearray(8 + len(meta) + 16 * n * len(results))
+    body[:8] = len(meta).to_bytes(8, "little")
+    body[8 : 8 + len(meta)] = meta
+    weights = np.frombuffer(body, dtype="<c16", offset=8 + len(meta)).reshape(len(results), n)
     for row, result in zip(weights, results, strict=True):
         row[:] = result.precoder.weights
-    body = len(meta).to_bytes(8, "little") + meta + weights.tobytes()
-    return Response(body, media_type=OCTET_STREAM, headers={"X-Precoder-Format": "batch-v1"})
+    return Response(
+        memoryview(body), media_type=OCTET_STREAM, headers={"X-Precoder-Format": "batch-v1"}
+    )
 
 
 def npy_response(array: np.ndarray, filename: str) -> Response:

@@ -176,38 +176,45 @@ class Engine:
 
     # --- computing ---------------------------------------------------------------------
 
-    def _finish(self, plan: _Plan, precoder: Precoder, user_wl: np.ndarray, ms: float) -> Computed:
-        figures = (precoder.user_power, precoder.max_ler_power, precoder.scale)
-        if not all(math.isfinite(v) for v in figures):
-            raise PositionNotComputable(
-                f"no finite precoder for user position {tuple(user_wl.tolist())} (wavelengths)"
-            )
-        warnings = precoder.warnings
+    def _finish(self, plan: _Plan, precoders: Sequence[Precoder], ms: float) -> list[Computed]:
+        """Return the results of ``precoders`` (one per user of the plan, in order)."""
         site = plan.served.site
-        if bool(site.region.contains(user_wl.reshape(1, 2))[0]):
-            warnings = (
-                f"the user is inside LER {site.ler_id!r}: the power it can receive is limited "
-                f"by the threshold",
-                *warnings,
-            )
-        return Computed(precoder, plan.served, plan.threshold_db, ms, warnings)
+        inside = site.region.contains(plan.users_wl)
+        results = []
+        for precoder, user_wl, is_inside in zip(precoders, plan.users_wl, inside, strict=True):
+            figures = (precoder.user_power, precoder.max_ler_power, precoder.scale)
+            if not all(math.isfinite(v) for v in figures):
+                raise PositionNotComputable(
+                    f"no finite precoder for user position {tuple(user_wl.tolist())} (wavelengths)"
+                )
+            warnings = precoder.warnings
+            if is_inside:
+                warnings = (
+                    f"the user is inside LER {site.ler_id!r}: the power it can receive is "
+                    f"limited by the threshold",
+                    *warnings,
+                )
+            results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings))
+        return results
 
     def _solve_inline(self, plan: _Plan) -> list[Computed]:
-        """Run a real-time method in the calling thread; return the results in user order."""
+        """Run a real-time method in the calling thread; return the results in user order.
+
+        A batch shares its users among ``batch_threads`` threads (steering
+        vectors, solve and certificate), each with the process's BLAS threads.
+        """
         basis = plan.served.basis
         start = time.perf_counter()
         if plan.users_wl.shape[0] == 1:
             a_us = steering_vector(basis.elements_wl, plan.users_wl[0])
             precoders = [solve(plan.method, basis, a_us, plan.t_linear)]
         else:
-            a_users = steering_matrix(
-                basis.elements_wl, plan.users_wl, threads=self.settings.blas_threads
-            )
-            precoders = solve_many(plan.method, basis, a_users, plan.t_linear)
+            threads = self.settings.batch_thread_count
+            a_users = steering_matrix(basis.elements_wl, plan.users_wl, threads=threads, order="F")
+            precoders = solve_many(plan.method, basis, a_users, plan.t_linear, threads=threads)
         elapsed = time.perf_counter() - start
         metrics.SOLVER_SECONDS.labels(plan.method).observe(elapsed)
-        ms = elapsed * 1e3 / len(precoders)
-        return [self._finish(plan, p, u, ms) for p, u in zip(precoders, plan.users_wl, strict=True)]
+        return self._finish(plan, precoders, elapsed * 1e3 / len(precoders))
 
     async def _solve_heavy(self, plan: _Plan) -> list[Computed]:
         """Run a heavy method in the process pool; return the results in user order."""
@@ -223,11 +230,7 @@ class Engine:
         )
         result = await self.heavy.run(job, served.basis)
         metrics.SOLVER_SECONDS.labels(plan.method).observe(result.compute_ms / 1e3)
-        ms = result.compute_ms / len(result.precoders)
-        return [
-            self._finish(plan, p, u, ms)
-            for p, u in zip(result.precoders, plan.users_wl, strict=True)
-        ]
+        return self._finish(plan, result.precoders, result.compute_ms / len(result.precoders))
 
     async def _run(self, plan: _Plan) -> list[Computed]:
         if plan.method in self.heavy_methods:

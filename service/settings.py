@@ -14,6 +14,8 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from nearfield.parallel import default_threads
+
 DEFAULT_STORE = ".precoder-store"
 
 
@@ -71,8 +73,21 @@ class Settings(BaseSettings):
         description="numerics threads per process: BLAS (threadpoolctl) and batch steering "
         "vectors; 1 suits one worker per core, a single worker may use the cores",
     )
+    batch_threads: int | None = Field(
+        None,
+        ge=1,
+        description="threads sharing the users of one POST /precoder/batch (steering vectors, "
+        "solve, certificate); default: the usable cores divided by the workers, at least 1",
+    )
     access_log: bool = Field(False, description="uvicorn access log (costs ~0.1 ms a request)")
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    @property
+    def batch_thread_count(self) -> int:
+        """Return the threads of one batch: ``batch_threads``, or the cores per worker."""
+        if self.batch_threads is not None:
+            return self.batch_threads
+        return max(default_threads() // self.workers, 1)
 
     @property
     def api_key_set(self) -> frozenset[str]:

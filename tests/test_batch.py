@@ -39,15 +39,16 @@ def grid_users(region, count, seed):
     return np.column_stack([rng.uniform(2, 120, count), rng.uniform(-70, 70, count)])
 
 
-@pytest.mark.parametrize("threshold_db", [-90.0, -60.0, -30.0, -5.0])
-def test_batched_dosp_equals_one_by_one(scene, threshold_db):
+@pytest.mark.parametrize(
+    ("threshold_db", "threads"), [(-90.0, 1), (-60.0, 3), (-30.0, 1), (-5.0, 2)]
+)
+def test_batched_dosp_equals_one_by_one(scene, threshold_db, threads):
     elements, region, basis = scene
     t = 10 ** (threshold_db / 10)
-    users = grid_users(region, 300, seed=int(-threshold_db))
-    a_users = steering_matrix(elements, users)
-    # 300 users span three chunks of dosp.BATCH_USERS.
-    assert a_users.shape[1] > 2 * dosp.BATCH_USERS
-    many = solve_many("dosp", basis, a_users, t)
+    users = grid_users(region, 2 * dosp.BATCH_USERS + 44, seed=int(-threshold_db))
+    a_users = steering_matrix(elements, users, order="F")
+    # The users span three chunks of dosp.BATCH_USERS (with one thread).
+    many = solve_many("dosp", basis, a_users, t, threads=threads)
     one_by_one = [solve("dosp", basis, a_users[:, u].copy(), t) for u in range(a_users.shape[1])]
     assert_same_precoders(many, one_by_one)
     # The users inside the LER (handed to solve() one by one) are covered too.

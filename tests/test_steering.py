@@ -50,3 +50,12 @@ def test_mrt_gives_zero_db_at_the_user(geometry):
     elements, points = geometry
     a = steering_vector(elements, points[0])
     assert abs(np.vdot(a, a)) ** 2 == pytest.approx(1.0, rel=1e-14)
+
+
+def test_column_major_steering_holds_the_same_values(geometry):
+    elements, points = geometry
+    rows_first = steering_matrix(elements, points, order="F")
+    assert rows_first.flags.f_contiguous
+    np.testing.assert_array_equal(rows_first, steering_matrix(elements, points))
+    with pytest.raises(ValueError, match="order"):
+        steering_matrix(elements, points, order="K")

@@ -7,19 +7,23 @@ always passes the result through :func:`nearfield.solvers.base.finalize`.
 
 from __future__ import annotations
 
+import itertools
 from types import MappingProxyType
 
 import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.parallel import executor
 from nearfield.solvers import dosp, optimal, rzf
 from nearfield.solvers.base import (
+    BatchSolution,
     BatchSolverFunction,
     Precoder,
     Solution,
     SolverFunction,
     finalize,
+    finalize_batch,
     finalize_many,
 )
 
@@ -32,10 +36,23 @@ SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
     }
 )
 
-#: Methods with a vectorised-over-users solver, used by :func:`solve_many`.
+#: Methods with a vectorised-over-users solver (rows in, :class:`BatchSolution` out).
 BATCH_SOLVERS: MappingProxyType[str, BatchSolverFunction] = MappingProxyType(
-    {"dosp": dosp.solve_batch}
+    {"dosp": dosp.solve_rows}
 )
+
+#: Fewest users per thread worth a thread of their own in :func:`solve_many`.
+_MIN_USERS_PER_THREAD = 32
+
+
+def prepare(basis: LerBasis) -> None:
+    """Build now what the solvers would otherwise build on their first call for ``basis``.
+
+    RZF's complex64 copy of ``S`` (about 20 ms and 12.5 MB on the paper's
+    LER): a server calls this when it loads a basis, so that no request pays
+    for it.
+    """
+    rzf.prepare(basis)
 
 
 def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Precoder:
@@ -71,28 +88,58 @@ def _solver(method: str) -> SolverFunction:
 
 
 def solve_many(
-    method: str, basis: LerBasis, a_users: NDArray[np.complex128], t_linear: float
+    method: str,
+    basis: LerBasis,
+    a_users: NDArray[np.complex128],
+    t_linear: float,
+    threads: int = 1,
 ) -> list[Precoder]:
     """Return the certified precoders of ``method`` for many users at once, in order.
 
     Parameters
     ----------
     a_users : ndarray, shape (N, U), complex128
-        The users' steering vectors, one per column.
+        The users' steering vectors, one per column (F-ordered is fastest:
+        ``steering_matrix(..., order="F")``).
+    threads : int
+        Threads sharing the users of a batch method (each solves and certifies
+        a contiguous part; numpy releases the GIL in the heavy loops). Meant
+        for one BLAS thread per thread; the result does not depend on it.
 
     Other parameters as :func:`solve`. Each result equals ``solve(method, basis,
     a_users[:, u], t_linear)``: methods in :data:`BATCH_SOLVERS` (DoSP) solve
     all users at once with the same ``k`` and ``w`` to rounding, and the
     certificate runs vectorised over users
-    (:func:`nearfield.solvers.base.finalize_many`, same semantics).
+    (:func:`nearfield.solvers.base.finalize_batch`, same semantics).
     """
     solver = _solver(method)
     batch = BATCH_SOLVERS.get(method)
-    if batch is not None:
-        solutions = batch(basis, a_users, t_linear)
-    else:
+    if batch is None:
         solutions = [solver(basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
-    return finalize_many(basis, a_users, solutions, t_linear, method)
+        return finalize_many(basis, a_users, solutions, t_linear, method)
+    if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
+        raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
+    rows = np.ascontiguousarray(np.asarray(a_users, dtype=np.complex128).T)
+
+    def run(part: NDArray[np.complex128]) -> list[Precoder]:
+        raw = batch(basis, part, t_linear)
+        return finalize_batch(basis, part, raw, t_linear, method, overwrite=True)
+
+    parts = max(min(int(threads), rows.shape[0] // _MIN_USERS_PER_THREAD), 1)
+    if parts == 1:
+        return run(rows)
+    bounds = np.linspace(0, rows.shape[0], parts + 1).astype(int)
+    pieces = [rows[lo:hi] for lo, hi in itertools.pairwise(bounds)]
+    return [p for done in executor(parts).map(run, pieces) for p in done]
 
 
-__all__ = ["BATCH_SOLVERS", "SOLVERS", "Precoder", "Solution", "solve", "solve_many"]
+__all__ = [
+    "BATCH_SOLVERS",
+    "SOLVERS",
+    "BatchSolution",
+    "Precoder",
+    "Solution",
+    "prepare",
+    "solve",
+    "solve_many",
+]

@@ -24,12 +24,13 @@ maximum found (on the paper's LER, 2 blocks of 20 for a typical DoSP ``w``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.units import linear_to_db
@@ -71,6 +72,42 @@ class Solution:
     orthogonal_rows: int = 0
     details: Mapping[str, float | int | str] = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, eq=False)
+class BatchSolution:
+    """A batch solver's raw answers for ``U`` users, one row per user.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (U, N), complex128
+        Row ``u`` is user ``u``'s ``w``.
+    k : ndarray of int, shape (U,), or None
+        DoSP's basis vectors kept per user; None for other methods.
+    orthogonal_rows : ndarray of int, shape (U,)
+        ``h`` of each row (see :class:`Solution`).
+    details : mapping
+        Solver-specific figures, the same for every user.
+    warnings : sequence of tuple of str, optional
+        Each user's warnings (None: no warnings).
+    """
+
+    weights: NDArray[np.complex128]
+    k: NDArray[np.intp] | None
+    orthogonal_rows: NDArray[np.intp]
+    details: Mapping[str, float | int | str] = field(default_factory=dict)
+    warnings: Sequence[tuple[str, ...]] | None = None
+
+    def solutions(self) -> list[Solution]:
+        """Return one :class:`Solution` per user (its weights a view of the row)."""
+        n_users = self.weights.shape[0]
+        notes = self.warnings if self.warnings is not None else [()] * n_users
+        ks = [None] * n_users if self.k is None else self.k.tolist()
+        rows = self.orthogonal_rows.tolist()
+        return [
+            Solution(weights=w, k=k, orthogonal_rows=h, details=self.details, warnings=n)
+            for w, k, h, n in zip(self.weights, ks, rows, notes, strict=True)
+        ]
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,8 +164,8 @@ class Precoder:
 
 
 SolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], Solution]
-#: ``solve_batch(basis, a_users (N, U), t_linear) -> list of U Solutions``.
-BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], list[Solution]]
+#: ``solve_rows(basis, a_rows (U, N), t_linear) -> BatchSolution``.
+BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], BatchSolution]
 
 
 def certified_max_power(
@@ -178,17 +215,24 @@ def finalize(
       giving the factor. A returned ``w`` therefore always meets ``t`` on every
       sample, whatever the solver did.
     """
-    w, warnings, scale = _checked_weights(basis, solution, method)
+    w, warnings, scale = _checked_weights(basis, solution.weights, solution.warnings, method)
     bound = certified_max_power(basis, w, solution.orthogonal_rows)
-    return _certified(basis, a_us, solution, w, warnings, scale, bound, t_linear, method)
+    factor = _threshold_factor(bound, t_linear)
+    if factor != 1.0:
+        w = w * factor
+    user_power = float(abs(np.vdot(w, a_us)) ** 2)
+    return _precoder(
+        basis, w, warnings, scale, factor, bound, user_power, t_linear, method,
+        solution.k, solution.details,
+    )  # fmt: skip
 
 
 def _checked_weights(
-    basis: LerBasis, solution: Solution, method: str
+    basis: LerBasis, weights: ArrayLike, notes: Sequence[str], method: str
 ) -> tuple[NDArray[np.complex128], list[str], float]:
     """Return ``(w, warnings, scale)``: the solver's ``w`` made finite and ``||w|| <= 1``."""
-    w = np.asarray(solution.weights, dtype=np.complex128)
-    warnings = list(solution.warnings)
+    w = np.asarray(weights, dtype=np.complex128)
+    warnings = list(notes)
     scale = 1.0
     if w.shape != (basis.n_elements,) or not np.all(np.isfinite(w)):
         warnings.append(f"{method} produced invalid weights; returning zero weights (no power)")
@@ -200,28 +244,36 @@ def _checked_weights(
     return w, warnings, scale
 
 
-def _certified(
+def _threshold_factor(bound: float, t_linear: float) -> float:
+    """Return the factor that brings a certified power ``bound`` below ``t`` (1 if it is)."""
+    return math.sqrt(t_linear / bound) * _SCALE_MARGIN if bound > t_linear else 1.0
+
+
+def _precoder(
     basis: LerBasis,
-    a_us: NDArray[np.complex128],
-    solution: Solution,
     w: NDArray[np.complex128],
     warnings: list[str],
     scale: float,
+    factor: float,
     bound: float,
+    user_power: float,
     t_linear: float,
     method: str,
+    k: int | None,
+    details: Mapping[str, float | int | str],
 ) -> Precoder:
-    """Return the :class:`Precoder` of checked weights ``w`` whose certified bound is ``bound``."""
-    if bound > t_linear:
-        factor = math.sqrt(t_linear / bound) * _SCALE_MARGIN
-        w = w * factor
+    """Return the :class:`Precoder` of checked weights ``w``, already multiplied by ``factor``.
+
+    ``bound`` is the certified power before that factor, ``user_power`` that of
+    the returned ``w``; ``warnings`` gets the scaling and weak-user notes.
+    """
+    if factor != 1.0:
         scale *= factor
         bound *= factor * factor
         warnings.append(
             f"weights scaled by {factor:.6g} ({linear_to_db(factor * factor):.3f} dB) so that "
             f"the power on every LER sample stays below the threshold"
         )
-    user_power = float(abs(np.vdot(w, a_us)) ** 2)
     if user_power <= t_linear:
         warnings.append(
             f"user power {linear_to_db(user_power):.2f} dB does not exceed the threshold "
@@ -234,10 +286,10 @@ def _certified(
         user_power=user_power,
         max_ler_power=bound,
         threshold=t_linear,
-        k=solution.k,
-        rank=basis.rank if solution.k is not None else None,
+        k=k,
+        rank=basis.rank if k is not None else None,
         scale=scale,
-        details=dict(solution.details),
+        details=dict(details),
         warnings=tuple(warnings),
     )
 
@@ -257,7 +309,10 @@ _CERTIFICATE_GROUP = 32
 
 
 def certified_max_power_many(
-    basis: LerBasis, weights: NDArray[np.complex128], orthogonal_rows: NDArray[np.intp]
+    basis: LerBasis,
+    weights: NDArray[np.complex128],
+    orthogonal_rows: NDArray[np.intp],
+    norms: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Return :func:`certified_max_power` of every row of ``weights``, vectorised, linear.
 
@@ -269,18 +324,21 @@ def certified_max_power_many(
         One ``w`` per row.
     orthogonal_rows : array_like of int, shape (U,)
         ``h`` of each ``w``.
+    norms : ndarray, shape (U,), optional
+        ``||w||`` of each row, if already known (computed otherwise).
 
     Notes
     -----
     The same bound, computed with matrix products over users: ``x = B^H w``
-    for all rows at once, then the same branch and bound over blocks in
-    lock-step rounds (round ``i`` evaluates each user's ``i``-th strongest
-    block if its bound still exceeds the maximum found). Equal to the
-    one-by-one value to rounding (~1e-15 relative).
+    for all rows at once (as ``conj(W conj(B))``: no copy of ``W``), then the
+    same branch and bound over blocks in lock-step rounds (round ``i``
+    evaluates each user's ``i``-th strongest block if its bound still exceeds
+    the maximum found). Equal to the one-by-one value to rounding (~1e-15
+    relative).
     """
     r = basis.rank
     h = np.clip(np.asarray(orthogonal_rows, dtype=np.intp), 0, r)
-    x_conj = np.conj(weights) @ basis.B  # (U, r)
+    x_conj = np.conj(weights @ basis.B_conj)  # (U, r): row u is (B^H w_u)^*
     in_tail = np.arange(r)[None, :] >= h[:, None]
     tail = np.where(in_tail, x_conj, 0.0)
     head = np.sqrt(np.sum(np.where(in_tail, 0.0, x_conj.real**2 + x_conj.imag**2), axis=1))
@@ -302,11 +360,20 @@ def certified_max_power_many(
                     members = users[group]
                     j0 = int(h[members].min())
                     amp = tail[members, j0:] @ basis.S_blocks[g, j0:]
-                    peak = np.sqrt(np.max(amp.real**2 + amp.imag**2, axis=1))
+                    power = amp.real**2
+                    power += amp.imag**2
+                    peak = np.sqrt(power.max(axis=1))
                     tail_max[members] = np.maximum(tail_max[members], peak)
-    norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=1))
+    if norms is None:
+        norms = _row_norms(weights)
     bound = tail_max + head + norms * basis.residual
     return bound * bound
+
+
+def _row_norms(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """Return the 2-norm of every row of a C-ordered complex array."""
+    flat = np.ascontiguousarray(rows).view(np.float64)
+    return np.sqrt(np.einsum("ij,ij->i", flat, flat))
 
 
 def finalize_many(
@@ -327,52 +394,86 @@ def finalize_many(
     """
     if a_users.shape[1] != len(solutions):
         raise ValueError(f"{a_users.shape[1]} users but {len(solutions)} solutions")
-    precoders: list[Precoder] = []
-    for start in range(0, len(solutions), _FINALIZE_CHUNK):
-        stop = start + _FINALIZE_CHUNK
-        precoders.extend(
-            _finalize_chunk(basis, a_users[:, start:stop], solutions[start:stop], t_linear, method)
-        )
-    return precoders
+    n = basis.n_elements
+    weights = np.zeros((len(solutions), n), dtype=np.complex128)
+    for u, solution in enumerate(solutions):
+        w = np.asarray(solution.weights)
+        if w.shape == (n,):
+            weights[u] = w
+        else:  # made zero, with a warning, by finalize_batch's checks
+            weights[u] = np.nan
+    ks = [s.k for s in solutions]
+    batch = BatchSolution(
+        weights=weights,
+        k=None,
+        orthogonal_rows=np.array([s.orthogonal_rows for s in solutions], dtype=np.intp),
+        warnings=[s.warnings for s in solutions],
+    )
+    precoders = finalize_batch(basis, a_users.T, batch, t_linear, method, overwrite=True)
+    details = [s.details for s in solutions]
+    return [
+        dataclasses.replace(p, k=k, rank=basis.rank if k is not None else None, details=dict(d))
+        for p, k, d in zip(precoders, ks, details, strict=True)
+    ]
 
 
-#: Users certified together by :func:`finalize_many` (bounds the memory of its copies).
-_FINALIZE_CHUNK = 256
-
-
-def _finalize_chunk(
+def finalize_batch(
     basis: LerBasis,
-    a_users: NDArray[np.complex128],
-    solutions: Sequence[Solution],
+    a_rows: NDArray[np.complex128],
+    batch: BatchSolution,
     t_linear: float,
     method: str,
+    overwrite: bool = False,
 ) -> list[Precoder]:
-    """Return :func:`finalize_many` of one chunk of users."""
-    n = basis.n_elements
-    shaped = [np.asarray(solution.weights) for solution in solutions]
-    weights = np.zeros((len(solutions), n), dtype=np.complex128)
-    fine = np.array([w.shape == (n,) for w in shaped])
-    if fine.any():
-        weights[fine] = np.stack([w for w, ok in zip(shaped, fine, strict=True) if ok])
-    fine &= np.isfinite(weights).all(axis=1)
-    # Finite rows of the right shape get finalize's normalisation here, vectorised; the
-    # others (zero weights and a warning) go through _checked_weights itself.
-    norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=1))
-    scales = np.where(fine & (norms > 1.0), 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
-    with np.errstate(invalid="ignore"):  # inf * 1 in a non-finite row, replaced just below
-        weights *= scales[:, None]
-    checked = [
-        (weights[u], list(solution.warnings), float(scales[u]))
-        if fine[u]
-        else _checked_weights(basis, solution, method)
-        for u, solution in enumerate(solutions)
-    ]
-    for u in np.flatnonzero(~fine):
-        weights[u] = checked[u][0]
-    rows = np.array([solution.orthogonal_rows for solution in solutions], dtype=np.intp)
-    bounds = certified_max_power_many(basis, weights, rows)
-    users = np.ascontiguousarray(a_users.T)
+    """Return :func:`finalize` of every row of a :class:`BatchSolution`, vectorised.
+
+    Parameters
+    ----------
+    a_rows : ndarray, shape (U, N), complex128
+        The users' steering vectors, one per row.
+    batch : BatchSolution
+        The raw answers.
+    overwrite : bool
+        Whether the rows of ``batch.weights`` that need scaling may be scaled
+        in place (no copy of the whole array); the default leaves them untouched.
+
+    Other parameters as :func:`finalize`; the semantics are its own, row by
+    row: non-finite rows become zeros with a warning, rows with ``||w|| > 1``
+    are normalised, and rows whose certified power exceeds ``t`` are scaled.
+    The returned precoders' weights are rows of one ``(U, N)`` array.
+    """
+    weights = batch.weights
+    n_users = weights.shape[0]
+    notes = batch.warnings if batch.warnings is not None else [()] * n_users
+    warnings = [list(n) for n in notes]
+    scales = np.ones(n_users)
+    norms = _row_norms(weights)
+    finite = np.isfinite(norms)
+    big = np.flatnonzero(finite & (norms > 1.0))
+    bad = np.flatnonzero(~finite)  # a non-finite entry, or a finite row whose norm overflows
+    if (big.size or bad.size) and not overwrite:
+        weights = weights.copy()
+    if big.size:
+        scales[big] = 1.0 / norms[big]
+        weights[big] *= scales[big, None]
+    for u in bad.tolist():
+        weights[u], warnings[u], scales[u] = _checked_weights(basis, weights[u], notes[u], method)
+    changed = np.concatenate([big, bad])
+    norms[changed] = _row_norms(weights[changed])
+    bounds = certified_max_power_many(basis, weights, batch.orthogonal_rows, norms)
+    factors = np.ones(n_users)
+    over = np.flatnonzero(bounds > t_linear)
+    if over.size:
+        factors[over] = np.sqrt(t_linear / bounds[over]) * _SCALE_MARGIN
+        if weights is batch.weights and not overwrite:
+            weights = weights.copy()
+        weights[over] *= factors[over, None]
+    user_power = np.abs(np.vecdot(weights, a_rows)) ** 2
+    ks = [None] * n_users if batch.k is None else batch.k.tolist()
     return [
-        _certified(basis, users[u], solution, w, notes, scale, float(bounds[u]), t_linear, method)
-        for u, (solution, (w, notes, scale)) in enumerate(zip(solutions, checked, strict=True))
-    ]
+        _precoder(
+            basis, w, warnings[u], float(scales[u]), float(factors[u]), float(bounds[u]),
+            float(user_power[u]), t_linear, method, ks[u], batch.details,
+        )
+        for u, w in enumerate(weights)
+    ]  # fmt: skip

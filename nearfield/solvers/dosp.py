@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers.base import Solution, max_abs, sorted_groups
+from nearfield.solvers.base import BatchSolution, Solution, max_abs, sorted_groups
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
@@ -202,34 +202,71 @@ def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: fl
 
 # --- Batched DoSP: many users at once, the same k and w as solve() one by one. ---
 
-#: Users solved together; bounds arrays are (r + 1) x blocks x users floats.
-BATCH_USERS = 128
-#: Users whose exact block updates share one BLAS call (sorted by their row range).
+#: Users solved together; the search's bounds are (rows, users, blocks) float arrays.
+BATCH_USERS = 256
+#: Users whose exact block updates share one BLAS call when their row ranges differ a lot.
 _GEMM_GROUP = 32
 #: Steps scanned per window when looking for the next step the bounds cannot decide.
 _SCAN_WINDOW = 16
 
 
+class _TailBounds:
+    """``tail[k, u, g] = sum_{j >= k} |c_ju| max_{q in g} |S[j, q]|``, filled from ``k = r`` down.
+
+    The search only looks a few steps below where it stands (on the paper's
+    LER, 15-20 of 152), so rows are computed when first needed, for all users
+    of the batch at once and at least :data:`_SCAN_WINDOW` rows at a time: one
+    product with a triangular matrix of ones sums the new rows' terms, and
+    the row above is added. That sum's rounding (a few 1e-16 relative) is far
+    inside the bounds' :data:`_BOUND_SLACK`.
+    """
+
+    def __init__(self, basis: LerBasis, c_abs: NDArray[np.float64]) -> None:
+        r, n_users = c_abs.shape
+        self._row_max = basis.block_row_max * _BOUND_SLACK  # (r, G)
+        self._c_abs = c_abs  # (r, U)
+        self.array = np.empty((r + 1, n_users, self._row_max.shape[1]))
+        self.array[r] = 0.0
+        self._filled = r  # rows >= _filled are valid
+
+    def ensure(self, lowest: int) -> NDArray[np.float64]:
+        """Make rows ``>= lowest`` valid; return the whole array."""
+        top = self._filled
+        if lowest >= top:
+            return self.array
+        lo = max(min(lowest, top - _SCAN_WINDOW), 0)
+        rows = top - lo
+        terms = self._c_abs[lo:top, :, None] * self._row_max[lo:top, None, :]  # (rows, U, G)
+        upper = np.triu(np.ones((rows, rows)))  # upper[i, j] = 1 for j >= i
+        new = self.array[lo:top]
+        np.matmul(upper, terms.reshape(rows, -1), out=new.reshape(rows, -1))
+        new += self.array[top]
+        self._filled = lo
+        return self.array
+
+
 def _projection_batch(
-    basis: LerBasis, a_users: NDArray[np.complex128]
+    basis: LerBasis, rows: NDArray[np.complex128]
 ) -> tuple[NDArray[np.complex128], NDArray[np.bool_], NDArray[np.float64]]:
-    """Return ``(conj(c), cancelled, P_us(k))`` for the columns of ``a_users``.
+    """Return ``(conj(c), cancelled, P_us(k))`` for the users' steering vectors ``rows`` (U, N).
 
     ``conj(c)`` and ``P_us(k)`` have one column per user (shapes ``(r, U)`` and
     ``(r + 1, U)``). ``cancelled`` flags the users whose ``1 - ||c||^2`` is below
-    the cancellation floor: :func:`_projection` computes their ``a_perp``
-    exactly, and their ``w`` is so sensitive to rounding (``||a_proj||`` can
-    be 1e-12) that :func:`solve_batch` hands them to :func:`solve` itself.
+    the cancellation floor: :func:`solve_rows` recomputes theirs with
+    :func:`_projection` itself, since their ``w`` is so sensitive to rounding
+    (``||a_proj||`` can be 1e-12) that it must come from the very same
+    operations as one-by-one DoSP's.
     """
-    c_conj = basis.B.T @ np.conj(a_users)
-    c_power = c_conj.real**2 + c_conj.imag**2
-    tail = np.cumsum(c_power[::-1], axis=0)[::-1]
-    norms = np.sum(a_users.real**2 + a_users.imag**2, axis=0)
-    p_perp = norms - tail[0] if tail.shape[0] else norms
-    user_power_by_k = np.empty((basis.rank + 1, a_users.shape[1]))
+    c = rows @ basis.B_conj  # (U, r): row u is (B^H a_u)^T
+    c_power = c.real**2 + c.imag**2
+    tail = np.cumsum(c_power[:, ::-1], axis=1)[:, ::-1]
+    flat = rows.view(np.float64)
+    norms = np.einsum("ij,ij->i", flat, flat)
+    p_perp = norms - tail[:, 0] if tail.shape[1] else norms
+    user_power_by_k = np.empty((basis.rank + 1, rows.shape[0]))
     user_power_by_k[-1] = p_perp
-    user_power_by_k[:-1] = p_perp + tail
-    return c_conj, p_perp < _CANCELLATION_FLOOR, user_power_by_k
+    user_power_by_k[:-1] = (tail + p_perp[:, None]).T
+    return np.conj(c.T), p_perp < _CANCELLATION_FLOOR, user_power_by_k
 
 
 def _masked_rows(
@@ -240,8 +277,21 @@ def _masked_rows(
     return np.where((rows >= lo[None, :]) & (rows < hi[None, :]), coefficients, 0.0)
 
 
+def _row_groups(lo: NDArray[np.intp], hi: NDArray[np.intp]) -> list[NDArray[np.intp]]:
+    """Return groups of users whose rows ``[lo, hi)`` are evaluated by one BLAS call each.
+
+    One call for all when padding every user to the common row range at most
+    doubles the rows multiplied (the usual case: the users' searches stand a
+    few steps apart); otherwise groups of :data:`_GEMM_GROUP` users sorted by ``lo``.
+    """
+    span = int(hi.max()) - int(lo.min())
+    if span * lo.size <= 2 * int(np.sum(hi - lo)):
+        return [np.arange(lo.size)]
+    return sorted_groups(lo, _GEMM_GROUP)
+
+
 def _highest_undecided(
-    tail_bound: NDArray[np.float64],
+    bounds: _TailBounds,
     limit: NDArray[np.float64],
     offset: NDArray[np.float64],
     users: NDArray[np.intp],
@@ -249,7 +299,7 @@ def _highest_undecided(
 ) -> NDArray[np.intp]:
     """Return, per user, the highest step ``< k_now`` whose bound exceeds the limit (-1: none).
 
-    The bound of block ``g`` at step ``k'`` is ``tail_bound[k', g] + offset[g]``
+    The bound of block ``g`` at step ``k'`` is ``tail[k', u, g] + offset[g]``
     (see :func:`decreasing_search`). Steps are scanned downwards in windows of
     :data:`_SCAN_WINDOW` rows, since the answer is usually a few steps below.
     """
@@ -261,8 +311,9 @@ def _highest_undecided(
         rows = top[pending][None, :] - 1 - below  # (W, P), decreasing
         rows_clipped = np.maximum(rows, 0)
         cols = users[pending]
-        bounds = tail_bound[rows_clipped, :, cols] + offset[:, pending].T[None]  # (W, P, G)
-        over = (bounds > limit[rows_clipped, cols][..., None]).any(axis=2) & (rows >= 0)
+        tail = bounds.ensure(int(rows_clipped.min()))
+        bound = tail[rows_clipped, cols] + offset[:, pending].T[None]  # (W, P, G)
+        over = (bound > limit[rows_clipped, cols][..., None]).any(axis=2) & (rows >= 0)
         hit = over.any(axis=0)
         step[pending[hit]] = rows[np.argmax(over[:, hit], axis=0), np.flatnonzero(hit)]
         top[pending] -= _SCAN_WINDOW
@@ -280,8 +331,8 @@ def decreasing_search_batch(
 
     The same algorithm, run for all users in lock-step rounds: each round
     finds every user's highest step its bounds cannot prove feasible, brings
-    the flagged blocks up to date with one BLAS call per (block, group of
-    users with similar rows), and settles the users whose exact maximum
+    the flagged blocks up to date with one BLAS call per block (or per group
+    of users with similar rows), and settles the users whose exact maximum
     exceeds the limit. A step is declared infeasible only from an exact
     evaluation, so each user's ``k_opt`` is the one-by-one search's.
 
@@ -297,48 +348,45 @@ def decreasing_search_batch(
     r, n_users = c_conj.shape
     n_blocks, _, width = basis.S_blocks.shape
     limit = np.sqrt(t_linear * user_power_by_k)  # (r + 1, U)
-    tail_bound = np.zeros((r + 1, n_blocks, n_users))
-    if r:
-        terms = np.abs(c_conj)[:, None, :] * (basis.block_row_max * _BOUND_SLACK)[:, :, None]
-        # Row by row: numpy's cumsum along axis 0 of this (r, G, U) array is ~6x slower.
-        for j in range(r - 1, -1, -1):
-            np.add(tail_bound[j + 1], terms[j], out=tail_bound[j])
+    bounds = _TailBounds(basis, np.abs(c_conj))
     evaluated_at = np.full((n_blocks, n_users), r, dtype=np.intp)
     exact_max = np.zeros((n_blocks, n_users))
-    # Running amplitudes of block g: rows of amplitudes[g], user u at row slot[g][u] (-1: none).
+    # Running amplitudes of block g, one row per user; row u is valid once block g has been
+    # evaluated for user u (evaluated_at[g, u] < r), so np.empty: nothing is zeroed.
     amplitudes: dict[int, NDArray[np.complex128]] = {}
-    slot: dict[int, NDArray[np.intp]] = {}
     k_now = np.full(n_users, r, dtype=np.intp)
     k_opt = np.zeros(n_users, dtype=np.intp)
     active = np.flatnonzero(k_now > 0)
     block_index = np.arange(n_blocks)[:, None]
     while active.size:
-        offset = exact_max[:, active] - tail_bound[evaluated_at[:, active], block_index, active]
-        step = _highest_undecided(tail_bound, limit, offset, active, k_now[active])
+        tail = bounds.array  # rows at and above every evaluated_at are filled
+        offset = exact_max[:, active] - tail[evaluated_at[:, active], active, block_index]
+        step = _highest_undecided(bounds, limit, offset, active, k_now[active])
         # No step left to decide: every k >= 0 is feasible (k_opt = 0, already set).
         keep = step >= 0
         active, step, offset = active[keep], step[keep], offset[:, keep]
         if not active.size:
             break
-        flagged = tail_bound[step, :, active].T + offset > limit[step, active]  # (G, A)
+        flagged = tail[step, active].T + offset > limit[step, active]  # (G, A)
         for g in np.flatnonzero(flagged.any(axis=1)):
             members = np.flatnonzero(flagged[g])
             users = active[members]
             lo, hi = step[members], evaluated_at[g, users]
-            rows = slot.setdefault(g, np.full(n_users, -1, dtype=np.intp))
-            new = users[rows[users] < 0]
-            if new.size:
-                start = amplitudes[g].shape[0] if g in amplitudes else 0
-                rows[new] = np.arange(start, start + new.size)
-                fresh = np.zeros((new.size, width), dtype=np.complex128)
-                amplitudes[g] = np.concatenate([amplitudes[g], fresh]) if start else fresh
-            running = amplitudes[g]
-            for group in sorted_groups(lo, _GEMM_GROUP):
+            running = amplitudes.get(g)
+            if running is None:
+                running = amplitudes[g] = np.empty((n_users, width), dtype=np.complex128)
+            for group in _row_groups(lo, hi):
                 j0, j1 = int(lo[group].min()), int(hi[group].max())
-                coef = _masked_rows(c_conj[j0:j1, users[group]], j0, lo[group], hi[group])
-                running[rows[users[group]]] += coef.T @ basis.S_blocks[g, j0:j1]
-            block = running[rows[users]]
-            exact_max[g, users] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
+                who = users[group]
+                coef = _masked_rows(c_conj[j0:j1, who], j0, lo[group], hi[group])
+                block = coef.T @ basis.S_blocks[g, j0:j1]
+                seen = hi[group] < r
+                if seen.any():
+                    block[seen] += running[who[seen]]
+                running[who] = block
+                power = block.real**2
+                power += block.imag**2
+                exact_max[g, who] = np.sqrt(power.max(axis=1))
             evaluated_at[g, users] = lo
         violated = (flagged & (exact_max[:, active] > limit[step, active])).any(axis=0)
         k_opt[active[violated]] = step[violated] + 1
@@ -347,24 +395,63 @@ def decreasing_search_batch(
     return k_opt
 
 
-def _weights_batch(
-    basis: LerBasis,
-    a_users: NDArray[np.complex128],
-    c_conj: NDArray[np.complex128],
-    k: NDArray[np.intp],
-) -> NDArray[np.complex128]:
-    """Return the users' ``w`` as the rows of a ``(U, N)`` array (see :func:`_weights`)."""
-    kept = np.arange(basis.rank)[:, None] < k[None, :]
-    weights = a_users - basis.B @ np.where(kept, np.conj(c_conj), 0.0)
-    norms = np.sqrt(np.sum(weights.real**2 + weights.imag**2, axis=0))
-    weights = np.divide(weights, norms, out=np.zeros_like(weights), where=norms > 0)
-    return np.ascontiguousarray(weights.T)
+def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -> BatchSolution:
+    """Return DoSP's raw precoders for many users at once (vectorised over users).
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis (``k_init = r``).
+    rows : ndarray, shape (U, N), complex128
+        The users' unit-norm steering vectors, one per row (C-ordered is
+        fastest: ``steering_matrix(..., order="F").T``).
+    t_linear : float
+        Threshold ``t``, linear.
+
+    Returns
+    -------
+    BatchSolution
+        Row ``u`` of its weights has the ``k`` of ``solve(basis, rows[u],
+        t_linear)`` and its ``w`` to rounding (~1e-15): the projections, the
+        search and the weights are the same computations, done as matrix
+        products over users (:data:`BATCH_USERS` at a time) instead of vector
+        products. The users whose projection cancels (inside the LER or in its
+        shadow) get :func:`_projection` and :func:`_weights` themselves, and
+        the batched search.
+    """
+    rows = np.asarray(rows, dtype=np.complex128)
+    if rows.ndim != 2 or rows.shape[1] != basis.n_elements:
+        raise ValueError(f"rows must have shape (U, N={basis.n_elements}), got {rows.shape}")
+    rows = np.ascontiguousarray(rows)
+    n_users = rows.shape[0]
+    weights = np.empty((n_users, basis.n_elements), dtype=np.complex128)
+    k = np.zeros(n_users, dtype=np.intp)
+    for start in range(0, n_users, BATCH_USERS):
+        stop = min(start + BATCH_USERS, n_users)
+        part, out = rows[start:stop], weights[start:stop]
+        c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
+        exact: dict[int, tuple[NDArray[np.complex128], NDArray[np.complex128] | None]] = {}
+        for u in np.flatnonzero(cancelled):
+            c_conj[:, u], a_perp, user_power_by_k[:, u] = _projection(basis, part[u])
+            exact[int(u)] = (c_conj[:, u].copy(), a_perp)
+        k_part = decreasing_search_batch(basis, c_conj, user_power_by_k, t_linear)
+        # w = (a - B c_kept) / ||.||, written straight into the output rows.
+        kept = np.arange(basis.rank)[None, :] < k_part[:, None]
+        np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
+        out += part
+        flat = out.view(np.float64)
+        norms = np.sqrt(np.einsum("ij,ij->i", flat, flat))
+        np.divide(out, norms[:, None], out=out, where=norms[:, None] > 0)
+        for u, (c_u, a_perp) in exact.items():
+            out[u] = _weights(basis, part[u], c_u, a_perp, int(k_part[u]))
+        k[start:stop] = k_part
+    return BatchSolution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 
 
 def solve_batch(
     basis: LerBasis, a_users: NDArray[np.complex128], t_linear: float
 ) -> list[Solution]:
-    """Return DoSP's precoders for many users at once, in order (vectorised over users).
+    """Return DoSP's precoders for many users at once, in order (see :func:`solve_rows`).
 
     Parameters
     ----------
@@ -374,35 +461,8 @@ def solve_batch(
         The users' unit-norm steering vectors, one per column.
     t_linear : float
         Threshold ``t``, linear.
-
-    Returns
-    -------
-    list of Solution
-        ``U`` solutions; each has the ``k`` of ``solve(basis, a_users[:, u],
-        t_linear)`` and its ``w`` to rounding (~1e-15): the projections, the
-        search and the weights are the same computations, done as matrix
-        products over users (:data:`BATCH_USERS` at a time) instead of
-        vector products.
     """
     a_users = np.asarray(a_users, dtype=np.complex128)
     if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
         raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
-    solutions: list[Solution] = []
-    details = {"k_init": basis.rank}
-    for start in range(0, a_users.shape[1], BATCH_USERS):
-        chunk = a_users[:, start : start + BATCH_USERS]
-        c_conj, cancelled, user_power_by_k = _projection_batch(basis, chunk)
-        batched = np.flatnonzero(~cancelled)
-        k = decreasing_search_batch(
-            basis, c_conj[:, batched], user_power_by_k[:, batched], t_linear
-        )
-        weights = _weights_batch(basis, chunk[:, batched], c_conj[:, batched], k)
-        chunk_solutions: list[Solution | None] = [None] * chunk.shape[1]
-        for i, u in enumerate(batched):
-            chunk_solutions[u] = Solution(
-                weights=weights[i], k=int(k[i]), orthogonal_rows=int(k[i]), details=details
-            )
-        for u in np.flatnonzero(cancelled):
-            chunk_solutions[u] = solve(basis, chunk[:, u], t_linear)
-        solutions.extend(s for s in chunk_solutions if s is not None)
-    return solutions
+    return solve_rows(basis, a_users.T, t_linear).solutions()

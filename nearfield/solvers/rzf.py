@@ -101,12 +101,18 @@ _MAX_ITERATIONS = 100
 _S64_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = weakref.WeakKeyDictionary()
 
 
+def prepare(basis: LerBasis) -> None:
+    """Build the complex64 copy of ``S`` RZF uses for ``basis`` now, not on the first call."""
+    _rows_complex64(basis)
+
+
 def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
     """Return ``S`` (``r x Q``, C-ordered) as complex64, cached per basis.
 
     Half the memory of ``S`` (12.5 MB on the paper's LER), built on the first
-    RZF call for a basis. ``x @ S64`` is the fastest layout for the full
-    passes (about 0.25 ms here, against 0.3-0.45 ms for ``S64^T`` rows).
+    RZF call for a basis unless :func:`prepare` built it before. ``x @ S64``
+    is the fastest layout for the full passes (about 0.25 ms here, against
+    0.3-0.45 ms for ``S64^T`` rows).
     """
     cached = _S64_CACHE.get(basis)
     if cached is None:

@@ -16,7 +16,8 @@ import yaml
 from fastapi.testclient import TestClient
 
 from nearfield.basis import build_basis
-from nearfield.solvers import SOLVERS
+from nearfield.parallel import default_threads
+from nearfield.solvers import SOLVERS, rzf
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite, load_config, resolve_lers
 from precoder.store import open_store
@@ -465,6 +466,23 @@ def test_settings_come_from_precoder_env_vars(monkeypatch, tiny_config):
     assert settings.max_batch == 17
     assert settings.api_key_set == {"a", "b"}
     assert "a,b" not in repr(settings)
+
+
+def test_batch_threads_default_to_the_cores_per_worker(tiny_config):
+    cores = default_threads()
+    assert Settings(config=tiny_config).batch_thread_count == cores
+    assert Settings(config=tiny_config, workers=2 * cores).batch_thread_count == 1
+    assert Settings(config=tiny_config, batch_threads=3).batch_thread_count == 3
+    with pytest.raises(ValueError, match="batch_threads"):
+        Settings(config=tiny_config, batch_threads=0)
+
+
+def test_a_loaded_basis_has_the_rzf_copy_built_before_any_request(tiny_config, tiny_store):
+    with client_for(tiny_config, tiny_store) as c:
+        assert c.get("/readyz").status_code == 200
+        served = c.app.state.engine.cache.state("box").served
+        assert served is not None
+        assert served.basis in rzf._S64_CACHE
 
 
 @pytest.mark.parametrize(
