@@ -170,8 +170,9 @@ async def post_precoder_batch(body: BatchRequest, engine: EngineDep, request: Re
         "basis_version": results[0].served.version,
         "compute_ms": sum(r.compute_ms for r in results),
     }
-    encode = batch_binary if prefers(request.headers.get("accept"), OCTET_STREAM) else batch_json
-    return await run_in_threadpool(encode, summary, results)
+    if prefers(request.headers.get("accept"), OCTET_STREAM):
+        return await run_in_threadpool(batch_binary, summary, results)
+    return batch_json(summary, results)  # streamed: encoded piece by piece as it is sent
 
 
 @protected.get(
