@@ -38,6 +38,7 @@ from tqdm import tqdm
 from bench._common import PAPER_USER_WL, ROOT, paper_basis
 from nearfield.basis import LerBasis, build_basis
 from nearfield.geometry import Rectangle
+from nearfield.parallel import default_threads
 from nearfield.pattern import max_power_on_grid, power_map
 from nearfield.solvers import SOLVERS, solve, solve_many
 from nearfield.solvers.dosp import max_ler_power_by_k
@@ -174,8 +175,8 @@ def _achievable_power(
     power = np.empty(users.shape[0])
     chunk = 2048
     for start in tqdm(range(0, users.shape[0], chunk), desc=f"Fig. 5 {label}", unit="chunk"):
-        a_users = steering_matrix(elements, users[start : start + chunk])
-        for i, p in enumerate(solve_many("dosp", basis, a_users, t)):
+        a_users = steering_matrix(elements, users[start : start + chunk], order="F")
+        for i, p in enumerate(solve_many("dosp", basis, a_users, t, threads=default_threads())):
             power[start + i] = p.user_power
     return power.reshape(ys.size, xs.size)
 
