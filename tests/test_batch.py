@@ -8,7 +8,14 @@ import pytest
 from nearfield.basis import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import dosp, solve, solve_many
-from nearfield.solvers.base import Solution, certified_max_power, finalize, finalize_many
+from nearfield.solvers.base import (
+    BatchSolution,
+    Solution,
+    certified_max_power,
+    finalize,
+    finalize_batch,
+    finalize_many,
+)
 from nearfield.steering import steering_matrix
 from tests.conftest import PAPER_T
 
@@ -117,3 +124,37 @@ def test_solve_batch_rejects_a_wrong_shape(scene):
 def test_empty_batch(scene):
     _, _, basis = scene
     assert solve_many("dosp", basis, np.zeros((basis.n_elements, 0), dtype=complex), 1e-6) == []
+
+
+def test_finalize_batch_checks_every_row_and_leaves_the_raw_weights_alone(scene):
+    elements, region, basis = scene
+    rng = np.random.default_rng(12)
+    n = basis.n_elements
+    a_users = steering_matrix(elements, grid_users(region, 5, seed=6), order="F")
+    raw = np.stack(
+        [
+            3.0 * a_users[:, 0],  # ||w|| = 3: normalised
+            np.full(n, np.inf + 0j),  # non-finite: zeros and a warning
+            a_users[:, 2],  # MRT: above t near the LER, so scaled
+            np.zeros(n),
+            0.1 * (rng.standard_normal(n) + 1j * rng.standard_normal(n)) / np.sqrt(n),
+        ]
+    )
+    before = raw.copy()
+    batch = BatchSolution(
+        weights=raw, k=None, orthogonal_rows=np.zeros(5, dtype=np.intp), warnings=[("w",)] * 5
+    )
+    many = finalize_batch(basis, a_users.T, batch, 1e-4, "test")
+    np.testing.assert_array_equal(raw, before)
+    one_by_one = [
+        finalize(basis, a_users[:, u], Solution(weights=raw[u], warnings=("w",)), 1e-4, "test")
+        for u in range(5)
+    ]
+    assert_same_precoders(many, one_by_one)
+    assert "invalid weights" in many[1].warnings[1]
+    assert many[0].scale < 1 / 3 + 1e-12
+    assert many[2].scale < 1 and "weights scaled" in many[2].warnings[-1]
+    A = steering_matrix(elements, region.sample(0.8))
+    for p in many:
+        assert np.linalg.norm(p.weights) <= 1 + 1e-12
+        assert float(np.max(np.abs(p.weights.conj() @ A) ** 2)) <= 1e-4 * (1 + 1e-9)
