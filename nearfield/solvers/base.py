@@ -45,7 +45,7 @@ def max_abs(values: NDArray[np.complex128]) -> float:
     """Return ``max |values|`` (0 for an empty array)."""
     if values.size == 0:
         return 0.0
-    return float(np.sqrt(np.max(values.real**2 + values.imag**2)))
+    return float(np.abs(values).max())
 
 
 @dataclass(frozen=True, eq=False)
@@ -360,9 +360,7 @@ def certified_max_power_many(
                     members = users[group]
                     j0 = int(h[members].min())
                     amp = tail[members, j0:] @ basis.S_blocks[g, j0:]
-                    power = amp.real**2
-                    power += amp.imag**2
-                    peak = np.sqrt(power.max(axis=1))
+                    peak = np.abs(amp).max(axis=1)
                     tail_max[members] = np.maximum(tail_max[members], peak)
     if norms is None:
         norms = _row_norms(weights)

@@ -215,10 +215,7 @@ class _TailBounds:
 
     The search only looks a few steps below where it stands (on the paper's
     LER, 15-20 of 152), so rows are computed when first needed, for all users
-    of the batch at once and at least :data:`_SCAN_WINDOW` rows at a time: one
-    product with a triangular matrix of ones sums the new rows' terms, and
-    the row above is added. That sum's rounding (a few 1e-16 relative) is far
-    inside the bounds' :data:`_BOUND_SLACK`.
+    of the batch at once and at least :data:`_SCAN_WINDOW` rows at a time.
     """
 
     def __init__(self, basis: LerBasis, c_abs: NDArray[np.float64]) -> None:
@@ -235,14 +232,12 @@ class _TailBounds:
         if lowest >= top:
             return self.array
         lo = max(min(lowest, top - _SCAN_WINDOW), 0)
-        rows = top - lo
-        terms = self._c_abs[lo:top, :, None] * self._row_max[lo:top, None, :]  # (rows, U, G)
-        upper = np.triu(np.ones((rows, rows)))  # upper[i, j] = 1 for j >= i
-        new = self.array[lo:top]
-        np.matmul(upper, terms.reshape(rows, -1), out=new.reshape(rows, -1))
-        new += self.array[top]
+        tail = self.array
+        terms = np.einsum("ju,jg->jug", self._c_abs[lo:top], self._row_max[lo:top])
+        for j in range(top - 1, lo - 1, -1):
+            np.add(tail[j + 1], terms[j - lo], out=tail[j])
         self._filled = lo
-        return self.array
+        return tail
 
 
 def _projection_batch(
@@ -270,22 +265,21 @@ def _projection_batch(
 
 
 def _masked_rows(
-    coefficients: NDArray[np.complex128], j0: int, lo: NDArray[np.intp], hi: NDArray[np.intp]
+    coefficients: NDArray[np.complex128], j0: int, lo: NDArray[np.intp]
 ) -> NDArray[np.complex128]:
-    """Return ``coefficients`` (rows ``j0..``, one column per user) zeroed outside ``[lo, hi)``."""
+    """Return ``coefficients`` (rows ``j0..``, one column per user) zeroed above row ``lo``."""
     rows = np.arange(j0, j0 + coefficients.shape[0])[:, None]
-    return np.where((rows >= lo[None, :]) & (rows < hi[None, :]), coefficients, 0.0)
+    return np.where(rows >= lo[None, :], coefficients, 0.0)
 
 
-def _row_groups(lo: NDArray[np.intp], hi: NDArray[np.intp]) -> list[NDArray[np.intp]]:
+def _row_groups(lo: NDArray[np.intp], hi: int) -> list[NDArray[np.intp]]:
     """Return groups of users whose rows ``[lo, hi)`` are evaluated by one BLAS call each.
 
     One call for all when padding every user to the common row range at most
     doubles the rows multiplied (the usual case: the users' searches stand a
     few steps apart); otherwise groups of :data:`_GEMM_GROUP` users sorted by ``lo``.
     """
-    span = int(hi.max()) - int(lo.min())
-    if span * lo.size <= 2 * int(np.sum(hi - lo)):
+    if (hi - int(lo.min())) * lo.size <= 2 * int(np.sum(hi - lo)):
         return [np.arange(lo.size)]
     return sorted_groups(lo, _GEMM_GROUP)
 
@@ -330,10 +324,10 @@ def decreasing_search_batch(
     """Return ``k_opt`` of :func:`decreasing_search` for every user (column) at once.
 
     The same algorithm, run for all users in lock-step rounds: each round
-    finds every user's highest step its bounds cannot prove feasible, brings
-    the flagged blocks up to date with one BLAS call per block (or per group
-    of users with similar rows), and settles the users whose exact maximum
-    exceeds the limit. A step is declared infeasible only from an exact
+    finds every user's highest step its bounds cannot prove feasible,
+    evaluates the flagged blocks there exactly with one BLAS call per block
+    (or per group of users with similar rows), and settles the users whose
+    exact maximum exceeds the limit. A step is declared infeasible only from an exact
     evaluation, so each user's ``k_opt`` is the one-by-one search's.
 
     Parameters
@@ -346,14 +340,11 @@ def decreasing_search_batch(
     Other parameters as :func:`decreasing_search`.
     """
     r, n_users = c_conj.shape
-    n_blocks, _, width = basis.S_blocks.shape
+    n_blocks = basis.S_blocks.shape[0]
     limit = np.sqrt(t_linear * user_power_by_k)  # (r + 1, U)
     bounds = _TailBounds(basis, np.abs(c_conj))
     evaluated_at = np.full((n_blocks, n_users), r, dtype=np.intp)
     exact_max = np.zeros((n_blocks, n_users))
-    # Running amplitudes of block g, one row per user; row u is valid once block g has been
-    # evaluated for user u (evaluated_at[g, u] < r), so np.empty: nothing is zeroed.
-    amplitudes: dict[int, NDArray[np.complex128]] = {}
     k_now = np.full(n_users, r, dtype=np.intp)
     k_opt = np.zeros(n_users, dtype=np.intp)
     active = np.flatnonzero(k_now > 0)
@@ -370,23 +361,15 @@ def decreasing_search_batch(
         flagged = tail[step, active].T + offset > limit[step, active]  # (G, A)
         for g in np.flatnonzero(flagged.any(axis=1)):
             members = np.flatnonzero(flagged[g])
-            users = active[members]
-            lo, hi = step[members], evaluated_at[g, users]
-            running = amplitudes.get(g)
-            if running is None:
-                running = amplitudes[g] = np.empty((n_users, width), dtype=np.complex128)
-            for group in _row_groups(lo, hi):
-                j0, j1 = int(lo[group].min()), int(hi[group].max())
+            users, lo = active[members], step[members]
+            # amp_k of block g from scratch (rows k..r): a block evaluated again for a user
+            # (rare) costs a few more rows instead of keeping every block's amplitudes.
+            for group in _row_groups(lo, r):
+                j0 = int(lo[group].min())
                 who = users[group]
-                coef = _masked_rows(c_conj[j0:j1, who], j0, lo[group], hi[group])
-                block = coef.T @ basis.S_blocks[g, j0:j1]
-                seen = hi[group] < r
-                if seen.any():
-                    block[seen] += running[who[seen]]
-                running[who] = block
-                power = block.real**2
-                power += block.imag**2
-                exact_max[g, who] = np.sqrt(power.max(axis=1))
+                coef = _masked_rows(c_conj[j0:, who], j0, lo[group])
+                amp = coef.T @ basis.S_blocks[g, j0:]
+                exact_max[g, who] = np.abs(amp).max(axis=1)
             evaluated_at[g, users] = lo
         violated = (flagged & (exact_max[:, active] > limit[step, active])).any(axis=0)
         k_opt[active[violated]] = step[violated] + 1
