@@ -424,7 +424,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         out += part
         flat = out.view(np.float64)
         norms = np.sqrt(np.einsum("ij,ij->i", flat, flat))
-        np.divide(out, norms[:, None], out=out, where=norms[:, None] > 0)
+        out /= np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
         for u, (c_u, a_perp) in exact.items():
             out[u] = _weights(basis, part[u], c_u, a_perp, int(k_part[u]))
         k[start:stop] = k_part
