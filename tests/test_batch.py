@@ -153,7 +153,8 @@ def test_finalize_batch_checks_every_row_and_leaves_the_raw_weights_alone(scene)
     assert_same_precoders(many, one_by_one)
     assert "invalid weights" in many[1].warnings[1]
     assert many[0].scale < 1 / 3 + 1e-12
-    assert many[2].scale < 1 and "weights scaled" in many[2].warnings[-1]
+    assert many[2].scale < 1
+    assert "weights scaled" in many[2].warnings[-1]
     A = steering_matrix(elements, region.sample(0.8))
     for p in many:
         assert np.linalg.norm(p.weights) <= 1 + 1e-12
