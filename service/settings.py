@@ -70,8 +70,8 @@ class Settings(BaseSettings):
     blas_threads: int = Field(
         1,
         ge=1,
-        description="numerics threads per process: BLAS (threadpoolctl) and batch steering "
-        "vectors; 1 suits one worker per core, a single worker may use the cores",
+        description="BLAS threads per process (threadpoolctl); 1 suits one worker per core "
+        "(a batch uses the cores through batch_threads instead)",
     )
     batch_threads: int | None = Field(
         None,
