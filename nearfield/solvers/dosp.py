@@ -203,7 +203,7 @@ def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: fl
 # --- Batched DoSP: many users at once, the same k and w as solve() one by one. ---
 
 #: Users solved together; the search's bounds are (rows, users, blocks) float arrays.
-BATCH_USERS = 256
+BATCH_USERS = 512
 #: Users whose exact block updates share one BLAS call when their row ranges differ a lot.
 _GEMM_GROUP = 32
 #: Steps scanned per window when looking for the next step the bounds cannot decide.
