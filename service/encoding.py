@@ -1,7 +1,8 @@
 """How results leave the service: JSON (default), raw complex128, ``.npy``.
 
 - JSON: :func:`precoder_json` builds the CONTRACT.md object; weights as
-  ``{"re": [...], "im": [...]}``. Encoded with orjson (numpy arrays directly).
+  ``{"re": [...], "im": [...]}``. Encoded with orjson (numpy arrays directly);
+  the batch answer is streamed in pieces (:func:`batch_json`).
 - ``Accept: application/octet-stream`` on the single-user endpoints: the body
   is the ``N`` weights as raw little-endian complex128 (16 bytes each: real
   then imaginary float64, in steering-vector order; numpy:
