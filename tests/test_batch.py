@@ -17,7 +17,7 @@ from nearfield.solvers.base import (
     finalize_many,
 )
 from nearfield.steering import steering_matrix
-from tests.conftest import PAPER_T
+from tests.conftest import PAPER_T, random_array
 
 
 def assert_same_precoders(many, one_by_one):
@@ -60,6 +60,24 @@ def test_batched_dosp_equals_one_by_one(scene, threshold_db, threads):
     assert_same_precoders(many, one_by_one)
     # The users inside the LER (handed to solve() one by one) are covered too.
     assert any(region.contains(users)[u] for u in range(len(users)))
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_batched_dosp_equals_one_by_one_on_random_geometries(seed):
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.integers(64, 160))
+    elements = random_array(rng, n)
+    side, x0, y0 = rng.uniform(6, 16), rng.uniform(30, 90), rng.uniform(-30, 20)
+    region = Rectangle(x0, x0 + side, y0, y0 + side)
+    # Q from about 200 to 1800 samples: one to four blocks of the search.
+    basis = build_basis(elements, region.sample(rng.uniform(0.3, 0.6)))
+    # Users all around the LER, some inside it and some in its shadow (cancelled projections).
+    users = np.column_stack([rng.uniform(2, 150, 320), rng.uniform(-90, 90, 320)])
+    t = 10 ** (rng.uniform(-70, -10) / 10)
+    a_users = steering_matrix(elements, users, order="F")
+    one_by_one = [solve("dosp", basis, a_users[:, u].copy(), t) for u in range(len(users))]
+    for threads in (1, 2):
+        assert_same_precoders(solve_many("dosp", basis, a_users, t, threads=threads), one_by_one)
 
 
 def test_batched_dosp_equals_one_by_one_on_the_paper_scenario(paper_site, paper_basis):
