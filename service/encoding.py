@@ -94,14 +94,14 @@ def json_response(content: Any, status_code: int = 200) -> Response:
     return Response(body, status_code=status_code, media_type=JSON)
 
 
-def precoder_json(result: Computed) -> dict[str, Any]:
-    """Return the CONTRACT.md precoder object of ``result``."""
+def precoder_json(result: Computed, weights: bool = True) -> dict[str, Any]:
+    """Return the CONTRACT.md precoder object of ``result`` (without ``weights`` if False)."""
     p = result.precoder
     w = p.weights
-    return {
-        "ler_id": result.served.site.ler_id,
-        "method": p.method,
-        "weights": {"re": np.ascontiguousarray(w.real), "im": np.ascontiguousarray(w.imag)},
+    item: dict[str, Any] = {"ler_id": result.served.site.ler_id, "method": p.method}
+    if weights:
+        item["weights"] = {"re": np.ascontiguousarray(w.real), "im": np.ascontiguousarray(w.imag)}
+    return item | {
         "k": p.k,
         "rank": p.rank,
         "user_power": p.user_power,
@@ -181,11 +181,7 @@ def batch_json(summary: Mapping[str, Any], results: list[Computed]) -> Response:
 
 def batch_binary(summary: Mapping[str, Any], results: list[Computed]) -> Response:
     """Return the framed binary batch answer (see :data:`BATCH_BINARY_DESCRIPTION`)."""
-    described = []
-    for result in results:
-        item = precoder_json(result)
-        del item["weights"]
-        described.append(item)
+    described = [precoder_json(result, weights=False) for result in results]
     n = int(results[0].precoder.weights.shape[0]) if results else 0
     meta = orjson.dumps(
         {**summary, "elements": n, "results": described}, option=orjson.OPT_SERIALIZE_NUMPY
