@@ -183,15 +183,15 @@ def certified_max_power(
         ``h``: rows ``< h`` are bounded by ``||x[:h]||`` instead of evaluated.
     """
     h = min(max(int(orthogonal_rows), 0), basis.rank)
-    x_conj = np.conj(w) @ basis.B  # (B^H w)^*, without copying B
+    x_conj = np.dot(np.conj(w), basis.B)  # (B^H w)^*, without copying B
     tail = x_conj[h:]
     tail_max = 0.0
     if tail.size:
-        upper = (np.abs(tail) @ basis.block_row_max[h:]) * _BOUND_SLACK
+        upper = np.dot(np.abs(tail), basis.block_row_max[h:]) * _BOUND_SLACK
         for g in np.argsort(-upper):
             if upper[g] <= tail_max:
                 break
-            tail_max = max(tail_max, max_abs(tail @ basis.S_blocks[g, h:]))
+            tail_max = max(tail_max, max_abs(np.dot(tail, basis.S_blocks[g, h:])))
     head = float(np.linalg.norm(x_conj[:h])) if h else 0.0
     bound = tail_max + head + float(np.linalg.norm(w)) * basis.residual
     return bound * bound

@@ -25,6 +25,13 @@ A step is declared infeasible only from an exact evaluation, so ``k_opt`` is
 the step-by-step search's. On the paper's scenario the bounds prove ``k >=
 134`` feasible outright and a few blocks at ``k = 133`` show the violation.
 
+Vector-matrix products here (and in the certificate and RZF) are written
+``np.dot``, not ``@``: both call the same BLAS routine (the same bits), but
+``@`` with a 1-D operand keeps the GIL for the whole call, so threads doing
+them (a batch shared among threads, a thread-pool request beside the event
+loop) were serialised: two threads of 400 such products took 2.6x as long
+as one, against 1.6x with ``np.dot``.
+
 ``p_perp`` is ``1 - ||c||^2`` when that is above 1e-4 (rounding then costs
 less than 1e-12 relative) and ``||a_us - B c||^2``, exact, otherwise (users
 inside the LER or in its "shadow", where ``P_us`` can be 1e-12).
@@ -52,13 +59,13 @@ def _projection(
     ``a_perp = a_us - B c`` is computed (and returned) only when ``1 - ||c||^2``
     is too small to be trusted.
     """
-    c_conj = np.conj(a_us) @ basis.B
+    c_conj = np.dot(np.conj(a_us), basis.B)
     c_power = c_conj.real**2 + c_conj.imag**2
     tail = np.cumsum(c_power[::-1])[::-1]
     p_perp = float(np.vdot(a_us, a_us).real) - float(tail[0]) if tail.size else 1.0
     a_perp = None
     if p_perp < _CANCELLATION_FLOOR:
-        a_perp = a_us - basis.B @ np.conj(c_conj)
+        a_perp = a_us - np.dot(basis.B, np.conj(c_conj))
         p_perp = float(np.vdot(a_perp, a_perp).real)
     user_power_by_k = np.empty(basis.rank + 1)
     user_power_by_k[-1] = p_perp
@@ -75,9 +82,9 @@ def _weights(
 ) -> NDArray[np.complex128]:
     """Return ``w = a_proj / ||a_proj||`` keeping ``k`` basis vectors (zero if ``a_proj = 0``)."""
     if a_perp is None:
-        a_proj = a_us - basis.B[:, :k] @ np.conj(c_conj[:k])
+        a_proj = a_us - np.dot(basis.B[:, :k], np.conj(c_conj[:k]))
     else:
-        a_proj = a_perp + basis.B[:, k:] @ np.conj(c_conj[k:])
+        a_proj = a_perp + np.dot(basis.B[:, k:], np.conj(c_conj[k:]))
     norm = float(np.linalg.norm(a_proj))
     if norm == 0.0:
         return np.zeros_like(a_proj)
@@ -126,7 +133,7 @@ def decreasing_search(
         step = int(undecided[-1])  # the highest step the bounds cannot prove feasible
         for g in np.flatnonzero(bounds[step] > limit[step]):
             rows = slice(step, int(evaluated_at[g]))
-            update = c_conj[rows] @ basis.S_blocks[g, rows]
+            update = np.dot(c_conj[rows], basis.S_blocks[g, rows])
             previous = amplitudes[g]
             amplitudes[g] = update if previous is None else np.add(previous, update, out=previous)
             evaluated_at[g] = step

@@ -155,7 +155,7 @@ class _RzfProblem:
         """Return ``P_q / t`` on every sample at ``mu = e^s`` (complex64 pass)."""
         self.full_passes += 1
         f = self._f(s)
-        amp = (self.c_conj * f).astype(np.complex64) @ self.S64
+        amp = np.dot((self.c_conj * f).astype(np.complex64), self.S64)
         power = amp.real**2 + amp.imag**2
         power *= np.float32(1.0 / (self._norm2(f) * self.t))
         return power
@@ -181,7 +181,8 @@ class _RzfProblem:
         """Return ``log(max over candidates of P_q / t)`` at ``mu = e^s``."""
         self.candidate_evaluations += 1
         f = self._f(s)
-        amp = ((self.c_conj * f).astype(np.complex64) @ self.S_candidates).astype(np.complex128)
+        amp = np.dot((self.c_conj * f).astype(np.complex64), self.S_candidates)
+        amp = amp.astype(np.complex128)
         peak = float(np.max(amp.real**2 + amp.imag**2)) / (self._norm2(f) * self.t)
         return math.log(peak) if peak > 0 else -math.inf
 
@@ -191,9 +192,9 @@ class _RzfProblem:
             return self.a_us / np.linalg.norm(self.a_us)
         f = self._f(s)
         if self.a_perp is None:
-            v = self.a_us - self.basis.B @ np.conj(self.c_conj * (1.0 - f))
+            v = self.a_us - np.dot(self.basis.B, np.conj(self.c_conj * (1.0 - f)))
         else:
-            v = self.a_perp + self.basis.B @ np.conj(self.c_conj * f)
+            v = self.a_perp + np.dot(self.basis.B, np.conj(self.c_conj * f))
         norm = float(np.linalg.norm(v))
         return v / norm if norm > 0 else np.zeros_like(v)
 
