@@ -90,10 +90,11 @@ def test_batched_dosp_equals_one_by_one_on_the_paper_scenario(paper_site, paper_
     assert len({p.k for p in many}) > 5  # a spread of k, not one easy case
 
 
-def test_solve_many_of_other_methods_equals_solve(scene):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_solve_many_of_other_methods_equals_solve(scene, threads):
     elements, region, basis = scene
     a_users = steering_matrix(elements, grid_users(region, 20, seed=3))
-    many = solve_many("rzf", basis, a_users, 1e-6)
+    many = solve_many("rzf", basis, a_users, 1e-6, threads=threads)
     one_by_one = [solve("rzf", basis, a_users[:, u].copy(), 1e-6) for u in range(20)]
     assert_same_precoders(many, one_by_one)
 

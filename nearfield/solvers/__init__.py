@@ -104,9 +104,10 @@ def solve_many(
         The users' steering vectors, one per column (F-ordered is fastest:
         ``steering_matrix(..., order="F")``).
     threads : int
-        Threads sharing the users of a batch method (each solves and certifies
-        a contiguous part; numpy releases the GIL in the heavy loops). Meant
-        for one BLAS thread per thread; the result does not depend on it.
+        Threads sharing the users: for a batch method each solves and certifies
+        a contiguous part, for the others each solves users one at a time
+        (numpy releases the GIL in the heavy loops). Meant for one BLAS thread
+        per thread; the result does not depend on it.
 
     Other parameters as :func:`solve`. Each result equals ``solve(method, basis,
     a_users[:, u], t_linear)``: methods in :data:`BATCH_SOLVERS` (DoSP) solve
@@ -117,7 +118,13 @@ def solve_many(
     solver = _solver(method)
     batch = BATCH_SOLVERS.get(method)
     if batch is None:
-        solutions = [solver(basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
+
+        def one(u: int) -> Solution:
+            return solver(basis, a_users[:, u], t_linear)
+
+        users = range(a_users.shape[1])
+        workers = max(min(int(threads), len(users)), 1)
+        solutions = list(executor(workers).map(one, users) if workers > 1 else map(one, users))
         return finalize_many(basis, a_users, solutions, t_linear, method)
     if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
         raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
