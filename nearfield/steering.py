@@ -20,11 +20,21 @@ _PARALLEL_MIN_CHUNKS = 2
 """Below this many chunks, threads cost more than they save."""
 
 
-def distances_wl(elements_wl: NDArray[np.float64], points_wl: ArrayLike) -> NDArray[np.float64]:
-    """Return ``||r_p - x_n||`` in wavelengths, shape ``(N, P)``."""
+def distances_wl(
+    elements_wl: NDArray[np.float64], points_wl: ArrayLike, points_first: bool = False
+) -> NDArray[np.float64]:
+    """Return ``||r_p - x_n||`` in wavelengths, shape ``(N, P)`` (``(P, N)`` with ``points_first``).
+
+    Both layouts hold the same values bit for bit: every entry comes from the
+    same operations.
+    """
     pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
-    dx = pts[None, :, 0] - elements_wl[:, 0, None]
-    dy = pts[None, :, 1] - elements_wl[:, 1, None]
+    if points_first:
+        dx = pts[:, 0, None] - elements_wl[None, :, 0]
+        dy = pts[:, 1, None] - elements_wl[None, :, 1]
+    else:
+        dx = pts[None, :, 0] - elements_wl[:, 0, None]
+        dy = pts[None, :, 1] - elements_wl[:, 1, None]
     dx *= dx
     dy *= dy
     dx += dy
@@ -34,20 +44,9 @@ def distances_wl(elements_wl: NDArray[np.float64], points_wl: ArrayLike) -> NDAr
 def _phase_fraction(
     elements_wl: NDArray[np.float64], points_wl: NDArray[np.float64], points_first: bool = False
 ) -> NDArray[np.float64]:
-    """Return ``-2*pi*(d - round(d))`` for the distances ``d``, float64.
-
-    Shape ``(N, P)``, or ``(P, N)`` with ``points_first`` (the same values, bit
-    for bit: every entry is computed by the same operations).
-    """
-    if points_first:
-        dx = points_wl[:, 0, None] - elements_wl[None, :, 0]
-        dy = points_wl[:, 1, None] - elements_wl[None, :, 1]
-        dx *= dx
-        dy *= dy
-        dx += dy
-        frac = np.sqrt(dx, out=dx)
-    else:
-        frac = distances_wl(elements_wl, points_wl)
+    """Return ``-2*pi*(d - round(d))`` for the distances ``d`` (float64, laid out as
+    :func:`distances_wl`'s)."""
+    frac = distances_wl(elements_wl, points_wl, points_first)
     frac -= np.rint(frac)
     frac *= -2.0 * np.pi
     return frac

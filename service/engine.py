@@ -99,6 +99,7 @@ class Engine:
         self.heavy = heavy
         self.heavy_methods = settings.heavy_method_set
         self.inline_methods = settings.inline_method_set
+        self.batch_threads = settings.batch_thread_count  # resolved once, not per request
         self._retry_after = {"Retry-After": str(settings.retry_after_s)}
 
     # --- checks ------------------------------------------------------------------------
@@ -209,7 +210,7 @@ class Engine:
             a_us = steering_vector(basis.elements_wl, plan.users_wl[0])
             precoders = [solve(plan.method, basis, a_us, plan.t_linear)]
         else:
-            threads = self.settings.batch_thread_count
+            threads = self.batch_threads
             a_users = steering_matrix(basis.elements_wl, plan.users_wl, threads=threads, order="F")
             precoders = solve_many(plan.method, basis, a_users, plan.t_linear, threads=threads)
         elapsed = time.perf_counter() - start

@@ -368,10 +368,15 @@ def certified_max_power_many(
     return bound * bound
 
 
-def _row_norms(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
-    """Return the 2-norm of every row of a C-ordered complex array."""
+def row_norms_squared(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """Return ``||row||^2`` of every row of a complex ``(U, N)`` array (one pass, no temporary)."""
     flat = np.ascontiguousarray(rows).view(np.float64)
-    return np.sqrt(np.einsum("ij,ij->i", flat, flat))
+    return np.einsum("ij,ij->i", flat, flat)
+
+
+def _row_norms(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """Return the 2-norm of every row of a complex ``(U, N)`` array."""
+    return np.sqrt(row_norms_squared(rows))
 
 
 def finalize_many(

@@ -43,7 +43,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers.base import BatchSolution, Solution, max_abs, sorted_groups
+from nearfield.solvers.base import (
+    BatchSolution,
+    Solution,
+    max_abs,
+    row_norms_squared,
+    sorted_groups,
+)
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
@@ -262,8 +268,7 @@ def _projection_batch(
     c = rows @ basis.B_conj  # (U, r): row u is (B^H a_u)^T
     c_power = c.real**2 + c.imag**2
     tail = np.cumsum(c_power[:, ::-1], axis=1)[:, ::-1]
-    flat = rows.view(np.float64)
-    norms = np.einsum("ij,ij->i", flat, flat)
+    norms = row_norms_squared(rows)
     p_perp = norms - tail[:, 0] if tail.shape[1] else norms
     user_power_by_k = np.empty((basis.rank + 1, rows.shape[0]))
     user_power_by_k[-1] = p_perp
@@ -429,8 +434,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         kept = np.arange(basis.rank)[None, :] < k_part[:, None]
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
         out += part
-        flat = out.view(np.float64)
-        norms = np.sqrt(np.einsum("ij,ij->i", flat, flat))
+        norms = np.sqrt(row_norms_squared(out))
         out /= np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
         for u, (c_u, a_perp) in exact.items():
             out[u] = _weights(basis, part[u], c_u, a_perp, int(k_part[u]))
