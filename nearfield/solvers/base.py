@@ -24,7 +24,6 @@ maximum found (on the paper's LER, 2 blocks of 20 for a typical DoSP ``w``).
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -403,21 +402,20 @@ def finalize_many(
         w = np.asarray(solution.weights)
         if w.shape == (n,):
             weights[u] = w
-        else:  # made zero, with a warning, by finalize_batch's checks
+        else:  # made zero, with a warning, by _finalize_rows' checks
             weights[u] = np.nan
-    ks = [s.k for s in solutions]
-    batch = BatchSolution(
-        weights=weights,
-        k=None,
-        orthogonal_rows=np.array([s.orthogonal_rows for s in solutions], dtype=np.intp),
-        warnings=[s.warnings for s in solutions],
+    return _finalize_rows(
+        basis,
+        a_users.T,
+        weights,
+        np.array([s.orthogonal_rows for s in solutions], dtype=np.intp),
+        [s.warnings for s in solutions],
+        [s.k for s in solutions],
+        [s.details for s in solutions],
+        t_linear,
+        method,
+        overwrite=True,
     )
-    precoders = finalize_batch(basis, a_users.T, batch, t_linear, method, overwrite=True)
-    details = [s.details for s in solutions]
-    return [
-        dataclasses.replace(p, k=k, rank=basis.rank if k is not None else None, details=dict(d))
-        for p, k, d in zip(precoders, ks, details, strict=True)
-    ]
 
 
 def finalize_batch(
@@ -445,9 +443,36 @@ def finalize_batch(
     are normalised, and rows whose certified power exceeds ``t`` are scaled.
     The returned precoders' weights are rows of one ``(U, N)`` array.
     """
-    weights = batch.weights
+    n_users = batch.weights.shape[0]
+    return _finalize_rows(
+        basis,
+        a_rows,
+        batch.weights,
+        batch.orthogonal_rows,
+        batch.warnings if batch.warnings is not None else [()] * n_users,
+        [None] * n_users if batch.k is None else batch.k.tolist(),
+        [batch.details] * n_users,
+        t_linear,
+        method,
+        overwrite,
+    )
+
+
+def _finalize_rows(
+    basis: LerBasis,
+    a_rows: NDArray[np.complex128],
+    raw: NDArray[np.complex128],
+    orthogonal_rows: NDArray[np.intp],
+    notes: Sequence[Sequence[str]],
+    ks: Sequence[int | None],
+    details: Sequence[Mapping[str, float | int | str]],
+    t_linear: float,
+    method: str,
+    overwrite: bool,
+) -> list[Precoder]:
+    """Return :func:`finalize_batch` of raw weights rows, with each row's notes, k and details."""
+    weights = raw
     n_users = weights.shape[0]
-    notes = batch.warnings if batch.warnings is not None else [()] * n_users
     warnings = [list(n) for n in notes]
     scales = np.ones(n_users)
     norms = _row_norms(weights)
@@ -463,20 +488,19 @@ def finalize_batch(
         weights[u], warnings[u], scales[u] = _checked_weights(basis, weights[u], notes[u], method)
     changed = np.concatenate([big, bad])
     norms[changed] = _row_norms(weights[changed])
-    bounds = certified_max_power_many(basis, weights, batch.orthogonal_rows, norms)
+    bounds = certified_max_power_many(basis, weights, orthogonal_rows, norms)
     factors = np.ones(n_users)
     over = np.flatnonzero(bounds > t_linear)
     if over.size:
         factors[over] = np.sqrt(t_linear / bounds[over]) * _SCALE_MARGIN
-        if weights is batch.weights and not overwrite:
+        if weights is raw and not overwrite:
             weights = weights.copy()
         weights[over] *= factors[over, None]
     user_power = np.abs(np.vecdot(weights, a_rows)) ** 2
-    ks = [None] * n_users if batch.k is None else batch.k.tolist()
     return [
         _precoder(
             basis, w, warnings[u], float(scales[u]), float(factors[u]), float(bounds[u]),
-            float(user_power[u]), t_linear, method, ks[u], batch.details,
+            float(user_power[u]), t_linear, method, ks[u], details[u],
         )
         for u, w in enumerate(weights)
     ]  # fmt: skip
