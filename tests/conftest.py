@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from nearfield.basis import LerBasis, build_basis
-from nearfield.geometry import ArrayGeometry
-from nearfield.steering import steering_matrix
+from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.steering import steering_matrix, steering_vector
 from precoder.config import LerSite, load_config, resolve_lers
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -23,6 +23,14 @@ def random_array(rng: np.random.Generator, n: int) -> np.ndarray:
     if rng.random() < 0.5:
         return ArrayGeometry.ula(n, 0.5, "y").positions_wl
     return np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-n / 4, n / 4, n)])
+
+
+@pytest.fixture(scope="session")
+def small_box() -> tuple[LerBasis, np.ndarray]:
+    """A 16-element ULA's basis for a 4 x 4 wavelength box, and a user's steering vector."""
+    elements = ArrayGeometry.ula(16, 0.5, "y").positions_wl
+    basis = build_basis(elements, Rectangle(40, 44, 30, 34).sample(1.0))
+    return basis, steering_vector(elements, (40.0, -30.0))
 
 
 @pytest.fixture(scope="session")

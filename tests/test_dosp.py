@@ -138,11 +138,8 @@ def test_user_inside_the_ler_gets_a_valid_w_and_a_warning(small_scene):
     assert any("does not exceed the threshold" in w for w in p.warnings)
 
 
-def test_loose_threshold_gives_mrt():
-    elements = ArrayGeometry.ula(16, 0.5, "y").positions_wl
-    points = Rectangle(40, 44, 30, 34).sample(1.0)
-    basis = build_basis(elements, points)
-    a_us = steering_vector(elements, (40.0, -30.0))
+def test_loose_threshold_gives_mrt(small_box):
+    basis, a_us = small_box
     p = solve("dosp", basis, a_us, 1.0)
     assert p.k == 0
     np.testing.assert_allclose(p.weights, a_us, atol=1e-14)

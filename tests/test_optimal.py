@@ -155,11 +155,8 @@ def test_reported_gap_bounds_the_distance_to_the_optimum(case):
     assert coarse.details["iterations"] < optimal.MAX_ITERATIONS
 
 
-def test_loose_threshold_gives_mrt():
-    elements = ArrayGeometry.ula(16, 0.5, "y").positions_wl
-    points = Rectangle(40, 44, 30, 34).sample(1.0)
-    basis = build_basis(elements, points)
-    a_us = steering_vector(elements, (40.0, -30.0))
+def test_loose_threshold_gives_mrt(small_box):
+    basis, a_us = small_box
     p = solve("optimal", basis, a_us, 1.0)
     assert p.user_power == pytest.approx(1.0, abs=1e-8)
     np.testing.assert_allclose(real_positive(p.weights, a_us), a_us, atol=1e-4)
