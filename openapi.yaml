@@ -75,11 +75,17 @@ paths:
               schema:
                 type: string
             X-Precoder-User-Power:
-              description: (binary answer only) user power, linear
+              description: (binary answer only) user power at the carrier, linear
+                (relative to MRT, or W/m^2)
               schema:
                 type: string
             X-Precoder-User-Power-Db:
-              description: (binary answer only) user power, dB
+              description: (binary answer only) user power at the carrier, dB
+              schema:
+                type: string
+            X-Precoder-User-Power-Band-Db:
+              description: (binary answer only) [min, max] of the user power over
+                the band, dB, as JSON (empty without a band)
               schema:
                 type: string
             X-Precoder-Max-Ler-Power-Db:
@@ -218,11 +224,17 @@ paths:
               schema:
                 type: string
             X-Precoder-User-Power:
-              description: (binary answer only) user power, linear
+              description: (binary answer only) user power at the carrier, linear
+                (relative to MRT, or W/m^2)
               schema:
                 type: string
             X-Precoder-User-Power-Db:
-              description: (binary answer only) user power, dB
+              description: (binary answer only) user power at the carrier, dB
+              schema:
+                type: string
+            X-Precoder-User-Power-Band-Db:
+              description: (binary answer only) [min, max] of the user power over
+                the band, dB, as JSON (empty without a band)
               schema:
                 type: string
             X-Precoder-Max-Ler-Power-Db:
@@ -361,11 +373,17 @@ paths:
               schema:
                 type: string
             X-Precoder-User-Power:
-              description: (binary answer only) user power, linear
+              description: (binary answer only) user power at the carrier, linear
+                (relative to MRT, or W/m^2)
               schema:
                 type: string
             X-Precoder-User-Power-Db:
-              description: (binary answer only) user power, dB
+              description: (binary answer only) user power at the carrier, dB
+              schema:
+                type: string
+            X-Precoder-User-Power-Band-Db:
+              description: (binary answer only) [min, max] of the user power over
+                the band, dB, as JSON (empty without a band)
               schema:
                 type: string
             X-Precoder-Max-Ler-Power-Db:
@@ -600,9 +618,10 @@ paths:
         '200':
           description: 'The basis'' metadata as JSON; with `Accept: application/x-npy`,
             the matrix named by `matrix` as a .npy file (`numpy.load(io.BytesIO(body))`):
-            B (N x r complex128, orthonormal columns), S = B^H A (r x Q complex128),
-            singular_values (float64), elements (N x 2, wavelengths), points (Q x
-            2, wavelengths).'
+            B (N x r complex128, orthonormal columns), S = B^H A (r x M complex128,
+            M = F Q: the samples at each of the band''s F frequencies, frequency-major;
+            M = Q without a band), singular_values (float64), elements (N x 3, wavelengths),
+            points (Q x 3, wavelengths).'
           content:
             application/json:
               schema:
@@ -740,6 +759,33 @@ paths:
                 $ref: '#/components/schemas/Readiness'
 components:
   schemas:
+    BandInfo:
+      properties:
+        center_hz:
+          type: number
+          title: Center Hz
+        bandwidth_hz:
+          type: number
+          title: Bandwidth Hz
+        frequencies:
+          type: integer
+          title: Frequencies
+          description: F, the band's nodes the basis spans
+        frequencies_hz:
+          items:
+            type: number
+          type: array
+          title: Frequencies Hz
+          description: the F node frequencies, Hz, increasing
+      type: object
+      required:
+      - center_hz
+      - bandwidth_hz
+      - frequencies
+      - frequencies_hz
+      title: BandInfo
+      description: The access point's frequency band and the frequencies the basis
+        is built from.
     BasisMetadata:
       properties:
         ler_id:
@@ -759,10 +805,26 @@ components:
           type: integer
           title: Samples
           description: Q
+        columns:
+          type: integer
+          title: Columns
+          description: 'M = F Q: the samples at each of the band''s F frequencies'
         rank:
           type: integer
           title: Rank
           description: r, basis vectors kept
+        radio:
+          $ref: '#/components/schemas/RadioInfo'
+        power_scale:
+          type: number
+          title: Power Scale
+          description: 'the basis'' reference power (its S is of steering vectors
+            divided by its square root): 1 relative to MRT, or the W/m^2 MRT puts
+            on the LER''s most exposed sample'
+        threshold_db:
+          type: number
+          title: Threshold Db
+          description: configured exposure limit, dB
         singular_values:
           items:
             type: number
@@ -807,7 +869,11 @@ components:
       - unit
       - elements
       - samples
+      - columns
       - rank
+      - radio
+      - power_scale
+      - threshold_db
       - singular_values
       - sigma_rel_threshold
       - residual
@@ -822,6 +888,7 @@ components:
       examples:
       - access_point: ap-wall
         build_method: randomized
+        columns: 10201
         created_at: '2025-01-01T12:00:00.000000Z'
         elements: 1000
         fingerprint: 9c1d...
@@ -833,6 +900,12 @@ components:
         - elements
         - points
         metadata: {}
+        power_scale: 1.0
+        radio:
+          element:
+            pattern: isotropic
+          power_unit: relative to MRT
+          propagation: phase
         rank: 152
         residual: 3.1e-11
         samples: 10201
@@ -841,6 +914,7 @@ components:
         - 58.1
         - 57.9
         - 57.2
+        threshold_db: -80.0
         unit: wavelength
         version: 20250101T120000.000000Z-3f2a1b2c
     BatchRequest:
@@ -851,36 +925,33 @@ components:
           description: an LER id of the configuration
         users:
           items:
-            prefixItems:
-            - type: number
-              maximum: 1000000000.0
-              minimum: -1000000000.0
-              description: a coordinate in the access point's unit (wavelength or
-                m)
-            - type: number
+            items:
+              type: number
               maximum: 1000000000.0
               minimum: -1000000000.0
               description: a coordinate in the access point's unit (wavelength or
                 m)
             type: array
-            maxItems: 2
+            maxItems: 3
             minItems: 2
-            description: '[x, y] in the access point''s unit (the LER''s `unit` in
-              GET /lers)'
+            description: '[x, y] or [x, y, z] in the access point''s unit (the LER''s
+              `unit` in GET /lers); [x, y] means z = 0'
           type: array
           minItems: 1
           title: Users
-          description: user positions, each [x, y]; at most PRECODER_MAX_BATCH (default
-            1000)
+          description: user positions, each [x, y] or [x, y, z]; at most PRECODER_MAX_BATCH
+            (default 1000)
         threshold_db:
           anyOf:
           - type: number
-            maximum: 0.0
+            maximum: 90.0
             minimum: -300.0
-            description: 'exposure limit in dB relative to MRT; default the LER''s,
-              which it may only make stricter (lower): a value above the LER''s `threshold_db`
-              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
-              this schema allows that the server refuses'
+            description: 'exposure limit in dB: relative to MRT, or to 1 W/m^2 for
+              an LER whose access point uses spherical propagation (`power_unit` in
+              GET /lers); default the LER''s, which it may only make stricter (lower):
+              a value above the LER''s `threshold_db` (GET /lers) is refused with
+              422 `threshold_too_loose`, the one value this schema allows that the
+              server refuses'
           - type: 'null'
           title: Threshold Db
         method:
@@ -1031,7 +1102,22 @@ components:
         threshold_db:
           type: number
           title: Threshold Db
-          description: configured exposure limit, dB
+          description: 'configured exposure limit, dB (relative to MRT, or to 1 W/m^2:
+            `radio.power_unit`)'
+        limit_w_per_m2:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Limit W Per M2
+          description: the same limit in W/m^2 (spherical propagation only)
+        radio:
+          $ref: '#/components/schemas/RadioInfo'
+        warnings:
+          items:
+            type: string
+          type: array
+          title: Warnings
+          description: what is suspicious in the LER's configuration
         status:
           type: string
           enum:
@@ -1071,6 +1157,8 @@ components:
       - elements
       - samples
       - threshold_db
+      - radio
+      - warnings
       - status
       title: LerInfo
       description: One configured LER and the state of its basis in this worker.
@@ -1094,11 +1182,17 @@ components:
           elements: 1000
           ler_id: room-a
           message: ''
+          radio:
+            element:
+              pattern: isotropic
+            power_unit: relative to MRT
+            propagation: phase
           rank: 152
           samples: 10201
           status: ready
           threshold_db: -80.0
           unit: wavelength
+          warnings: []
     OptimalPrecoderRequest:
       properties:
         ler_id:
@@ -1106,30 +1200,28 @@ components:
           title: Ler Id
           description: an LER id of the configuration
         user:
-          prefixItems:
-          - type: number
-            maximum: 1000000000.0
-            minimum: -1000000000.0
-            description: a coordinate in the access point's unit (wavelength or m)
-          - type: number
+          items:
+            type: number
             maximum: 1000000000.0
             minimum: -1000000000.0
             description: a coordinate in the access point's unit (wavelength or m)
           type: array
-          maxItems: 2
+          maxItems: 3
           minItems: 2
           title: User
-          description: '[x, y] in the access point''s unit (the LER''s `unit` in GET
-            /lers)'
+          description: '[x, y] or [x, y, z] in the access point''s unit (the LER''s
+            `unit` in GET /lers); [x, y] means z = 0'
         threshold_db:
           anyOf:
           - type: number
-            maximum: 0.0
+            maximum: 90.0
             minimum: -300.0
-            description: 'exposure limit in dB relative to MRT; default the LER''s,
-              which it may only make stricter (lower): a value above the LER''s `threshold_db`
-              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
-              this schema allows that the server refuses'
+            description: 'exposure limit in dB: relative to MRT, or to 1 W/m^2 for
+              an LER whose access point uses spherical propagation (`power_unit` in
+              GET /lers); default the LER''s, which it may only make stricter (lower):
+              a value above the LER''s `threshold_db` (GET /lers) is refused with
+              422 `threshold_too_loose`, the one value this schema allows that the
+              server refuses'
           - type: 'null'
           title: Threshold Db
         method:
@@ -1160,30 +1252,28 @@ components:
           title: Ler Id
           description: an LER id of the configuration
         user:
-          prefixItems:
-          - type: number
-            maximum: 1000000000.0
-            minimum: -1000000000.0
-            description: a coordinate in the access point's unit (wavelength or m)
-          - type: number
+          items:
+            type: number
             maximum: 1000000000.0
             minimum: -1000000000.0
             description: a coordinate in the access point's unit (wavelength or m)
           type: array
-          maxItems: 2
+          maxItems: 3
           minItems: 2
           title: User
-          description: '[x, y] in the access point''s unit (the LER''s `unit` in GET
-            /lers)'
+          description: '[x, y] or [x, y, z] in the access point''s unit (the LER''s
+            `unit` in GET /lers); [x, y] means z = 0'
         threshold_db:
           anyOf:
           - type: number
-            maximum: 0.0
+            maximum: 90.0
             minimum: -300.0
-            description: 'exposure limit in dB relative to MRT; default the LER''s,
-              which it may only make stricter (lower): a value above the LER''s `threshold_db`
-              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
-              this schema allows that the server refuses'
+            description: 'exposure limit in dB: relative to MRT, or to 1 W/m^2 for
+              an LER whose access point uses spherical propagation (`power_unit` in
+              GET /lers); default the LER''s, which it may only make stricter (lower):
+              a value above the LER''s `threshold_db` (GET /lers) is refused with
+              422 `threshold_too_loose`, the one value this schema allows that the
+              server refuses'
           - type: 'null'
           title: Threshold Db
         method:
@@ -1238,16 +1328,26 @@ components:
         user_power:
           type: number
           title: User Power
-          description: '|w^H a(r_user)|^2, linear, relative to MRT'
+          description: '|w^H a(r_user)|^2 at the carrier, linear: relative to MRT,
+            or W/m^2 with spherical propagation'
         user_power_db:
           type: number
           title: User Power Db
-          description: user power, dB relative to MRT
+          description: user power at the carrier, dB (same reference)
+        user_power_band_db:
+          anyOf:
+          - items:
+              type: number
+            type: array
+          - type: 'null'
+          title: User Power Band Db
+          description: '[min, max] of the user power over the access point''s band,
+            dB, evaluated on an even grid of frequencies (null without a band)'
         max_ler_power_db:
           type: number
           title: Max Ler Power Db
-          description: certified max of |w^H a(r_q)|^2 over the LER's samples, dB
-            (>= -300)
+          description: certified max of |w^H a(r_q, f)|^2 over the LER's samples (and
+            every frequency of the band, if any), dB (>= -300)
         threshold_db:
           type: number
           title: Threshold Db
@@ -1295,6 +1395,7 @@ components:
       - rank
       - user_power
       - user_power_db
+      - user_power_band_db
       - max_ler_power_db
       - threshold_db
       - basis_version
@@ -1343,6 +1444,44 @@ components:
           - 0.0123
           - -0.0311
           - 0.0275
+    RadioInfo:
+      properties:
+        propagation:
+          type: string
+          enum:
+          - phase
+          - spherical
+          title: Propagation
+        element:
+          additionalProperties: true
+          type: object
+          title: Element
+          description: pattern (isotropic or cosine), exponent, normal
+        power_unit:
+          type: string
+          enum:
+          - relative to MRT
+          - W/m^2
+          title: Power Unit
+        band:
+          anyOf:
+          - $ref: '#/components/schemas/BandInfo'
+          - type: 'null'
+        tx_power_w:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Tx Power W
+          description: total radiated power, spherical only
+      type: object
+      required:
+      - propagation
+      - element
+      - power_unit
+      - band
+      title: RadioInfo
+      description: 'The access point''s model: propagation, element pattern, band,
+        power unit.'
     Readiness:
       properties:
         status:
@@ -1394,30 +1533,28 @@ components:
           title: Ler Id
           description: an LER id of the configuration
         user:
-          prefixItems:
-          - type: number
-            maximum: 1000000000.0
-            minimum: -1000000000.0
-            description: a coordinate in the access point's unit (wavelength or m)
-          - type: number
+          items:
+            type: number
             maximum: 1000000000.0
             minimum: -1000000000.0
             description: a coordinate in the access point's unit (wavelength or m)
           type: array
-          maxItems: 2
+          maxItems: 3
           minItems: 2
           title: User
-          description: '[x, y] in the access point''s unit (the LER''s `unit` in GET
-            /lers)'
+          description: '[x, y] or [x, y, z] in the access point''s unit (the LER''s
+            `unit` in GET /lers); [x, y] means z = 0'
         threshold_db:
           anyOf:
           - type: number
-            maximum: 0.0
+            maximum: 90.0
             minimum: -300.0
-            description: 'exposure limit in dB relative to MRT; default the LER''s,
-              which it may only make stricter (lower): a value above the LER''s `threshold_db`
-              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
-              this schema allows that the server refuses'
+            description: 'exposure limit in dB: relative to MRT, or to 1 W/m^2 for
+              an LER whose access point uses spherical propagation (`power_unit` in
+              GET /lers); default the LER''s, which it may only make stricter (lower):
+              a value above the LER''s `threshold_db` (GET /lers) is refused with
+              422 `threshold_too_loose`, the one value this schema allows that the
+              server refuses'
           - type: 'null'
           title: Threshold Db
         method:

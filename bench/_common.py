@@ -39,7 +39,7 @@ def user_positions(
 ) -> np.ndarray:
     """Return ``count`` random user positions (wavelengths) around the LER, none inside it."""
     rng = np.random.default_rng(seed)
-    x0, x1, y0, y1 = site.region.bounds
+    (x0, x1), (y0, y1) = site.region.bounds[:2]
     out: list[np.ndarray] = []
     while sum(len(o) for o in out) < count:
         pts = np.column_stack(

@@ -65,7 +65,7 @@ def _db(power: np.ndarray, floor_db: float = -300.0) -> np.ndarray:
 
 
 def _outline(ax, region: Rectangle, **kwargs) -> None:
-    x0, x1, y0, y1 = region.bounds
+    (x0, x1), (y0, y1) = region.bounds[:2]
     ax.add_patch(RectanglePatch((x0, y0), x1 - x0, y1 - y0, fill=False, lw=1.5, **kwargs))
 
 

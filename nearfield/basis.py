@@ -1,26 +1,47 @@
 """The LER basis: the dominant left singular vectors of the LER's steering matrix.
 
 For an LER sampled at ``Q`` points, ``A = [a(r_1) ... a(r_Q)]`` is ``N x Q``
-with unit-norm columns and thin SVD ``A = B Sigma V^H``. The basis keeps the
-``r`` components with ``sigma_j > sigma_rel_threshold * sigma_1`` (the paper's
-``sigma_th = 1e-10 sigma_1``), as
+with thin SVD ``A = B Sigma V^H``. For an access point with a frequency band,
+``A`` is the ``F`` steering matrices at the band's nodes side by side,
+``[A(f_1) ... A(f_F)]`` (``M = F Q`` columns, frequency-major: column
+``i Q + q`` is sample ``q`` at node ``i``); otherwise ``M = Q``. The basis keeps
+the ``r`` components with ``sigma_j > sigma_rel_threshold * sigma_1`` (the
+paper's ``sigma_th = 1e-10 sigma_1``), as
 
 - ``B`` (``N x r``, orthonormal columns, F-ordered so column slices are contiguous),
-- ``S = B^H A = Sigma_r V_r^H`` (``r x Q``), which is all the real-time path
+- ``S = B^H A = Sigma_r V_r^H`` (``r x M``), which is all the real-time path
   needs besides ``B`` and avoids dividing by tiny singular values.
 
-Two builders give the same basis:
+Steering vectors are *internal*: divided by ``sqrt(power_scale)``, the largest
+power MRT can put on a sample of the LER (1 for the paper's phase model,
+whose columns have unit norm; the W/m^2 of the most exposed sample with
+spherical propagation), so every solver sees the same scale whatever the
+units. Powers reported to users are internal powers times ``power_scale``.
+
+Builders:
 
 - ``"svd"``: ``numpy.linalg.svd`` of ``A`` (about 5 s on the paper's LER);
 - ``"randomized"`` (default): a randomized range finder with one step of
   subspace iteration (Halko, Martinsson & Tropp 2011, algorithms 4.4 and 5.1),
   which sketches ``A`` with ``l`` random vectors and takes the exact SVD of
-  the ``l x Q`` projection ``Q_l^H A``. It works on ``A`` itself, not on the
+  the ``l x M`` projection ``Q_l^H A``. It works on ``A`` itself, not on the
   Gram matrix ``A A^H``, so it resolves singular values down to the same
   floor as the full SVD (about ``1e-13 sigma_1`` here) and keeps the same
-  truncation ``sigma_th``. The sketch grows (doubling ``l``) until at least
-  ``oversampling`` of its values fall below ``sigma_th``; at ``l = N`` it is
-  exact. On the paper's LER it keeps rank 152, like the full SVD.
+  truncation ``sigma_th``. The sketch grows until at least ``oversampling`` of
+  its values fall below ``sigma_th``; at ``l = N`` it is exact. On the
+  paper's LER it keeps rank 152, like the full SVD.
+
+Memory. When ``A`` fits in ``memory_limit_bytes`` (complex128, default 1 GiB)
+it is built once and decomposed as above. Otherwise (3-D volumes, bands) it
+is never materialised: its columns are computed block by block, on all
+cores, at each pass over them (sketch, subspace iteration, projection), and
+the SVD of the projection is taken through a blocked QR; what is held is
+``l x M`` (the projection) and ``r x M`` (``S``) complex128 besides blocks of
+``A``. With a band the carrier's own basis (``Q`` columns, built first)
+starts the sketch, so a few random vectors find what the other frequencies
+add (the rank hardly grows: 152 -> 153 on the paper's LER over 400 MHz).
+docs/performance.md gives the sizes: ``16 N M`` bytes for ``A``, ``16 r M``
+for ``S``, ``16 l M`` for the projection.
 
 Both run their LAPACK factorisations (QR, SVD) with one BLAS thread and their
 matrix products with all of them: OpenBLAS's threaded factorisations
@@ -33,23 +54,36 @@ products keep their speed-up.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cache
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
-from nearfield.steering import steering_matrix
+from nearfield.domain import (
+    BandBound,
+    FloatArray,
+    Radio,
+    as_points,
+    frozen,
+    is_planar,
+)
+from nearfield.parallel import default_threads, executor
+from nearfield.steering import distances_wl
 
 SIGMA_REL_THRESHOLD = 1e-10
 """Default truncation: keep ``sigma_j > 1e-10 sigma_1`` (the paper's sigma_th)."""
 
 BASIS_ALGORITHM_VERSION = 1
 """Bumped when a change of the maths makes stored bases stale; part of the fingerprint."""
+
+DEFAULT_MEMORY_LIMIT_BYTES = 1 << 30
+"""Largest steering matrix (complex128 bytes) a build holds whole; larger ones are streamed."""
 
 BuildMethod = Literal["randomized", "svd"]
 ProgressCallback = Callable[[str], None]
@@ -58,29 +92,91 @@ _RANDOMIZED_START = 192
 _SEARCH_BLOCK = 512
 _OVERSAMPLING = 24
 _RESIDUAL_CHUNK = 2048
+#: Columns of A computed at once by the streamed builder (N x 4096 complex128: 64 MB for N = 1000).
+_STREAM_BLOCK = 4096
+#: Random vectors added to the carrier's basis to sketch what a band adds to it.
+_BAND_SKETCH = 48
+
+
+def _as_radio(radio: Radio | ArrayLike) -> Radio:
+    """Return ``radio``, or the paper's model of the element positions it is."""
+    return radio if isinstance(radio, Radio) else Radio(np.asarray(radio, dtype=np.float64))
 
 
 def basis_fingerprint(
-    elements_wl: NDArray[np.float64],
-    points_wl: NDArray[np.float64],
+    radio: Radio | ArrayLike,
+    points_wl: ArrayLike,
     sigma_rel_threshold: float = SIGMA_REL_THRESHOLD,
 ) -> str:
     """Return a hex SHA-256 of everything a basis is built from.
 
     Two configurations with the same element positions, sample points (both
-    in wavelengths, bit for bit) and truncation have the same fingerprint, so
-    a stored basis can be reused; anything else changes it. The threshold
-    ``t`` of an LER is not part of it: the basis does not depend on ``t``.
+    in wavelengths, bit for bit), radio model (pattern, propagation, band) and
+    truncation have the same fingerprint, so a stored basis can be reused;
+    anything else changes it. The threshold ``t`` of an LER is not part of it:
+    the basis does not depend on ``t``. Geometry entirely in the plane ``z = 0``
+    with the paper's model hashes its ``(x, y)`` exactly as before 3-D existed,
+    so stored 2-D bases stay current.
     """
+    radio = _as_radio(radio)
+    points = as_points(points_wl, "points")
     digest = hashlib.sha256()
     digest.update(
         f"ler-basis/v{BASIS_ALGORITHM_VERSION}/sigma_rel={sigma_rel_threshold!r}/".encode()
     )
-    for name, arr in (("elements", elements_wl), ("points", points_wl)):
-        contiguous = np.ascontiguousarray(arr, dtype="<f8")
+    digest.update(radio.fingerprint_token().encode())
+    planar = is_planar(radio.elements_wl, points)
+    for name, arr in (("elements", radio.elements_wl), ("points", points)):
+        contiguous = np.ascontiguousarray(arr[:, :2] if planar else arr, dtype="<f8")
         digest.update(f"{name}{contiguous.shape}".encode())
         digest.update(contiguous.tobytes())
     return digest.hexdigest()
+
+
+@dataclass(frozen=True)
+class SampleStatistics:
+    """What the band bound and the reference power need to know of an LER's samples.
+
+    Attributes
+    ----------
+    spread_wl : float
+        ``max_q (max_n d_n(r_q) - min_n d_n(r_q))``: the largest spread of
+        element distances over the samples, in wavelengths.
+    max_column_power : float
+        ``max_q ||a(r_q)||^2`` in the radio's own units (1 for the paper's model).
+    """
+
+    spread_wl: float
+    max_column_power: float
+
+
+def sample_statistics(
+    radio: Radio, points_wl: FloatArray, *, need_spread: bool = True
+) -> SampleStatistics:
+    """Return the spread of element distances and the largest column power over the samples.
+
+    Computed in chunks of samples (O(N Q), on all cores); the column power is
+    1 without computing for the paper's model, the spread 0 unless asked.
+    """
+    gain = radio.gain()
+    if gain is None and not need_spread:
+        return SampleStatistics(0.0, 1.0)
+
+    def chunk(start: int) -> tuple[float, float]:
+        pts = points_wl[start : start + _RESIDUAL_CHUNK]
+        d = distances_wl(radio.elements_wl, pts)
+        spread = float(np.max(d.max(axis=0) - d.min(axis=0))) if need_spread and d.size else 0.0
+        if gain is None:
+            return spread, 1.0
+        amp = gain(radio.elements_wl, pts, d, False)
+        return spread, float(np.max(np.sum(amp * amp, axis=0))) if amp.size else 0.0
+
+    starts = range(0, points_wl.shape[0], _RESIDUAL_CHUNK)
+    workers = max(min(default_threads(), len(starts)), 1)
+    parts = list(executor(workers).map(chunk, starts)) if workers > 1 else list(map(chunk, starts))
+    if not parts:
+        return SampleStatistics(0.0, 0.0)
+    return SampleStatistics(max(p[0] for p in parts), max(p[1] for p in parts))
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,28 +185,35 @@ class LerBasis:
 
     Attributes
     ----------
-    elements_wl : ndarray, shape (N, 2)
-        Antenna positions, in wavelengths.
-    points_wl : ndarray, shape (Q, 2)
+    radio : Radio
+        The access point's model: element positions (N, 3), pattern,
+        propagation, band.
+    points_wl : ndarray, shape (Q, 3)
         LER sample points, in wavelengths.
     B : ndarray, shape (N, r), complex128
         Orthonormal dominant left singular vectors, by decreasing singular value.
-    S : ndarray, shape (r, Q), complex128
-        ``B^H A``: row ``j`` is ``sigma_j v_j^H``.
+    S : ndarray, shape (r, M), complex128
+        ``B^H A``: row ``j`` is ``sigma_j v_j^H`` (M = F Q columns with a band).
     singular_values : ndarray, shape (m,), float64
         Every singular value the builder computed (``m >= r``), decreasing.
     sigma_rel_threshold : float
         Truncation used: ``sigma_j > sigma_rel_threshold * sigma_1`` kept.
     residual : float
-        ``max_q ||a_q - B S[:, q]||``: how far the discarded tail can move any
-        LER amplitude ``w^H a_q`` for ``||w|| <= 1``. Used by the certificate.
+        ``max_m ||a_m - B S[:, m]||`` over the columns: how far the discarded
+        tail can move any amplitude ``w^H a_m`` for ``||w|| <= 1``. Used by the
+        certificate.
     fingerprint : str
         :func:`basis_fingerprint` of the inputs.
     method : str
         Builder that produced it (``"svd"`` or ``"randomized"``).
+    power_scale : float
+        Internal powers times this are the radio's powers (1: relative to MRT;
+        W/m^2 with spherical propagation).
+    spread_wl : float
+        :attr:`SampleStatistics.spread_wl` (used with a band; 0 otherwise).
     """
 
-    elements_wl: NDArray[np.float64]
+    radio: Radio
     points_wl: NDArray[np.float64]
     B: NDArray[np.complex128]
     S: NDArray[np.complex128]
@@ -119,45 +222,71 @@ class LerBasis:
     residual: float
     fingerprint: str
     method: str
+    power_scale: float = 1.0
+    spread_wl: float = 0.0
     S_blocks: NDArray[np.complex128] = field(init=False, repr=False)
     block_row_max: NDArray[np.float64] = field(init=False, repr=False)
     B_conj: NDArray[np.complex128] = field(init=False, repr=False)
+    band_bound: BandBound | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.radio, Radio):
+            raise TypeError(f"radio must be a nearfield.domain.Radio, got {type(self.radio)}")
         n, r = self.B.shape
-        if self.elements_wl.shape != (n, 2):
-            raise ValueError(f"elements_wl has shape {self.elements_wl.shape}, expected ({n}, 2)")
-        if self.S.shape != (r, self.points_wl.shape[0]):
+        if self.radio.n_elements != n:
+            raise ValueError(f"the radio has {self.radio.n_elements} elements, B has {n} rows")
+        points = frozen(as_points(self.points_wl, "points_wl"))
+        columns = points.shape[0] * self.n_frequencies
+        if self.S.shape != (r, columns):
             raise ValueError(
-                f"S has shape {self.S.shape}, expected ({r}, {self.points_wl.shape[0]})"
+                f"S has shape {self.S.shape}, expected ({r}, {columns}) (Q={points.shape[0]} "
+                f"samples x {self.n_frequencies} frequencies)"
             )
         if self.singular_values.shape[0] < r:
             raise ValueError("singular_values must hold at least the r kept values")
-        B = np.asfortranarray(self.B, dtype=np.complex128)
-        S = np.ascontiguousarray(self.S, dtype=np.complex128)
-        for arr in (self.elements_wl, self.points_wl, B, S, self.singular_values):
-            arr.setflags(write=False)
-        object.__setattr__(self, "B", B)
-        object.__setattr__(self, "S", S)
-        # DoSP's search works on blocks of sample points: S_blocks[g] holds the
-        # columns of block g (zero-padded, contiguous) and block_row_max[j, g]
-        # = max_{q in g} |S[j, q]| is the per-block bound it skips steps with.
-        q = S.shape[1]
-        width = min(q, _SEARCH_BLOCK)
-        n_blocks = -(-q // width)
+        if not (math.isfinite(self.power_scale) and self.power_scale > 0):
+            raise ValueError(f"power_scale must be finite and > 0, got {self.power_scale!r}")
+        # Copies, never views of a record's bytes: the record can then be freed.
+        B = np.array(self.B, dtype=np.complex128, order="F")
+        singular_values = np.array(self.singular_values, dtype=np.float64)
+        # DoSP's search works on blocks of columns: S_blocks[g] holds the columns of
+        # block g and block_row_max[j, g] = max_{m in g} |S[j, m]| is the per-block
+        # bound it skips steps with. S lives in one zero-padded buffer of whole
+        # blocks; S and S_blocks are views of it (no second copy of S).
+        width = min(columns, _SEARCH_BLOCK) or 1
+        n_blocks = -(-columns // width)
         padded = np.zeros((r, n_blocks * width), dtype=np.complex128)
-        padded[:, :q] = S
-        S_blocks = np.ascontiguousarray(padded.reshape(r, n_blocks, width).transpose(1, 0, 2))
-        block_row_max = np.abs(S_blocks).max(axis=2).T.copy()
+        padded[:, :columns] = self.S
+        S = padded[:, :columns]
+        S_blocks = padded.reshape(r, n_blocks, width).transpose(1, 0, 2)
+        block_row_max = np.empty((r, n_blocks))
+        for g in range(n_blocks):
+            block = S_blocks[g]
+            block_row_max[:, g] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
         # conj(B), for the batched products ``rows @ conj(B)`` (= (B^H a_u)^T for the
         # users' rows a_u): conjugating the small basis once spares conjugating every
         # batch of steering vectors or weights (a U x N copy).
         B_conj = np.conj(B)
-        for arr in (S_blocks, block_row_max, B_conj):
+        for arr in (B, S, singular_values, padded, S_blocks, block_row_max, B_conj):
             arr.setflags(write=False)
-        object.__setattr__(self, "S_blocks", S_blocks)
-        object.__setattr__(self, "block_row_max", block_row_max)
-        object.__setattr__(self, "B_conj", B_conj)
+        band = self.radio.band
+        bound = None if band is None else BandBound.of(band, self.spread_wl, 1.0)
+        for name, value in (
+            ("points_wl", points),
+            ("B", B),
+            ("S", S),
+            ("singular_values", singular_values),
+            ("S_blocks", S_blocks),
+            ("block_row_max", block_row_max),
+            ("B_conj", B_conj),
+            ("band_bound", bound),
+        ):
+            object.__setattr__(self, name, value)
+
+    @property
+    def elements_wl(self) -> NDArray[np.float64]:
+        """Antenna positions, in wavelengths, shape (N, 3)."""
+        return self.radio.elements_wl
 
     @property
     def n_elements(self) -> int:
@@ -167,12 +296,73 @@ class LerBasis:
     @property
     def n_samples(self) -> int:
         """Number of LER sample points Q."""
+        return int(self.points_wl.shape[0])
+
+    @property
+    def n_frequencies(self) -> int:
+        """Number F of frequencies the columns of S are at (1 without a band)."""
+        return 1 if self.radio.band is None else int(self.radio.band.nodes)
+
+    @property
+    def n_columns(self) -> int:
+        """Number M = F Q of constraint columns (of S)."""
         return int(self.S.shape[1])
 
     @property
     def rank(self) -> int:
         """Number r of basis vectors kept."""
         return int(self.B.shape[1])
+
+    def frequency_ratios(self) -> FloatArray:
+        """Return ``f / fc`` of the column groups of S (``[1.0]`` without a band)."""
+        band = self.radio.band
+        return np.ones(1) if band is None else band.node_ratios()
+
+    def steering_vector(
+        self, point_wl: ArrayLike, frequency_ratio: float = 1.0
+    ) -> NDArray[np.complex128]:
+        """Return the internal steering vector of one position (the radio's, scaled), ``(N,)``."""
+        vector = self.radio.steering_vector(point_wl, frequency_ratio)
+        if self.power_scale != 1.0:
+            vector *= 1.0 / math.sqrt(self.power_scale)
+        return vector
+
+    def steering_matrix(
+        self,
+        points_wl: ArrayLike,
+        *,
+        frequency_ratio: float = 1.0,
+        dtype: type[np.complexfloating] = np.complex128,
+        threads: int | None = None,
+        order: Literal["C", "F"] = "C",
+    ) -> NDArray[np.complexfloating]:
+        """Return the internal steering vectors of ``points_wl`` as columns, ``(N, P)``."""
+        A = self.radio.steering_matrix(
+            points_wl, frequency_ratio=frequency_ratio, dtype=dtype, threads=threads, order=order
+        )
+        if self.power_scale != 1.0:
+            A *= dtype(1.0 / math.sqrt(self.power_scale))
+        return A
+
+    def node_threshold(self, t_linear: float) -> float:
+        """Return the threshold the band's nodes must meet for ``t_linear`` to hold on the band.
+
+        ``t_linear`` itself without a band; with one, the square of
+        :meth:`BandBound.node_limit` of ``sqrt(t)`` (0 if the band cannot be certified).
+        """
+        if self.band_bound is None:
+            return t_linear
+        return self.band_bound.node_limit(math.sqrt(t_linear)) ** 2
+
+    def band_amplitude(self, node_amplitude: float, w_norm: float) -> float:
+        """Return a bound of an amplitude over the whole band from its maximum over the nodes."""
+        if self.band_bound is None:
+            return node_amplitude
+        return self.band_bound.amplitude(node_amplitude, w_norm)
+
+    def with_radio(self, radio: Radio) -> LerBasis:
+        """Return the same basis with another radio description (same arrays)."""
+        return replace(self, radio=radio)
 
 
 def truncation_rank(singular_values: NDArray[np.float64], sigma_rel_threshold: float) -> int:
@@ -182,46 +372,86 @@ def truncation_rank(singular_values: NDArray[np.float64], sigma_rel_threshold: f
     return int(np.count_nonzero(singular_values > sigma_rel_threshold * singular_values[0]))
 
 
-def tail_residual(
-    elements_wl: NDArray[np.float64],
-    points_wl: NDArray[np.float64],
-    B: NDArray[np.complex128],
-    S: NDArray[np.complex128],
-    A: NDArray[np.complex128] | None = None,
+def _column_norms(block: NDArray[np.complex128]) -> FloatArray:
+    return np.sqrt(np.sum(block.real**2 + block.imag**2, axis=0))
+
+
+def _residual(
+    A: NDArray[np.complex128], B: NDArray[np.complex128], S: NDArray[np.complex128]
 ) -> float:
-    """Return ``max_q ||a_q - B S[:, q]||``, computed in chunks of sample points."""
+    """Return ``max_m ||A[:, m] - B S[:, m]||``, computed in chunks of columns."""
     worst = 0.0
-    for start in range(0, points_wl.shape[0], _RESIDUAL_CHUNK):
-        stop = min(start + _RESIDUAL_CHUNK, points_wl.shape[0])
-        block = (
-            A[:, start:stop]
-            if A is not None
-            else steering_matrix(elements_wl, points_wl[start:stop])
-        )
-        diff = block - B @ S[:, start:stop]
+    for start, stop in _chunks(A.shape[1], _RESIDUAL_CHUNK):
+        diff = A[:, start:stop] - B @ S[:, start:stop]
         worst = max(worst, float(np.sqrt(np.max(np.sum(np.abs(diff) ** 2, axis=0)))))
     return worst
 
 
+class ColumnSource:
+    """The columns of an LER's (stacked, internal) steering matrix, computed block by block.
+
+    Column ``i Q + q`` is sample ``q`` at the ``i``-th frequency ratio; a block
+    never straddles two frequencies.
+    """
+
+    def __init__(
+        self, radio: Radio, points_wl: FloatArray, ratios: FloatArray, power_scale: float
+    ) -> None:
+        self.radio = radio
+        self.points_wl = points_wl
+        self.ratios = ratios
+        self.scale = 1.0 / math.sqrt(power_scale)
+        self.n_rows = radio.n_elements
+        self.n_samples = points_wl.shape[0]
+        self.n_columns = self.n_samples * ratios.size
+
+    def spans(self, block: int = _STREAM_BLOCK) -> Iterator[tuple[int, int]]:
+        """Yield ``(start, stop)`` column ranges of at most ``block`` columns."""
+        q = self.n_samples
+        for i in range(self.ratios.size):
+            for start in range(0, q, block):
+                yield i * q + start, i * q + min(start + block, q)
+
+    def columns(self, start: int, stop: int) -> NDArray[np.complex128]:
+        """Return columns ``start:stop`` (within one frequency), ``(N, stop - start)``."""
+        i, q0 = divmod(start, self.n_samples)
+        A = self.radio.steering_matrix(
+            self.points_wl[q0 : q0 + stop - start], frequency_ratio=float(self.ratios[i])
+        )
+        if self.scale != 1.0:
+            A *= self.scale
+        return A
+
+    def materialise(self) -> NDArray[np.complex128]:
+        """Return the whole ``N x M`` matrix."""
+        A = np.empty((self.n_rows, self.n_columns), dtype=np.complex128)
+        for start, stop in self.spans():
+            A[:, start:stop] = self.columns(start, stop)
+        return A
+
+
 def build_basis(
-    elements_wl: NDArray[np.float64],
-    points_wl: NDArray[np.float64],
+    radio: Radio | ArrayLike,
+    points_wl: ArrayLike,
     *,
     method: BuildMethod = "randomized",
     sigma_rel_threshold: float = SIGMA_REL_THRESHOLD,
     seed: int = 0,
     progress: ProgressCallback | None = None,
+    memory_limit_bytes: int = DEFAULT_MEMORY_LIMIT_BYTES,
 ) -> LerBasis:
-    """Return the LER basis of the array ``elements_wl`` and the samples ``points_wl``.
+    """Return the LER basis of the access point ``radio`` and the samples ``points_wl``.
 
     Parameters
     ----------
-    elements_wl : ndarray, shape (N, 2)
-        Antenna positions, in wavelengths.
-    points_wl : ndarray, shape (Q, 2)
+    radio : Radio or array_like of shape (N, 3) or (N, 2)
+        The access point's model, or element positions in wavelengths (the
+        paper's model).
+    points_wl : array_like, shape (Q, 3) or (Q, 2)
         LER sample points, in wavelengths.
     method : {"randomized", "svd"}
-        Builder; both keep ``sigma_j > sigma_rel_threshold * sigma_1``.
+        Builder; both keep ``sigma_j > sigma_rel_threshold * sigma_1``. ``svd``
+        needs the whole steering matrix.
     sigma_rel_threshold : float
         Relative truncation threshold (the paper's ``sigma_th / sigma_1``).
     seed : int
@@ -229,37 +459,70 @@ def build_basis(
     progress : callable, optional
         Called with a stage name (``"steering"``, ``"decompose"``, ``"residual"``)
         as each stage starts.
+    memory_limit_bytes : int
+        Largest steering matrix held whole (complex128 bytes); beyond it the
+        columns are streamed (see the module notes).
     """
     if not 0.0 < sigma_rel_threshold < 1.0:
         raise ValueError(f"sigma_rel_threshold must be in (0, 1), got {sigma_rel_threshold!r}")
-    if points_wl.shape[0] == 0:
+    radio = _as_radio(radio)
+    points = as_points(points_wl, "points_wl")
+    if points.shape[0] == 0:
         raise ValueError("the LER has no sample points")
     notify = progress or (lambda _stage: None)
     notify("steering")
-    A = steering_matrix(elements_wl, points_wl)
-    notify("decompose")
-    if method == "svd":
-        with _one_blas_thread():
-            U, sigma, Vh = np.linalg.svd(A, full_matrices=False)
-        r = truncation_rank(sigma, sigma_rel_threshold)
-        B = U[:, :r]
-        S = sigma[:r, None] * Vh[:r]
+    stats = sample_statistics(radio, points, need_spread=radio.band is not None)
+    power_scale = 1.0
+    if radio.propagation.absolute and stats.max_column_power > 0:
+        power_scale = stats.max_column_power
+    ratios = np.ones(1) if radio.band is None else radio.band.node_ratios()
+    source = ColumnSource(radio, points, ratios, power_scale)
+    whole = 16 * source.n_rows * source.n_columns <= memory_limit_bytes
+    if method == "svd" or (whole and radio.band is None):
+        A = source.materialise()
+        notify("decompose")
+        if method == "svd":
+            with _one_blas_thread():
+                U, sigma, Vh = np.linalg.svd(A, full_matrices=False)
+            r = truncation_rank(sigma, sigma_rel_threshold)
+            B = U[:, :r]
+            S = sigma[:r, None] * Vh[:r]
+        elif method == "randomized":
+            B, S, sigma = _randomized_basis(A, sigma_rel_threshold, np.random.default_rng(seed))
+        else:
+            raise ValueError(f"unknown basis method {method!r}; expected 'randomized' or 'svd'")
+        notify("residual")
+        residual = _residual(A, B, S)
     elif method == "randomized":
-        B, S, sigma = _randomized_basis(A, sigma_rel_threshold, np.random.default_rng(seed))
+        initial = None
+        if radio.band is not None:
+            carrier = ColumnSource(radio, points, np.ones(1), power_scale)
+            if 16 * carrier.n_rows * carrier.n_columns <= memory_limit_bytes:
+                initial, _, _ = _randomized_basis(
+                    carrier.materialise(), sigma_rel_threshold, np.random.default_rng(seed)
+                )
+            else:
+                initial = _streamed_basis(
+                    carrier, sigma_rel_threshold, np.random.default_rng(seed), None, notify
+                )[0]
+        notify("decompose")
+        B, S, sigma, residual = _streamed_basis(
+            source, sigma_rel_threshold, np.random.default_rng(seed + 1), initial, notify
+        )
     else:
         raise ValueError(f"unknown basis method {method!r}; expected 'randomized' or 'svd'")
-    notify("residual")
-    residual = tail_residual(elements_wl, points_wl, B, S, A)
     return LerBasis(
-        elements_wl=np.array(elements_wl, dtype=np.float64),
-        points_wl=np.array(points_wl, dtype=np.float64),
+        radio=radio,
+        points_wl=points,
         B=B,
         S=S,
         singular_values=np.array(sigma, dtype=np.float64),
         sigma_rel_threshold=sigma_rel_threshold,
         residual=residual,
-        fingerprint=basis_fingerprint(elements_wl, points_wl, sigma_rel_threshold),
+        fingerprint=basis_fingerprint(radio, points, sigma_rel_threshold),
         method=method,
+        power_scale=power_scale,
+        spread_wl=stats.spread_wl,
     )
 
 
@@ -302,7 +565,122 @@ def _randomized_basis(
         r = truncation_rank(sigma, sigma_rel_threshold)
         if r + _OVERSAMPLING <= size or size >= min(n, q):
             break
-        size = min(n, q, 2 * size)
+        size = _next_size(sigma, sigma_rel_threshold, size, min(n, q))
     B = basis @ U_small[:, :r]
     S = U_small[:, :r].conj().T @ projected
     return B, S, sigma
+
+
+def _next_size(sigma: FloatArray, sigma_rel_threshold: float, size: int, cap: int) -> int:
+    """Return the next sketch size after one too small: twice, or less if the decay tells.
+
+    The sketch's singular values estimate the leading ones; where their log
+    decays steadily over the last quarter, the index where it would cross the
+    truncation is extrapolated, and the sketch grows to it plus twice the
+    oversampling (at least 1.25x, at most 2x, at most ``cap``).
+    """
+    grown = 2 * size
+    tail = sigma[size - size // 4 :]
+    if tail.size >= 8 and np.all(tail > 0) and sigma[0] > 0:
+        slope = float(np.polyfit(np.arange(tail.size), np.log(tail), 1)[0])
+        if slope < 0:
+            steps = math.log(sigma_rel_threshold * sigma[0] / tail[-1]) / slope
+            guess = size + math.ceil(steps) + 2 * _OVERSAMPLING
+            grown = min(grown, max(guess, int(1.25 * size)))
+    return min(cap, grown)
+
+
+def _tsqr_r(blocks: Iterator[NDArray[np.complex128]], width: int) -> NDArray[np.complex128]:
+    """Return the R factor (``width x width``) of the tall matrix stacked from ``blocks``.
+
+    Tall-skinny QR: each block's R is stacked onto the running R and factored
+    again, so only ``2 width`` rows are ever held (one BLAS thread, see the
+    module notes).
+    """
+    R = np.zeros((0, width), dtype=np.complex128)
+    with _one_blas_thread():
+        for block in blocks:
+            R = np.linalg.qr(np.concatenate([R, block]), mode="r")[:width]
+    if R.shape[0] < width:
+        R = np.concatenate([R, np.zeros((width - R.shape[0], width), dtype=np.complex128)])
+    return R
+
+
+def _streamed_basis(
+    source: ColumnSource,
+    sigma_rel_threshold: float,
+    rng: np.random.Generator,
+    initial: NDArray[np.complex128] | None,
+    notify: ProgressCallback,
+) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64], float]:
+    """Return ``(B, S, sigma, residual)`` of a matrix seen only through its column blocks.
+
+    The randomized range finder of :func:`_randomized_basis`, written for
+    columns computed on the fly: a sketch ``Y = A Omega`` accumulated over the
+    blocks (each block's random vectors seeded by its position, so the result
+    does not depend on the blocking); then, without ``initial``, one step of
+    subspace iteration (``Z = A^H Q`` held, ``M x l``, orthonormalised, and ``A
+    Z``); with ``initial`` (the carrier's basis, for a band) the sketch only
+    looks for what ``initial`` misses, and ``Q = [initial, orth(Y - initial
+    initial^H Y)]``. Then one pass forms the projection ``P = Q^H A`` and each
+    column's distance to ``span Q``; the SVD of ``P`` comes from the R factor
+    of ``P^H`` (tall-skinny QR), and the residual of every column is at most
+    its distance to ``span Q`` plus ``||P_m - U_r S_m||``.
+    """
+    n, m = source.n_rows, source.n_columns
+    cap = min(n, m)
+    extra = _BAND_SKETCH if initial is not None else _RANDOMIZED_START
+    size = min(cap, extra if initial is None else initial.shape[1] + extra)
+    seed = int(rng.integers(2**31))
+    spans = list(source.spans())
+    while True:
+        sketch_width = size if initial is None else max(size - initial.shape[1], 1)
+        Y = np.zeros((n, sketch_width), dtype=np.complex128)
+        for index, (start, stop) in enumerate(spans):
+            block_rng = np.random.default_rng([seed, sketch_width, index])
+            omega = block_rng.standard_normal((stop - start, 2 * sketch_width)).view(np.complex128)
+            Y += source.columns(start, stop) @ omega
+        if initial is None:
+            basis = _orthonormal(Y)
+            Z = np.empty((m, basis.shape[1]), dtype=np.complex128)
+            for start, stop in spans:
+                Z[start:stop] = (basis.conj().T @ source.columns(start, stop)).conj().T
+            Z = _orthonormal(Z)
+            Y = np.zeros((n, basis.shape[1]), dtype=np.complex128)
+            for start, stop in spans:
+                Y += source.columns(start, stop) @ Z[start:stop]
+            del Z
+            basis = _orthonormal(Y)
+        else:
+            Y -= initial @ (initial.conj().T @ Y)
+            basis = _orthonormal(np.concatenate([initial, _orthonormal(Y)], axis=1))
+        width = basis.shape[1]
+        projected = np.empty((width, m), dtype=np.complex128)
+        distance = np.empty(m)
+        for start, stop in spans:
+            block = source.columns(start, stop)
+            projected[:, start:stop] = basis.conj().T @ block
+            block -= basis @ projected[:, start:stop]
+            distance[start:stop] = _column_norms(block)
+        R = _tsqr_r((projected[:, s:e].conj().T for s, e in _chunks(m, 8 * _STREAM_BLOCK)), width)
+        with _one_blas_thread():
+            U_small, sigma, _ = np.linalg.svd(R.conj().T)
+        r = truncation_rank(sigma, sigma_rel_threshold)
+        if r + _OVERSAMPLING <= width or width >= cap:
+            break
+        del projected
+        size = _next_size(sigma, sigma_rel_threshold, size, cap)
+    notify("residual")
+    U_r = U_small[:, :r]
+    B = basis @ U_r
+    S = U_r.conj().T @ projected
+    worst = 0.0
+    for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
+        inner = projected[:, start:stop] - U_r @ S[:, start:stop]
+        worst = max(worst, float(np.max(distance[start:stop] + _column_norms(inner))))
+    return B, S, sigma, worst
+
+
+def _chunks(total: int, size: int) -> Iterator[tuple[int, int]]:
+    for start in range(0, total, size):
+        yield start, min(start + size, total)

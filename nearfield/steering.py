@@ -1,17 +1,27 @@
 """Steering vectors of near-field positions, vectorised over positions.
 
-``[a(r)]_n = exp(-j*2*pi*||r - x_n||) / sqrt(N)`` with distances in wavelengths
-(CONTRACT.md). Each column of :func:`steering_matrix` has unit norm, so MRT
-towards ``r`` (``w = a(r)``) gives ``P(r) = |w^H a(r)|^2 = 1`` (0 dB).
+``[a(r, f)]_n = g_n(r) exp(-j*2*pi*(f/fc)*||r - x_n||)`` with distances in
+centre wavelengths and ``g_n`` the real amplitude of element ``n`` at ``r``:
+``1/sqrt(N)`` for the paper's model (docs/api.md, "Conventions"), so each
+column of :func:`steering_matrix` has unit norm and MRT towards ``r``
+(``w = a(r)``) gives ``P(r) = |w^H a(r)|^2 = 1`` (0 dB). Element patterns and
+spherical spreading give other amplitudes through ``gain`` (built by
+:meth:`nearfield.domain.Radio.gain`).
+
+Positions are ``(P, 3)`` (``(P, 2)`` means ``z = 0``). When every element and
+point lies in ``z = 0`` the distances are computed from ``x`` and ``y`` alone,
+so 2-D geometry gives exactly the values it gave before 3-D existed.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from nearfield.domain import DIM, GainFunction, as_points
 from nearfield.parallel import default_threads, executor
 
 _CHUNK_POINTS = 256
@@ -20,33 +30,49 @@ _PARALLEL_MIN_CHUNKS = 2
 """Below this many chunks, threads cost more than they save."""
 
 
+def _points3(values: ArrayLike, name: str) -> NDArray[np.float64]:
+    """Return ``values`` as ``(P, 3)`` float64, without a copy when they already are."""
+    if (
+        isinstance(values, np.ndarray)
+        and values.dtype == np.float64
+        and values.ndim == 2
+        and values.shape[1] == DIM
+    ):
+        return values
+    return as_points(np.asarray(values, dtype=np.float64).reshape(-1, np.shape(values)[-1]), name)
+
+
 def distances_wl(
-    elements_wl: NDArray[np.float64], points_wl: ArrayLike, points_first: bool = False
+    elements_wl: ArrayLike, points_wl: ArrayLike, points_first: bool = False
 ) -> NDArray[np.float64]:
     """Return ``||r_p - x_n||`` in wavelengths, shape ``(N, P)`` (``(P, N)`` with ``points_first``).
 
     Both layouts hold the same values bit for bit: every entry comes from the
-    same operations.
+    same operations. The ``z`` term is left out when every ``z`` is zero (it
+    would add exact zeros).
     """
-    pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
+    elements = _points3(elements_wl, "elements")
+    pts = _points3(points_wl, "points")
+    axes = 3 if np.any(elements[:, 2]) or np.any(pts[:, 2]) else 2
     if points_first:
-        dx = pts[:, 0, None] - elements_wl[None, :, 0]
-        dy = pts[:, 1, None] - elements_wl[None, :, 1]
+        deltas = [pts[:, i, None] - elements[None, :, i] for i in range(axes)]
     else:
-        dx = pts[None, :, 0] - elements_wl[:, 0, None]
-        dy = pts[None, :, 1] - elements_wl[:, 1, None]
-    dx *= dx
-    dy *= dy
-    dx += dy
-    return np.sqrt(dx, out=dx)
+        deltas = [pts[None, :, i] - elements[:, i, None] for i in range(axes)]
+    total = deltas[0]
+    total *= total
+    for delta in deltas[1:]:
+        delta *= delta
+        total += delta
+    return np.sqrt(total, out=total)
 
 
 def _phase_fraction(
-    elements_wl: NDArray[np.float64], points_wl: NDArray[np.float64], points_first: bool = False
+    distances: NDArray[np.float64], frequency_ratio: float = 1.0
 ) -> NDArray[np.float64]:
-    """Return ``-2*pi*(d - round(d))`` for the distances ``d`` (float64, laid out as
-    :func:`distances_wl`'s)."""
-    frac = distances_wl(elements_wl, points_wl, points_first)
+    """Return ``-2*pi*(nu d - round(nu d))`` for the distances ``d`` (in place), ``nu = f/fc``."""
+    frac = distances
+    if frequency_ratio != 1.0:
+        frac *= frequency_ratio
     frac -= np.rint(frac)
     frac *= -2.0 * np.pi
     return frac
@@ -63,20 +89,40 @@ def _unit_phasors(phase: NDArray[np.floating], out: NDArray[np.complexfloating])
     np.sin(phase, out=out.imag)
 
 
+def _fill(
+    elements: NDArray[np.float64],
+    pts: NDArray[np.float64],
+    block: NDArray[np.complexfloating],
+    points_first: bool,
+    frequency_ratio: float,
+    gain: GainFunction | None,
+) -> None:
+    """Write the steering vectors of ``pts`` into ``block`` (layout as :func:`distances_wl`)."""
+    distances = distances_wl(elements, pts, points_first)
+    amplitude = None if gain is None else gain(elements, pts, distances, points_first)
+    phase = _phase_fraction(distances, frequency_ratio)
+    _unit_phasors(phase.astype(np.float32) if block.dtype == np.complex64 else phase, block)
+    if amplitude is not None:
+        block *= amplitude
+
+
 def steering_matrix(
-    elements_wl: NDArray[np.float64],
+    elements_wl: ArrayLike,
     points_wl: ArrayLike,
     dtype: type[np.complexfloating] = np.complex128,
     threads: int | None = None,
     order: Literal["C", "F"] = "C",
+    *,
+    frequency_ratio: float = 1.0,
+    gain: GainFunction | None = None,
 ) -> NDArray[np.complexfloating]:
     """Return the steering vectors of ``points_wl`` as the columns of an ``(N, P)`` matrix.
 
     Parameters
     ----------
-    elements_wl : ndarray, shape (N, 2)
+    elements_wl : array_like, shape (N, 3) or (N, 2)
         Antenna positions, in wavelengths.
-    points_wl : array_like, shape (P, 2)
+    points_wl : array_like, shape (P, 3) or (P, 2)
         Positions, in wavelengths.
     dtype : {numpy.complex128, numpy.complex64}
         Output precision.
@@ -90,6 +136,12 @@ def steering_matrix(
         contiguous) suits products with the sample points (``w^H A``); "F"
         keeps each steering vector contiguous, as the batched solvers want
         (``A.T`` is then a C-ordered ``(P, N)`` array, no copy).
+    frequency_ratio : float
+        ``f / fc``: the frequency, relative to the centre frequency whose
+        wavelength the positions are in (1: the carrier).
+    gain : callable, optional
+        Real amplitude of each (element, point) pair
+        (:meth:`nearfield.domain.Radio.gain`); default ``1/sqrt(N)``.
 
     Notes
     -----
@@ -103,8 +155,11 @@ def steering_matrix(
         raise ValueError(f"dtype must be numpy.complex128 or numpy.complex64, got {dtype!r}")
     if order not in ("C", "F"):
         raise ValueError(f"order must be 'C' or 'F', got {order!r}")
-    pts = np.asarray(points_wl, dtype=np.float64).reshape(-1, 2)
-    n_elements = elements_wl.shape[0]
+    if not (math.isfinite(frequency_ratio) and frequency_ratio > 0):
+        raise ValueError(f"frequency_ratio must be finite and > 0, got {frequency_ratio!r}")
+    elements = _points3(elements_wl, "elements")
+    pts = _points3(points_wl, "points")
+    n_elements = elements.shape[0]
     rows = order == "F"  # fill the (P, N) C-ordered array whose transpose is returned
     shape = (pts.shape[0], n_elements) if rows else (n_elements, pts.shape[0])
     buffer = np.empty(shape, dtype=dtype)
@@ -112,13 +167,8 @@ def steering_matrix(
 
     def fill(start: int) -> None:
         stop = min(start + _CHUNK_POINTS, pts.shape[0])
-        if rows:
-            block = buffer[start:stop]
-            phase = _phase_fraction(elements_wl, pts[start:stop], points_first=True)
-        else:
-            block = buffer[:, start:stop]
-            phase = _phase_fraction(elements_wl, pts[start:stop])
-        _unit_phasors(phase.astype(np.float32) if dtype == np.complex64 else phase, block)
+        block = buffer[start:stop] if rows else buffer[:, start:stop]
+        _fill(elements, pts[start:stop], block, rows, frequency_ratio, gain)
 
     starts = range(0, pts.shape[0], _CHUNK_POINTS)
     workers = min(default_threads() if threads is None else max(int(threads), 1), len(starts))
@@ -127,19 +177,28 @@ def steering_matrix(
     else:
         for start in starts:
             fill(start)
-    out *= dtype(1.0 / np.sqrt(n_elements))
+    if gain is None:
+        out *= dtype(1.0 / np.sqrt(n_elements))
     return out
 
 
 def steering_vector(
-    elements_wl: NDArray[np.float64], point_wl: ArrayLike
+    elements_wl: ArrayLike,
+    point_wl: ArrayLike,
+    *,
+    frequency_ratio: float = 1.0,
+    gain: GainFunction | None = None,
 ) -> NDArray[np.complex128]:
-    """Return the unit-norm steering vector ``a(r)`` of one position, shape ``(N,)``.
+    """Return the steering vector ``a(r)`` of one position, shape ``(N,)``.
 
-    Bit for bit the column :func:`steering_matrix` gives for the same position.
+    Bit for bit the column :func:`steering_matrix` gives for the same position;
+    unit-norm for the paper's model (``gain`` None).
     """
-    phase = _phase_fraction(elements_wl, np.asarray(point_wl, dtype=np.float64).reshape(1, 2))
-    out = np.empty(elements_wl.shape[0], dtype=np.complex128)
-    _unit_phasors(phase[:, 0], out)
-    out *= 1.0 / np.sqrt(elements_wl.shape[0])
-    return out
+    elements = _points3(elements_wl, "elements")
+    point = np.asarray(point_wl, dtype=np.float64).reshape(1, -1)
+    out = np.empty((elements.shape[0], 1), dtype=np.complex128)
+    _fill(elements, _points3(point, "position"), out, False, frequency_ratio, gain)
+    vector = out[:, 0]
+    if gain is None:
+        vector *= 1.0 / np.sqrt(elements.shape[0])
+    return vector

@@ -1,15 +1,20 @@
-"""The configuration file (CONTRACT.md): pydantic models, loading and resolution.
+"""The configuration file (docs/configuration.md): pydantic models, loading and resolution.
 
 :func:`load_config` reads and validates a YAML file and refuses anything
 invalid with a :class:`ConfigError` whose message names each bad key and the
-reason. :func:`resolve_lers` turns a valid config into :class:`LerSite` values
-in wavelengths, ready for :func:`nearfield.basis.build_basis` and the solvers.
+reason (and, where a value cannot be meant, the likely mistake: a frequency
+in GHz written as Hz, a polygon whose edges cross). :func:`resolve_lers` turns
+a valid config into :class:`LerSite` values in wavelengths, ready for
+:func:`nearfield.basis.build_basis` and the solvers; each site carries the
+warnings its configuration deserves (a sampling step above half a
+wavelength, a tiny grid, an element spacing that looks like metres, an LER
+behind the array).
 
-Size limit: building an LER's basis holds its steering matrix ``A`` (N x Q
-complex128, 16 bytes per entry) plus about as much again for the
-decomposition. A config whose ``A`` would exceed ``max_steering_bytes``
-(default 4 GiB, env ``PRECODER_MAX_STEERING_BYTES``) is refused at load with
-the size it would need.
+Size limit: a basis build holds at most about three ``N x M`` complex128
+matrices' worth (``48 N M`` bytes, ``M = F Q`` columns: the steering matrix or
+the projection and ``S``; docs/performance.md). A config whose build could
+need more than ``max_steering_bytes`` (default 16 GiB, env
+``PRECODER_MAX_STEERING_BYTES``) is refused at load with the size it would need.
 """
 
 from __future__ import annotations
@@ -31,16 +36,51 @@ from pydantic import (
     model_validator,
 )
 
-from nearfield.basis import SIGMA_REL_THRESHOLD, basis_fingerprint
-from nearfield.geometry import ArrayGeometry, Polygon, Rectangle, RegionUnion, lattice_size
-from nearfield.units import Unit, db_to_linear, wavelengths_per_unit
+from nearfield.basis import SIGMA_REL_THRESHOLD, basis_fingerprint, sample_statistics
+from nearfield.domain import (
+    MAX_BAND_NODES,
+    Band,
+    ElementPattern,
+    Propagation,
+    Radio,
+    choose_band_nodes,
+)
+from nearfield.geometry import (
+    ArrayGeometry,
+    Box,
+    Polygon,
+    Prism,
+    Rectangle,
+    RegionUnion,
+    Shape,
+)
+from nearfield.units import (
+    SPEED_OF_LIGHT_M_PER_S,
+    Unit,
+    db_to_linear,
+    linear_to_db,
+    wavelengths_per_unit,
+)
 
-DEFAULT_MAX_STEERING_BYTES = 4 * 1024**3
+DEFAULT_MAX_STEERING_BYTES = 16 * 1024**3
 _MAX_LATTICE_POINTS = 50_000_000
-_COMPLEX128_BYTES = 16
+_BUILD_BYTES_PER_ENTRY = 48  # three complex128 N x M matrices' worth
+#: Frequencies below this cannot be meant for a near-field array (a GHz value written as Hz).
+MIN_FREQUENCY_HZ = 1e6
+#: Configured elements at most (a 256 x 256 panel).
+MAX_ELEMENTS = 65_536
+#: Most points of a polygon or prism outline.
+MAX_POLYGON_POINTS = 1000
+#: Warnings: grids with fewer samples, element spacings below this (wavelengths).
+_FEW_SAMPLES = 16
+_TIGHT_SPACING_WL = 0.1
+#: Largest absolute limit accepted, W/m^2 (ICNIRP's occupational limits are tens of W/m^2).
+MAX_LIMIT_W_PER_M2 = 1e6
 
 Identifier = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
-Point = tuple[float, float]
+Interval = tuple[float, float]
+Position = Annotated[list[float], Field(min_length=2, max_length=3)]
+Point2 = tuple[float, float]
 
 
 class ConfigError(ValueError):
@@ -51,44 +91,175 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
+def _increasing(bounds: Interval) -> Interval:
+    if not bounds[0] < bounds[1]:
+        raise ValueError(f"lower bound must be < upper bound, got [{bounds[0]}, {bounds[1]}]")
+    return bounds
+
+
 class UlaSpec(_Strict):
     """A uniform linear array; ``spacing`` is in wavelengths, ``center`` in the AP's unit."""
 
     kind: Literal["ula"]
-    elements: int = Field(gt=0, description="number of antennas N")
+    elements: int = Field(gt=0, le=MAX_ELEMENTS, description="number of antennas N")
     spacing: float = Field(0.5, gt=0, description="element spacing, in wavelengths (always)")
-    axis: Literal["x", "y"] = "y"
-    center: Point = (0.0, 0.0)
+    axis: Literal["x", "y", "z"] = "y"
+    center: Position = Field(default_factory=lambda: [0.0, 0.0])
+
+    def geometry(self, scale: float) -> ArrayGeometry:
+        """Return the array in wavelengths (``scale`` wavelengths per unit)."""
+        center = [c * scale for c in self.center]
+        return ArrayGeometry.ula(self.elements, self.spacing, self.axis, center)
+
+    def spacings(self) -> tuple[float, ...]:
+        """Return the spacings along the array's axes, in wavelengths."""
+        return (self.spacing,)
+
+
+class UpaSpec(_Strict):
+    """A uniform planar array of ``rows x columns``; element ``n = row * columns + col``."""
+
+    kind: Literal["upa"]
+    rows: int = Field(gt=0, le=MAX_ELEMENTS, description="R, along the plane's second axis")
+    columns: int = Field(gt=0, le=MAX_ELEMENTS, description="C, along the plane's first axis")
+    spacing: (
+        float | Annotated[list[Annotated[float, Field(gt=0)]], Field(min_length=2, max_length=2)]
+    ) = Field(0.5, description="in wavelengths: one number, or [s_A, s_B]")
+    plane: Literal["xy", "yx", "xz", "zx", "yz", "zy"] = "yz"
+    center: Position = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+
+    @field_validator("spacing")
+    @classmethod
+    def _positive(cls, spacing: float | list[float]) -> float | list[float]:
+        if isinstance(spacing, float | int) and not spacing > 0:
+            raise ValueError(f"spacing must be > 0, got {spacing}")
+        return spacing
+
+    @model_validator(mode="after")
+    def _size(self) -> UpaSpec:
+        if self.rows * self.columns > MAX_ELEMENTS:
+            raise ValueError(
+                f"rows x columns = {self.rows * self.columns} elements, more than {MAX_ELEMENTS}"
+            )
+        return self
+
+    def geometry(self, scale: float) -> ArrayGeometry:
+        """Return the array in wavelengths."""
+        center = [c * scale for c in self.center]
+        return ArrayGeometry.upa(self.rows, self.columns, self.spacing, self.plane, center)
+
+    def spacings(self) -> tuple[float, ...]:
+        """Return the spacings along the array's axes, in wavelengths."""
+        if isinstance(self.spacing, list):
+            return tuple(self.spacing)
+        return (self.spacing, self.spacing)
 
 
 class PositionsSpec(_Strict):
-    """Arbitrary element positions, in the AP's unit, in steering-vector order."""
+    """Arbitrary element positions ``[x, y]`` or ``[x, y, z]``, in the AP's unit."""
 
     kind: Literal["positions"]
-    positions: list[Point] = Field(min_length=1)
+    positions: list[Position] = Field(min_length=1, max_length=MAX_ELEMENTS)
 
     @field_validator("positions")
     @classmethod
-    def _distinct(cls, positions: list[Point]) -> list[Point]:
-        if len(set(positions)) != len(positions):
+    def _distinct(cls, positions: list[list[float]]) -> list[list[float]]:
+        padded = {tuple(p) + (0.0,) * (3 - len(p)) for p in positions}
+        if len(padded) != len(positions):
             raise ValueError("two elements share the same position")
         return positions
 
+    def geometry(self, scale: float) -> ArrayGeometry:
+        """Return the array in wavelengths."""
+        padded = [list(p) + [0.0] * (3 - len(p)) for p in self.positions]
+        return ArrayGeometry(np.asarray(padded, dtype=np.float64) * scale)
 
-ArraySpec = Annotated[UlaSpec | PositionsSpec, Field(discriminator="kind")]
+    def spacings(self) -> tuple[float, ...]:
+        """Return nothing (no regular spacing to check)."""
+        return ()
+
+
+ArraySpec = Annotated[UlaSpec | UpaSpec | PositionsSpec, Field(discriminator="kind")]
+
+
+class BandSpec(_Strict):
+    """The frequency band ``[fc - B/2, fc + B/2]`` the LERs' limits hold on."""
+
+    bandwidth_hz: float = Field(gt=0, description="B, in Hz")
+    frequencies: int | None = Field(
+        None,
+        ge=2,
+        le=MAX_BAND_NODES,
+        description="how many frequencies the basis is built from (default: chosen from the "
+        "geometry)",
+    )
+
+
+class ElementSpec(_Strict):
+    """The elements' field pattern."""
+
+    pattern: Literal["isotropic", "cosine"] = "isotropic"
+    exponent: float = Field(1.0, gt=0, le=100)
+    normal: Annotated[list[float], Field(min_length=3, max_length=3)] = Field(
+        default_factory=lambda: [1.0, 0.0, 0.0]
+    )
+
+    @field_validator("normal")
+    @classmethod
+    def _non_zero(cls, normal: list[float]) -> list[float]:
+        if not any(normal):
+            raise ValueError("normal must not be the zero vector")
+        return normal
+
+    def pattern_model(self) -> ElementPattern:
+        """Return the pattern of the maths layer."""
+        normal = (float(self.normal[0]), float(self.normal[1]), float(self.normal[2]))
+        return ElementPattern(self.pattern, float(self.exponent), normal)
 
 
 class AccessPointSpec(_Strict):
-    """An access point: its unit, carrier frequency and antenna array."""
+    """An access point: unit, carrier frequency, array, band, propagation and element."""
 
     unit: Unit = "wavelength"
     frequency_hz: float | None = Field(None, gt=0)
     array: ArraySpec
+    band: BandSpec | None = None
+    propagation: Literal["phase", "spherical"] = "phase"
+    tx_power_w: float | None = Field(None, gt=0, le=1e6, description="total radiated power, W")
+    element: ElementSpec | None = None
+
+    @field_validator("frequency_hz")
+    @classmethod
+    def _plausible_frequency(cls, frequency_hz: float | None) -> float | None:
+        if frequency_hz is not None and frequency_hz < MIN_FREQUENCY_HZ:
+            raise ValueError(
+                f"{frequency_hz:g} Hz cannot be meant (a wavelength of "
+                f"{SPEED_OF_LIGHT_M_PER_S / frequency_hz:.3g} m); frequency_hz is in Hz: did you "
+                f"mean {frequency_hz:g}e9 (GHz) or {frequency_hz:g}e6 (MHz)?"
+            )
+        return frequency_hz
 
     @model_validator(mode="after")
-    def _metres_need_frequency(self) -> AccessPointSpec:
+    def _consistent(self) -> AccessPointSpec:
         if self.unit == "m" and self.frequency_hz is None:
             raise ValueError("unit 'm' needs frequency_hz (lambda = 299792458 / frequency_hz)")
+        if self.band is not None:
+            if self.frequency_hz is None:
+                raise ValueError("band needs frequency_hz, the carrier (centre) frequency")
+            if not self.band.bandwidth_hz < self.frequency_hz:
+                raise ValueError(
+                    f"band.bandwidth_hz {self.band.bandwidth_hz:g} Hz is not below the carrier "
+                    f"frequency_hz {self.frequency_hz:g} Hz"
+                )
+        if self.propagation == "spherical":
+            if self.frequency_hz is None:
+                raise ValueError("propagation 'spherical' needs frequency_hz (distances in metres)")
+            if self.tx_power_w is None:
+                raise ValueError(
+                    "propagation 'spherical' needs tx_power_w, the radiated power in W"
+                )
+        elif self.tx_power_w is not None:
+            raise ValueError("tx_power_w is only used with propagation: spherical")
         return self
 
     @property
@@ -96,72 +267,146 @@ class AccessPointSpec(_Strict):
         """How many wavelengths one unit of this AP is."""
         return wavelengths_per_unit(self.unit, self.frequency_hz)
 
+    @property
+    def absolute(self) -> bool:
+        """True when powers are absolute (W/m^2, spherical propagation)."""
+        return self.propagation == "spherical"
+
     def geometry(self) -> ArrayGeometry:
         """Return the array, in wavelengths."""
-        scale = self.wavelengths_per_unit
-        spec = self.array
-        if isinstance(spec, UlaSpec):
-            center = (spec.center[0] * scale, spec.center[1] * scale)
-            return ArrayGeometry.ula(spec.elements, spec.spacing, spec.axis, center)
-        return ArrayGeometry(np.asarray(spec.positions, dtype=np.float64) * scale)
+        return self.array.geometry(self.wavelengths_per_unit)
+
+    def propagation_model(self) -> Propagation:
+        """Return the propagation model of the maths layer."""
+        if not self.absolute:
+            return Propagation()
+        assert self.frequency_hz is not None
+        return Propagation("spherical", self.tx_power_w, SPEED_OF_LIGHT_M_PER_S / self.frequency_hz)
+
+    def pattern_model(self) -> ElementPattern:
+        """Return the element pattern (isotropic by default)."""
+        return ElementPattern() if self.element is None else self.element.pattern_model()
 
 
 class RectangleSpec(_Strict):
-    """``x: [x0, x1], y: [y0, y1]`` in the AP's unit, ``x0 < x1`` and ``y0 < y1``."""
+    """``x: [x0, x1], y: [y0, y1]`` in the AP's unit, at height ``z`` (default 0)."""
 
     kind: Literal["rectangle"]
-    x: Point
-    y: Point
+    x: Interval
+    y: Interval
+    z: float = 0.0
 
     @field_validator("x", "y")
     @classmethod
-    def _increasing(cls, bounds: Point) -> Point:
-        if not bounds[0] < bounds[1]:
-            raise ValueError(f"lower bound must be < upper bound, got [{bounds[0]}, {bounds[1]}]")
-        return bounds
+    def _check(cls, bounds: Interval) -> Interval:
+        return _increasing(bounds)
 
-    def shape(self, scale: float) -> Rectangle:
+    def shape(self, scale: float) -> Shape:
         """Return the rectangle in wavelengths."""
-        return Rectangle(self.x[0], self.x[1], self.y[0], self.y[1]).scaled(scale)
+        return Rectangle(self.x[0], self.x[1], self.y[0], self.y[1], self.z).scaled(scale)
 
-    def lattice_bound(self, step: float) -> int:
-        """Return its number of grid points."""
-        return lattice_size(self.x[1] - self.x[0], self.y[1] - self.y[0], step)
+
+class BoxSpec(_Strict):
+    """``x: [x0, x1], y: [y0, y1], z: [z0, z1]`` in the AP's unit."""
+
+    kind: Literal["box"]
+    x: Interval
+    y: Interval
+    z: Interval
+
+    @field_validator("x", "y", "z")
+    @classmethod
+    def _check(cls, bounds: Interval) -> Interval:
+        return _increasing(bounds)
+
+    def shape(self, scale: float) -> Shape:
+        """Return the box in wavelengths."""
+        return Box(*self.x, *self.y, *self.z).scaled(scale)
+
+
+def _simple_outline(points: list[Point2]) -> list[Point2]:
+    """Return ``points`` if they outline a simple polygon with an area; raise otherwise."""
+    Polygon(np.asarray(points, dtype=np.float64))  # raises ValueError with the reason
+    return points
 
 
 class PolygonSpec(_Strict):
-    """A polygon of at least 3 points, in the AP's unit."""
+    """A simple polygon of at least 3 points, in the AP's unit, at height ``z`` (default 0)."""
 
     kind: Literal["polygon"]
-    points: list[Point] = Field(min_length=3)
+    points: list[Point2] = Field(min_length=3, max_length=MAX_POLYGON_POINTS)
+    z: float = 0.0
 
     @field_validator("points")
     @classmethod
-    def _non_degenerate(cls, points: list[Point]) -> list[Point]:
-        Polygon(np.asarray(points))  # raises ValueError with the reason
-        return points
+    def _check(cls, points: list[Point2]) -> list[Point2]:
+        return _simple_outline(points)
 
-    def shape(self, scale: float) -> Polygon:
+    def shape(self, scale: float) -> Shape:
         """Return the polygon in wavelengths."""
-        return Polygon(np.asarray(self.points, dtype=np.float64) * scale)
-
-    def lattice_bound(self, step: float) -> int:
-        """Return the number of grid points of its bounding box (an upper bound)."""
-        pts = np.asarray(self.points)
-        span = np.ptp(pts, axis=0)
-        return lattice_size(float(span[0]), float(span[1]), step)
+        return Polygon(np.asarray(self.points, dtype=np.float64), self.z).scaled(scale)
 
 
-RegionSpec = Annotated[RectangleSpec | PolygonSpec, Field(discriminator="kind")]
+class PrismSpec(_Strict):
+    """A simple polygon extruded over ``z: [z0, z1]``, in the AP's unit."""
+
+    kind: Literal["prism"]
+    points: list[Point2] = Field(min_length=3, max_length=MAX_POLYGON_POINTS)
+    z: Interval
+
+    @field_validator("points")
+    @classmethod
+    def _check_points(cls, points: list[Point2]) -> list[Point2]:
+        return _simple_outline(points)
+
+    @field_validator("z")
+    @classmethod
+    def _check_z(cls, bounds: Interval) -> Interval:
+        return _increasing(bounds)
+
+    def shape(self, scale: float) -> Shape:
+        """Return the prism in wavelengths."""
+        return Prism(np.asarray(self.points, dtype=np.float64), *self.z).scaled(scale)
+
+
+RegionSpec = Annotated[
+    RectangleSpec | PolygonSpec | BoxSpec | PrismSpec, Field(discriminator="kind")
+]
 
 
 class LerSpec(_Strict):
-    """A low exposure region: a union of shapes, its sampling step and threshold."""
+    """A low exposure region: a union of shapes, its sampling step and its limit.
+
+    The limit is ``threshold_db`` (dB relative to MRT with the phase model,
+    relative to 1 W/m^2 with spherical propagation) or, with spherical
+    propagation, ``limit_w_per_m2``; exactly one of them.
+    """
 
     access_point: Identifier
-    regions: list[RegionSpec] = Field(min_length=1)
+    regions: list[RegionSpec] = Field(min_length=1, max_length=256)
     sampling_step: float = Field(gt=0, description="grid step, in the AP's unit")
-    threshold_db: float = Field(le=0, description="exposure limit, dB relative to MRT")
+    threshold_db: float | None = Field(
+        None, ge=-300, le=90, description="exposure limit, dB (rel. MRT, or rel. 1 W/m^2)"
+    )
+    limit_w_per_m2: float | None = Field(
+        None, gt=0, le=MAX_LIMIT_W_PER_M2, description="exposure limit, W/m^2 (spherical only)"
+    )
+
+    @model_validator(mode="after")
+    def _one_limit(self) -> LerSpec:
+        if self.threshold_db is None and self.limit_w_per_m2 is None:
+            raise ValueError("give threshold_db (or, with spherical propagation, limit_w_per_m2)")
+        if self.threshold_db is not None and self.limit_w_per_m2 is not None:
+            raise ValueError("give threshold_db or limit_w_per_m2, not both")
+        return self
+
+    @property
+    def limit_db(self) -> float:
+        """The limit in dB (relative to MRT, or to 1 W/m^2)."""
+        if self.limit_w_per_m2 is not None:
+            return linear_to_db(self.limit_w_per_m2)
+        assert self.threshold_db is not None
+        return self.threshold_db
 
 
 class PrecoderConfig(_Strict):
@@ -172,14 +417,37 @@ class PrecoderConfig(_Strict):
 
     @model_validator(mode="after")
     def _known_access_points(self) -> PrecoderConfig:
+        problems = []
         for ler_id, ler in self.lers.items():
-            if ler.access_point not in self.access_points:
-                known = ", ".join(sorted(self.access_points))
-                raise ValueError(
-                    f"lers.{ler_id}.access_point: unknown access point {ler.access_point!r} "
-                    f"(configured: {known})"
-                )
+            problem = check_ler_against(ler, self.access_points, f"lers.{ler_id}")
+            if problem:
+                problems.append(problem)
+        if problems:
+            raise ValueError("; ".join(problems))
         return self
+
+
+def check_ler_against(
+    ler: LerSpec, access_points: dict[str, AccessPointSpec], key: str
+) -> str | None:
+    """Return why ``ler`` does not fit the configured access points (None if it does)."""
+    ap = access_points.get(ler.access_point)
+    if ap is None:
+        known = ", ".join(sorted(access_points))
+        return (
+            f"{key}.access_point: unknown access point {ler.access_point!r} (configured: {known})"
+        )
+    if ler.limit_w_per_m2 is not None and not ap.absolute:
+        return (
+            f"{key}.limit_w_per_m2: access point {ler.access_point!r} uses the phase model "
+            f"(powers relative to MRT); give threshold_db, or set propagation: spherical"
+        )
+    if not ap.absolute and ler.threshold_db is not None and ler.threshold_db > 0:
+        return (
+            f"{key}.threshold_db: {ler.threshold_db:g} dB is above MRT's power (0 dB) with the "
+            f"phase model; give a value <= 0"
+        )
+    return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,34 +462,50 @@ class LerSite:
         The AP's unit; requests for this LER use it.
     wavelengths_per_unit : float
         Multiply request coordinates by this to get wavelengths.
+    frequency_hz : float or None
+        The carrier (centre) frequency.
     array : ArrayGeometry
         Antenna positions, in wavelengths.
+    radio : Radio
+        The access point's model (positions, pattern, propagation, band).
     region : RegionUnion
         The LER's shapes, in wavelengths.
     sampling_step_wl : float
         Grid step, in wavelengths.
-    points_wl : ndarray, shape (Q, 2)
+    points_wl : ndarray, shape (Q, 3)
         The LER's sample points, in wavelengths.
     threshold_db : float
-        Configured exposure limit, dB relative to MRT.
+        Configured exposure limit, dB (relative to MRT; to 1 W/m^2 when ``absolute``).
+    absolute : bool
+        True when powers are absolute (W/m^2).
     fingerprint : str
-        :func:`nearfield.basis.basis_fingerprint` of array and samples.
+        :func:`nearfield.basis.basis_fingerprint` of radio and samples.
+    warnings : tuple of str
+        What in its configuration is suspicious (shown by the precompute, GET /lers
+        and every answer for this LER).
+    spec : LerSpec
+        The LER as configured.
     """
 
     ler_id: str
     access_point_id: str
     unit: str
     wavelengths_per_unit: float
+    frequency_hz: float | None
     array: ArrayGeometry
+    radio: Radio
     region: RegionUnion
     sampling_step_wl: float
     points_wl: np.ndarray
     threshold_db: float
+    absolute: bool
     fingerprint: str
+    warnings: tuple[str, ...]
+    spec: LerSpec
 
     @property
     def threshold_linear(self) -> float:
-        """Configured threshold ``t``, linear."""
+        """Configured threshold, linear (relative to MRT, or W/m^2)."""
         return db_to_linear(self.threshold_db)
 
     @property
@@ -234,8 +518,36 @@ class LerSite:
         """Number of sample points Q."""
         return int(self.points_wl.shape[0])
 
+    @property
+    def n_columns(self) -> int:
+        """Number of constraint columns M = F Q (F frequencies of the band, 1 without)."""
+        band = self.radio.band
+        return self.n_samples * (1 if band is None else int(band.nodes))
 
-_UNION_TAGS = frozenset({"rectangle", "polygon", "ula", "positions"})
+    def describe_radio(self) -> dict[str, Any]:
+        """Return the model as GET /lers and GET /ler/{id}/basis show it."""
+        band = self.radio.band
+        described: dict[str, Any] = {
+            "propagation": self.radio.propagation.kind,
+            "element": self.radio.pattern.as_dict(),
+            "power_unit": "W/m^2" if self.absolute else "relative to MRT",
+            "band": None,
+        }
+        if self.radio.propagation.absolute:
+            described["tx_power_w"] = self.radio.propagation.tx_power_w
+        if band is not None and self.frequency_hz is not None:
+            described["band"] = {
+                "center_hz": self.frequency_hz,
+                "bandwidth_hz": band.relative_bandwidth * self.frequency_hz,
+                "frequencies": int(band.nodes),
+                "frequencies_hz": (band.node_ratios() * self.frequency_hz).tolist(),
+            }
+        return described
+
+
+_UNION_TAGS = frozenset(
+    {"rectangle", "polygon", "box", "prism", "ula", "upa", "positions", "float", "list[float]"}
+)
 
 
 def _format_location(loc: tuple[Any, ...]) -> str:
@@ -244,19 +556,25 @@ def _format_location(loc: tuple[Any, ...]) -> str:
     for index, part in enumerate(loc):
         # pydantic puts a discriminated union's tag in the path: it is not a key of the file.
         after_list_index = index > 0 and (
-            isinstance(loc[index - 1], int) or loc[index - 1] == "array"
+            isinstance(loc[index - 1], int) or loc[index - 1] in ("array", "spacing")
         )
         if part in _UNION_TAGS and after_list_index and index < len(loc) - 1:
+            continue
+        if isinstance(part, str) and part.startswith(("list[", "float")):
             continue
         parts.append(str(part))
     return ".".join(parts) if parts else "(top level)"
 
 
-def _format_errors(error: ValidationError, source: str) -> str:
-    lines = [f"invalid configuration {source}:"]
+def format_validation_errors(error: ValidationError, heading: str, prefix: str = "") -> str:
+    """Return ``heading`` and one line per error: the key (after ``prefix``) and the reason."""
+    lines = [heading]
     for item in error.errors(include_url=False):
         message = item["msg"].removeprefix("Value error, ")
-        lines.append(f"  - {_format_location(tuple(item['loc']))}: {message}")
+        where = _format_location(tuple(item["loc"]))
+        if prefix:
+            where = prefix if where == "(top level)" else f"{prefix}.{where}"
+        lines.append(f"  - {where}: {message}")
     return "\n".join(lines)
 
 
@@ -269,7 +587,7 @@ def _human_bytes(n: float) -> str:
 
 
 def max_steering_bytes_from_env() -> int:
-    """Return ``PRECODER_MAX_STEERING_BYTES`` (bytes), or the 4 GiB default."""
+    """Return ``PRECODER_MAX_STEERING_BYTES`` (bytes), or the 16 GiB default."""
     raw = os.environ.get("PRECODER_MAX_STEERING_BYTES")
     if raw is None:
         return DEFAULT_MAX_STEERING_BYTES
@@ -294,7 +612,9 @@ def parse_config(data: Any, source: str = "<data>") -> PrecoderConfig:
     try:
         return PrecoderConfig.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(exc, source)) from None
+        raise ConfigError(
+            format_validation_errors(exc, f"invalid configuration {source}:")
+        ) from None
 
 
 def load_config(
@@ -303,7 +623,7 @@ def load_config(
     """Return the validated config of the YAML file at ``path``, or raise ConfigError.
 
     Besides the schema, every LER is resolved once (see :func:`resolve_lers`)
-    so that empty regions and oversized steering matrices are refused here.
+    so that empty regions and oversized builds are refused here.
     """
     file = Path(path)
     try:
@@ -321,6 +641,11 @@ def load_config(
     return config
 
 
+def _radio(ap: AccessPointSpec, array: ArrayGeometry) -> Radio:
+    """Return the access point's radio model, without its band."""
+    return Radio(array.positions_wl, ap.pattern_model(), ap.propagation_model())
+
+
 def resolve_ler(
     config: PrecoderConfig,
     ler_id: str,
@@ -331,40 +656,69 @@ def resolve_ler(
     Raises
     ------
     ConfigError
-        If the LER is unknown, its grid is empty, or its steering matrix would
-        exceed ``max_steering_bytes``.
+        If the LER is unknown, its grid is empty, or its build could need more
+        than ``max_steering_bytes``.
     """
     if ler_id not in config.lers:
         known = ", ".join(sorted(config.lers))
         raise ConfigError(f"unknown LER {ler_id!r} (configured: {known})")
+    return resolve_spec(config.access_points, ler_id, config.lers[ler_id], max_steering_bytes)
+
+
+def resolve_spec(
+    access_points: dict[str, AccessPointSpec],
+    ler_id: str,
+    ler: LerSpec,
+    max_steering_bytes: int | None = None,
+) -> LerSite:
+    """Return the LER ``ler`` (named ``ler_id``) of the given access points, resolved.
+
+    Used for the config file's LERs and for LERs defined at runtime alike.
+    """
+    key = f"lers.{ler_id}"
+    problem = check_ler_against(ler, access_points, key)
+    if problem:
+        raise ConfigError(problem)
     limit = max_steering_bytes if max_steering_bytes is not None else max_steering_bytes_from_env()
-    ler = config.lers[ler_id]
-    ap = config.access_points[ler.access_point]
+    ap = access_points[ler.access_point]
     scale = ap.wavelengths_per_unit
     array = ap.geometry()
-    key = f"lers.{ler_id}"
 
-    candidates = sum(r.lattice_bound(ler.sampling_step) for r in ler.regions)
+    try:
+        shapes = tuple(r.shape(scale) for r in ler.regions)
+    except ValueError as exc:  # e.g. a polygon that scaling made degenerate
+        raise ConfigError(f"{key}.regions: {exc}") from None
+    step_wl = ler.sampling_step * scale
+    candidates = sum(s.lattice_bound(step_wl) for s in shapes)
     if candidates > _MAX_LATTICE_POINTS:
         raise ConfigError(
             f"{key}.sampling_step: the grid would have up to {candidates} points (more than "
             f"{_MAX_LATTICE_POINTS}); use a larger sampling_step or a smaller region"
         )
-    region = RegionUnion(tuple(r.shape(scale) for r in ler.regions))
-    step_wl = ler.sampling_step * scale
+    region = RegionUnion(shapes)
     points = region.sample(step_wl)
     if points.shape[0] == 0:
         raise ConfigError(
             f"{key}.regions: the region holds no sample point at sampling_step "
             f"{ler.sampling_step}; use a smaller step"
         )
-    need = array.n_elements * points.shape[0] * _COMPLEX128_BYTES
+    radio = _radio(ap, array)
+    if ap.band is not None:
+        assert ap.frequency_hz is not None
+        relative = ap.band.bandwidth_hz / ap.frequency_hz
+        nodes = ap.band.frequencies
+        if nodes is None:
+            spread = sample_statistics(radio, points).spread_wl
+            nodes = choose_band_nodes(relative, spread)
+        radio = Radio(radio.elements_wl, radio.pattern, radio.propagation, Band(relative, nodes))
+    columns = points.shape[0] * (1 if radio.band is None else int(radio.band.nodes))
+    need = array.n_elements * columns * _BUILD_BYTES_PER_ENTRY
     if need > limit:
         raise ConfigError(
-            f"{key}: the steering matrix A would be N={array.n_elements} x Q={points.shape[0]} "
-            f"complex128 = {_human_bytes(need)} (about twice that to decompose), more than the "
-            f"limit of {_human_bytes(limit)} (PRECODER_MAX_STEERING_BYTES); use a larger "
-            f"sampling_step or a smaller region"
+            f"{key}: building the basis of N={array.n_elements} elements x Q={points.shape[0]} "
+            f"samples x {columns // points.shape[0]} frequencies could need {_human_bytes(need)} "
+            f"(three N x M complex128 matrices), more than the limit of {_human_bytes(limit)} "
+            f"(PRECODER_MAX_STEERING_BYTES); use a larger sampling_step or a smaller region"
         )
     points.setflags(write=False)
     return LerSite(
@@ -372,13 +726,81 @@ def resolve_ler(
         access_point_id=ler.access_point,
         unit=ap.unit,
         wavelengths_per_unit=scale,
+        frequency_hz=ap.frequency_hz,
         array=array,
+        radio=radio,
         region=region,
         sampling_step_wl=step_wl,
         points_wl=points,
-        threshold_db=ler.threshold_db,
-        fingerprint=basis_fingerprint(array.positions_wl, points, SIGMA_REL_THRESHOLD),
+        threshold_db=ler.limit_db,
+        absolute=ap.absolute,
+        fingerprint=basis_fingerprint(radio, points, SIGMA_REL_THRESHOLD),
+        warnings=_site_warnings(ap, ler, key, array, points, step_wl, radio),
+        spec=ler,
     )
+
+
+def _site_warnings(
+    ap: AccessPointSpec,
+    ler: LerSpec,
+    key: str,
+    array: ArrayGeometry,
+    points: np.ndarray,
+    step_wl: float,
+    radio: Radio,
+) -> tuple[str, ...]:
+    """Return what is merely suspicious in an LER's configuration (not refused)."""
+    notes: list[str] = []
+    unit = "wavelengths" if ap.unit == "wavelength" else ap.unit
+    if step_wl > 0.5 + 1e-12:
+        size = f"{ler.sampling_step:g} {unit}"
+        if ap.unit != "wavelength":
+            size += f" ({step_wl:.3g} wavelengths)"
+        notes.append(
+            f"{key}.sampling_step: {size} is above half a wavelength: the power between samples "
+            f"can exceed the threshold (check it with python -m bench.verify)"
+        )
+    if points.shape[0] < _FEW_SAMPLES:
+        hint = ""
+        if ap.unit == "m":
+            lam = SPEED_OF_LIGHT_M_PER_S / float(ap.frequency_hz or 1.0)
+            hint = (
+                f"; sampling_step is in metres here: {ler.sampling_step:g} wavelengths would be "
+                f"{ler.sampling_step * lam:.4g} m"
+            )
+        notes.append(
+            f"{key}: only Q={points.shape[0]} sample point(s) at sampling_step "
+            f"{ler.sampling_step:g} {unit}; the limit is checked nowhere else{hint}"
+        )
+    for spacing in ap.array.spacings():
+        if spacing < _TIGHT_SPACING_WL:
+            hint = ""
+            if ap.frequency_hz is not None:
+                lam = SPEED_OF_LIGHT_M_PER_S / ap.frequency_hz
+                hint = (
+                    f" ({spacing:g} m would be {spacing / lam:.3g} wavelengths at "
+                    f"{ap.frequency_hz / 1e9:g} GHz: spacing is always in wavelengths)"
+                )
+            notes.append(
+                f"access_points.{ler.access_point}.array.spacing: {spacing:g} wavelengths is "
+                f"below 0.1 wavelength{hint}"
+            )
+    if not radio.pattern.isotropic:
+        normal = np.asarray(radio.pattern.normal)
+        facing = (points - array.positions_wl.mean(axis=0)) @ normal
+        behind = int(np.count_nonzero(facing <= 0))
+        if behind == points.shape[0]:
+            notes.append(
+                f"{key}: the whole LER lies behind the array's radiating half-space (element "
+                f"normal {list(radio.pattern.normal)}): it receives nothing and needs no "
+                f"protection"
+            )
+        elif behind:
+            notes.append(
+                f"{key}: {behind} of {points.shape[0]} samples lie behind the array's radiating "
+                f"half-space"
+            )
+    return tuple(notes)
 
 
 def resolve_lers(

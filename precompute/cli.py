@@ -166,7 +166,9 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
     tasks = [BuildTask.from_site(site) for site in sites.values()]
     progress = make_progress(err)
     for task in tasks:
-        progress.begin(task.ler_id, len(task.elements_wl), len(task.points_wl))
+        progress.begin(task.ler_id, task.n_elements, task.n_samples)
+        for note in task.warnings:
+            err.write(f"precompute: warning: {note}\n")
     try:
         outcomes = run(
             store,

@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from nearfield.basis import BuildMethod, build_basis
+from nearfield.domain import Radio
 from precoder.config import LerSite
 from precoder.store import (
     BasisNotFound,
@@ -61,22 +62,36 @@ class BuildTask:
     ----------
     ler_id, access_point_id : str
         Identifiers from the config.
-    elements_wl : ndarray, shape (N, 2)
-        Antenna positions, in wavelengths.
-    points_wl : ndarray, shape (Q, 2)
+    radio : Radio
+        The access point's model: element positions (N, 3) in wavelengths,
+        pattern, propagation, band.
+    points_wl : ndarray, shape (Q, 3)
         LER sample points, in wavelengths.
     fingerprint : str
         The basis fingerprint the config gives (compared with the stored one).
     metadata : dict
         Written with the basis (unit, sampling step, threshold, ...).
+    warnings : tuple of str
+        What is suspicious in the LER's configuration (printed by the precompute).
     """
 
     ler_id: str
     access_point_id: str
-    elements_wl: np.ndarray
+    radio: Radio
     points_wl: np.ndarray
     fingerprint: str
     metadata: dict[str, Any] = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def n_elements(self) -> int:
+        """Number of antennas N."""
+        return self.radio.n_elements
+
+    @property
+    def n_samples(self) -> int:
+        """Number of sample points Q."""
+        return int(self.points_wl.shape[0])
 
     @classmethod
     def from_site(cls, site: LerSite) -> BuildTask:
@@ -84,7 +99,7 @@ class BuildTask:
         return cls(
             ler_id=site.ler_id,
             access_point_id=site.access_point_id,
-            elements_wl=np.asarray(site.array.positions_wl),
+            radio=site.radio,
             points_wl=np.asarray(site.points_wl),
             fingerprint=site.fingerprint,
             metadata={
@@ -93,7 +108,9 @@ class BuildTask:
                 "wavelengths_per_unit": site.wavelengths_per_unit,
                 "sampling_step_wl": site.sampling_step_wl,
                 "threshold_db": site.threshold_db,
+                "radio": site.describe_radio(),
             },
+            warnings=site.warnings,
         )
 
 
@@ -159,7 +176,7 @@ def build_one(
     """
     notify = progress or (lambda _ler, _stage: None)
     start = time.perf_counter()
-    sizes = {"n_elements": len(task.elements_wl), "n_samples": len(task.points_wl)}
+    sizes = {"n_elements": task.n_elements, "n_samples": task.n_samples}
 
     def finish(status: Status, message: str = "", **extra: Any) -> Outcome:
         return Outcome(
@@ -185,7 +202,7 @@ def build_one(
                 notify(task.ler_id, name)
 
             try:
-                basis = build_basis(task.elements_wl, task.points_wl, method=method, progress=stage)
+                basis = build_basis(task.radio, task.points_wl, method=method, progress=stage)
             except MemoryError:
                 return finish(
                     Status.FAILED,
@@ -326,8 +343,8 @@ def run(
                     outcome = Outcome(
                         task.ler_id,
                         Status.FAILED,
-                        len(task.elements_wl),
-                        len(task.points_wl),
+                        task.n_elements,
+                        task.n_samples,
                         message=f"the worker process building it failed: {_describe(exc)}",
                     )
                 report(outcome)

@@ -26,7 +26,6 @@ import numpy as np
 import orjson
 from starlette.responses import Response, StreamingResponse
 
-from nearfield.units import linear_to_db
 from service.engine import Computed
 
 JSON = "application/json"
@@ -40,8 +39,10 @@ BINARY_HEADERS: Mapping[str, str] = {
     "X-Precoder-Elements": "N, the number of complex128 values in the body",
     "X-Precoder-K": "DoSP's k (empty for other methods)",
     "X-Precoder-Rank": "basis rank r (empty for non-DoSP methods)",
-    "X-Precoder-User-Power": "user power, linear",
-    "X-Precoder-User-Power-Db": "user power, dB",
+    "X-Precoder-User-Power": "user power at the carrier, linear (relative to MRT, or W/m^2)",
+    "X-Precoder-User-Power-Db": "user power at the carrier, dB",
+    "X-Precoder-User-Power-Band-Db": "[min, max] of the user power over the band, dB, as JSON "
+    "(empty without a band)",
     "X-Precoder-Max-Ler-Power-Db": "certified max LER power, dB",
     "X-Precoder-Threshold-Db": "threshold, dB",
     "X-Precoder-Basis-Version": "basis version",
@@ -104,9 +105,10 @@ def precoder_json(result: Computed, weights: bool = True) -> dict[str, Any]:
     return item | {
         "k": p.k,
         "rank": p.rank,
-        "user_power": p.user_power,
-        "user_power_db": p.user_power_db,
-        "max_ler_power_db": p.max_ler_power_db,
+        "user_power": result.user_power,
+        "user_power_db": result.user_power_db,
+        "user_power_band_db": result.user_power_band_db,
+        "max_ler_power_db": result.max_ler_power_db,
         "threshold_db": result.threshold_db,
         "basis_version": result.served.version,
         "compute_ms": result.compute_ms,
@@ -126,9 +128,12 @@ def precoder_binary(result: Computed) -> Response:
         "X-Precoder-Elements": str(p.weights.shape[0]),
         "X-Precoder-K": "" if p.k is None else str(p.k),
         "X-Precoder-Rank": "" if p.rank is None else str(p.rank),
-        "X-Precoder-User-Power": repr(p.user_power),
-        "X-Precoder-User-Power-Db": repr(p.user_power_db),
-        "X-Precoder-Max-Ler-Power-Db": repr(linear_to_db(p.max_ler_power)),
+        "X-Precoder-User-Power": repr(result.user_power),
+        "X-Precoder-User-Power-Db": repr(result.user_power_db),
+        "X-Precoder-User-Power-Band-Db": (
+            "" if result.user_power_band_db is None else json.dumps(result.user_power_band_db)
+        ),
+        "X-Precoder-Max-Ler-Power-Db": repr(result.max_ler_power_db),
         "X-Precoder-Threshold-Db": repr(result.threshold_db),
         "X-Precoder-Basis-Version": result.served.version,
         "X-Precoder-Compute-Ms": repr(result.compute_ms),

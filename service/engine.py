@@ -21,9 +21,12 @@ from dataclasses import dataclass
 import numpy as np
 from starlette.concurrency import run_in_threadpool
 
+from nearfield.basis import LerBasis
+from nearfield.domain import as_points
+from nearfield.pattern import band_power
 from nearfield.solvers import SOLVERS, Precoder, solve, solve_many
-from nearfield.steering import steering_matrix, steering_vector
-from nearfield.units import db_to_linear
+from nearfield.steering import distances_wl
+from nearfield.units import db_to_linear, linear_to_db
 from precoder.config import LerSite
 from service import metrics
 from service.cache import BasisCache, ServedBasis
@@ -53,16 +56,19 @@ class Computed:
     Attributes
     ----------
     precoder : Precoder
-        The solver's certified result.
+        The solver's certified result (internal powers).
     served : ServedBasis
         The basis version it was computed with.
     threshold_db : float
-        The threshold asked for (or the LER's), dB.
+        The threshold asked for (or the LER's), dB (relative to MRT, or to
+        1 W/m^2 with spherical propagation).
     compute_ms : float
         Solver compute time, ms (steering vector, solve and certificate; a
         batch's time is shared equally among its users).
     warnings : tuple of str
-        The precoder's warnings plus the service's (user inside the LER).
+        The precoder's warnings plus the service's (user inside the LER, ...).
+    user_power_band_db : tuple of float, or None
+        ``(min, max)`` of the user power over the band, dB (None without a band).
     """
 
     precoder: Precoder
@@ -70,6 +76,22 @@ class Computed:
     threshold_db: float
     compute_ms: float
     warnings: tuple[str, ...]
+    user_power_band_db: tuple[float, float] | None = None
+
+    @property
+    def user_power(self) -> float:
+        """User power at the carrier, linear, in the LER's power unit."""
+        return self.precoder.user_power * self.served.basis.power_scale
+
+    @property
+    def user_power_db(self) -> float:
+        """User power at the carrier, dB, in the LER's power unit."""
+        return linear_to_db(self.user_power)
+
+    @property
+    def max_ler_power_db(self) -> float:
+        """Certified max power over the LER's samples (and band), dB, in its power unit."""
+        return linear_to_db(self.precoder.max_ler_power * self.served.basis.power_scale)
 
 
 @dataclass(frozen=True)
@@ -80,7 +102,7 @@ class _Plan:
     method: str
     threshold_db: float
     t_linear: float
-    users_wl: np.ndarray  # (U, 2)
+    users_wl: np.ndarray  # (U, 3)
 
 
 class Engine:
@@ -150,7 +172,10 @@ class Engine:
 
     @staticmethod
     def threshold(site: LerSite, threshold_db: float | None) -> tuple[float, float]:
-        """Return ``(threshold_db, t_linear)``, or raise ThresholdTooLoose (422)."""
+        """Return ``(threshold_db, t)``, ``t`` linear in the LER's power unit, or raise 422.
+
+        ThresholdTooLoose when ``threshold_db`` is above the LER's configured limit.
+        """
         if threshold_db is None:
             return site.threshold_db, site.threshold_linear
         if threshold_db > site.threshold_db:
@@ -172,30 +197,31 @@ class Engine:
         method = self.method(implied, requested)
         threshold_db, t_linear = self.threshold(site, threshold_db)
         served = self.served(ler_id)
-        users_wl = np.asarray(users, dtype=np.float64).reshape(-1, 2) * site.wavelengths_per_unit
-        return _Plan(served, method, threshold_db, t_linear, users_wl)
+        users_wl = users_in_wavelengths(users, site.wavelengths_per_unit)
+        # Solvers work in the basis' internal power unit.
+        return _Plan(served, method, threshold_db, t_linear / served.basis.power_scale, users_wl)
 
     # --- computing ---------------------------------------------------------------------
 
     def _finish(self, plan: _Plan, precoders: Sequence[Precoder], ms: float) -> list[Computed]:
         """Return the results of ``precoders`` (one per user of the plan, in order)."""
         site = plan.served.site
-        inside = site.region.contains(plan.users_wl)
+        basis = plan.served.basis
+        notes = position_warnings(site, plan.users_wl)
         results = []
-        for precoder, user_wl, is_inside in zip(precoders, plan.users_wl, inside, strict=True):
+        for precoder, user_wl, user_notes in zip(precoders, plan.users_wl, notes, strict=True):
             figures = (precoder.user_power, precoder.max_ler_power, precoder.scale)
             if not all(math.isfinite(v) for v in figures):
                 raise PositionNotComputable(
                     f"no finite precoder for user position {tuple(user_wl.tolist())} (wavelengths)"
                 )
-            warnings = precoder.warnings
-            if is_inside:
-                warnings = (
-                    f"the user is inside LER {site.ler_id!r}: the power it can receive is "
-                    f"limited by the threshold",
-                    *warnings,
-                )
-            results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings))
+            band = None
+            if basis.radio.band is not None:
+                band = band_power_db(basis, precoder.weights, user_wl)
+            # The LER's configuration warnings are GET /lers' (and the precompute's), not
+            # every answer's: an answer warns about what is true of this request.
+            warnings = (*user_notes, *precoder.warnings)
+            results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings, band))
         return results
 
     def _solve_inline(self, plan: _Plan) -> list[Computed]:
@@ -207,11 +233,11 @@ class Engine:
         basis = plan.served.basis
         start = time.perf_counter()
         if plan.users_wl.shape[0] == 1:
-            a_us = steering_vector(basis.elements_wl, plan.users_wl[0])
+            a_us = basis.steering_vector(plan.users_wl[0])
             precoders = [solve(plan.method, basis, a_us, plan.t_linear)]
         else:
             threads = self.batch_threads
-            a_users = steering_matrix(basis.elements_wl, plan.users_wl, threads=threads, order="F")
+            a_users = basis.steering_matrix(plan.users_wl, threads=threads, order="F")
             precoders = solve_many(plan.method, basis, a_users, plan.t_linear, threads=threads)
         elapsed = time.perf_counter() - start
         metrics.SOLVER_SECONDS.labels(plan.method).observe(elapsed)
@@ -267,3 +293,71 @@ class Engine:
             )
         plan = self._plan(ler_id, users, threshold_db, None, requested_method)
         return await self._run(plan)
+
+
+def users_in_wavelengths(
+    users: Sequence[Sequence[float]], wavelengths_per_unit: float
+) -> np.ndarray:
+    """Return positions ``[x, y]`` or ``[x, y, z]`` (the LER's unit) as ``(U, 3)`` wavelengths."""
+    rows = [list(u) + [0.0] * (3 - len(u)) for u in users]
+    return as_points(np.asarray(rows, dtype=np.float64).reshape(-1, 3)) * wavelengths_per_unit
+
+
+#: A user closer than this to an element (wavelengths) is "on the array".
+_ON_ARRAY_WL = 0.5
+
+
+def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ...]]:
+    """Return, per user, the warnings its position deserves (inside the LER, on the array, ...)."""
+    inside = site.region.contains(users_wl)
+    radio = site.radio
+    nearest = np.full(users_wl.shape[0], np.inf)
+    lo = radio.elements_wl.min(axis=0) - _ON_ARRAY_WL
+    hi = radio.elements_wl.max(axis=0) + _ON_ARRAY_WL
+    near = np.flatnonzero(np.all((users_wl >= lo) & (users_wl <= hi), axis=1))
+    if near.size:  # distances only for users within the array's bounding box
+        nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)
+    behind = np.zeros(users_wl.shape[0], dtype=bool)
+    if not radio.pattern.isotropic:
+        centre = radio.elements_wl.mean(axis=0)
+        behind = (users_wl - centre) @ np.asarray(radio.pattern.normal) <= 0
+    out = []
+    for is_inside, gap, is_behind in zip(inside, nearest, behind, strict=True):
+        notes = []
+        if is_inside:
+            notes.append(
+                f"the user is inside LER {site.ler_id!r}: the power it can receive is limited by "
+                f"the threshold"
+            )
+        if gap < _ON_ARRAY_WL:
+            notes.append(
+                f"the user is {gap:.3g} wavelengths from an element, on the array: the model "
+                f"(point sources, far from each element) does not hold there"
+            )
+        if is_behind:
+            notes.append(
+                "the user is behind the array's radiating half-space (element normal "
+                f"{list(radio.pattern.normal)}): the elements send it nothing"
+            )
+        out.append(tuple(notes))
+    return out
+
+
+#: Evaluations per cycle of the user power's variation over the band (at least 9 in all).
+_BAND_POINTS_PER_CYCLE = 8
+
+
+def band_power_db(basis: LerBasis, weights: np.ndarray, user_wl: np.ndarray) -> tuple[float, float]:
+    """Return ``(min, max)`` of the user's power over the band, dB in the LER's power unit.
+
+    Evaluated on an even grid of frequencies, ``8`` per cycle of the fastest
+    variation the user's element distances allow (``spread * B / fc`` cycles
+    over the band), at least 9, both edges included.
+    """
+    band = basis.radio.band
+    assert band is not None
+    d = distances_wl(basis.elements_wl, user_wl.reshape(1, 3))[:, 0]
+    cycles = float(d.max() - d.min()) * band.relative_bandwidth
+    count = min(max(9, math.ceil(_BAND_POINTS_PER_CYCLE * cycles) + 1), 1025)
+    power = band_power(weights, basis.radio, user_wl, band.dense_ratios(count))
+    return linear_to_db(float(power.min())), linear_to_db(float(power.max()))

@@ -47,7 +47,6 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.solvers import Precoder, solve_many
-from nearfield.steering import steering_matrix
 from precoder.store.base import BasisStore, StoreError
 from service import metrics
 from service.errors import SolverBusy, SolverFailed, SolverTimeout
@@ -152,7 +151,7 @@ def run_job(job: HeavyJob) -> HeavyResult:
     """Return the certified precoders of ``job`` (runs in a worker process)."""
     basis = _worker_basis(job)
     start = time.perf_counter()
-    a_users = steering_matrix(basis.elements_wl, job.users_wl)
+    a_users = basis.steering_matrix(job.users_wl)
     precoders = solve_many(job.method, basis, a_users, job.t_linear)
     return HeavyResult(precoders, (time.perf_counter() - start) * 1e3)
 

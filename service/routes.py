@@ -182,8 +182,9 @@ async def post_precoder_batch(body: BatchRequest, engine: EngineDep, request: Re
         200: {
             "description": "The basis' metadata as JSON; with `Accept: application/x-npy`, "
             "the matrix named by `matrix` as a .npy file (`numpy.load(io.BytesIO(body))`): "
-            "B (N x r complex128, orthonormal columns), S = B^H A (r x Q complex128), "
-            "singular_values (float64), elements (N x 2, wavelengths), points (Q x 2, "
+            "B (N x r complex128, orthonormal columns), S = B^H A (r x M complex128, M = F Q: "
+            "the samples at each of the band's F frequencies, frequency-major; M = Q without a "
+            "band), singular_values (float64), elements (N x 3, wavelengths), points (Q x 3, "
             "wavelengths).",
             "content": {NPY: {"schema": {"type": "string", "format": "binary"}}},
         },
@@ -221,7 +222,11 @@ async def get_ler_basis(
             "unit": site.unit,
             "elements": basis.n_elements,
             "samples": basis.n_samples,
+            "columns": basis.n_columns,
             "rank": basis.rank,
+            "radio": site.describe_radio(),
+            "power_scale": basis.power_scale,
+            "threshold_db": site.threshold_db,
             "singular_values": basis.singular_values,
             "sigma_rel_threshold": basis.sigma_rel_threshold,
             "residual": basis.residual,
@@ -258,6 +263,9 @@ async def get_lers(engine: EngineDep) -> Response:
                 elements=site.n_elements,
                 samples=site.n_samples,
                 threshold_db=site.threshold_db,
+                limit_w_per_m2=site.threshold_linear if site.absolute else None,
+                radio=site.describe_radio(),
+                warnings=list(site.warnings),
                 status=state.status,
                 basis_version=served.version if served else None,
                 created_at=served.info.created_at if served else None,

@@ -1,8 +1,8 @@
 """Request and response bodies of the HTTP API (CONTRACT.md), with their OpenAPI examples.
 
 Requests are validated strictly: numbers must be finite JSON numbers (no
-NaN, Infinity, strings or booleans), positions are ``[x, y]`` pairs in the
-LER's access-point unit, unknown fields are refused (a misspelt
+NaN, Infinity, strings or booleans), positions are ``[x, y]`` or ``[x, y, z]``
+in the LER's access-point unit, unknown fields are refused (a misspelt
 ``threshold_db`` must not silently fall back to a looser default).
 
 The precoder responses are encoded by :mod:`service.encoding` straight from
@@ -35,19 +35,28 @@ Coordinate = Annotated[
     ),
 ]
 Position = Annotated[
-    tuple[Coordinate, Coordinate],
-    Field(description="[x, y] in the access point's unit (the LER's `unit` in GET /lers)"),
+    list[Coordinate],
+    Field(
+        min_length=2,
+        max_length=3,
+        description="[x, y] or [x, y, z] in the access point's unit (the LER's `unit` in GET "
+        "/lers); [x, y] means z = 0",
+    ),
 ]
+#: Highest threshold accepted, dB (an absolute limit of 1 GW/m^2; relative ones are <= 0).
+MAX_THRESHOLD_DB = 90.0
+
 ThresholdDb = Annotated[
     float,
     Strict(),
     Field(
         ge=MIN_THRESHOLD_DB,
-        le=0.0,
-        description="exposure limit in dB relative to MRT; default the LER's, which it may "
-        "only make stricter (lower): a value above the LER's `threshold_db` (GET /lers) is "
-        "refused with 422 `threshold_too_loose`, the one value this schema allows that the "
-        "server refuses",
+        le=MAX_THRESHOLD_DB,
+        description="exposure limit in dB: relative to MRT, or to 1 W/m^2 for an LER whose "
+        "access point uses spherical propagation (`power_unit` in GET /lers); default the "
+        "LER's, which it may only make stricter (lower): a value above the LER's "
+        "`threshold_db` (GET /lers) is refused with 422 `threshold_too_loose`, the one value "
+        "this schema allows that the server refuses",
     ),
 ]
 LerId = Annotated[str, Strict(), Field(description="an LER id of the configuration")]
@@ -108,7 +117,8 @@ class BatchRequest(_Request):
     ler_id: LerId
     users: list[Position] = Field(
         min_length=1,
-        description="user positions, each [x, y]; at most PRECODER_MAX_BATCH (default 1000)",
+        description="user positions, each [x, y] or [x, y, z]; at most PRECODER_MAX_BATCH "
+        "(default 1000)",
     )
     threshold_db: ThresholdDb | None = None
     method: Method | None = Field(None, description="solver; default `dosp`")
@@ -129,6 +139,7 @@ PRECODER_RESPONSE_EXAMPLE = {
     "rank": 152,
     "user_power": 0.98471,
     "user_power_db": -0.0668,
+    "user_power_band_db": None,
     "max_ler_power_db": -88.49,
     "threshold_db": -80.0,
     "basis_version": "20250101T120000.000000Z-3f2a1b2c",
@@ -157,10 +168,18 @@ class PrecoderResponse(BaseModel):
     weights: Weights = Field(description="N values each (the example is abridged to 3)")
     k: int | None = Field(description="DoSP's basis vectors kept (null for other methods)")
     rank: int | None = Field(description="basis rank r (null for non-DoSP methods)")
-    user_power: float = Field(description="|w^H a(r_user)|^2, linear, relative to MRT")
-    user_power_db: float = Field(description="user power, dB relative to MRT")
+    user_power: float = Field(
+        description="|w^H a(r_user)|^2 at the carrier, linear: relative to MRT, or W/m^2 with "
+        "spherical propagation"
+    )
+    user_power_db: float = Field(description="user power at the carrier, dB (same reference)")
+    user_power_band_db: list[float] | None = Field(
+        description="[min, max] of the user power over the access point's band, dB, evaluated "
+        "on an even grid of frequencies (null without a band)"
+    )
     max_ler_power_db: float = Field(
-        description="certified max of |w^H a(r_q)|^2 over the LER's samples, dB (>= -300)"
+        description="certified max of |w^H a(r_q, f)|^2 over the LER's samples (and every "
+        "frequency of the band, if any), dB (>= -300)"
     )
     threshold_db: float = Field(description="the threshold it was computed for, dB")
     basis_version: str = Field(description="version of the basis used, start to end")
@@ -206,6 +225,27 @@ class BatchResponse(BaseModel):
 LerStatus = Literal["ready", "not_built", "stale", "unavailable"]
 
 
+class BandInfo(BaseModel):
+    """The access point's frequency band and the frequencies the basis is built from."""
+
+    center_hz: float
+    bandwidth_hz: float
+    frequencies: int = Field(description="F, the band's nodes the basis spans")
+    frequencies_hz: list[float] = Field(description="the F node frequencies, Hz, increasing")
+
+
+class RadioInfo(BaseModel):
+    """The access point's model: propagation, element pattern, band, power unit."""
+
+    propagation: Literal["phase", "spherical"]
+    element: dict[str, object] = Field(
+        description="pattern (isotropic or cosine), exponent, normal"
+    )
+    power_unit: Literal["relative to MRT", "W/m^2"]
+    band: BandInfo | None
+    tx_power_w: float | None = Field(None, description="total radiated power, spherical only")
+
+
 class LerInfo(BaseModel):
     """One configured LER and the state of its basis in this worker."""
 
@@ -214,7 +254,15 @@ class LerInfo(BaseModel):
     unit: str = Field(description="unit of request coordinates for this LER: wavelength or m")
     elements: int = Field(description="N")
     samples: int = Field(description="Q")
-    threshold_db: float = Field(description="configured exposure limit, dB")
+    threshold_db: float = Field(
+        description="configured exposure limit, dB (relative to MRT, or to 1 W/m^2: "
+        "`radio.power_unit`)"
+    )
+    limit_w_per_m2: float | None = Field(
+        None, description="the same limit in W/m^2 (spherical propagation only)"
+    )
+    radio: RadioInfo
+    warnings: list[str] = Field(description="what is suspicious in the LER's configuration")
     status: LerStatus = Field(
         description="ready: served; not_built: run the precompute; stale: the stored basis is "
         "for another configuration, rerun the precompute; unavailable: store unreadable and "
@@ -241,6 +289,14 @@ class LersResponse(BaseModel):
                             "elements": 1000,
                             "samples": 10201,
                             "threshold_db": -80.0,
+                            "limit_w_per_m2": None,
+                            "radio": {
+                                "propagation": "phase",
+                                "element": {"pattern": "isotropic"},
+                                "power_unit": "relative to MRT",
+                                "band": None,
+                            },
+                            "warnings": [],
                             "status": "ready",
                             "basis_version": "20250101T120000.000000Z-3f2a1b2c",
                             "created_at": "2025-01-01T12:00:00.000000Z",
@@ -268,7 +324,16 @@ class BasisMetadata(BaseModel):
                     "unit": "wavelength",
                     "elements": 1000,
                     "samples": 10201,
+                    "columns": 10201,
                     "rank": 152,
+                    "radio": {
+                        "propagation": "phase",
+                        "element": {"pattern": "isotropic"},
+                        "power_unit": "relative to MRT",
+                        "band": None,
+                    },
+                    "power_scale": 1.0,
+                    "threshold_db": -80.0,
                     "singular_values": [58.1, 57.9, 57.2],
                     "sigma_rel_threshold": 1e-10,
                     "residual": 3.1e-11,
@@ -288,7 +353,14 @@ class BasisMetadata(BaseModel):
     unit: str
     elements: int = Field(description="N")
     samples: int = Field(description="Q")
+    columns: int = Field(description="M = F Q: the samples at each of the band's F frequencies")
     rank: int = Field(description="r, basis vectors kept")
+    radio: RadioInfo
+    power_scale: float = Field(
+        description="the basis' reference power (its S is of steering vectors divided by its "
+        "square root): 1 relative to MRT, or the W/m^2 MRT puts on the LER's most exposed sample"
+    )
+    threshold_db: float = Field(description="configured exposure limit, dB")
     singular_values: list[float] = Field(description="every singular value computed, decreasing")
     sigma_rel_threshold: float = Field(description="kept: sigma_j > this * sigma_1")
     residual: float = Field(description="max_q ||a_q - B S[:, q]||")

@@ -48,7 +48,7 @@ def assert_same_bits(got: LerBasis, want: LerBasis) -> None:
         assert a.shape == b.shape, name
         assert a.tobytes(order="A") == b.tobytes(order="A"), name
     assert got.B.flags.f_contiguous
-    assert got.S.flags.c_contiguous
+    assert got.S.strides[1] == got.S.itemsize  # rows contiguous (a view of the padded blocks)
     assert got.residual == want.residual
     assert got.sigma_rel_threshold == want.sigma_rel_threshold
     assert got.fingerprint == want.fingerprint

@@ -84,7 +84,7 @@ AP = ("access_points", "ap-wall")
             ["lers.room-a.regions.0.points", "zero area"],
         ),
         ((*LER, "regions"), [{"kind": "circle", "r": 3}], ["lers.room-a.regions.0", "circle"]),
-        ((*LER, "threshold_db"), 3, ["lers.room-a.threshold_db", "less than or equal to 0"]),
+        ((*LER, "threshold_db"), 3, ["lers.room-a.threshold_db", "above MRT's power"]),
         ((*LER, "threshold_db"), math.nan, ["lers.room-a.threshold_db", "finite"]),
         ((*LER, "threshold_db"), math.inf, ["lers.room-a.threshold_db", "finite"]),
         ((*LER, "threshold_db"), "-80 dB", ["lers.room-a.threshold_db", "number"]),
@@ -123,19 +123,19 @@ def test_region_without_sample_points_is_refused(tmp_path):
         resolve_lers(parse_config(data))
 
 
-def test_oversized_steering_matrix_is_refused_with_the_memory_it_needs():
-    data = mutate((*LER, "sampling_step"), 0.5)  # Q = 1001^2, A would need 14.9 GiB
+def test_oversized_build_is_refused_with_the_memory_it_needs():
+    data = mutate((*LER, "sampling_step"), 0.5)  # Q = 1001^2: 48 N Q bytes = 44.8 GiB
     with pytest.raises(ConfigError) as info:
         resolve_lers(parse_config(data))
     message = str(info.value)
     assert "Q=1002001" in message
-    assert "14.9 GiB" in message
+    assert "44.8 GiB" in message
     assert "PRECODER_MAX_STEERING_BYTES" in message
 
 
 def test_the_memory_limit_is_configurable(monkeypatch):
     monkeypatch.setenv("PRECODER_MAX_STEERING_BYTES", str(100 * 1024**2))
-    with pytest.raises(ConfigError, match=r"155\.7 MiB"):
+    with pytest.raises(ConfigError, match=r"467\.0 MiB"):
         resolve_lers(parse_config(PAPER))
 
 

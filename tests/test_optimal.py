@@ -176,8 +176,8 @@ def test_user_inside_the_ler_gets_at_most_t_and_a_warning():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"t_linear": 0.0}, "t_linear must be in"),
-        ({"t_linear": 1.5}, "1.5"),
+        ({"t_linear": 0.0}, "t_linear must be finite and > 0, got 0.0"),
+        ({"t_linear": float("nan")}, "nan"),
         ({"gap_tol": 2.0}, "gap_tol must be in"),
         ({"max_iterations": 0}, "max_iterations must be at least 1, got 0"),
     ],

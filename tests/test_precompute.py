@@ -331,7 +331,7 @@ def test_a_failed_build_is_an_outcome_with_a_message(tmp_path, config):
     empty = BuildTask(
         task.ler_id,
         task.access_point_id,
-        task.elements_wl,
+        task.radio,
         task.points_wl[:0],
         task.fingerprint,
         task.metadata,

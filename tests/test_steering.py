@@ -4,14 +4,19 @@ import math
 import numpy as np
 import pytest
 
+from nearfield.domain import ElementPattern, Propagation, Radio
 from nearfield.geometry import ArrayGeometry
 from nearfield.steering import steering_matrix, steering_vector
 
 
 def _per_element(elements, point):
-    """The CONTRACT.md formula, one element at a time, in plain Python."""
+    """The documented formula, one element at a time, in plain Python (z = 0 when omitted)."""
     n = len(elements)
-    return [cmath.exp(-2j * math.pi * math.dist(point, e)) / math.sqrt(n) for e in elements]
+    point = list(point) + [0.0] * (3 - len(point))
+    return [
+        cmath.exp(-2j * math.pi * math.dist(point, list(e) + [0.0] * (3 - len(e)))) / math.sqrt(n)
+        for e in elements
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -59,3 +64,107 @@ def test_column_major_steering_holds_the_same_values(geometry):
     np.testing.assert_array_equal(rows_first, steering_matrix(elements, points))
     with pytest.raises(ValueError, match="order"):
         steering_matrix(elements, points, order="K")
+
+
+# --- 3-D arrays, element patterns, spherical spreading, frequencies --------------------
+
+
+def _radio_formula(elements, point, *, ratio=1.0, pattern=None, tx_power_w=None, lam_m=None):
+    """a_n = amp_n g_n exp(-j 2 pi (f/fc) d_n), per element in plain Python (docs/api.md)."""
+    n = len(elements)
+    out = []
+    for e in elements:
+        d = math.dist(point, e)
+        if tx_power_w is None:
+            amp = 1 / math.sqrt(n)
+        else:
+            amp = math.sqrt(tx_power_w) / (math.sqrt(4 * math.pi) * d * lam_m)
+        g = 1.0
+        if pattern is not None:
+            exponent, normal = pattern
+            cos = sum((p - q) * c for p, q, c in zip(point, e, normal, strict=True)) / d
+            g = max(0.0, cos) ** exponent
+        out.append(amp * g * cmath.exp(-2j * math.pi * ratio * d))
+    return out
+
+
+ARRAYS_3D = {
+    "ula-z": ArrayGeometry.ula(9, 0.5, "z", (0.0, 1.0, 2.0)),
+    "upa-yz": ArrayGeometry.upa(4, 5, (0.5, 0.6), "yz", (0.0, 0.0, 1.0)),
+    "upa-zx": ArrayGeometry.upa(3, 3, 0.5, "zx"),
+    "positions": ArrayGeometry(np.array([[0.0, 0, 0], [0.3, 1, -2], [-1, 0.5, 0.7]])),
+}
+
+
+@pytest.mark.parametrize("kind", sorted(ARRAYS_3D))
+def test_3d_steering_matches_the_formula_for_every_array_kind(kind):
+    elements = ARRAYS_3D[kind].positions_wl
+    rng = np.random.default_rng(len(kind))
+    points = rng.uniform(-40, 40, (12, 3)) + np.array([60.0, 0.0, 0.0])
+    A = steering_matrix(elements, points)
+    expected = np.array([_radio_formula(elements.tolist(), p) for p in points.tolist()]).T
+    np.testing.assert_allclose(A, expected, rtol=0, atol=1e-12)
+
+
+def test_a_2d_point_is_the_same_point_at_z_zero_bit_for_bit():
+    elements = ArrayGeometry.ula(40, 0.5, "y").positions_wl
+    flat = np.array([[100.0, 3.0], [250.5, -40.25]])
+    explicit = np.column_stack([flat, np.zeros(2)])
+    np.testing.assert_array_equal(
+        steering_matrix(elements, flat), steering_matrix(elements, explicit)
+    )
+    np.testing.assert_array_equal(
+        steering_matrix(elements[:, :2], flat), steering_matrix(elements, explicit)
+    )
+
+
+def test_friis_at_a_single_isotropic_element():
+    # One element, 1 W: the power density at d metres is 1 / (4 pi d^2) W/m^2 (free space).
+    lam = 299792458 / 28e9
+    radio = Radio(
+        np.zeros((1, 3)), propagation=Propagation("spherical", 1.0, metres_per_wavelength=lam)
+    )
+    for d_m in (0.5, 2.0, 7.0):
+        a = radio.steering_vector([d_m / lam, 0.0, 0.0])
+        assert abs(a[0]) ** 2 == pytest.approx(1.0 / (4 * math.pi * d_m**2), rel=1e-12)
+
+
+def test_coherent_sum_of_n_elements_at_the_focus():
+    # MRT w = a / ||a|| gives |w^H a|^2 = ||a||^2 = sum_n P_tx / (4 pi d_n^2): N times one
+    # element's density when the distances are equal (a point on the axis of a ring).
+    lam = 299792458 / 28e9
+    n = 16
+    angles = 2 * np.pi * np.arange(n) / n
+    ring = np.column_stack([np.zeros(n), 10 * np.cos(angles), 10 * np.sin(angles)])
+    radio = Radio(ring, propagation=Propagation("spherical", 2.0, metres_per_wavelength=lam))
+    focus = np.array([300.0, 0.0, 0.0])
+    a = radio.steering_vector(focus)
+    w = a / np.linalg.norm(a)
+    d_m = math.hypot(300.0, 10.0) * lam
+    assert abs(np.vdot(w, a)) ** 2 == pytest.approx(n * 2.0 / (4 * math.pi * d_m**2), rel=1e-12)
+    expected = _radio_formula(ring.tolist(), focus.tolist(), tx_power_w=2.0, lam_m=lam)
+    np.testing.assert_allclose(a, expected, rtol=1e-12)
+
+
+def test_cosine_pattern_is_zero_behind_the_array_and_matches_the_formula():
+    elements = ArrayGeometry.upa(3, 3, 0.5, "yz").positions_wl
+    pattern = ElementPattern("cosine", 1.5, (1.0, 0.0, 0.0))
+    radio = Radio(elements, pattern=pattern)
+    front = np.array([[30.0, 5.0, -3.0], [4.0, 20.0, 1.0]])
+    behind = np.array([[-30.0, 5.0, -3.0], [-0.5, 40.0, 0.0]])
+    A = radio.steering_matrix(np.concatenate([front, behind]))
+    assert not A[:, 2:].any()
+    expected = np.array(
+        [_radio_formula(elements.tolist(), p, pattern=(1.5, (1, 0, 0))) for p in front.tolist()]
+    ).T
+    np.testing.assert_allclose(A[:, :2], expected, rtol=0, atol=1e-13)
+
+
+def test_other_frequencies_scale_the_phase_only():
+    elements = ARRAYS_3D["upa-yz"].positions_wl
+    point = [80.0, 3.0, -2.0]
+    for ratio in (0.99, 1.0033):
+        a = steering_vector(elements, point, frequency_ratio=ratio)
+        np.testing.assert_allclose(
+            a, _radio_formula(elements.tolist(), point, ratio=ratio), rtol=0, atol=1e-12
+        )

@@ -67,9 +67,10 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
     basis : LerBasis
         The LER's basis.
     a_us : ndarray, shape (N,), complex128
-        The user's unit-norm steering vector.
+        The user's steering vector (internal: ``basis.steering_vector``).
     t_linear : float
-        Threshold ``t``, linear, in (0, 1].
+        Threshold ``t``, internal, linear, > 0 (with a band, on the whole band:
+        the solver is given :meth:`~nearfield.basis.LerBasis.node_threshold`).
 
     Raises
     ------
@@ -77,7 +78,9 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
         If ``method`` is not a registered solver.
     """
     solver = _solver(method)
-    return finalize(basis, a_us, solver(basis, a_us, t_linear), t_linear, method)
+    return finalize(
+        basis, a_us, solver(basis, a_us, basis.node_threshold(t_linear)), t_linear, method
+    )
 
 
 def _solver(method: str) -> SolverFunction:
@@ -117,10 +120,11 @@ def solve_many(
     """
     solver = _solver(method)
     batch = BATCH_SOLVERS.get(method)
+    t_nodes = basis.node_threshold(t_linear)
     if batch is None:
 
         def one(u: int) -> Solution:
-            return solver(basis, a_users[:, u], t_linear)
+            return solver(basis, a_users[:, u], t_nodes)
 
         users = range(a_users.shape[1])
         workers = max(min(int(threads), len(users)), 1)
@@ -131,7 +135,7 @@ def solve_many(
     rows = np.ascontiguousarray(np.asarray(a_users, dtype=np.complex128).T)
 
     def run(part: NDArray[np.complex128]) -> list[Precoder]:
-        raw = batch(basis, part, t_linear)
+        raw = batch(basis, part, t_nodes)
         return finalize_batch(basis, part, raw, t_linear, method, overwrite=True)
 
     parts = max(min(int(threads), rows.shape[0] // _MIN_USERS_PER_THREAD), 1)

@@ -1,6 +1,7 @@
-"""What every solver returns, and the exposure certificate every result passes.
+"""The exposure certificate every result passes, and the solver signatures.
 
-A solver is a function ``solve(basis, a_us, t_linear) -> Solution``. The
+A solver is a function ``solve(basis, a_us, t_linear) -> Solution`` (the
+result types live in :mod:`nearfield.domain`). The
 registry (:mod:`nearfield.solvers`) never hands a raw :class:`Solution` out:
 :func:`finalize` turns it into a :class:`Precoder` only after checking, from
 ``w`` itself, that the power on every LER sample stays below ``t``.
@@ -20,18 +21,25 @@ The maximum over ``q`` of the evaluated part is exact, found by branch and
 bound over the basis' blocks of samples: blocks are evaluated in decreasing
 order of their triangle-inequality bound until no remaining bound exceeds the
 maximum found (on the paper's LER, 2 blocks of 20 for a typical DoSP ``w``).
+
+With a frequency band the columns of ``S`` are every sample at every node of
+the band, and the maximum over them becomes a bound over the whole band
+through :meth:`nearfield.basis.LerBasis.band_amplitude` (docs/wideband.md).
+Solvers are handed the threshold the nodes must meet for the band to meet
+``t`` (:meth:`nearfield.basis.LerBasis.node_threshold`); the certificate
+checks ``t`` itself.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.domain import BatchSolution, Precoder, Solution
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding.
@@ -47,121 +55,6 @@ def max_abs(values: NDArray[np.complex128]) -> float:
     return float(np.abs(values).max())
 
 
-@dataclass(frozen=True, eq=False)
-class Solution:
-    """A solver's raw answer, before the exposure certificate.
-
-    Attributes
-    ----------
-    weights : ndarray, shape (N,), complex128
-        The paper's ``w`` (not its conjugate).
-    k : int or None
-        DoSP's number of basis vectors kept; None for other methods.
-    orthogonal_rows : int
-        ``h`` such that ``w`` is orthogonal to ``B[:, :h]`` by construction
-        (0 when nothing is known); only makes the certificate cheaper.
-    details : mapping
-        Solver-specific figures (iterations, mu, ...), JSON-friendly.
-    warnings : tuple of str
-        Solver-specific warnings.
-    """
-
-    weights: NDArray[np.complex128]
-    k: int | None = None
-    orthogonal_rows: int = 0
-    details: Mapping[str, float | int | str] = field(default_factory=dict)
-    warnings: tuple[str, ...] = ()
-
-
-@dataclass(frozen=True, eq=False)
-class BatchSolution:
-    """A batch solver's raw answers for ``U`` users, one row per user.
-
-    Attributes
-    ----------
-    weights : ndarray, shape (U, N), complex128
-        Row ``u`` is user ``u``'s ``w``.
-    k : ndarray of int, shape (U,), or None
-        DoSP's basis vectors kept per user; None for other methods.
-    orthogonal_rows : ndarray of int, shape (U,)
-        ``h`` of each row (see :class:`Solution`).
-    details : mapping
-        Solver-specific figures, the same for every user.
-    warnings : sequence of tuple of str, optional
-        Each user's warnings (None: no warnings).
-    """
-
-    weights: NDArray[np.complex128]
-    k: NDArray[np.intp] | None
-    orthogonal_rows: NDArray[np.intp]
-    details: Mapping[str, float | int | str] = field(default_factory=dict)
-    warnings: Sequence[tuple[str, ...]] | None = None
-
-    def solutions(self) -> list[Solution]:
-        """Return one :class:`Solution` per user (its weights a view of the row)."""
-        n_users = self.weights.shape[0]
-        notes = self.warnings if self.warnings is not None else [()] * n_users
-        ks = [None] * n_users if self.k is None else self.k.tolist()
-        rows = self.orthogonal_rows.tolist()
-        return [
-            Solution(weights=w, k=k, orthogonal_rows=h, details=self.details, warnings=n)
-            for w, k, h, n in zip(self.weights, ks, rows, notes, strict=True)
-        ]
-
-
-@dataclass(frozen=True, eq=False)
-class Precoder:
-    """A certified precoder.
-
-    Attributes
-    ----------
-    weights : ndarray, shape (N,), complex128
-        The paper's ``w``, ``||w|| <= 1``.
-    method : str
-        Registry name of the solver.
-    user_power : float
-        ``|w^H a_us|^2``, linear, relative to MRT (1 = 0 dB).
-    max_ler_power : float
-        Certified upper bound of ``max_q |w^H a_q|^2`` over the LER samples, linear.
-    threshold : float
-        The threshold ``t`` it was computed for, linear.
-    k, rank : int or None
-        DoSP's basis vectors kept and the basis rank (None for other methods).
-    scale : float
-        Factor the certificate applied to the solver's ``w`` (1 if none).
-    details : mapping
-        Solver-specific figures.
-    warnings : tuple of str
-        Human-readable warnings (user inside the LER, weights scaled, ...).
-    """
-
-    weights: NDArray[np.complex128]
-    method: str
-    user_power: float
-    max_ler_power: float
-    threshold: float
-    k: int | None = None
-    rank: int | None = None
-    scale: float = 1.0
-    details: Mapping[str, float | int | str] = field(default_factory=dict)
-    warnings: tuple[str, ...] = ()
-
-    @property
-    def user_power_db(self) -> float:
-        """User power in dB relative to MRT."""
-        return linear_to_db(self.user_power)
-
-    @property
-    def max_ler_power_db(self) -> float:
-        """Certified max LER power in dB relative to MRT."""
-        return linear_to_db(self.max_ler_power)
-
-    @property
-    def threshold_db(self) -> float:
-        """Threshold in dB relative to MRT."""
-        return linear_to_db(self.threshold)
-
-
 SolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], Solution]
 #: ``solve_rows(basis, a_rows (U, N), t_linear) -> BatchSolution``.
 BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], BatchSolution]
@@ -170,7 +63,7 @@ BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], BatchS
 def certified_max_power(
     basis: LerBasis, w: NDArray[np.complex128], orthogonal_rows: int = 0
 ) -> float:
-    """Return an upper bound of ``max_q |w^H a_q|^2`` over the LER samples, linear.
+    """Return an upper bound of ``max_q |w^H a_q|^2`` over the LER samples (and band), linear.
 
     Parameters
     ----------
@@ -192,7 +85,8 @@ def certified_max_power(
                 break
             tail_max = max(tail_max, max_abs(np.dot(tail, basis.S_blocks[g, h:])))
     head = float(np.linalg.norm(x_conj[:h])) if h else 0.0
-    bound = tail_max + head + float(np.linalg.norm(w)) * basis.residual
+    w_norm = float(np.linalg.norm(w))
+    bound = basis.band_amplitude(tail_max + head + w_norm * basis.residual, w_norm)
     return bound * bound
 
 
@@ -364,6 +258,10 @@ def certified_max_power_many(
     if norms is None:
         norms = _row_norms(weights)
     bound = tail_max + head + norms * basis.residual
+    if basis.band_bound is not None:
+        bound = np.array(
+            [basis.band_amplitude(float(b), float(n)) for b, n in zip(bound, norms, strict=True)]
+        )
     return bound * bound
 
 

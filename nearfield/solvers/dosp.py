@@ -32,9 +32,12 @@ them (a batch shared among threads, a thread-pool request beside the event
 loop) were serialised: two threads of 400 such products took 2.6x as long
 as one, against 1.6x with ``np.dot``.
 
-``p_perp`` is ``1 - ||c||^2`` when that is above 1e-4 (rounding then costs
-less than 1e-12 relative) and ``||a_us - B c||^2``, exact, otherwise (users
-inside the LER or in its "shadow", where ``P_us`` can be 1e-12).
+``p_perp`` is ``||a_us||^2 - ||c||^2`` when that is above ``1e-4 ||a_us||^2``
+(rounding then costs less than 1e-12 relative) and ``||a_us - B c||^2``,
+exact, otherwise (users inside the LER or in its "shadow", where ``P_us`` can
+be 1e-12). Nothing assumes ``||a_us|| = 1`` (element patterns and spherical
+spreading give other norms): ``P_us(k) = ||a_proj||^2`` because ``a_proj`` is
+orthogonal to ``B_k c_k``.
 """
 
 from __future__ import annotations
@@ -68,9 +71,10 @@ def _projection(
     c_conj = np.dot(np.conj(a_us), basis.B)
     c_power = c_conj.real**2 + c_conj.imag**2
     tail = np.cumsum(c_power[::-1])[::-1]
-    p_perp = float(np.vdot(a_us, a_us).real) - float(tail[0]) if tail.size else 1.0
+    norm2 = float(np.vdot(a_us, a_us).real)
+    p_perp = norm2 - float(tail[0]) if tail.size else norm2
     a_perp = None
-    if p_perp < _CANCELLATION_FLOOR:
+    if p_perp < _CANCELLATION_FLOOR * norm2:
         a_perp = a_us - np.dot(basis.B, np.conj(c_conj))
         p_perp = float(np.vdot(a_perp, a_perp).real)
     user_power_by_k = np.empty(basis.rank + 1)
@@ -154,7 +158,7 @@ def max_amplitude_by_k(basis: LerBasis, c_conj: NDArray[np.complex128]) -> NDArr
     """Return ``max_q |amp_k[q]|`` for every ``k = 0..r`` (O(r Q), blocked)."""
     r = basis.rank
     out = np.zeros(r + 1)
-    carry = np.zeros(basis.n_samples, dtype=np.complex128)
+    carry = np.zeros(basis.n_columns, dtype=np.complex128)
     for hi in range(r, 0, -_EXHAUSTIVE_BLOCK):
         lo = max(hi - _EXHAUSTIVE_BLOCK, 0)
         # Rows hi-1, hi-2, ..., lo accumulated onto the running sum.
@@ -273,7 +277,7 @@ def _projection_batch(
     user_power_by_k = np.empty((basis.rank + 1, rows.shape[0]))
     user_power_by_k[-1] = p_perp
     user_power_by_k[:-1] = (tail + p_perp[:, None]).T
-    return np.conj(c.T), p_perp < _CANCELLATION_FLOOR, user_power_by_k
+    return np.conj(c.T), p_perp < _CANCELLATION_FLOOR * norms, user_power_by_k
 
 
 def _masked_rows(

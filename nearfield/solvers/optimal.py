@@ -177,8 +177,8 @@ def reduce_problem(
         If ``t_linear`` is not in (0, 1] or ``a_us`` has the wrong shape or
         non-finite entries.
     """
-    if not (math.isfinite(t_linear) and 0.0 < t_linear <= 1.0):
-        raise ValueError(f"t_linear must be in (0, 1], got {t_linear!r}")
+    if not (math.isfinite(t_linear) and t_linear > 0.0):
+        raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
     a_us = np.asarray(a_us, dtype=np.complex128)
     if a_us.shape != (basis.n_elements,):
         raise ValueError(
@@ -194,7 +194,7 @@ def reduce_problem(
     perp -= basis.B @ correction
     c += correction
     beta = float(np.linalg.norm(perp))
-    if beta > _PERP_FLOOR:
+    if beta > _PERP_FLOOR * float(np.linalg.norm(a_us)):
         u = perp / beta
     else:
         u, beta = np.zeros_like(perp), 0.0

@@ -139,7 +139,7 @@ class _RzfProblem:
         self.p_perp = float(user_power_by_k[-1])
         self.sigma2 = basis.singular_values[: basis.rank] ** 2
         self.candidates = np.zeros(0, dtype=np.intp)
-        self.is_candidate = np.zeros(basis.n_samples, dtype=bool)
+        self.is_candidate = np.zeros(basis.n_columns, dtype=bool)
         self.S_candidates = np.zeros((basis.rank, 0), dtype=np.complex64)
         self.full_passes = 0
         self.candidate_evaluations = 0

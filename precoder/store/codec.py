@@ -15,11 +15,18 @@ Layout (all integers little-endian)::
 The header holds the :class:`~precoder.store.base.VersionInfo` fields
 (``ler_id``, ``version``, ``created_at``, ``fingerprint``, ``rank``,
 ``n_elements``, ``n_samples``, ``metadata``), the basis' scalars
-(``method``, ``sigma_rel_threshold``, ``residual``), the payload's length and
+(``method``, ``sigma_rel_threshold``, ``residual``, ``power_scale``,
+``spread_wl``, ``n_columns``) and its radio model (``radio``: element
+pattern, propagation, band), the payload's length and
 SHA-256, and one entry per array: ``name``, ``dtype`` (numpy string, always
 little-endian: ``<f8``, ``<c16``), ``shape``, ``order`` (``C`` or ``F``),
 ``offset`` (from the payload start) and ``nbytes``. The record's length must be
 exactly ``P + payload_bytes``.
+
+Format 2 stores positions as ``(N, 3)`` and ``(Q, 3)`` and ``S`` as ``r x M``
+(``M = F Q`` with a band). Format 1 records (2-D positions, written before
+3-D existed) are still read, their positions taken at ``z = 0``: they decode
+to the same basis, with the same fingerprint.
 
 :func:`decode` checks all of it (magic, format version, header CRC, JSON,
 expected arrays with the expected dtypes and mutually consistent shapes,
@@ -42,10 +49,11 @@ from typing import Any
 import numpy as np
 
 from nearfield.basis import LerBasis
+from nearfield.domain import DIM, Radio
 from precoder.store.base import CorruptRecord, VersionInfo
 
 MAGIC = b"LERBASIS"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 ALIGNMENT = 64
 _PREFIX = struct.Struct("<8sIII4x")
 PREFIX_BYTES = _PREFIX.size
@@ -63,12 +71,20 @@ class _ArraySpec:
 
 
 _ARRAYS: tuple[_ArraySpec, ...] = (
-    _ArraySpec("elements_wl", "<f8", "C", ("N", "2")),
-    _ArraySpec("points_wl", "<f8", "C", ("Q", "2")),
+    _ArraySpec("elements_wl", "<f8", "C", ("N", str(DIM))),
+    _ArraySpec("points_wl", "<f8", "C", ("Q", str(DIM))),
     _ArraySpec("singular_values", "<f8", "C", ("m",)),
     _ArraySpec("B", "<c16", "F", ("N", "r")),
+    _ArraySpec("S", "<c16", "C", ("r", "M")),
+)
+#: Format 1 (before 3-D and bands): positions (N, 2) and (Q, 2), S (r, Q). Still read.
+_ARRAYS_V1: tuple[_ArraySpec, ...] = (
+    _ArraySpec("elements_wl", "<f8", "C", ("N", "2")),
+    _ArraySpec("points_wl", "<f8", "C", ("Q", "2")),
+    *_ARRAYS[2:4],
     _ArraySpec("S", "<c16", "C", ("r", "Q")),
 )
+_READABLE_FORMATS = {1: _ARRAYS_V1, FORMAT_VERSION: _ARRAYS}
 
 
 def _align(n: int) -> int:
@@ -96,6 +112,8 @@ def _header_for(info: VersionInfo, basis: LerBasis) -> tuple[dict[str, Any], lis
     offset = 0
     for spec in _ARRAYS:
         value = np.asarray(getattr(basis, spec.name))
+        if spec.name == "S":
+            value = np.ascontiguousarray(value)  # a view of the basis' padded blocks
         arr = (
             np.asfortranarray(value, dtype=spec.dtype)
             if spec.order == "F"
@@ -120,6 +138,10 @@ def _header_for(info: VersionInfo, basis: LerBasis) -> tuple[dict[str, Any], lis
         "method": basis.method,
         "sigma_rel_threshold": basis.sigma_rel_threshold,
         "residual": basis.residual,
+        "radio": basis.radio.as_dict(),
+        "power_scale": basis.power_scale,
+        "spread_wl": basis.spread_wl,
+        "n_columns": basis.n_columns,
         "arrays": entries,
         "payload_bytes": offset,
     }
@@ -184,10 +206,10 @@ def _parse_header(prefix_and_header: bytes | memoryview, where: str) -> dict[str
     magic, fmt, header_len, header_crc = _PREFIX.unpack_from(data)
     if magic != MAGIC:
         raise CorruptRecord(f"{where}: not an LER basis record (bad magic {bytes(magic)!r})")
-    if fmt != FORMAT_VERSION:
+    if fmt not in _READABLE_FORMATS:
         raise CorruptRecord(
-            f"{where}: record format version {fmt}, this program reads version "
-            f"{FORMAT_VERSION}; rebuild it with python -m precompute --force"
+            f"{where}: record format version {fmt}, this program reads versions "
+            f"{sorted(_READABLE_FORMATS)}; rebuild it with python -m precompute --force"
         )
     end = PREFIX_BYTES + header_len
     if len(data) < end:
@@ -203,6 +225,8 @@ def _parse_header(prefix_and_header: bytes | memoryview, where: str) -> dict[str
         raise CorruptRecord(f"{where}: header is not valid JSON: {exc}") from None
     if not isinstance(header, dict) or header.get("format") != "ler-basis":
         raise CorruptRecord(f"{where}: header does not describe an LER basis record")
+    if header.get("format_version") != fmt:
+        raise CorruptRecord(f"{where}: header format version disagrees with the prefix's {fmt}")
     return header
 
 
@@ -267,8 +291,9 @@ def _check_arrays(header: Mapping[str, Any], where: str) -> dict[str, dict[str, 
     entries = header.get("arrays")
     if not isinstance(entries, list):
         raise CorruptRecord(f"{where}: header has no array table")
+    layout = _READABLE_FORMATS[header["format_version"]]
     by_name = {e.get("name"): e for e in entries if isinstance(e, dict)}
-    expected = {spec.name for spec in _ARRAYS}
+    expected = {spec.name for spec in layout}
     if set(by_name) != expected or len(entries) != len(expected):
         raise CorruptRecord(
             f"{where}: arrays {sorted(map(str, by_name))}, expected {sorted(expected)}"
@@ -276,10 +301,11 @@ def _check_arrays(header: Mapping[str, Any], where: str) -> dict[str, dict[str, 
     sizes = {
         "N": header.get("n_elements"),
         "Q": header.get("n_samples"),
+        "M": header.get("n_columns"),
         "r": header.get("rank"),
         "m": None,
     }
-    for spec in _ARRAYS:
+    for spec in layout:
         entry = by_name[spec.name]
         if entry.get("dtype") != spec.dtype:
             raise CorruptRecord(
@@ -361,7 +387,7 @@ def decode(
     if hashlib.sha256(payload).hexdigest() != header.get("payload_sha256"):
         raise CorruptRecord(f"{where}: payload checksum mismatch (the array bytes are damaged)")
     arrays: dict[str, np.ndarray] = {}
-    for spec in _ARRAYS:
+    for spec in _READABLE_FORMATS[header["format_version"]]:
         entry = entries[spec.name]
         arr = np.frombuffer(
             payload,
@@ -371,8 +397,9 @@ def decode(
         ).reshape(entry["shape"], order=spec.order)
         arrays[spec.name] = arr
     try:
+        radio = Radio.from_dict(arrays["elements_wl"], header.get("radio") or {})
         basis = LerBasis(
-            elements_wl=arrays["elements_wl"],
+            radio=radio,
             points_wl=arrays["points_wl"],
             B=arrays["B"],
             S=arrays["S"],
@@ -381,6 +408,8 @@ def decode(
             residual=float(header["residual"]),
             fingerprint=info.fingerprint,
             method=str(header["method"]),
+            power_scale=float(header.get("power_scale", 1.0)),
+            spread_wl=float(header.get("spread_wl", 0.0)),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise CorruptRecord(f"{where}: record does not form a valid basis: {exc}") from None

@@ -168,7 +168,7 @@ BAD_BODIES = [
     ('"box"', "invalid_request"),
     ('{"ler_id": "box"}', "invalid_request"),
     ('{"ler_id": "box", "user": [1]}', "invalid_request"),
-    ('{"ler_id": "box", "user": [1, 2, 3]}', "invalid_request"),
+    ('{"ler_id": "box", "user": [1, 2, 3, 4]}', "invalid_request"),
     ('{"ler_id": "box", "user": [[1, 2]]}', "invalid_request"),
     ('{"ler_id": "box", "user": {"x": 1, "y": 2}}', "invalid_request"),
     ('{"ler_id": "box", "user": ["1", 2]}', "invalid_request"),
@@ -177,7 +177,7 @@ BAD_BODIES = [
     ('{"ler_id": "box", "user": [1e10, 2]}', "invalid_request"),
     ('{"ler_id": 5, "user": [1, 2]}', "invalid_request"),
     ('{"ler_id": "box", "user": [1, 2], "threshold_db": "-50"}', "invalid_request"),
-    ('{"ler_id": "box", "user": [1, 2], "threshold_db": 3}', "invalid_request"),
+    ('{"ler_id": "box", "user": [1, 2], "threshold_db": 91}', "invalid_request"),
     ('{"ler_id": "box", "user": [1, 2], "threshold_db": -1000}', "invalid_request"),
     ('{"ler_id": "box", "user": [1, 2], "threshold_db": -30}', "threshold_too_loose"),
     ('{"ler_id": "box", "user": [1, 2], "method": "magic"}', "invalid_request"),
@@ -305,7 +305,7 @@ def test_not_built_is_503_with_retry_after_until_the_basis_is_written(
 
 def test_a_basis_built_for_another_configuration_is_not_served(tiny_config, tiny_site, tmp_path):
     store_url = str(tmp_path / "stale-store")
-    moved = tiny_site.points_wl + np.array([5.0, 0.0])  # the LER moved: other samples
+    moved = tiny_site.points_wl + np.array([5.0, 0.0, 0.0])  # the LER moved: other samples
     store = open_store(store_url)
     store.put("box", build_basis(tiny_site.array.positions_wl, moved))
     with client_for(tiny_config, store_url) as client:

@@ -156,7 +156,7 @@ HOSTILE_BODIES = [
     b'{"ler_id": {"id": "box"}, "user": [1, 2]}',
     b'{"ler_id": "box", "users": {"0": [1, 2]}}',
     b'{"ler_id": "box", "users": [1, 2]}',
-    b'{"ler_id": "box", "users": [[1, 2, 3]]}',
+    b'{"ler_id": "box", "users": [[1, 2, 3, 4]]}',
     b'{"ler_id": "box", "users": "[[1, 2]]"}',
     b'{"ler_id": "box", "users": null}',
     b'{"ler_id": "box", "user": [1, 2], "method": "DOSP"}',
@@ -282,8 +282,8 @@ def test_a_configuration_too_large_for_memory_is_refused_at_start():
         "--config", str(PAPER_CONFIG), env={"PRECODER_MAX_STEERING_BYTES": str(100 * 1024**2)}
     )
     assert result.returncode == 2
-    assert "N=1000 x Q=10201" in result.stderr
-    assert "155.7 MiB" in result.stderr  # the memory it would need
+    assert "N=1000 elements x Q=10201 samples" in result.stderr
+    assert "467.0 MiB" in result.stderr  # the memory it would need
     assert "PRECODER_MAX_STEERING_BYTES" in result.stderr
     assert "Traceback" not in result.stderr
 
@@ -410,10 +410,10 @@ def test_every_protected_route_needs_the_right_key(keyed_server, method, path, b
 
 def test_the_key_is_checked_before_the_body_is_validated(keyed_server):
     url = f"{keyed_server.url}/precoder"
-    no_key = httpx.post(url, json={"ler_id": "box", "user": [1, 2, 3]}, timeout=30)
+    no_key = httpx.post(url, json={"ler_id": "box", "user": [1, 2, 3, 4]}, timeout=30)
     assert_error(no_key, 401, "missing_api_key")
     keyed = httpx.post(
-        url, json={"ler_id": "box", "user": [1, 2, 3]}, headers={"X-API-Key": "key-one"}
+        url, json={"ler_id": "box", "user": [1, 2, 3, 4]}, headers={"X-API-Key": "key-one"}
     )
     assert_error(keyed, 422, "invalid_request")
     assert httpx.get(f"{keyed_server.url}/healthz", timeout=30).status_code == 200
