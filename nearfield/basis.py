@@ -55,9 +55,9 @@ from __future__ import annotations
 
 import hashlib
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import AbstractContextManager
-from dataclasses import dataclass, field, replace
+from dataclasses import InitVar, dataclass, field
 from functools import cache
 from typing import Literal
 
@@ -94,6 +94,8 @@ _OVERSAMPLING = 24
 _RESIDUAL_CHUNK = 2048
 #: Columns of A computed at once by the streamed builder (N x 4096 complex128: 64 MB for N = 1000).
 _STREAM_BLOCK = 4096
+#: Bases with at most this many columns keep the ``(r, M)`` S they were built with.
+_KEEP_S_COLUMNS = 1 << 16
 #: Random vectors added to the carrier's basis to sketch what a band adds to it.
 _BAND_SKETCH = 48
 
@@ -194,6 +196,8 @@ class LerBasis:
         Orthonormal dominant left singular vectors, by decreasing singular value.
     S : ndarray, shape (r, M), complex128
         ``B^H A``: row ``j`` is ``sigma_j v_j^H`` (M = F Q columns with a band).
+        Held as ``S_blocks`` (see below); the ``(r, M)`` array is made on first
+        use and kept (the real-time path never asks for it).
     singular_values : ndarray, shape (m,), float64
         Every singular value the builder computed (``m >= r``), decreasing.
     sigma_rel_threshold : float
@@ -211,12 +215,19 @@ class LerBasis:
         W/m^2 with spherical propagation).
     spread_wl : float
         :attr:`SampleStatistics.spread_wl` (used with a band; 0 otherwise).
+    S_blocks : ndarray, shape (G, r, 512), complex128
+        ``S`` cut into blocks of 512 columns, each contiguous (the last one
+        zero-padded): DoSP's search and the certificate evaluate ``x^H S`` one
+        block at a time, and a contiguous block is 5-25x faster to multiply
+        than the same columns strided in ``S``.
+    block_row_max : ndarray, shape (r, G)
+        ``max_{m in g} |S[j, m]|``: the per-block bound the search skips steps with.
     """
 
     radio: Radio
     points_wl: NDArray[np.float64]
     B: NDArray[np.complex128]
-    S: NDArray[np.complex128]
+    S: InitVar[NDArray[np.complex128]]
     singular_values: NDArray[np.float64]
     sigma_rel_threshold: float
     residual: float
@@ -228,19 +239,21 @@ class LerBasis:
     block_row_max: NDArray[np.float64] = field(init=False, repr=False)
     B_conj: NDArray[np.complex128] = field(init=False, repr=False)
     band_bound: BandBound | None = field(init=False, repr=False)
+    _derived: dict[str, NDArray[np.complex128]] = field(init=False, repr=False)
 
-    def __post_init__(self) -> None:
+    def __post_init__(self, S: NDArray[np.complex128]) -> None:
         if not isinstance(self.radio, Radio):
             raise TypeError(f"radio must be a nearfield.domain.Radio, got {type(self.radio)}")
         n, r = self.B.shape
         if self.radio.n_elements != n:
             raise ValueError(f"the radio has {self.radio.n_elements} elements, B has {n} rows")
         points = frozen(as_points(self.points_wl, "points_wl"))
-        columns = points.shape[0] * self.n_frequencies
-        if self.S.shape != (r, columns):
+        band = self.radio.band
+        columns = points.shape[0] * (1 if band is None else int(band.nodes))
+        if np.shape(S) != (r, columns):
             raise ValueError(
-                f"S has shape {self.S.shape}, expected ({r}, {columns}) (Q={points.shape[0]} "
-                f"samples x {self.n_frequencies} frequencies)"
+                f"S has shape {np.shape(S)}, expected ({r}, {columns}) (Q={points.shape[0]} "
+                f"samples x {columns // max(points.shape[0], 1)} frequencies)"
             )
         if self.singular_values.shape[0] < r:
             raise ValueError("singular_values must hold at least the r kept values")
@@ -250,38 +263,51 @@ class LerBasis:
         B = np.array(self.B, dtype=np.complex128, order="F")
         singular_values = np.array(self.singular_values, dtype=np.float64)
         # DoSP's search works on blocks of columns: S_blocks[g] holds the columns of
-        # block g and block_row_max[j, g] = max_{m in g} |S[j, m]| is the per-block
-        # bound it skips steps with. S lives in one zero-padded buffer of whole
-        # blocks; S and S_blocks are views of it (no second copy of S).
+        # block g (zero-padded, contiguous) and block_row_max[j, g] = max_{m in g}
+        # |S[j, m]| is the per-block bound it skips steps with.
         width = min(columns, _SEARCH_BLOCK) or 1
         n_blocks = -(-columns // width)
-        padded = np.zeros((r, n_blocks * width), dtype=np.complex128)
-        padded[:, :columns] = self.S
-        S = padded[:, :columns]
-        S_blocks = padded.reshape(r, n_blocks, width).transpose(1, 0, 2)
+        S_blocks = np.zeros((n_blocks, r, width), dtype=np.complex128)
         block_row_max = np.empty((r, n_blocks))
         for g in range(n_blocks):
+            part = np.asarray(S[:, g * width : (g + 1) * width], dtype=np.complex128)
+            S_blocks[g, :, : part.shape[1]] = part
             block = S_blocks[g]
             block_row_max[:, g] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
+        derived: dict[str, NDArray[np.complex128]] = {}
+        if isinstance(S, np.ndarray) and S.dtype == np.complex128 and S.flags.c_contiguous:
+            if columns <= _KEEP_S_COLUMNS and S.flags.owndata:
+                derived["S"] = frozen(S)  # small and already ours: keep it as it is
         # conj(B), for the batched products ``rows @ conj(B)`` (= (B^H a_u)^T for the
         # users' rows a_u): conjugating the small basis once spares conjugating every
         # batch of steering vectors or weights (a U x N copy).
         B_conj = np.conj(B)
-        for arr in (B, S, singular_values, padded, S_blocks, block_row_max, B_conj):
+        for arr in (B, singular_values, S_blocks, block_row_max, B_conj):
             arr.setflags(write=False)
-        band = self.radio.band
         bound = None if band is None else BandBound.of(band, self.spread_wl, 1.0)
         for name, value in (
             ("points_wl", points),
             ("B", B),
-            ("S", S),
             ("singular_values", singular_values),
             ("S_blocks", S_blocks),
             ("block_row_max", block_row_max),
             ("B_conj", B_conj),
             ("band_bound", bound),
+            ("_derived", derived),
         ):
             object.__setattr__(self, name, value)
+
+    def _rows(self) -> NDArray[np.complex128]:
+        """Return ``S`` as one C-ordered ``(r, M)`` array (made from the blocks, then kept)."""
+        cached = self._derived.get("S")
+        if cached is None:
+            g, r, width = self.S_blocks.shape
+            full = np.empty((r, g * width), dtype=np.complex128)
+            for index in range(g):
+                full[:, index * width : (index + 1) * width] = self.S_blocks[index]
+            cached = frozen(np.ascontiguousarray(full[:, : self.n_columns]))
+            self._derived["S"] = cached
+        return cached
 
     @property
     def elements_wl(self) -> NDArray[np.float64]:
@@ -306,7 +332,7 @@ class LerBasis:
     @property
     def n_columns(self) -> int:
         """Number M = F Q of constraint columns (of S)."""
-        return int(self.S.shape[1])
+        return self.n_samples * self.n_frequencies
 
     @property
     def rank(self) -> int:
@@ -348,11 +374,12 @@ class LerBasis:
         """Return the threshold the band's nodes must meet for ``t_linear`` to hold on the band.
 
         ``t_linear`` itself without a band; with one, the square of
-        :meth:`BandBound.node_limit` of ``sqrt(t)`` (0 if the band cannot be certified).
+        :meth:`BandBound.node_limit` of ``sqrt(t)`` (1e-300 if the band cannot be
+        certified at all: no power anywhere).
         """
         if self.band_bound is None:
             return t_linear
-        return self.band_bound.node_limit(math.sqrt(t_linear)) ** 2
+        return max(self.band_bound.node_limit(math.sqrt(t_linear)) ** 2, 1e-300)
 
     def band_amplitude(self, node_amplitude: float, w_norm: float) -> float:
         """Return a bound of an amplitude over the whole band from its maximum over the nodes."""
@@ -360,9 +387,10 @@ class LerBasis:
             return node_amplitude
         return self.band_bound.amplitude(node_amplitude, w_norm)
 
-    def with_radio(self, radio: Radio) -> LerBasis:
-        """Return the same basis with another radio description (same arrays)."""
-        return replace(self, radio=radio)
+
+LerBasis.S = property(  # type: ignore[attr-defined]
+    LerBasis._rows, doc="``S = B^H A``, ``(r, M)`` complex128 (made from the blocks on first use)."
+)
 
 
 def truncation_rank(singular_values: NDArray[np.float64], sigma_rel_threshold: float) -> int:
@@ -390,8 +418,9 @@ def _residual(
 class ColumnSource:
     """The columns of an LER's (stacked, internal) steering matrix, computed block by block.
 
-    Column ``i Q + q`` is sample ``q`` at the ``i``-th frequency ratio; a block
-    never straddles two frequencies.
+    Column ``i Q + q`` is sample ``q`` at the ``i``-th frequency ratio. A block
+    is a range of samples at one frequency; the element distances and the
+    amplitudes of a range of samples are computed once for all its frequencies.
     """
 
     def __init__(
@@ -404,30 +433,83 @@ class ColumnSource:
         self.n_rows = radio.n_elements
         self.n_samples = points_wl.shape[0]
         self.n_columns = self.n_samples * ratios.size
+        self._gain = radio.gain()
 
-    def spans(self, block: int = _STREAM_BLOCK) -> Iterator[tuple[int, int]]:
-        """Yield ``(start, stop)`` column ranges of at most ``block`` columns."""
+    def blocks(
+        self, nodes: Sequence[int] | None = None, block: int = _STREAM_BLOCK
+    ) -> Iterator[tuple[int, int, NDArray[np.complex128]]]:
+        """Yield ``(start, stop, A[:, start:stop])`` over the columns of the frequencies ``nodes``.
+
+        Default every frequency; at most ``block`` samples a block. Sample
+        ranges are computed on all cores, their frequencies in turn.
+        """
+        indices = range(self.ratios.size) if nodes is None else nodes
         q = self.n_samples
-        for i in range(self.ratios.size):
-            for start in range(0, q, block):
-                yield i * q + start, i * q + min(start + block, q)
+        for first in range(0, q, block):
+            last = min(first + block, q)
+            pts = self.points_wl[first:last]
+            d = _parallel_distances(self.radio.elements_wl, pts)
+            amplitude = None
+            if self._gain is not None:
+                amplitude = self._gain(self.radio.elements_wl, pts, d, False) * self.scale
+            for i in indices:
+                block_i = self._phasors(d, float(self.ratios[i]), amplitude)
+                yield i * q + first, i * q + last, block_i
 
-    def columns(self, start: int, stop: int) -> NDArray[np.complex128]:
-        """Return columns ``start:stop`` (within one frequency), ``(N, stop - start)``."""
-        i, q0 = divmod(start, self.n_samples)
-        A = self.radio.steering_matrix(
-            self.points_wl[q0 : q0 + stop - start], frequency_ratio=float(self.ratios[i])
-        )
+    def _phasors(
+        self, d: FloatArray, ratio: float, amplitude: FloatArray | None
+    ) -> NDArray[np.complex128]:
+        """Return ``amplitude exp(-j 2 pi ratio d)`` (``scale / sqrt(N)`` without amplitudes)."""
+        out = np.empty(d.shape, dtype=np.complex128)
+
+        def fill(rows: slice) -> None:
+            phase = d[rows] * ratio if ratio != 1.0 else d[rows].copy()
+            phase -= np.rint(phase)
+            phase *= -2.0 * np.pi
+            np.cos(phase, out=out[rows].real)
+            np.sin(phase, out=out[rows].imag)
+            if amplitude is None:
+                out[rows] *= self.scale / math.sqrt(self.n_rows)
+            else:
+                out[rows] *= amplitude[rows]
+
+        _on_threads(fill, d.shape[0])
+        return out
+
+    def materialise(self) -> NDArray[np.complex128]:
+        """Return the whole ``N x M`` matrix (the radio's own steering vectors, scaled)."""
+        A = np.empty((self.n_rows, self.n_columns), dtype=np.complex128)
+        q = self.n_samples
+        for i, ratio in enumerate(self.ratios):
+            A[:, i * q : (i + 1) * q] = self.radio.steering_matrix(
+                self.points_wl, frequency_ratio=float(ratio)
+            )
         if self.scale != 1.0:
             A *= self.scale
         return A
 
-    def materialise(self) -> NDArray[np.complex128]:
-        """Return the whole ``N x M`` matrix."""
-        A = np.empty((self.n_rows, self.n_columns), dtype=np.complex128)
-        for start, stop in self.spans():
-            A[:, start:stop] = self.columns(start, stop)
-        return A
+
+def _on_threads(fill: Callable[[slice], None], rows: int) -> None:
+    """Run ``fill`` on row ranges of about 64 rows, on all cores (numpy releases the GIL)."""
+    step = 64
+    slices = [slice(start, min(start + step, rows)) for start in range(0, rows, step)]
+    workers = min(default_threads(), len(slices))
+    if workers > 1:
+        list(executor(workers).map(fill, slices))
+    else:
+        for part in slices:
+            fill(part)
+
+
+def _parallel_distances(elements_wl: FloatArray, points_wl: FloatArray) -> FloatArray:
+    """Return the ``(N, P)`` element-to-point distances, rows computed on all cores."""
+    out = np.empty((elements_wl.shape[0], points_wl.shape[0]))
+
+    def fill(rows: slice) -> None:
+        out[rows] = distances_wl(elements_wl[rows], points_wl)
+
+    _on_threads(fill, elements_wl.shape[0])
+    return out
 
 
 def build_basis(
@@ -606,6 +688,21 @@ def _tsqr_r(blocks: Iterator[NDArray[np.complex128]], width: int) -> NDArray[np.
     return R
 
 
+#: Frequencies whose columns sketch what a band adds to the carrier's basis (both edges, the
+#: quarter points): the rank hardly grows over a band, and the tail residual of every column
+#: is measured afterwards, so a sketch that missed something is seen, and redone in full.
+_BAND_SKETCH_NODES = 5
+#: A tail residual above this after a partial sketch makes the build sketch every column.
+_RESIDUAL_TOLERANCE = 1e-8
+
+
+def _sketch_nodes(n_nodes: int) -> list[int]:
+    """Return up to :data:`_BAND_SKETCH_NODES` node indices spread over ``n_nodes``."""
+    if n_nodes <= _BAND_SKETCH_NODES:
+        return list(range(n_nodes))
+    return sorted({round(i * (n_nodes - 1) / (_BAND_SKETCH_NODES - 1)) for i in range(5)})
+
+
 def _streamed_basis(
     source: ColumnSource,
     sigma_rel_threshold: float,
@@ -621,34 +718,36 @@ def _streamed_basis(
     does not depend on the blocking); then, without ``initial``, one step of
     subspace iteration (``Z = A^H Q`` held, ``M x l``, orthonormalised, and ``A
     Z``); with ``initial`` (the carrier's basis, for a band) the sketch only
-    looks for what ``initial`` misses, and ``Q = [initial, orth(Y - initial
-    initial^H Y)]``. Then one pass forms the projection ``P = Q^H A`` and each
-    column's distance to ``span Q``; the SVD of ``P`` comes from the R factor
-    of ``P^H`` (tall-skinny QR), and the residual of every column is at most
-    its distance to ``span Q`` plus ``||P_m - U_r S_m||``.
+    looks for what ``initial`` misses, from the columns of a few frequencies,
+    and ``Q = [initial, orth(Y - initial initial^H Y)]``. Then one pass forms
+    the projection ``P = Q^H A`` and each column's distance to ``span Q``; the
+    SVD of ``P`` comes from the R factor of ``P^H`` (tall-skinny QR), and the
+    residual of every column is at most its distance to ``span Q`` plus
+    ``||P_m - U_r S_m||``.
     """
     n, m = source.n_rows, source.n_columns
     cap = min(n, m)
     extra = _BAND_SKETCH if initial is not None else _RANDOMIZED_START
     size = min(cap, extra if initial is None else initial.shape[1] + extra)
     seed = int(rng.integers(2**31))
-    spans = list(source.spans())
+    partial = initial is not None and source.ratios.size > _BAND_SKETCH_NODES
     while True:
+        nodes = _sketch_nodes(source.ratios.size) if partial else None
         sketch_width = size if initial is None else max(size - initial.shape[1], 1)
         Y = np.zeros((n, sketch_width), dtype=np.complex128)
-        for index, (start, stop) in enumerate(spans):
-            block_rng = np.random.default_rng([seed, sketch_width, index])
+        for start, stop, block in source.blocks(nodes):
+            block_rng = np.random.default_rng([seed, sketch_width, start])
             omega = block_rng.standard_normal((stop - start, 2 * sketch_width)).view(np.complex128)
-            Y += source.columns(start, stop) @ omega
+            Y += block @ omega
         if initial is None:
             basis = _orthonormal(Y)
             Z = np.empty((m, basis.shape[1]), dtype=np.complex128)
-            for start, stop in spans:
-                Z[start:stop] = (basis.conj().T @ source.columns(start, stop)).conj().T
+            for start, stop, block in source.blocks():
+                Z[start:stop] = (basis.conj().T @ block).conj().T
             Z = _orthonormal(Z)
             Y = np.zeros((n, basis.shape[1]), dtype=np.complex128)
-            for start, stop in spans:
-                Y += source.columns(start, stop) @ Z[start:stop]
+            for start, stop, block in source.blocks():
+                Y += block @ Z[start:stop]
             del Z
             basis = _orthonormal(Y)
         else:
@@ -657,19 +756,27 @@ def _streamed_basis(
         width = basis.shape[1]
         projected = np.empty((width, m), dtype=np.complex128)
         distance = np.empty(m)
-        for start, stop in spans:
-            block = source.columns(start, stop)
-            projected[:, start:stop] = basis.conj().T @ block
+        basis_h = np.ascontiguousarray(basis.conj().T)
+        for start, stop, block in source.blocks():
+            projected[:, start:stop] = basis_h @ block
             block -= basis @ projected[:, start:stop]
             distance[start:stop] = _column_norms(block)
-        R = _tsqr_r((projected[:, s:e].conj().T for s, e in _chunks(m, 8 * _STREAM_BLOCK)), width)
+        R = _tsqr_r(
+            (projected[:, s:e].conj().T for s, e in _chunks(m, 8 * _STREAM_BLOCK)), width
+        )
         with _one_blas_thread():
             U_small, sigma, _ = np.linalg.svd(R.conj().T)
         r = truncation_rank(sigma, sigma_rel_threshold)
-        if r + _OVERSAMPLING <= width or width >= cap:
-            break
-        del projected
-        size = _next_size(sigma, sigma_rel_threshold, size, cap)
+        if (r + _OVERSAMPLING > width and width < cap) or (
+            partial and float(distance.max()) > _RESIDUAL_TOLERANCE
+        ):
+            del projected
+            if r + _OVERSAMPLING > width and width < cap:
+                size = _next_size(sigma, sigma_rel_threshold, size, cap)
+            else:
+                partial = False
+            continue
+        break
     notify("residual")
     U_r = U_small[:, :r]
     B = basis @ U_r

@@ -128,20 +128,21 @@ def decreasing_search(
     tail_bound = np.zeros((r + 1, n_blocks))
     tail_bound[:r] = np.cumsum((np.abs(c_conj)[:, None] * basis.block_row_max)[::-1], axis=0)[::-1]
     tail_bound *= _BOUND_SLACK
-    blocks = np.arange(n_blocks)
     evaluated_at = np.full(n_blocks, r)  # k_g: where block g's amplitudes are exact
     exact_max = np.zeros(n_blocks)  # M_g
     amplitudes: list[NDArray[np.complex128] | None] = [None] * n_blocks
-    k = r  # every k' >= k is feasible
-    while k > 0:
-        # Bounds of every block for the candidate steps k' = 0 .. k-1.
-        offset = exact_max - tail_bound[evaluated_at, blocks]
-        bounds = tail_bound[:k] + offset
-        undecided = np.flatnonzero((bounds > limit[:k, None]).any(axis=1))
-        if undecided.size == 0:
-            return 0
-        step = int(undecided[-1])  # the highest step the bounds cannot prove feasible
-        for g in np.flatnonzero(bounds[step] > limit[step]):
+    # highest[g]: the highest step k' < k_g at which block g's bound exceeds the limit (-1:
+    # none). The highest undecided step is their maximum; only the blocks evaluated there
+    # change, so only theirs are recomputed (O(blocks + flagged * r) a round, not O(blocks r)).
+    offset = exact_max - tail_bound[r]
+    exceeds = tail_bound[:r] + offset > limit[:r, None]
+    highest = np.where(exceeds.any(axis=0), r - 1 - np.argmax(exceeds[::-1], axis=0), -1)
+    while True:
+        step = int(highest.max()) if n_blocks else -1
+        if step < 0:
+            return 0  # no step left to decide: every k >= 0 is feasible
+        flagged = np.flatnonzero(highest == step)
+        for g in flagged:
             rows = slice(step, int(evaluated_at[g]))
             update = np.dot(c_conj[rows], basis.S_blocks[g, rows])
             previous = amplitudes[g]
@@ -150,23 +151,27 @@ def decreasing_search(
             exact_max[g] = max_abs(amplitudes[g])
             if exact_max[g] > limit[step]:
                 return step + 1
-        k = step
-    return 0
+        for g in flagged:
+            offset_g = exact_max[g] - tail_bound[step, g]
+            over = np.flatnonzero(tail_bound[:step, g] + offset_g > limit[:step])
+            highest[g] = over[-1] if over.size else -1
 
 
 def max_amplitude_by_k(basis: LerBasis, c_conj: NDArray[np.complex128]) -> NDArray[np.float64]:
-    """Return ``max_q |amp_k[q]|`` for every ``k = 0..r`` (O(r Q), blocked)."""
+    """Return ``max_q |amp_k[q]|`` for every ``k = 0..r`` (O(r M), block by block)."""
     r = basis.rank
     out = np.zeros(r + 1)
-    carry = np.zeros(basis.n_columns, dtype=np.complex128)
-    for hi in range(r, 0, -_EXHAUSTIVE_BLOCK):
-        lo = max(hi - _EXHAUSTIVE_BLOCK, 0)
-        # Rows hi-1, hi-2, ..., lo accumulated onto the running sum.
-        terms = c_conj[lo:hi, None] * basis.S[lo:hi]
-        partial = np.cumsum(terms[::-1], axis=0)
-        partial += carry
-        out[lo:hi] = np.sqrt(np.max(partial.real**2 + partial.imag**2, axis=1))[::-1]
-        carry = partial[-1]
+    for block in basis.S_blocks:  # zero padding adds |0| = 0: harmless for a maximum
+        carry = np.zeros(block.shape[1], dtype=np.complex128)
+        for hi in range(r, 0, -_EXHAUSTIVE_BLOCK):
+            lo = max(hi - _EXHAUSTIVE_BLOCK, 0)
+            # Rows hi-1, hi-2, ..., lo accumulated onto the running sum.
+            terms = c_conj[lo:hi, None] * block[lo:hi]
+            partial = np.cumsum(terms[::-1], axis=0)
+            partial += carry
+            peak = np.sqrt(np.max(partial.real**2 + partial.imag**2, axis=1))[::-1]
+            np.maximum(out[lo:hi], peak, out=out[lo:hi])
+            carry = partial[-1]
     return out
 
 

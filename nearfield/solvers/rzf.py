@@ -116,7 +116,12 @@ def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
     """
     cached = _S64_CACHE.get(basis)
     if cached is None:
-        cached = basis.S.astype(np.complex64)
+        blocks = basis.S_blocks
+        width = blocks.shape[2]
+        full = np.empty((basis.rank, blocks.shape[0] * width), dtype=np.complex64)
+        for g in range(blocks.shape[0]):  # block by block: no complex128 (r, M) copy
+            full[:, g * width : (g + 1) * width] = blocks[g]
+        cached = np.ascontiguousarray(full[:, : basis.n_columns])
         cached.setflags(write=False)
         _S64_CACHE[basis] = cached
     return cached
