@@ -275,9 +275,9 @@ class LerBasis:
             block = S_blocks[g]
             block_row_max[:, g] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
         derived: dict[str, NDArray[np.complex128]] = {}
-        if isinstance(S, np.ndarray) and S.dtype == np.complex128 and S.flags.c_contiguous:
-            if columns <= _KEEP_S_COLUMNS and S.flags.owndata:
-                derived["S"] = frozen(S)  # small and already ours: keep it as it is
+        small = columns <= _KEEP_S_COLUMNS
+        if small and isinstance(S, np.ndarray) and S.dtype == np.complex128 and S.flags.owndata:
+            derived["S"] = frozen(np.ascontiguousarray(S))  # small and ours: kept as it is
         # conj(B), for the batched products ``rows @ conj(B)`` (= (B^H a_u)^T for the
         # users' rows a_u): conjugating the small basis once spares conjugating every
         # batch of steering vectors or weights (a U x N copy).
@@ -761,9 +761,7 @@ def _streamed_basis(
             projected[:, start:stop] = basis_h @ block
             block -= basis @ projected[:, start:stop]
             distance[start:stop] = _column_norms(block)
-        R = _tsqr_r(
-            (projected[:, s:e].conj().T for s, e in _chunks(m, 8 * _STREAM_BLOCK)), width
-        )
+        R = _tsqr_r((projected[:, s:e].conj().T for s, e in _chunks(m, 8 * _STREAM_BLOCK)), width)
         with _one_blas_thread():
             U_small, sigma, _ = np.linalg.svd(R.conj().T)
         r = truncation_rank(sigma, sigma_rel_threshold)
