@@ -79,3 +79,51 @@ def time_each(func: Callable[[np.ndarray], object], inputs: np.ndarray, warmup: 
         samples[i] = time.perf_counter() - start
     ms = samples * 1e3
     return Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms))
+
+
+MEASURED_RUN = """
+import json, resource, subprocess, sys, time
+start = time.perf_counter()
+done = subprocess.run(sys.argv[1:], capture_output=True, text=True)
+seconds = time.perf_counter() - start
+peak_kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+print(json.dumps({"seconds": seconds, "peak_bytes": peak_kib * 1024, "status": done.returncode,
+                  "stdout": done.stdout, "stderr": done.stderr[-3000:]}))
+"""
+
+
+@dataclass(frozen=True)
+class MeasuredRun:
+    """A whole process' wall time, peak resident memory and output."""
+
+    seconds: float
+    peak_bytes: int
+    stdout: str
+
+    @property
+    def peak_gib(self) -> float:
+        """Peak resident memory, GiB."""
+        return self.peak_bytes / 1024**3
+
+
+def measured_run(command: list[str], env: dict[str, str] | None = None) -> MeasuredRun:
+    """Run ``command`` in a process of its own; return its time and peak RSS (raise if it fails).
+
+    The peak is the child's own ``ru_maxrss``, measured by a small launcher
+    process so that earlier children do not count.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+
+    launcher = [sys.executable, "-c", MEASURED_RUN, *command]
+    result = subprocess.run(
+        launcher, cwd=ROOT, env={**os.environ, **(env or {})}, capture_output=True, text=True
+    )
+    if result.returncode != 0:
+        raise RuntimeError(f"launcher failed: {result.stderr[-3000:]}")
+    report = json.loads(result.stdout)
+    if report["status"] != 0:
+        raise RuntimeError(f"{' '.join(command)} failed ({report['status']}):\n{report['stderr']}")
+    return MeasuredRun(report["seconds"], report["peak_bytes"], report["stdout"])

@@ -1,0 +1,181 @@
+"""XL-MIMO scale in 3-D: a planar array and a volume LER of 35,301 samples, end to end.
+
+Run: ``python -m bench.xl [--columns 32] [--rounds 1] [--skip-plain] [--skip-http] [--also 64]``
+
+The scenario (DESIGN of issue 11): a ``C x C`` uniform planar array, half-wavelength
+spaced, in the plane ``x = 0``, and a box ``[300, 500] x [-100, 100] x [-50, 50]``
+wavelengths sampled every 5 wavelengths (Q = 41 x 41 x 21 = 35,301), t = -80 dB. Measures,
+each in a process of its own (wall time and peak resident memory):
+
+1. ``python -m precompute`` of that LER into a new file store (the basis builder
+   streams the steering matrix when it exceeds 1 GiB and decomposes it with the
+   randomized range finder);
+2. a plain script that builds ``A`` whole (``nearfield.steering``) and calls
+   ``numpy.linalg.svd(A, full_matrices=False)``, side by side (``--skip-plain`` skips
+   it: for C = 64 it takes many minutes); the ratio of the two;
+3. DoSP's real-time compute (steering vector, search, weights, certificate), one BLAS
+   thread, for users around the box: median and p99;
+4. ``POST /precoder`` round trips on a started ``python -m service`` (one worker, one
+   keep-alive connection): p50 and p99.
+
+Targets for C = 32: precompute <= 0.6x the plain script, peak <= 6 GiB, DoSP median
+<= 1 ms, POST /precoder p50 <= 3 ms. ``--also 64`` then builds the 64 x 64 array's basis
+(N = 4096) and reports its time, memory, rank and DoSP latency.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import orjson
+from threadpoolctl import threadpool_limits
+
+from bench._common import MeasuredRun, measured_run, time_each
+from nearfield.solvers import solve
+from precoder.config import load_config, resolve_lers
+from precoder.store import open_store
+from service.launch import ServerProcess
+
+T_DB = -80.0
+BOX = {"kind": "box", "x": [300, 500], "y": [-100, 100], "z": [-50, 50]}
+
+PLAIN_SVD_SCRIPT = """
+import json, sys, time
+start = time.perf_counter()
+import numpy as np
+from precoder.config import load_config, resolve_lers
+site = resolve_lers(load_config(sys.argv[1]))["box"]
+from nearfield.steering import steering_matrix
+ready = time.perf_counter()
+A = steering_matrix(site.array.positions_wl, site.points_wl)
+built = time.perf_counter()
+sigma = np.linalg.svd(A, full_matrices=False)[1]
+done = time.perf_counter()
+rank = int(np.count_nonzero(sigma > 1e-10 * sigma[0]))
+print(json.dumps({"steering_s": built - ready, "svd_s": done - built, "rank": rank}))
+"""
+
+
+def write_config(directory: Path, columns: int) -> Path:
+    """Write the scenario's configuration for a ``columns x columns`` array; return its path."""
+    path = directory / f"xl-{columns}.yaml"
+    path.write_text(
+        "access_points:\n"
+        "  ap:\n"
+        "    unit: wavelength\n"
+        "    frequency_hz: 28.0e9\n"
+        f"    array: {{kind: upa, rows: {columns}, columns: {columns}, spacing: 0.5, "
+        "plane: yz, center: [0, 0, 0]}\n"
+        "lers:\n"
+        "  box:\n"
+        "    access_point: ap\n"
+        f"    regions: [{orjson.dumps(BOX).decode()}]\n"
+        "    sampling_step: 5\n"
+        f"    threshold_db: {T_DB}\n",
+        encoding="utf-8",
+    )
+    return path
+
+
+def users_around(count: int, seed: int = 0) -> np.ndarray:
+    """Return user positions (wavelengths) around the box, outside it, in front of the array."""
+    rng = np.random.default_rng(seed)
+    users = np.column_stack(
+        [
+            rng.uniform(100, 700, 4 * count),
+            rng.uniform(-300, 300, 4 * count),
+            rng.uniform(-80, 80, 4 * count),
+        ]
+    )
+    inside = (np.abs(users[:, 1]) <= 105) & (users[:, 0] >= 295) & (users[:, 0] <= 505)
+    return users[~inside][:count]
+
+
+def precompute(config: Path, store: str) -> MeasuredRun:
+    """Build the LER's basis in a measured process, print its figures and return them."""
+    run = measured_run(
+        [sys.executable, "-m", "precompute", "--config", str(config), "--store", store, "--force"]
+    )
+    summary = run.stdout.strip()
+    print(f"precompute process: {run.seconds:.1f} s, peak {run.peak_gib:.2f} GiB | {summary}")
+    return run
+
+
+def dosp_latency(config: Path, store: str) -> None:
+    """Print DoSP's real-time compute (one BLAS thread) for users around the box."""
+    site = resolve_lers(load_config(config))["box"]
+    basis = open_store(store).get("box").basis
+    t = 10 ** (T_DB / 10)
+    users = users_around(400)
+    with threadpool_limits(1):
+        timing = time_each(lambda u: solve("dosp", basis, basis.steering_vector(u), t), users)
+        powers = [solve("dosp", basis, basis.steering_vector(u), t).user_power for u in users[:200]]
+    print(
+        f"DoSP compute N={site.n_elements} Q={site.n_samples} rank={basis.rank}: {timing}; "
+        f"user power median {100 * np.median(powers):.1f} % of MRT"
+    )
+
+
+def http_latency(config: Path, store: str, requests: int = 1000) -> None:
+    """Print POST /precoder round trips on a started one-worker server."""
+    bodies = [
+        orjson.dumps({"ler_id": "box", "user": u.tolist()}) for u in users_around(requests, 1)
+    ]
+    with ServerProcess(config, store) as server:
+        conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=60)
+        times = []
+        for i, body in enumerate(bodies + bodies[:100]):
+            start = time.perf_counter()
+            conn.request(
+                "POST", "/precoder", body=body, headers={"Content-Type": "application/json"}
+            )
+            response = conn.getresponse()
+            response.read()
+            if response.status != 200:
+                raise RuntimeError(f"POST /precoder answered {response.status}")
+            if i >= 100:  # warm-up first
+                times.append(time.perf_counter() - start)
+    ms = np.asarray(times) * 1e3
+    p50, p99 = np.median(ms), np.percentile(ms, 99)
+    print(f"POST /precoder: p50 {p50:.2f} ms, p99 {p99:.2f} ms (n={ms.size})")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Print the benchmark's figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--columns", type=int, default=32, help="the array is C x C (default 32)")
+    parser.add_argument("--skip-plain", action="store_true", help="skip the plain SVD script")
+    parser.add_argument("--skip-http", action="store_true", help="skip the HTTP round trips")
+    parser.add_argument("--also", type=int, nargs="*", default=[], help="more C to build (64)")
+    args = parser.parse_args(argv)
+    print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}")
+    with tempfile.TemporaryDirectory(prefix="bench-xl-") as tmp:
+        for columns in [args.columns, *args.also]:
+            config = write_config(Path(tmp), columns)
+            store = str(Path(tmp) / f"store-{columns}")
+            print(f"--- UPA {columns} x {columns} (N = {columns * columns}), box of 35,301 samples")
+            fast = precompute(config, store)
+            if not args.skip_plain and columns == args.columns:
+                plain = measured_run([sys.executable, "-c", PLAIN_SVD_SCRIPT, str(config)])
+                parts = orjson.loads(plain.stdout)
+                print(
+                    f"plain numpy.linalg.svd process: {plain.seconds:.1f} s, peak "
+                    f"{plain.peak_gib:.2f} GiB (steering {parts['steering_s']:.1f} s, svd "
+                    f"{parts['svd_s']:.1f} s, rank {parts['rank']}); precompute / plain = "
+                    f"{fast.seconds / plain.seconds:.2f} (target <= 0.6)"
+                )
+            dosp_latency(config, store)
+            if not args.skip_http and columns == args.columns:
+                http_latency(config, store)
+    print(f"load average {os.getloadavg()[0]:.2f} at end")
+
+
+if __name__ == "__main__":
+    main()
