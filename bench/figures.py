@@ -14,6 +14,9 @@ Run: ``python -m bench.figures --out docs/figures [--fig 2 3 4 5 6] [--users 400
 - Fig. 6: max power inside the LER on the lambda/4 grid against ``t`` for the
   three methods, with the ``t`` line.
 
+``--fig 7 8 9`` draws :mod:`bench.scenes`' figures (a band, a 3-D room with a planar
+array, absolute exposure in W/m^2) into the same directory.
+
 The exact optimum is drawn only when ``"optimal"`` is registered in
 :data:`nearfield.solvers.SOLVERS`. Each figure's wall time is printed and
 written, with Fig. 6's numbers, to ``DIR/figures.md``.
@@ -35,6 +38,7 @@ from matplotlib.patches import Rectangle as RectanglePatch
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
+from bench import scenes
 from bench._common import PAPER_USER_WL, ROOT, paper_basis
 from nearfield.basis import LerBasis, build_basis
 from nearfield.geometry import Rectangle
@@ -277,7 +281,12 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=ROOT / "docs" / "figures")
     parser.add_argument(
-        "--fig", type=int, nargs="+", default=[2, 3, 4, 5, 6], choices=[2, 3, 4, 5, 6]
+        "--fig",
+        type=int,
+        nargs="+",
+        default=[2, 3, 4, 5, 6],
+        choices=[2, 3, 4, 5, 6, *scenes.FIGURES],
+        help="the paper's Figs. 2-6; 7-9 are bench.scenes' (band, 3-D room, absolute exposure)",
     )
     parser.add_argument("--users", type=int, default=40_000, help="Fig. 5 user positions in all")
     parser.add_argument("--map-step", type=float, default=2.5, help="Fig. 4 map step (wavelengths)")
@@ -290,6 +299,12 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
+    extra = [n for n in args.fig if n in scenes.FIGURES]
+    if extra:
+        scenes.main(["--out", str(args.out), "--fig", *map(str, extra)])
+    args.fig = [n for n in args.fig if n not in scenes.FIGURES]
+    if not args.fig:
+        return
     site, basis = paper_basis()
     thresholds = [float(t) for t in args.thresholds]
     jobs: dict[int, Callable[[], str | tuple[str, str]]] = {
