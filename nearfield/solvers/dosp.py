@@ -123,6 +123,8 @@ def decreasing_search(
     """
     r = basis.rank
     n_blocks = basis.S_blocks.shape[0]
+    if r == 0 or n_blocks == 0:
+        return 0  # an empty basis (an LER no element reaches): nothing to project out
     limit = np.sqrt(t_linear * user_power_by_k)
     # tail_bound[k, g] = sum_{j >= k} |c_j| max_{q in g} |S[j, q]|
     tail_bound = np.zeros((r + 1, n_blocks))
@@ -138,7 +140,7 @@ def decreasing_search(
     exceeds = tail_bound[:r] + offset > limit[:r, None]
     highest = np.where(exceeds.any(axis=0), r - 1 - np.argmax(exceeds[::-1], axis=0), -1)
     while True:
-        step = int(highest.max()) if n_blocks else -1
+        step = int(highest.max())
         if step < 0:
             return 0  # no step left to decide: every k >= 0 is feasible
         flagged = np.flatnonzero(highest == step)
