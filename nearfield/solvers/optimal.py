@@ -864,6 +864,12 @@ def solve(
         raise ValueError(f"max_iterations must be at least 1, got {max_iterations!r}")
     start = time.perf_counter()
     problem = reduce_problem(basis, a_us, t_linear)
+    if basis.rank == 0:  # no element reaches the LER: no constraint binds, MRT is optimal
+        return Solution(
+            weights=problem.perp_direction,
+            details={"iterations": 0, "gap": 0.0, "status": "solved", "cg_steps": 0,
+                     "solve_time_s": time.perf_counter() - start, "x_scale": 1.0},
+        )  # fmt: skip
     G = _Constraints(basis.S, problem.amplitude_limit)
     result = _interior_point(G, problem.objective, gap_tol, max_iterations)
     z, x_scale = polish(basis.S, problem, result.z)
