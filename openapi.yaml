@@ -703,6 +703,300 @@ paths:
       security:
       - {}
       - APIKeyHeader: []
+  /ler/{ler_id}/pattern:
+    get:
+      tags:
+      - operator
+      summary: Received power map of one user's precoder (PNG or JSON)
+      description: 'Return the received power map P(r) = |w^H a(r)|^2 of one user''s
+        precoder.
+
+
+        The precoder is the one POST /precoder returns for the same LER, user, `method`
+        and
+
+        `threshold_db`. The map covers `window` (default: the bounding box of the
+        array, the LER
+
+        and the user, grown by 10 % of its longer side on every side) with `nx` x
+        `ny` points. Along
+
+        the array''s axis the step is rounded up so that the exact FFT evaluation
+        applies (the window
+
+        then grows about its centre by at most 5 % when asked for, 25 % by default);
+        the answer
+
+        gives the grid computed. At most 500 x 500 points; where the exact FFT rows
+        do
+
+        not apply (an array that is not a linear array on a lattice), N x nx x ny
+        must stay within
+
+        40000000 (422 otherwise).
+
+
+        PNG by default: the map in dB relative to MRT with the LER outlined, the array
+        (white dots)
+
+        and the user (red cross) drawn, the threshold marked in red on the colour
+        bar; the headers
+
+        give the axes'' box and its extent, to turn a pixel into a position. `Accept:
+
+        application/json` gives the grid itself and the precoder. Without `user`,
+        the map is drawn
+
+        for a user beside the LER: one LER side from its centre along the array''s
+        axis, towards the
+
+        array''s centre. Schema-valid queries refused: a `window` whose minimum is
+        not below its
+
+        maximum and a direct map over its limit (422 `invalid_request`), a looser
+        `threshold_db`
+
+        (422 `threshold_too_loose`).'
+      operationId: get_ler_pattern
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: ler_id
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Ler Id
+      - name: user
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: 'x,y or x,y,z in the LER''s unit (z: checked, ignored until
+            the geometry is 3-D); default: a user beside the LER (see above)'
+          examples:
+          - 2200,-200
+          pattern: ^ *-?[0-9]{1,9}(\.[0-9]{1,12})? *, *-?[0-9]{1,9}(\.[0-9]{1,12})?
+            *(, *-?[0-9]{1,9}(\.[0-9]{1,12})? *)?$
+          title: User
+        description: 'x,y or x,y,z in the LER''s unit (z: checked, ignored until the
+          geometry is 3-D); default: a user beside the LER (see above)'
+      - name: method
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - enum:
+            - dosp
+            - dosp-exhaustive
+            - rzf
+            - optimal
+            type: string
+          - type: 'null'
+          description: solver; default `dosp`
+          title: Method
+        description: solver; default `dosp`
+      - name: threshold_db
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: number
+            maximum: 0.0
+            minimum: -300.0
+          - type: 'null'
+          description: dB relative to MRT; default the LER's, which it may only make
+            stricter
+          title: Threshold Db
+        description: dB relative to MRT; default the LER's, which it may only make
+          stricter
+      - name: window
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: 'x_min,x_max,y_min,y_max in the LER''s unit, x_min < x_max
+            and y_min < y_max; default: around the array, the LER and the user'
+          examples:
+          - -250,2750,-550,800
+          pattern: ^ *-?[0-9]{1,9}(\.[0-9]{1,12})? *, *-?[0-9]{1,9}(\.[0-9]{1,12})?
+            *, *-?[0-9]{1,9}(\.[0-9]{1,12})? *, *-?[0-9]{1,9}(\.[0-9]{1,12})? *$
+          title: Window
+        description: 'x_min,x_max,y_min,y_max in the LER''s unit, x_min < x_max and
+          y_min < y_max; default: around the array, the LER and the user'
+      - name: nx
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 500
+          minimum: 2
+          description: grid points along x
+          default: 400
+          title: Nx
+        description: grid points along x
+      - name: ny
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 500
+          minimum: 2
+          description: grid points along y
+          default: 400
+          title: Ny
+        description: grid points along y
+      - name: width
+        in: query
+        required: false
+        schema:
+          type: integer
+          maximum: 2400
+          minimum: 320
+          description: PNG width, pixels
+          default: 800
+          title: Width
+        description: PNG width, pixels
+      - name: height
+        in: query
+        required: false
+        schema:
+          anyOf:
+          - type: integer
+            maximum: 2400
+            minimum: 200
+          - type: 'null'
+          description: 'PNG height, pixels; default: the map fills the width at equal
+            x and y scales'
+          title: Height
+        description: 'PNG height, pixels; default: the map fills the width at equal
+          x and y scales'
+      responses:
+        '200':
+          description: 'The map: PNG by default, JSON with `Accept: application/json`.'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/PatternResponse'
+            image/png:
+              schema:
+                type: string
+                format: binary
+          headers:
+            X-Pattern-Extent:
+              description: (PNG answer only) x_min,x_max,y_min,y_max of the map's
+                axes (its cells' edges), in the LER's unit
+              schema:
+                type: string
+            X-Pattern-Axes:
+              description: '(PNG answer only) left,top,width,height of the map''s
+                axes in the PNG, pixels from its top-left corner: a pixel (px, py)
+                is x = x_min + (px - left) / width * (x_max - x_min), y = y_max -
+                (py - top) / height * (y_max - y_min)'
+              schema:
+                type: string
+            X-Pattern-Window:
+              description: (PNG answer only) x_min,x_max,y_min,y_max of the grid points
+                (pass it back as `window`)
+              schema:
+                type: string
+            X-Pattern-User:
+              description: (PNG answer only) the user position drawn, x,y or x,y,z
+              schema:
+                type: string
+            X-Pattern-Path:
+              description: '(PNG answer only) fft or direct: how the map was evaluated'
+              schema:
+                type: string
+            Server-Timing:
+              description: (PNG answer only) precoder, map and render durations, ms
+              schema:
+                type: string
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          description: unknown LER
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '429':
+          description: too many heavy solves waiting (Retry-After)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '501':
+          description: method not implemented yet (no solver registered)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: basis not built yet, stale or unreadable (Retry-After)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '504':
+          description: heavy solve exceeded PRECODER_HEAVY_TIMEOUT_S
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+  /methods:
+    get:
+      tags:
+      - operator
+      summary: The methods this server can run
+      description: Return the methods of the API that have a solver here, the default
+        and the heavy ones.
+      operationId: get_methods
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/MethodsResponse'
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - {}
+      - APIKeyHeader: []
   /healthz:
     get:
       tags:
@@ -1099,6 +1393,31 @@ components:
           status: ready
           threshold_db: -80.0
           unit: wavelength
+    MethodsResponse:
+      properties:
+        methods:
+          items:
+            type: string
+          type: array
+          title: Methods
+          description: methods of the API with a registered solver
+        default:
+          type: string
+          title: Default
+          description: the method used when a request names none
+        heavy:
+          items:
+            type: string
+          type: array
+          title: Heavy
+          description: methods run in the heavy-solver processes (seconds, not milliseconds)
+      type: object
+      required:
+      - methods
+      - default
+      - heavy
+      title: MethodsResponse
+      description: 'Answer of ``GET /methods``: the methods this server can run.'
     OptimalPrecoderRequest:
       properties:
         ler_id:
@@ -1153,6 +1472,98 @@ components:
         user:
         - 2200
         - -200
+    PatternResponse:
+      properties:
+        ler_id:
+          type: string
+          title: Ler Id
+        method:
+          type: string
+          title: Method
+        unit:
+          type: string
+          title: Unit
+          description: 'unit of every coordinate here: the LER''s (wavelength or m)'
+        user:
+          items:
+            type: number
+          type: array
+          title: User
+          description: the user position used, [x, y] or [x, y, z]
+        window:
+          items:
+            type: number
+          type: array
+          title: Window
+          description: '[x_min, x_max, y_min, y_max] of the grid points (pass it back
+            as `window` for the same grid)'
+        extent:
+          items:
+            type: number
+          type: array
+          title: Extent
+          description: '[x_min, x_max, y_min, y_max] of the grid''s cells (half a
+            step beyond the points): the map''s axes limits in the PNG'
+        x:
+          items:
+            type: number
+          type: array
+          title: X
+          description: the nx grid x coordinates, increasing
+        y:
+          items:
+            type: number
+          type: array
+          title: Y
+          description: the ny grid y coordinates, increasing
+        power_db:
+          items:
+            items:
+              type: number
+            type: array
+          type: array
+          title: Power Db
+          description: 'ny rows of nx values: power_db[i][j] is P at (x[j], y[i]),
+            dB relative to MRT (>= -300)'
+        threshold_db:
+          type: number
+          title: Threshold Db
+          description: the threshold the precoder was computed for, dB
+        path:
+          type: string
+          title: Path
+          description: 'how the map was evaluated: `fft` (exact FFT rows) or `direct`'
+        map_ms:
+          type: number
+          title: Map Ms
+          description: time to evaluate the map, ms
+        precoder:
+          $ref: '#/components/schemas/PrecoderResponse'
+          description: the precoder drawn, as POST /precoder
+        warnings:
+          items:
+            type: string
+          type: array
+          title: Warnings
+          description: the precoder's warnings and the map's
+      type: object
+      required:
+      - ler_id
+      - method
+      - unit
+      - user
+      - window
+      - extent
+      - x
+      - y
+      - power_db
+      - threshold_db
+      - path
+      - map_ms
+      - precoder
+      - warnings
+      title: PatternResponse
+      description: 'Answer of ``GET /ler/{ler_id}/pattern`` with ``Accept: application/json``.'
     PrecoderRequest:
       properties:
         ler_id:

@@ -10,6 +10,9 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 SPEED_OF_LIGHT_M_PER_S = 299_792_458.0
 
 Unit = Literal["wavelength", "m"]
@@ -61,3 +64,10 @@ def linear_to_db(value: float) -> float:
     if not value > 10.0 ** (POWER_FLOOR_DB / 10.0):
         return POWER_FLOOR_DB
     return 10.0 * math.log10(value)
+
+
+def linear_to_db_array(values: ArrayLike) -> NDArray[np.float64]:
+    """Return ``10*log10(values)`` elementwise in dB, clipped below at :data:`POWER_FLOOR_DB`."""
+    power = np.asarray(values, dtype=np.float64)
+    floor = 10.0 ** (POWER_FLOOR_DB / 10.0)
+    return 10.0 * np.log10(np.maximum(power, floor))

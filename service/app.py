@@ -27,8 +27,10 @@ from service.engine import Engine
 from service.errors import install_error_handlers
 from service.heavy import HeavyPool
 from service.limits import BodySizeLimitMiddleware
+from service.operator import router as operator_routes
 from service.routes import health, protected
 from service.settings import Settings
+from service.ui import install_ui
 
 log = logging.getLogger("service")
 
@@ -119,13 +121,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=API_VERSION,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # served offline by install_ui, as the operator's page
+        redoc_url=None,  # ReDoc loads from a CDN: not served
     )
     app.state.settings = settings
     app.state.api_keys = frozenset(k.encode() for k in settings.api_key_set)
     _document_optional_api_key(app)
     install_error_handlers(app)
     app.include_router(protected)
+    app.include_router(operator_routes)
     app.include_router(health)
+    install_ui(app)
     # The last added middleware runs first: metrics see every answer, 413s included.
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(metrics.MetricsMiddleware)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import io
 import json
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncIterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -86,6 +86,26 @@ def prefers(accept: str | None, media_type: str) -> bool:
         return False
     json_q = q.get(JSON)
     return json_q is None or wanted > json_q
+
+
+def preferred(accept: str | None, offered: Sequence[str]) -> str:
+    """Return the type of ``offered`` that ``accept`` ranks highest; ties and no match: the first.
+
+    A type named in the header takes its own q; one named only through a
+    wildcard (``image/*``, ``*/*``) takes the wildcard's. ``offered[0]`` is the
+    default: a missing header, one matching none of ``offered``, or a tie gives it.
+    """
+    if not accept:
+        return offered[0]
+    q = _q_values(accept)
+
+    def rank(media_type: str) -> float:
+        if media_type in q:
+            return q[media_type]
+        return q.get(media_type.split("/")[0] + "/*", q.get("*/*", 0.0))
+
+    best = max(offered, key=rank)  # the first of equals
+    return best if rank(best) > 0.0 else offered[0]
 
 
 def json_response(content: Any, status_code: int = 200) -> Response:
