@@ -21,7 +21,9 @@ every body exactly as valid or invalid for the schema as it was, so the 200 path
 are fuzzed as well as the 404 and 422 ones. The one schema-valid body the
 contract refuses, a threshold looser than the LER's (422 ``threshold_too_loose``,
 stated in the document's description of ``threshold_db``), passes the acceptance
-check only when the threshold sent really is looser than the LER's.
+check only when the threshold sent really is looser than the LER's; so does the
+pattern endpoint's empty ``window`` (a minimum not below its maximum), only when
+the window sent really is empty.
 
 Bounded for CI: deterministic generation (``derandomize``, the same cases every
 run), ``MAX_EXAMPLES`` generated cases per operation on top of the schema's
@@ -227,10 +229,20 @@ def accepted_unless_threshold_too_loose(
     code = body.get("error", {}).get("code") if isinstance(body, dict) else None
     too_loose = code == "threshold_too_loose"
     if response.status_code == 422 and too_loose:
-        sent = case.body if isinstance(case.body, dict) else {}
-        assert sent.get("ler_id") == LER_ID, f"threshold_too_loose for {sent!r}"
-        assert sent["threshold_db"] > SITE.threshold_db, f"stricter one refused: {sent!r}"
+        # A body's threshold, or the pattern endpoint's query parameter.
+        sent = case.body if isinstance(case.body, dict) else dict(case.query or {})
+        ler_id = sent.get("ler_id", (case.path_parameters or {}).get("ler_id"))
+        assert ler_id == LER_ID, f"threshold_too_loose for {sent!r}"
+        assert float(sent["threshold_db"]) > SITE.threshold_db, f"stricter one refused: {sent!r}"
         return True
+    if response.status_code == 422 and case.path == "/ler/{ler_id}/pattern":
+        # The document's other refusal: a window whose minimum is not below its maximum.
+        try:
+            window = [float(v) for v in str((case.query or {}).get("window", "")).split(",")]
+        except ValueError:
+            window = []  # not the schema's form: a negative case, judged as such below
+        if len(window) == 4 and not (window[0] < window[1] and window[2] < window[3]):
+            return True
     return positive_data_acceptance(ctx, response, case)
 
 
