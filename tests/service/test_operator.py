@@ -7,8 +7,10 @@ checked by reading the image at the pixels they say the user and the LER lie at.
 
 from __future__ import annotations
 
+import fnmatch
 import io
 import re
+import tomllib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -22,6 +24,8 @@ from nearfield.steering import steering_matrix
 from precoder.config import LerSite
 from service.encoding import preferred
 from service.operator import default_user
+from service.ui import STATIC_DIR
+from tests.conftest import ROOT
 from tests.service.test_app import USER, assert_error, client_for
 
 JSON_ACCEPT = {"Accept": "application/json"}
@@ -146,7 +150,7 @@ def test_png_height_fits_the_window_by_default(client):
     _left, _top, width, height = map(float, response.headers["X-Pattern-Axes"].split(","))
     assert image.size[0] == 800
     assert abs(width - 630) < 1.5  # the whole free width: 800 less the margins
-    assert height == pytest.approx(width / 2 * 1.0, rel=0.06)  # 100 x 50 wide, step grown <= 5 %
+    assert height == pytest.approx(width / 2, rel=0.06)  # 100 x 50, the y step grown <= 5 %
 
 
 @pytest.mark.parametrize(
@@ -248,3 +252,13 @@ def test_docs_and_the_page_reference_nothing_outside(client):
 )
 def test_preferred_media_type(accept, chosen):
     assert preferred(accept, ("image/png", "application/json")) == chosen
+
+
+def test_the_wheel_carries_the_page():
+    """Every file of the page matches a package-data pattern of pyproject.toml."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text(encoding="utf-8"))
+    patterns = project["tool"]["setuptools"]["package-data"]["service.ui"]
+    files = [p.relative_to(STATIC_DIR.parent).as_posix() for p in STATIC_DIR.iterdir()]
+    assert {"static/index.html", "static/app.js", "static/style.css"} <= set(files)
+    for name in files:
+        assert any(fnmatch.fnmatch(name, pattern) for pattern in patterns), name

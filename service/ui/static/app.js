@@ -6,7 +6,9 @@
 
 const $ = (id) => document.getElementById(id);
 const KEY_STORE = "ler-precoder-api-key";
-const state = { ler: null, window: null, box: null, extent: null, user: null, seq: 0 };
+const state = {
+  ler: null, window: null, box: null, extent: null, user: null, seq: 0, key: null,
+};
 
 function setStatus(text, isError = false) {
   $("status").textContent = text;
@@ -85,10 +87,9 @@ async function loadLers() {
 }
 
 async function start() {
-  $("api-key").value = sessionStorage.getItem(KEY_STORE) || "";
+  state.key = $("api-key").value.trim();
   try {
-    await loadMethods();
-    const first = await loadLers();
+    const [, first] = await Promise.all([loadMethods(), loadLers()]);
     if (first === null) {
       setStatus("no LER is ready: run the precompute (python -m precompute)", true);
       return;
@@ -221,9 +222,11 @@ function clickedPosition(event) {
 }
 
 document.addEventListener("DOMContentLoaded", () => {
+  $("api-key").value = sessionStorage.getItem(KEY_STORE) || "";
   $("api-key").addEventListener("change", () => {
-    sessionStorage.setItem(KEY_STORE, $("api-key").value.trim());
-    start();
+    const key = $("api-key").value.trim();
+    sessionStorage.setItem(KEY_STORE, key);
+    if (key !== state.key) start();  // a second change event for the same key changes nothing
   });
   $("refresh").addEventListener("click", () => start());
   $("map").addEventListener("click", (event) => {

@@ -1,0 +1,171 @@
+"""The operator's view on the paper's LER: the pattern endpoint's server time, the page's click.
+
+Run: ``python -m bench.pattern [--repeats 15] [--store DIR] [--screenshot FILE]``
+
+Builds the paper's basis into ``--store`` if needed (``python -m precompute``),
+starts ``python -m service`` (one worker) and measures:
+
+1. ``GET /ler/room-a/pattern?user=2200,-200&nx=400&ny=400`` as PNG and as JSON:
+   the server's time from its ``Server-Timing`` header (precoder + map +
+   render, the part the target bounds: <= 0.5 s for the PNG) and the round trip;
+2. in this process, the same 400 x 400 map by the planned FFT rows
+   (:func:`nearfield.mapgrid.map_power`) against the direct evaluation of every
+   point (:func:`nearfield.pattern.received_power`), the baseline, with their
+   largest difference;
+3. with Debian's Chromium (if installed; Playwright): the page loaded until it
+   shows its first answer, then clicks on the map until each click's figures and
+   map are shown (target: both within 1 s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import requests
+
+from bench._common import PAPER_CONFIG, PAPER_USER_WL, paper_basis
+from bench.http_latency import ensure_basis
+from nearfield.mapgrid import map_power, plan_map
+from nearfield.pattern import received_power
+from nearfield.solvers import solve
+from nearfield.steering import steering_vector
+from service.launch import ServerProcess
+
+TARGET_SERVER_S = 0.5
+TARGET_PAGE_S = 1.0
+POINTS = 400
+
+
+def _server_timing(header: str) -> dict[str, float]:
+    """Return ``{name: ms}`` of a Server-Timing header."""
+    out = {}
+    for part in header.split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        out[name] = float(dur)
+    return out
+
+
+def measure_endpoint(url: str, repeats: int) -> float:
+    """Print the pattern endpoint's server time and round trip; return the PNG's median, s."""
+    query = f"user={PAPER_USER_WL[0]:g},{PAPER_USER_WL[1]:g}&nx={POINTS}&ny={POINTS}"
+    session = requests.Session()
+    png_median = 0.0
+    for accept in ("image/png", "application/json"):
+        server, trip, parts = [], [], []
+        for i in range(repeats + 2):
+            start = time.perf_counter()
+            response = session.get(f"{url}/ler/room-a/pattern?{query}", headers={"Accept": accept})
+            elapsed = time.perf_counter() - start
+            if response.status_code != 200:
+                raise RuntimeError(f"pattern: {response.status_code} {response.text[:300]}")
+            if i < 2:
+                continue  # warm-up
+            if accept == "image/png":
+                timing = _server_timing(response.headers["Server-Timing"])
+                parts.append(timing)
+                server.append(sum(timing.values()) / 1e3)
+            else:
+                body = response.json()
+                server.append((body["map_ms"] + body["precoder"]["compute_ms"]) / 1e3)
+            trip.append(elapsed)
+        median = float(np.median(server))
+        size = len(response.content) / 1e6
+        print(f"pattern {POINTS} x {POINTS}, {accept} ({size:.2f} MB): server median "
+              f"{median * 1e3:.0f} ms (min {min(server) * 1e3:.0f}, max {max(server) * 1e3:.0f}), "
+              f"round trip median {np.median(trip) * 1e3:.0f} ms, n={len(server)}")  # fmt: skip
+        if parts:
+            png_median = median
+            split = {k: np.median([p[k] for p in parts]) for k in parts[0]}
+            print("  of which (medians) " + ", ".join(f"{k} {v:.0f} ms" for k, v in split.items()))
+    return png_median
+
+
+def measure_in_process() -> None:
+    """Print the FFT-rows map against the direct evaluation of the same grid."""
+    site, basis = paper_basis()
+    elements = site.array.positions_wl
+    w = solve(
+        "dosp", basis, steering_vector(elements, PAPER_USER_WL), site.threshold_linear
+    ).weights
+    plan = plan_map(elements, (-250.0, 2750.0, -523.375, 773.375), POINTS, POINTS)
+    times = []
+    for _ in range(5):
+        start = time.perf_counter()
+        power = map_power(w, elements, plan)
+        times.append(time.perf_counter() - start)
+    gx, gy = np.meshgrid(plan.x_wl, plan.y_wl)
+    start = time.perf_counter()
+    direct = received_power(w, elements, np.column_stack([gx.ravel(), gy.ravel()]))
+    direct_s = time.perf_counter() - start
+    error = float(np.max(np.abs(power.ravel() - direct)))
+    fft_s = float(np.median(times))
+    print(f"map of {POINTS} x {POINTS} in this process: FFT rows ({plan.path}, "
+          f"{plan.fft_length} taps a row) median {fft_s * 1e3:.0f} ms; direct evaluation "
+          f"{direct_s:.2f} s ({direct_s / fft_s:.0f}x); largest difference {error:.1e} "
+          f"(powers <= 1)")  # fmt: skip
+
+
+def measure_page(url: str, clicks: int, screenshot: Path | None) -> float | None:
+    """Print the page's load and click times; return the worst of them, s (None: no browser)."""
+    from tests.service.browser import RequestLog, chromium, chromium_available
+
+    if not chromium_available():
+        print("page: no chromium here (apt-get install chromium): not measured")
+        return None
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1400, "height": 1000})
+        log = RequestLog(page)
+        start = time.perf_counter()
+        page.goto(f"{url}/")
+        page.wait_for_function("document.body.dataset.answers === '1'", timeout=60_000)
+        load_s = time.perf_counter() - start
+        box, extent = page.evaluate("[state.box, state.extent]")
+        rect = page.locator("#map").bounding_box()
+        natural_w = page.evaluate("document.getElementById('map').naturalWidth")
+        scale = rect["width"] / natural_w
+        rng = np.random.default_rng(0)
+        times = []
+        for i in range(clicks):
+            fx, fy = rng.uniform(0.1, 0.9, 2)
+            css_x = rect["x"] + (box[0] + fx * box[2]) * scale
+            css_y = rect["y"] + (box[1] + fy * box[3]) * scale
+            start = time.perf_counter()
+            page.mouse.click(css_x, css_y)
+            page.wait_for_function(f"document.body.dataset.answers === '{i + 2}'", timeout=60_000)
+            times.append(time.perf_counter() - start)
+        if screenshot is not None:
+            page.screenshot(path=str(screenshot), full_page=True)
+            print(f"page screenshot written to {screenshot}")
+        outside = log.outside(url)
+    print(f"page on {extent[1] - extent[0]:.0f} x {extent[3] - extent[2]:.0f} wavelengths: "
+          f"loaded and first answer shown in {load_s * 1e3:.0f} ms; a click answered (figures "
+          f"and map) median {np.median(times) * 1e3:.0f} ms, max {max(times) * 1e3:.0f} ms, "
+          f"n={clicks}; requests outside the server: {len(outside)}")  # fmt: skip
+    return max(load_s, max(times))
+
+
+def main() -> int:
+    """Measure, print, and return 0 if the targets were met."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--store", default=".precoder-store", help="store for the server")
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--clicks", type=int, default=8)
+    parser.add_argument("--screenshot", type=Path, default=None, help="PNG of the page")
+    args = parser.parse_args()
+    ensure_basis(args.store)
+    with ServerProcess(PAPER_CONFIG, args.store) as server:
+        server_s = measure_endpoint(server.url, args.repeats)
+        page_s = measure_page(server.url, args.clicks, args.screenshot)
+    measure_in_process()
+    ok = server_s <= TARGET_SERVER_S and (page_s is None or page_s <= TARGET_PAGE_S)
+    print(f"targets: PNG server time <= {TARGET_SERVER_S} s, page load and click <= "
+          f"{TARGET_PAGE_S} s: {'met' if ok else 'NOT met'}")  # fmt: skip
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

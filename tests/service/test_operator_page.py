@@ -1,0 +1,168 @@
+"""The operator's page in a real browser (Debian's Chromium, driven by Playwright).
+
+A live ``python -m service`` on the small scenario, with API keys configured: the
+page is loaded, the key typed in, the map clicked at a known place; the position
+and the figures the page then shows are checked against the pattern's headers and
+against ``POST /precoder``'s answer for that position, and the new map against the
+click (its user mark under the pointer). Every request the browser made must go to
+the server itself.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+import requests
+from PIL import Image
+
+from service.launch import ServerProcess
+from tests.service.browser import RequestLog, chromium, chromium_available
+
+KEY = "operator-key"
+#: Where the test clicks, in wavelengths: beside the LER [40, 60] x [0, 20].
+CLICK_AT = (30.0, 5.0)
+
+pytestmark = pytest.mark.skipif(
+    not chromium_available() and not os.environ.get("CI"),
+    reason="needs Debian's chromium (apt-get install chromium; .ci/run installs it)",
+)
+
+
+@pytest.fixture(scope="module")
+def server(tiny_config: Path, tiny_store: str) -> Iterator[ServerProcess]:
+    with ServerProcess(tiny_config, tiny_store, env={"PRECODER_API_KEYS": KEY}) as live:
+        yield live
+
+
+def _precoder(server: ServerProcess, user: list[float], method: str) -> dict:
+    response = requests.post(
+        f"{server.url}/precoder",
+        json={"ler_id": "box", "user": user, "method": method},
+        headers={"X-API-Key": KEY},
+        timeout=30,
+    )
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def _shown(page) -> dict:
+    """Return the figures the page shows."""
+    names = ("k", "rank", "user-power-db", "max-ler-power-db", "threshold-db", "method")
+    text = {name: page.inner_text(f"#fig-{name}") for name in names}
+    text["warnings"] = page.locator("#fig-warnings li").all_inner_texts()
+    user = page.locator("#fig-user")
+    text["user"] = [float(user.get_attribute("data-x")), float(user.get_attribute("data-y"))]
+    return text
+
+
+def _assert_figures_are(shown: dict, answer: dict) -> None:
+    assert shown["method"] == answer["method"]
+    assert shown["k"] == ("-" if answer["k"] is None else str(answer["k"]))
+    assert shown["rank"] == ("-" if answer["rank"] is None else str(answer["rank"]))
+    assert shown["user-power-db"] == f"{answer['user_power_db']:.3f}"
+    assert shown["max-ler-power-db"] == f"{answer['max_ler_power_db']:.2f}"
+    assert float(shown["threshold-db"]) == answer["threshold_db"]
+    assert shown["warnings"] == answer["warnings"]
+
+
+def _wait_answers(page, count: int) -> None:
+    page.wait_for_function(f"document.body.dataset.answers === '{count}'", timeout=30_000)
+
+
+def test_the_page_maps_a_click_to_the_precoder_of_that_position(server: ServerProcess):
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        log = RequestLog(page)
+        page.goto(f"{server.url}/")
+        # Without the key the page says what is missing.
+        page.wait_for_function("document.getElementById('status').textContent.includes('401')")
+        assert "missing_api_key" in page.inner_text("#status")
+        page.fill("#api-key", KEY)
+        page.dispatch_event("#api-key", "change")
+        _wait_answers(page, 1)
+        assert page.locator("#lers tbody tr").count() == 1
+        assert page.inner_text("#lers tbody tr td.ready") == "ready"
+        method = page.input_value("#method")
+        assert method == "dosp"  # this server has no `auto`: the API's default
+        first = _shown(page)
+        assert first["user"] == [50.0, -10.0]  # the server's default user beside the LER
+        _assert_figures_are(first, _precoder(server, first["user"], method))
+
+        # The map's geometry, from an independent request of the URL the page loaded.
+        pattern_urls = [u for u in log.urls if "/pattern?" in u]
+        again = requests.get(pattern_urls[-1], headers={"X-API-Key": KEY}, timeout=30)
+        left, top, width, height = map(float, again.headers["X-Pattern-Axes"].split(","))
+        x0, x1, y0, y1 = map(float, again.headers["X-Pattern-Extent"].split(","))
+        state = page.evaluate("[state.box, state.extent]")
+        assert state == [[left, top, width, height], [x0, x1, y0, y1]]
+
+        # Click where CLICK_AT is drawn.
+        img = page.locator("#map")
+        rect = img.bounding_box()
+        natural_w, natural_h = page.evaluate(
+            "[document.getElementById('map').naturalWidth, "
+            "document.getElementById('map').naturalHeight]"
+        )
+        px = left + (CLICK_AT[0] - x0) / (x1 - x0) * width
+        py = top + (y1 - CLICK_AT[1]) / (y1 - y0) * height
+        css_x = rect["x"] + px * rect["width"] / natural_w
+        css_y = rect["y"] + py * rect["height"] / natural_h
+        page.evaluate(
+            "document.addEventListener('click', (e) => { window.lastClick = [e.clientX, "
+            "e.clientY]; }, true)"
+        )
+        page.mouse.click(css_x, css_y)
+        _wait_answers(page, 2)
+        clicked = _shown(page)
+        # The position shown is exactly the one under the pointer as the browser reported it
+        # (to the page's rounding, 1e-6 of the window), and so within a pixel of CLICK_AT.
+        event_x, event_y = page.evaluate("window.lastClick")
+        under_x = x0 + ((event_x - rect["x"]) * natural_w / rect["width"] - left) / width * (
+            x1 - x0
+        )
+        under_y = y1 - ((event_y - rect["y"]) * natural_h / rect["height"] - top) / height * (
+            y1 - y0
+        )
+        assert clicked["user"][0] == pytest.approx(under_x, abs=1e-6 * (x1 - x0))
+        assert clicked["user"][1] == pytest.approx(under_y, abs=1e-6 * (x1 - x0))
+        pixel = (x1 - x0) / width * natural_w / rect["width"]
+        assert abs(clicked["user"][0] - CLICK_AT[0]) <= pixel
+        assert abs(clicked["user"][1] - CLICK_AT[1]) <= pixel
+        _assert_figures_are(clicked, _precoder(server, clicked["user"], method))
+        # The new map shows the user's red mark under the pointer.
+        shot = Image.open(io.BytesIO(img.screenshot())).convert("RGB")
+        red, green, blue = shot.getpixel((int(css_x - rect["x"]), int(css_y - rect["y"])))
+        assert red > 200
+        assert green < 80
+        assert blue < 80
+
+        # Typed coordinates, and another method.
+        page.select_option("#method", "rzf")
+        _wait_answers(page, 3)
+        _assert_figures_are(_shown(page), _precoder(server, clicked["user"], "rzf"))
+        page.fill("#user-x", "55")
+        page.fill("#user-y", "-4.5")
+        page.click("#place button[type=submit]")
+        _wait_answers(page, 4)
+        typed = _shown(page)
+        assert typed["user"] == [55.0, -4.5]
+        _assert_figures_are(typed, _precoder(server, [55.0, -4.5], "rzf"))
+
+        assert log.outside(server.url) == []
+        assert any(u.endswith("/ui/static/app.js") for u in log.urls)
+
+
+def test_swagger_ui_renders_offline(server: ServerProcess):
+    with chromium() as browser:
+        page = browser.new_page()
+        log = RequestLog(page)
+        page.goto(f"{server.url}/docs")
+        page.wait_for_selector(".swagger-ui .info .title", timeout=30_000)
+        assert "ler-precoder" in page.inner_text(".swagger-ui .info .title")
+        page.get_by_text("/ler/{ler_id}/pattern", exact=True).wait_for()
+        assert log.outside(server.url) == []
+        assert any(u.endswith("/openapi.json") for u in log.urls)
