@@ -44,13 +44,12 @@ from starlette.responses import Response
 
 from nearfield.geometry import Polygon
 from nearfield.mapgrid import MAX_STEP_GROWTH, MapPlan, map_power, plan_map
-from nearfield.solvers import SOLVERS
 from nearfield.units import linear_to_db_array
 from precoder.config import LerSite
 from service.deps import EngineDep, JsonRoute, require_api_key
 from service.encoding import JSON, json_response, precoder_json, preferred
-from service.engine import DEFAULT_METHOD, Computed
-from service.errors import ERROR_DESCRIPTIONS, InvalidRequest
+from service.engine import DEFAULT_METHOD, Computed, Engine
+from service.errors import ERROR_DESCRIPTIONS, ApiError, InvalidRequest
 from service.render import (
     MAX_HEIGHT,
     MAX_WIDTH,
@@ -319,6 +318,10 @@ def _draw(
     return Response(rendered.png, media_type=PNG, headers=headers)
 
 
+def _errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    return {s: {"model": ErrorResponse, "description": ERROR_DESCRIPTIONS[s]} for s in statuses}
+
+
 _PNG_HEADERS: dict[str, str] = {
     "X-Pattern-Extent": "x_min,x_max,y_min,y_max of the map's axes (its cells' edges), in the "
     "LER's unit",
@@ -366,10 +369,7 @@ maximum and a direct map over its limit (422 `invalid_request`), a looser `thres
                 for name, text in _PNG_HEADERS.items()
             },
         },
-        **{
-            status: {"model": ErrorResponse, "description": ERROR_DESCRIPTIONS[status]}
-            for status in (401, 403, 404, 422, 429, 501, 503, 504)
-        },
+        **_errors(401, 403, 404, 422, 429, 501, 503, 504),
     },
     summary="Received power map of one user's precoder (PNG or JSON)",
     description=PATTERN_DESCRIPTION,
@@ -455,19 +455,25 @@ async def get_ler_pattern(
     return await anyio.to_thread.run_sync(draw, limiter=_map_limiter(request))
 
 
+def _runs(engine: Engine, method: str) -> bool:
+    """Return whether ``engine`` runs ``method`` (the precoder endpoints' own check)."""
+    try:
+        engine.method(None, method)
+    except ApiError:
+        return False
+    return True
+
+
 @router.get(
     "/methods",
     response_model=MethodsResponse,
-    responses={
-        status: {"model": ErrorResponse, "description": ERROR_DESCRIPTIONS[status]}
-        for status in (401, 403)
-    },
+    responses=_errors(401, 403),
     summary="The methods this server can run",
     operation_id="get_methods",
     tags=["operator"],
 )
 async def get_methods(engine: EngineDep) -> Response:
     """Return the methods of the API that have a solver here, the default and the heavy ones."""
-    methods = [m for m in METHODS if m in SOLVERS]
+    methods = [m for m in METHODS if _runs(engine, m)]
     heavy = [m for m in methods if m in engine.heavy_methods]
     return json_response({"methods": methods, "default": DEFAULT_METHOD, "heavy": heavy})
