@@ -174,7 +174,16 @@ def render_power_map(
         ax.set_ylim(extent[2], extent[3])
         ax.set_xlabel(f"x ({unit})")
         ax.set_ylabel(f"y ({unit})")
-        ax.set_title(title, fontsize=9)
+        # A figure text at a known place: an axes title would be placed by measuring the
+        # tick labels' boxes on every draw (a fifth of the drawing time).
+        fig.text(
+            (box.left + box.width / 2) / width,
+            1 - (box.top - 6) / height,
+            title,
+            ha="center",
+            va="bottom",
+            fontsize=9,
+        )
         bar_left = box.left + box.width + _BAR_GAP
         cax = fig.add_axes(
             (
