@@ -34,6 +34,7 @@ from nearfield.pattern import received_power
 from nearfield.solvers import solve
 from nearfield.steering import steering_vector
 from service.launch import ServerProcess
+from service.operator import DEFAULT_WINDOW_STEP_GROWTH, default_window
 
 TARGET_SERVER_S = 0.5
 TARGET_PAGE_S = 1.0
@@ -91,7 +92,9 @@ def measure_in_process() -> None:
     w = solve(
         "dosp", basis, steering_vector(elements, PAPER_USER_WL), site.threshold_linear
     ).weights
-    plan = plan_map(elements, (-250.0, 2750.0, -523.375, 773.375), POINTS, POINTS)
+    # The server's grid for this user: its default window and step rounding.
+    window = tuple(v * site.wavelengths_per_unit for v in default_window(site, PAPER_USER_WL))
+    plan = plan_map(elements, window, POINTS, POINTS, max_step_growth=DEFAULT_WINDOW_STEP_GROWTH)
     times = []
     for _ in range(5):
         start = time.perf_counter()
@@ -117,12 +120,18 @@ def measure_page(url: str, clicks: int, screenshot: Path | None) -> float | None
         print("page: no chromium here (apt-get install chromium): not measured")
         return None
     with chromium() as browser:
-        page = browser.new_page(viewport={"width": 1400, "height": 1000})
-        log = RequestLog(page)
-        start = time.perf_counter()
-        page.goto(f"{url}/")
-        page.wait_for_function("document.body.dataset.answers === '1'", timeout=60_000)
-        load_s = time.perf_counter() - start
+        loads: list[float] = []
+        page = None
+        for _ in range(4):  # the first in a new browser, then in a warm one
+            if page is not None:
+                page.close()
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            log = RequestLog(page)
+            start = time.perf_counter()
+            page.goto(f"{url}/")
+            page.wait_for_function("document.body.dataset.answers === '1'", timeout=60_000)
+            loads.append(time.perf_counter() - start)
+        load_s = float(np.median(loads[1:]))
         box, extent = page.evaluate("[state.box, state.extent]")
         rect = page.locator("#map").bounding_box()
         natural_w = page.evaluate("document.getElementById('map').naturalWidth")
@@ -142,7 +151,8 @@ def measure_page(url: str, clicks: int, screenshot: Path | None) -> float | None
             print(f"page screenshot written to {screenshot}")
         outside = log.outside(url)
     print(f"page on {extent[1] - extent[0]:.0f} x {extent[3] - extent[2]:.0f} wavelengths: "
-          f"loaded and first answer shown in {load_s * 1e3:.0f} ms; a click answered (figures "
+          f"loaded and first answer shown in {load_s * 1e3:.0f} ms (median of 3; the first "
+          f"page of the browser {loads[0] * 1e3:.0f} ms); a click answered (figures "
           f"and map) median {np.median(times) * 1e3:.0f} ms, max {max(times) * 1e3:.0f} ms, "
           f"n={clicks}; requests outside the server: {len(outside)}")  # fmt: skip
     return max(load_s, max(times))

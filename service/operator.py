@@ -133,12 +133,12 @@ class PatternResponse(BaseModel):
 def parse_numbers(name: str, text: str, counts: tuple[int, ...], form: str) -> tuple[float, ...]:
     """Return the comma-separated numbers of query parameter ``name``, or raise InvalidRequest."""
     shown = text[:64]
-    parts = text.split(",")
+    parts = text.split(",", max(counts))  # a long list is refused without reading it all
     try:
-        values = tuple(float(part) for part in parts)
+        values = tuple(float(part) for part in parts) if len(parts) in counts else ()
     except ValueError:
         values = ()
-    if len(parts) not in counts or len(values) != len(parts):
+    if len(values) != len(parts):
         raise InvalidRequest(f"{name} must be {form}, numbers separated by commas; got {shown!r}")
     if not all(math.isfinite(v) and abs(v) <= MAX_ABS_COORDINATE for v in values):
         raise InvalidRequest(
