@@ -1360,7 +1360,7 @@ components:
       required:
       - error
       title: ErrorResponse
-      description: Every error answer (CONTRACT.md).
+      description: Every error answer (docs/api.md, "Errors").
       examples:
       - error:
           code: unknown_ler

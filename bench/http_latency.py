@@ -38,7 +38,7 @@ import numpy as np
 import orjson
 
 from bench._common import PAPER_CONFIG, paper_site, user_positions
-from precoder.store import open_store
+from precoder.store import DEFAULT_STORE_URL, open_store
 from service.launch import ServerProcess
 
 TARGET_P50_MS = 2.0
@@ -209,7 +209,7 @@ def main() -> int:
     """Parse the arguments, start a server unless --url is given, measure."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--url", help="measure this running server instead of starting one")
-    parser.add_argument("--store", default=".precoder-store", help="store for a started server")
+    parser.add_argument("--store", default=DEFAULT_STORE_URL, help="store for a started server")
     parser.add_argument("--workers", type=int, default=1, help="workers of a started server")
     parser.add_argument("--ler", default="room-a", help="LER id")
     parser.add_argument("--requests", type=int, default=2000, help="round trips per measure")

@@ -33,6 +33,7 @@ from nearfield.mapgrid import map_power, plan_map
 from nearfield.pattern import received_power
 from nearfield.solvers import solve
 from nearfield.steering import steering_vector
+from precoder.store import DEFAULT_STORE_URL
 from service.launch import ServerProcess
 from service.operator import DEFAULT_WINDOW_STEP_GROWTH, default_window
 
@@ -161,7 +162,7 @@ def measure_page(url: str, clicks: int, screenshot: Path | None) -> float | None
 def main() -> int:
     """Measure, print, and return 0 if the targets were met."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--store", default=".precoder-store", help="store for the server")
+    parser.add_argument("--store", default=DEFAULT_STORE_URL, help="store for the server")
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--clicks", type=int, default=8)
     parser.add_argument("--screenshot", type=Path, default=None, help="PNG of the page")

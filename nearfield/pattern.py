@@ -35,7 +35,6 @@ grid of a room is billions of points).
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -55,6 +54,7 @@ from nearfield.geometry import (
     Shape,
     _axis_points,
 )
+from nearfield.parallel import default_threads
 from nearfield.units import linear_to_db
 
 Region = Shape | RegionUnion
@@ -74,7 +74,7 @@ _PLANE_AXES: dict[str, tuple[int, int, int]] = {"xy": (0, 1, 2), "xz": (0, 2, 1)
 
 
 def _default_workers() -> int:
-    return max(1, min(4, os.cpu_count() or 1))
+    return max(1, min(4, default_threads()))
 
 
 def _as_radio(radio: Radio | ArrayLike) -> Radio:

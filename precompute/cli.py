@@ -39,7 +39,9 @@ def _positive_int(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """Return the command line parser (flags as in CONTRACT.md, plus --jobs)."""
+    """Return the command line parser (docs/store.md: the precompute's flags)."""
+    from precoder.store import DEFAULT_STORE_URL
+
     parser = argparse.ArgumentParser(
         prog="python -m precompute",
         description=(
@@ -64,7 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=os.environ.get(STORE_ENV) or None,
         help=(
             f"redis://host:port/db, file://DIR or a directory (default: ${STORE_ENV}, else "
-            f"./.precoder-store)"
+            f"./{DEFAULT_STORE_URL})"
         ),
     )
     parser.add_argument(

@@ -27,6 +27,7 @@ import numpy as np
 
 from nearfield.basis import BuildMethod, build_basis
 from nearfield.domain import Radio
+from nearfield.parallel import default_threads
 from precoder.config import LerSite
 from precoder.store import (
     BasisNotFound,
@@ -313,7 +314,7 @@ def run(
     # spawn, not fork: forking a process whose BLAS has started threads can deadlock.
     context = multiprocessing.get_context("spawn")
     events = context.Queue()
-    blas_threads = max(1, (os.cpu_count() or 1) // jobs)
+    blas_threads = max(1, default_threads() // jobs)
     done = threading.Event()
 
     def relay() -> None:

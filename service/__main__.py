@@ -28,7 +28,7 @@ import tempfile
 from pydantic import ValidationError
 
 from precoder.config import ConfigError, load_config
-from precoder.store import InvalidStoreUrl, open_store
+from precoder.store import DEFAULT_STORE_URL, InvalidStoreUrl, open_store
 from service.metrics import MULTIPROC_ENV
 from service.settings import Settings
 
@@ -44,7 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--store",
         help="store URL: redis://host:port/db, file://DIR or a directory "
-        "(env PRECODER_STORE; default ./.precoder-store)",
+        f"(env PRECODER_STORE; default ./{DEFAULT_STORE_URL})",
     )
     parser.add_argument("--host", help="interface to listen on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="TCP port (default 8000)")

@@ -1,6 +1,6 @@
 """How results leave the service: JSON (default), raw complex128, ``.npy``.
 
-- JSON: :func:`precoder_json` builds the CONTRACT.md object; weights as
+- JSON: :func:`precoder_json` builds the documented object; weights as
   ``{"re": [...], "im": [...]}``. Encoded with orjson (numpy arrays directly);
   the batch answer is streamed in pieces (:func:`batch_json`).
 - ``Accept: application/octet-stream`` on the single-user endpoints: the body
@@ -116,7 +116,7 @@ def json_response(content: Any, status_code: int = 200) -> Response:
 
 
 def precoder_json(result: Computed, weights: bool = True) -> dict[str, Any]:
-    """Return the CONTRACT.md precoder object of ``result`` (without ``weights`` if False)."""
+    """Return the precoder object (docs/api.md) of ``result`` (without ``weights`` if False)."""
     p = result.precoder
     w = p.weights
     item: dict[str, Any] = {"ler_id": result.served.site.ler_id, "method": p.method}

@@ -3,7 +3,7 @@
 Routes and the layers under them raise :class:`ApiError` subclasses (or let
 store and validation errors through); :func:`install_error_handlers` turns
 each into ``{"error": {"code": "...", "message": "..."}}`` with its status,
-the CONTRACT.md shape. Nothing else builds an error response:
+the API's shape (docs/api.md, "Errors"). Nothing else builds an error response:
 the body-size middleware calls :func:`error_response` too.
 """
 
@@ -165,14 +165,14 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
 
 
 def error_body(code: str, message: str) -> bytes:
-    """Return the CONTRACT.md error body ``{"error": {"code", "message"}}`` as JSON bytes."""
+    """Return the error body ``{"error": {"code", "message"}}`` as JSON bytes."""
     return orjson.dumps({"error": {"code": code, "message": message}})
 
 
 def error_response(
     status: int, code: str, message: str, headers: Mapping[str, str] | None = None
 ) -> Response:
-    """Return the CONTRACT.md error response ``{"error": {"code", "message"}}``."""
+    """Return the error response ``{"error": {"code", "message"}}``."""
     body = error_body(code, message)
     return Response(body, status_code=status, media_type="application/json", headers=headers)
 

@@ -7,7 +7,7 @@
 - :class:`HeaderLimitedHttpToolsProtocol`, uvicorn's httptools protocol with a
   cap on the request line plus headers (uvicorn's own ``h11_max_incomplete_event_size``
   setting, which its httptools protocol ignores: there, a 10 MB header was
-  buffered and served). Past the cap the connection gets 431 in the CONTRACT.md
+  buffered and served). Past the cap the connection gets 431 in the API's
   error shape and is closed, before the application runs.
 """
 
@@ -22,7 +22,7 @@ from service.errors import BodyTooLarge, HeadersTooLarge, error_body, error_resp
 
 
 class BodySizeLimitMiddleware:
-    """Answer 413 (CONTRACT.md error shape) to request bodies over ``max_body_bytes``."""
+    """Answer 413 (the API's error shape, docs/api.md) to request bodies over ``max_body_bytes``."""
 
     def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
         self.app = app

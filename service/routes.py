@@ -1,4 +1,4 @@
-"""The HTTP routes of CONTRACT.md: thin, they parse, call the engine and encode.
+"""The HTTP routes (docs/api.md): thin, they parse, call the engine and encode.
 
 ``POST /precoder`` and its method-implying siblings ``/precoder/optimal`` and
 ``/precoder/rzf`` are one endpoint function, registered once per method

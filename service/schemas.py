@@ -1,4 +1,4 @@
-"""Request and response bodies of the HTTP API (CONTRACT.md), with their OpenAPI examples.
+"""Request and response bodies of the HTTP API (docs/api.md), with their OpenAPI examples.
 
 Requests are validated strictly: numbers must be finite JSON numbers (no
 NaN, Infinity, strings or booleans), positions are ``[x, y]`` or ``[x, y, z]``
@@ -407,7 +407,7 @@ class ErrorDetail(BaseModel):
 
 
 class ErrorResponse(BaseModel):
-    """Every error answer (CONTRACT.md)."""
+    """Every error answer (docs/api.md, "Errors")."""
 
     model_config = ConfigDict(
         json_schema_extra={

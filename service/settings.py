@@ -11,12 +11,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from nearfield.parallel import default_threads
+from nearfield.solvers import SOLVERS
+from precoder.store import DEFAULT_STORE_URL
 
-DEFAULT_STORE = ".precoder-store"
+
+def _method_names(raw: str) -> frozenset[str]:
+    return frozenset(m.strip() for m in raw.split(",") if m.strip())
 
 
 class Settings(BaseSettings):
@@ -24,9 +28,9 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="PRECODER_", extra="ignore", frozen=True)
 
-    config: Path = Field(description="the YAML configuration file (CONTRACT.md)")
+    config: Path = Field(description="the YAML configuration file (docs/configuration.md)")
     store: str = Field(
-        DEFAULT_STORE,
+        DEFAULT_STORE_URL,
         description="store URL: redis://host:port/db, a directory or file://DIR",
     )
     host: str = Field("127.0.0.1", description="interface to listen on")
@@ -82,6 +86,18 @@ class Settings(BaseSettings):
     access_log: bool = Field(False, description="uvicorn access log (costs ~0.1 ms a request)")
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
 
+    @field_validator("heavy_methods", "inline_methods")
+    @classmethod
+    def _registered(cls, raw: str) -> str:
+        """Refuse a method that no solver is registered for (a typo would move solves)."""
+        unknown = sorted(_method_names(raw) - set(SOLVERS))
+        if unknown:
+            raise ValueError(
+                f"unknown method(s) {', '.join(map(repr, unknown))}; the registered methods are "
+                f"{', '.join(sorted(SOLVERS))}"
+            )
+        return raw
+
     @property
     def batch_thread_count(self) -> int:
         """Return the threads of one batch: ``batch_threads``, or the cores per worker."""
@@ -98,9 +114,9 @@ class Settings(BaseSettings):
     @property
     def inline_method_set(self) -> frozenset[str]:
         """Return the methods computed on the event loop for a single user."""
-        return frozenset(m.strip() for m in self.inline_methods.split(",") if m.strip())
+        return _method_names(self.inline_methods)
 
     @property
     def heavy_method_set(self) -> frozenset[str]:
         """Return the methods that run in the heavy-solver pool."""
-        return frozenset(m.strip() for m in self.heavy_methods.split(",") if m.strip())
+        return _method_names(self.heavy_methods)

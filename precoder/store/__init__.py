@@ -1,6 +1,6 @@
 """The basis store: one interface (:mod:`.base`), a file and a Redis implementation.
 
-:func:`open_store` picks one from a store URL (CONTRACT.md):
+:func:`open_store` picks one from a store URL (docs/store.md):
 
 - ``None`` or ``""``: the embedded file store in ``./.precoder-store``;
 - ``file://DIR`` or a plain path ``DIR``: the file store in ``DIR``;

@@ -61,7 +61,6 @@ from precoder.store.common import (
     process_alive,
 )
 
-DEFAULT_DIRECTORY = ".precoder-store"
 """The default store: this directory, relative to the working directory."""
 
 RECORD_SUFFIX = ".lerb"

@@ -7,7 +7,7 @@ document's examples). Each answer must pass schemathesis' checks (no 5xx; status
 code, content type, headers and body as documented; invalid data refused; valid
 data accepted; unsupported HTTP methods 405 with ``Allow``) and ours:
 
-- every error has exactly the CONTRACT.md shape ``{"error": {"code", "message"}}``
+- every error has exactly the documented shape ``{"error": {"code", "message"}}``
   as JSON, whatever the ``Accept`` header asked for;
 - every 200 precoder answer (JSON or binary, single or batch) carries ``w``s
   with ``||w|| <= 1`` whose power ``|w^H a(r_q)|^2``, computed here from first

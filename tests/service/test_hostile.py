@@ -4,7 +4,7 @@ These extend ``test_app.py`` (whose TestClient cases cover the common bad bodies
 with what only a real server shows or what was not covered there: uvicorn's path
 decoding, bodies and heads too large to buffer, wrong content types, odd
 encodings, hostile numbers, unknown query parameters, API keys on every route.
-Every refusal must be the CONTRACT.md error shape, and the server must still
+Every refusal must be the documented error shape (docs/api.md), and the server must still
 answer afterwards (checked when the module's server stops).
 """
 
@@ -112,7 +112,7 @@ def _read_body(sock: socket.socket, answer: bytes) -> bytes:
 
 
 def error_of(answer: bytes) -> dict:
-    """Return the parsed CONTRACT.md error of a raw HTTP answer (asserting its shape)."""
+    """Return the parsed error of a raw HTTP answer (asserting its shape)."""
     head, _, body = answer.partition(b"\r\n\r\n")
     assert b"content-type: application/json" in head.lower(), head
     error = orjson.loads(body)
