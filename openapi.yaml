@@ -148,7 +148,9 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, predicted compute beyond the
+            request''s deadline (`request_too_costly`, naming the limit and the largest
+            batch that fits)'
           content:
             application/json:
               schema:
@@ -297,7 +299,9 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, predicted compute beyond the
+            request''s deadline (`request_too_costly`, naming the limit and the largest
+            batch that fits)'
           content:
             application/json:
               schema:
@@ -446,7 +450,9 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, predicted compute beyond the
+            request''s deadline (`request_too_costly`, naming the limit and the largest
+            batch that fits)'
           content:
             application/json:
               schema:
@@ -549,7 +555,9 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, predicted compute beyond the
+            request''s deadline (`request_too_costly`, naming the limit and the largest
+            batch that fits)'
           content:
             application/json:
               schema:
@@ -651,7 +659,9 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, predicted compute beyond the
+            request''s deadline (`request_too_costly`, naming the limit and the largest
+            batch that fits)'
           content:
             application/json:
               schema:
@@ -962,7 +972,9 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, predicted compute beyond the
+            request''s deadline (`request_too_costly`, naming the limit and the largest
+            batch that fits)'
           content:
             application/json:
               schema:

@@ -30,6 +30,7 @@ from nearfield.units import db_to_linear, linear_to_db
 from precoder.config import LerSite
 from service import metrics
 from service.cache import BasisCache, ServedBasis
+from service.cost import CostModel
 from service.errors import (
     BasisNotBuilt,
     BasisStale,
@@ -38,6 +39,7 @@ from service.errors import (
     InvalidRequest,
     MethodNotImplemented,
     PositionNotComputable,
+    RequestTooCostly,
     ThresholdTooLoose,
     UnknownLer,
 )
@@ -122,6 +124,7 @@ class Engine:
         self.heavy_methods = settings.heavy_method_set
         self.inline_methods = settings.inline_method_set
         self.batch_threads = settings.batch_thread_count  # resolved once, not per request
+        self.costs = CostModel()
         self._retry_after = {"Retry-After": str(settings.retry_after_s)}
 
     # --- checks ------------------------------------------------------------------------
@@ -197,9 +200,35 @@ class Engine:
         method = self.method(implied, requested)
         threshold_db, t_linear = self.threshold(site, threshold_db)
         served = self.served(ler_id)
+        self.check_cost(method, served.basis, len(users))
         users_wl = users_in_wavelengths(users, site.wavelengths_per_unit)
         # Solvers work in the basis' internal power unit.
         return _Plan(served, method, threshold_db, t_linear / served.basis.power_scale, users_wl)
+
+    def check_cost(self, method: str, basis: LerBasis, users: int) -> None:
+        """Return if ``users`` users of ``method`` fit the deadline; raise RequestTooCostly (422).
+
+        The deadline is PRECODER_HEAVY_TIMEOUT_S for a heavy method, else
+        PRECODER_COMPUTE_BUDGET_S (:mod:`service.cost`).
+        """
+        heavy = method in self.heavy_methods
+        limit = self.settings.heavy_timeout_s if heavy else self.settings.compute_budget_s
+        prediction = self.costs.predict(method, basis, users, limit)
+        if prediction.fits:
+            return
+        setting = "PRECODER_HEAVY_TIMEOUT_S" if heavy else "PRECODER_COMPUTE_BUDGET_S"
+        most = prediction.most_users
+        advice = (
+            f"send at most {most} user(s) per request"
+            if most >= 1
+            else f"not even one user fits: use a real-time method (dosp, rzf) or raise {setting}"
+        )
+        raise RequestTooCostly(
+            f"{users} {method} user(s) on this LER (N={basis.n_elements}, rank {basis.rank}, "
+            f"{basis.n_columns} constraint columns) would take about {prediction.seconds:.3g} s "
+            f"({prediction.per_user_seconds:.3g} s each), more than the {limit:g} s limit "
+            f"{setting}; {advice}"
+        )
 
     # --- computing ---------------------------------------------------------------------
 
@@ -241,6 +270,7 @@ class Engine:
             precoders = solve_many(plan.method, basis, a_users, plan.t_linear, threads=threads)
         elapsed = time.perf_counter() - start
         metrics.SOLVER_SECONDS.labels(plan.method).observe(elapsed)
+        self.costs.observe(plan.method, basis, len(precoders), elapsed)
         return self._finish(plan, precoders, elapsed * 1e3 / len(precoders))
 
     async def _solve_heavy(self, plan: _Plan) -> list[Computed]:
@@ -257,6 +287,8 @@ class Engine:
         )
         result = await self.heavy.run(job, served.basis)
         metrics.SOLVER_SECONDS.labels(plan.method).observe(result.compute_ms / 1e3)
+        seconds = result.compute_ms / 1e3
+        self.costs.observe(plan.method, served.basis, len(result.precoders), seconds)
         return self._finish(plan, result.precoders, result.compute_ms / len(result.precoders))
 
     async def _run(self, plan: _Plan) -> list[Computed]:

@@ -57,6 +57,13 @@ class BatchTooLarge(ApiError):
     code = "batch_too_large"
 
 
+class RequestTooCostly(ApiError):
+    """The request's predicted compute exceeds its deadline (422, refused before any work)."""
+
+    status = 422
+    code = "request_too_costly"
+
+
 class PositionNotComputable(ApiError):
     """The user position gives no finite steering vector or result (422)."""
 
@@ -156,7 +163,8 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "
     "unknown fields, methods or query parameters, threshold looser than the LER's, batch too "
-    "large",
+    "large, predicted compute beyond the request's deadline (`request_too_costly`, naming the "
+    "limit and the largest batch that fits)",
     429: "too many heavy solves waiting (Retry-After)",
     501: "method not implemented yet (no solver registered)",
     503: "basis not built yet, stale or unreadable (Retry-After)",

@@ -61,6 +61,13 @@ class Settings(BaseSettings):
     heavy_timeout_s: float = Field(
         60.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"
     )
+    compute_budget_s: float = Field(
+        30.0,
+        gt=0,
+        description="longest predicted compute of a request run in the server's threads "
+        "(everything but the heavy methods), seconds; longer ones are refused at once (422 "
+        "request_too_costly)",
+    )
     heavy_concurrency: int = Field(
         1, ge=1, le=64, description="heavy solves running at once per worker (one process each)"
     )

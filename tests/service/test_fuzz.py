@@ -85,7 +85,10 @@ BINARY_OPERATIONS = [
 
 schema = schemathesis.openapi.from_path(ROOT / "openapi.yaml")
 schema.config.generation.update(max_examples=MAX_EXAMPLES, deterministic=True)
-schema.config.update(request_timeout=60)
+# schemathesis' default request timeout: with the server's deadlines below it, a request
+# that could not finish in time is refused at once (422 request_too_costly), never slow.
+schema.config.update(request_timeout=10)
+DEADLINE_S = "8"
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +101,8 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc
     store = open_store(store_url)
     store.put(LER_ID, build_basis(SITE.array.positions_wl, SITE.points_wl))
     store.close()
-    with ServerProcess(config, store_url) as server:
+    env = {"PRECODER_HEAVY_TIMEOUT_S": DEADLINE_S, "PRECODER_COMPUTE_BUDGET_S": DEADLINE_S}
+    with ServerProcess(config, store_url, env=env) as server:
         yield server
 
 
