@@ -13,10 +13,10 @@ import time
 import pytest
 import redis
 
-from precoder.store import InvalidStoreUrl, StoreUnavailable, open_store
+from precoder.store import CorruptRecord, InvalidStoreUrl, StoreUnavailable, open_store
 from precoder.store.common import PAUSE_ENV
 from precoder.store.redis import RedisStore
-from tests.store_contract import StoreContract, small_basis
+from tests.store_contract import StoreContract, assert_same_bits, small_basis
 
 REDIS_URL = os.environ.get("PRECODER_TEST_REDIS_URL", "redis://127.0.0.1:6379/10")
 
@@ -175,3 +175,25 @@ def test_open_store_redis_urls():
     store.close()
     with pytest.raises(InvalidStoreUrl, match="unknown parameter"):
         open_store("redis://127.0.0.1:6379/0?colour=red")
+
+
+def test_a_record_larger_than_one_string_is_stored_in_parts(make_store, redis_client, monkeypatch):
+    # Redis refuses strings over 512 MB; a banded basis can be larger: parts of PART_BYTES.
+    import precoder.store.redis as redis_store
+
+    monkeypatch.setattr(redis_store, "PART_BYTES", 4096)
+    store = make_store(retention=1)
+    basis = small_basis()
+    first = store.put("room-a", basis)
+    parts = sorted(redis_client.keys(f"{store.record_key('room-a', first.version)}:part:*"))
+    assert len(parts) >= 2
+    assert all(redis_client.ttl(key) == -1 for key in parts)  # persisted by the switch
+    assert_same_bits(store.get("room-a").basis, basis)
+    second = store.put("room-a", basis)  # retention 1: the first version and its parts go
+    assert not redis_client.keys(f"{store.record_key('room-a', first.version)}*")
+    assert store.get("room-a").info.version == second.version
+    # a part lost (or damaged) is a refused record, never a wrong basis
+    part = f"{store.record_key('room-a', second.version)}:part:1"
+    redis_client.set(part, redis_client.get(part)[:-1] + b"\x00")
+    with pytest.raises(CorruptRecord):
+        store.get("room-a")

@@ -257,6 +257,21 @@ def _info_of(header: Mapping[str, Any], where: str) -> VersionInfo:
     return info
 
 
+def record_length(prefix_and_header: bytes | memoryview, where: str = "record") -> int | None:
+    """Return the whole record's length in bytes that its header gives (None if it gives none).
+
+    ``prefix_and_header`` must hold at least the prefix and the header; they are checked.
+    """
+    data = memoryview(prefix_and_header)
+    if len(data) < header_length(data):
+        return None
+    header = _parse_header(data, where)
+    payload = header.get("payload_bytes")
+    if not isinstance(payload, int) or payload < 0:
+        return None
+    return _align(header_length(data)) + payload
+
+
 def decode_info(prefix_and_header: bytes | memoryview, where: str = "record") -> VersionInfo:
     """Return the :class:`VersionInfo` in a record's header (arrays not read nor checked).
 

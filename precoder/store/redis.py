@@ -2,20 +2,23 @@
 
 Keys, under a prefix ``P`` (default ``precoder``; URL parameter ``prefix``)::
 
-    P:ler:<ler_id>:record:<version>   string: the whole record (precoder.store.codec), binary
+    P:ler:<ler_id>:record:<version>   string: the record (precoder.store.codec), binary; a
+                                      record over 256 MiB continues in
+    P:ler:<ler_id>:record:<version>:part:<i>   (i = 1, 2, ...: Redis refuses strings over
+                                      512 MB; a banded or 3-D basis can be larger)
     P:ler:<ler_id>:versions           hash: version -> VersionInfo JSON, one field per version
     P:ler:<ler_id>:current            string: the current version's VersionInfo JSON
     P:ler:<ler_id>:lock               string: the write lock's holder, with an expiry
     P:lers                            set: every LER with a current version
     P:events                          pub/sub channel: "<ler_id> <version>" on each switch
 
-Atomicity: ``put`` first writes the record key (one SET of the whole record,
-with a one-hour expiry so that a writer dying before the switch leaves no
-permanent orphan), then switches in one MULTI/EXEC (under WATCH of the
-pointer): PERSIST the record, add it to ``versions``, SET ``current``, SADD
-``lers``, PUBLISH. A reader GETs ``current`` then the record it names (each
-one GET of one immutable value) and checks the record whole, so it sees the
-old version or the new one, never a mix.
+Atomicity: ``put`` first writes the record key (and its parts, if any: one
+SET each, with a one-hour expiry so that a writer dying before the switch
+leaves no permanent orphan), then switches in one MULTI/EXEC (under WATCH of
+the pointer): PERSIST the record and its parts, add it to ``versions``, SET
+``current``, SADD ``lers``, PUBLISH. A reader GETs ``current`` then the record
+it names (its parts too, whose number the record's header implies) and checks
+the record whole, so it sees the old version or the new one, never a mix.
 
 Retention: after the switch, the versions beyond ``retention`` (oldest first,
 never the current one) are deleted in one MULTI/EXEC; a reader that loses the
@@ -77,6 +80,8 @@ LOCK_TTL_S = 30.0
 ORPHAN_TTL_S = 3600
 """Expiry of a record key until its version is switched in (a dead writer's leftover)."""
 _LOCK_POLL_S = 0.05
+PART_BYTES = 256 * 1024**2
+"""Largest string one record key holds (Redis' own limit is 512 MB)."""
 
 log = logging.getLogger(__name__)
 
@@ -183,7 +188,19 @@ class RedisStore(RecordStore):
     def _read_record(self, ler_id: str, version: str) -> tuple[bytes | None, str]:
         key = self.record_key(ler_id, version)
         with self._errors(f"read {key}"):
-            return self._client.get(key), key
+            first = self._client.get(key)
+            if first is None or len(first) < codec.PREFIX_BYTES:
+                return first, key
+            total = codec.record_length(first, key)
+            if total is None or total <= len(first):
+                return first, key
+            parts = [first]
+            for index in range(1, -(-total // PART_BYTES)):
+                part = self._client.get(f"{key}:part:{index}")
+                if part is None:  # retention removed it meanwhile: the record is incomplete
+                    return None, key
+                parts.append(part)
+        return b"".join(parts), key
 
     def _version_table(self, ler_id: str) -> dict[str, bytes]:
         key = self._key(ler_id, "versions")
@@ -234,8 +251,15 @@ class RedisStore(RecordStore):
         table = self._version_table(ler_id)
         info = new_version_info(ler_id, basis, metadata, max(table) if table else None)
         record_key = self.record_key(ler_id, info.version)
+        record = memoryview(codec.encode(info, basis))
+        keys = [record_key] + [
+            f"{record_key}:part:{index}" for index in range(1, -(-len(record) // PART_BYTES))
+        ]
         with self._errors(f"write {record_key}"):
-            self._client.set(record_key, codec.encode(info, basis), ex=ORPHAN_TTL_S)
+            for index, key in enumerate(keys):
+                part = record[index * PART_BYTES : (index + 1) * PART_BYTES]
+                self._client.set(key, bytes(part), ex=ORPHAN_TTL_S)
+        del record
         pause_for_tests()
         current_key = self._key(ler_id, "current")
         versions_key = self._key(ler_id, "versions")
@@ -250,7 +274,8 @@ class RedisStore(RecordStore):
                 )
             newer = pointer_is_older(pipe.get(current_key), current_key, info.version)
             pipe.multi()
-            pipe.persist(record_key)
+            for key in keys:
+                pipe.persist(key)
             pipe.hset(versions_key, info.version, info_json)
             if newer:
                 pipe.set(current_key, info_json)
@@ -270,6 +295,10 @@ class RedisStore(RecordStore):
         if doomed:
             pipe = self._client.pipeline(transaction=True)
             pipe.delete(*(self.record_key(ler_id, v) for v in doomed))
+            for version in doomed:
+                parts = self._client.keys(f"{self.record_key(ler_id, version)}:part:*")
+                if parts:
+                    pipe.delete(*parts)
             pipe.hdel(self._key(ler_id, "versions"), *doomed)
             pipe.execute()
 
@@ -316,7 +345,7 @@ class RedisStore(RecordStore):
         unswitched = [
             key
             for key in self._client.scan_iter(match=pattern, count=1000)
-            if key.decode()[len(start) :] not in listed
+            if key.decode()[len(start) :].split(":", 1)[0] not in listed  # a record or its parts
         ]
         if unswitched:
             self._client.delete(*unswitched)
