@@ -17,12 +17,13 @@ from tests.conftest import ROOT
 DOCKERFILE = ROOT / "Dockerfile"
 COMPOSE = ROOT / "docker-compose.yml"
 README = ROOT / "README.md"
+OPERATIONS = ROOT / "docs" / "operations.md"
 
 
-def _section(title: str) -> str:
-    text = README.read_text(encoding="utf-8")
+def _section(title: str, document: Path = README) -> str:
+    text = document.read_text(encoding="utf-8")
     match = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", text, re.M | re.S)
-    assert match, f"README.md has no '## {title}' section"
+    assert match, f"{document.name} has no '## {title}' section"
     return match.group(1)
 
 
@@ -92,13 +93,13 @@ def test_compose_commands_are_the_readmes(compose):
     # Same programs and configuration as the README's first command; compose adds the store.
     assert " ".join(precompute[:5]) in first_command
     assert " ".join(api[:5]) in first_command
-    containers = _section("Containers")
+    containers = _section("Containers", OPERATIONS)
     assert " ".join(precompute) in " ".join(containers.split())
     assert " ".join(api) in " ".join(containers.split())
     header = COMPOSE.read_text(encoding="utf-8") + DOCKERFILE.read_text(encoding="utf-8")
     for line in _bash_blocks(containers):
         assert line in header, f"README's {line!r} is not the compose/Dockerfile header's"
-    readme_locust = shlex.split(_bash_blocks(_section("Load testing"))[0])
+    readme_locust = shlex.split(_bash_blocks(_section("Load testing", OPERATIONS))[0])
     compose_locust = services["locust"]["command"]
     for flag in ("--headless", "-u", "-r", "-t"):
         assert flag in compose_locust
