@@ -228,6 +228,18 @@ def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: fl
 
 #: Users solved together; the search's bounds are (rows, users, blocks) float arrays.
 BATCH_USERS = 512
+#: ... of at most this many entries (32 MB): fewer users at a time on bases of many blocks.
+_BOUND_ENTRIES = 1 << 22
+
+
+def batch_users(basis: LerBasis) -> int:
+    """Return how many users :func:`solve_rows` solves together on ``basis``.
+
+    :data:`BATCH_USERS`, or fewer when the bounds of that many would exceed
+    :data:`_BOUND_ENTRIES` (a band or a large volume has hundreds of blocks): at least 8.
+    """
+    per_user = (basis.rank + 1) * max(basis.S_blocks.shape[0], 1)
+    return max(8, min(BATCH_USERS, _BOUND_ENTRIES // per_user))
 #: Users whose exact block updates share one BLAS call when their row ranges differ a lot.
 _GEMM_GROUP = 32
 #: Steps scanned per window when looking for the next step the bounds cannot decide.
@@ -420,7 +432,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         Row ``u`` of its weights has the ``k`` of ``solve(basis, rows[u],
         t_linear)`` and its ``w`` to rounding (~1e-15): the projections, the
         search and the weights are the same computations, done as matrix
-        products over users (:data:`BATCH_USERS` at a time) instead of vector
+        products over users (:func:`batch_users` at a time) instead of vector
         products. The users whose projection cancels (inside the LER or in its
         shadow) get :func:`_projection` and :func:`_weights` themselves, and
         the batched search.
@@ -432,8 +444,9 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     n_users = rows.shape[0]
     weights = np.empty((n_users, basis.n_elements), dtype=np.complex128)
     k = np.zeros(n_users, dtype=np.intp)
-    for start in range(0, n_users, BATCH_USERS):
-        stop = min(start + BATCH_USERS, n_users)
+    chunk = batch_users(basis)
+    for start in range(0, n_users, chunk):
+        stop = min(start + chunk, n_users)
         part, out = rows[start:stop], weights[start:stop]
         c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
         exact: dict[int, tuple[NDArray[np.complex128], NDArray[np.complex128] | None]] = {}
