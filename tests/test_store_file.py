@@ -5,7 +5,9 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
 
 from precoder.store import (
@@ -159,3 +161,24 @@ def test_default_store_is_relative_to_the_working_directory(tmp_path, monkeypatc
     open_store(None).put("room-a", basis)
     assert (tmp_path / ".precoder-store" / "room-a" / CURRENT_FILE).exists()
     assert_same_bits(open_store(str(tmp_path / ".precoder-store")).get("room-a").basis, basis)
+
+
+def test_a_format_1_record_written_before_3d_is_read_at_z_zero_with_its_fingerprint():
+    # tests/data/format1-record.lerb: written by the code before 3-D (format 1: positions
+    # (N, 2) and (Q, 2)) for a 16-element ULA and a 4 x 4 wavelength box.
+    from nearfield.basis import basis_fingerprint, build_basis
+    from nearfield.geometry import ArrayGeometry, Rectangle
+    from precoder.store import codec
+
+    record = (Path(__file__).parent / "data" / "format1-record.lerb").read_bytes()
+    info, basis = codec.decode(record, "format1-record.lerb")
+    elements = ArrayGeometry.ula(16, 0.5, "y").positions_wl
+    points = Rectangle(40, 44, 30, 34).sample(1.0)
+    assert basis.elements_wl.shape == (16, 3)
+    assert not basis.elements_wl[:, 2].any()
+    np.testing.assert_array_equal(basis.points_wl, points)
+    assert info.fingerprint == basis.fingerprint == basis_fingerprint(elements, points)
+    today = build_basis(elements, points)
+    np.testing.assert_array_equal(basis.S, today.S)  # the builder is unchanged on 2-D
+    np.testing.assert_array_equal(basis.B, today.B)
+    assert basis.radio.is_paper_model
