@@ -789,6 +789,11 @@ components:
         build_method:
           type: string
           title: Build Method
+        build:
+          anyOf:
+          - $ref: '#/components/schemas/BuildInfo'
+          - type: 'null'
+          description: who built this version (null for a version stored without it)
         metadata:
           additionalProperties: true
           type: object
@@ -815,12 +820,17 @@ components:
       - version
       - created_at
       - build_method
+      - build
       - metadata
       - matrices
       title: BasisMetadata
       description: Answer of ``GET /ler/{ler_id}/basis`` as JSON.
       examples:
       - access_point: ap-wall
+        build:
+          host: builder-1
+          pid: 4242
+          seconds: 2.1
         build_method: randomized
         created_at: '2025-01-01T12:00:00.000000Z'
         elements: 1000
@@ -966,6 +976,27 @@ components:
             - 0.0123
             - -0.0311
             - 0.0275
+    BuildInfo:
+      properties:
+        host:
+          type: string
+          title: Host
+          description: host name of the process that built it
+        pid:
+          type: integer
+          title: Pid
+          description: its process id on that host
+        seconds:
+          type: number
+          title: Seconds
+          description: build time (steering, decomposition, residual), seconds
+      type: object
+      required:
+      - host
+      - pid
+      - seconds
+      title: BuildInfo
+      description: Who built a stored basis version.
     ErrorDetail:
       properties:
         code:

@@ -1,5 +1,9 @@
 """``python -m precompute``: build and store the basis of every (or each named) LER.
 
+``python -m precompute worker ...`` runs a build worker instead, and
+``--distributed`` hands the builds to such workers
+(:mod:`precompute.distributed`).
+
 Exit status: 0 every LER built or already up to date; 1 a build failed; 2 bad
 usage, configuration or store URL; 3 the store is unreachable or not
 writable; 4 another run holds an LER's write lock (that LER was not built);
@@ -28,7 +32,8 @@ CONFIG_ENV = "PRECODER_CONFIG"
 STORE_ENV = "PRECODER_STORE"
 
 
-def _positive_int(text: str) -> int:
+def positive_int(text: str) -> int:
+    """Return ``text`` as an integer >= 1 (an argparse type)."""
     try:
         value = int(text)
     except ValueError:
@@ -36,6 +41,25 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
     return value
+
+
+def add_config_and_store(
+    parser: argparse.ArgumentParser, config_help: str, store_help: str, store_default: str = ""
+) -> None:
+    """Add ``--config FILE`` and ``--store URL``, defaulting to their environment variables."""
+    parser.add_argument(
+        "--config",
+        metavar="FILE",
+        default=os.environ.get(CONFIG_ENV) or None,
+        help=f"{config_help} (default: ${CONFIG_ENV})",
+    )
+    otherwise = f", else {store_default}" if store_default else ""
+    parser.add_argument(
+        "--store",
+        metavar="URL",
+        default=os.environ.get(STORE_ENV) or None,
+        help=f"{store_help} (default: ${STORE_ENV}{otherwise})",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -49,23 +73,16 @@ def build_parser() -> argparse.ArgumentParser:
         ),
         epilog=(
             "exit status: 0 done, 1 a build failed, 2 bad usage/config/store URL, 3 store "
-            "unreachable or not writable, 4 another run holds an LER's lock, 130 interrupted"
+            "unreachable or not writable (--distributed: not Redis, or no live worker), 4 another "
+            "run holds an LER's lock, 130 interrupted. 'python -m precompute worker --help': the "
+            "build worker of --distributed"
         ),
     )
-    parser.add_argument(
-        "--config",
-        metavar="FILE",
-        default=os.environ.get(CONFIG_ENV) or None,
-        help=f"the YAML configuration (default: ${CONFIG_ENV})",
-    )
-    parser.add_argument(
-        "--store",
-        metavar="URL",
-        default=os.environ.get(STORE_ENV) or None,
-        help=(
-            f"redis://host:port/db, file://DIR or a directory (default: ${STORE_ENV}, else "
-            f"./.precoder-store)"
-        ),
+    add_config_and_store(
+        parser,
+        "the YAML configuration",
+        "redis://host:port/db, file://DIR or a directory",
+        "./.precoder-store",
     )
     parser.add_argument(
         "--ler",
@@ -81,9 +98,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--jobs",
         metavar="N",
-        type=_positive_int,
+        type=positive_int,
         default=1,
         help="build up to N LERs at once, in separate processes (default 1)",
+    )
+    parser.add_argument(
+        "--distributed",
+        action="store_true",
+        help="hand one build job per LER that needs one to the build workers on the Redis store "
+        "(python -m precompute worker) and wait for them",
+    )
+    parser.add_argument(
+        "--wait-for-workers",
+        metavar="SECONDS",
+        type=seconds,
+        default=0.0,
+        help="with --distributed, how long to wait for a live build worker (default 0: fail at "
+        "once if none)",
     )
     parser.add_argument(
         "--method",
@@ -94,7 +125,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _fail(stderr: TextIO, code: int, message: str) -> int:
+def seconds(text: str) -> float:
+    """Return ``text`` as a finite number of seconds >= 0 (an argparse type)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not 0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 0, got {text!r}")
+    return value
+
+
+def fail(stderr: TextIO, code: int, message: str) -> int:
+    """Write the one ``precompute: error: ...`` line to ``stderr``; return ``code``."""
     stderr.write(f"precompute: error: {message}\n")
     stderr.flush()
     return code
@@ -125,17 +168,25 @@ def main(
     """Run the precompute command; return its exit status (see the module docstring)."""
     out = stdout or sys.stdout
     err = stderr or sys.stderr
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["worker"]:
+        from precompute.distributed import worker_main
+
+        return worker_main(argv[1:], err)
     args = build_parser().parse_args(argv)
     if not args.config:
-        return _fail(err, EXIT_USAGE, f"no configuration: pass --config FILE or set {CONFIG_ENV}")
+        return fail(err, EXIT_USAGE, f"no configuration: pass --config FILE or set {CONFIG_ENV}")
+    if args.distributed and args.jobs > 1:
+        return fail(err, EXIT_USAGE, "--jobs builds here; --distributed hands builds to workers: "
+                    "choose one")  # fmt: skip
     try:
         return _run(args, out, err)
     except KeyboardInterrupt:
-        return _fail(
+        return fail(
             err, EXIT_INTERRUPTED, "interrupted; the store still serves the previous versions"
         )
     except Exception as exc:  # a bug, not a user error: still one message, with what to report
-        return _fail(
+        return fail(
             err,
             EXIT_BUILD_FAILED,
             f"unexpected {type(exc).__name__}: {exc}; the store still serves the previous "
@@ -154,30 +205,49 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         config = load_config(args.config)
         sites = resolve_lers(config, args.ler_ids, source=repr(args.config))
     except ConfigError as exc:
-        return _fail(err, EXIT_USAGE, str(exc))
+        return fail(err, EXIT_USAGE, str(exc))
     try:
         store = open_store(args.store)
         store.ping()
     except InvalidStoreUrl as exc:
-        return _fail(err, EXIT_USAGE, str(exc))
+        return fail(err, EXIT_USAGE, str(exc))
     except StoreUnavailable as exc:
-        return _fail(err, EXIT_STORE, f"{exc} (nothing was built)")
+        return fail(err, EXIT_STORE, f"{exc} (nothing was built)")
+
+    queue = None
+    if args.distributed:
+        from precompute.distributed import open_queue
+
+        try:
+            queue = open_queue(store, args.wait_for_workers)
+        except StoreUnavailable as exc:  # not Redis, unreachable, or no live worker
+            store.close()
+            return fail(err, EXIT_STORE, f"{exc} (nothing was built)")
 
     tasks = [BuildTask.from_site(site) for site in sites.values()]
     progress = make_progress(err)
     for task in tasks:
         progress.begin(task.ler_id, len(task.elements_wl), len(task.points_wl))
     try:
-        outcomes = run(
-            store,
-            args.store,
-            tasks,
-            force=args.force,
-            jobs=args.jobs,
-            method=args.method,
-            progress=progress.stage,
-            on_outcome=progress.done,
-        )
+        if queue is not None:
+            from precompute.distributed import run_distributed
+
+            outcomes = run_distributed(
+                queue, store, tasks, force=args.force, method=args.method, progress=progress
+            )
+        else:
+            outcomes = run(
+                store,
+                args.store,
+                tasks,
+                force=args.force,
+                jobs=args.jobs,
+                method=args.method,
+                progress=progress.stage,
+                on_outcome=progress.done,
+            )
+    except StoreUnavailable as exc:  # --distributed: Redis failed, or every worker stopped
+        return fail(err, EXIT_STORE, str(exc))
     finally:
         progress.close()
         store.close()
@@ -196,7 +266,7 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         # The per-LER lines above say it on stdout; stderr gets the one error line of the
         # exit-code table (what a script or an operator greps for).
         problems = [o for o in outcomes if o.status not in (Status.BUILT, Status.UNCHANGED)]
-        _fail(
+        fail(
             err,
             code,
             "; ".join(f"{o.ler_id}: {o.status.value}: {o.message}" for o in problems)

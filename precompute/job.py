@@ -144,6 +144,29 @@ def _stored_and_intact(store: BasisStore, task: BuildTask) -> tuple[int, str] | 
     return stored.info.rank, stored.info.version
 
 
+def unchanged(store: BasisStore, task: BuildTask) -> Outcome | None:
+    """Return the ``unchanged`` outcome if the store's current version fits ``task``, else None.
+
+    Fits: the same fingerprint, and the record reads back intact (a damaged
+    one is rebuilt). This is :func:`build_one`'s own skip test, for a caller
+    that decides before handing the build elsewhere.
+    """
+    start = time.perf_counter()
+    kept = _stored_and_intact(store, task)
+    if kept is None:
+        return None
+    return Outcome(
+        task.ler_id,
+        Status.UNCHANGED,
+        len(task.elements_wl),
+        len(task.points_wl),
+        rank=kept[0],
+        version=kept[1],
+        seconds=time.perf_counter() - start,
+        message="fingerprint matches",
+    )
+
+
 def build_one(
     store: BasisStore,
     task: BuildTask,
@@ -196,12 +219,15 @@ def build_one(
                 return finish(Status.FAILED, f"the basis build failed: {_describe(exc)}")
             build_seconds = time.perf_counter() - stamps[0][1]
             stage("write")
+            host, pid = socket.gethostname(), os.getpid()
             metadata = {
                 **task.metadata,
                 "build_seconds": round(build_seconds, 4),
                 "stage_seconds": dict(_durations(stamps[:-1], stamps[-1][1])),
-                "host": socket.gethostname(),
-                "pid": os.getpid(),
+                # Who built it (GET /ler/{id}/basis shows it); the flat keys stay for old readers.
+                "build": {"host": host, "pid": pid, "seconds": round(build_seconds, 4)},
+                "host": host,
+                "pid": pid,
                 "numpy": np.__version__,
                 "python": platform.python_version(),
             }

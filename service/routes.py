@@ -9,7 +9,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Mapping
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -229,10 +229,25 @@ async def get_ler_basis(
             "version": info.version,
             "created_at": info.created_at,
             "build_method": basis.method,
+            "build": _build_info(info.metadata),
             "metadata": dict(info.metadata),
             "matrices": list(MATRICES),
         }
     )
+
+
+def _build_info(metadata: Mapping[str, object]) -> dict[str, object] | None:
+    """Return ``{host, pid, seconds}`` of a version: its ``build``, else its older flat keys."""
+    build = metadata.get("build")
+    if isinstance(build, dict) and {"host", "pid", "seconds"} <= build.keys():
+        return {key: build[key] for key in ("host", "pid", "seconds")}
+    if {"host", "pid", "build_seconds"} <= metadata.keys():
+        return {
+            "host": metadata["host"],
+            "pid": metadata["pid"],
+            "seconds": metadata["build_seconds"],
+        }
+    return None
 
 
 @protected.get(

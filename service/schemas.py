@@ -256,6 +256,14 @@ class LersResponse(BaseModel):
     lers: list[LerInfo]
 
 
+class BuildInfo(BaseModel):
+    """Who built a stored basis version."""
+
+    host: str = Field(description="host name of the process that built it")
+    pid: int = Field(description="its process id on that host")
+    seconds: float = Field(description="build time (steering, decomposition, residual), seconds")
+
+
 class BasisMetadata(BaseModel):
     """Answer of ``GET /ler/{ler_id}/basis`` as JSON."""
 
@@ -276,6 +284,7 @@ class BasisMetadata(BaseModel):
                     "version": "20250101T120000.000000Z-3f2a1b2c",
                     "created_at": "2025-01-01T12:00:00.000000Z",
                     "build_method": "randomized",
+                    "build": {"host": "builder-1", "pid": 4242, "seconds": 2.1},
                     "metadata": {},
                     "matrices": ["B", "S", "singular_values", "elements", "points"],
                 }
@@ -296,6 +305,9 @@ class BasisMetadata(BaseModel):
     version: str
     created_at: str
     build_method: str
+    build: BuildInfo | None = Field(
+        description="who built this version (null for a version stored without it)"
+    )
     metadata: dict[str, object] = Field(description="what the precompute stored with it")
     matrices: list[str] = Field(
         description="values of the `matrix` query parameter for Accept: application/x-npy"

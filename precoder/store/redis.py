@@ -106,6 +106,20 @@ def _redact(url: str) -> str:
     return urlunsplit(parts._replace(netloc=user + netloc))
 
 
+@contextlib.contextmanager
+def redis_errors(url: str, action: str) -> Iterator[None]:
+    """Translate redis-py's errors into StoreUnavailable, naming ``action`` and the server."""
+    try:
+        yield
+    except (redis.ConnectionError, redis.TimeoutError) as exc:
+        raise StoreUnavailable(
+            f"cannot reach Redis at {url} to {action}: {str(exc).rstrip('.')}; check "
+            f"that the server is running and that the URL's host, port and db are right"
+        ) from None
+    except redis.RedisError as exc:
+        raise StoreUnavailable(f"Redis at {url} refused to {action}: {exc}") from None
+
+
 class RedisStore(RecordStore):
     """A :class:`BasisStore` on a Redis server (redis-py, binary-safe).
 
@@ -160,18 +174,13 @@ class RedisStore(RecordStore):
         """Return the pub/sub channel on which each pointer switch is published."""
         return f"{self.prefix}:events"
 
-    @contextlib.contextmanager
-    def _errors(self, action: str) -> Iterator[None]:
-        """Translate redis-py's errors into StoreUnavailable, naming ``action`` and the server."""
-        try:
-            yield
-        except (redis.ConnectionError, redis.TimeoutError) as exc:
-            raise StoreUnavailable(
-                f"cannot reach Redis at {self.url} to {action}: {str(exc).rstrip('.')}; check "
-                f"that the server is running and that the URL's host, port and db are right"
-            ) from None
-        except redis.RedisError as exc:
-            raise StoreUnavailable(f"Redis at {self.url} refused to {action}: {exc}") from None
+    @property
+    def client(self) -> redis.Redis:
+        """Return the redis-py client (binary replies), for the job queue on this Redis."""
+        return self._client
+
+    def _errors(self, action: str) -> contextlib.AbstractContextManager[None]:
+        return redis_errors(self.url, action)
 
     # -- reads -------------------------------------------------------------------------------
 

@@ -1,0 +1,347 @@
+"""Builds on many machines: ``python -m precompute worker`` and ``--distributed``.
+
+The job queue is :class:`precoder.jobs.JobQueue` (Dramatiq on the store's
+Redis). A worker resolves each job's LER from its own configuration file (or,
+for a runtime LER, the job's definition against its configuration's access
+points), checks that it gives the fingerprint the submitter asked for, and
+builds it with :func:`precompute.job.build_one`: the same code, the same
+locks, the same atomic write as a local run. ``--distributed`` submits one job
+per LER that needs one, waits, and turns each job's result back into the
+:class:`precompute.job.Outcome` a local run would have printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+from precoder.config import ConfigError, LerSite, PrecoderConfig, load_config, parse_config
+from precoder.config import resolve_ler as resolve_config_ler
+from precoder.jobs import BuildRequest, JobQueue, JobReport, JobResult, NoLiveWorkers
+from precoder.store import BasisStore
+from precompute.job import STAGES, BuildTask, Outcome, Status, build_one, unchanged
+from precompute.progress import BarProgress, PlainProgress
+
+LOCK_WAIT_S = 600.0
+"""How long a worker waits for an LER's write lock held by another writer before reporting it."""
+_LOCK_POLL_S = 1.0
+_NO_SIZE_LIMIT = sys.maxsize
+
+log = logging.getLogger("precompute.worker")
+
+
+def outcome_to_json(outcome: Outcome) -> dict[str, Any]:
+    """Return an outcome as JSON-ready data (its status by value)."""
+    return {**dataclasses.asdict(outcome), "status": outcome.status.value}
+
+
+def outcome_from_json(data: Mapping[str, Any]) -> Outcome:
+    """Return the outcome :func:`outcome_to_json` gave (keys this version lacks are ignored)."""
+    known = {f.name for f in dataclasses.fields(Outcome)}
+    values = {k: v for k, v in data.items() if k in known}
+    values["status"] = Status(values["status"])
+    return Outcome(**values)
+
+
+def stage_fraction(stage: str) -> float:
+    """Return how much of a build is done when ``stage`` (one of STAGES) starts, from 0 to 1."""
+    return STAGES.index(stage) / len(STAGES) if stage in STAGES else 0.0
+
+
+# -- the worker -----------------------------------------------------------------------------------
+
+
+class WorkerBuilder:
+    """A worker's job handler: resolve the job's LER here, then build it as a local run does.
+
+    Parameters
+    ----------
+    config_path : path
+        This worker's configuration file, read again when it changes on disk.
+    store : BasisStore
+        The store the bases are written to (the queue's).
+    lock_wait_s : float
+        How long to wait for an LER's write lock held by another writer.
+    """
+
+    def __init__(
+        self,
+        config_path: str | os.PathLike[str],
+        store: BasisStore,
+        lock_wait_s: float = LOCK_WAIT_S,
+    ) -> None:
+        self.config_path = Path(config_path)
+        self.store = store
+        self.lock_wait_s = lock_wait_s
+        self._stamp = self._file_stamp()
+        # Every LER is checked at load, but without the size limit: an LER too large for this
+        # worker (PRECODER_MAX_STEERING_BYTES) fails its own job, with the reason, not the worker.
+        self._config = load_config(self.config_path, max_steering_bytes=_NO_SIZE_LIMIT)
+
+    def _file_stamp(self) -> tuple[int, int]:
+        stat = self.config_path.stat()
+        return stat.st_mtime_ns, stat.st_size
+
+    def _current_config(self) -> PrecoderConfig:
+        """Return the configuration, read again if the file changed since it was last read."""
+        try:
+            stamp = self._file_stamp()
+        except OSError as exc:
+            raise ConfigError(
+                f"cannot read configuration file {str(self.config_path)!r}: {exc}"
+            ) from None
+        if stamp != self._stamp:
+            self._config = load_config(self.config_path, max_steering_bytes=_NO_SIZE_LIMIT)
+            self._stamp = stamp
+            log.info("configuration %s read again (it changed)", self.config_path)
+        return self._config
+
+    def resolve(self, request: BuildRequest) -> LerSite:
+        """Return the job's LER resolved here, or raise ConfigError saying why it cannot be."""
+        config = self._current_config()
+        if request.definition is None:
+            return resolve_config_ler(config, request.ler_id)
+        # A runtime LER: its definition against this worker's access points.
+        data = {
+            "access_points": {
+                ap_id: spec.model_dump(mode="json") for ap_id, spec in config.access_points.items()
+            },
+            "lers": {request.ler_id: dict(request.definition)},
+        }
+        runtime = parse_config(data, f"(runtime LER {request.ler_id!r})")
+        return resolve_config_ler(runtime, request.ler_id)
+
+    def __call__(
+        self, request: BuildRequest, progress: Any = lambda _stage, _fraction: None
+    ) -> JobResult:
+        """Return the result of building ``request`` (never raises for the LER's own problems)."""
+        try:
+            site = self.resolve(request)
+        except ConfigError as exc:
+            return JobResult(False, f"the worker cannot resolve the LER: {exc}")
+        if site.fingerprint != request.fingerprint:
+            return JobResult(
+                False,
+                f"this worker's configuration {str(self.config_path)!r} gives LER "
+                f"{request.ler_id!r} the fingerprint {site.fingerprint[:12]}..., the job asks "
+                f"for {request.fingerprint[:12]}...: give the workers the submitter's "
+                f"configuration",
+            )
+        task = BuildTask.from_site(site)
+        deadline = time.monotonic() + self.lock_wait_s
+        while True:
+            outcome = build_one(
+                self.store,
+                task,
+                force=request.force,
+                method=request.method,  # type: ignore[arg-type]
+                progress=lambda _ler, stage: progress(stage, stage_fraction(stage)),
+            )
+            if outcome.status is not Status.LOCKED or time.monotonic() > deadline:
+                break
+            # Another writer (a local run, or a repeated delivery) holds the lock: wait, then
+            # build_one sees what it wrote ("written meanwhile") or builds.
+            progress("waiting for the LER's write lock", 0.0)
+            time.sleep(_LOCK_POLL_S)
+        from precompute.cli import summary_line
+
+        log.info("%s", summary_line(outcome))
+        return JobResult(
+            succeeded=outcome.status in (Status.BUILT, Status.UNCHANGED),
+            message=outcome.message,
+            result=outcome_to_json(outcome),
+        )
+
+
+def _worker_parser() -> argparse.ArgumentParser:
+    from precompute.cli import add_config_and_store, positive_int, seconds
+
+    parser = argparse.ArgumentParser(
+        prog="python -m precompute worker",
+        description=(
+            "Run a build worker: take LER build jobs from the Redis store's queue (handed out by "
+            "python -m precompute --distributed, or by the service), one at a time, until "
+            "stopped. SIGTERM or SIGINT lets the current build finish (a second one stops at "
+            "once: the build goes back to the queue); a worker killed mid-build loses no job."
+        ),
+        epilog="exit status: 0 stopped, 2 bad usage or configuration, 3 store not Redis or "
+        "unreachable",
+    )
+    add_config_and_store(parser, "this worker's YAML configuration", "redis://host:port/db")
+    parser.add_argument(
+        "--threads",
+        metavar="N",
+        type=positive_int,
+        default=None,
+        help="BLAS threads of this worker (default: the BLAS library's; with several workers on "
+        "one machine, its cores divided by their number)",
+    )
+    parser.add_argument(
+        "--shutdown-timeout",
+        metavar="SECONDS",
+        type=seconds,
+        default=600.0,
+        help="on SIGTERM, how long to wait for the current build before handing it back "
+        "(default 600)",
+    )
+    return parser
+
+
+def worker_main(argv: Sequence[str], stderr: TextIO) -> int:
+    """Run ``python -m precompute worker``; return its exit status."""
+    from precoder.store import InvalidStoreUrl, StoreUnavailable, open_store
+    from precompute.cli import CONFIG_ENV, EXIT_OK, EXIT_STORE, EXIT_USAGE, fail
+
+    args = _worker_parser().parse_args(argv)
+    if not args.config:
+        return fail(stderr, EXIT_USAGE, f"no configuration: pass --config FILE or set {CONFIG_ENV}")
+    try:
+        store = open_store(args.store)
+    except InvalidStoreUrl as exc:
+        return fail(stderr, EXIT_USAGE, str(exc))
+    try:
+        builder = WorkerBuilder(args.config, store)
+    except ConfigError as exc:
+        return fail(stderr, EXIT_USAGE, str(exc))
+    try:
+        queue = JobQueue.for_store(store)
+        store.ping()
+    except StoreUnavailable as exc:
+        return fail(stderr, EXIT_STORE, str(exc))
+    if args.threads is not None:
+        from threadpoolctl import threadpool_limits
+
+        limits = threadpool_limits(args.threads)  # noqa: F841 - held for the process' life
+
+    handler = logging.StreamHandler(stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s precompute worker: %(message)s"))
+    for name in ("precompute.worker", "precoder.jobs", "precoder.store"):
+        logging.getLogger(name).addHandler(handler)
+        logging.getLogger(name).setLevel(logging.INFO)
+    logging.getLogger("dramatiq").addHandler(handler)
+    logging.getLogger("dramatiq").setLevel(logging.WARNING)
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        if stop.is_set():
+            log.warning("second %s: stopping now; the current build goes back to the queue",
+                        signal.Signals(signum).name)  # fmt: skip
+            os._exit(130)
+        log.info("%s: finishing the current build, then stopping", signal.Signals(signum).name)
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def ready(info: Any) -> None:
+        threads = args.threads if args.threads is not None else "library default"
+        log.info(
+            "ready: %s pid %d on %s (queue %s), BLAS threads %s",
+            info.host, info.pid, queue.url, queue.namespace, threads,
+        )  # fmt: skip
+
+    try:
+        queue.run_worker(builder, stop, shutdown_timeout_s=args.shutdown_timeout, on_ready=ready)
+    except StoreUnavailable as exc:
+        return fail(stderr, EXIT_STORE, str(exc))
+    finally:
+        store.close()
+    log.info("stopped")
+    return EXIT_OK
+
+
+# -- the submitter --------------------------------------------------------------------------------
+
+
+def open_queue(store: BasisStore, wait_for_workers_s: float = 0.0) -> JobQueue:
+    """Return the store's job queue once a build worker is alive on it.
+
+    Raises
+    ------
+    NotAQueueStore
+        If the store is not Redis.
+    NoLiveWorkers
+        If no worker is alive within ``wait_for_workers_s`` seconds.
+    """
+    queue = JobQueue.for_store(store)
+    deadline = time.monotonic() + wait_for_workers_s
+    while not queue.live_workers():
+        if time.monotonic() >= deadline:
+            waited = f" within {wait_for_workers_s:g} s" if wait_for_workers_s > 0 else ""
+            raise NoLiveWorkers(
+                f"no build worker is alive on {queue.url}{waited}: start one (or more, on any "
+                f"machine reaching this Redis) with python -m precompute worker --config FILE "
+                f"--store {queue.url}"
+            )
+        time.sleep(0.5)
+    return queue
+
+
+def run_distributed(
+    queue: JobQueue,
+    store: BasisStore,
+    tasks: Sequence[BuildTask],
+    *,
+    force: bool,
+    method: str,
+    progress: PlainProgress | BarProgress,
+) -> list[Outcome]:
+    """Return the outcome of every task, in order, each built by a worker (or skipped here).
+
+    An LER whose stored basis is up to date is not submitted (unless
+    ``force``); the others are submitted, joining a job already queued or
+    running for the same LER and fingerprint, and waited for.
+
+    Raises
+    ------
+    StoreUnavailable
+        If Redis fails, or every worker stopped while jobs were waiting (they stay queued).
+    """
+    outcomes: dict[str, Outcome] = {}
+    jobs: dict[str, BuildTask] = {}
+    for task in tasks:
+        kept = None if force else unchanged(store, task)
+        if kept is not None:
+            outcomes[task.ler_id] = kept
+            progress.done(kept)
+            continue
+        job_id, joined = queue.submit(
+            BuildRequest(task.ler_id, task.fingerprint, force=force, method=method)
+        )
+        jobs[job_id] = task
+        progress.stage(task.ler_id, f"{'joined' if joined else 'queued'} job {job_id[:8]}")
+
+    def on_change(report: JobReport) -> None:
+        task = jobs[report.job_id]
+        if report.finished:
+            outcomes[task.ler_id] = _outcome(task, report)
+            progress.done(outcomes[task.ler_id])
+        elif report.state == "running":
+            again = f", attempt {report.attempts}" if report.attempts > 1 else ""
+            progress.stage(task.ler_id, report.stage or f"started on {report.worker}{again}")
+
+    queue.wait(jobs, on_change)
+    return [outcomes[task.ler_id] for task in tasks]
+
+
+def _outcome(task: BuildTask, report: JobReport) -> Outcome:
+    """Return the outcome a finished job reports (a failure without one gets its message)."""
+    if report.result:
+        return outcome_from_json(report.result)
+    return Outcome(
+        task.ler_id,
+        Status.FAILED,
+        len(task.elements_wl),
+        len(task.points_wl),
+        message=report.message or "the job failed without a reason",
+    )
