@@ -1,9 +1,12 @@
-# ler-precoder with Redis: the precompute runs once, then the API (scalable) serves.
-#   docker compose up --build                      # redis, precompute, 1 API replica
+# ler-precoder with Redis: build workers (scalable), a one-shot precompute that hands them
+# the builds, then the API (scalable) serves.
+#   docker compose up --build                      # redis, 2 workers, precompute, 1 API replica
 #   docker compose up --build --scale api=3        # 3 API replicas sharing Redis
+#   docker compose up --build --scale worker=4     # 4 build workers
 #   docker compose --profile load run --rm locust  # the headless load test against them
 # The API replicas publish host ports 8000-8009 (one each); inside the compose network
-# they are all "api:8000", which the locust service uses.
+# they are all "api:8000", which the locust service uses. Several workers on one host share
+# its cores: add "--threads" (cores / workers) to the worker command there.
 
 x-image: &image
   image: ler-precoder:latest
@@ -22,13 +25,29 @@ services:
       timeout: 2s
       retries: 30
 
+  worker:
+    <<: *image
+    command: ["python", "-m", "precompute", "worker", "--config", "config/paper.yaml", "--store", "redis://redis:6379/0"]
+    restart: unless-stopped
+    # SIGTERM lets the current build finish; past this grace the build goes back to the queue.
+    stop_grace_period: 5m
+    healthcheck:
+      disable: true  # the image's HEALTHCHECK is the API's /healthz; a worker serves no HTTP
+    deploy:
+      replicas: 2
+    depends_on:
+      redis:
+        condition: service_healthy
+
   precompute:
     <<: *image
-    command: ["python", "-m", "precompute", "--config", "config/paper.yaml", "--store", "redis://redis:6379/0"]
+    command: ["python", "-m", "precompute", "--config", "config/paper.yaml", "--store", "redis://redis:6379/0", "--distributed", "--wait-for-workers", "60"]
     restart: "no"
     depends_on:
       redis:
         condition: service_healthy
+      worker:
+        condition: service_started
 
   api:
     <<: *image

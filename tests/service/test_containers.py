@@ -64,14 +64,32 @@ def test_dockerfile_is_multi_stage_slim_non_root_with_a_healthcheck():
         assert needed not in ignored
 
 
-def test_compose_runs_redis_then_a_one_shot_precompute_then_the_api(compose):
+def test_compose_runs_redis_workers_then_a_one_shot_distributed_precompute_then_the_api(compose):
     services = compose["services"]
-    assert set(services) >= {"redis", "precompute", "api", "locust"}
+    assert set(services) >= {"redis", "worker", "precompute", "api", "locust"}
     api = services["api"]
     assert api["depends_on"]["precompute"]["condition"] == "service_completed_successfully"
     assert api["depends_on"]["redis"]["condition"] == "service_healthy"
-    assert services["precompute"]["depends_on"]["redis"]["condition"] == "service_healthy"
-    assert services["precompute"]["restart"] == "no"
+    precompute = services["precompute"]
+    assert precompute["depends_on"]["redis"]["condition"] == "service_healthy"
+    assert precompute["restart"] == "no"
+    # The precompute hands its builds to the workers, waiting for them to register.
+    assert "--distributed" in precompute["command"]
+    assert precompute["depends_on"]["worker"]["condition"] == "service_started"
+    wait = precompute["command"].index("--wait-for-workers")
+    assert float(precompute["command"][wait + 1]) > 0
+    worker = services["worker"]
+    assert worker["command"][:4] == ["python", "-m", "precompute", "worker"]
+    assert (
+        worker["command"][worker["command"].index("--config") + 1]
+        == (precompute["command"][precompute["command"].index("--config") + 1])
+    )
+    assert worker["depends_on"]["redis"]["condition"] == "service_healthy"
+    assert worker["image"] == api["image"]
+    assert worker["deploy"]["replicas"] >= 2  # scalable: --scale worker=N
+    assert "container_name" not in worker
+    assert "ports" not in worker
+    assert worker["healthcheck"]["disable"] is True  # the image's check is the API's /healthz
     assert "healthcheck" in services["redis"]
     # Scalable: no fixed container name, a host port range rather than one port.
     assert "container_name" not in api
@@ -86,15 +104,17 @@ def test_compose_commands_are_the_readmes(compose):
     first_command = _bash_blocks(_section("Two commands"))[0]
     precompute = services["precompute"]["command"]
     api = services["api"]["command"]
+    worker = services["worker"]["command"]
     store = precompute[precompute.index("--store") + 1]
     assert api[api.index("--store") + 1] == store
+    assert worker[worker.index("--store") + 1] == store
     assert store.startswith("redis://redis:")
     # Same programs and configuration as the README's first command; compose adds the store.
     assert " ".join(precompute[:5]) in first_command
     assert " ".join(api[:5]) in first_command
     containers = _section("Containers")
-    assert " ".join(precompute) in " ".join(containers.split())
-    assert " ".join(api) in " ".join(containers.split())
+    for command in (worker, precompute, api):
+        assert " ".join(command) in " ".join(containers.split())
     header = COMPOSE.read_text(encoding="utf-8") + DOCKERFILE.read_text(encoding="utf-8")
     for line in _bash_blocks(containers):
         assert line in header, f"README's {line!r} is not the compose/Dockerfile header's"
