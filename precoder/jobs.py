@@ -650,6 +650,14 @@ class JobQueue:
             stop.wait()
         finally:
             worker.stop(timeout=int(shutdown_timeout_s * 1000))
+            if self._current_job:
+                log.warning(
+                    "job %s did not finish within the shutdown timeout (%g s): it goes back to "
+                    "the queue, another worker takes it about %g s after this one stops",
+                    self._current_job,
+                    shutdown_timeout_s,
+                    HEARTBEAT_TIMEOUT_MS / 1000,
+                )
             beating.set()
             beat_thread.join()
             with contextlib.suppress(redis.RedisError):

@@ -364,6 +364,37 @@ def test_sigterm_lets_the_current_build_finish(config, queue_url, tmp_path):
     store.close()
 
 
+def test_sigterm_past_the_shutdown_timeout_hands_the_build_back(config, queue_url, tmp_path):
+    url, client = queue_url
+    store = open_store(url)
+    queue = JobQueue.for_store(store)
+    env = {PAUSE_ENV: "4"}
+    with running_workers(config, url, tmp_path, 2, env, "--shutdown-timeout", "0.5") as workers:
+        submitter = _precompute(
+            "--config", str(config), "--store", url, "--distributed", "--ler", "room-a",
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        )  # fmt: skip
+        wait_for(_unswitched_record_written(client, url, "room-a", set()), 60, "the record write")
+        first = queue.latest("room-a")
+        leaving = next(w for w in workers if w.pid == _worker_pid(first.worker))
+        leaving.send_signal(signal.SIGTERM)
+        assert leaving.wait(timeout=30) == 0
+        left_at = time.time()
+        assert store.current("room-a") is None  # its build did not finish
+        out, err = submitter.communicate(timeout=TAKEOVER_LIMIT_S + 60)
+        assert submitter.returncode == 0, err
+        log = (tmp_path / f"worker-{workers.index(leaving)}.log").read_text()
+    assert f"job {first.job_id} did not finish within the shutdown timeout" in log
+    final = queue.latest("room-a")
+    assert (final.job_id, final.state, final.attempts) == (first.job_id, "succeeded", 2)
+    assert final.started_at - left_at < TAKEOVER_LIMIT_S
+    stayed = next(w for w in workers if w is not leaving)
+    assert store.current("room-a").metadata["build"]["pid"] == stayed.pid
+    assert len(store.versions("room-a")) == 1
+    assert f"version {store.current('room-a').version}" in out
+    store.close()
+
+
 def test_distributed_needs_a_redis_store_and_a_live_worker(config, queue_url, tmp_path):
     url, _ = queue_url
     code, out, err = run_main("--config", str(config), "--store", url, "--distributed")

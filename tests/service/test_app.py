@@ -256,6 +256,7 @@ def test_basis_metadata_and_matrices(client, tiny_site):
     assert info["version"]
     assert info["created_at"]
     assert len(info["singular_values"]) >= info["rank"]
+    assert info["build"] is None  # stored without saying who built it
     npy = {"Accept": "application/x-npy"}
     B = np.load(io.BytesIO(client.get("/ler/box/basis", headers=npy).content))
     S = np.load(io.BytesIO(client.get("/ler/box/basis?matrix=S", headers=npy).content))
@@ -265,6 +266,25 @@ def test_basis_metadata_and_matrices(client, tiny_site):
     A = steering_matrix(tiny_site.array.positions_wl, tiny_site.points_wl)
     np.testing.assert_allclose(S, B.conj().T @ A, atol=1e-10)
     assert_error(client.get("/ler/box/basis?matrix=Z", headers=npy), 422, "invalid_request")
+
+
+def test_basis_metadata_says_who_built_it(tmp_path, tiny_config, tiny_site):
+    store = open_store(str(tmp_path / "store"))
+    basis = build_basis(tiny_site.array.positions_wl, tiny_site.points_wl)
+    # A version from before the build object: its flat host, pid and build_seconds.
+    store.put("box", basis, {"host": "old-builder", "pid": 7, "build_seconds": 1.5})
+    with client_for(tiny_config, str(tmp_path / "store")) as client:
+        assert client.get("/ler/box/basis").json()["build"] == {
+            "host": "old-builder",
+            "pid": 7,
+            "seconds": 1.5,
+        }
+        build = {"host": "builder-2", "pid": 42, "seconds": 0.25}
+        version = store.put("box", basis, {"build": build, "host": "builder-2", "pid": 42}).version
+        client.app.state.engine.cache.refresh()  # what the reloader thread does every second
+        answer = client.get("/ler/box/basis").json()
+        assert (answer["version"], answer["build"]) == (version, build)
+    store.close()
 
 
 def test_lers_health_readiness_and_metrics(client):
