@@ -692,6 +692,15 @@ class JobQueue:
             log.info("job %s already finished (a repeated delivery); skipped", job_id)
             return
         build = BuildRequest.from_json(request)
+        newer = self._newer_definition(job_id, build)
+        if newer:
+            log.info("job %s: LER %s was redefined by job %s; skipped", job_id, build.ler_id, newer)
+            self._record_end(
+                job_id,
+                build,
+                JobResult(False, f"superseded: LER {build.ler_id!r} was redefined (job {newer})"),
+            )
+            return
         attempt = self._client.hincrby(key, "attempts", 1)
         self._client.hset(
             key,
@@ -724,6 +733,30 @@ class JobQueue:
             outcome = JobResult(False, f"the build worker failed: {type(exc).__name__}: {exc}")
         finally:
             self._current_job = ""
+        self._record_end(job_id, build, outcome)
+
+    def _newer_definition(self, job_id: str, build: BuildRequest) -> str:
+        """Return the id of a later job that redefines this runtime LER ('' if none).
+
+        A runtime LER's last definition wins: a job queued behind a newer job
+        of the same LER with another fingerprint is skipped, so builds that run
+        out of order cannot leave the older basis current. (A configuration
+        file's LER has no such order: its fingerprint is the file's.)
+        """
+        if build.definition is None:
+            return ""
+        latest = self._client.get(self._ler_key(build.ler_id))
+        if latest is None or latest.decode() == job_id:
+            return ""
+        raw = self._client.hget(self._job_key(latest.decode()), "request")
+        if raw is None:
+            return ""
+        other = BuildRequest.from_json(json.loads(raw))
+        newer = other.definition is not None and other.fingerprint != build.fingerprint
+        return latest.decode() if newer else ""
+
+    def _record_end(self, job_id: str, build: BuildRequest, outcome: JobResult) -> None:
+        """Write a job's end (state, result, reason), free its claim and announce it."""
         fields = {
             "state": "succeeded" if outcome.succeeded else "failed",
             "stage": "",
@@ -733,6 +766,6 @@ class JobQueue:
             "ended_at": time.time(),
         }
         self._finish(
-            keys=[key, self._claim_key(build), self._ler_key(build.ler_id)],
+            keys=[self._job_key(job_id), self._claim_key(build), self._ler_key(build.ler_id)],
             args=[job_id, _flat(fields), RECORD_TTL_S, self.events_channel],
         )

@@ -232,9 +232,13 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         if queue is not None:
             from precompute.distributed import run_distributed
 
-            outcomes = run_distributed(
-                queue, store, tasks, force=args.force, method=args.method, progress=progress
-            )
+            try:
+                outcomes = run_distributed(
+                    queue, store, tasks, force=args.force, method=args.method, progress=progress
+                )
+            except KeyboardInterrupt:
+                return fail(err, EXIT_INTERRUPTED, "interrupted; the jobs handed out stay queued "
+                            "and the workers still build them")  # fmt: skip
         else:
             outcomes = run(
                 store,

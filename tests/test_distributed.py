@@ -312,6 +312,33 @@ def test_a_failed_build_is_reported_with_exit_1_naming_the_ler(config, queue_url
     store.close()
 
 
+def test_a_runtime_lers_last_definition_wins(config, queue_url, tmp_path):
+    url, _ = queue_url
+    store = open_store(url)
+    queue = JobQueue.for_store(store)
+    ids, sites = [], []
+    for x0 in (70, 75):  # two definitions of room-c, submitted in this order before any worker
+        definition = {
+            "access_point": "ap-wall",
+            "regions": [{"kind": "rectangle", "x": [x0, x0 + 20], "y": [-5, 5]}],
+            "sampling_step": 1.0,
+            "threshold_db": -60,
+        }
+        data = {"access_points": SMALL["access_points"], "lers": {"room-c": definition}}
+        sites.append(resolve_ler(parse_config(data), "room-c"))
+        ids.append(queue.submit(BuildRequest("room-c", sites[-1].fingerprint,
+                                             definition=definition))[0])  # fmt: skip
+    with running_workers(config, url, tmp_path, 1):
+        reports = queue.wait(ids)
+    older, newer = (reports[i] for i in ids)
+    assert older.state == "failed"
+    assert older.message == f"superseded: LER 'room-c' was redefined (job {ids[1]})"
+    assert newer.state == "succeeded"
+    assert store.current("room-c").fingerprint == sites[1].fingerprint
+    assert len(store.versions("room-c")) == 1
+    store.close()
+
+
 def test_a_worker_refuses_a_job_its_configuration_does_not_give(config, queue_url):
     url, _ = queue_url
     store = open_store(url)
