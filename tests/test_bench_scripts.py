@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import figures, table1
+from bench import distributed, figures, table1
 from nearfield.basis import build_basis
 from nearfield.solvers import solve
 from nearfield.steering import steering_vector
-from precoder.config import parse_config, resolve_lers
+from precoder.config import load_config, parse_config, resolve_lers
 
 SMALL = {
     "access_points": {
@@ -60,3 +60,10 @@ def test_table1_markdown_has_both_numbers(small):
     assert "1 h / (not run)" in text
     assert "- a note" in text
     assert np.isfinite(precoder.user_power)
+
+
+def test_distributed_bench_builds_eight_paper_sized_lers_with_distinct_fingerprints(tmp_path):
+    sites = resolve_lers(load_config(distributed.eight_lers_config(tmp_path / "eight.yaml")))
+    assert len(sites) == distributed.LERS == 8
+    assert {(s.n_elements, s.n_samples) for s in sites.values()} == {(1000, 10201)}
+    assert len({s.fingerprint for s in sites.values()}) == 8

@@ -395,7 +395,7 @@ def test_sigterm_past_the_shutdown_timeout_hands_the_build_back(config, queue_ur
     url, client = queue_url
     store = open_store(url)
     queue = JobQueue.for_store(store)
-    env = {PAUSE_ENV: "4"}
+    env = {PAUSE_ENV: "2"}
     with running_workers(config, url, tmp_path, 2, env, "--shutdown-timeout", "0.5") as workers:
         submitter = _precompute(
             "--config", str(config), "--store", url, "--distributed", "--ler", "room-a",
