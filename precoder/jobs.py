@@ -82,6 +82,8 @@ HEARTBEAT_TIMEOUT_MS = 15_000
 """Dramatiq: a worker silent this long is dead and its messages go back to the queue."""
 MAINTENANCE_CHANCE = 250_000
 """Dramatiq: broker commands out of a million that also run its maintenance (requeueing)."""
+POLL_MS = 250
+"""Dramatiq: the longest a worker's consumers sleep between fetches (idle, or after a build)."""
 WORKER_BEAT_S = 2.0
 """How often a worker renews its entry in ``N:workers``."""
 WORKER_TIMEOUT_S = 10.0
@@ -641,7 +643,9 @@ class JobQueue:
             target=self._keep_beating, args=(started, beating), name="jobs-heartbeat", daemon=True
         )
         beat_thread.start()
-        worker = dramatiq.Worker(self._broker, queues={QUEUE_NAME}, worker_threads=1)
+        worker = dramatiq.Worker(
+            self._broker, queues={QUEUE_NAME}, worker_threads=1, worker_timeout=POLL_MS
+        )
         worker.queue_prefetch = 1  # take the next job only when free: no job waits behind a build
         worker.start()
         if on_ready is not None:
