@@ -75,6 +75,7 @@ from typing import Any, Literal
 import redis
 
 from precoder.store.base import BasisStore, StoreUnavailable
+from precoder.store.common import check_ler_id
 
 QUEUE_NAME = "builds"
 ACTOR_NAME = "precoder.build_basis"
@@ -472,9 +473,12 @@ class JobQueue:
 
         Raises
         ------
+        ValueError
+            If the LER id is not a valid one.
         StoreUnavailable
             If Redis cannot be reached (nothing was queued).
         """
+        check_ler_id(request.ler_id)
         job_id = uuid.uuid4().hex
         claim = self._claim_key(request)
         keys = [claim, self._job_key(job_id), self._ler_key(request.ler_id)]
