@@ -19,7 +19,10 @@ Both write to Redis (the workers need it), each under a key prefix of its own
 with ``retention=1``, deleted at the end. The 2 workers share this machine's
 cores with the local run's one process, so the ratio measures what the job
 queue costs, not a speed-up from more hardware (target <= 0.65). Prints every
-round, which worker built what, the medians, their ratio and the load average.
+round, which worker built what, the medians, their ratio and the load average,
+and the wall time beyond the builds themselves (start-up; for --distributed,
+the queue's submission, pick-up and results beyond its busiest worker's
+builds), which the machine's load moves less than the ratio.
 """
 
 from __future__ import annotations
@@ -72,24 +75,26 @@ def _timed(command: list[str]) -> tuple[float, str]:
     return seconds, result.stdout
 
 
-def _build_seconds(out: str) -> str:
-    """Return the median and the sum of the per-LER build times a precompute printed."""
-    seconds = [float(m[1]) for m in re.finditer(r": built .* in ([0-9.]+) s \(", out)]
+def _ler_seconds(out: str) -> dict[str, float]:
+    """Return each LER's build time (s, its write included) as a precompute printed it."""
+    seconds = {
+        m[1]: float(m[2]) for m in re.finditer(r"^(\S+): built .* in ([0-9.]+) s \(", out, re.M)
+    }
     if len(seconds) != LERS:
         raise RuntimeError(f"expected {LERS} built LERs, got:\n{out}")
-    return f"per LER {statistics.median(seconds):.2f} s median, {sum(seconds):.1f} s in all"
+    return seconds
 
 
-def _builders(url: str) -> str:
-    """Return how many of the current versions each process built, ``pid: count``."""
+def _per_builder(url: str, seconds: dict[str, float]) -> dict[int, list[float]]:
+    """Return the build times of the current versions grouped by the pid that built them."""
     store = open_store(url)
     try:
-        pids = collections.Counter(
-            store.current(ler).metadata["build"]["pid"] for ler in store.ler_ids()
-        )
+        builders: dict[int, list[float]] = collections.defaultdict(list)
+        for ler_id, built_s in seconds.items():
+            builders[store.current(ler_id).metadata["build"]["pid"]].append(built_s)
     finally:
         store.close()
-    return ", ".join(f"pid {pid}: {n}" for pid, n in sorted(pids.items()))
+    return builders
 
 
 def main() -> None:
@@ -112,6 +117,9 @@ def main() -> None:
     )
     local: list[float] = []
     distributed: list[float] = []
+    # Wall time beyond the builds themselves: process start-up, and for --distributed the
+    # queue (submission, pick-up, progress, results), beyond its busiest worker's builds.
+    overhead: dict[str, list[float]] = {"local": [], "distributed": []}
     workers: list[subprocess.Popen[bytes]] = []
     with tempfile.TemporaryDirectory(prefix="bench-distributed-") as tmp:
         config = str(eight_lers_config(Path(tmp) / "eight.yaml"))
@@ -136,12 +144,22 @@ def main() -> None:
             for round_ in range(1, args.rounds + 1):
                 seconds, out = _timed([*precompute, "--store", local_url])
                 local.append(seconds)
-                builds = _build_seconds(out)
-                print(f"round {round_}: one local process       {seconds:6.2f} s ({builds})")
+                builds = sum(_ler_seconds(out).values())
+                overhead["local"].append(seconds - builds)
+                print(
+                    f"round {round_}: one local process        {seconds:6.2f} s (its 8 builds "
+                    f"{builds:.1f} s)"
+                )
                 seconds, out = _timed([*precompute, "--store", dist_url, "--distributed"])
                 distributed.append(seconds)
-                builds = f"{_build_seconds(out)}; built by {_builders(dist_url)}"
-                print(f"round {round_}: --distributed, 2 workers {seconds:6.2f} s ({builds})")
+                builders = _per_builder(dist_url, _ler_seconds(out))
+                overhead["distributed"].append(seconds - max(sum(s) for s in builders.values()))
+                shares = ", ".join(
+                    f"pid {pid}: {len(s)} in {sum(s):.1f} s" for pid, s in sorted(builders.items())
+                )
+                print(
+                    f"round {round_}: --distributed, 2 workers {seconds:6.2f} s (builds {shares})"
+                )
         finally:
             for process in workers:
                 process.terminate()
@@ -159,6 +177,11 @@ def main() -> None:
         f"ratio {ratio:.2f} (target <= {TARGET_RATIO}: "
         f"{'met' if ratio <= TARGET_RATIO else 'NOT met'}); per-round ratios "
         f"{', '.join(f'{r:.2f}' for r in paired)}; load average {os.getloadavg()[0]:.2f} at end"
+    )
+    print(
+        f"overhead beyond the builds (median): local {statistics.median(overhead['local']):.2f} s, "
+        f"--distributed {statistics.median(overhead['distributed']):.2f} s beyond its busiest "
+        f"worker's builds"
     )
 
 
