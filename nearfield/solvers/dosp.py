@@ -240,6 +240,8 @@ def batch_users(basis: LerBasis) -> int:
     """
     per_user = (basis.rank + 1) * max(basis.S_blocks.shape[0], 1)
     return max(8, min(BATCH_USERS, _BOUND_ENTRIES // per_user))
+
+
 #: Users whose exact block updates share one BLAS call when their row ranges differ a lot.
 _GEMM_GROUP = 32
 #: Steps scanned per window when looking for the next step the bounds cannot decide.
