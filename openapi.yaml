@@ -9,17 +9,22 @@ info:
     \ scaled down by sqrt(t / max) (direction kept;\n`scale` < 1 and a warning say\
     \ so); non-finite weights are replaced by zeros (a warning).\nNo request can loosen\
     \ an LER's threshold: a `threshold_db` above the LER's is refused\n(422 `threshold_too_loose`).\n\
-    \n* Positions are in the access point's unit of the LER (`unit` in `GET /lers`).\n\
-    * Weights are JSON `{\"re\": [...], \"im\": [...]}` by default; `Accept: application/octet-stream`\n\
-    \  gives raw little-endian complex128 with the metadata in `X-Precoder-*` headers.\n\
-    * Errors are `{\"error\": {\"code\": \"...\", \"message\": \"...\"}}`. Bodies\
-    \ must be JSON\n  (`Content-Type: application/json`); unknown body fields and\
-    \ query parameters are refused\n  (422).\n* When the server sets `PRECODER_API_KEYS`,\
-    \ every route but `/healthz` and `/readyz` needs\n  a valid `X-API-Key` header\
-    \ (401 missing, 403 wrong).\n* Limits (server settings): `PRECODER_MAX_BODY_BYTES`\
-    \ (default 1 MiB, 413),\n  `PRECODER_MAX_HEADER_BYTES` (request line and headers,\
-    \ default 32 KiB, 431, answered by the\n  HTTP layer), `PRECODER_MAX_BATCH` (default\
-    \ 1000 users, 422), `PRECODER_HEAVY_TIMEOUT_S`\n  (default 60 s, 504), `PRECODER_HEAVY_CONCURRENCY`\
+    \n* Positions are `[x, y]` or `[x, y, z]` in the access point's unit of the LER\
+    \ (`unit` in\n  `GET /lers`); `[x, y]` means z = 0. Powers are dB relative to\
+    \ MRT, or dBW/m^2 for an LER\n  whose access point uses spherical propagation\
+    \ (`radio.power_unit` in `GET /lers`).\n* The examples (`ler_id` `room-a`, user\
+    \ `[2200, -200]`) are for `config/paper.yaml`, the\n  paper's scenario; with another\
+    \ configuration use its LER ids and positions.\n* Weights are JSON `{\"re\": [...],\
+    \ \"im\": [...]}` by default; `Accept: application/octet-stream`\n  gives raw\
+    \ little-endian complex128 with the metadata in `X-Precoder-*` headers.\n* Errors\
+    \ are `{\"error\": {\"code\": \"...\", \"message\": \"...\"}}`. Bodies must be\
+    \ JSON\n  (`Content-Type: application/json`); unknown body fields and query parameters\
+    \ are refused\n  (422).\n* When the server sets `PRECODER_API_KEYS`, every route\
+    \ but `/healthz` and `/readyz` needs\n  a valid `X-API-Key` header (401 missing,\
+    \ 403 wrong).\n* Limits (server settings): `PRECODER_MAX_BODY_BYTES` (default\
+    \ 1 MiB, 413),\n  `PRECODER_MAX_HEADER_BYTES` (request line and headers, default\
+    \ 32 KiB, 431, answered by the\n  HTTP layer), `PRECODER_MAX_BATCH` (default 1000\
+    \ users, 422), `PRECODER_HEAVY_TIMEOUT_S`\n  (default 60 s, 504), `PRECODER_HEAVY_CONCURRENCY`\
     \ (default 1 heavy solve at a time per\n  worker) and `PRECODER_HEAVY_QUEUE` (default\
     \ 8 waiting, 429).\n"
   version: 1.0.0

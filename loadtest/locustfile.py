@@ -7,10 +7,10 @@ Headless run (what the README shows), against a server on 127.0.0.1:8000::
 Environment variables (all optional):
 
 - ``PRECODER_LOCUST_LER``: the LER id (default ``room-a`` of config/paper.yaml);
-- ``PRECODER_LOCUST_BOX``: ``x0,x1,y0,y1``, the box user positions are drawn
-  from uniformly, in the LER's access-point unit (default ``500,4000,-1500,2000``
-  around room-a's ``[2000, 2500] x [0, 500]``; users inside the LER get 200 with
-  a warning, as the contract says);
+- ``PRECODER_LOCUST_BOX``: ``x0,x1,y0,y1`` (or ``x0,x1,y0,y1,z0,z1`` for a 3-D LER),
+  the box user positions are drawn from uniformly, in the LER's access-point unit
+  (default ``500,4000,-1500,2000`` around room-a's ``[2000, 2500] x [0, 500]``; users
+  inside the LER get 200 with a warning, as docs/api.md says);
 - ``PRECODER_LOCUST_RZF_SHARE``: fraction of requests sent to ``/precoder/rzf``
   (default 0.05);
 - ``PRECODER_LOCUST_MIX``: the mix of endpoints instead, as relative weights,
@@ -56,8 +56,11 @@ ENDPOINTS = {
     "optimal": ("/precoder/optimal", "POST /precoder/optimal"),
 }
 
-if len(BOX) != 4 or not (BOX[0] < BOX[1] and BOX[2] < BOX[3]):
-    raise SystemExit(f"PRECODER_LOCUST_BOX must be x0,x1,y0,y1 with x0 < x1, y0 < y1; got {BOX}")
+if len(BOX) not in (4, 6) or not all(BOX[i] < BOX[i + 1] for i in range(0, len(BOX), 2)):
+    raise SystemExit(
+        f"PRECODER_LOCUST_BOX must be x0,x1,y0,y1 (or x0,x1,y0,y1,z0,z1 for a 3-D LER) with "
+        f"each lower bound below its upper one; got {BOX}"
+    )
 
 
 def _mix(text: str) -> dict[str, float]:
@@ -98,8 +101,8 @@ def paced(rate: float) -> Callable[[FastHttpUser], float]:
 
 
 def random_user() -> list[float]:
-    """Return a random user position [x, y] in the box, in the LER's unit."""
-    return [random.uniform(BOX[0], BOX[1]), random.uniform(BOX[2], BOX[3])]
+    """Return a random user position [x, y] (or [x, y, z]) in the box, in the LER's unit."""
+    return [random.uniform(BOX[i], BOX[i + 1]) for i in range(0, len(BOX), 2)]
 
 
 class PrecoderUser(FastHttpUser):

@@ -46,7 +46,11 @@ would exceed it is never returned: it is scaled down by sqrt(t / max) (direction
 No request can loosen an LER's threshold: a `threshold_db` above the LER's is refused
 (422 `threshold_too_loose`).
 
-* Positions are in the access point's unit of the LER (`unit` in `GET /lers`).
+* Positions are `[x, y]` or `[x, y, z]` in the access point's unit of the LER (`unit` in
+  `GET /lers`); `[x, y]` means z = 0. Powers are dB relative to MRT, or dBW/m^2 for an LER
+  whose access point uses spherical propagation (`radio.power_unit` in `GET /lers`).
+* The examples (`ler_id` `room-a`, user `[2200, -200]`) are for `config/paper.yaml`, the
+  paper's scenario; with another configuration use its LER ids and positions.
 * Weights are JSON `{"re": [...], "im": [...]}` by default; `Accept: application/octet-stream`
   gives raw little-endian complex128 with the metadata in `X-Precoder-*` headers.
 * Errors are `{"error": {"code": "...", "message": "..."}}`. Bodies must be JSON
