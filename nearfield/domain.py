@@ -218,8 +218,13 @@ class BandBound:
 
     def amplitude(self, node_amplitude: float, w_norm: float) -> float:
         """Return a bound of the band's max amplitude from the nodes' max ``node_amplitude``."""
-        bounds = self.kappa * (node_amplitude + w_norm * self.tail) + w_norm * self.tail
-        return float(np.min(bounds))
+        return float(self.amplitudes(np.array([node_amplitude]), np.array([w_norm]))[0])
+
+    def amplitudes(self, node_amplitude: FloatArray, w_norm: FloatArray) -> FloatArray:
+        """Return :meth:`amplitude` of many weight vectors at once, elementwise."""
+        tail = np.asarray(w_norm, dtype=np.float64)[:, None] * self.tail[None, :]
+        bounds = self.kappa[None, :] * (np.asarray(node_amplitude)[:, None] + tail) + tail
+        return bounds.min(axis=1)
 
     def node_limit(self, amplitude_limit: float) -> float:
         """Return the largest node amplitude whose band bound stays within ``amplitude_limit``.

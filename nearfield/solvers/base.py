@@ -259,9 +259,7 @@ def certified_max_power_many(
         norms = _row_norms(weights)
     bound = tail_max + head + norms * basis.residual
     if basis.band_bound is not None:
-        bound = np.array(
-            [basis.band_amplitude(float(b), float(n)) for b, n in zip(bound, norms, strict=True)]
-        )
+        bound = basis.band_bound.amplitudes(bound, norms)
     return bound * bound
 
 
