@@ -11,6 +11,10 @@
 - ``Accept: application/octet-stream`` on ``POST /precoder/batch``: the
   framed form of :func:`batch_binary` (the JSON answer without the weights,
   then all weights as one raw ``U x N`` complex128 block).
+- ``Accept: application/octet-stream`` on ``POST /precoder/multiuser``: the
+  ``K x N`` weights as raw little-endian complex128, row ``k`` for user ``k``
+  (:func:`multiuser_binary`), the metadata in ``X-Precoder-*`` headers
+  (:data:`MULTIUSER_BINARY_HEADERS`; per-user figures as JSON arrays).
 - ``Accept: application/x-npy`` on ``GET /ler/{ler_id}/basis``: one matrix
   as a ``.npy`` file (``numpy.load(io.BytesIO(body))``).
 """
@@ -28,6 +32,7 @@ from starlette.responses import Response, StreamingResponse
 
 from nearfield.units import linear_to_db
 from service.engine import Computed
+from service.multiuser import MultiuserComputed
 
 JSON = "application/json"
 OCTET_STREAM = "application/octet-stream"
@@ -117,23 +122,30 @@ def precoder_json(result: Computed, weights: bool = True) -> dict[str, Any]:
     }
 
 
+def _answer_headers(result: Computed | MultiuserComputed) -> dict[str, str]:
+    """Return the ``X-Precoder-*`` headers every binary precoder answer carries."""
+    return {
+        "X-Precoder-Ler-Id": result.served.site.ler_id,
+        "X-Precoder-Method": result.precoder.method,
+        "X-Precoder-Threshold-Db": repr(result.threshold_db),
+        "X-Precoder-Basis-Version": result.served.version,
+        "X-Precoder-Compute-Ms": repr(result.compute_ms),
+        "X-Precoder-Scale": repr(result.precoder.scale),
+        "X-Precoder-Warnings": json.dumps(list(result.warnings), ensure_ascii=True),
+    }
+
+
 def precoder_binary(result: Computed) -> Response:
     """Return ``result`` as raw little-endian complex128 weights, metadata in headers."""
     p = result.precoder
     headers = {
-        "X-Precoder-Ler-Id": result.served.site.ler_id,
-        "X-Precoder-Method": p.method,
         "X-Precoder-Elements": str(p.weights.shape[0]),
         "X-Precoder-K": "" if p.k is None else str(p.k),
         "X-Precoder-Rank": "" if p.rank is None else str(p.rank),
         "X-Precoder-User-Power": repr(p.user_power),
         "X-Precoder-User-Power-Db": repr(p.user_power_db),
         "X-Precoder-Max-Ler-Power-Db": repr(linear_to_db(p.max_ler_power)),
-        "X-Precoder-Threshold-Db": repr(result.threshold_db),
-        "X-Precoder-Basis-Version": result.served.version,
-        "X-Precoder-Compute-Ms": repr(result.compute_ms),
-        "X-Precoder-Scale": repr(p.scale),
-        "X-Precoder-Warnings": json.dumps(list(result.warnings), ensure_ascii=True),
+        **_answer_headers(result),
     }
     body = np.ascontiguousarray(p.weights, dtype="<c16").tobytes()
     return Response(body, media_type=OCTET_STREAM, headers=headers)
@@ -208,3 +220,75 @@ def npy_response(array: np.ndarray, filename: str) -> Response:
         media_type=NPY,
         headers={"Content-Disposition": f'attachment; filename="{filename}"'},
     )
+
+
+#: Headers of a binary multi-user answer, and what each holds.
+MULTIUSER_BINARY_HEADERS: Mapping[str, str] = {
+    "X-Precoder-Ler-Id": "the LER id",
+    "X-Precoder-Method": "the method",
+    "X-Precoder-Users": "K, the number of rows (streams) in the body",
+    "X-Precoder-Elements": "N, the number of complex128 values in each row",
+    "X-Precoder-K": "the common truncation k (empty for methods without one)",
+    "X-Precoder-Rank": "basis rank r (empty for methods without a truncation)",
+    "X-Precoder-Served": "whether each user got a stream, a JSON array",
+    "X-Precoder-User-Power": "each user's power, linear, a JSON array",
+    "X-Precoder-User-Power-Db": "each user's power, dB, a JSON array",
+    "X-Precoder-Interference-Db": "the interference each user receives, dB, a JSON array",
+    "X-Precoder-Max-Ler-Power-Db": "certified max summed LER power, dB",
+    "X-Precoder-Threshold-Db": "threshold, dB",
+    "X-Precoder-Total-Power": "sum_k ||w_k||^2",
+    "X-Precoder-Basis-Version": "basis version",
+    "X-Precoder-Compute-Ms": "solver compute time, ms",
+    "X-Precoder-Scale": "factor the certificate applied to every stream",
+    "X-Precoder-Warnings": "the warnings, as a JSON array (ASCII)",
+}
+
+
+def multiuser_json(result: MultiuserComputed) -> dict[str, Any]:
+    """Return the CONTRACT.md multi-user object of ``result``."""
+    p = result.precoder
+    w = p.weights
+    return {
+        "ler_id": result.served.site.ler_id,
+        "method": p.method,
+        "weights": [
+            {"re": np.ascontiguousarray(row.real), "im": np.ascontiguousarray(row.imag)}
+            for row in w
+        ],
+        "user_power": p.user_power,
+        "user_power_db": p.user_power_db,
+        "interference_db": p.interference_db,
+        "max_ler_power_db": p.max_ler_power_db,
+        "threshold_db": result.threshold_db,
+        "basis_version": result.served.version,
+        "compute_ms": result.compute_ms,
+        "warnings": list(result.warnings),
+        "served": list(p.served),
+        "k": p.k,
+        "rank": p.rank,
+        "users": int(w.shape[0]),
+        "elements": int(w.shape[1]),
+        "total_power": p.total_power,
+        "scale": p.scale,
+        "details": dict(p.details),
+    }
+
+
+def multiuser_binary(result: MultiuserComputed) -> Response:
+    """Return ``result`` as raw little-endian complex128 rows (K x N), metadata in headers."""
+    p = result.precoder
+    headers = {
+        "X-Precoder-Users": str(p.weights.shape[0]),
+        "X-Precoder-Elements": str(p.weights.shape[1]),
+        "X-Precoder-K": "" if p.k is None else str(p.k),
+        "X-Precoder-Rank": "" if p.rank is None else str(p.rank),
+        "X-Precoder-Served": json.dumps(list(p.served)),
+        "X-Precoder-User-Power": json.dumps(p.user_power.tolist()),
+        "X-Precoder-User-Power-Db": json.dumps(p.user_power_db),
+        "X-Precoder-Interference-Db": json.dumps(p.interference_db),
+        "X-Precoder-Max-Ler-Power-Db": repr(p.max_ler_power_db),
+        "X-Precoder-Total-Power": repr(p.total_power),
+        **_answer_headers(result),
+    }
+    body = np.ascontiguousarray(p.weights, dtype="<c16").tobytes()
+    return Response(body, media_type=OCTET_STREAM, headers=headers)

@@ -126,6 +126,14 @@ class Engine:
         raise BasisNotBuilt(state.message, self._retry_after)
 
     @staticmethod
+    def positions_wl(site: LerSite, positions: Sequence[Sequence[float]]) -> np.ndarray:
+        """Return request positions (in the LER's access-point unit) in wavelengths, (P, 2).
+
+        The one place where request coordinates become the maths' wavelengths.
+        """
+        return np.asarray(positions, dtype=np.float64).reshape(-1, 2) * site.wavelengths_per_unit
+
+    @staticmethod
     def method(implied: str | None, requested: str | None) -> str:
         """Return the method to run, or raise InvalidRequest (422) / MethodNotImplemented (501).
 
@@ -172,7 +180,7 @@ class Engine:
         method = self.method(implied, requested)
         threshold_db, t_linear = self.threshold(site, threshold_db)
         served = self.served(ler_id)
-        users_wl = np.asarray(users, dtype=np.float64).reshape(-1, 2) * site.wavelengths_per_unit
+        users_wl = self.positions_wl(site, users)
         return _Plan(served, method, threshold_db, t_linear, users_wl)
 
     # --- computing ---------------------------------------------------------------------

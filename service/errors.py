@@ -57,6 +57,20 @@ class BatchTooLarge(ApiError):
     code = "batch_too_large"
 
 
+class TooManyUsers(ApiError):
+    """A multi-user request names more users than ``PRECODER_MAX_USERS`` (422)."""
+
+    status = 422
+    code = "too_many_users"
+
+
+class DuplicateUsers(ApiError):
+    """Two users of a multi-user request are at the same position (422)."""
+
+    status = 422
+    code = "duplicate_users"
+
+
 class PositionNotComputable(ApiError):
     """The user position gives no finite steering vector or result (422)."""
 
@@ -156,7 +170,7 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "
     "unknown fields, methods or query parameters, threshold looser than the LER's, batch too "
-    "large",
+    "large, too many or duplicate users (POST /precoder/multiuser)",
     429: "too many heavy solves waiting (Retry-After)",
     501: "method not implemented yet (no solver registered)",
     503: "basis not built yet, stale or unreadable (Retry-After)",

@@ -11,6 +11,8 @@ Metrics (all prefixed ``precoder_``):
   one it served before;
 - ``basis_refused_total{ler_id}``: stored versions a worker refused because
   their record failed its checks (each worker counts its own refusal);
+- ``multiuser_unserved_users_total{ler_id}``: users of ``POST /precoder/multiuser``
+  given no stream (inside the LER, in its shadow, inseparable from another user);
 - ``store_up``: 1 while the last store poll succeeded;
 - ``heavy_inflight``: heavy solves running or waiting.
 
@@ -74,6 +76,12 @@ BASIS_LOADED = Gauge(
 BASIS_REFUSED = Counter(
     "precoder_basis_refused_total",
     "Stored basis versions refused by a worker: their record failed its checks, by LER",
+    ["ler_id"],
+)
+MULTIUSER_UNSERVED = Counter(
+    "precoder_multiuser_unserved_users_total",
+    "Users of POST /precoder/multiuser given no stream (inside the LER, in its shadow, "
+    "inseparable from another user), by LER",
     ["ler_id"],
 )
 STORE_UP = Gauge(

@@ -3,8 +3,9 @@
 ``POST /precoder`` and its method-implying siblings ``/precoder/optimal`` and
 ``/precoder/rzf`` are one endpoint function, registered once per method
 (:data:`IMPLIED_METHOD_PATHS`); the method picks the solver in
-``nearfield.solvers.SOLVERS``. Errors are raised, never built here
-(:mod:`service.errors` maps them).
+``nearfield.solvers.SOLVERS`` (``POST /precoder/multiuser``: in
+``nearfield.solvers.MULTIUSER_SOLVERS``, see :mod:`service.multiuser`). Errors
+are raised, never built here (:mod:`service.errors` maps them).
 """
 
 from __future__ import annotations
@@ -21,11 +22,14 @@ from service.deps import EngineDep, JsonRoute, require_api_key
 from service.encoding import (
     BATCH_BINARY_DESCRIPTION,
     BINARY_HEADERS,
+    MULTIUSER_BINARY_HEADERS,
     NPY,
     OCTET_STREAM,
     batch_binary,
     batch_json,
     json_response,
+    multiuser_binary,
+    multiuser_json,
     npy_response,
     precoder_binary,
     precoder_json,
@@ -34,6 +38,7 @@ from service.encoding import (
 from service.engine import Computed
 from service.errors import ERROR_DESCRIPTIONS
 from service.metrics import render_metrics
+from service.multiuser import MultiuserRequest, MultiuserResponse, run_multiuser
 from service.schemas import (
     BasisMetadata,
     BatchRequest,
@@ -173,6 +178,50 @@ async def post_precoder_batch(body: BatchRequest, engine: EngineDep, request: Re
     if prefers(request.headers.get("accept"), OCTET_STREAM):
         return await run_in_threadpool(batch_binary, summary, results)
     return batch_json(summary, results)  # streamed: encoded piece by piece as it is sent
+
+
+_MULTIUSER_200: dict[str, Any] = {
+    "description": "The certified streams, one per user. JSON by default; with `Accept: "
+    "application/octet-stream`, the K x N weights as raw little-endian complex128 (16 bytes "
+    "each: real then imaginary float64), row k for user k in the order of `users`, each row "
+    "in steering-vector order (numpy: `np.frombuffer(body, '<c16').reshape(K, N)` with K and "
+    "N from X-Precoder-Users and X-Precoder-Elements), the metadata in the X-Precoder-* "
+    "headers.",
+    "content": {OCTET_STREAM: {"schema": {"type": "string", "format": "binary"}}},
+    "headers": {
+        name: {"description": f"(binary answer only) {text}", "schema": {"type": "string"}}
+        for name, text in MULTIUSER_BINARY_HEADERS.items()
+    },
+}
+
+
+@protected.post(
+    "/precoder/multiuser",
+    response_model=MultiuserResponse,
+    responses={200: _MULTIUSER_200, **_errors(*_AUTH, 404, 413, 422, 501, 503)},
+    summary="Precoders for K users served at once, the summed exposure under the limit",
+    operation_id="post_precoder_multiuser",
+    tags=["precoder"],
+)
+async def post_precoder_multiuser(
+    body: MultiuserRequest, engine: EngineDep, request: Request
+) -> Response:
+    """Return one certified stream per user, all served at once by the LER's access point.
+
+    `users` are in the LER's access-point unit, 2 to PRECODER_MAX_USERS (default 16) of
+    them, no two at the same position. The streams add in power: the summed power of all
+    streams on every LER sample stays at or below the threshold, and the total transmit
+    power `sum_k ||w_k||^2` at or below 1. `dosp-zf` (default) cancels the interference
+    (each user's `interference_db` at least 60 dB below its `user_power_db`) and gives
+    every served user the same power, the largest it can; `dosp-rzf` trades interference
+    (down to `min_sir_db` below each user's power) for power. A user that cannot be served
+    (inside the LER, in its shadow, inseparable from another) gets a zero stream and a
+    warning; the others are served.
+    """
+    result = await run_multiuser(engine, body)
+    if prefers(request.headers.get("accept"), OCTET_STREAM):
+        return multiuser_binary(result)
+    return json_response(multiuser_json(result))
 
 
 @protected.get(

@@ -44,6 +44,9 @@ class Settings(BaseSettings):
         32_768, ge=1024, description="largest request line plus headers accepted, bytes (431 above)"
     )
     max_batch: int = Field(1000, gt=0, description="most users in one POST /precoder/batch")
+    max_users: int = Field(
+        16, ge=2, le=128, description="most users served at once by one POST /precoder/multiuser"
+    )
     heavy_methods: str = Field(
         "optimal",
         description="comma-separated methods run in the heavy-solver process pool, not inline",

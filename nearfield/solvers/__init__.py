@@ -3,6 +3,9 @@
 ``SOLVERS`` maps a method name to ``solve(basis, a_us, t_linear) -> Solution``;
 :func:`solve` is the only way the rest of the product gets a precoder, and it
 always passes the result through :func:`nearfield.solvers.base.finalize`.
+``MULTIUSER_SOLVERS`` and :func:`solve_multiuser` do the same for K users served
+at once (:mod:`nearfield.solvers.multiuser`), certified by
+:func:`nearfield.solvers.multiuser_base.finalize_multiuser`.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.parallel import executor
-from nearfield.solvers import dosp, optimal, rzf
+from nearfield.solvers import dosp, multiuser_base, optimal, rzf
 from nearfield.solvers.base import (
     BatchSolution,
     BatchSolverFunction,
@@ -25,6 +28,12 @@ from nearfield.solvers.base import (
     finalize,
     finalize_batch,
     finalize_many,
+)
+from nearfield.solvers.multiuser import MULTIUSER_SOLVERS, solve_multiuser
+from nearfield.solvers.multiuser_base import (
+    MIN_SIR_DB,
+    MultiPrecoder,
+    MultiuserOptions,
 )
 
 SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
@@ -51,10 +60,11 @@ def prepare(basis: LerBasis) -> None:
     """Build now what the solvers would otherwise build on their first call for ``basis``.
 
     RZF's complex64 copy of ``S`` (about 20 ms and 12.5 MB on the paper's
-    LER): a server calls this when it loads a basis, so that no request pays
-    for it.
+    LER) and the multi-user certificate's column norms of ``S`` (r + 1 floats):
+    a server calls this when it loads a basis, so that no request pays for it.
     """
     rzf.prepare(basis)
+    multiuser_base.head_column_norms(basis)
 
 
 def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Precoder:
@@ -144,11 +154,16 @@ def solve_many(
 
 __all__ = [
     "BATCH_SOLVERS",
+    "MIN_SIR_DB",
+    "MULTIUSER_SOLVERS",
     "SOLVERS",
     "BatchSolution",
+    "MultiPrecoder",
+    "MultiuserOptions",
     "Precoder",
     "Solution",
     "prepare",
     "solve",
     "solve_many",
+    "solve_multiuser",
 ]
