@@ -142,7 +142,8 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser)'
           content:
             application/json:
               schema:
@@ -285,7 +286,8 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser)'
           content:
             application/json:
               schema:
@@ -428,7 +430,8 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser)'
           content:
             application/json:
               schema:
@@ -531,7 +534,8 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser)'
           content:
             application/json:
               schema:
@@ -556,6 +560,187 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '504':
           description: heavy solve exceeded PRECODER_HEAVY_TIMEOUT_S
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - {}
+      - APIKeyHeader: []
+  /precoder/multiuser:
+    post:
+      tags:
+      - precoder
+      summary: Precoders for K users served at once, the summed exposure under the
+        limit
+      description: 'Return one certified stream per user, all served at once by the
+        LER''s access point.
+
+
+        `users` are in the LER''s access-point unit, 2 to PRECODER_MAX_USERS (default
+        16) of
+
+        them, no two at the same position. The streams add in power: the summed power
+        of all
+
+        streams on every LER sample stays at or below the threshold, and the total
+        transmit
+
+        power `sum_k ||w_k||^2` at or below 1. `dosp-zf` (default) cancels the interference
+
+        (each user''s `interference_db` at least 60 dB below its `user_power_db`)
+        and gives
+
+        every served user the same power, the largest it can; `dosp-rzf` trades interference
+
+        (down to `min_sir_db` below each user''s power) for power. A user that cannot
+        be served
+
+        (inside the LER, in its shadow, inseparable from another) gets a zero stream
+        and a
+
+        warning; the others are served.'
+      operationId: post_precoder_multiuser
+      requestBody:
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/MultiuserRequest'
+        required: true
+      responses:
+        '200':
+          description: 'The certified streams, one per user. JSON by default; with
+            `Accept: application/octet-stream`, the K x N weights as raw little-endian
+            complex128 (16 bytes each: real then imaginary float64), row k for user
+            k in the order of `users`, each row in steering-vector order (numpy: `np.frombuffer(body,
+            ''<c16'').reshape(K, N)` with K and N from X-Precoder-Users and X-Precoder-Elements),
+            the metadata in the X-Precoder-* headers.'
+          headers:
+            X-Precoder-Ler-Id:
+              description: (binary answer only) the LER id
+              schema:
+                type: string
+            X-Precoder-Method:
+              description: (binary answer only) the method
+              schema:
+                type: string
+            X-Precoder-Users:
+              description: (binary answer only) K, the number of rows (streams) in
+                the body
+              schema:
+                type: string
+            X-Precoder-Elements:
+              description: (binary answer only) N, the number of complex128 values
+                in each row
+              schema:
+                type: string
+            X-Precoder-K:
+              description: (binary answer only) the common truncation k (empty for
+                methods without one)
+              schema:
+                type: string
+            X-Precoder-Rank:
+              description: (binary answer only) basis rank r (empty for methods without
+                a truncation)
+              schema:
+                type: string
+            X-Precoder-Served:
+              description: (binary answer only) whether each user got a stream, a
+                JSON array
+              schema:
+                type: string
+            X-Precoder-User-Power:
+              description: (binary answer only) each user's power, linear, a JSON
+                array
+              schema:
+                type: string
+            X-Precoder-User-Power-Db:
+              description: (binary answer only) each user's power, dB, a JSON array
+              schema:
+                type: string
+            X-Precoder-Interference-Db:
+              description: (binary answer only) the interference each user receives,
+                dB, a JSON array
+              schema:
+                type: string
+            X-Precoder-Max-Ler-Power-Db:
+              description: (binary answer only) certified max summed LER power, dB
+              schema:
+                type: string
+            X-Precoder-Threshold-Db:
+              description: (binary answer only) threshold, dB
+              schema:
+                type: string
+            X-Precoder-Total-Power:
+              description: (binary answer only) sum_k ||w_k||^2
+              schema:
+                type: string
+            X-Precoder-Basis-Version:
+              description: (binary answer only) basis version
+              schema:
+                type: string
+            X-Precoder-Compute-Ms:
+              description: (binary answer only) solver compute time, ms
+              schema:
+                type: string
+            X-Precoder-Scale:
+              description: (binary answer only) factor the certificate applied to
+                every stream
+              schema:
+                type: string
+            X-Precoder-Warnings:
+              description: (binary answer only) the warnings, as a JSON array (ASCII)
+              schema:
+                type: string
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/MultiuserResponse'
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          description: unknown LER
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '413':
+          description: request body larger than PRECODER_MAX_BODY_BYTES
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '501':
+          description: method not implemented yet (no solver registered)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '503':
+          description: basis not built yet, stale or unreadable (Retry-After)
           content:
             application/json:
               schema:
@@ -632,7 +817,8 @@ paths:
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
-            looser than the LER''s, batch too large'
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser)'
           content:
             application/json:
               schema:
@@ -1099,6 +1285,262 @@ components:
           status: ready
           threshold_db: -80.0
           unit: wavelength
+    MultiuserRequest:
+      properties:
+        ler_id:
+          type: string
+          title: Ler Id
+          description: an LER id of the configuration
+        users:
+          items:
+            prefixItems:
+            - type: number
+              maximum: 1000000000.0
+              minimum: -1000000000.0
+              description: a coordinate in the access point's unit (wavelength or
+                m)
+            - type: number
+              maximum: 1000000000.0
+              minimum: -1000000000.0
+              description: a coordinate in the access point's unit (wavelength or
+                m)
+            type: array
+            maxItems: 2
+            minItems: 2
+            description: '[x, y] in the access point''s unit (the LER''s `unit` in
+              GET /lers)'
+          type: array
+          minItems: 2
+          title: Users
+          description: user positions, each [x, y] in the LER's access-point unit;
+            at least 2, at most PRECODER_MAX_USERS (default 16; 422 `too_many_users`
+            above), no two at the same position (422 `duplicate_users`)
+        threshold_db:
+          anyOf:
+          - type: number
+            maximum: 0.0
+            minimum: -300.0
+            description: 'exposure limit in dB relative to MRT; default the LER''s,
+              which it may only make stricter (lower): a value above the LER''s `threshold_db`
+              (GET /lers) is refused with 422 `threshold_too_loose`, the one value
+              this schema allows that the server refuses'
+          - type: 'null'
+          title: Threshold Db
+        method:
+          anyOf:
+          - type: string
+            enum:
+            - dosp-zf
+            - dosp-rzf
+          - type: 'null'
+          title: Method
+          description: '`dosp-zf` (default): zero-forcing among the users in the complement
+            of the LER''s dominant subspace, interference cancelled; `dosp-rzf`: regularised,
+            the interference allowed up to `min_sir_db` below each user''s power for
+            more power when users are close together'
+        min_sir_db:
+          anyOf:
+          - type: number
+            maximum: 200.0
+            minimum: 0.0
+          - type: 'null'
+          title: Min Sir Db
+          description: '`dosp-rzf` only (with another method: 422): the least ratio
+            of each user''s power to the interference it receives, dB; default 20'
+      additionalProperties: false
+      type: object
+      required:
+      - ler_id
+      - users
+      title: MultiuserRequest
+      description: 'Body of ``POST /precoder/multiuser``: K users of one LER, one
+        stream each.'
+      examples:
+      - ler_id: room-a
+        method: dosp-zf
+        threshold_db: -80
+        users:
+        - - 2200
+          - -200
+        - - 1500
+          - 800
+    MultiuserResponse:
+      properties:
+        ler_id:
+          type: string
+          title: Ler Id
+        method:
+          type: string
+          title: Method
+        weights:
+          items:
+            $ref: '#/components/schemas/Weights'
+          type: array
+          title: Weights
+          description: w_k of each user, in the order of `users`
+        user_power:
+          items:
+            type: number
+          type: array
+          title: User Power
+          description: '|w_k^H a(u_k)|^2 of each user, linear'
+        user_power_db:
+          items:
+            type: number
+          type: array
+          title: User Power Db
+          description: 'each user''s power, dB (-300: none)'
+        interference_db:
+          items:
+            type: number
+          type: array
+          title: Interference Db
+          description: 'sum over j != k of |w_j^H a(u_k)|^2, dB: what the other streams
+            deliver to user k (-300: none)'
+        max_ler_power_db:
+          type: number
+          title: Max Ler Power Db
+          description: certified max over the LER's samples of the summed power of
+            all streams, dB
+        threshold_db:
+          type: number
+          title: Threshold Db
+          description: the threshold it was computed for, dB
+        basis_version:
+          type: string
+          title: Basis Version
+          description: version of the basis used, start to end
+        compute_ms:
+          type: number
+          title: Compute Ms
+          description: solver compute time (steering vectors, solve, certificate),
+            ms
+        warnings:
+          items:
+            type: string
+          type: array
+          title: Warnings
+          description: users not served and why, users inside the LER, weights scaled,
+            ...
+        served:
+          items:
+            type: boolean
+          type: array
+          title: Served
+          description: whether each user got a stream
+        k:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: K
+          description: the common truncation of the DoSP methods
+        rank:
+          anyOf:
+          - type: integer
+          - type: 'null'
+          title: Rank
+          description: basis rank r
+        users:
+          type: integer
+          title: Users
+          description: K, the number of streams
+        elements:
+          type: integer
+          title: Elements
+          description: N, the number of weights of each stream
+        total_power:
+          type: number
+          title: Total Power
+          description: sum_k ||w_k||^2 (<= 1)
+        scale:
+          type: number
+          title: Scale
+          description: 'factor the exposure certificate applied to every stream (1:
+            none)'
+        details:
+          additionalProperties:
+            anyOf:
+            - type: number
+            - type: integer
+            - type: string
+          type: object
+          title: Details
+          description: solver-specific figures
+      type: object
+      required:
+      - ler_id
+      - method
+      - weights
+      - user_power
+      - user_power_db
+      - interference_db
+      - max_ler_power_db
+      - threshold_db
+      - basis_version
+      - compute_ms
+      - warnings
+      - served
+      - k
+      - rank
+      - users
+      - elements
+      - total_power
+      - scale
+      - details
+      title: MultiuserResponse
+      description: 'The certified streams of K users served at once.
+
+
+        The streams add in power: the summed power ``sum_k |w_k^H a(r_q)|^2`` on
+
+        every LER sample is at or below the threshold (certified from the returned
+
+        weights, as for one user); ``sum_k ||w_k||^2 <= 1``. A user that cannot be
+
+        served (inside the LER, in its shadow, inseparable from another user) gets
+
+        a zero stream (`served` false) and a warning; the others are served.'
+      examples:
+      - basis_version: 20250101T120000.000000Z-3f2a1b2c
+        compute_ms: 1.1
+        details:
+          limited_by: transmit_power
+        elements: 2
+        interference_db:
+        - -300.0
+        - -300.0
+        k: 133
+        ler_id: room-a
+        max_ler_power_db: -80.61
+        method: dosp-zf
+        rank: 152
+        scale: 1.0
+        served:
+        - true
+        - true
+        threshold_db: -80.0
+        total_power: 1.0
+        user_power:
+        - 0.4961
+        - 0.4961
+        user_power_db:
+        - -3.044
+        - -3.044
+        users: 2
+        warnings: []
+        weights:
+        - im:
+          - 0.029
+          - 0.0052
+          re:
+          - 0.0123
+          - -0.0311
+        - im:
+          - 0.0144
+          - -0.0263
+          re:
+          - -0.0207
+          - 0.0118
     OptimalPrecoderRequest:
       properties:
         ler_id:

@@ -16,7 +16,9 @@ Environment variables (all optional):
 - ``PRECODER_LOCUST_MIX``: the mix of endpoints instead, as relative weights,
   e.g. ``dosp=94,batch=4,rzf=2,optimal=0.05`` (what ``python -m loadtest.soak``
   uses); ``batch`` posts ``PRECODER_LOCUST_BATCH_USERS`` users (default 8) to
-  ``/precoder/batch``, ``optimal`` posts to ``/precoder/optimal``;
+  ``/precoder/batch``, ``optimal`` posts to ``/precoder/optimal``,
+  ``multiuser`` posts ``PRECODER_LOCUST_MULTIUSER_USERS`` users (default 4) to
+  ``/precoder/multiuser`` (``dosp-zf``: one stream each, served at once);
 - ``PRECODER_LOCUST_RATE``: requests per second of each user, paced at a
   phase of its own (an AP controller asking at a fixed rate on its own clock;
   locust's ``constant_throughput`` anchors every user's pace at its creation,
@@ -25,7 +27,8 @@ Environment variables (all optional):
 - ``PRECODER_API_KEY``: sent as ``X-API-Key`` when the server needs one.
 
 Every answer is checked, not only its status: 200, weights of the announced
-size and ``max_ler_power_db <= threshold_db`` (every result of a batch). The
+size and ``max_ler_power_db <= threshold_db`` (every result of a batch; for a
+multi-user answer, one stream per user and the summed power's maximum). The
 quitting hook sets a non-zero exit code when any request failed, so
 ``locust --headless`` fails the run. Only the standard library and locust are needed (the official
 ``locustio/locust`` image runs it unchanged, as docker-compose.yml does).
@@ -46,6 +49,7 @@ BOX = tuple(float(v) for v in _BOX_TEXT.split(","))
 RZF_SHARE = float(os.environ.get("PRECODER_LOCUST_RZF_SHARE", "0.05"))
 API_KEY = os.environ.get("PRECODER_API_KEY", "")
 BATCH_USERS = int(os.environ.get("PRECODER_LOCUST_BATCH_USERS", "8"))
+MULTIUSER_USERS = int(os.environ.get("PRECODER_LOCUST_MULTIUSER_USERS", "4"))
 RATE = os.environ.get("PRECODER_LOCUST_RATE", "")
 
 # kind: (path, name in the statistics)
@@ -54,6 +58,7 @@ ENDPOINTS = {
     "rzf": ("/precoder/rzf", "POST /precoder/rzf"),
     "batch": ("/precoder/batch", "POST /precoder/batch"),
     "optimal": ("/precoder/optimal", "POST /precoder/optimal"),
+    "multiuser": ("/precoder/multiuser", "POST /precoder/multiuser"),
 }
 
 if len(BOX) != 4 or not (BOX[0] < BOX[1] and BOX[2] < BOX[3]):
@@ -117,6 +122,8 @@ class PrecoderUser(FastHttpUser):
         path, name = ENDPOINTS[kind]
         if kind == "batch":
             body = {"ler_id": LER_ID, "users": [random_user() for _ in range(BATCH_USERS)]}
+        elif kind == "multiuser":
+            body = {"ler_id": LER_ID, "users": [random_user() for _ in range(MULTIUSER_USERS)]}
         else:
             body = {"ler_id": LER_ID, "user": random_user()}
         with self.client.post(
@@ -126,8 +133,11 @@ class PrecoderUser(FastHttpUser):
                 response.failure(f"status {response.status_code}: {response.text[:200]}")
                 return
             data = response.json()
-            results = data["results"] if kind == "batch" else [data]
-            problem = _problem(results, BATCH_USERS if kind == "batch" else 1)
+            if kind == "multiuser":
+                problem = _multiuser_problem(data, MULTIUSER_USERS)
+            else:
+                results = data["results"] if kind == "batch" else [data]
+                problem = _problem(results, BATCH_USERS if kind == "batch" else 1)
             if problem:
                 response.failure(problem)
             else:
@@ -151,6 +161,20 @@ def _problem(results: list[dict], expected: int) -> str:
                 f"exposure limit exceeded: {data['max_ler_power_db']} dB > "
                 f"{data['threshold_db']} dB"
             )
+    return ""
+
+
+def _multiuser_problem(data: dict, expected: int) -> str:
+    """Return what is wrong with a multi-user answer ('' if nothing)."""
+    if len(data["weights"]) != expected or len(data["user_power"]) != expected:
+        return f"{len(data['weights'])} streams, expected {expected}"
+    if any(len(w["re"]) != data["elements"] for w in data["weights"]):
+        return "weights of the wrong size"
+    if data["max_ler_power_db"] > data["threshold_db"] + 1e-9:
+        return (
+            f"summed exposure limit exceeded: {data['max_ler_power_db']} dB > "
+            f"{data['threshold_db']} dB"
+        )
     return ""
 
 

@@ -115,16 +115,17 @@ def _users(basis: LerBasis, a_users: NDArray[np.complex128]) -> _Users:
 
 
 def _gram_outside(basis: LerBasis, users: _Users) -> NDArray[np.complex128]:
-    """Return ``H^H (I - B B^H) H``, from the projections themselves when it cancels.
+    """Return ``H^H (I - B B^H) H``, its diagonal from the projections themselves if it cancels.
 
-    ``H^H H - c^H c`` loses every digit for a user inside the LER or in its
-    shadow (``||a - B c||^2`` can be 1e-22 of ``||a||^2``): its warning then
-    quotes the true figure.
+    ``H^H H - c^H c`` loses every digit of ``||a - B c||^2`` for a user inside
+    the LER or in its shadow (it can be 1e-22 of ``||a||^2``): such a user's
+    warning then quotes the true figure.
     """
     gram = users.gram - np.conj(users.c.T) @ users.c
-    if np.any(np.real(np.diag(gram)) < _CANCELLATION_FLOOR * users.power_mrt):
-        perp = users.H - basis.B @ users.c
-        gram = np.conj(perp.T) @ perp
+    flagged = np.flatnonzero(np.real(np.diag(gram)) < _CANCELLATION_FLOOR * users.power_mrt)
+    if flagged.size:  # the others' entries with them are exact to ~1e-16: enough to drop them
+        perp = users.H[:, flagged] - basis.B @ users.c[:, flagged]
+        gram[flagged, flagged] = np.sum(perp.real**2 + perp.imag**2, axis=0)
     return gram
 
 
@@ -230,14 +231,14 @@ class _Family:
     def __init__(self, gram_perp: NDArray[np.complex128], c: NDArray[np.complex128]) -> None:
         r, n_users = c.shape
         self.rank = r
-        self._terms = np.conj(c)[:, :, None] * c[:, None, :]  # (r, K, K): conj(c_ia) c_ib
-        self.gram = np.empty((r + 1, n_users, n_users), dtype=np.complex128)
-        self.gram[r] = gram_perp  # G(r) = H^H (I - B B^H) H; G(k) = G(k + 1) + terms[k]
+        self._c = c
         shape = (r + 1, n_users, n_users)
-        self.row_mix = np.zeros(shape, dtype=np.complex128)
-        self.column_mix = np.zeros(shape, dtype=np.complex128)
-        self.mix_norm = np.zeros(r + 1)
-        self.s_power = np.zeros(r + 1)
+        self.gram = np.empty(shape, dtype=np.complex128)
+        self.gram[r] = gram_perp  # G(r) = H^H (I - B B^H) H; G(k) = G(k + 1) + terms[k]
+        self.row_mix = np.empty(shape, dtype=np.complex128)
+        self.column_mix = np.empty(shape, dtype=np.complex128)
+        self.mix_norm = np.empty(r + 1)
+        self.s_power = np.empty(r + 1)
         self.details: dict[str, NDArray[np.float64]] = {}
         self.filled = r + 1
         self.s_power_ceiling = math.inf
@@ -249,12 +250,10 @@ class _Family:
         top = self.filled
         if low >= top:
             return
-        if top <= self.rank:
-            rows = np.cumsum(self._terms[low:top][::-1], axis=0)[::-1]
-            self.gram[low:top] = self.gram[top] + rows
-        else:  # row r itself is G(r); the rows below it as above
-            rows = np.cumsum(self._terms[low : top - 1][::-1], axis=0)[::-1]
-            self.gram[low : top - 1] = self.gram[top - 1] + rows
+        below = min(top, self.rank)  # rows low..below-1 come from G(below) by the terms
+        c = self._c[low:below]
+        terms = np.conj(c)[:, :, None] * c[:, None, :]  # conj(c_ia) c_ib, rows low..below-1
+        self.gram[low:below] = self.gram[below] + np.cumsum(terms[::-1], axis=0)[::-1]
         self._fill(slice(low, top))
         self.filled = low
 
@@ -392,10 +391,19 @@ def best_common_k(
     blocks = basis.S_blocks  # (G, r, width)
     n_blocks = blocks.shape[0]
     c_conj = np.conj(c)
-    tail = np.zeros((r + 1, n_users, n_blocks))
-    terms = np.abs(c)[:, :, None] * basis.block_row_max[:, None, :]  # (r, K, G)
-    tail[:r] = np.cumsum(terms[::-1], axis=0)[::-1]
-    tail *= BOUND_SLACK
+    c_abs = np.abs(c) * BOUND_SLACK
+    # tail[k, j, g] = sum_{i >= k} |c_ij| max_{q in g} |S[i, q]|, rows filled with the family's.
+    tail = np.empty((r + 1, n_users, n_blocks))
+    tail[r] = 0.0
+    tail_filled = r
+
+    def fill_tail(low: int) -> None:
+        nonlocal tail_filled
+        if low < tail_filled:
+            terms = c_abs[low:tail_filled, :, None] * basis.block_row_max[low:tail_filled, None, :]
+            tail[low:tail_filled] = tail[tail_filled] + np.cumsum(terms[::-1], axis=0)[::-1]
+            tail_filled = low
+
     block_index = np.arange(n_blocks)
     evaluated_at = np.full(n_blocks, r)
     z_max = np.zeros(n_blocks)
@@ -404,6 +412,7 @@ def best_common_k(
     leak_low = np.zeros(r + 1)  # exact on the family's rows, a lower bound below them
     window = _WINDOW
     family.ensure(r - window)
+    fill_tail(family.filled)
     best_k, best_s = r, float(family.s_power[r])
     k_now, evaluations = r, 0
 
@@ -421,6 +430,7 @@ def best_common_k(
     def extend(low: int) -> None:
         old = family.filled
         family.ensure(low)
+        fill_tail(family.filled)
         new = slice(family.filled, old)
         leak_low[new] = 0.0
         for z in witnesses:

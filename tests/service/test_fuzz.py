@@ -11,7 +11,9 @@ data accepted; unsupported HTTP methods 405 with ``Allow``) and ours:
   as JSON, whatever the ``Accept`` header asked for;
 - every 200 precoder answer (JSON or binary, single or batch) carries ``w``s
   with ``||w|| <= 1`` whose power ``|w^H a(r_q)|^2``, computed here from first
-  principles, stays at or below the answer's threshold on every LER sample.
+  principles, stays at or below the answer's threshold on every LER sample;
+  a multi-user answer's streams, with ``sum_k ||w_k||^2 <= 1``, keep their
+  summed power ``sum_k |w_k^H a(r_q)|^2`` there.
 
 What the document cannot say: the LER ids and each LER's threshold come from the
 server's configuration. The generator is therefore helped, never forced: a
@@ -21,7 +23,10 @@ every body exactly as valid or invalid for the schema as it was, so the 200 path
 are fuzzed as well as the 404 and 422 ones. The one schema-valid body the
 contract refuses, a threshold looser than the LER's (422 ``threshold_too_loose``,
 stated in the document's description of ``threshold_db``), passes the acceptance
-check only when the threshold sent really is looser than the LER's.
+check only when the threshold sent really is looser than the LER's; so do, for
+``POST /precoder/multiuser``, two users at the same position (``duplicate_users``),
+more users than ``PRECODER_MAX_USERS`` (``too_many_users``) and ``min_sir_db``
+with a method it does not apply to, each only when the body really is so.
 
 Bounded for CI: deterministic generation (``derandomize``, the same cases every
 run), ``MAX_EXAMPLES`` generated cases per operation on top of the schema's
@@ -78,8 +83,11 @@ BINARY_OPERATIONS = [
     "post_precoder_optimal",
     "post_precoder_rzf",
     "post_precoder_batch",
+    "post_precoder_multiuser",
     "get_ler_basis",
 ]
+#: The fuzzed server's PRECODER_MAX_USERS (the default).
+MAX_USERS = 16
 
 schema = schemathesis.openapi.from_path(ROOT / "openapi.yaml")
 schema.config.generation.update(max_examples=MAX_EXAMPLES, deterministic=True)
@@ -172,9 +180,10 @@ def contract_error_shape(
 
 
 def _assert_meets_threshold(w: np.ndarray, threshold_db: float, reported_db: float) -> None:
-    assert w.shape == (SITE.n_elements,), f"{w.shape[0]} weights"
+    """Check one ``w`` (N,) or the K streams of a multi-user answer (K, N), summed."""
+    assert w.shape[-1] == SITE.n_elements, f"{w.shape[-1]} weights"
     assert np.linalg.norm(w) <= 1.0 + 1e-12, f"||w|| = {np.linalg.norm(w)}"
-    worst = float(np.max(np.abs(w.conj() @ A_LER) ** 2))
+    worst = float(np.max(np.sum(np.abs(np.atleast_2d(w).conj() @ A_LER) ** 2, axis=0)))
     t_linear = 10.0 ** (threshold_db / 10.0)
     assert worst <= t_linear * (1 + POWER_RTOL), f"max LER power {worst:.3e} > t = {t_linear:.3e}"
     assert threshold_db <= SITE.threshold_db, f"served threshold {threshold_db} dB"
@@ -192,6 +201,18 @@ def weights_meet_the_threshold(
     if response.status_code != 200 or not case.path.startswith("/precoder"):
         return None
     binary = _header(response, "content-type").startswith("application/octet-stream")
+    if case.path == "/precoder/multiuser":
+        if binary:
+            k, n = (int(_header(response, f"x-precoder-{h}")) for h in ("users", "elements"))
+            W = np.frombuffer(response.content, dtype="<c16").reshape(k, n)
+            threshold_db = float(_header(response, "x-precoder-threshold-db"))
+            reported_db = float(_header(response, "x-precoder-max-ler-power-db"))
+        else:
+            body = _json(response)
+            W = np.array([np.asarray(w["re"]) + 1j * np.asarray(w["im"]) for w in body["weights"]])
+            threshold_db, reported_db = body["threshold_db"], body["max_ler_power_db"]
+        _assert_meets_threshold(W, threshold_db, reported_db)
+        return True
     if binary and case.path == "/precoder/batch":
         meta, weights = decode_batch_binary(response.content)
         for result, w in zip(meta["results"], weights, strict=True):
@@ -225,12 +246,24 @@ def accepted_unless_threshold_too_loose(
     """
     body = _json(response)
     code = body.get("error", {}).get("code") if isinstance(body, dict) else None
-    too_loose = code == "threshold_too_loose"
-    if response.status_code == 422 and too_loose:
-        sent = case.body if isinstance(case.body, dict) else {}
+    sent = case.body if isinstance(case.body, dict) else {}
+    if response.status_code == 422 and code == "threshold_too_loose":
         assert sent.get("ler_id") == LER_ID, f"threshold_too_loose for {sent!r}"
         assert sent["threshold_db"] > SITE.threshold_db, f"stricter one refused: {sent!r}"
         return True
+    if response.status_code == 422 and case.path == "/precoder/multiuser":
+        if code == "duplicate_users":  # the body was valid: users is a list of pairs
+            users = [tuple(float(v) for v in u) for u in sent["users"]]
+            assert len(set(users)) < len(users), f"duplicate_users for {users!r}"
+            return True
+        if code == "too_many_users":
+            assert len(sent["users"]) > MAX_USERS, f"too_many_users for {sent!r}"
+            return True
+        message = body["error"]["message"]
+        if code == "invalid_request" and message.startswith("min_sir_db applies"):
+            assert sent.get("min_sir_db") is not None, f"{message!r} for {sent!r}"
+            assert sent.get("method") != "dosp-rzf", f"{message!r} for {sent!r}"
+            return True
     return positive_data_acceptance(ctx, response, case)
 
 
