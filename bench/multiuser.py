@@ -7,7 +7,7 @@ Paper's scenario (config/paper.yaml), t = -80 dB, one BLAS thread:
 1. users (2200, -200) and (1500, 800): each one's power with ``dosp-zf`` and
    ``dosp-rzf``, against the baseline run here, zero-forcing in the complement
    of ``B_k`` evaluated for every ``k`` on every sample (the best common ``k``
-   by exhaustive search, as DESIGN's independent implementation did: 49.6 %
+   by exhaustive search; an independent implementation of it reached 49.6 %
    each); with ``--exact``, also the optimum over all zero-forcing precoders
    (Clarabel, about 200 s) (target: both >= 49 % of MRT);
 2. eight users spread around the room (outside the LER and its shadow): each
@@ -161,6 +161,15 @@ def compute_times(site: LerSite, basis: LerBasis, sets: int) -> bool:
               f"{timing.median_ms / dosp.median_ms:.1f}x one-user DoSP; the exhaustive "
               f"baseline {base.median_ms:.0f} ms ({base.median_ms / timing.median_ms:.0f}x); "
               f"{np.mean(served[-sets:]):.2f} users served on average")  # fmt: skip
+        rzf = time_each(
+            lambda u: solve_multiuser(
+                "dosp-rzf", basis, steering_matrix(basis.elements_wl, u, threads=1, order="F"),
+                T_LINEAR,
+            ),
+            groups[: max(sets // 4, 1)], warmup=2,
+        )  # fmt: skip
+        print(f"dosp-rzf, K = {k_users}, n={rzf.count}: {rzf} (no target; "
+              f"{rzf.median_ms / timing.median_ms:.1f}x dosp-zf)")  # fmt: skip
     return ok
 
 

@@ -245,7 +245,7 @@ MULTIUSER_BINARY_HEADERS: Mapping[str, str] = {
 
 
 def multiuser_json(result: MultiuserComputed) -> dict[str, Any]:
-    """Return the CONTRACT.md multi-user object of ``result``."""
+    """Return the multi-user answer object of ``result`` (openapi.yaml, MultiuserResponse)."""
     p = result.precoder
     w = p.weights
     return {

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import figures, table1
+from bench import figures, multiuser, table1
 from nearfield.basis import build_basis
-from nearfield.solvers import solve
-from nearfield.steering import steering_vector
+from nearfield.solvers import solve, solve_multiuser
+from nearfield.steering import steering_matrix, steering_vector
 from precoder.config import parse_config, resolve_lers
 
 SMALL = {
@@ -60,3 +60,14 @@ def test_table1_markdown_has_both_numbers(small):
     assert "1 h / (not run)" in text
     assert "- a note" in text
     assert np.isfinite(precoder.user_power)
+
+
+def test_multiuser_baseline_finds_dosp_zf_power(small):
+    """bench.multiuser's baseline (every k on every sample) and dosp-zf agree."""
+    site, basis = small
+    a_users = steering_matrix(site.array.positions_wl, [(1500.0, -300.0), (1800.0, 400.0)])
+    k, s = multiuser.exhaustive_zf(basis, a_users, site.threshold_linear)
+    p = solve_multiuser("dosp-zf", basis, a_users, site.threshold_linear)
+    assert all(p.served)
+    assert p.k == k
+    np.testing.assert_allclose(p.user_power, s, rtol=1e-6)

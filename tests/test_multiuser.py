@@ -285,7 +285,7 @@ def test_invalid_arguments_are_refused_naming_them(small_box, call, error, text)
 
 @pytest.mark.slow
 def test_paper_scenario_two_and_eight_users(paper_basis):
-    """Paper's LER at -80 dB: 49.6 % each for the two users (DESIGN's independent figure)."""
+    """Paper's LER at -80 dB: 49.6 % each for the pair (an independent implementation's figure)."""
     elements = paper_basis.elements_wl
     two = solve_multiuser("dosp-zf", paper_basis, steering_matrix(elements, PAPER_PAIR), PAPER_T)
     assert two.k == 133

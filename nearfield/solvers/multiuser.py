@@ -365,27 +365,30 @@ def best_common_k(
 
     Notes
     -----
-    The search goes down from ``k = r`` (``z = 0``: ``s(r) = s_power[r]``)
-    keeping, as DoSP's does (:func:`nearfield.solvers.dosp.decreasing_search`),
-    for every block ``g`` of samples the exact ``z_q`` where it was last
-    evaluated (``k_g``) and ``M_g = max_{q in g} ||z_q(k_g)||``. For every
-    ``k < k_g`` the triangle inequality bounds
+    As DoSP's search does (:func:`nearfield.solvers.dosp.decreasing_search`),
+    it keeps for every block ``g`` of samples the exact ``z_q`` where it was
+    last evaluated (``k_g``) and ``M_g = max_{q in g} ||z_q(k_g)||``. For every
+    ``k`` the triangle inequality bounds
 
     ``max_{q in g} ||row_mix[k] z_q(k)|| <= mix_norm[k] (M_g + ||T_g(k)||)``,
-    ``T_g(k)_j = sum_{k <= i < k_g} |c_ij| max_{q in g} |S[i, q]|``,
+    ``T_g(k)_j = sum_{i between k and k_g} |c_ij| max_{q in g} |S[i, q]|``,
 
     an upper bound of ``leak(k)``, hence a lower bound ``lb(k)`` of ``s(k)``
     (achievable). Every exactly evaluated block adds its worst sample as a
-    *witness*, whose exact ``leak`` gives an upper bound ``ub(k)`` (below
-    the rows of ``family`` computed so far, from ``leak_floor`` and
+    *witness*, whose exact ``leak`` gives an upper bound ``ub(k)`` (below the
+    rows of ``family`` computed so far, from ``leak_floor`` and
     ``s_power_ceiling``). A ``k`` is settled when ``ub(k)`` cannot beat the
-    best value found or ``lb(k) = ub(k)``; the search evaluates exactly, at the
-    highest unsettled ``k``, the blocks whose bound matters (by decreasing
-    bound, until the rest cannot change ``s(k)``), extends ``family`` when
-    only rows below it are unsettled, and stops when no ``k`` is. The result
-    is therefore the best ``k`` over all ``k = 0..r`` (to the bounds'
-    relative slack of 1e-12), as the evaluation of every ``k`` on every sample
-    would find, while the work is a few blocks at a few ``k``.
+    best value found or ``lb(k) = ub(k)``. While some ``k`` is not, the search
+    evaluates one exactly: the blocks whose bound matters, by decreasing bound,
+    until the rest cannot change ``s(k)``. Which ``k``: the highest unsettled
+    one, going down from ``k = r`` (where the LER usually starts to bind: on
+    the paper's LER a few blocks at one or two ``k``); after a ``k`` found
+    limited by the total power, ``k`` twice as far below (the LER may bind
+    much lower, or not at all, with a loose threshold), and back by bisection
+    towards the last such ``k`` when the LER binds there. The order only
+    changes the work: the result is the best ``k`` over all ``k = 0..r`` (to
+    the bounds' relative slack of 1e-12), as the evaluation of every ``k`` on
+    every sample would find.
     """
     r, n_users = c.shape
     blocks = basis.S_blocks  # (G, r, width)
@@ -407,25 +410,14 @@ def best_common_k(
     block_index = np.arange(n_blocks)
     evaluated_at = np.full(n_blocks, r)
     z_max = np.zeros(n_blocks)
-    amplitudes: list[NDArray[np.complex128] | None] = [None] * n_blocks
+    amplitudes: list[NDArray[np.complex128]] = [
+        np.zeros((n_users, blocks.shape[2]), dtype=np.complex128) for _ in range(n_blocks)
+    ]
     witnesses: list[NDArray[np.complex128]] = []  # z(k) of each witness sample, (r + 1, K)
     leak_low = np.zeros(r + 1)  # exact on the family's rows, a lower bound below them
+    settled = np.zeros(r + 1, dtype=bool)
+    settled[r] = True  # z(r) = 0: s(r) = s_power[r]
     window = _WINDOW
-    family.ensure(r - window)
-    fill_tail(family.filled)
-    best_k, best_s = r, float(family.s_power[r])
-    k_now, evaluations = r, 0
-
-    def add_witness(column: NDArray[np.complex128]) -> None:
-        z = np.zeros((r + 1, n_users), dtype=np.complex128)
-        z[:r] = np.cumsum((c_conj * column[:, None])[::-1], axis=0)[::-1]
-        witnesses.append(z)
-        low = family.filled
-        mixed = np.matmul(family.row_mix[low:], z[low:, :, None])[:, :, 0]
-        np.maximum(leak_low[low:], np.sum(mixed.real**2 + mixed.imag**2, axis=1),
-                   out=leak_low[low:])  # fmt: skip
-        np.maximum(leak_low[:low], family.leak_floor * np.sum(z[:low].real ** 2
-                   + z[:low].imag ** 2, axis=1), out=leak_low[:low])  # fmt: skip
 
     def extend(low: int) -> None:
         old = family.filled
@@ -438,25 +430,37 @@ def best_common_k(
             np.maximum(leak_low[new], np.sum(mixed.real**2 + mixed.imag**2, axis=1),
                        out=leak_low[new])  # fmt: skip
 
+    def add_witness(column: NDArray[np.complex128]) -> None:
+        z = np.zeros((r + 1, n_users), dtype=np.complex128)
+        z[:r] = np.cumsum((c_conj * column[:, None])[::-1], axis=0)[::-1]
+        witnesses.append(z)
+        low = family.filled
+        mixed = np.matmul(family.row_mix[low:], z[low:, :, None])[:, :, 0]
+        np.maximum(leak_low[low:], np.sum(mixed.real**2 + mixed.imag**2, axis=1),
+                   out=leak_low[low:])  # fmt: skip
+        np.maximum(leak_low[:low], family.leak_floor * np.sum(z[:low].real ** 2
+                   + z[:low].imag ** 2, axis=1), out=leak_low[:low])  # fmt: skip
+
+    extend(r - window)
+    best_k, best_s = r, float(family.s_power[r])
+    evaluations, first = 0, True
     with np.errstate(divide="ignore"):
-        while k_now > 0:
+        while True:
             low = family.filled
-            if low < k_now:
-                delta = tail[low:k_now] - tail[evaluated_at, :, block_index].T[None]
-                z_bound = z_max[None, :] + np.sqrt(np.sum(delta**2, axis=1))  # (k, G)
-                bound = family.mix_norm[low:k_now, None] * z_bound  # amplitude bounds
-                s_power = family.s_power[low:k_now]
-                s_low = np.minimum(s_power, t_target / np.max(bound, axis=1) ** 2)
-                s_high = np.minimum(s_power, t_target / leak_low[low:k_now])
-                i = int(np.argmax(s_low))
-                if s_low[i] > best_s:
-                    best_k, best_s = low + i, float(s_low[i])
-                unsettled = np.flatnonzero(
-                    (s_high > best_s * (1.0 + _SEARCH_TOLERANCE))
-                    & (s_low < s_high * (1.0 - _SEARCH_TOLERANCE))
-                )
-            else:
-                unsettled = np.zeros(0, dtype=np.intp)
+            delta = np.abs(tail[low:] - tail[evaluated_at, :, block_index].T[None])
+            bound = family.mix_norm[low:, None] * (
+                z_max[None, :] + np.sqrt(np.sum(delta**2, axis=1))
+            )  # (rows, G): amplitude bounds of every block at every k >= low
+            s_power = family.s_power[low:]
+            s_low = np.minimum(s_power, t_target / np.max(bound, axis=1) ** 2)
+            s_high = np.minimum(s_power, t_target / leak_low[low:])
+            i = int(np.argmax(s_low))
+            if s_low[i] > best_s:
+                best_k, best_s = low + i, float(s_low[i])
+            settled[low:] |= (s_high <= best_s * (1.0 + _SEARCH_TOLERANCE)) | (
+                s_low >= s_high * (1.0 - _SEARCH_TOLERANCE)
+            )
+            unsettled = low + np.flatnonzero(~settled[low:])
             if not unsettled.size:
                 # The family's rows are settled: are those below them?
                 s_high_below = np.minimum(family.s_power_ceiling, t_target / leak_low[:low])
@@ -465,9 +469,15 @@ def best_common_k(
                     break
                 window *= 2
                 extend(int(below[-1]) + 1 - window)
-                k_now = low
                 continue
-            step = low + int(unsettled[-1])
+            if first:  # from the top: where the LER starts to bind, usually
+                step = int(unsettled[-1])
+            else:  # the most promising k: the largest upper bound of s
+                step = int(unsettled[int(np.argmax(s_high[unsettled - low]))])
+                if step < low:
+                    extend(step)
+                    continue
+            first = False
             row = step - low
             full = t_target / family.s_power[step]  # leak up to this: s(step) = s_power[step]
             prune = t_target / best_s  # leak at or above this: s(step) <= best
@@ -475,14 +485,15 @@ def best_common_k(
             for g in np.argsort(-bound[row]).tolist():
                 if bound[row, g] ** 2 <= max(found, full):
                     break
-                rows = slice(step, int(evaluated_at[g]))
-                update = c_conj[rows].T @ blocks[g, rows]  # (K, width)
-                previous = amplitudes[g]
-                amplitudes[g] = update if previous is None else np.add(previous, update)
-                z = amplitudes[g]
-                evaluated_at[g] = step
-                z_max[g] = math.sqrt(float(np.max(np.sum(z.real**2 + z.imag**2, axis=0))))
-                mixed = family.row_mix[step] @ z
+                at = int(evaluated_at[g])
+                if at != step:  # bring the block's amplitudes from k_g to step, exactly
+                    rows = slice(min(step, at), max(step, at))
+                    update = c_conj[rows].T @ blocks[g, rows]  # (K, width)
+                    z = amplitudes[g] + update if step < at else amplitudes[g] - update
+                    amplitudes[g] = z
+                    evaluated_at[g] = step
+                    z_max[g] = math.sqrt(float(np.max(np.sum(z.real**2 + z.imag**2, axis=0))))
+                mixed = family.row_mix[step] @ amplitudes[g]
                 leak = np.sum(mixed.real**2 + mixed.imag**2, axis=0)
                 worst = int(np.argmax(leak))
                 found = max(found, float(leak[worst]))
@@ -494,7 +505,7 @@ def best_common_k(
                 s_step = float(family.s_power[step]) if found <= full else t_target / found
                 if s_step > best_s:
                     best_k, best_s = step, s_step
-            k_now = step
+            settled[step] = True
     return best_k, best_s, evaluations
 
 
