@@ -380,14 +380,15 @@ def best_common_k(
     ``s_power_ceiling``). A ``k`` is settled when ``ub(k)`` cannot beat the
     best value found or ``lb(k) = ub(k)``. While some ``k`` is not, the search
     evaluates one exactly: the blocks whose bound matters, by decreasing bound,
-    until the rest cannot change ``s(k)``. Which ``k``: the highest unsettled
-    one, going down from ``k = r`` (where the LER usually starts to bind: on
-    the paper's LER a few blocks at one or two ``k``); after a ``k`` found
-    limited by the total power, ``k`` twice as far below (the LER may bind
-    much lower, or not at all, with a loose threshold), and back by bisection
-    towards the last such ``k`` when the LER binds there. The order only
-    changes the work: the result is the best ``k`` over all ``k = 0..r`` (to
-    the bounds' relative slack of 1e-12), as the evaluation of every ``k`` on
+    until the rest cannot change ``s(k)``. Which ``k``: first the highest
+    unsettled one (just below the ``k`` the bounds prove feasible from ``k =
+    r``: where the LER starts to bind, usually; on the paper's LER, 2 to 4
+    blocks at one or two ``k`` in all), then the one with the largest
+    ``ub(k)`` (with a loose threshold the best ``k`` can be far below, even
+    0, and ``s`` can grow slowly all the way down: going down one ``k`` at a
+    time evaluated 1,431 blocks there, against 50). The order only changes
+    the work: the result is the best ``k`` over all ``k = 0..r`` (to the
+    bounds' relative slack of 1e-12), as the evaluation of every ``k`` on
     every sample would find.
     """
     r, n_users = c.shape
