@@ -55,7 +55,8 @@ class Settings(BaseSettings):
         "dosp",
         description="comma-separated methods computed on the event loop for a single user: "
         "their compute (~0.3 ms) is shorter than a hop to the thread pool (~0.5 ms on "
-        "loopback); other methods and batches run in the thread pool",
+        "loopback); other methods and batches run in the thread pool; a multi-user method "
+        "named here (e.g. dosp-zf) runs POST /precoder/multiuser on the event loop too",
     )
     heavy_timeout_s: float = Field(
         60.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"

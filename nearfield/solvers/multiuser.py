@@ -29,8 +29,9 @@ B^H H``) is the DoSP amplitude of every user at once. ``1 / trace E`` grows as
 
 The truncation: one ``k`` for all users, the best one over ``k = 0..r``,
 found by :func:`best_common_k` without evaluating every ``k`` on every sample
-(module notes there): about 0.1 ms for 4 users on the paper's LER where the
-exhaustive evaluation takes about 100 ms, and the same ``k``.
+(notes there): for 4 users on the paper's LER, 1 to 4 blocks of 512 samples
+evaluated, the whole solve 100 to 150 times faster than the exhaustive
+evaluation, with the same ``k`` (``python -m bench.multiuser``).
 
 ``dosp-rzf`` (regularised among the users)
 ------------------------------------------
