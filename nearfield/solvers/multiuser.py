@@ -110,7 +110,7 @@ def _users(basis: LerBasis, a_users: NDArray[np.complex128]) -> _Users:
         raise ValueError(f"a_users must have shape (N={basis.n_elements}, K >= 1), got {H.shape}")
     if not np.all(np.isfinite(H)):
         raise ValueError("a_users has non-finite entries")
-    c = (H.T @ basis.B_conj).T  # (B^H H), without conjugating the users' vectors
+    c = basis.B_conj.T @ H  # B^H H, without conjugating B or the users' vectors
     gram = np.conj(H.T) @ H
     return _Users(H=H, c=c, gram=gram, power_mrt=np.real(np.diag(gram)).copy())
 
@@ -412,9 +412,7 @@ def best_common_k(
     block_index = np.arange(n_blocks)
     evaluated_at = np.full(n_blocks, r)
     z_max = np.zeros(n_blocks)
-    amplitudes: list[NDArray[np.complex128]] = [
-        np.zeros((n_users, blocks.shape[2]), dtype=np.complex128) for _ in range(n_blocks)
-    ]
+    amplitudes: list[NDArray[np.complex128] | None] = [None] * n_blocks  # None: z(r) = 0
     witnesses: list[NDArray[np.complex128]] = []  # z(k) of each witness sample, (r + 1, K)
     leak_low = np.zeros(r + 1)  # exact on the family's rows, a lower bound below them
     settled = np.zeros(r + 1, dtype=bool)
@@ -488,14 +486,20 @@ def best_common_k(
                 if bound[row, g] ** 2 <= max(found, full):
                     break
                 at = int(evaluated_at[g])
-                if at != step:  # bring the block's amplitudes from k_g to step, exactly
+                z = amplitudes[g]
+                if z is None or at != step:  # bring the amplitudes from k_g to step, exactly
                     rows = slice(min(step, at), max(step, at))
                     update = c_conj[rows].T @ blocks[g, rows]  # (K, width)
-                    z = amplitudes[g] + update if step < at else amplitudes[g] - update
+                    if z is None:
+                        z = update  # from k_g = r, where z = 0 (step < r)
+                    elif step < at:
+                        z = z + update
+                    else:
+                        z = z - update
                     amplitudes[g] = z
                     evaluated_at[g] = step
                     z_max[g] = math.sqrt(float(np.max(np.sum(z.real**2 + z.imag**2, axis=0))))
-                mixed = family.row_mix[step] @ amplitudes[g]
+                mixed = family.row_mix[step] @ z
                 leak = np.sum(mixed.real**2 + mixed.imag**2, axis=0)
                 worst = int(np.argmax(leak))
                 found = max(found, float(leak[worst]))
@@ -544,11 +548,15 @@ def _solve_dosp_family(
     details: dict[str, float | int | str] = {"k_init": r, "served_users": int(idx.size)}
     if not idx.size:
         return MultiSolution(weights, tuple(served.tolist()), None, 0, details, tuple(warnings))
-    c = users.c[:, idx]
-    family = family_of(gram_perp[np.ix_(idx, idx)], c, users.gram[np.ix_(idx, idx)], options)
+    if idx.size == n_users:  # every user served (the usual case): no copies
+        c, H, gram_perp_s, gram_s = users.c, users.H, gram_perp, users.gram
+    else:
+        c, H = users.c[:, idx], users.H[:, idx]
+        gram_perp_s, gram_s = gram_perp[np.ix_(idx, idx)], users.gram[np.ix_(idx, idx)]
+    family = family_of(gram_perp_s, c, gram_s, options)
     k, s, evaluations = best_common_k(basis, c, family, _target(basis, t_linear))
     s *= 1.0 - _POWER_MARGIN
-    projected = users.H[:, idx] - basis.B[:, :k] @ c[:k]  # P_k H
+    projected = H - basis.B[:, :k] @ c[:k]  # P_k H
     weights[idx] = (projected @ (family.column_mix[k] * math.sqrt(s))).T
     details |= {
         "blocks_evaluated": evaluations,
