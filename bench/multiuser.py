@@ -36,7 +36,7 @@ import numpy as np
 import orjson
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_CONFIG, paper_basis, time_each, user_positions
+from bench._common import PAPER_CONFIG, Timing, paper_basis, time_each, user_positions
 from bench.http_latency import Client, ensure_basis
 from nearfield.basis import LerBasis
 from nearfield.solvers import MultiuserOptions, solve, solve_multiuser
@@ -131,45 +131,85 @@ def close_users(basis: LerBasis) -> None:
         )
 
 
+#: Calls of one kind in a row in :func:`_interleaved` (a kind's own data stays in the caches,
+#: as it does for a server answering one kind; the rounds follow the machine's drift).
+_ROUND = 25
+
+
+def _interleaved(calls: dict[str, tuple], sets: int) -> dict[str, Timing]:
+    """Return the latency of each kind of call, the kinds taking turns by rounds.
+
+    On a shared machine the speed drifts within seconds; taking turns makes the
+    ratios between kinds compare the same moments.
+    """
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    for func, inputs in calls.values():  # warm-up
+        for x in inputs[: min(20, sets)]:
+            func(x)
+    for first in range(0, sets, _ROUND):
+        for name, (func, inputs) in calls.items():
+            for x in inputs[first : first + _ROUND]:
+                start = time.perf_counter()
+                func(x)
+                times[name].append(time.perf_counter() - start)
+    out = {}
+    for name, seconds in times.items():
+        ms = np.asarray(seconds) * 1e3
+        out[name] = Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()),
+                           len(ms))  # fmt: skip
+    return out
+
+
 def compute_times(site: LerSite, basis: LerBasis, sets: int) -> bool:
     """Print the compute-time figures; return whether the targets were met."""
-    one_user = user_positions(site, sets, seed=11)
-    dosp = time_each(
-        lambda u: solve("dosp", basis, steering_vector(basis.elements_wl, u), T_LINEAR),
-        one_user,
-    )
+    served: dict[int, list[int]] = {4: [], 16: []}
+
+    def dosp_zf(k_users: int):
+        def one(users: np.ndarray) -> None:
+            a_users = steering_matrix(basis.elements_wl, users, threads=1, order="F")
+            served[k_users].append(sum(solve_multiuser("dosp-zf", basis, a_users, T_LINEAR).served))
+
+        return one
+
+    def dosp_rzf(users: np.ndarray) -> None:
+        a_users = steering_matrix(basis.elements_wl, users, threads=1, order="F")
+        solve_multiuser("dosp-rzf", basis, a_users, T_LINEAR)
+
+    groups = {k: user_positions(site, sets * k, seed=k).reshape(sets, k, 2) for k in (4, 16)}
+    calls = {
+        "one-user DoSP": (
+            lambda u: solve("dosp", basis, steering_vector(basis.elements_wl, u), T_LINEAR),
+            user_positions(site, sets, seed=11),
+        ),
+        "dosp-zf K = 4": (dosp_zf(4), groups[4]),
+        "dosp-zf K = 16": (dosp_zf(16), groups[16]),
+    }
+    timing = _interleaved(calls, sets)
+    dosp = timing["one-user DoSP"]
     print(f"one-user DoSP (steering vector, search, weights, certificate), n={sets}: {dosp}")
     ok = True
-    served: list[int] = []
-
-    def one(users: np.ndarray) -> None:
-        a_users = steering_matrix(basis.elements_wl, users, threads=1, order="F")
-        served.append(sum(solve_multiuser("dosp-zf", basis, a_users, T_LINEAR).served))
-
     for k_users in (4, 16):
-        groups = user_positions(site, sets * k_users, seed=k_users).reshape(sets, k_users, 2)
-
-        timing = time_each(one, groups)
-        met = timing.median_ms <= TARGET_MS[k_users]
+        t = timing[f"dosp-zf K = {k_users}"]
+        met = t.median_ms <= TARGET_MS[k_users]
         ok = ok and met
         base = time_each(
             lambda u: exhaustive_zf(basis, steering_matrix(basis.elements_wl, u), T_LINEAR),
-            groups[:3], warmup=0,
+            groups[k_users][:3], warmup=0,
         )  # fmt: skip
-        print(f"dosp-zf, K = {k_users}, n={sets}: {timing} (target median <= "
+        print(f"dosp-zf, K = {k_users}, taking turns with it: {t} (target median <= "
               f"{TARGET_MS[k_users]:g} ms: {'met' if met else 'MISSED'}); "
-              f"{timing.median_ms / dosp.median_ms:.1f}x one-user DoSP; the exhaustive "
-              f"baseline {base.median_ms:.0f} ms ({base.median_ms / timing.median_ms:.0f}x); "
-              f"{np.mean(served[-sets:]):.2f} users served on average")  # fmt: skip
-        rzf = time_each(
-            lambda u: solve_multiuser(
-                "dosp-rzf", basis, steering_matrix(basis.elements_wl, u, threads=1, order="F"),
-                T_LINEAR,
-            ),
-            groups[: max(sets // 4, 1)], warmup=2,
-        )  # fmt: skip
-        print(f"dosp-rzf, K = {k_users}, n={rzf.count}: {rzf} (no target; "
-              f"{rzf.median_ms / timing.median_ms:.1f}x dosp-zf)")  # fmt: skip
+              f"{t.median_ms / dosp.median_ms:.1f}x one-user DoSP; the exhaustive "
+              f"baseline {base.median_ms:.0f} ms ({base.median_ms / t.median_ms:.0f}x); "
+              f"{np.mean(served[k_users][-sets:]):.2f} users served on average")  # fmt: skip
+    rzf_sets = max(sets // 4, 1)
+    rzf = _interleaved(
+        {"zf": (dosp_zf(4), groups[4]), "rzf": (dosp_rzf, groups[4]),
+         "zf16": (dosp_zf(16), groups[16]), "rzf16": (dosp_rzf, groups[16])},
+        rzf_sets,
+    )  # fmt: skip
+    for k_users, zf, rz in ((4, "zf", "rzf"), (16, "zf16", "rzf16")):
+        print(f"dosp-rzf, K = {k_users}, taking turns with dosp-zf: {rzf[rz]} (no target; "
+              f"{rzf[rz].median_ms / rzf[zf].median_ms:.1f}x dosp-zf)")  # fmt: skip
     return ok
 
 

@@ -556,8 +556,14 @@ def _solve_dosp_family(
     family = family_of(gram_perp_s, c, gram_s, options)
     k, s, evaluations = best_common_k(basis, c, family, _target(basis, t_linear))
     s *= 1.0 - _POWER_MARGIN
-    projected = H - basis.B[:, :k] @ c[:k]  # P_k H
-    weights[idx] = (projected @ (family.column_mix[k] * math.sqrt(s))).T
+    # Rows w_j^T of sqrt(s) P_k H M = sqrt(s) (H M - B_k (c_k M)), M = column_mix[k],
+    # formed as rows directly (H.T and B_k.T are C-ordered views: no transposed copies).
+    mix = family.column_mix[k] * math.sqrt(s)
+    rows = mix.T @ H.T - (c[:k] @ mix).T @ basis.B[:, :k].T
+    if idx.size == n_users:
+        weights = rows
+    else:
+        weights[idx] = rows
     details |= {
         "blocks_evaluated": evaluations,
         "family_rows": r + 1 - family.filled,
