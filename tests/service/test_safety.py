@@ -4,13 +4,15 @@ Against a live ``python -m service`` serving two LERs (a ULA in wavelengths with
 rectangle; arbitrary element positions in metres with a polygon):
 
 - every endpoint and method (``/precoder`` with each method, ``/precoder/rzf``,
-  ``/precoder/optimal``, ``/precoder/batch``, JSON and binary answers) refuses a
-  threshold above the LER's with 422 ``threshold_too_loose``, and serves the LER's
-  own threshold when none is given;
+  ``/precoder/optimal``, ``/precoder/batch``, ``/precoder/multiuser``, JSON and
+  binary answers) refuses a threshold above the LER's with 422
+  ``threshold_too_loose``, and serves the LER's own threshold when none is given;
 - every ``w`` returned for random users (inside the LER too), thresholds and methods
   meets ``t`` on every LER sample, checked here from first principles:
   ``P(r_q) = |w^H a(r_q)|^2`` with ``nearfield.steering.steering_matrix``, and
-  ``||w|| <= 1``; the reported user power and certified maximum agree with it.
+  ``||w|| <= 1``; the reported user power and certified maximum agree with it; the
+  streams of a multi-user answer keep their summed power ``sum_k |w_k^H a(r_q)|^2``
+  there, with ``sum_k ||w_k||^2 <= 1``.
 
 And, on the certificate itself (``nearfield.solvers.base.finalize``, which every
 solver's result goes through): a solver's ``w`` that would break the limit is never
@@ -69,6 +71,7 @@ USER_BOXES = {"room": (-5.0, 80.0, -40.0, 40.0), "corner": (0.0, 0.6, -0.2, 0.4)
 #: A point inside each LER, in its unit.
 INSIDE = {"room": [40.0, 5.0], "corner": [0.28, 0.08]}
 METHODS = ["dosp", "dosp-exhaustive", "rzf", "optimal"]
+MULTIUSER_METHODS = ["dosp-zf", "dosp-rzf"]
 BINARY = {"Accept": "application/octet-stream"}
 
 
@@ -121,6 +124,9 @@ def _looser_requests(ler_id: str, looser_db: float) -> list[tuple[str, dict[str,
             requests.append(("/precoder/batch", {**batch, "threshold_db": looser_db}, headers))
         for method in ("rzf", "optimal"):
             requests.append((f"/precoder/{method}", {**single, "threshold_db": looser_db}, headers))
+        for method in MULTIUSER_METHODS:
+            multi = {"ler_id": ler_id, "users": [single["user"], INSIDE[ler_id]], "method": method}
+            requests.append(("/precoder/multiuser", {**multi, "threshold_db": looser_db}, headers))
     return requests
 
 
@@ -256,6 +262,52 @@ def test_every_w_of_a_batch_meets_the_threshold(api, sites, ler_matrices, ler_id
     meta, weights = decode_batch_binary(binary.content)
     for user, result, w in zip(users, meta["results"], weights, strict=True):
         assert_meets_threshold(site, A, w, user, asked_db, result)
+
+
+@pytest.mark.parametrize("ler_id", ["room", "corner"])
+@pytest.mark.parametrize("method", MULTIUSER_METHODS)
+def test_every_multiuser_answer_meets_the_summed_threshold(
+    api, sites, ler_matrices, ler_id, method
+):
+    site, A = sites[ler_id], ler_matrices[ler_id]
+    rng = np.random.default_rng(5 + len(ler_id) + len(method))
+    for i in range(6):
+        cases = _random_requests(site, int(rng.integers(3, 7)), seed=100 + i)
+        users = [user for user, _ in cases]  # cases[2] is inside the LER
+        asked_db = float(rng.uniform(site.threshold_db - 60.0, site.threshold_db))
+        body = {"ler_id": ler_id, "users": users, "threshold_db": asked_db, "method": method}
+        answer = api.post("/precoder/multiuser", json=body, headers=BINARY if i % 2 else {})
+        assert answer.status_code == 200, answer.text
+        if i % 2:
+            k, n = (
+                int(answer.headers["x-precoder-users"]),
+                int(answer.headers["x-precoder-elements"]),
+            )
+            W = np.frombuffer(answer.content, dtype="<c16").reshape(k, n)
+            reported = {
+                "threshold_db": float(answer.headers["x-precoder-threshold-db"]),
+                "max_ler_power_db": float(answer.headers["x-precoder-max-ler-power-db"]),
+                "user_power": json.loads(answer.headers["x-precoder-user-power"]),
+            }
+        else:
+            reported = answer.json()
+            W = np.array(
+                [np.asarray(w["re"]) + 1j * np.asarray(w["im"]) for w in reported["weights"]]
+            )
+            assert any("user 2 is inside LER" in note for note in reported["warnings"])
+        assert reported["threshold_db"] == asked_db
+        t = 10.0 ** (asked_db / 10.0)
+        assert W.shape == (len(users), site.n_elements)
+        assert np.all(np.isfinite(W))
+        assert np.sum(np.abs(W) ** 2) <= 1.0 + 1e-12
+        summed = np.sum(np.abs(np.conj(W) @ A) ** 2, axis=0)
+        assert summed.max() <= t * (1.0 + 1e-12), f"{summed.max():.6e} > t = {t:.6e}"
+        certified = 10.0 ** (reported["max_ler_power_db"] / 10.0)
+        assert certified >= summed.max() * (1.0 - 1e-9), "the certificate is below the truth"
+        users_wl = np.asarray(users, dtype=float) * site.wavelengths_per_unit
+        H = steering_matrix(site.array.positions_wl, users_wl)
+        own = np.abs(np.sum(np.conj(W) * H.T, axis=1)) ** 2
+        np.testing.assert_allclose(reported["user_power"], own, rtol=1e-9, atol=1e-15)
 
 
 # --- the certificate: what is returned instead of a w that would fail -------------------
