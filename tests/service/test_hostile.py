@@ -25,6 +25,8 @@ from tests.conftest import PAPER_CONFIG
 from tests.service.test_app import USER, assert_error
 from tests.service.test_cli import run_service
 
+#: A second user for the multi-user endpoint, away from USER and outside the LER.
+OTHER_USER = [10.0, 30.0]
 #: Generous bound for "answered quickly" (a refusal must not wait for 20 MB to arrive).
 QUICKLY_S = 5.0
 TWENTY_MB = 20 * 1024 * 1024
@@ -167,7 +169,9 @@ HOSTILE_BODIES = [
 ]
 
 
-@pytest.mark.parametrize("path", ["/precoder", "/precoder/batch", "/precoder/optimal"])
+@pytest.mark.parametrize(
+    "path", ["/precoder", "/precoder/batch", "/precoder/optimal", "/precoder/multiuser"]
+)
 @pytest.mark.parametrize("raw", HOSTILE_BODIES, ids=lambda raw: repr(raw[:40]))
 def test_hostile_bodies_are_refused_with_422(api, path, raw):
     response = api.post(path, content=raw, headers=JSON)
@@ -197,7 +201,9 @@ def test_duplicate_keys_cannot_smuggle_a_looser_threshold(api):
         "application/octet-stream",
     ],
 )
-@pytest.mark.parametrize("path", ["/precoder", "/precoder/rzf", "/precoder/batch"])
+@pytest.mark.parametrize(
+    "path", ["/precoder", "/precoder/rzf", "/precoder/batch", "/precoder/multiuser"]
+)
 def test_a_body_not_sent_as_json_is_refused_saying_so(server, path, content_type):
     body = '{"ler_id": "box", "user": [30, -10], "users": [[30, -10]]}'
     headers = {"Content-Type": content_type} if content_type else {}
@@ -213,7 +219,8 @@ def test_json_media_types_are_accepted(api, content_type):
 
 
 @pytest.mark.parametrize(
-    "path", ["/precoder", "/precoder/optimal", "/precoder/rzf", "/precoder/batch"]
+    "path",
+    ["/precoder", "/precoder/optimal", "/precoder/rzf", "/precoder/batch", "/precoder/multiuser"],
 )
 def test_an_empty_body_is_refused_on_every_post(api, path):
     assert_error(api.post(path, headers=JSON), 422, "invalid_request")
@@ -356,6 +363,7 @@ def test_a_basis_id_beyond_the_head_limit_is_431(server):
         ("POST", "/precoder/batch"),
         ("POST", "/precoder/optimal"),
         ("POST", "/precoder/rzf"),
+        ("POST", "/precoder/multiuser"),
         ("GET", "/ler/box/basis"),
         ("GET", "/lers"),
         ("GET", "/metrics"),
@@ -364,9 +372,13 @@ def test_a_basis_id_beyond_the_head_limit_is_431(server):
     ],
 )
 def test_unknown_query_parameters_are_refused(api, method, path):
-    body = {"ler_id": "box", "user": USER, "users": [USER]} if method == "POST" else None
-    if body is not None:
-        body.pop("users" if path != "/precoder/batch" else "user")
+    body: dict | None = None
+    if method == "POST":
+        body = {"ler_id": "box", "user": USER}
+        if path == "/precoder/batch":
+            body = {"ler_id": "box", "users": [USER]}
+        elif path == "/precoder/multiuser":
+            body = {"ler_id": "box", "users": [USER, OTHER_USER]}
     response = api.request(method, f"{path}?threshold_db=-100", json=body)
     error = assert_error(response, 422, "invalid_request")["error"]
     assert "'threshold_db'" in error["message"]
@@ -387,6 +399,7 @@ PROTECTED = [
     ("POST", "/precoder/optimal", {"ler_id": "box", "user": USER}),
     ("POST", "/precoder/rzf", {"ler_id": "box", "user": USER}),
     ("POST", "/precoder/batch", {"ler_id": "box", "users": [USER]}),
+    ("POST", "/precoder/multiuser", {"ler_id": "box", "users": [USER, OTHER_USER]}),
     ("GET", "/ler/box/basis", None),
     ("GET", "/lers", None),
     ("GET", "/metrics", None),
