@@ -165,17 +165,9 @@ def _problem(results: list[dict], expected: int) -> str:
 
 
 def _multiuser_problem(data: dict, expected: int) -> str:
-    """Return what is wrong with a multi-user answer ('' if nothing)."""
-    if len(data["weights"]) != expected or len(data["user_power"]) != expected:
-        return f"{len(data['weights'])} streams, expected {expected}"
-    if any(len(w["re"]) != data["elements"] for w in data["weights"]):
-        return "weights of the wrong size"
-    if data["max_ler_power_db"] > data["threshold_db"] + 1e-9:
-        return (
-            f"summed exposure limit exceeded: {data['max_ler_power_db']} dB > "
-            f"{data['threshold_db']} dB"
-        )
-    return ""
+    """Return what is wrong with a multi-user answer ('' if nothing): its streams, as results."""
+    limits = {key: data[key] for key in ("elements", "max_ler_power_db", "threshold_db")}
+    return _problem([{"weights": w, **limits} for w in data["weights"]], expected)
 
 
 @events.quitting.add_listener

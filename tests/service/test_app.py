@@ -421,13 +421,23 @@ lers:
 """
 
 
-def test_coordinates_in_metres_are_converted_with_the_wavelength(tmp_path):
+#: The wavelength of METRE_CONFIG's access point, metres.
+METRE_WAVELENGTH_M = 299792458 / 30e9
+
+
+def metre_scene(tmp_path: Path) -> tuple[Path, LerSite, str]:
+    """Return (config, LER ``box``, store URL holding its basis) of METRE_CONFIG."""
     config = tmp_path / "metres.yaml"
     config.write_text(METRE_CONFIG, encoding="utf-8")
     site = resolve_lers(load_config(config))["box"]
     store_url = str(tmp_path / "store")
     open_store(store_url).put("box", build_basis(site.array.positions_wl, site.points_wl))
-    wavelength_m = 299792458 / 30e9
+    return config, site, store_url
+
+
+def test_coordinates_in_metres_are_converted_with_the_wavelength(tmp_path):
+    config, site, store_url = metre_scene(tmp_path)
+    wavelength_m = METRE_WAVELENGTH_M
     user_m = [0.3, -0.1]
     with client_for(config, store_url) as client:
         body = client.post("/precoder", json={"ler_id": "box", "user": user_m}).json()

@@ -10,11 +10,9 @@ import orjson
 import pytest
 from fastapi.testclient import TestClient
 
-from nearfield.basis import build_basis
 from nearfield.steering import steering_matrix
-from precoder.config import LerSite, load_config, resolve_lers
-from precoder.store import open_store
-from tests.service.test_app import METRE_CONFIG, assert_error, client_for
+from precoder.config import LerSite
+from tests.service.test_app import METRE_WAVELENGTH_M, assert_error, client_for, metre_scene
 
 #: Users of the small scene (wavelengths), outside its LER [40, 60] x [0, 20].
 USERS = [[30.0, -10.0], [10.0, 30.0], [20.0, -25.0]]
@@ -201,15 +199,10 @@ def test_inline_setting_runs_dosp_zf_on_the_event_loop_with_the_same_answer(
 
 
 def test_coordinates_in_metres_are_converted_with_the_wavelength(tmp_path):
-    config = tmp_path / "metres.yaml"
-    config.write_text(METRE_CONFIG, encoding="utf-8")
-    site = resolve_lers(load_config(config))["box"]
-    store_url = str(tmp_path / "store")
-    open_store(store_url).put("box", build_basis(site.array.positions_wl, site.points_wl))
-    wavelength_m = 299792458 / 30e9
+    config, site, store_url = metre_scene(tmp_path)
     users_m = [[0.3, -0.1], [0.1, 0.3]]
     with client_for(config, store_url) as client:
         body = client.post("/precoder/multiuser", json={"ler_id": "box", "users": users_m}).json()
     assert body["served"] == [True, True]
-    check_from_first_principles(site, np.asarray(users_m) / wavelength_m, body, -40.0)
+    check_from_first_principles(site, np.asarray(users_m) / METRE_WAVELENGTH_M, body, -40.0)
     assert min(body["user_power"]) > 0.2
