@@ -151,6 +151,15 @@ class Engine:
         raise BasisNotBuilt(state.message, self._retry_after)
 
     @staticmethod
+    def positions_wl(site: LerSite, positions: Sequence[Sequence[float]]) -> np.ndarray:
+        """Return request positions (in the LER's access-point unit) in wavelengths, (P, 3).
+
+        The one place where request coordinates become the maths' wavelengths
+        (``[x, y]`` is ``[x, y, 0]``).
+        """
+        return users_in_wavelengths(positions, site.wavelengths_per_unit)
+
+    @staticmethod
     def method(implied: str | None, requested: str | None) -> str:
         """Return the method to run, or raise InvalidRequest (422) / MethodNotImplemented (501).
 
@@ -201,7 +210,7 @@ class Engine:
         threshold_db, t_linear = self.threshold(site, threshold_db)
         served = self.served(ler_id)
         self.check_cost(method, served.basis, len(users))
-        users_wl = users_in_wavelengths(users, site.wavelengths_per_unit)
+        users_wl = self.positions_wl(site, users)
         # Solvers work in the basis' internal power unit.
         return _Plan(served, method, threshold_db, t_linear / served.basis.power_scale, users_wl)
 

@@ -15,7 +15,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from nearfield.parallel import default_threads
-from nearfield.solvers import SOLVERS
+from nearfield.solvers import MULTIUSER_SOLVERS, SOLVERS
 from precoder.store import DEFAULT_STORE_URL
 
 
@@ -48,6 +48,9 @@ class Settings(BaseSettings):
         32_768, ge=1024, description="largest request line plus headers accepted, bytes (431 above)"
     )
     max_batch: int = Field(1000, gt=0, description="most users in one POST /precoder/batch")
+    max_users: int = Field(
+        16, ge=2, le=128, description="most users served at once by one POST /precoder/multiuser"
+    )
     heavy_methods: str = Field(
         "optimal",
         description="comma-separated methods run in the heavy-solver process pool, not inline",
@@ -56,7 +59,8 @@ class Settings(BaseSettings):
         "dosp",
         description="comma-separated methods computed on the event loop for a single user: "
         "their compute (~0.3 ms) is shorter than a hop to the thread pool (~0.5 ms on "
-        "loopback); other methods and batches run in the thread pool",
+        "loopback); other methods and batches run in the thread pool; a multi-user method "
+        "named here (e.g. dosp-zf) runs POST /precoder/multiuser on the event loop too",
     )
     heavy_timeout_s: float = Field(
         60.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"
@@ -97,11 +101,12 @@ class Settings(BaseSettings):
     @classmethod
     def _registered(cls, raw: str) -> str:
         """Refuse a method that no solver is registered for (a typo would move solves)."""
-        unknown = sorted(_method_names(raw) - set(SOLVERS))
+        known = set(SOLVERS) | set(MULTIUSER_SOLVERS)
+        unknown = sorted(_method_names(raw) - known)
         if unknown:
             raise ValueError(
                 f"unknown method(s) {', '.join(map(repr, unknown))}; the registered methods are "
-                f"{', '.join(sorted(SOLVERS))}"
+                f"{', '.join(sorted(known))}"
             )
         return raw
 

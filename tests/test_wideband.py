@@ -196,3 +196,24 @@ def test_a_band_is_part_of_the_fingerprint_and_no_band_changes_nothing():
     assert banded.radio.band.nodes >= 3
     fixed = resolve_lers(parse_config(with_band({"bandwidth_hz": 1e9, "frequencies": 7})))
     assert fixed["room"].radio.band.nodes == 7
+
+
+@pytest.mark.parametrize("method", ["dosp-zf", "dosp-rzf"])
+def test_the_summed_power_of_several_streams_is_certified_over_the_whole_band(scenario, method):
+    from nearfield.solvers import solve_multiuser
+
+    elements, points, banded, _, dense = scenario
+    users = [(115.0, -40.0, 0.0), (110.0, 80.0, 2.0)]
+    a_users = banded.steering_matrix(users, order="F")
+    p = solve_multiuser(method, banded, a_users, T)
+    assert all(p.served)
+    n = elements.shape[0]
+    d = np.sqrt(((points[None, :, :] - elements[:, None, :]) ** 2).sum(axis=2))
+    worst = 0.0
+    for ratio in dense:
+        A = np.exp(-2j * np.pi * ratio * d) / math.sqrt(n)
+        summed = (np.abs(np.conj(p.weights) @ A) ** 2).sum(axis=0)  # sum over the streams
+        worst = max(worst, float(summed.max()))
+    assert worst <= p.max_ler_power * (1 + 1e-9)
+    assert p.max_ler_power <= T * (1 + 1e-9)
+    assert min(p.user_power) > 0.2
