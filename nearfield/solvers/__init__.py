@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.parallel import executor
-from nearfield.solvers import dosp, optimal, rzf
+from nearfield.solvers import auto, dosp, optimal, rzf
 from nearfield.solvers.base import (
     BatchSolution,
     BatchSolverFunction,
@@ -33,6 +33,7 @@ SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
         "dosp-exhaustive": dosp.solve_exhaustive,
         "rzf": rzf.solve,
         "optimal": optimal.solve,
+        "auto": auto.solve,
     }
 )
 

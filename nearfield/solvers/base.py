@@ -32,6 +32,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.solvers.bound import power_upper_bound
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding.
@@ -220,9 +221,10 @@ def finalize(
     if factor != 1.0:
         w = w * factor
     user_power = float(abs(np.vdot(w, a_us)) ** 2)
+    best_possible = power_upper_bound(basis, a_us, t_linear) if user_power <= t_linear else None
     return _precoder(
         basis, w, warnings, scale, factor, bound, user_power, t_linear, method,
-        solution.k, solution.details,
+        solution.k, solution.details, best_possible,
     )  # fmt: skip
 
 
@@ -260,11 +262,14 @@ def _precoder(
     method: str,
     k: int | None,
     details: Mapping[str, float | int | str],
+    best_possible: float | None = None,
 ) -> Precoder:
     """Return the :class:`Precoder` of checked weights ``w``, already multiplied by ``factor``.
 
     ``bound`` is the certified power before that factor, ``user_power`` that of
-    the returned ``w``; ``warnings`` gets the scaling and weak-user notes.
+    the returned ``w``; ``warnings`` gets the scaling and weak-user notes
+    (:func:`weak_user_warning`, with ``best_possible`` the upper bound of
+    :func:`nearfield.solvers.bound.power_upper_bound`, computed for weak users only).
     """
     if factor != 1.0:
         scale *= factor
@@ -274,11 +279,7 @@ def _precoder(
             f"the power on every LER sample stays below the threshold"
         )
     if user_power <= t_linear:
-        warnings.append(
-            f"user power {linear_to_db(user_power):.2f} dB does not exceed the threshold "
-            f"{linear_to_db(t_linear):.2f} dB: the user is inside the LER or where its steering "
-            f"vector lies (almost) in the LER's dominant subspace"
-        )
+        warnings.append(weak_user_warning(method, user_power, t_linear, best_possible))
     return Precoder(
         weights=w,
         method=method,
@@ -290,6 +291,68 @@ def _precoder(
         scale=scale,
         details=dict(details),
         warnings=tuple(warnings),
+    )
+
+
+#: Why a method's answer can fall below the threshold where a better precoder would not.
+_METHOD_LIMITS = {
+    "dosp": "DoSP's projection out of the LER's dominant subspace removes (almost) all of the "
+    "user's steering vector here (the user is inside the LER or in its shadow)",
+    "dosp-exhaustive": "DoSP's projection out of the LER's dominant subspace removes (almost) "
+    "all of the user's steering vector here, for every number of basis vectors kept (the user "
+    "is inside the LER or in its shadow)",
+    "rzf": "no regularisation of zero-forcing does better here (the user is inside the LER or "
+    "in its shadow)",
+}
+
+
+def _db_text(value: float) -> str:
+    """Return ``value`` (linear) in dB with two decimals, never "-0.00"."""
+    return f"{round(linear_to_db(value), 2) + 0.0:.2f}"
+
+
+def weak_user_warning(
+    method: str, user_power: float, t_linear: float, best_possible: float | None
+) -> str:
+    """Return the warning of a user whose power does not exceed the threshold.
+
+    It says whose limit that is. ``best_possible`` is an upper bound of the
+    user power of every precoder meeting ``t`` (None if not known): where it
+    does not exceed ``t`` either, no precoder can serve the user; otherwise
+    the method's own limit is named, with the bound, and ``auto`` (the best
+    certified precoder in real time) or ``optimal`` (the exact one) proposed.
+    ``optimal``'s answer is the optimum of the sampled problem itself.
+    """
+    head = (
+        f"user power {_db_text(user_power)} dB does not exceed the threshold "
+        f"{_db_text(t_linear)} dB"
+    )
+    if best_possible is not None and best_possible <= t_linear:
+        return (
+            f"{head}, and no precoder can exceed it here: every precoder meeting the threshold "
+            f"reaches at most {_db_text(best_possible)} dB (a bound from the total "
+            f"exposure the LER's samples allow); the user is inside the LER or in its shadow"
+        )
+    if method == "optimal":
+        return (
+            f"{head} with the exact optimum: no precoder serves this user (it is inside the LER "
+            f"or in its shadow)"
+        )
+    bound = (
+        f"; a precoder meeting the threshold may reach up to {_db_text(best_possible)} dB here "
+        f"(an upper bound)"
+        if best_possible is not None
+        else ""
+    )
+    if method == "auto":
+        return (
+            f"{head} with the best certified precoder found in real time (details.chosen){bound}; "
+            f"method `optimal` gives the exact optimum"
+        )
+    limit = _METHOD_LIMITS.get(method, f"that is {method}'s result")
+    return (
+        f"{head}: {limit}. That is this method's limit, not necessarily the geometry's{bound}: "
+        f"method `auto` gives the best certified precoder in real time, `optimal` the exact one"
     )
 
 
@@ -497,10 +560,14 @@ def _finalize_rows(
             weights = weights.copy()
         weights[over] *= factors[over, None]
     user_power = np.abs(np.vecdot(weights, a_rows)) ** 2
+    # One user at a time, as finalize does: the same bits, so the same warning text.
+    best_possible: list[float | None] = [None] * n_users
+    for u in np.flatnonzero(user_power <= t_linear).tolist():
+        best_possible[u] = power_upper_bound(basis, a_rows[u], t_linear)
     return [
         _precoder(
             basis, w, warnings[u], float(scales[u]), float(factors[u]), float(bounds[u]),
-            float(user_power[u]), t_linear, method, ks[u], details[u],
+            float(user_power[u]), t_linear, method, ks[u], details[u], best_possible[u],
         )
         for u, w in enumerate(weights)
     ]  # fmt: skip

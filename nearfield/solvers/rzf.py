@@ -273,6 +273,16 @@ def _illinois(
 def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Solution:
     """Return the RZF precoder with the largest ``mu`` meeting ``t_linear`` on the samples.
 
+    As :func:`search`, without the last pass's sample powers.
+    """
+    return search(basis, a_us, t_linear)[0]
+
+
+def search(
+    basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float
+) -> tuple[Solution, NDArray[np.float32] | None]:
+    """Return the RZF precoder of :func:`solve` and the sample powers of its final pass.
+
     Parameters
     ----------
     basis : LerBasis
@@ -285,17 +295,21 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
     Returns
     -------
     Solution
-        ``details`` holds ``mu`` (the regularisation, in the units of
+        The precoder; ``details`` holds ``mu`` (the regularisation, in the units of
         ``sigma^2``: the steering vectors have unit norm), ``log10_mu``,
         ``regime`` (``"rzf"``, ``"mrt"`` or ``"zf-infeasible"``),
         ``full_passes`` (evaluations on all ``Q`` samples),
         ``candidate_evaluations`` (exact evaluations on the candidates),
         ``evaluations`` (their sum) and ``candidates``.
+    ndarray, shape (Q,), float32, or None
+        ``P_q / t'`` of the returned weights on every sample (``t'`` the
+        search's target, a little below ``t``), from the final complex64
+        pass; None when there was none (regime ``zf-infeasible``, no basis).
     """
     problem = _RzfProblem(basis, a_us, t_linear)
     sigma2 = problem.sigma2
     if sigma2.size == 0 or sigma2[0] <= 0:
-        return Solution(weights=problem.weights(None), details={"regime": "mrt", "mu": 0.0})
+        return Solution(weights=problem.weights(None), details={"regime": "mrt", "mu": 0.0}), None
     s_min = math.log(_MU_FLOOR * max(float(sigma2[-1]), 1e-300))
     s_max = math.log(_MU_CEIL * float(sigma2[0]))
     s0 = min(max(math.log(float(sigma2[0]) * math.sqrt(t_linear)), s_min), s_max)
@@ -310,14 +324,16 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
 
     regime = "rzf"
     s_best = s0
+    final_powers: NDArray[np.float32] | None = None
     for _ in range(_MAX_ITERATIONS):
         lo, hi = _bracket(problem, points, s_min, s_max)
         if lo is None:
-            regime, s_best = "zf-infeasible", s_min
+            regime, s_best, final_powers = "zf-infeasible", s_min, None
             break
         s_best = lo[0] if hi is None else _illinois(problem, lo, hi)[0]
         # Full check: samples outside the candidates near or above t join them.
-        if problem.add_candidates(problem.full_powers(s_best), above=1.0 - _VERIFY_MARGIN) == 0:
+        final_powers = problem.full_powers(s_best)
+        if problem.add_candidates(final_powers, above=1.0 - _VERIFY_MARGIN) == 0:
             regime = "rzf" if hi is not None else "mrt"
             break
         points = [(s, problem.h(s)) for s, _h in ([lo] if hi is None else [lo, hi])]
@@ -326,7 +342,7 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
     warnings: tuple[str, ...] = ()
     if regime == "zf-infeasible":
         warnings = ("even the smallest regularisation violates the threshold on the LER",)
-    return Solution(
+    solution = Solution(
         weights=weights,
         details={
             "mu": mu,
@@ -339,6 +355,7 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
         },
         warnings=warnings,
     )
+    return solution, final_powers
 
 
-__all__ = ["solve"]
+__all__ = ["search", "solve"]

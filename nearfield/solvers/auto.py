@@ -1,0 +1,517 @@
+"""``auto``: the best certified precoder found within a real-time budget.
+
+What it does, in order, each step only if the budget (``budget_s``, default
+:data:`DEFAULT_BUDGET_S`) is not spent and the answer so far can still be
+improved:
+
+1. DoSP (:mod:`nearfield.solvers.dosp`). Where its user power is within
+   0.1 dB of MRT's ``||a_us||^2`` (an upper bound of every method) it is
+   returned at once: the well-separated users cost DoSP plus a dot product.
+2. RZF (:mod:`nearfield.solvers.rzf`), and the cheap dual upper bound of
+   :mod:`nearfield.solvers.bound`; the better of DoSP and RZF (certified
+   user power) is kept, and returned if it is within 0.1 dB of the bound.
+3. The refinement: problem P2 reduced to the basis (``optimal.py``'s
+   ``maximise Re(c^H x) + beta alpha s.t. |x^H S[:, q]| <= L, ||x||^2 +
+   alpha^2 <= 1``) restricted to a subspace of ``m`` directions of
+   ``(x, alpha)`` that contains the user's ``(c, beta)``, the RZF and DoSP
+   answers and :data:`SUBSPACE_DIRECTIONS` random combinations of the
+   columns ``S[:, q]`` of the samples RZF's beam hits hardest. The optimum
+   is ``x* = (c - S_W mu) / nu`` for its active samples ``W`` (the
+   weighted-RZF form in DESIGN terms), and the directions of nearby samples
+   are nearly the same: that subspace holds a precoder within about 1 dB of
+   the optimum (measured, docs/auto.md) at ``m = 2 + 3 + 20`` instead of
+   ``r = 152`` dimensions. In it, the problem is ``maximise Re(g^H theta)
+   s.t. |a_q^H theta| <= 1 for all M columns, ||theta|| <= 1`` with ``a_q``
+   (``m x M``, one complex64 matrix product) and is solved by a barrier
+   method on a smooth version of it: the M sample limits become one
+   log-sum-exp constraint ``T log sum_q exp((|a_q^H theta|^2 - 1) / T) <=
+   0`` (which implies every limit), with ``log(-h) + log(1 - ||theta||^2)``
+   as barrier and the "temperature" ``T`` lowered with the barrier
+   parameter: about 12-20 Newton steps on ``2m`` real variables, each one
+   pass over the M columns in the subspace plus a Hessian over the few
+   hundred samples that carry weight. Every iterate is strictly feasible,
+   so the deadline can stop it anywhere: the best iterate is taken.
+4. The refined answer is certified like any other
+   (:func:`nearfield.solvers.base.certified_max_power`, scaled onto ``t`` if
+   the complex64 arithmetic left it a hair above) and returned if it beats
+   the better of DoSP and RZF.
+
+``details``: ``chosen`` (``"dosp"``, ``"rzf"`` or ``"refined"``), the
+certified user power of each candidate computed (``dosp_power_db``,
+``rzf_power_db``, ``refined_power_db``), ``upper_bound_db`` and
+``gap_db_bound`` (how far below the best possible user power the answer can
+be, from the bound of step 2, or MRT's power on the fast path),
+``stopped`` (``"near_mrt"``, ``"near_bound"``, ``"converged"``,
+``"deadline"``), ``newton_steps``, ``subspace_dimension`` and
+``elapsed_ms``.
+
+Dead ends measured on the way (docs/auto.md has the figures):
+
+- Clarabel on the subspace problem (cutting planes over working sets of
+  256-1,300 samples): the right answer, 100-600 ms.
+- The dense interior-point method of ``optimal.py`` on the same: 2 ms an
+  iteration at 512 samples (its Python-level work per cone), 13-20
+  iterations, plus 4-6 cutting-plane rounds: 100+ ms.
+- Cutting planes started from RZF's hottest 256-2,048 samples: the
+  subspace optimum moves its beam onto other samples (200-9,000 violated
+  after the first round), so 4-6 rounds were needed whatever the solver.
+- SLSQP (scipy) with those cutting planes: the subspace optimum exactly,
+  0.3-5 s.
+- A plain log barrier over all M samples with a cheap Hessian (a constant
+  for the far samples): 80-100 Newton steps, and unstable.
+- A projected Newton method on the Lagrangian dual in the subspace
+  (multipliers on a growing working set plus a uniform one): stalled 1-3 dB
+  short (the dual is degenerate: more multipliers than primal dimensions).
+- Multiplicative re-weighting of the weighted-RZF form in the subspace, with
+  the best overall scale each time: 0.5-1.5 dB short of the subspace optimum
+  after 16 re-weightings.
+- Growing the subspace one direction at a time with the Lagrangian's
+  residual: 0.02-0.4 dB per direction (a pass over the M columns each),
+  worse per millisecond than random combinations of hot samples.
+- A dual bound from the subspace's multipliers in the full space: no better
+  than MRT (the directions outside the subspace are unpenalised).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nearfield.basis import LerBasis
+from nearfield.solvers import dosp, rzf
+from nearfield.solvers.base import Solution
+from nearfield.solvers.bound import power_upper_bound
+from nearfield.units import linear_to_db
+
+#: Default time budget of one solve, seconds: with the steering vector and the exposure
+#: certificate the compute stays under 20 ms (p99) on the paper's LER (bench.auto_gap).
+DEFAULT_BUDGET_S = 0.014
+#: A candidate within this factor of an upper bound (0.1 dB) is returned at once.
+NEAR_BOUND = 10.0 ** (-0.1 / 10.0)
+#: Samples whose columns seed the subspace: the strongest under RZF's beam.
+HOT_SAMPLES = 256
+#: Random combinations of the hot samples' columns in the subspace.
+SUBSPACE_DIRECTIONS = 20
+#: Seed of those combinations: the same answer for the same request.
+_SEED = 20261215
+#: Start of the barrier: this far inside the sample limits and the norm ball.
+_START_MARGIN = 0.97
+#: Barrier schedule: temperature (in units of the normalised power |a_q^H theta|^2),
+#: its floor, the factors applied per stage, and the relative gap at which it stops.
+_T_START, _T_FLOOR, _T_FACTOR = 0.05, 0.004, 2.5
+_TAU_START_GAP, _TAU_FACTOR, _GAP_TOL = 0.1, 8.0, 1e-3
+#: Newton steps per stage at most, and the decrement (squared) that ends a stage.
+_STEPS_PER_STAGE, _DECREMENT_TOL = 5, 0.1
+_MAX_NEWTON = 60
+#: Samples whose weight enters the Hessian (the rest carry less than e^-30 of it).
+_HESSIAN_SAMPLES = 512
+_WEIGHT_FLOOR = math.exp(-30.0)
+#: Margin of the sample limit below sqrt(t) (relative; 0.004 dB of user power), besides the
+#: residual the certificate adds: the subspace's complex64 amplitudes are accurate to about
+#: 1e-6 of ||a_q|| ||theta||, and ||a_q|| reaches ~100 limits (measured 1e-5 at worst).
+_LIMIT_MARGIN = 5e-4
+_PERP_FLOOR = 1e-14
+
+
+@cache
+def _mixing(hot: int, directions: int) -> NDArray[np.complex128]:
+    """Return the fixed complex Gaussian ``hot x directions`` mixing matrix."""
+    rng = np.random.default_rng(_SEED)
+    shape = (hot, directions)
+    out = rng.standard_normal(shape) + 1j * rng.standard_normal(shape)
+    out.setflags(write=False)
+    return out
+
+
+@dataclass
+class _Candidate:
+    """A candidate answer: its name, ``w``, user power and DoSP's ``k`` and ``h`` rows.
+
+    ``powers`` are its sample powers (relative, any scale) when already known.
+    """
+
+    name: str
+    weights: NDArray[np.complex128]
+    power: float
+    k: int | None = None
+    orthogonal_rows: int = 0
+    powers: NDArray[np.float32] | None = None
+
+
+def _candidate(
+    basis: LerBasis,
+    a_us: NDArray[np.complex128],
+    name: str,
+    weights: NDArray[np.complex128],
+    k: int | None = None,
+    orthogonal_rows: int = 0,
+    powers: NDArray[np.float32] | None = None,
+) -> _Candidate:
+    """Return ``weights`` as a candidate (zero if not finite), with its user power.
+
+    No certificate here: the candidates meet ``t`` by construction (DoSP
+    exactly, RZF and the refinement with a margin), and
+    :func:`nearfield.solvers.base.finalize` certifies the one returned.
+    """
+    w = np.asarray(weights, dtype=np.complex128)
+    if w.shape != (basis.n_elements,) or not np.all(np.isfinite(w)):
+        return _Candidate(name, np.zeros(basis.n_elements, dtype=np.complex128), 0.0, k)
+    norm = float(np.linalg.norm(w))
+    if norm > 1.0:
+        w = w / norm
+    power = float(abs(np.vdot(w, a_us)) ** 2)
+    return _Candidate(name, w, power, k, orthogonal_rows, powers)
+
+
+class _Clock:
+    """The deadline of one solve."""
+
+    def __init__(self, budget_s: float) -> None:
+        self.start = time.perf_counter()
+        self.deadline = self.start + max(float(budget_s), 0.0)
+
+    def expired(self) -> bool:
+        return time.perf_counter() >= self.deadline
+
+    def elapsed_ms(self) -> float:
+        return (time.perf_counter() - self.start) * 1e3
+
+
+@dataclass
+class _Refined:
+    """What the refinement found: ``w``, the Newton steps taken and how it stopped."""
+
+    weights: NDArray[np.complex128] | None
+    newton_steps: int
+    subspace_dimension: int
+    stopped: str
+
+
+def _real_form(P: NDArray[np.complex128], T: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """Return the real ``2m x 2m`` matrix of ``theta -> P theta + T conj(theta)``."""
+    m = P.shape[0]
+    H = np.empty((2 * m, 2 * m))
+    H[:m, :m] = P.real + T.real
+    H[:m, m:] = T.imag - P.imag
+    H[m:, :m] = P.imag + T.imag
+    H[m:, m:] = P.real - T.real
+    return H
+
+
+def _log_sum_exp(power: NDArray[np.float32], temperature: float) -> tuple[float, NDArray]:
+    """Return ``(h, e)``: ``T log sum exp((power - 1) / T)`` and ``exp((power - 1) / T - max)``."""
+    f = (power - 1.0) / temperature
+    top = float(f.max())
+    e = np.exp(f - top)
+    return temperature * (top + math.log(float(e.sum()))), e
+
+
+class _SubspaceProblem:
+    """``maximise Re(g^H theta) s.t. |a_q^H theta| <= 1 (all q), ||theta|| <= 1``.
+
+    ``A`` holds the ``a_q`` as columns (``m x M``, complex64); ``eta =
+    theta^H A`` are the (conjugated) normalised amplitudes.
+    """
+
+    def __init__(self, A: NDArray[np.complex64], g: NDArray[np.complex128]) -> None:
+        self.A = A
+        self.g = g
+        self.m = g.size
+        #: (Newton steps so far, best objective, temperature) at the end of each stage.
+        self.trace: list[tuple[int, float, float]] = []
+
+    def newton_direction(
+        self,
+        theta: NDArray[np.complex128],
+        eta: NDArray[np.complex64],
+        h: float,
+        e: NDArray,
+        tau: float,
+        temperature: float,
+    ) -> tuple[NDArray[np.complex128], float]:
+        """Return the Newton step of the barrier at ``theta`` and its decrement squared."""
+        m, A = self.m, self.A
+        n = float(np.vdot(theta, theta).real) - 1.0
+        p = e / float(e.sum())
+        grad_h = 2.0 * np.dot(A, (p * np.conj(eta)).astype(np.complex64)).astype(np.complex128)
+        grad_n = 2.0 * theta
+        grad = -tau * self.g + grad_h / (-h) + grad_n / (-n)
+        # Hessian of h over the columns that carry weight (renormalised: a covariance).
+        heavy = np.flatnonzero(e > _WEIGHT_FLOOR)
+        if heavy.size > _HESSIAN_SAMPLES:
+            heavy = heavy[
+                np.argpartition(e[heavy], heavy.size - _HESSIAN_SAMPLES)[-_HESSIAN_SAMPLES:]
+            ]
+        As = A[:, heavy].astype(np.complex128)
+        ps = p[heavy].astype(np.float64)
+        ps /= ps.sum()
+        xs = np.conj(eta[heavy]).astype(np.complex128)  # xi_q = a_q^H theta
+        gs = 2.0 * (As @ (ps * xs))
+        # P = As diag(w1) As^H and T = As diag(w2) As^T in one product.
+        w1 = ps * (2.0 + (2.0 / temperature) * (xs.real**2 + xs.imag**2))
+        w2 = ps * (2.0 / temperature) * xs * xs
+        PT = As @ np.concatenate([(As.conj() * w1).T, (As * w2).T], axis=1)
+        P, T = PT[:, :m], PT[:, m:]
+        P -= np.outer(gs, gs.conj()) / (2.0 * temperature)
+        T -= np.outer(gs, gs) / (2.0 * temperature)
+        P /= -h
+        T /= -h
+        P += np.outer(grad_h, grad_h.conj()) / (2.0 * h * h)
+        T += np.outer(grad_h, grad_h) / (2.0 * h * h)
+        P[np.diag_indices(m)] += 2.0 / (-n)
+        P += np.outer(grad_n, grad_n.conj()) / (2.0 * n * n)
+        T += np.outer(grad_n, grad_n) / (2.0 * n * n)
+        g_real = np.concatenate([grad.real, grad.imag])
+        try:
+            d = -np.linalg.solve(_real_form(P, T), g_real)
+        except np.linalg.LinAlgError:
+            d = -g_real
+        return d[:m] + 1j * d[m:], float(-(g_real @ d))
+
+    def _feasible(
+        self,
+        theta: NDArray[np.complex128],
+        eta: NDArray[np.complex64],
+        power: NDArray[np.float32],
+        temperature: float,
+    ) -> tuple[NDArray[np.complex128], NDArray[np.complex64], NDArray[np.float32]]:
+        """Return ``(theta, eta, power)`` scaled down until the smooth limit holds."""
+        h, _ = _log_sum_exp(power, temperature)
+        while h >= 0.0:
+            # Scaling by s multiplies every power by s^2: aim a little inside from the top one.
+            top = float(power.max())
+            s2 = min(max((1.0 - temperature * (0.25 + math.log(power.size))) / top, 0.25), 0.999)
+            theta, eta = theta * math.sqrt(s2), eta * np.float32(math.sqrt(s2))
+            power = power * np.float32(s2)
+            h, _ = _log_sum_exp(power, temperature)
+        return theta, eta, power
+
+    def solve(self, theta: NDArray[np.complex128], clock: _Clock) -> tuple[NDArray, int, str]:
+        """Return ``(best theta, Newton steps, how it stopped)`` from a strictly feasible start.
+
+        Every accepted iterate meets the smooth limit, hence every column's
+        limit (in complex64 arithmetic): the best objective seen is returned.
+        """
+        g, A = self.g, self.A
+        temperature, steps = _T_START, 0
+        eta = np.dot(np.conj(theta).astype(np.complex64), A)
+        theta, eta, power = self._feasible(theta, eta, eta.real**2 + eta.imag**2, temperature)
+        best = theta
+        best_objective = float(np.vdot(g, theta).real)
+        tau = 2.0 / (_TAU_START_GAP * max(best_objective, 1e-300))
+        while True:
+            h, e = _log_sum_exp(power, temperature)
+            objective = float(np.vdot(g, theta).real)
+            for _ in range(_STEPS_PER_STAGE):
+                if clock.expired() or steps >= _MAX_NEWTON:
+                    break
+                steps += 1
+                step_theta, decrement = self.newton_direction(A, theta, eta, h, e, tau, temperature)
+                step_eta = np.dot(np.conj(step_theta).astype(np.complex64), A)
+                n = float(np.vdot(theta, theta).real) - 1.0
+                current = -tau * objective - math.log(-h) - math.log(-n)
+                size, accepted = 1.0, None
+                while size > 1e-10:
+                    theta_new = theta + size * step_theta
+                    n_new = float(np.vdot(theta_new, theta_new).real) - 1.0
+                    if n_new < 0.0:
+                        eta_new = eta + np.complex64(size) * step_eta
+                        power_new = eta_new.real**2 + eta_new.imag**2
+                        h_new, e_new = _log_sum_exp(power_new, temperature)
+                        if h_new < 0.0:
+                            objective_new = float(np.vdot(g, theta_new).real)
+                            value = -tau * objective_new - math.log(-h_new) - math.log(-n_new)
+                            if value <= current - 0.25 * size * decrement:
+                                accepted = (theta_new, eta_new, power_new, h_new, e_new)
+                                break
+                    size *= 0.5
+                if accepted is None:
+                    break
+                theta, eta, power, h, e = accepted
+                objective = float(np.vdot(g, theta).real)
+                if objective > best_objective:
+                    best, best_objective = theta, objective
+                if decrement < _DECREMENT_TOL:
+                    break
+            self.trace.append((steps, best_objective, temperature))
+            if clock.expired():
+                return best, steps, "deadline"
+            if steps >= _MAX_NEWTON:
+                return best, steps, "iteration_limit"
+            if 2.0 / tau <= _GAP_TOL * best_objective and temperature <= _T_FLOOR:
+                return best, steps, "converged"
+            tau *= _TAU_FACTOR
+            temperature = max(temperature / _T_FACTOR, _T_FLOOR)
+            theta, eta, power = self._feasible(theta, eta, power, temperature)
+
+
+def _refine(
+    basis: LerBasis,
+    a_us: NDArray[np.complex128],
+    t_linear: float,
+    start: _Candidate,
+    others: list[_Candidate],
+    clock: _Clock,
+) -> _Refined:
+    """Return the refinement of step 3 (module notes), started from ``start``."""
+    r = basis.rank
+    c = np.conj(np.dot(np.conj(a_us), basis.B))
+    perp = a_us - np.dot(basis.B, c)
+    beta = float(np.linalg.norm(perp))
+    u = perp / beta if beta > _PERP_FLOOR else None
+
+    def reduced(w: NDArray[np.complex128]) -> NDArray[np.complex128]:
+        """Return ``(B^H w, u^H w)``: ``w`` in the reduced coordinates (x, alpha)."""
+        z = np.zeros(r + 1, dtype=np.complex128)
+        z[:r] = np.conj(np.dot(np.conj(w), basis.B))
+        if u is not None:
+            z[r] = np.vdot(u, w)
+        return z
+
+    S64 = rzf._rows_complex64(basis)
+    z_start = reduced(start.weights)
+    power = start.powers
+    if power is None:
+        amp = np.dot(np.conj(z_start[:r]).astype(np.complex64), S64)
+        power = amp.real**2 + amp.imag**2
+    hot_count = min(HOT_SAMPLES, basis.n_samples)
+    hot = np.argpartition(power, power.size - hot_count)[power.size - hot_count :]
+    columns = [np.concatenate([c, [beta]]), z_start, *(reduced(o.weights) for o in others)]
+    mix = basis.S[:, hot] @ _mixing(HOT_SAMPLES, SUBSPACE_DIRECTIONS)[:hot_count]
+    X = np.zeros((r + 1, len(columns) + mix.shape[1] + (u is not None)), dtype=np.complex128)
+    for j, col in enumerate(columns):
+        X[:, j] = col
+    X[:r, len(columns) : len(columns) + mix.shape[1]] = mix
+    if u is not None:
+        X[r, -1] = 1.0
+    Qm, R = np.linalg.qr(X)
+    keep = np.abs(np.diag(R)) > 1e-12 * np.abs(np.diag(R)).max()
+    Qm = Qm[:, keep]
+    m = Qm.shape[1]
+    limit = math.sqrt(t_linear) * (1.0 - _LIMIT_MARGIN) - basis.residual
+    if limit <= 0.0 or clock.expired():
+        return _Refined(None, 0, m, "deadline" if limit > 0.0 else "residual")
+    A = np.dot(np.conj(Qm[:r].T).astype(np.complex64), S64)
+    A *= np.float32(1.0 / limit)
+    problem = _SubspaceProblem(A, np.conj(Qm.T) @ np.concatenate([c, [beta]]))
+    theta = np.conj(Qm.T) @ z_start
+    peak = float(np.abs(np.dot(np.conj(theta).astype(np.complex64), A)).max())
+    norm = float(np.linalg.norm(theta))
+    if not (peak > 0.0 and norm > 0.0):
+        return _Refined(None, 0, m, "degenerate")
+    theta = theta * (_START_MARGIN * min(1.0 / peak, 1.0 / norm))
+    theta, steps, stopped = problem.solve(theta, clock)
+    # Use up the slack the barrier leaves (the smooth limit is a little strict).
+    peak = float(np.abs(np.dot(np.conj(theta).astype(np.complex64), A)).max())
+    norm = float(np.linalg.norm(theta))
+    theta = theta * min(1.0 / peak if peak > 0 else 1.0, 1.0 / norm if norm > 0 else 1.0)
+    z = Qm @ theta
+    w = np.dot(basis.B, z[:r])
+    if u is not None:
+        w = w + z[r] * u
+    return _Refined(w, steps, m, stopped)
+
+
+def solve(
+    basis: LerBasis,
+    a_us: NDArray[np.complex128],
+    t_linear: float,
+    *,
+    budget_s: float = DEFAULT_BUDGET_S,
+) -> Solution:
+    """Return the best certified precoder found within ``budget_s`` (module notes).
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    a_us : ndarray, shape (N,), complex128
+        The user's steering vector (any norm; ``||a_us||^2`` is MRT's power).
+    t_linear : float
+        Threshold ``t`` on ``|w^H a_q|^2``, linear.
+    budget_s : float
+        Time budget of the solve, seconds (the certificate of
+        :func:`nearfield.solvers.base.finalize` comes on top, ~0.2 ms).
+        DoSP is always computed; RZF only if time is left after it; the
+        refinement stops at the deadline with its best iterate. Each step
+        may overrun the deadline by its own duration (the longest, the
+        subspace's matrix product, ~1-3 ms on the paper's LER).
+
+    Returns
+    -------
+    Solution
+        The chosen candidate's weights (``k`` and ``orthogonal_rows`` are
+        DoSP's when DoSP is chosen) and ``details`` as in the module notes.
+    """
+    clock = _Clock(budget_s)
+    first = dosp.solve(basis, a_us, t_linear)
+    mrt = float(np.vdot(a_us, a_us).real)
+    dosp_power = float(abs(np.vdot(first.weights, a_us)) ** 2)
+    details: dict[str, float | int | str] = {"budget_ms": 1e3 * float(budget_s)}
+    if not (mrt > 0.0 and math.isfinite(mrt)) or dosp_power >= NEAR_BOUND * mrt:
+        details.update(
+            chosen="dosp",
+            stopped="near_mrt",
+            dosp_power_db=linear_to_db(dosp_power),
+            upper_bound_db=linear_to_db(mrt),
+            gap_db_bound=_gap_db(mrt, dosp_power),
+            elapsed_ms=clock.elapsed_ms(),
+        )
+        return Solution(
+            weights=first.weights,
+            k=first.k,
+            orthogonal_rows=first.orthogonal_rows,
+            details=details,
+        )
+    candidates = [_candidate(basis, a_us, "dosp", first.weights, first.k, first.orthogonal_rows)]
+    upper = mrt
+    stopped = "deadline"
+    newton_steps, dimension = 0, 0
+    if not clock.expired():
+        second, powers = rzf.search(basis, a_us, t_linear)
+        candidates.append(_candidate(basis, a_us, "rzf", second.weights, powers=powers))
+        upper = min(upper, power_upper_bound(basis, a_us, t_linear))
+        best = max(candidates, key=lambda cand: cand.power)
+        if best.power >= NEAR_BOUND * upper:
+            stopped = "near_bound"
+        elif not clock.expired():
+            others = [cand for cand in candidates if cand is not best and cand.power > 0.0]
+            refined = _refine(basis, a_us, t_linear, best, others, clock)
+            newton_steps, dimension, stopped = (
+                refined.newton_steps,
+                refined.subspace_dimension,
+                refined.stopped,
+            )
+            if refined.weights is not None:
+                candidates.append(_candidate(basis, a_us, "refined", refined.weights))
+    best = max(candidates, key=lambda cand: cand.power)
+    for cand in candidates:
+        details[f"{cand.name}_power_db"] = linear_to_db(cand.power)
+    details.update(
+        chosen=best.name,
+        stopped=stopped,
+        upper_bound_db=linear_to_db(upper),
+        gap_db_bound=_gap_db(upper, best.power),
+        newton_steps=newton_steps,
+        subspace_dimension=dimension,
+        elapsed_ms=clock.elapsed_ms(),
+    )
+    return Solution(
+        weights=best.weights,
+        k=best.k if best.name == "dosp" else None,
+        orthogonal_rows=best.orthogonal_rows,
+        details=details,
+    )
+
+
+def _gap_db(upper: float, power: float) -> float:
+    """Return ``10 log10(upper / power)`` in dB, at least 0 (powers floored at -300 dB)."""
+    return max(linear_to_db(upper) - linear_to_db(power), 0.0)
+
+
+__all__ = ["DEFAULT_BUDGET_S", "solve"]

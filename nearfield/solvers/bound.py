@@ -1,0 +1,122 @@
+"""A cheap upper bound of the user power any certified precoder can reach (the "energy" bound).
+
+Every ``w`` with ``||w|| <= 1`` that meets ``t`` on every LER sample has
+``x = B^H w`` with ``|x^H S[:, q]| <= L = sqrt(t) + rho`` on every constraint
+column ``q`` (``rho``: the basis' tail residual), hence the total exposure
+``sum_q |x^H S[:, q]|^2 = x^H Sigma^2 x <= M L^2`` (``S S^H = Sigma^2``, the
+squared singular values, ``M`` columns). Relaxing the ``M`` per-sample limits
+to that one energy limit leaves
+
+    maximise  Re(c^H x) + beta alpha   s.t.  x^H Sigma^2 x <= M L^2,  ||x||^2 + alpha^2 <= 1
+
+(``c = B^H a_us``, ``beta = ||a_us - B c||``), whose Lagrangian dual, with
+the ratio ``rho_E >= 0`` of the two multipliers and the norm's multiplier
+eliminated in closed form, is
+
+    U(rho_E) = sqrt( [sum_j |c_j|^2 / (1 + rho_E sigma_j^2) + beta^2] [1 + rho_E M L^2] ).
+
+Every ``rho_E`` gives an upper bound of the user amplitude ``|w^H a_us|``
+(weak duality); ``rho_E = 0`` is MRT's ``||a_us||``. :func:`power_upper_bound`
+minimises ``U`` over a log grid of ``rho_E`` and refines around the best
+point: O(r) work per point, about 0.1 ms in all. It is the dual of the
+problem's uniform-multiplier relaxation (the family RZF belongs to), so it is
+tight where the exposure is spread over the LER and loose where a few samples
+bind: on the paper's LER at t = -40 dB it is 1.6-10 dB above the exact optimum
+for users in the LER's shadow (docs/auto.md) and equal to MRT's power for
+users far from it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nearfield.basis import LerBasis
+
+#: Grid of ``rho_E sigma_1^2`` (log10) searched for the least bound, then refined once.
+_GRID_LOG10 = np.linspace(-4.0, 14.0, 73)
+_REFINE_POINTS = 17
+
+
+def _amplitude_bounds(
+    c_power: NDArray[np.float64],
+    sigma2: NDArray[np.float64],
+    beta2: NDArray[np.float64],
+    energy: float,
+    rho: NDArray[np.float64],
+) -> NDArray[np.float64]:
+    """Return ``U(rho_E)`` per user (rows of ``c_power``) and ``rho_E`` (columns of ``rho``)."""
+    weights = 1.0 / (1.0 + rho[:, :, None] * sigma2[None, None, :])  # (U, K, r)
+    inner = np.einsum("ukr,ur->uk", weights, c_power) + beta2[:, None]
+    return np.sqrt(inner * (1.0 + rho * energy))
+
+
+def power_upper_bound(
+    basis: LerBasis,
+    a_us: NDArray[np.complex128],
+    t_linear: float,
+) -> float:
+    """Return an upper bound of ``|w^H a_us|^2`` over every ``w`` meeting ``t_linear``, linear.
+
+    The bound holds for every ``w`` with ``||w|| <= 1`` whose power stays
+    below ``t_linear`` on every LER sample (every method's certified answer,
+    the exact optimum included); it never exceeds MRT's ``||a_us||^2``.
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    a_us : ndarray, shape (N,), complex128
+        The user's steering vector (any norm).
+    t_linear : float
+        Threshold ``t``, linear, > 0.
+    """
+    rows = np.asarray(a_us, dtype=np.complex128).reshape(1, -1)
+    return float(power_upper_bounds(basis, rows, t_linear)[0])
+
+
+def power_upper_bounds(
+    basis: LerBasis, a_rows: NDArray[np.complex128], t_linear: float
+) -> NDArray[np.float64]:
+    """Return :func:`power_upper_bound` of every user, one steering vector per row, linear.
+
+    Parameters
+    ----------
+    a_rows : ndarray, shape (U, N), complex128
+        The users' steering vectors, one per row.
+
+    Other parameters as :func:`power_upper_bound`.
+    """
+    mrt = np.einsum("un,un->u", a_rows.conj(), a_rows).real
+    r = basis.rank
+    out = mrt.copy()
+    usable = np.isfinite(mrt) & (mrt > 0.0)
+    if r == 0 or not np.any(usable):
+        return out
+    rows = a_rows[usable]
+    c = rows @ basis.B_conj  # (U, r): row u is (B^H a_u)^T
+    c_power = c.real**2 + c.imag**2
+    beta2 = np.maximum(mrt[usable] - c_power.sum(axis=1), 0.0)
+    sigma2 = basis.singular_values[:r] ** 2
+    limit = math.sqrt(t_linear) + basis.residual
+    energy = basis.n_samples * limit * limit
+    grid = np.concatenate([[0.0], 10.0**_GRID_LOG10 / float(sigma2[0])])
+    rho = np.broadcast_to(grid, (rows.shape[0], grid.size))
+    bounds = _amplitude_bounds(c_power, sigma2, beta2, energy, rho)
+    best = np.argmin(bounds, axis=1)
+    # Refine between the grid neighbours of each user's best point (geometric steps).
+    low = np.where(best > 1, grid[np.maximum(best - 1, 0)], 0.1 * grid[1])
+    high = grid[np.minimum(best + 1, grid.size - 1)]
+    steps = np.linspace(0.0, 1.0, _REFINE_POINTS)[None, :]
+    fine = low[:, None] * (high / low)[:, None] ** steps
+    refined = _amplitude_bounds(c_power, sigma2, beta2, energy, fine)
+    amplitude = np.minimum(
+        np.minimum(bounds.min(axis=1), refined.min(axis=1)), np.sqrt(mrt[usable])
+    )
+    out[usable] = amplitude * amplitude
+    return out
+
+
+__all__ = ["power_upper_bound", "power_upper_bounds"]
