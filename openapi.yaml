@@ -36,9 +36,15 @@ paths:
 
         `dosp-exhaustive` gives the smallest feasible k over all k (never less
 
-        user power); `rzf` and `optimal` are also accepted here. A threshold above
+        user power); `rzf` and `optimal` are also accepted here, and `auto`: the
 
-        the LER''s configured one is refused (422).'
+        best certified precoder found within the real-time budget (DoSP, RZF and
+
+        a refinement; `details.chosen` says which, `details.gap_db_bound` how far
+
+        below the best possible user power it can be; docs/auto.md). A threshold
+
+        above the LER''s configured one is refused (422).'
       operationId: post_precoder
       requestBody:
         content:
@@ -891,6 +897,7 @@ components:
             - dosp-exhaustive
             - rzf
             - optimal
+            - auto
           - type: 'null'
           title: Method
           description: solver; default `dosp`
@@ -1194,6 +1201,7 @@ components:
             - dosp-exhaustive
             - rzf
             - optimal
+            - auto
           - type: 'null'
           title: Method
           description: solver; default `dosp` (on /precoder/optimal and /precoder/rzf
@@ -1228,13 +1236,14 @@ components:
           - type: integer
           - type: 'null'
           title: K
-          description: DoSP's basis vectors kept (null for other methods)
+          description: DoSP's basis vectors kept (null for other methods, and for
+            `auto` unless it returned DoSP's answer)
         rank:
           anyOf:
           - type: integer
           - type: 'null'
           title: Rank
-          description: basis rank r (null for non-DoSP methods)
+          description: basis rank r (null where `k` is)
         user_power:
           type: number
           title: User Power
@@ -1285,7 +1294,10 @@ components:
             - type: string
           type: object
           title: Details
-          description: solver-specific figures
+          description: 'solver-specific figures; `auto`: `chosen` (`dosp`, `rzf` or
+            `refined`), `gap_db_bound` (dB: how far below the best possible user power
+            the answer can be), `upper_bound_db`, each candidate''s `*_power_db`,
+            `stopped`, `elapsed_ms`'
       type: object
       required:
       - ler_id

@@ -98,8 +98,11 @@ async def post_precoder(body: PrecoderRequest, engine: EngineDep, request: Reque
 
     `user` is in the LER's access-point unit. `method` defaults to `dosp`;
     `dosp-exhaustive` gives the smallest feasible k over all k (never less
-    user power); `rzf` and `optimal` are also accepted here. A threshold above
-    the LER's configured one is refused (422).
+    user power); `rzf` and `optimal` are also accepted here, and `auto`: the
+    best certified precoder found within the real-time budget (DoSP, RZF and
+    a refinement; `details.chosen` says which, `details.gap_db_bound` how far
+    below the best possible user power it can be; docs/auto.md). A threshold
+    above the LER's configured one is refused (422).
     """
     result = await engine.precoder(body.ler_id, body.user, body.threshold_db, body.method)
     return _precoder_response(result, request)

@@ -17,8 +17,8 @@ from pydantic import BaseModel, ConfigDict, Field, Strict, create_model
 
 #: Methods of the API. Each is dispatched through ``nearfield.solvers.SOLVERS``;
 #: one that is not registered (yet) answers 501.
-Method = Literal["dosp", "dosp-exhaustive", "rzf", "optimal"]
-METHODS: tuple[str, ...] = ("dosp", "dosp-exhaustive", "rzf", "optimal")
+Method = Literal["dosp", "dosp-exhaustive", "rzf", "optimal", "auto"]
+METHODS: tuple[str, ...] = ("dosp", "dosp-exhaustive", "rzf", "optimal", "auto")
 
 #: Largest coordinate magnitude accepted, in the AP's unit.
 MAX_ABS_COORDINATE = 1e9
@@ -155,8 +155,11 @@ class PrecoderResponse(BaseModel):
     ler_id: str
     method: str
     weights: Weights = Field(description="N values each (the example is abridged to 3)")
-    k: int | None = Field(description="DoSP's basis vectors kept (null for other methods)")
-    rank: int | None = Field(description="basis rank r (null for non-DoSP methods)")
+    k: int | None = Field(
+        description="DoSP's basis vectors kept (null for other methods, and for `auto` unless it "
+        "returned DoSP's answer)"
+    )
+    rank: int | None = Field(description="basis rank r (null where `k` is)")
     user_power: float = Field(description="|w^H a(r_user)|^2, linear, relative to MRT")
     user_power_db: float = Field(description="user power, dB relative to MRT")
     max_ler_power_db: float = Field(
@@ -176,7 +179,11 @@ class PrecoderResponse(BaseModel):
         description="factor the exposure certificate applied to the solver's w (1: none; "
         "< 1: scaled down to meet the threshold)"
     )
-    details: dict[str, float | int | str] = Field(description="solver-specific figures")
+    details: dict[str, float | int | str] = Field(
+        description="solver-specific figures; `auto`: `chosen` (`dosp`, `rzf` or `refined`), "
+        "`gap_db_bound` (dB: how far below the best possible user power the answer can be), "
+        "`upper_bound_db`, each candidate's `*_power_db`, `stopped`, `elapsed_ms`"
+    )
 
 
 class BatchResponse(BaseModel):

@@ -168,18 +168,22 @@ def _candidate(
     return _Candidate(name, w, power, k, orthogonal_rows, powers)
 
 
+#: The clock deadlines are read from (a module attribute, so that tests can drive it).
+_now = time.perf_counter
+
+
 class _Clock:
     """The deadline of one solve."""
 
     def __init__(self, budget_s: float) -> None:
-        self.start = time.perf_counter()
+        self.start = _now()
         self.deadline = self.start + max(float(budget_s), 0.0)
 
     def expired(self) -> bool:
-        return time.perf_counter() >= self.deadline
+        return _now() >= self.deadline
 
     def elapsed_ms(self) -> float:
-        return (time.perf_counter() - self.start) * 1e3
+        return (_now() - self.start) * 1e3
 
 
 @dataclass
@@ -311,7 +315,7 @@ class _SubspaceProblem:
                 if clock.expired() or steps >= _MAX_NEWTON:
                     break
                 steps += 1
-                step_theta, decrement = self.newton_direction(A, theta, eta, h, e, tau, temperature)
+                step_theta, decrement = self.newton_direction(theta, eta, h, e, tau, temperature)
                 step_eta = np.dot(np.conj(step_theta).astype(np.complex64), A)
                 n = float(np.vdot(theta, theta).real) - 1.0
                 current = -tau * objective - math.log(-h) - math.log(-n)
@@ -460,6 +464,8 @@ def solve(
             dosp_power_db=linear_to_db(dosp_power),
             upper_bound_db=linear_to_db(mrt),
             gap_db_bound=_gap_db(mrt, dosp_power),
+            newton_steps=0,
+            subspace_dimension=0,
             elapsed_ms=clock.elapsed_ms(),
         )
         return Solution(

@@ -68,7 +68,7 @@ lers:
 USER_BOXES = {"room": (-5.0, 80.0, -40.0, 40.0), "corner": (0.0, 0.6, -0.2, 0.4)}
 #: A point inside each LER, in its unit.
 INSIDE = {"room": [40.0, 5.0], "corner": [0.28, 0.08]}
-METHODS = ["dosp", "dosp-exhaustive", "rzf", "optimal"]
+METHODS = ["dosp", "dosp-exhaustive", "rzf", "optimal", "auto"]
 BINARY = {"Accept": "application/octet-stream"}
 
 
