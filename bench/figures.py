@@ -1,16 +1,16 @@
 """The paper's Figs. 2-6 as PNG files, measured on this machine.
 
-Run: ``python -m bench.figures --out docs/figures [--fig 2 3 4 5 6] [--users 40000]``
+Run: ``python -m bench.figures --out docs/figures [--fig 2 3 4 5 6] [--users 36000]``
 
 - Fig. 2: singular values of ``A`` (all N, from the full SVD), with ``sigma_th``.
 - Fig. 3: max LER power against the number ``k`` of basis vectors kept, with
   ``t`` and ``k_opt``.
 - Fig. 4: beam patterns (dB) of DoSP, RZF and the exact optimum around the AP,
   the LER (outline) and the user (dot).
-- Fig. 5: achievable user power (DoSP, batched over users) against the user
-  position, for the paper's 25 m^2 LER and a 4 m^2 one
-  (``[900, 1100] x [-100, 100]`` wavelengths, sampled every 2 wavelengths, same
-  threshold).
+- Fig. 5: achievable user power against the user position for DoSP, RZF and
+  ``auto`` (one column each, batched over users), for the paper's 25 m^2 LER
+  and a 4 m^2 one (``[900, 1100] x [-100, 100]`` wavelengths, sampled every 2
+  wavelengths, same threshold).
 - Fig. 6: max power inside the LER on the lambda/4 grid against ``t`` for the
   three methods, with the ``t`` line.
 
@@ -40,7 +40,7 @@ from nearfield.basis import LerBasis, build_basis
 from nearfield.geometry import Rectangle
 from nearfield.parallel import default_threads
 from nearfield.pattern import max_power_on_grid, power_map
-from nearfield.solvers import SOLVERS, solve, solve_many
+from nearfield.solvers import SOLVERS, prepare, solve, solve_many
 from nearfield.solvers.dosp import max_ler_power_by_k
 from nearfield.steering import steering_matrix, steering_vector
 from precoder.config import LerSite
@@ -53,6 +53,7 @@ METHOD_STYLE = {
     "dosp": ("DoSP", "tab:blue", "o"),
     "rzf": ("RZF", "tab:green", "s"),
     "optimal": ("Optimal (P2)", "tab:orange", "^"),
+    "auto": ("auto", "tab:purple", "D"),
 }
 
 
@@ -167,65 +168,99 @@ def fig4_beam_patterns(site: LerSite, basis: LerBasis, out: Path, step_wl: float
 
 
 def _achievable_power(
-    basis: LerBasis, elements: np.ndarray, xs: np.ndarray, ys: np.ndarray, t: float, label: str
+    basis: LerBasis,
+    elements: np.ndarray,
+    xs: np.ndarray,
+    ys: np.ndarray,
+    t: float,
+    label: str,
+    method: str = "dosp",
 ) -> np.ndarray:
-    """Return DoSP's certified user power on the user grid, shape ``(ny, nx)``, batched."""
+    """Return ``method``'s certified user power on the user grid, shape ``(ny, nx)``.
+
+    Batched through :func:`nearfield.solvers.solve_many` (DoSP vectorised,
+    the others one user at a time on each thread).
+    """
     grid_x, grid_y = np.meshgrid(xs, ys)
     users = np.column_stack([grid_x.ravel(), grid_y.ravel()])
     power = np.empty(users.shape[0])
     chunk = 2048
-    for start in tqdm(range(0, users.shape[0], chunk), desc=f"Fig. 5 {label}", unit="chunk"):
+    chunks = range(0, users.shape[0], chunk)
+    for start in tqdm(chunks, desc=f"Fig. 5 {label} {method}", unit="chunk"):
         a_users = steering_matrix(elements, users[start : start + chunk], order="F")
-        for i, p in enumerate(solve_many("dosp", basis, a_users, t, threads=default_threads())):
+        for i, p in enumerate(solve_many(method, basis, a_users, t, threads=default_threads())):
             power[start + i] = p.user_power
     return power.reshape(ys.size, xs.size)
 
 
+#: Fig. 5's columns: DoSP (the paper's), RZF and auto, where registered.
+FIG5_METHODS = ("dosp", "rzf", "auto")
+
+
 def fig5_achievable_power(site: LerSite, basis: LerBasis, out: Path, n_users: int) -> str:
-    """Fig. 5: achievable user power against the user position, two LER sizes."""
+    """Fig. 5: achievable user power against the user position, two LER sizes, per method.
+
+    One row per LER (the paper's 25 m^2 and a 4 m^2 one), one column per
+    method of :data:`FIG5_METHODS`: DoSP's wedge of lost users between the
+    array and the LER is its projection's, not the geometry's, as the RZF
+    and ``auto`` columns show. ``n_users`` positions in all, on the same
+    grid for every panel.
+    """
     elements = site.array.positions_wl
     t = site.threshold_linear
+    methods = [m for m in FIG5_METHODS if m in SOLVERS]
     # 900 wavelengths from the AP the beams are about twice as narrow as at 2000: sample the
     # small LER at 2 wavelengths (Q = 10201, as the paper's), not 5, or it leaks between samples.
     small_points = SMALL_LER.sample(SMALL_LER_STEP_WL)
     small_basis = build_basis(elements, small_points)
-    side = max(int(np.sqrt(n_users / 2)), 10)
+    prepare(small_basis)
+    prepare(basis)
+    side = max(int(np.sqrt(n_users / (2 * len(methods)))), 10)
     cases = [
         ("25 m²", site.region.shapes[0], basis, (10.0, 3500.0), (-1500.0, 2000.0)),
         ("4 m²", SMALL_LER, small_basis, (10.0, 2000.0), (-1000.0, 1000.0)),
     ]
-    fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.6))
-    start = time.perf_counter()
-    count = 0
+    fig, axes = plt.subplots(
+        2, len(methods), figsize=(5.0 * len(methods) + 1.5, 9.4), squeeze=False
+    )
+    seconds = dict.fromkeys(methods, 0.0)
     image = None
-    for ax, (label, region, ler_basis, (x0, x1), (y0, y1)) in zip(axes, cases, strict=True):
+    for row, (label, region, ler_basis, (x0, x1), (y0, y1)) in enumerate(cases):
         xs, ys = np.linspace(x0, x1, side), np.linspace(y0, y1, side)
-        power = _achievable_power(ler_basis, elements, xs, ys, t, label)
-        count += power.size
-        image = ax.imshow(
-            _db(power),
-            origin="lower",
-            extent=(x0, x1, y0, y1),
-            cmap="viridis",
-            vmin=site.threshold_db,
-            vmax=0,
-            aspect="equal",
-            interpolation="nearest",
-        )
-        _outline(ax, region, edgecolor="black")
-        _array_line(ax, elements)
-        ax.set_title(f"LER of {label}: rank r = {ler_basis.rank}, Q = {ler_basis.n_samples}")
-        ax.set_xlabel("user x (wavelengths)")
-    axes[0].set_ylabel("user y (wavelengths)")
+        for ax, method in zip(axes[row], methods, strict=True):
+            start = time.perf_counter()
+            power = _achievable_power(ler_basis, elements, xs, ys, t, label, method)
+            seconds[method] += time.perf_counter() - start
+            image = ax.imshow(
+                _db(power),
+                origin="lower",
+                extent=(x0, x1, y0, y1),
+                cmap="viridis",
+                vmin=site.threshold_db,
+                vmax=0,
+                aspect="equal",
+                interpolation="nearest",
+            )
+            _outline(ax, region, edgecolor="black")
+            _array_line(ax, elements)
+            ax.set_title(f"{METHOD_STYLE[method][0]}, LER of {label} (r = {ler_basis.rank})")
+            ax.set_xlabel("user x (wavelengths)")
+        axes[row, 0].set_ylabel("user y (wavelengths)")
     assert image is not None
-    fig.colorbar(image, ax=axes.tolist(), label=r"achievable $P_{us}$ with DoSP (dB rel. MRT)")
-    fig.suptitle(f"Fig. 5: achievable user power, t = {site.threshold_db:g} dB")
+    fig.colorbar(
+        image, ax=axes.ravel().tolist(), label=r"achievable $P_{us}$ (dB rel. MRT)", shrink=0.8
+    )
+    fig.suptitle(
+        f"Fig. 5: achievable user power, t = {site.threshold_db:g} dB (below t: dark); "
+        f"LER outlined, AP on the y axis"
+    )
     fig.savefig(out / "fig5_achievable_power.png", dpi=DPI, bbox_inches="tight")
     plt.close(fig)
-    elapsed = time.perf_counter() - start
+    count = 2 * side * side
+    timing = ", ".join(f"{m} {1e3 * seconds[m] / count:.3f}" for m in methods)
     return (
-        f"{count} user positions (two grids of {side} x {side}), batched DoSP incl. steering "
-        f"and certificate: {1e3 * elapsed / count:.3f} ms per user"
+        f"{count} user positions per method (two grids of {side} x {side}), batched, incl. "
+        f"steering and certificate, ms per user: {timing}"
     )
 
 
@@ -279,7 +314,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--fig", type=int, nargs="+", default=[2, 3, 4, 5, 6], choices=[2, 3, 4, 5, 6]
     )
-    parser.add_argument("--users", type=int, default=40_000, help="Fig. 5 user positions in all")
+    parser.add_argument(
+        "--users", type=int, default=36_000, help="Fig. 5 user positions in all (all panels)"
+    )
     parser.add_argument("--map-step", type=float, default=2.5, help="Fig. 4 map step (wavelengths)")
     parser.add_argument(
         "--thresholds",

@@ -49,6 +49,16 @@ def test_figures_draw_pngs(small, tmp_path):
         assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_fig5_draws_dosp_rzf_and_auto(small, tmp_path):
+    site, basis = small
+    summary = figures.fig5_achievable_power(site, basis, tmp_path, n_users=600)
+    assert "dosp" in summary
+    assert "rzf" in summary
+    assert "auto" in summary
+    png = tmp_path / "fig5_achievable_power.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_table1_markdown_has_both_numbers(small):
     site, basis = small
     a_us = steering_vector(site.array.positions_wl, figures.PAPER_USER_WL)

@@ -51,11 +51,12 @@ _MIN_USERS_PER_THREAD = 150
 def prepare(basis: LerBasis) -> None:
     """Build now what the solvers would otherwise build on their first call for ``basis``.
 
-    RZF's complex64 copy of ``S`` (about 20 ms and 12.5 MB on the paper's
-    LER): a server calls this when it loads a basis, so that no request pays
-    for it.
+    RZF's complex64 copy of ``S`` and auto's sample-major one (about 20 ms
+    and 12.5 MB each on the paper's LER): a server calls this when it loads
+    a basis, so that no request pays for it.
     """
     rzf.prepare(basis)
+    auto.prepare(basis)
 
 
 def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Precoder:

@@ -76,10 +76,12 @@ from __future__ import annotations
 
 import math
 import time
+import weakref
 from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
@@ -108,6 +110,12 @@ _TAU_START_GAP, _TAU_FACTOR, _GAP_TOL = 0.1, 8.0, 1e-3
 #: Newton steps per stage at most, and the decrement (squared) that ends a stage.
 _STEPS_PER_STAGE, _DECREMENT_TOL = 5, 0.1
 _MAX_NEWTON = 60
+#: Working set of the barrier at the start: the samples strongest under the start's beam.
+WORKING_SAMPLES = 2048
+#: At each stage's check, samples above this normalised power (3 dB below the limit) join
+#: the working set (at most _JOIN_MAX of them, the strongest), and a check that finds a
+#: sample above _CHECK_LEVEL scales theta down to it.
+_JOIN_LEVEL, _JOIN_MAX, _CHECK_LEVEL = 0.5, 1024, 0.999
 #: Samples whose weight enters the Hessian (the rest carry less than e^-30 of it).
 _HESSIAN_SAMPLES = 512
 _WEIGHT_FLOOR = math.exp(-30.0)
@@ -116,6 +124,31 @@ _WEIGHT_FLOOR = math.exp(-30.0)
 #: 1e-6 of ||a_q|| ||theta||, and ||a_q|| reaches ~100 limits (measured 1e-5 at worst).
 _LIMIT_MARGIN = 5e-4
 _PERP_FLOOR = 1e-14
+
+
+_COLUMNS_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def prepare(basis: LerBasis) -> None:
+    """Build the sample-major complex64 copy of ``S`` auto uses for ``basis`` now."""
+    _columns_complex64(basis)
+
+
+def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
+    """Return ``S^T`` (``M x r``, C-ordered) as complex64, cached per basis.
+
+    The working set's columns are its rows: gathering them reads contiguous
+    memory (the ``r x M`` copy of RZF would be read with a stride of ``M``).
+    12.5 MB on the paper's LER.
+    """
+    cached = _COLUMNS_CACHE.get(basis)
+    if cached is None:
+        cached = np.ascontiguousarray(rzf._rows_complex64(basis).T)
+        cached.setflags(write=False)
+        _COLUMNS_CACHE[basis] = cached
+    return cached
 
 
 @cache
@@ -216,18 +249,54 @@ def _log_sum_exp(power: NDArray[np.float32], temperature: float) -> tuple[float,
 
 
 class _SubspaceProblem:
-    """``maximise Re(g^H theta) s.t. |a_q^H theta| <= 1 (all q), ||theta|| <= 1``.
+    """``maximise Re(g^H theta) s.t. |a_q^H theta| <= 1 for all q, ||theta|| <= 1``.
 
-    ``A`` holds the ``a_q`` as columns (``m x M``, complex64); ``eta =
-    theta^H A`` are the (conjugated) normalised amplitudes.
+    ``a_q = Qm^H (S[:, q], 0) / L`` for the subspace basis ``Qm`` (``(r + 1) x
+    m``, orthonormal). The barrier works on a working set of columns, ``A``
+    (``m x K``, complex64): at first the :data:`WORKING_SAMPLES` strongest
+    under the start's beam. Each stage ends with a pass over all ``M``
+    columns in the full space (``x^H S`` for ``x = Qm theta``, one complex64
+    product): the columns within 3 dB of their limit join the working set,
+    ``theta`` is scaled down if any column is above it, and only such checked
+    iterates are kept as answers. ``eta = theta^H A`` are the (conjugated)
+    normalised amplitudes on the working set.
     """
 
-    def __init__(self, A: NDArray[np.complex64], g: NDArray[np.complex128]) -> None:
-        self.A = A
+    def __init__(
+        self,
+        Qm: NDArray[np.complex128],
+        basis: LerBasis,
+        limit: float,
+        g: NDArray[np.complex128],
+        working: NDArray[np.intp],
+    ) -> None:
+        r = basis.rank
+        self.Qx = np.conj(Qm[:r].T).astype(np.complex64)  # (m, r)
+        self.S64 = rzf._rows_complex64(basis)  # (r, M): the full passes
+        self.S64T = _columns_complex64(basis)  # (M, r): the working set's columns
+        self.inv_limit = np.float32(1.0 / limit)
         self.g = g
         self.m = g.size
+        self.in_working = np.zeros(basis.n_samples, dtype=bool)
+        self.A = np.zeros((self.m, 0), dtype=np.complex64)
+        self.add_columns(working)
         #: (Newton steps so far, best objective, temperature) at the end of each stage.
         self.trace: list[tuple[int, float, float]] = []
+
+    def add_columns(self, columns: NDArray[np.intp]) -> None:
+        """Add ``columns`` (sample indices, not yet in the working set) to the working set."""
+        block = np.dot(self.S64T[columns], self.Qx.T)  # (K, m): row k is a_k^T
+        block *= self.inv_limit
+        self.A = np.concatenate([self.A, block.T], axis=1)
+        self.columns = np.concatenate([getattr(self, "columns", np.zeros(0, np.intp)), columns])
+        self.in_working[columns] = True
+
+    def all_powers(self, theta: NDArray[np.complex128]) -> NDArray[np.float32]:
+        """Return ``|a_q^H theta|^2`` for every column (one pass in the full space)."""
+        x_conj = np.dot(np.conj(theta).astype(np.complex64), self.Qx)
+        amp = np.dot(x_conj, self.S64)
+        amp *= self.inv_limit
+        return amp.real**2 + amp.imag**2
 
     def newton_direction(
         self,
@@ -248,9 +317,8 @@ class _SubspaceProblem:
         # Hessian of h over the columns that carry weight (renormalised: a covariance).
         heavy = np.flatnonzero(e > _WEIGHT_FLOOR)
         if heavy.size > _HESSIAN_SAMPLES:
-            heavy = heavy[
-                np.argpartition(e[heavy], heavy.size - _HESSIAN_SAMPLES)[-_HESSIAN_SAMPLES:]
-            ]
+            cut = heavy.size - _HESSIAN_SAMPLES
+            heavy = heavy[np.argpartition(e[heavy], cut)[cut:]]
         As = A[:, heavy].astype(np.complex128)
         ps = p[heavy].astype(np.float64)
         ps /= ps.sum()
@@ -272,10 +340,33 @@ class _SubspaceProblem:
         T += np.outer(grad_n, grad_n) / (2.0 * n * n)
         g_real = np.concatenate([grad.real, grad.imag])
         try:
-            d = -np.linalg.solve(_real_form(P, T), g_real)
-        except np.linalg.LinAlgError:
+            d = -scipy.linalg.solve(_real_form(P, T), g_real, assume_a="pos", check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
             d = -g_real
         return d[:m] + 1j * d[m:], float(-(g_real @ d))
+
+    def _checked(
+        self, theta: NDArray[np.complex128], temperature: float
+    ) -> tuple[NDArray[np.complex128], NDArray[np.complex64], NDArray[np.float32]]:
+        """Return ``theta`` checked on every column, and its working-set ``eta`` and power.
+
+        Columns within 3 dB of their limit join the working set; ``theta`` is
+        then scaled down until every column meets its limit and the working
+        set meets the smooth one.
+        """
+        power_all = self.all_powers(theta)
+        join = np.flatnonzero((power_all > _JOIN_LEVEL) & ~self.in_working)
+        if join.size > _JOIN_MAX:
+            cut = join.size - _JOIN_MAX
+            join = join[np.argpartition(power_all[join], cut)[cut:]]
+        if join.size:
+            self.add_columns(join)
+        top = float(power_all.max())
+        if top >= _CHECK_LEVEL:
+            theta = theta * math.sqrt(_CHECK_LEVEL / top)
+        eta = np.dot(np.conj(theta).astype(np.complex64), self.A)
+        power = eta.real**2 + eta.imag**2
+        return self._feasible(theta, eta, power, temperature)
 
     def _feasible(
         self,
@@ -296,19 +387,21 @@ class _SubspaceProblem:
         return theta, eta, power
 
     def solve(self, theta: NDArray[np.complex128], clock: _Clock) -> tuple[NDArray, int, str]:
-        """Return ``(best theta, Newton steps, how it stopped)`` from a strictly feasible start.
+        """Return ``(best checked theta, Newton steps, how it stopped)``.
 
-        Every accepted iterate meets the smooth limit, hence every column's
-        limit (in complex64 arithmetic): the best objective seen is returned.
+        ``theta`` is a start inside the norm ball and every column's limit (the
+        start candidate scaled down). Every other iterate returned or kept has
+        been checked on every column (:meth:`_checked`).
         """
-        g, A = self.g, self.A
+        g = self.g
         temperature, steps = _T_START, 0
-        eta = np.dot(np.conj(theta).astype(np.complex64), A)
+        eta = np.dot(np.conj(theta).astype(np.complex64), self.A)
         theta, eta, power = self._feasible(theta, eta, eta.real**2 + eta.imag**2, temperature)
         best = theta
         best_objective = float(np.vdot(g, theta).real)
         tau = 2.0 / (_TAU_START_GAP * max(best_objective, 1e-300))
-        while True:
+        stopped = None
+        while stopped is None:
             h, e = _log_sum_exp(power, temperature)
             objective = float(np.vdot(g, theta).real)
             for _ in range(_STEPS_PER_STAGE):
@@ -316,7 +409,7 @@ class _SubspaceProblem:
                     break
                 steps += 1
                 step_theta, decrement = self.newton_direction(theta, eta, h, e, tau, temperature)
-                step_eta = np.dot(np.conj(step_theta).astype(np.complex64), A)
+                step_eta = np.dot(np.conj(step_theta).astype(np.complex64), self.A)
                 n = float(np.vdot(theta, theta).real) - 1.0
                 current = -tau * objective - math.log(-h) - math.log(-n)
                 size, accepted = 1.0, None
@@ -338,20 +431,23 @@ class _SubspaceProblem:
                     break
                 theta, eta, power, h, e = accepted
                 objective = float(np.vdot(g, theta).real)
-                if objective > best_objective:
-                    best, best_objective = theta, objective
                 if decrement < _DECREMENT_TOL:
                     break
-            self.trace.append((steps, best_objective, temperature))
             if clock.expired():
-                return best, steps, "deadline"
-            if steps >= _MAX_NEWTON:
-                return best, steps, "iteration_limit"
-            if 2.0 / tau <= _GAP_TOL * best_objective and temperature <= _T_FLOOR:
-                return best, steps, "converged"
-            tau *= _TAU_FACTOR
-            temperature = max(temperature / _T_FACTOR, _T_FLOOR)
-            theta, eta, power = self._feasible(theta, eta, power, temperature)
+                stopped = "deadline"
+            elif steps >= _MAX_NEWTON:
+                stopped = "iteration_limit"
+            elif 2.0 / tau <= _GAP_TOL * best_objective and temperature <= _T_FLOOR:
+                stopped = "converged"
+            else:
+                tau *= _TAU_FACTOR
+                temperature = max(temperature / _T_FACTOR, _T_FLOOR)
+            theta, eta, power = self._checked(theta, temperature)
+            objective = float(np.vdot(g, theta).real)
+            if objective > best_objective:
+                best, best_objective = theta, objective
+            self.trace.append((steps, best_objective, temperature))
+        return best, steps, stopped
 
 
 def _refine(
@@ -383,7 +479,7 @@ def _refine(
     if power is None:
         amp = np.dot(np.conj(z_start[:r]).astype(np.complex64), S64)
         power = amp.real**2 + amp.imag**2
-    hot_count = min(HOT_SAMPLES, basis.n_samples)
+    hot_count = min(HOT_SAMPLES, power.size)
     hot = np.argpartition(power, power.size - hot_count)[power.size - hot_count :]
     columns = [np.concatenate([c, [beta]]), z_start, *(reduced(o.weights) for o in others)]
     mix = basis.S[:, hot] @ _mixing(HOT_SAMPLES, SUBSPACE_DIRECTIONS)[:hot_count]
@@ -400,18 +496,18 @@ def _refine(
     limit = math.sqrt(t_linear) * (1.0 - _LIMIT_MARGIN) - basis.residual
     if limit <= 0.0 or clock.expired():
         return _Refined(None, 0, m, "deadline" if limit > 0.0 else "residual")
-    A = np.dot(np.conj(Qm[:r].T).astype(np.complex64), S64)
-    A *= np.float32(1.0 / limit)
-    problem = _SubspaceProblem(A, np.conj(Qm.T) @ np.concatenate([c, [beta]]))
+    working_count = min(WORKING_SAMPLES, power.size)
+    working = np.argpartition(power, power.size - working_count)[power.size - working_count :]
+    g = np.conj(Qm.T) @ np.concatenate([c, [beta]])
+    problem = _SubspaceProblem(Qm, basis, limit, g, working)
     theta = np.conj(Qm.T) @ z_start
-    peak = float(np.abs(np.dot(np.conj(theta).astype(np.complex64), A)).max())
     norm = float(np.linalg.norm(theta))
-    if not (peak > 0.0 and norm > 0.0):
+    if not norm > 0.0 or not float(np.vdot(g, theta).real) > 0.0:
         return _Refined(None, 0, m, "degenerate")
-    theta = theta * (_START_MARGIN * min(1.0 / peak, 1.0 / norm))
+    theta = theta * (_START_MARGIN / max(norm, 1.0))
     theta, steps, stopped = problem.solve(theta, clock)
     # Use up the slack the barrier leaves (the smooth limit is a little strict).
-    peak = float(np.abs(np.dot(np.conj(theta).astype(np.complex64), A)).max())
+    peak = math.sqrt(float(problem.all_powers(theta).max()))
     norm = float(np.linalg.norm(theta))
     theta = theta * min(1.0 / peak if peak > 0 else 1.0, 1.0 / norm if norm > 0 else 1.0)
     z = Qm @ theta
