@@ -195,6 +195,8 @@ def _achievable_power(
 
 #: Fig. 5's columns: DoSP (the paper's), RZF and auto, where registered.
 FIG5_METHODS = ("dosp", "rzf", "auto")
+#: Fig. 5's colour scale reaches this far below t, so that DoSP's cliff shows.
+FIG5_DEPTH_DB = 50.0
 
 
 def fig5_achievable_power(site: LerSite, basis: LerBasis, out: Path, n_users: int) -> str:
@@ -236,23 +238,30 @@ def fig5_achievable_power(site: LerSite, basis: LerBasis, out: Path, n_users: in
                 origin="lower",
                 extent=(x0, x1, y0, y1),
                 cmap="viridis",
-                vmin=site.threshold_db,
+                vmin=site.threshold_db - FIG5_DEPTH_DB,
                 vmax=0,
                 aspect="equal",
                 interpolation="nearest",
             )
+            # Where the user power does not exceed t (the methods' warnings say so).
+            ax.contour(
+                xs, ys, _db(power), levels=[site.threshold_db], colors="white",
+                linewidths=0.8, linestyles="--",
+            )  # fmt: skip
             _outline(ax, region, edgecolor="black")
             _array_line(ax, elements)
             ax.set_title(f"{METHOD_STYLE[method][0]}, LER of {label} (r = {ler_basis.rank})")
             ax.set_xlabel("user x (wavelengths)")
         axes[row, 0].set_ylabel("user y (wavelengths)")
     assert image is not None
-    fig.colorbar(
+    bar = fig.colorbar(
         image, ax=axes.ravel().tolist(), label=r"achievable $P_{us}$ (dB rel. MRT)", shrink=0.8
     )
+    bar.ax.axhline(site.threshold_db, color="white", lw=1.5, ls="--")
     fig.suptitle(
-        f"Fig. 5: achievable user power, t = {site.threshold_db:g} dB (below t: dark); "
-        f"LER outlined, AP on the y axis"
+        f"Fig. 5: achievable user power, t = {site.threshold_db:g} dB (white dashes: "
+        f"$P_{{us}}$ = t; darkest: {FIG5_DEPTH_DB:g} dB below t or less); LER outlined, AP on "
+        f"the y axis"
     )
     fig.savefig(out / "fig5_achievable_power.png", dpi=DPI, bbox_inches="tight")
     plt.close(fig)

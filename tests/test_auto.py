@@ -153,13 +153,13 @@ def test_a_tiny_budget_still_returns_a_certified_answer(shadow_scene, budget_s):
     for user in [(50.0, 6.0), (45.0, 7.0), (100.0, 6.0)]:
         a_us = steering_vector(elements, user)
         p = certified_auto(basis, a_us, t, budget_s=budget_s)
-        dosp_p = solve("dosp", basis, a_us, t)
+        floor = max(solve(m, basis, a_us, t).user_power for m in ("dosp", "rzf"))
         assert direct_max_power(p.weights, A) <= t * (1 + 1e-9)
-        assert p.user_power >= dosp_p.user_power * (1 - 1e-9)  # DoSP is always computed
+        assert p.user_power >= floor * (1 - 1e-9)  # DoSP and RZF are computed whatever the budget
         if budget_s == 0.0:
-            assert p.details["chosen"] == "dosp"
-            assert p.details["stopped"] in ("near_mrt", "deadline")
-            assert "rzf_power_db" not in p.details
+            assert p.details["chosen"] in ("dosp", "rzf")
+            assert p.details["stopped"] in ("near_mrt", "near_bound", "deadline")
+            assert p.details["newton_steps"] == 0
 
 
 def test_the_deadline_stops_the_refinement(shadow_scene, monkeypatch):

@@ -7,9 +7,10 @@ improved:
 1. DoSP (:mod:`nearfield.solvers.dosp`). Where its user power is within
    0.1 dB of MRT's ``||a_us||^2`` (an upper bound of every method) it is
    returned at once: the well-separated users cost DoSP plus a dot product.
-2. RZF (:mod:`nearfield.solvers.rzf`), and the cheap dual upper bound of
-   :mod:`nearfield.solvers.bound`; the better of DoSP and RZF (certified
-   user power) is kept, and returned if it is within 0.1 dB of the bound.
+2. RZF (:mod:`nearfield.solvers.rzf`), whatever the budget (DoSP and RZF
+   are the floor), and the cheap dual upper bound of
+   :mod:`nearfield.solvers.bound`; the better of DoSP and RZF is kept, and
+   returned if it is within 0.1 dB of the bound.
 3. The refinement: problem P2 reduced to the basis (``optimal.py``'s
    ``maximise Re(c^H x) + beta alpha s.t. |x^H S[:, q]| <= L, ||x||^2 +
    alpha^2 <= 1``) restricted to a subspace of ``m`` directions of
@@ -537,10 +538,14 @@ def solve(
     budget_s : float
         Time budget of the solve, seconds (the certificate of
         :func:`nearfield.solvers.base.finalize` comes on top, ~0.2 ms).
-        DoSP is always computed; RZF only if time is left after it; the
-        refinement stops at the deadline with its best iterate. Each step
-        may overrun the deadline by its own duration (the longest, the
-        subspace's matrix product, ~1-3 ms on the paper's LER).
+        DoSP and (unless DoSP is within 0.1 dB of MRT) RZF are always
+        computed, whatever the budget: they are the floor. The refinement
+        starts only if time is left and stops at the deadline with its best
+        checked iterate; each of its steps may overrun the deadline by its
+        own duration (the longest, building the working set, ~1-3 ms on the
+        paper's LER). Where the deadline cuts the refinement, the answer
+        depends on how fast the machine ran (``details.stopped`` is then
+        ``"deadline"``).
 
     Returns
     -------
@@ -570,27 +575,29 @@ def solve(
             orthogonal_rows=first.orthogonal_rows,
             details=details,
         )
-    candidates = [_candidate(basis, a_us, "dosp", first.weights, first.k, first.orthogonal_rows)]
-    upper = mrt
-    stopped = "deadline"
+    # DoSP and RZF are the floor, whatever the budget: the deadline bounds the refinement.
+    second, powers = rzf.search(basis, a_us, t_linear)
+    candidates = [
+        _candidate(basis, a_us, "dosp", first.weights, first.k, first.orthogonal_rows),
+        _candidate(basis, a_us, "rzf", second.weights, powers=powers),
+    ]
+    upper = min(mrt, power_upper_bound(basis, a_us, t_linear))
+    best = max(candidates, key=lambda cand: cand.power)
     newton_steps, dimension = 0, 0
-    if not clock.expired():
-        second, powers = rzf.search(basis, a_us, t_linear)
-        candidates.append(_candidate(basis, a_us, "rzf", second.weights, powers=powers))
-        upper = min(upper, power_upper_bound(basis, a_us, t_linear))
-        best = max(candidates, key=lambda cand: cand.power)
-        if best.power >= NEAR_BOUND * upper:
-            stopped = "near_bound"
-        elif not clock.expired():
-            others = [cand for cand in candidates if cand is not best and cand.power > 0.0]
-            refined = _refine(basis, a_us, t_linear, best, others, clock)
-            newton_steps, dimension, stopped = (
-                refined.newton_steps,
-                refined.subspace_dimension,
-                refined.stopped,
-            )
-            if refined.weights is not None:
-                candidates.append(_candidate(basis, a_us, "refined", refined.weights))
+    if best.power >= NEAR_BOUND * upper:
+        stopped = "near_bound"
+    elif clock.expired():
+        stopped = "deadline"
+    else:
+        others = [cand for cand in candidates if cand is not best and cand.power > 0.0]
+        refined = _refine(basis, a_us, t_linear, best, others, clock)
+        newton_steps, dimension, stopped = (
+            refined.newton_steps,
+            refined.subspace_dimension,
+            refined.stopped,
+        )
+        if refined.weights is not None:
+            candidates.append(_candidate(basis, a_us, "refined", refined.weights))
     best = max(candidates, key=lambda cand: cand.power)
     for cand in candidates:
         details[f"{cand.name}_power_db"] = linear_to_db(cand.power)
