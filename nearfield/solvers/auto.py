@@ -1,8 +1,6 @@
-"""``auto``: the best certified precoder found within a real-time budget.
+"""``auto``: the best certified precoder found within a real-time budget (docs/auto.md).
 
-What it does, in order, each step only if the budget (``budget_s``, default
-:data:`DEFAULT_BUDGET_S`) is not spent and the answer so far can still be
-improved:
+What it does, in order:
 
 1. DoSP (:mod:`nearfield.solvers.dosp`). Where its user power is within
    0.1 dB of MRT's ``||a_us||^2`` (an upper bound of every method) it is
@@ -11,66 +9,52 @@ improved:
    are the floor), and the cheap dual upper bound of
    :mod:`nearfield.solvers.bound`; the better of DoSP and RZF is kept, and
    returned if it is within 0.1 dB of the bound.
-3. The refinement: problem P2 reduced to the basis (``optimal.py``'s
-   ``maximise Re(c^H x) + beta alpha s.t. |x^H S[:, q]| <= L, ||x||^2 +
-   alpha^2 <= 1``) restricted to a subspace of ``m`` directions of
-   ``(x, alpha)`` that contains the user's ``(c, beta)``, the RZF and DoSP
-   answers and :data:`SUBSPACE_DIRECTIONS` random combinations of the
-   columns ``S[:, q]`` of the samples RZF's beam hits hardest. The optimum
-   is ``x* = (c - S_W mu) / nu`` for its active samples ``W`` (the
-   weighted-RZF form in DESIGN terms), and the directions of nearby samples
-   are nearly the same: that subspace holds a precoder within about 1 dB of
-   the optimum (measured, docs/auto.md) at ``m = 2 + 3 + 20`` instead of
-   ``r = 152`` dimensions. In it, the problem is ``maximise Re(g^H theta)
-   s.t. |a_q^H theta| <= 1 for all M columns, ||theta|| <= 1`` with ``a_q``
-   (``m x M``, one complex64 matrix product) and is solved by a barrier
-   method on a smooth version of it: the M sample limits become one
-   log-sum-exp constraint ``T log sum_q exp((|a_q^H theta|^2 - 1) / T) <=
-   0`` (which implies every limit), with ``log(-h) + log(1 - ||theta||^2)``
-   as barrier and the "temperature" ``T`` lowered with the barrier
-   parameter: about 12-20 Newton steps on ``2m`` real variables, each one
-   pass over the M columns in the subspace plus a Hessian over the few
-   hundred samples that carry weight. Every iterate is strictly feasible,
-   so the deadline can stop it anywhere: the best iterate is taken.
-4. The refined answer is certified like any other
-   (:func:`nearfield.solvers.base.certified_max_power`, scaled onto ``t`` if
-   the complex64 arithmetic left it a hair above) and returned if it beats
-   the better of DoSP and RZF.
+3. The refinement, until the deadline: problem P2 reduced to the basis
+   (``optimal.py``'s ``maximise Re(c^H x) + beta alpha s.t. |x^H S[:, q]|
+   <= L, ||x||^2 + alpha^2 <= 1``) restricted to a subspace of ``m``
+   directions of ``(x, alpha)``: the user's ``(c, beta)``, the RZF and DoSP
+   answers, ``alpha``'s axis and :data:`SUBSPACE_DIRECTIONS` random
+   combinations of the columns ``S[:, q]`` of the :data:`HOT_SAMPLES`
+   samples RZF's beam hits hardest. The optimum is ``x* = (c - S_W mu) /
+   nu`` for its active samples ``W`` (the weighted-RZF form of the
+   optimum), and the columns of nearby samples are nearly parallel: the
+   subspace holds a precoder 0.2-1.5 dB below the optimum, at ``m ~ 25``
+   instead of ``r = 152`` dimensions. There the problem is ``maximise
+   Re(g^H theta) s.t. |a_q^H theta| <= 1 for all M samples, ||theta|| <=
+   1``, solved by a barrier method on a smooth version of it: the sample
+   limits become one log-sum-exp constraint ``h = T log sum_q exp((|a_q^H
+   theta|^2 - 1) / T) <= 0`` (which implies each of them), with ``-log(-h)
+   - log(1 - ||theta||^2)`` as barrier and the "temperature" ``T`` lowered
+   with the barrier parameter; Newton steps on the ``2m`` real variables.
+   It works on a working set of samples (:data:`WORKING_SAMPLES` at first,
+   the strongest under the start's beam) and ends each stage with a check
+   over all ``M`` samples (:class:`_SubspaceProblem`); the deadline can
+   stop it anywhere, and the best checked iterate is taken.
+4. The refined ``w = B x + alpha u`` is returned if it beats the better of
+   DoSP and RZF; :func:`nearfield.solvers.base.finalize` certifies it like
+   any other (the complex64 subspace arithmetic aims 5e-4 below the limit,
+   so the certificate does not have to scale it).
 
-``details``: ``chosen`` (``"dosp"``, ``"rzf"`` or ``"refined"``), the
-certified user power of each candidate computed (``dosp_power_db``,
-``rzf_power_db``, ``refined_power_db``), ``upper_bound_db`` and
-``gap_db_bound`` (how far below the best possible user power the answer can
-be, from the bound of step 2, or MRT's power on the fast path),
-``stopped`` (``"near_mrt"``, ``"near_bound"``, ``"converged"``,
-``"deadline"``), ``newton_steps``, ``subspace_dimension`` and
-``elapsed_ms``.
+``details``: ``chosen`` (``"dosp"``, ``"rzf"`` or ``"refined"``), the user
+power of each candidate computed (``dosp_power_db``, ``rzf_power_db``,
+``refined_power_db``), ``upper_bound_db`` and ``gap_db_bound`` (how far
+below the best possible user power the answer can be: from the bound of
+step 2, or MRT's power on the fast path), ``stopped`` (``"near_mrt"``,
+``"near_bound"``, ``"converged"``, ``"deadline"``, ``"iteration_limit"``),
+``newton_steps``, ``subspace_dimension``, ``elapsed_ms`` and ``budget_ms``.
 
-Dead ends measured on the way (docs/auto.md has the figures):
-
-- Clarabel on the subspace problem (cutting planes over working sets of
-  256-1,300 samples): the right answer, 100-600 ms.
-- The dense interior-point method of ``optimal.py`` on the same: 2 ms an
-  iteration at 512 samples (its Python-level work per cone), 13-20
-  iterations, plus 4-6 cutting-plane rounds: 100+ ms.
-- Cutting planes started from RZF's hottest 256-2,048 samples: the
-  subspace optimum moves its beam onto other samples (200-9,000 violated
-  after the first round), so 4-6 rounds were needed whatever the solver.
-- SLSQP (scipy) with those cutting planes: the subspace optimum exactly,
-  0.3-5 s.
-- A plain log barrier over all M samples with a cheap Hessian (a constant
-  for the far samples): 80-100 Newton steps, and unstable.
-- A projected Newton method on the Lagrangian dual in the subspace
-  (multipliers on a growing working set plus a uniform one): stalled 1-3 dB
-  short (the dual is degenerate: more multipliers than primal dimensions).
-- Multiplicative re-weighting of the weighted-RZF form in the subspace, with
-  the best overall scale each time: 0.5-1.5 dB short of the subspace optimum
-  after 16 re-weightings.
-- Growing the subspace one direction at a time with the Lagrangian's
-  residual: 0.02-0.4 dB per direction (a pass over the M columns each),
-  worse per millisecond than random combinations of hot samples.
-- A dual bound from the subspace's multipliers in the full space: no better
-  than MRT (the directions outside the subspace are unpenalised).
+Dead ends, measured (docs/auto.md has the table): Clarabel (100-600 ms),
+``optimal.py``'s dense interior point (~2 ms an iteration) and SLSQP (0.3-5
+s) on the subspace problem with cutting planes (4-6 rounds: the subspace
+optimum's beam moves onto other samples); a plain log barrier over all
+samples (80-100 Newton steps); projected Newton on the Lagrangian dual (stalls
+1-3 dB short: degenerate); multiplicative re-weighting of the weighted-RZF
+form (0.5-1.5 dB short after 16 rounds); growing the subspace with the
+Lagrangian's residual (0.02-0.4 dB per direction); RZF-family subspaces
+(1.3-2.3 dB short); a full-space dual bound from the subspace's multipliers
+(as loose as MRT); line searches started at the nearest sample's limit
+(iterates off-centre: worse); threaded BLAS for the small products (10-50x
+slower on shared cores).
 """
 
 from __future__ import annotations
