@@ -84,6 +84,10 @@ NEAR_BOUND = 10.0 ** (-0.1 / 10.0)
 HOT_SAMPLES = 256
 #: Random combinations of the hot samples' columns in the subspace.
 SUBSPACE_DIRECTIONS = 20
+#: The refinement starts only if this many times RZF's own duration is left (its set-up
+#: costs about RZF's time and a few Newton steps as much again: RZF's time measures how fast
+#: the machine runs now).
+_SETUP_RZF_RATIO = 2.0
 #: Seed of those combinations: the same answer for the same request.
 _SEED = 20261215
 #: Start of the barrier: this far inside the sample limits and the norm ball.
@@ -197,8 +201,12 @@ class _Clock:
         self.start = _now()
         self.deadline = self.start + max(float(budget_s), 0.0)
 
-    def expired(self) -> bool:
-        return _now() >= self.deadline
+    def expired(self, reserve_s: float = 0.0) -> bool:
+        """Return whether less than ``reserve_s`` is left before the deadline."""
+        return _now() + reserve_s >= self.deadline
+
+    def remaining_s(self) -> float:
+        return self.deadline - _now()
 
     def elapsed_ms(self) -> float:
         return (_now() - self.start) * 1e3
@@ -332,8 +340,9 @@ class _SubspaceProblem:
 
     def _checked(
         self, theta: NDArray[np.complex128], temperature: float
-    ) -> tuple[NDArray[np.complex128], NDArray[np.complex64], NDArray[np.float32]]:
-        """Return ``theta`` checked on every column, and its working-set ``eta`` and power.
+    ) -> tuple[NDArray[np.complex128], NDArray[np.complex64], NDArray[np.float32], float]:
+        """Return ``theta`` checked on every column, its working-set ``eta`` and power, and
+        its largest power over all columns.
 
         Columns within 3 dB of their limit join the working set; ``theta`` is
         then scaled down until every column meets its limit and the working
@@ -349,9 +358,14 @@ class _SubspaceProblem:
         top = float(power_all.max())
         if top >= _CHECK_LEVEL:
             theta = theta * math.sqrt(_CHECK_LEVEL / top)
+            top = _CHECK_LEVEL
         eta = np.dot(np.conj(theta).astype(np.complex64), self.A)
         power = eta.real**2 + eta.imag**2
-        return self._feasible(theta, eta, power, temperature)
+        scaled, eta, power = self._feasible(theta, eta, power, temperature)
+        shrink = float(np.vdot(scaled, scaled).real) / max(
+            float(np.vdot(theta, theta).real), 1e-300
+        )
+        return scaled, eta, power, top * shrink
 
     def _feasible(
         self,
@@ -371,8 +385,10 @@ class _SubspaceProblem:
             h, _ = _log_sum_exp(power, temperature)
         return theta, eta, power
 
-    def solve(self, theta: NDArray[np.complex128], clock: _Clock) -> tuple[NDArray, int, str]:
-        """Return ``(best checked theta, Newton steps, how it stopped)``.
+    def solve(
+        self, theta: NDArray[np.complex128], clock: _Clock
+    ) -> tuple[NDArray[np.complex128], int, str, float]:
+        """Return ``(best checked theta, Newton steps, how it stopped, its largest power)``.
 
         ``theta`` is a start inside the norm ball and every column's limit (the
         start candidate scaled down). Every other iterate returned or kept has
@@ -382,16 +398,19 @@ class _SubspaceProblem:
         temperature, steps = _T_START, 0
         eta = np.dot(np.conj(theta).astype(np.complex64), self.A)
         theta, eta, power = self._feasible(theta, eta, eta.real**2 + eta.imag**2, temperature)
-        best = theta
+        best, best_peak = theta, None
         best_objective = float(np.vdot(g, theta).real)
         tau = 2.0 / (_TAU_START_GAP * max(best_objective, 1e-300))
         stopped = None
+        # Stop stepping while there is still time for a step and the closing check.
+        step_s = check_s = 0.0
         while stopped is None:
             h, e = _log_sum_exp(power, temperature)
             objective = float(np.vdot(g, theta).real)
             for _ in range(_STEPS_PER_STAGE):
-                if clock.expired() or steps >= _MAX_NEWTON:
+                if clock.expired(step_s + check_s) or steps >= _MAX_NEWTON:
                     break
+                step_start = _now()
                 steps += 1
                 step_theta, decrement = self.newton_direction(theta, eta, h, e, tau, temperature)
                 step_eta = np.dot(np.conj(step_theta).astype(np.complex64), self.A)
@@ -412,13 +431,14 @@ class _SubspaceProblem:
                                 accepted = (theta_new, eta_new, power_new, h_new, e_new)
                                 break
                     size *= 0.5
+                step_s = max(step_s, _now() - step_start)
                 if accepted is None:
                     break
                 theta, eta, power, h, e = accepted
                 objective = float(np.vdot(g, theta).real)
                 if decrement < _DECREMENT_TOL:
                     break
-            if clock.expired():
+            if clock.expired(step_s + check_s):
                 stopped = "deadline"
             elif steps >= _MAX_NEWTON:
                 stopped = "iteration_limit"
@@ -427,12 +447,16 @@ class _SubspaceProblem:
             else:
                 tau *= _TAU_FACTOR
                 temperature = max(temperature / _T_FACTOR, _T_FLOOR)
-            theta, eta, power = self._checked(theta, temperature)
+            check_start = _now()
+            theta, eta, power, peak = self._checked(theta, temperature)
+            check_s = max(check_s, _now() - check_start)
             objective = float(np.vdot(g, theta).real)
             if objective > best_objective:
-                best, best_objective = theta, objective
+                best, best_objective, best_peak = theta, objective, peak
             self.trace.append((steps, best_objective, temperature))
-        return best, steps, stopped
+        if best_peak is None:
+            best_peak = float(self.all_powers(best).max())
+        return best, steps, stopped, best_peak
 
 
 def _refine(
@@ -467,7 +491,8 @@ def _refine(
     hot_count = min(HOT_SAMPLES, power.size)
     hot = np.argpartition(power, power.size - hot_count)[power.size - hot_count :]
     columns = [np.concatenate([c, [beta]]), z_start, *(reduced(o.weights) for o in others)]
-    mix = basis.S[:, hot] @ _mixing(HOT_SAMPLES, SUBSPACE_DIRECTIONS)[:hot_count]
+    mixing = _mixing(HOT_SAMPLES, SUBSPACE_DIRECTIONS)[:hot_count].astype(np.complex64)
+    mix = (_columns_complex64(basis)[hot].T @ mixing).astype(np.complex128)
     X = np.zeros((r + 1, len(columns) + mix.shape[1] + (u is not None)), dtype=np.complex128)
     for j, col in enumerate(columns):
         X[:, j] = col
@@ -490,9 +515,9 @@ def _refine(
     if not norm > 0.0 or not float(np.vdot(g, theta).real) > 0.0:
         return _Refined(None, 0, m, "degenerate")
     theta = theta * (_START_MARGIN / max(norm, 1.0))
-    theta, steps, stopped = problem.solve(theta, clock)
+    theta, steps, stopped, peak_power = problem.solve(theta, clock)
     # Use up the slack the barrier leaves (the smooth limit is a little strict).
-    peak = math.sqrt(float(problem.all_powers(theta).max()))
+    peak = math.sqrt(peak_power)
     norm = float(np.linalg.norm(theta))
     theta = theta * min(1.0 / peak if peak > 0 else 1.0, 1.0 / norm if norm > 0 else 1.0)
     z = Qm @ theta
@@ -560,7 +585,9 @@ def solve(
             details=details,
         )
     # DoSP and RZF are the floor, whatever the budget: the deadline bounds the refinement.
+    rzf_start = _now()
     second, powers = rzf.search(basis, a_us, t_linear)
+    rzf_s = _now() - rzf_start
     candidates = [
         _candidate(basis, a_us, "dosp", first.weights, first.k, first.orthogonal_rows),
         _candidate(basis, a_us, "rzf", second.weights, powers=powers),
@@ -570,8 +597,8 @@ def solve(
     newton_steps, dimension = 0, 0
     if best.power >= NEAR_BOUND * upper:
         stopped = "near_bound"
-    elif clock.expired():
-        stopped = "deadline"
+    elif clock.expired(_SETUP_RZF_RATIO * rzf_s):
+        stopped = "deadline"  # not even time to set the refinement up
     else:
         others = [cand for cand in candidates if cand is not best and cand.power > 0.0]
         refined = _refine(basis, a_us, t_linear, best, others, clock)
