@@ -1,6 +1,6 @@
 """``auto`` against the exact optimum: gap in dB and compute time over a grid of user positions.
 
-Run: ``python -m bench.auto_gap [--quick] [--side 11] [--repeats 3] [--cache DIR]``
+Run: ``python -m bench.auto_gap [--quick] [--side 11] [--repeats 4] [--cache DIR]``
 
 Cases (each a grid of ``side x side`` user positions, those inside the LER left out):
 
@@ -14,8 +14,9 @@ For every position it computes the exact optimum (``optimal``, ~0.5-2 s a
 position; cached in ``DIR``, default ``out/auto_gap``, keyed by the basis
 fingerprint, threshold and position, so a rerun only times the real-time
 methods), then times ``dosp``, ``rzf`` and ``auto`` ``--repeats`` times each,
-interleaved, from the user's position (steering vector, solve and exposure
-certificate: what ``compute_ms`` reports), one BLAS thread.
+interleaved (DoSP and auto taking turns at coming first), from the user's
+position (steering vector, solve and exposure certificate: what
+``compute_ms`` reports), one BLAS thread.
 
 Printed per case and method: over the positions where the optimum serves
 the user (optimum >= -30 dB relative to MRT), the gap to the optimum in dB
@@ -163,7 +164,10 @@ def measure(case: Case, side: int, repeats: int, cache_dir: Path | None) -> Resu
     for i, user in enumerate(users):
         position_wl = user * wl
         for rep in range(repeats):
-            for method in METHODS:
+            # DoSP and auto take turns at coming first (after the previous RZF has evicted
+            # their data from the caches): the fast-path ratio compares like with like.
+            order = ("dosp", "auto", "rzf") if rep % 2 == 0 else ("auto", "dosp", "rzf")
+            for method in order:
                 begin = time.perf_counter()
                 a_us = steering_vector(basis.elements_wl, position_wl)
                 precoder = solve(method, basis, a_us, t)
@@ -229,13 +233,13 @@ def report(result: Result) -> list[str]:
 def main(argv: list[str] | None = None) -> None:
     """Measure every case and print the tables."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="6 x 6 grids, 1 repeat")
+    parser.add_argument("--quick", action="store_true", help="6 x 6 grids, 2 repeats")
     parser.add_argument("--side", type=int, default=11, help="grid side (positions per axis)")
-    parser.add_argument("--repeats", type=int, default=3, help="timed calls per method and user")
+    parser.add_argument("--repeats", type=int, default=4, help="timed calls per method and user")
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "auto_gap")
     parser.add_argument("--no-cache", action="store_true", help="recompute every optimum")
     args = parser.parse_args(argv)
-    side, repeats = (6, 1) if args.quick else (args.side, args.repeats)
+    side, repeats = (6, 2) if args.quick else (args.side, args.repeats)
     cache_dir = None if args.no_cache else args.cache
     load = os.getloadavg()[0]
     lines = [
