@@ -81,7 +81,7 @@ DEFAULT_BUDGET_S = 0.014
 #: A candidate within this factor of an upper bound (0.1 dB) is returned at once.
 NEAR_BOUND = 10.0 ** (-0.1 / 10.0)
 #: Samples whose columns seed the subspace: the strongest under RZF's beam.
-HOT_SAMPLES = 256
+HOT_SAMPLES = 128
 #: Random combinations of the hot samples' columns in the subspace.
 SUBSPACE_DIRECTIONS = 20
 #: The refinement starts only if this many times RZF's own duration is left (its set-up
@@ -205,9 +205,6 @@ class _Clock:
         """Return whether less than ``reserve_s`` is left before the deadline."""
         return _now() + reserve_s >= self.deadline
 
-    def remaining_s(self) -> float:
-        return self.deadline - _now()
-
     def elapsed_ms(self) -> float:
         return (_now() - self.start) * 1e3
 
@@ -281,7 +278,6 @@ class _SubspaceProblem:
         block = np.dot(self.S64T[columns], self.Qx.T)  # (K, m): row k is a_k^T
         block *= self.inv_limit
         self.A = np.concatenate([self.A, block.T], axis=1)
-        self.columns = np.concatenate([getattr(self, "columns", np.zeros(0, np.intp)), columns])
         self.in_working[columns] = True
 
     def all_powers(self, theta: NDArray[np.complex128]) -> NDArray[np.float32]:
@@ -550,11 +546,12 @@ def solve(
         DoSP and (unless DoSP is within 0.1 dB of MRT) RZF are always
         computed, whatever the budget: they are the floor. The refinement
         starts only if time is left and stops at the deadline with its best
-        checked iterate; each of its steps may overrun the deadline by its
-        own duration (the longest, building the working set, ~1-3 ms on the
-        paper's LER). Where the deadline cuts the refinement, the answer
-        depends on how fast the machine ran (``details.stopped`` is then
-        ``"deadline"``).
+        checked iterate. It starts only with twice RZF's duration left, and
+        stops stepping with time left for a step and the closing check, but
+        its set-up (~2 ms on the paper's LER) and the closing check can
+        still overrun the deadline a little on a loaded machine. Where the
+        deadline cuts the refinement, the answer depends on how fast the
+        machine ran (``details.stopped`` is then ``"deadline"``).
 
     Returns
     -------
