@@ -44,7 +44,8 @@ from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_CONFIG, ROOT
 from nearfield.basis import LerBasis, build_basis
-from nearfield.solvers import prepare, solve
+from nearfield.solvers import Precoder, auto, prepare, solve
+from nearfield.solvers.base import finalize
 from nearfield.steering import steering_vector
 from precoder.config import LerSite, load_config, resolve_lers
 
@@ -141,8 +142,19 @@ def _write_json(path: Path, data: dict[str, float]) -> None:
     tmp.replace(path)
 
 
-def measure(case: Case, side: int, repeats: int, cache_dir: Path | None) -> Result:
-    """Return the case's :class:`Result` (module notes)."""
+def _solve(
+    method: str, basis: LerBasis, a_us: np.ndarray, t: float, budget_s: float | None
+) -> Precoder:
+    """Return ``solve(method, ...)``, auto with ``budget_s`` instead of its default if given."""
+    if method == "auto" and budget_s is not None:
+        return finalize(basis, a_us, auto.solve(basis, a_us, t, budget_s=budget_s), t, "auto")
+    return solve(method, basis, a_us, t)
+
+
+def measure(
+    case: Case, side: int, repeats: int, cache_dir: Path | None, budget_s: float | None = None
+) -> Result:
+    """Return the case's :class:`Result` (module notes); ``budget_s``: auto's, if not default."""
     site = case.site
     start = time.perf_counter()
     basis = build_basis(site.array.positions_wl, site.points_wl)
@@ -160,7 +172,7 @@ def measure(case: Case, side: int, repeats: int, cache_dir: Path | None) -> Resu
     times = {m: np.empty((users.shape[0], repeats)) for m in METHODS}
     for warm in users[:3]:  # first calls build caches
         for method in METHODS:
-            solve(method, basis, steering_vector(basis.elements_wl, warm * wl), t)
+            _solve(method, basis, steering_vector(basis.elements_wl, warm * wl), t, budget_s)
     for i, user in enumerate(users):
         position_wl = user * wl
         for rep in range(repeats):
@@ -170,7 +182,7 @@ def measure(case: Case, side: int, repeats: int, cache_dir: Path | None) -> Resu
             for method in order:
                 begin = time.perf_counter()
                 a_us = steering_vector(basis.elements_wl, position_wl)
-                precoder = solve(method, basis, a_us, t)
+                precoder = _solve(method, basis, a_us, t, budget_s)
                 times[method][i, rep] = (time.perf_counter() - begin) * 1e3
                 if rep == 0:
                     powers[method][i] = precoder.user_power_db
@@ -238,19 +250,30 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--repeats", type=int, default=4, help="timed calls per method and user")
     parser.add_argument("--cache", type=Path, default=ROOT / "out" / "auto_gap")
     parser.add_argument("--no-cache", action="store_true", help="recompute every optimum")
+    parser.add_argument(
+        "--budget-ms",
+        type=float,
+        default=None,
+        help=f"auto's time budget (default {1e3 * auto.DEFAULT_BUDGET_S:g} ms, the registry's); "
+        "a large one shows what the refinement gives unhurried",
+    )
     args = parser.parse_args(argv)
     side, repeats = (6, 2) if args.quick else (args.side, args.repeats)
     cache_dir = None if args.no_cache else args.cache
     load = os.getloadavg()[0]
+    budget_s = None if args.budget_ms is None else args.budget_ms * 1e-3
+    flags = (" --quick" if args.quick else "") + (
+        f" --budget-ms {args.budget_ms:g}" if args.budget_ms is not None else ""
+    )
     lines = [
-        f"`python -m bench.auto_gap{' --quick' if args.quick else ''}`, "
+        f"`python -m bench.auto_gap{flags}`, "
         f"{time.strftime('%Y-%m-%d')}, grids of {side} x {side}, {repeats} timed calls per "
         f"method and position, one BLAS thread; load average {load:.1f} at the start",
         "",
     ]
     with threadpool_limits(1):
         for case in cases():
-            lines += [*report(measure(case, side, repeats, cache_dir)), ""]
+            lines += [*report(measure(case, side, repeats, cache_dir, budget_s)), ""]
     lines.append(f"load average {os.getloadavg()[0]:.1f} at the end")
     print("\n".join(lines))
 

@@ -329,8 +329,9 @@ class _SubspaceProblem:
         T += np.outer(grad_n, grad_n) / (2.0 * n * n)
         g_real = np.concatenate([grad.real, grad.imag])
         try:
-            d = -scipy.linalg.solve(_real_form(P, T), g_real, assume_a="pos", check_finite=False)
-        except (np.linalg.LinAlgError, ValueError):
+            factor = scipy.linalg.cho_factor(_real_form(P, T), check_finite=False)
+            d = -scipy.linalg.cho_solve(factor, g_real, check_finite=False)
+        except np.linalg.LinAlgError:  # not positive definite to rounding: a gradient step
             d = -g_real
         return d[:m] + 1j * d[m:], float(-(g_real @ d))
 
