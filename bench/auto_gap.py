@@ -79,6 +79,7 @@ class Result:
     power_db: dict[str, np.ndarray] = field(default_factory=dict)
     times_ms: dict[str, np.ndarray] = field(default_factory=dict)  # (positions, repeats)
     chosen: list[str] = field(default_factory=list)
+    stopped: list[str] = field(default_factory=list)
 
 
 def cases() -> list[Case]:
@@ -188,6 +189,7 @@ def measure(
                     powers[method][i] = precoder.user_power_db
                     if method == "auto":
                         result.chosen.append(str(precoder.details["chosen"]))
+                        result.stopped.append(str(precoder.details["stopped"]))
         a_us = steering_vector(basis.elements_wl, position_wl)
         result.mrt_db[i] = 10 * np.log10(float(np.vdot(a_us, a_us).real))
     result.power_db, result.times_ms = powers, times
@@ -229,6 +231,8 @@ def report(result: Result) -> list[str]:
     lines.append(
         "auto chose: " + ", ".join(f"{name} {counts[name]}" for name in ("dosp", "rzf", "refined"))
     )
+    ends = collections.Counter(result.stopped)
+    lines.append("auto stopped: " + ", ".join(f"{k} {v}" for k, v in sorted(ends.items())))
     fast = (result.power_db["dosp"] - result.mrt_db) >= -FAST_PATH_DB
     if np.any(fast):
         dosp_ms = np.median(result.times_ms["dosp"][fast], axis=1)

@@ -399,13 +399,14 @@ class _SubspaceProblem:
         best_objective = float(np.vdot(g, theta).real)
         tau = 2.0 / (_TAU_START_GAP * max(best_objective, 1e-300))
         stopped = None
-        # Stop stepping while there is still time for a step and the closing check.
+        # Stop stepping while there is still time for a step, the closing check and the
+        # certificate that follows the solve (about two checks: complex128, all samples).
         step_s = check_s = 0.0
         while stopped is None:
             h, e = _log_sum_exp(power, temperature)
             objective = float(np.vdot(g, theta).real)
             for _ in range(_STEPS_PER_STAGE):
-                if clock.expired(step_s + check_s) or steps >= _MAX_NEWTON:
+                if clock.expired(step_s + 3.0 * check_s) or steps >= _MAX_NEWTON:
                     break
                 step_start = _now()
                 steps += 1
@@ -435,7 +436,7 @@ class _SubspaceProblem:
                 objective = float(np.vdot(g, theta).real)
                 if decrement < _DECREMENT_TOL:
                     break
-            if clock.expired(step_s + check_s):
+            if clock.expired(step_s + 3.0 * check_s):
                 stopped = "deadline"
             elif steps >= _MAX_NEWTON:
                 stopped = "iteration_limit"
