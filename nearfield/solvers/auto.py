@@ -106,7 +106,7 @@ WORKING_SAMPLES = 2048
 #: sample above _CHECK_LEVEL scales theta down to it.
 _JOIN_LEVEL, _JOIN_MAX, _CHECK_LEVEL = 0.5, 1024, 0.999
 #: Samples whose weight enters the Hessian (the rest carry less than e^-30 of it).
-_HESSIAN_SAMPLES = 512
+_HESSIAN_SAMPLES = 256
 _WEIGHT_FLOOR = math.exp(-30.0)
 #: Margin of the sample limit below sqrt(t) (relative; 0.004 dB of user power), besides the
 #: residual the certificate adds: the subspace's complex64 amplitudes are accurate to about
