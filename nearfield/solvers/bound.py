@@ -36,8 +36,8 @@ from numpy.typing import NDArray
 from nearfield.basis import LerBasis
 
 #: Grid of ``rho_E sigma_1^2`` (log10) searched for the least bound, then refined once.
-_GRID_LOG10 = np.linspace(-4.0, 14.0, 73)
-_REFINE_POINTS = 17
+_GRID_LOG10 = np.linspace(-4.0, 14.0, 37)
+_REFINE_POINTS = 13
 
 
 def _amplitude_bounds(
