@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import figures, table1
+from bench import auto_gap, figures, table1
 from nearfield.basis import build_basis
 from nearfield.solvers import solve
 from nearfield.steering import steering_vector
@@ -57,6 +57,22 @@ def test_fig5_draws_dosp_rzf_and_auto(small, tmp_path):
     assert "auto" in summary
     png = tmp_path / "fig5_achievable_power.png"
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_auto_gap_measures_and_reports_a_small_case(small, tmp_path):
+    site, _basis = small
+    case = auto_gap.Case("small", site, -40.0, (1900.0, 2100.0), (-60.0, 100.0))
+    result = auto_gap.measure(case, side=3, repeats=1, cache_dir=tmp_path)
+    assert (tmp_path / "optimum.json").exists()  # the optima are cached for a rerun
+    n = result.positions.shape[0]
+    assert n > 0
+    for method in auto_gap.METHODS:
+        # Nobody beats the exact optimum (to its tolerance).
+        assert np.all(result.power_db[method] <= result.optimum_db + 1e-6)
+        assert result.times_ms[method].shape == (n, 1)
+    text = "\n".join(auto_gap.report(result))
+    assert "| auto |" in text
+    assert "auto chose:" in text
 
 
 def test_table1_markdown_has_both_numbers(small):
