@@ -10,7 +10,8 @@ seconds_per_unit(method)``:
 - ``units`` counts the work of one user on a basis of ``N`` elements, rank ``r``
   and ``M`` constraint columns (``M = F Q`` with a band): ``N r + M`` for DoSP
   (two ``N x r`` products, a search and a certificate that touch a few blocks of
-  ``S``), ``r M`` for the passes over ``S`` of RZF and exhaustive DoSP, ``r^2 M``
+  ``S``), ``r M`` for the passes over ``S`` of RZF, exhaustive DoSP and ``auto``
+  (whose worst case is RZF plus its refinement's 14 ms budget), ``r^2 M``
   for the interior-point method of ``optimal`` (its Schur complements);
 - the seconds per unit start from figures measured on the 2-core machine this
   runs on (the paper's LER: DoSP 0.3 ms, RZF 3 ms, exhaustive DoSP 10 ms, optimal
@@ -40,6 +41,7 @@ UNITS: dict[str, Callable[[int, int, int], float]] = {
     "dosp-exhaustive": lambda n, r, m: r * m,
     "rzf": lambda n, r, m: r * m,
     "optimal": lambda n, r, m: r * r * m,
+    "auto": lambda n, r, m: r * m,
 }
 #: Seconds per unit measured on the paper's LER (N = 1000, r = 152, M = 10201), 2 shared cores.
 MEASURED_SECONDS_PER_UNIT: dict[str, float] = {
@@ -47,6 +49,7 @@ MEASURED_SECONDS_PER_UNIT: dict[str, float] = {
     "dosp-exhaustive": 10e-3 / (152 * 10201),
     "rzf": 3e-3 / (152 * 10201),
     "optimal": 1.3 / (152 * 152 * 10201),
+    "auto": 17e-3 / (152 * 10201),
 }
 #: The least a user costs, seconds (interpreter overheads that do not shrink with the basis).
 FLOOR_SECONDS: dict[str, float] = {
@@ -54,6 +57,7 @@ FLOOR_SECONDS: dict[str, float] = {
     "dosp-exhaustive": 0.5e-3,
     "rzf": 0.5e-3,
     "optimal": 30e-3,
+    "auto": 5e-3,
 }
 #: Methods without a model of their own are predicted like this one (the slowest per unit).
 _FALLBACK = "dosp-exhaustive"

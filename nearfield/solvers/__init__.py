@@ -18,7 +18,7 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.parallel import executor
-from nearfield.solvers import dosp, multiuser_base, optimal, rzf
+from nearfield.solvers import auto, dosp, multiuser_base, optimal, rzf
 from nearfield.solvers.base import (
     BatchSolution,
     BatchSolverFunction,
@@ -42,6 +42,7 @@ SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
         "dosp-exhaustive": dosp.solve_exhaustive,
         "rzf": rzf.solve,
         "optimal": optimal.solve,
+        "auto": auto.solve,
     }
 )
 
@@ -59,11 +60,13 @@ _MIN_USERS_PER_THREAD = 150
 def prepare(basis: LerBasis) -> None:
     """Build now what the solvers would otherwise build on their first call for ``basis``.
 
-    RZF's complex64 copy of ``S`` (about 20 ms and 12.5 MB on the paper's
-    LER) and the multi-user certificate's column norms of ``S`` (r + 1 floats):
-    a server calls this when it loads a basis, so that no request pays for it.
+    RZF's complex64 copy of ``S``, auto's sample-major one (about 20 ms and
+    12.5 MB each on the paper's LER) and the multi-user certificate's column
+    norms of ``S`` (r + 1 floats): a server calls this when it loads a basis,
+    so that no request pays for it.
     """
     rzf.prepare(basis)
+    auto.prepare(basis)
     multiuser_base.head_column_norms(basis)
 
 
