@@ -44,8 +44,9 @@ from service.schemas import LerId, Position, ThresholdDb, Weights, _Request
 
 #: Multi-user methods of the API; each is dispatched through ``MULTIUSER_SOLVERS``
 #: (one that is not registered answers 501).
-MultiuserMethod = Literal["dosp-zf", "dosp-rzf"]
-MULTIUSER_METHODS: tuple[str, ...] = ("dosp-zf", "dosp-rzf")
+#: The multi-user methods of the API: the multi-user registry's names, in its order.
+MULTIUSER_METHODS: tuple[str, ...] = tuple(MULTIUSER_SOLVERS)
+MultiuserMethod = Literal[MULTIUSER_METHODS]  # type: ignore[valid-type]
 DEFAULT_MULTIUSER_METHOD = "dosp-zf"
 #: The method ``min_sir_db`` applies to.
 _SIR_METHOD = "dosp-rzf"

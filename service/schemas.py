@@ -15,10 +15,13 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, create_model
 
+from nearfield.solvers import SOLVERS
+
 #: Methods of the API. Each is dispatched through ``nearfield.solvers.SOLVERS``;
 #: one that is not registered (yet) answers 501.
-Method = Literal["dosp", "dosp-exhaustive", "rzf", "optimal", "auto"]
-METHODS: tuple[str, ...] = ("dosp", "dosp-exhaustive", "rzf", "optimal", "auto")
+#: The single-user methods of the API: the solver registry's names, in its order.
+METHODS: tuple[str, ...] = tuple(SOLVERS)
+Method = Literal[METHODS]  # type: ignore[valid-type]
 
 #: Largest coordinate magnitude accepted, in the AP's unit.
 MAX_ABS_COORDINATE = 1e9
