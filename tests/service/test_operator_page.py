@@ -60,7 +60,8 @@ def _shown(page) -> dict:
 
 
 def _assert_figures_are(shown: dict, answer: dict) -> None:
-    assert shown["method"] == answer["method"]
+    chosen = answer.get("details", {}).get("chosen")  # auto names what it returned
+    assert shown["method"] == answer["method"] + (f" ({chosen})" if chosen else "")
     assert shown["k"] == ("-" if answer["k"] is None else str(answer["k"]))
     assert shown["rank"] == ("-" if answer["rank"] is None else str(answer["rank"]))
     assert shown["user-power-db"] == f"{answer['user_power_db']:.3f}"
@@ -86,8 +87,12 @@ def test_the_page_maps_a_click_to_the_precoder_of_that_position(server: ServerPr
         _wait_answers(page, 1)
         assert page.locator("#lers tbody tr").count() == 1
         assert page.inner_text("#lers tbody tr td.ready") == "ready"
-        method = page.input_value("#method")
-        assert method == "dosp"  # this server has no `auto`: the API's default
+        assert page.input_value("#method") == "auto"  # the page picks `auto` when it runs
+        # auto's refinement stops at a deadline (its answer may move with the load): DoSP's
+        # figures are the ones compared with an independent request.
+        method = "dosp"
+        page.select_option("#method", method)
+        _wait_answers(page, 2)
         first = _shown(page)
         assert first["user"] == [50.0, -10.0]  # the server's default user beside the LER
         _assert_figures_are(first, _precoder(server, first["user"], method))
@@ -116,7 +121,7 @@ def test_the_page_maps_a_click_to_the_precoder_of_that_position(server: ServerPr
             "e.clientY]; }, true)"
         )
         page.mouse.click(css_x, css_y)
-        _wait_answers(page, 2)
+        _wait_answers(page, 3)
         clicked = _shown(page)
         # The position shown is exactly the one under the pointer as the browser reported it
         # (to the page's rounding, 1e-6 of the window), and so within a pixel of CLICK_AT.
@@ -142,12 +147,12 @@ def test_the_page_maps_a_click_to_the_precoder_of_that_position(server: ServerPr
 
         # Typed coordinates, and another method.
         page.select_option("#method", "rzf")
-        _wait_answers(page, 3)
+        _wait_answers(page, 4)
         _assert_figures_are(_shown(page), _precoder(server, clicked["user"], "rzf"))
         page.fill("#user-x", "55")
         page.fill("#user-y", "-4.5")
         page.click("#place button[type=submit]")
-        _wait_answers(page, 4)
+        _wait_answers(page, 5)
         typed = _shown(page)
         assert typed["user"] == [55.0, -4.5]
         _assert_figures_are(typed, _precoder(server, [55.0, -4.5], "rzf"))
