@@ -380,6 +380,9 @@ class Radio:
         if elements.shape[0] < 1:
             raise ValueError("an array needs at least one element")
         object.__setattr__(self, "elements_wl", frozen(elements))
+        from nearfield.steering import element_columns
+
+        object.__setattr__(self, "_columns", element_columns(self.elements_wl))
 
     @property
     def n_elements(self) -> int:
@@ -445,7 +448,7 @@ class Radio:
         from nearfield.steering import steering_vector
 
         return steering_vector(
-            self.elements_wl, point_wl, frequency_ratio=frequency_ratio, gain=self.gain()
+            self._columns, point_wl, frequency_ratio=frequency_ratio, gain=self.gain()
         )
 
     def fingerprint_token(self) -> str:

@@ -16,7 +16,7 @@ so 2-D geometry gives exactly the values it gave before 3-D existed.
 from __future__ import annotations
 
 import math
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -182,8 +182,29 @@ def steering_matrix(
     return out
 
 
+def element_columns(elements_wl: ArrayLike) -> ElementColumns:
+    """Return the elements' coordinates as contiguous columns, for :func:`steering_vector`.
+
+    ``z`` is None when every element lies in ``z = 0``. A caller steering many
+    positions from one array (the real-time path) computes this once.
+    """
+    elements = _points3(elements_wl, "elements")
+    x = np.ascontiguousarray(elements[:, 0])
+    y = np.ascontiguousarray(elements[:, 1])
+    z = np.ascontiguousarray(elements[:, 2]) if np.any(elements[:, 2]) else None
+    return ElementColumns(x, y, z)
+
+
+class ElementColumns(NamedTuple):
+    """Element coordinates in wavelengths, one contiguous ``(N,)`` array per axis."""
+
+    x: NDArray[np.float64]
+    y: NDArray[np.float64]
+    z: NDArray[np.float64] | None
+
+
 def steering_vector(
-    elements_wl: ArrayLike,
+    elements_wl: ArrayLike | ElementColumns,
     point_wl: ArrayLike,
     *,
     frequency_ratio: float = 1.0,
@@ -192,13 +213,44 @@ def steering_vector(
     """Return the steering vector ``a(r)`` of one position, shape ``(N,)``.
 
     Bit for bit the column :func:`steering_matrix` gives for the same position;
-    unit-norm for the paper's model (``gain`` None).
+    unit-norm for the paper's model (``gain`` None). ``elements_wl`` may be
+    :func:`element_columns`' result, which saves re-reading the array's layout
+    on every call.
     """
-    elements = _points3(elements_wl, "elements")
-    point = np.asarray(point_wl, dtype=np.float64).reshape(1, -1)
-    out = np.empty((elements.shape[0], 1), dtype=np.complex128)
-    _fill(elements, _points3(point, "position"), out, False, frequency_ratio, gain)
-    vector = out[:, 0]
-    if gain is None:
-        vector *= 1.0 / np.sqrt(elements.shape[0])
+    columns = elements_wl if isinstance(elements_wl, ElementColumns) else None
+    point = np.asarray(point_wl, dtype=np.float64).reshape(-1)
+    if point.shape not in ((2,), (DIM,)) or not np.all(np.isfinite(point)):
+        raise ValueError(f"position must be 2 or 3 finite numbers, got {point_wl!r}")
+    if gain is not None:
+        elements = (
+            np.column_stack(
+                [columns.x, columns.y, np.zeros_like(columns.x) if columns.z is None else columns.z]
+            )
+            if columns is not None
+            else _points3(elements_wl, "elements")
+        )
+        out = np.empty((elements.shape[0], 1), dtype=np.complex128)
+        _fill(
+            elements, as_points(point.reshape(1, -1), "position"), out, False, frequency_ratio, gain
+        )
+        return out[:, 0]
+    if columns is None:
+        columns = element_columns(elements_wl)
+    # The real-time path: the distances of one point with the operations distances_wl uses
+    # (so the same bits as steering_matrix's column), without its copies.
+    d = point[0] - columns.x
+    d *= d
+    dy = point[1] - columns.y
+    dy *= dy
+    d += dy
+    pz = point[2] if point.size == DIM else 0.0
+    if columns.z is not None or pz != 0.0:
+        dz = np.full_like(d, pz) if columns.z is None else pz - columns.z
+        dz *= dz
+        d += dz
+    np.sqrt(d, out=d)
+    phase = _phase_fraction(d, frequency_ratio)
+    vector = np.empty(d.shape[0], dtype=np.complex128)
+    _unit_phasors(phase, vector)
+    vector *= 1.0 / math.sqrt(d.shape[0])
     return vector

@@ -168,3 +168,31 @@ def test_other_frequencies_scale_the_phase_only():
         np.testing.assert_allclose(
             a, _radio_formula(elements.tolist(), point, ratio=ratio), rtol=0, atol=1e-12
         )
+
+
+@pytest.mark.parametrize("kind", [*sorted(ARRAYS_3D), "ula-y-planar"])
+def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind):
+    """The radio's one-position path (cached element columns) against the matrix's column,
+    for planar and non-planar arrays, points in and out of z = 0, and another frequency."""
+    geometry = ARRAYS_3D.get(kind) or ArrayGeometry.ula(33, 0.5, "y")
+    radio = Radio(geometry.positions_wl)
+    rng = np.random.default_rng(7)
+    points = rng.uniform(-40, 40, (10, 3)) + np.array([60.0, 0.0, 0.0])
+    points[::2, 2] = 0.0
+    for ratio in (1.0, 1.05):
+        A = steering_matrix(geometry.positions_wl, points, frequency_ratio=ratio)
+        for j, point in enumerate(points):
+            a = radio.steering_vector(point, ratio)
+            np.testing.assert_array_equal(a, A[:, j])
+            np.testing.assert_array_equal(
+                a, steering_vector(geometry.positions_wl, point, frequency_ratio=ratio)
+            )
+        expected = np.array([_per_element(geometry.positions_wl.tolist(), p) for p in points[:1]])
+        if ratio == 1.0:
+            np.testing.assert_allclose(radio.steering_vector(points[0]), expected[0], atol=1e-12)
+
+
+@pytest.mark.parametrize("bad", [[1.0], [1.0, 2.0, 3.0, 4.0], [np.nan, 1.0], [1.0, np.inf, 0.0]])
+def test_a_steering_vector_of_a_malformed_position_is_refused(bad):
+    with pytest.raises(ValueError, match="position"):
+        Radio(ArrayGeometry.ula(4, 0.5, "y").positions_wl).steering_vector(bad)
