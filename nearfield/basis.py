@@ -672,17 +672,34 @@ def _next_size(sigma: FloatArray, sigma_rel_threshold: float, size: int, cap: in
     return min(cap, grown)
 
 
-def _tsqr_r(blocks: Iterator[NDArray[np.complex128]], width: int) -> NDArray[np.complex128]:
-    """Return the R factor (``width x width``) of the tall matrix stacked from ``blocks``.
+def _tsqr_r(projected: NDArray[np.complex128], chunk: int) -> NDArray[np.complex128]:
+    """Return the R factor (``width x width``) of ``projected^H`` (``projected`` is ``width x M``).
 
-    Tall-skinny QR: each block's R is stacked onto the running R and factored
-    again, so only ``2 width`` rows are ever held (one BLAS thread, see the
-    module notes).
+    Tall-skinny QR: each chunk of ``chunk`` columns is conjugate-transposed, stacked
+    onto a running R and factored again, so only ``2 width`` rows are held per
+    core. The chunks are shared out between the cores, each reducing its own
+    with one BLAS thread (see the module notes), and their R factors are
+    reduced last; R is unique up to the signs of its rows, which ``R^H R``
+    (all the caller uses: its singular values and right vectors) does not see.
     """
-    R = np.zeros((0, width), dtype=np.complex128)
+    width, m = projected.shape
+    spans = list(_chunks(m, chunk))
+    workers = max(min(default_threads(), len(spans)), 1)
+
+    def reduce(part: Sequence[tuple[int, int]]) -> NDArray[np.complex128]:
+        R = np.zeros((0, width), dtype=np.complex128)
+        for start, stop in part:
+            R = np.linalg.qr(np.concatenate([R, projected[:, start:stop].conj().T]), mode="r")
+            R = R[:width]
+        return R
+
     with _one_blas_thread():
-        for block in blocks:
-            R = np.linalg.qr(np.concatenate([R, block]), mode="r")[:width]
+        parts = [spans[i::workers] for i in range(workers)]
+        if workers > 1:
+            factors = list(executor(workers).map(reduce, parts))
+            R = np.linalg.qr(np.concatenate(factors), mode="r")[:width]
+        else:
+            R = reduce(spans)
     if R.shape[0] < width:
         R = np.concatenate([R, np.zeros((width - R.shape[0], width), dtype=np.complex128)])
     return R
@@ -761,7 +778,7 @@ def _streamed_basis(
             projected[:, start:stop] = basis_h @ block
             block -= basis @ projected[:, start:stop]
             distance[start:stop] = _column_norms(block)
-        R = _tsqr_r((projected[:, s:e].conj().T for s, e in _chunks(m, 8 * _STREAM_BLOCK)), width)
+        R = _tsqr_r(projected, 8 * _STREAM_BLOCK)
         with _one_blas_thread():
             U_small, sigma, _ = np.linalg.svd(R.conj().T)
         r = truncation_rank(sigma, sigma_rel_threshold)
@@ -779,10 +796,15 @@ def _streamed_basis(
     U_r = U_small[:, :r]
     B = basis @ U_r
     S = U_r.conj().T @ projected
+    # ||P_m - U_r S_m|| = ||U_perp^H P_m|| (U_small is unitary): a product with the
+    # width - r discarded directions instead of a difference of two r-wide ones.
+    U_perp_h = np.ascontiguousarray(U_small[:, r:].conj().T)
     worst = 0.0
     for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
-        inner = projected[:, start:stop] - U_r @ S[:, start:stop]
-        worst = max(worst, float(np.max(distance[start:stop] + _column_norms(inner))))
+        inner = distance[start:stop]
+        if U_perp_h.shape[0]:
+            inner = inner + _column_norms(U_perp_h @ projected[:, start:stop])
+        worst = max(worst, float(np.max(inner)))
     return B, S, sigma, worst
 
 

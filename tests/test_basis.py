@@ -63,3 +63,23 @@ def test_empty_sample_set_is_refused():
     elements, _ = small_case()
     with pytest.raises(ValueError, match="no sample points"):
         build_basis(elements, np.empty((0, 2)))
+
+
+@pytest.mark.parametrize("band", [False, True])
+def test_a_streamed_build_bounds_its_residual_and_keeps_the_rank(band):
+    """A build that never holds A (as for XL arrays and bands): its residual is an upper bound
+    of every column's error, close to the direct one, and its rank is the full SVD's."""
+    from nearfield.domain import Band, Radio
+
+    elements, points = small_case(n=64, side=40.0, step=1.0)
+    radio = Radio(elements, band=Band(0.02, 9) if band else None)
+    streamed = build_basis(radio, points, memory_limit_bytes=1)
+    ratios = streamed.frequency_ratios()
+    A = np.concatenate(
+        [steering_matrix(elements, points, frequency_ratio=float(f)) for f in ratios], axis=1
+    )
+    direct = np.max(np.linalg.norm(A - streamed.B @ streamed.S, axis=0))
+    assert direct <= streamed.residual <= 10 * direct + 1e-13
+    np.testing.assert_allclose(streamed.B.conj().T @ streamed.B, np.eye(streamed.rank), atol=1e-12)
+    sigma = np.linalg.svd(A, compute_uv=False)
+    assert streamed.rank == truncation_rank(sigma, 1e-10)
