@@ -55,6 +55,8 @@ from nearfield.solvers.base import (
 )
 
 _EXHAUSTIVE_BLOCK = 16
+#: Rows of the search's tail bound computed at a time, from the top.
+_SEARCH_ROWS = 16
 _CANCELLATION_FLOOR = 1e-4
 #: Bounds are inflated by this much so that their own rounding never makes them unsafe.
 _BOUND_SLACK = 1.0 + 1e-12
@@ -126,27 +128,51 @@ def decreasing_search(
     if r == 0 or n_blocks == 0:
         return 0  # an empty basis (an LER no element reaches): nothing to project out
     limit = np.sqrt(t_linear * user_power_by_k)
-    # tail_bound[k, g] = sum_{j >= k} |c_j| max_{q in g} |S[j, q]|
-    tail_bound = np.zeros((r + 1, n_blocks))
-    tail_bound[:r] = np.cumsum((np.abs(c_conj)[:, None] * basis.block_row_max)[::-1], axis=0)[::-1]
-    tail_bound *= _BOUND_SLACK
+    # tail_bound[k, g] = sum_{j >= k} |c_j| max_{q in g} |S[j, q]|, computed from the top
+    # (k = r - 1 down) _SEARCH_ROWS rows at a time, as far as the search needs: it ends a
+    # few steps below r, so the rows below are seldom wanted (a banded basis has 578 blocks
+    # for the paper's LER: the whole table cost more than the rest of the search).
+    abs_c = np.abs(c_conj)
+    row_max = basis.block_row_max
+    tail_bound = np.empty((r + 1, n_blocks))
+    tail_bound[r] = 0.0
+    running = np.zeros(n_blocks)  # the unscaled sum over j >= done
+    done = r  # rows done..r of tail_bound are known
     evaluated_at = np.full(n_blocks, r)  # k_g: where block g's amplitudes are exact
     exact_max = np.zeros(n_blocks)  # M_g
+    offset = np.zeros(n_blocks)  # M_g - tail_bound[k_g, g]
     amplitudes: list[NDArray[np.complex128] | None] = [None] * n_blocks
     # highest[g]: the highest step k' < k_g at which block g's bound exceeds the limit (-1:
-    # none). The highest undecided step is their maximum; only the blocks evaluated there
-    # change, so only theirs are recomputed (O(blocks + flagged * r) a round, not O(blocks r)).
-    offset = exact_max - tail_bound[r]
-    exceeds = tail_bound[:r] + offset > limit[:r, None]
-    highest = np.where(exceeds.any(axis=0), r - 1 - np.argmax(exceeds[::-1], axis=0), -1)
+    # none), among the known rows; pending[g]: none among them, the rows below unread. The
+    # highest undecided step is their maximum; only the blocks evaluated there change, so
+    # only theirs are looked at again (O(blocks + flagged * r) a round, not O(blocks r)).
+    highest = np.full(n_blocks, -1)
+    pending = np.ones(n_blocks, dtype=bool)
     while True:
+        while done > 0 and pending.any() and highest.max() < done:
+            low = max(done - _SEARCH_ROWS, 0)
+            rows = np.empty((done - low + 1, n_blocks))
+            rows[0] = running
+            np.multiply(abs_c[low:done][::-1, None], row_max[low:done][::-1], out=rows[1:])
+            np.cumsum(rows, axis=0, out=rows)
+            running = rows[-1].copy()
+            np.multiply(rows[:0:-1], _BOUND_SLACK, out=tail_bound[low:done])
+            open_blocks = np.flatnonzero(pending)
+            exceeds = (
+                tail_bound[low:done, open_blocks] + offset[open_blocks] > limit[low:done, None]
+            )
+            found = exceeds.any(axis=0)
+            top = done - 1 - np.argmax(exceeds[::-1], axis=0)
+            highest[open_blocks[found]] = top[found]
+            pending[open_blocks[found]] = False
+            done = low
         step = int(highest.max())
         if step < 0:
             return 0  # no step left to decide: every k >= 0 is feasible
         flagged = np.flatnonzero(highest == step)
         for g in flagged:
-            rows = slice(step, int(evaluated_at[g]))
-            update = np.dot(c_conj[rows], basis.S_blocks[g, rows])
+            rows_g = slice(step, int(evaluated_at[g]))
+            update = np.dot(c_conj[rows_g], basis.S_blocks[g, rows_g])
             previous = amplitudes[g]
             amplitudes[g] = update if previous is None else np.add(previous, update, out=previous)
             evaluated_at[g] = step
@@ -154,9 +180,10 @@ def decreasing_search(
             if exact_max[g] > limit[step]:
                 return step + 1
         for g in flagged:
-            offset_g = exact_max[g] - tail_bound[step, g]
-            over = np.flatnonzero(tail_bound[:step, g] + offset_g > limit[:step])
-            highest[g] = over[-1] if over.size else -1
+            offset[g] = exact_max[g] - tail_bound[step, g]
+            over = np.flatnonzero(tail_bound[done:step, g] + offset[g] > limit[done:step])
+            highest[g] = done + over[-1] if over.size else -1
+            pending[g] = not over.size and done > 0
 
 
 def max_amplitude_by_k(basis: LerBasis, c_conj: NDArray[np.complex128]) -> NDArray[np.float64]:
