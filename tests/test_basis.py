@@ -83,3 +83,31 @@ def test_a_streamed_build_bounds_its_residual_and_keeps_the_rank(band):
     np.testing.assert_allclose(streamed.B.conj().T @ streamed.B, np.eye(streamed.rank), atol=1e-12)
     sigma = np.linalg.svd(A, compute_uv=False)
     assert streamed.rank == truncation_rank(sigma, 1e-10)
+
+
+@pytest.mark.parametrize("absolute", [False, True])
+def test_streamed_band_columns_are_the_steering_vectors_at_each_frequency(absolute):
+    """The streamed builder's columns (mirrored frequencies share one exponential) against
+    the radio's own steering vectors at each node, every node and a subset."""
+    from nearfield.basis import ColumnSource
+    from nearfield.domain import Band, ElementPattern, Propagation, Radio
+
+    elements, points = small_case(n=40, side=20.0, step=2.0)
+    radio = Radio(
+        elements,
+        pattern=ElementPattern("cosine", 2.0) if absolute else ElementPattern(),
+        propagation=Propagation("spherical", 1.0, 0.01) if absolute else Propagation(),
+        band=Band(0.05, 7),
+    )
+    ratios = radio.band.node_ratios()
+    source = ColumnSource(radio, points, ratios, 1.0)
+    q = points.shape[0]
+    for nodes in (None, [0, 3, 6, 1]):
+        seen = set()
+        for start, stop, block in source.blocks(nodes, block=37):
+            i, first = divmod(start, q)
+            expected = radio.steering_matrix(points[first : first + stop - start],
+                                             frequency_ratio=float(ratios[i]))  # fmt: skip
+            np.testing.assert_allclose(block, expected, rtol=0, atol=1e-12 * np.abs(expected).max())
+            seen.add(i)
+        assert seen == set(range(7) if nodes is None else nodes)
