@@ -97,7 +97,7 @@ _STREAM_BLOCK = 4096
 #: Bases with at most this many columns keep the ``(r, M)`` S they were built with.
 _KEEP_S_COLUMNS = 1 << 16
 #: Random vectors added to the carrier's basis to sketch what a band adds to it.
-_BAND_SKETCH = 48
+_BAND_SKETCH = 32
 
 
 def _as_radio(radio: Radio | ArrayLike) -> Radio:
