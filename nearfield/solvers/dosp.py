@@ -55,7 +55,7 @@ from nearfield.solvers.base import (
 )
 
 _EXHAUSTIVE_BLOCK = 16
-#: Rows of the search's tail bound computed at a time, from the top.
+#: Rows of the search's tail bound computed in its first round, from the top (doubling after).
 _SEARCH_ROWS = 16
 _CANCELLATION_FLOOR = 1e-4
 #: Bounds are inflated by this much so that their own rounding never makes them unsafe.
@@ -129,9 +129,10 @@ def decreasing_search(
         return 0  # an empty basis (an LER no element reaches): nothing to project out
     limit = np.sqrt(t_linear * user_power_by_k)
     # tail_bound[k, g] = sum_{j >= k} |c_j| max_{q in g} |S[j, q]|, computed from the top
-    # (k = r - 1 down) _SEARCH_ROWS rows at a time, as far as the search needs: it ends a
-    # few steps below r, so the rows below are seldom wanted (a banded basis has 578 blocks
-    # for the paper's LER: the whole table cost more than the rest of the search).
+    # (k = r - 1 down) _SEARCH_ROWS rows, then twice as many each round, as far as the
+    # search needs: on the paper's LER it ends a few steps below r, so the rows below are
+    # seldom wanted (a banded basis has 578 blocks: the whole table cost more than the rest
+    # of the search); the XL box's goes 180 steps down, in 4 rounds rather than 12.
     abs_c = np.abs(c_conj)
     row_max = basis.block_row_max
     tail_bound = np.empty((r + 1, n_blocks))
@@ -148,9 +149,11 @@ def decreasing_search(
     # only theirs are looked at again (O(blocks + flagged * r) a round, not O(blocks r)).
     highest = np.full(n_blocks, -1)
     pending = np.ones(n_blocks, dtype=bool)
+    chunk = _SEARCH_ROWS
     while True:
         while done > 0 and pending.any() and highest.max() < done:
-            low = max(done - _SEARCH_ROWS, 0)
+            low = max(done - chunk, 0)
+            chunk *= 2  # a search that goes deep pays O(log r) rounds of numpy calls, not O(r)
             rows = np.empty((done - low + 1, n_blocks))
             rows[0] = running
             np.multiply(abs_c[low:done][::-1, None], row_max[low:done][::-1], out=rows[1:])
