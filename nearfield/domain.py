@@ -395,10 +395,28 @@ class Radio:
         return self.pattern.isotropic and not self.propagation.absolute and self.band is None
 
     def gain(self) -> GainFunction | None:
-        """Return the real amplitude of each (element, point) pair; None for ``1/sqrt(N)``."""
+        """Return the real amplitude of each (element, point) pair; None for ``1/sqrt(N)``.
+
+        Made once per radio (the real-time path asks for it on every steering vector).
+        """
+        cached = self.__dict__.get("_gain", self)
+        if cached is self:
+            cached = self._make_gain()
+            object.__setattr__(self, "_gain", cached)
+        return cached  # type: ignore[return-value]
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Return the pickled state: everything but the gain closure (made again on use)."""
+        state = dict(self.__dict__)
+        state.pop("_gain", None)
+        return state
+
+    def _make_gain(self) -> GainFunction | None:
         if self.pattern.isotropic and not self.propagation.absolute:
             return None
         pattern, propagation, n = self.pattern, self.propagation, self.n_elements
+        own = (self.elements_wl, self._columns.stacked)  # type: ignore[attr-defined]
+        own_offset = None if pattern.isotropic else pattern_offset(pattern, self.elements_wl)
 
         def amplitude(
             elements: FloatArray, points: FloatArray, d_wl: FloatArray, points_first: bool
@@ -408,13 +426,15 @@ class Radio:
                 assert propagation.metres_per_wavelength is not None
                 scale = math.sqrt(propagation.tx_power_w / (4.0 * math.pi))
                 scale /= propagation.metres_per_wavelength
-                with np.errstate(divide="ignore"):
-                    out = scale / d_wl
-                out[~np.isfinite(out)] = 0.0  # a point on an element radiates nothing defined
+                # A point on an element (d = 0) radiates nothing defined: 0 there.
+                out = np.divide(scale, d_wl, out=np.zeros_like(d_wl), where=d_wl > 0)
             else:
                 out = np.full(d_wl.shape, 1.0 / math.sqrt(n))
             if not pattern.isotropic:
-                out *= pattern_gain(pattern, elements, points, d_wl, points_first)
+                # The elements' offsets along the normal, computed once for this radio's own
+                # array (the same bits as computing them again).
+                offset = own_offset if any(elements is e for e in own) else None
+                out *= pattern_gain(pattern, elements, points, d_wl, points_first, offset)
             return out
 
         return amplitude
@@ -487,26 +507,38 @@ class Radio:
         return cls(elements_wl, pattern, propagation, band)
 
 
+def pattern_offset(pattern: ElementPattern, positions_wl: FloatArray) -> FloatArray:
+    """Return ``x . normal`` for each row of ``positions_wl`` (P, 3), in wavelengths.
+
+    Summed axis by axis, not by matmul, whose kernel (and so its last bits) depends on
+    the number of rows: one position's steering vector is then the steering matrix's
+    column bit for bit.
+    """
+    nx, ny, nz = pattern.normal
+    return positions_wl[:, 0] * nx + positions_wl[:, 1] * ny + positions_wl[:, 2] * nz
+
+
 def pattern_gain(
     pattern: ElementPattern,
     elements_wl: FloatArray,
     points_wl: FloatArray,
     d_wl: FloatArray,
     points_first: bool = False,
+    offset: FloatArray | None = None,
 ) -> FloatArray:
     """Return ``max(0, cos theta)^exponent`` per (element, point), laid out as ``d_wl``.
 
-    ``d_wl`` holds the distances, ``(N, P)``, or ``(P, N)`` when ``points_first``.
+    ``d_wl`` holds the distances, ``(N, P)``, or ``(P, N)`` when ``points_first``;
+    ``offset``, if given, is :func:`pattern_offset` of ``elements_wl``.
     """
-    normal = np.asarray(pattern.normal)
-    along = points_wl @ normal  # (P,)
-    offset = elements_wl @ normal  # (N,)
+    along = pattern_offset(pattern, points_wl)  # (P,)
+    if offset is None:
+        offset = pattern_offset(pattern, elements_wl)  # (N,)
     if points_first:
         projection = along[:, None] - offset[None, :]
     else:
         projection = along[None, :] - offset[:, None]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cosine = np.where(d_wl > 0, projection / d_wl, 0.0)
+    cosine = np.divide(projection, d_wl, out=np.zeros_like(projection), where=d_wl > 0)
     np.maximum(cosine, 0.0, out=cosine)
     if pattern.exponent != 1.0:
         np.power(cosine, pattern.exponent, out=cosine)

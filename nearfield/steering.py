@@ -192,15 +192,19 @@ def element_columns(elements_wl: ArrayLike) -> ElementColumns:
     x = np.ascontiguousarray(elements[:, 0])
     y = np.ascontiguousarray(elements[:, 1])
     z = np.ascontiguousarray(elements[:, 2]) if np.any(elements[:, 2]) else None
-    return ElementColumns(x, y, z)
+    return ElementColumns(x, y, z, elements)
 
 
 class ElementColumns(NamedTuple):
-    """Element coordinates in wavelengths, one contiguous ``(N,)`` array per axis."""
+    """Element coordinates in wavelengths, one contiguous ``(N,)`` array per axis.
+
+    ``stacked`` is the ``(N, 3)`` array they come from, as a gain function takes it.
+    """
 
     x: NDArray[np.float64]
     y: NDArray[np.float64]
     z: NDArray[np.float64] | None
+    stacked: NDArray[np.float64]
 
 
 def steering_vector(
@@ -221,23 +225,11 @@ def steering_vector(
     point = np.asarray(point_wl, dtype=np.float64).reshape(-1)
     if point.shape not in ((2,), (DIM,)) or not np.all(np.isfinite(point)):
         raise ValueError(f"position must be 2 or 3 finite numbers, got {point_wl!r}")
-    if gain is not None:
-        elements = (
-            np.column_stack(
-                [columns.x, columns.y, np.zeros_like(columns.x) if columns.z is None else columns.z]
-            )
-            if columns is not None
-            else _points3(elements_wl, "elements")
-        )
-        out = np.empty((elements.shape[0], 1), dtype=np.complex128)
-        _fill(
-            elements, as_points(point.reshape(1, -1), "position"), out, False, frequency_ratio, gain
-        )
-        return out[:, 0]
     if columns is None:
         columns = element_columns(elements_wl)
     # The real-time path: the distances of one point with the operations distances_wl uses
-    # (so the same bits as steering_matrix's column), without its copies.
+    # (so the same bits as steering_matrix's column), without its copies; a gain function
+    # (element pattern, spherical spreading) sees them as the matrix's (N, 1) block.
     d = point[0] - columns.x
     d *= d
     dy = point[1] - columns.y
@@ -249,8 +241,16 @@ def steering_vector(
         dz *= dz
         d += dz
     np.sqrt(d, out=d)
+    amplitude = None
+    if gain is not None:  # before the phase, which overwrites d (as _fill orders them)
+        point_row = np.zeros((1, DIM))
+        point_row[0, : point.size] = point
+        amplitude = gain(columns.stacked, point_row, d[:, None], False)[:, 0]
     phase = _phase_fraction(d, frequency_ratio)
     vector = np.empty(d.shape[0], dtype=np.complex128)
     _unit_phasors(phase, vector)
-    vector *= 1.0 / math.sqrt(d.shape[0])
+    if amplitude is None:
+        vector *= 1.0 / math.sqrt(d.shape[0])
+    else:
+        vector *= amplitude
     return vector

@@ -1,5 +1,6 @@
 import cmath
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -170,23 +171,40 @@ def test_other_frequencies_scale_the_phase_only():
         )
 
 
+@pytest.mark.parametrize("model", ["phase", "spherical-cosine"])
 @pytest.mark.parametrize("kind", [*sorted(ARRAYS_3D), "ula-y-planar"])
-def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind):
+def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind, model):
     """The radio's one-position path (cached element columns) against the matrix's column,
-    for planar and non-planar arrays, points in and out of z = 0, and another frequency."""
+    for planar and non-planar arrays, points in and out of z = 0, another frequency, and
+    the absolute model (spherical spreading and a cosine pattern: amplitudes per element)."""
     geometry = ARRAYS_3D.get(kind) or ArrayGeometry.ula(33, 0.5, "y")
-    radio = Radio(geometry.positions_wl)
+    if model == "phase":
+        radio = Radio(geometry.positions_wl)
+    else:
+        radio = Radio(
+            geometry.positions_wl,
+            ElementPattern(kind="cosine", exponent=1.5, normal=(1.0, 0.2, 0.0)),
+            Propagation(kind="spherical", tx_power_w=2.0, metres_per_wavelength=0.01),
+        )
     rng = np.random.default_rng(7)
     points = rng.uniform(-40, 40, (10, 3)) + np.array([60.0, 0.0, 0.0])
     points[::2, 2] = 0.0
     for ratio in (1.0, 1.05):
-        A = steering_matrix(geometry.positions_wl, points, frequency_ratio=ratio)
+        A = radio.steering_matrix(points, frequency_ratio=ratio)
         for j, point in enumerate(points):
             a = radio.steering_vector(point, ratio)
             np.testing.assert_array_equal(a, A[:, j])
             np.testing.assert_array_equal(
-                a, steering_vector(geometry.positions_wl, point, frequency_ratio=ratio)
+                a,
+                steering_vector(
+                    geometry.positions_wl, point, frequency_ratio=ratio, gain=radio.gain()
+                ),
             )
+        if model != "phase":
+            # A radio goes to the heavy solvers' processes pickled, its gain made again there.
+            copy = pickle.loads(pickle.dumps(radio))
+            np.testing.assert_array_equal(copy.steering_vector(points[1], ratio), A[:, 1])
+            continue
         expected = np.array([_per_element(geometry.positions_wl.tolist(), p) for p in points[:1]])
         if ratio == 1.0:
             np.testing.assert_allclose(radio.steering_vector(points[0]), expected[0], atol=1e-12)
