@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bench import auto_gap, distributed, figures, multiuser, table1
+from bench import absolute, auto_gap, distributed, figures, multiuser, table1
 from nearfield.basis import build_basis
 from nearfield.solvers import solve, solve_multiuser
 from nearfield.steering import steering_matrix, steering_vector
@@ -93,6 +93,18 @@ def test_distributed_bench_builds_eight_paper_sized_lers_with_distinct_fingerpri
     assert len(sites) == distributed.LERS == 8
     assert {(s.n_elements, s.n_samples) for s in sites.values()} == {(1000, 10201)}
     assert len({s.fingerprint for s in sites.values()}) == 8
+
+
+def test_absolute_bench_compares_the_same_geometry_under_two_radio_models():
+    """bench.absolute's two LERs differ only in their radio: same elements and samples."""
+    lers = absolute.sites()
+    phase, spherical = lers["phase"], lers["spherical"]
+    np.testing.assert_array_equal(phase.points_wl, spherical.points_wl)
+    np.testing.assert_array_equal(phase.radio.elements_wl, spherical.radio.elements_wl)
+    assert (phase.n_elements, phase.n_samples) == (1000, 10201)
+    assert phase.radio.is_paper_model
+    assert spherical.radio.propagation.absolute
+    assert spherical.threshold_linear == pytest.approx(1e-9)
 
 
 def test_multiuser_baseline_finds_dosp_zf_power(small):
