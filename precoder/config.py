@@ -427,24 +427,34 @@ class PrecoderConfig(_Strict):
         return self
 
 
+def _key_prefixes(key: str) -> tuple[str, str]:
+    """Return the prefixes of a message about a sub-key of ``key`` and about ``key`` itself."""
+    return (f"{key}.", f"{key}: ") if key else ("", "")
+
+
 def check_ler_against(
     ler: LerSpec, access_points: dict[str, AccessPointSpec], key: str
 ) -> str | None:
-    """Return why ``ler`` does not fit the configured access points (None if it does)."""
+    """Return why ``ler`` does not fit the configured access points (None if it does).
+
+    ``key`` is where the LER is (``lers.room-a`` in a config file, ``""`` for a
+    request body): the message names ``<key>.access_point`` and so on.
+    """
+    at, _here = _key_prefixes(key)
     ap = access_points.get(ler.access_point)
     if ap is None:
         known = ", ".join(sorted(access_points))
         return (
-            f"{key}.access_point: unknown access point {ler.access_point!r} (configured: {known})"
+            f"{at}access_point: unknown access point {ler.access_point!r} (configured: {known})"
         )
     if ler.limit_w_per_m2 is not None and not ap.absolute:
         return (
-            f"{key}.limit_w_per_m2: access point {ler.access_point!r} uses the phase model "
+            f"{at}limit_w_per_m2: access point {ler.access_point!r} uses the phase model "
             f"(powers relative to MRT); give threshold_db, or set propagation: spherical"
         )
     if not ap.absolute and ler.threshold_db is not None and ler.threshold_db > 0:
         return (
-            f"{key}.threshold_db: {ler.threshold_db:g} dB is above MRT's power (0 dB) with the "
+            f"{at}threshold_db: {ler.threshold_db:g} dB is above MRT's power (0 dB) with the "
             f"phase model; give a value <= 0"
         )
     return None
@@ -670,12 +680,16 @@ def resolve_spec(
     ler_id: str,
     ler: LerSpec,
     max_steering_bytes: int | None = None,
+    key: str | None = None,
 ) -> LerSite:
     """Return the LER ``ler`` (named ``ler_id``) of the given access points, resolved.
 
-    Used for the config file's LERs and for LERs defined at runtime alike.
+    Used for the config file's LERs and for LERs defined at runtime alike;
+    messages name keys under ``key`` (default ``lers.<ler_id>``; ``""`` for a
+    runtime LER's body).
     """
-    key = f"lers.{ler_id}"
+    key = f"lers.{ler_id}" if key is None else key
+    at, here = _key_prefixes(key)
     problem = check_ler_against(ler, access_points, key)
     if problem:
         raise ConfigError(problem)
@@ -687,19 +701,19 @@ def resolve_spec(
     try:
         shapes = tuple(r.shape(scale) for r in ler.regions)
     except ValueError as exc:  # e.g. a polygon that scaling made degenerate
-        raise ConfigError(f"{key}.regions: {exc}") from None
+        raise ConfigError(f"{at}regions: {exc}") from None
     step_wl = ler.sampling_step * scale
     candidates = sum(s.lattice_bound(step_wl) for s in shapes)
     if candidates > _MAX_LATTICE_POINTS:
         raise ConfigError(
-            f"{key}.sampling_step: the grid would have up to {candidates} points (more than "
+            f"{at}sampling_step: the grid would have up to {candidates} points (more than "
             f"{_MAX_LATTICE_POINTS}); use a larger sampling_step or a smaller region"
         )
     region = RegionUnion(shapes)
     points = region.sample(step_wl)
     if points.shape[0] == 0:
         raise ConfigError(
-            f"{key}.regions: the region holds no sample point at sampling_step "
+            f"{at}regions: the region holds no sample point at sampling_step "
             f"{ler.sampling_step}; use a smaller step"
         )
     radio = _radio(ap, array)
@@ -715,7 +729,7 @@ def resolve_spec(
     need = array.n_elements * columns * _BUILD_BYTES_PER_ENTRY
     if need > limit:
         raise ConfigError(
-            f"{key}: building the basis of N={array.n_elements} elements x Q={points.shape[0]} "
+            f"{here}building the basis of N={array.n_elements} elements x Q={points.shape[0]} "
             f"samples x {columns // points.shape[0]} frequencies could need {_human_bytes(need)} "
             f"(three N x M complex128 matrices), more than the limit of {_human_bytes(limit)} "
             f"(PRECODER_MAX_STEERING_BYTES); use a larger sampling_step or a smaller region"
@@ -740,6 +754,38 @@ def resolve_spec(
     )
 
 
+def resolve_runtime_ler(
+    access_points: dict[str, AccessPointSpec],
+    ler_id: str,
+    definition: Any,
+    max_steering_bytes: int | None = None,
+) -> LerSite:
+    """Return a runtime LER (``PUT /lers/{ler_id}``'s body, a build job's definition) resolved.
+
+    ``definition`` is one LER as in the config file's ``lers`` (parsed JSON),
+    checked by the same models and against the configured ``access_points``
+    exactly as a config file's LER is; the service and the build workers
+    both resolve runtime LERs with this function.
+
+    Raises
+    ------
+    ConfigError
+        Naming each bad key relative to the definition (``regions.0.x: ...``),
+        one ``key: reason`` per line after the first.
+    """
+    heading = f"invalid definition of LER {ler_id!r}:"
+    if not isinstance(definition, dict):
+        raise ConfigError(f"{heading}\n  - (top level): expected an object (one LER as in lers)")
+    try:
+        spec = LerSpec.model_validate(definition)
+    except ValidationError as exc:
+        raise ConfigError(format_validation_errors(exc, heading)) from None
+    try:
+        return resolve_spec(access_points, ler_id, spec, max_steering_bytes, key="")
+    except ConfigError as exc:
+        raise ConfigError(f"{heading}\n  - {exc}") from None
+
+
 def _site_warnings(
     ap: AccessPointSpec,
     ler: LerSpec,
@@ -750,6 +796,7 @@ def _site_warnings(
     radio: Radio,
 ) -> tuple[str, ...]:
     """Return what is merely suspicious in an LER's configuration (not refused)."""
+    at, here = _key_prefixes(key)
     notes: list[str] = []
     unit = "wavelengths" if ap.unit == "wavelength" else ap.unit
     if step_wl > 0.5 + 1e-12:
@@ -757,7 +804,7 @@ def _site_warnings(
         if ap.unit != "wavelength":
             size += f" ({step_wl:.3g} wavelengths)"
         notes.append(
-            f"{key}.sampling_step: {size} is above half a wavelength: the power between samples "
+            f"{at}sampling_step: {size} is above half a wavelength: the power between samples "
             f"can exceed the threshold (check it with python -m bench.verify)"
         )
     if points.shape[0] < _FEW_SAMPLES:
@@ -769,7 +816,7 @@ def _site_warnings(
                 f"{ler.sampling_step * lam:.4g} m"
             )
         notes.append(
-            f"{key}: only Q={points.shape[0]} sample point(s) at sampling_step "
+            f"{here}only Q={points.shape[0]} sample point(s) at sampling_step "
             f"{ler.sampling_step:g} {unit}; the limit is checked nowhere else{hint}"
         )
     for spacing in ap.array.spacings():
@@ -791,13 +838,13 @@ def _site_warnings(
         behind = int(np.count_nonzero(facing <= 0))
         if behind == points.shape[0]:
             notes.append(
-                f"{key}: the whole LER lies behind the array's radiating half-space (element "
+                f"{here}the whole LER lies behind the array's radiating half-space (element "
                 f"normal {list(radio.pattern.normal)}): it receives nothing and needs no "
                 f"protection"
             )
         elif behind:
             notes.append(
-                f"{key}: {behind} of {points.shape[0]} samples lie behind the array's radiating "
+                f"{here}{behind} of {points.shape[0]} samples lie behind the array's radiating "
                 f"half-space"
             )
     return tuple(notes)

@@ -24,7 +24,13 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
-from precoder.config import ConfigError, LerSite, PrecoderConfig, load_config, parse_config
+from precoder.config import (
+    ConfigError,
+    LerSite,
+    PrecoderConfig,
+    load_config,
+    resolve_runtime_ler,
+)
 from precoder.config import resolve_ler as resolve_config_ler
 from precoder.jobs import BuildRequest, JobQueue, JobReport, JobResult, NoLiveWorkers
 from precoder.store import BasisStore
@@ -110,15 +116,8 @@ class WorkerBuilder:
         config = self._current_config()
         if request.definition is None:
             return resolve_config_ler(config, request.ler_id)
-        # A runtime LER: its definition against this worker's access points.
-        data = {
-            "access_points": {
-                ap_id: spec.model_dump(mode="json") for ap_id, spec in config.access_points.items()
-            },
-            "lers": {request.ler_id: dict(request.definition)},
-        }
-        runtime = parse_config(data, f"(runtime LER {request.ler_id!r})")
-        return resolve_config_ler(runtime, request.ler_id)
+        # A runtime LER: its definition against this worker's access points, as the service does.
+        return resolve_runtime_ler(config.access_points, request.ler_id, dict(request.definition))
 
     def __call__(
         self, request: BuildRequest, progress: Any = lambda _stage, _fraction: None

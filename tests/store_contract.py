@@ -27,7 +27,7 @@ import pytest
 
 from nearfield.basis import LerBasis, build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
-from precoder.store import BasisNotFound, CorruptRecord, StoreLocked, codec
+from precoder.store import BasisNotFound, BuildStatus, CorruptRecord, StoreLocked, codec
 
 ROOT = Path(__file__).resolve().parents[1]
 ARRAY_NAMES = ("elements_wl", "points_wl", "B", "S", "singular_values")
@@ -332,3 +332,66 @@ class StoreContract:
         for name in ARRAY_NAMES:
             assert not getattr(basis, name).flags.writeable, name
         assert np.isfinite(basis.S).all()
+
+    # -- runtime LERs ----------------------------------------------------------------------
+
+    def test_runtime_definitions_round_trip_and_replace(self, make_store):
+        store = make_store()
+        assert store.definitions() == {}
+        definition = {"access_point": "ap-wall", "sampling_step": 5.0, "threshold_db": -80.0}
+        store.put_definition("ward-1", definition, "f" * 64)
+        got = store.definitions()
+        assert list(got) == ["ward-1"]
+        assert got["ward-1"].definition == definition
+        assert got["ward-1"].fingerprint == "f" * 64
+        assert got["ward-1"].updated_at.endswith("Z")
+        store.put_definition("ward-1", {**definition, "threshold_db": -90.0}, "e" * 64)
+        store.put_definition("ward-2", definition, "d" * 64)
+        again = make_store.reopen(store).definitions()
+        assert sorted(again) == ["ward-1", "ward-2"]
+        assert again["ward-1"].definition["threshold_db"] == -90.0
+        assert again["ward-1"].fingerprint == "e" * 64
+        assert store.ler_ids() == []  # a definition is not a basis
+        with pytest.raises(ValueError, match="invalid LER id"):
+            store.put_definition("../escape", definition, "f" * 64)
+
+    def test_build_status_round_trip(self, make_store):
+        store = make_store()
+        assert store.build_status("ward-1") is None
+        written = store.put_build_status(
+            BuildStatus(
+                "ward-1", "building", "f" * 64, progress=0.25, owner={"host": "h", "pid": 1}
+            )
+        )
+        got = make_store.reopen(store).build_status("ward-1")
+        assert got == written
+        assert (got.state, got.progress, dict(got.owner)) == (
+            "building",
+            0.25,
+            {"host": "h", "pid": 1},
+        )
+        assert got.updated_at.endswith("Z")
+        store.put_build_status(BuildStatus("ward-1", "failed", "f" * 64, 1.0, "out of memory"))
+        assert store.build_status("ward-1").reason == "out of memory"
+        assert store.build_status("../etc") is None
+
+    def test_delete_ler_removes_definition_status_versions_and_pointer(self, make_store):
+        store = make_store(retention=5)
+        store.put_definition("ward-1", {"access_point": "ap-wall"}, "f" * 64)
+        store.put_build_status(BuildStatus("ward-1", "ready", "f" * 64, 1.0))
+        for distance in (40.0, 45.0):
+            store.put("ward-1", small_basis(distance=distance))
+        kept = store.put("room-a", small_basis())
+        assert store.delete_ler("ward-1") is True
+        for view in (store, make_store.reopen(store)):
+            assert view.definitions() == {}
+            assert view.build_status("ward-1") is None
+            assert view.current("ward-1") is None
+            assert view.versions("ward-1") == []
+            assert view.ler_ids() == ["room-a"]
+            with pytest.raises(BasisNotFound):
+                view.get("ward-1")
+        assert store.current("room-a") == kept
+        assert store.delete_ler("ward-1") is False
+        store.put("ward-1", small_basis())  # the id can be used again
+        assert store.ler_ids() == ["room-a", "ward-1"]

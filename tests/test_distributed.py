@@ -180,7 +180,8 @@ def test_distributed_run_builds_on_the_workers_and_prints_as_a_local_run(
         assert store.current("room-c").fingerprint == site_c.fingerprint
         assert reports[good].result["status"] == "built"
         assert reports[bad].state == "failed"
-        assert "lers.room-d.access_point: unknown access point 'ap-nowhere'" in reports[bad].message
+        assert "invalid definition of LER 'room-d'" in reports[bad].message
+        assert "- access_point: unknown access point 'ap-nowhere'" in reports[bad].message
         assert store.current("room-d") is None
 
     # GET /ler/{id}/basis shows who built the version it serves.

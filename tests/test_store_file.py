@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from precoder.store import (
+    BuildStatus,
     InvalidStoreUrl,
     StoreUnavailable,
     open_store,
@@ -120,6 +121,24 @@ def test_read_only_directory_is_reported(tmp_path):
         assert store.get("room-a").info.fingerprint == small_basis().fingerprint
     finally:
         os.chmod(tmp_path / "ro" / "room-a", 0o755)
+
+
+def test_runtime_records_in_a_read_only_directory_are_reported(tmp_path):
+    if os.geteuid() == 0:
+        pytest.skip("root ignores directory permissions")
+    store = FileStore(tmp_path / "ro")
+    store.put_definition("ward-1", {"access_point": "ap"}, "f" * 64)
+    os.chmod(tmp_path / "ro" / ".runtime", 0o555)
+    try:
+        with pytest.raises(StoreUnavailable, match="cannot write"):
+            store.put_definition("ward-1", {"access_point": "other"}, "e" * 64)
+        with pytest.raises(StoreUnavailable, match="cannot write"):
+            store.put_build_status(BuildStatus("ward-1", "building", "f" * 64))
+        with pytest.raises(StoreUnavailable, match="cannot delete"):
+            store.delete_ler("ward-1")
+        assert store.definitions()["ward-1"].definition == {"access_point": "ap"}
+    finally:
+        os.chmod(tmp_path / "ro" / ".runtime", 0o755)
 
 
 @pytest.mark.parametrize(

@@ -13,7 +13,13 @@ import time
 import pytest
 import redis
 
-from precoder.store import CorruptRecord, InvalidStoreUrl, StoreUnavailable, open_store
+from precoder.store import (
+    BuildStatus,
+    CorruptRecord,
+    InvalidStoreUrl,
+    StoreUnavailable,
+    open_store,
+)
 from precoder.store.common import PAUSE_ENV
 from precoder.store.redis import RedisStore
 from tests.store_contract import StoreContract, assert_same_bits, small_basis
@@ -163,6 +169,16 @@ def test_unreachable_server_is_reported():
         store.ping()
     with pytest.raises(StoreUnavailable, match="cannot reach Redis"):
         store.current("room-a")
+    runtime_calls = [
+        lambda: store.definitions(),
+        lambda: store.put_definition("ward-1", {}, "f" * 64),
+        lambda: store.build_status("ward-1"),
+        lambda: store.put_build_status(BuildStatus("ward-1", "building", "f" * 64)),
+        lambda: store.delete_ler("ward-1"),
+    ]
+    for call in runtime_calls:
+        with pytest.raises(StoreUnavailable, match="cannot reach Redis"):
+            call()
     store.close()
 
 

@@ -7,6 +7,12 @@ carries what a reader needs to check it (format version, fingerprint, shapes,
 dtypes, checksum); a record that fails a check raises :class:`CorruptRecord`
 and is never returned.
 
+It also holds the LERs defined at runtime (``PUT /lers/{ler_id}``): per LER
+one :class:`RuntimeDefinition` (the LER as in the config file, and the basis
+fingerprint it resolves to) and one :class:`BuildStatus` (its background
+build), small JSON values replaced whole; :meth:`BasisStore.delete_ler`
+removes an LER's definition, status, versions and pointer.
+
 Implementations: :mod:`precoder.store.file` (the embedded default, a
 directory) and :mod:`precoder.store.redis` (``redis://host:port/db``);
 :func:`precoder.store.open_store` picks one from a URL.
@@ -19,6 +25,7 @@ import time
 from collections.abc import Iterator, Mapping
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
+from typing import Any, Literal
 
 from nearfield.basis import LerBasis
 
@@ -81,6 +88,67 @@ class StoredBasis:
     basis: LerBasis
 
 
+BuildState = Literal["building", "ready", "failed"]
+"""A runtime LER's build: running (or queued), done, or failed (with the reason)."""
+
+
+@dataclass(frozen=True)
+class RuntimeDefinition:
+    """An LER defined at runtime, as the store holds it.
+
+    Attributes
+    ----------
+    ler_id : str
+        The LER.
+    definition : mapping
+        The LER as in the config file (``access_point``, ``regions``,
+        ``sampling_step``, ``threshold_db`` ...), JSON-ready, validated.
+    fingerprint : str
+        The basis fingerprint it resolved to when it was written.
+    updated_at : str
+        ISO 8601 UTC time of the write (set by the store).
+    """
+
+    ler_id: str
+    definition: Mapping[str, Any]
+    fingerprint: str
+    updated_at: str = ""
+
+
+@dataclass(frozen=True)
+class BuildStatus:
+    """The background build of a runtime LER's basis, as every replica and worker sees it.
+
+    Attributes
+    ----------
+    ler_id : str
+        The LER.
+    state : {"building", "ready", "failed"}
+        Running or queued; done; failed (``reason`` says why).
+    fingerprint : str
+        The fingerprint being built (the definition's when it started).
+    progress : float
+        From 0 to 1 (the share of the build's stages done).
+    reason : str
+        Why it failed (or a note on what it is doing).
+    owner : mapping
+        Who builds it: ``{"host", "pid"}`` of a local build process, or
+        ``{"job"}`` the id of a job of the build workers' queue; a reader
+        uses it to tell a build in progress from one whose builder died.
+    updated_at : str
+        ISO 8601 UTC time of the write (set by the store; a running local
+        build rewrites it every few seconds, its heartbeat).
+    """
+
+    ler_id: str
+    state: BuildState
+    fingerprint: str
+    progress: float = 0.0
+    reason: str = ""
+    owner: Mapping[str, Any] = field(default_factory=dict)
+    updated_at: str = ""
+
+
 class BasisStore(abc.ABC):
     """Versioned, atomic storage of LER bases."""
 
@@ -126,6 +194,36 @@ class BasisStore(abc.ABC):
 
         Raises StoreLocked if another writer holds it for longer than ``timeout_s``.
         """
+
+    # -- runtime LERs ---------------------------------------------------------------------
+
+    @abc.abstractmethod
+    def put_definition(self, ler_id: str, definition: Mapping[str, Any], fingerprint: str) -> None:
+        """Store ``definition`` (JSON-ready) as runtime LER ``ler_id``'s, replacing any, atomically.
+
+        Raises StoreUnavailable if the store cannot be written.
+        """
+
+    @abc.abstractmethod
+    def definitions(self) -> dict[str, RuntimeDefinition]:
+        """Return every runtime LER's definition, by LER id (damaged ones skipped, logged)."""
+
+    @abc.abstractmethod
+    def delete_ler(self, ler_id: str) -> bool:
+        """Remove ``ler_id``'s definition, build status, every version and the current pointer.
+
+        The definition goes first (in the same transaction on Redis), so a
+        reader that still finds the definition may find the basis gone, never
+        the reverse. Returns whether the LER had a definition or a version.
+        """
+
+    @abc.abstractmethod
+    def put_build_status(self, status: BuildStatus) -> BuildStatus:
+        """Store ``status`` as its LER's (``updated_at`` stamped now), replacing any; return it."""
+
+    @abc.abstractmethod
+    def build_status(self, ler_id: str) -> BuildStatus | None:
+        """Return the build status of ``ler_id``, or None if there is none (or it is damaged)."""
 
     def watch(self, poll_interval_s: float = 1.0) -> Iterator[tuple[str, str]]:
         """Yield ``(ler_id, version)`` whenever an LER's current version changes (blocking).

@@ -1,13 +1,14 @@
 """What both stores share besides the record format.
 
-LER ids, version ids, retention, write-lock holders, the crash-test hook, and
-:class:`RecordStore`: ``current`` and ``get`` written once on top of two
-primitive reads each store provides.
+LER ids, version ids, retention, write-lock holders, the crash-test hook, the
+JSON form of the runtime LERs' records, and :class:`RecordStore`: ``current``
+and ``get`` written once on top of two primitive reads each store provides.
 """
 
 from __future__ import annotations
 
 import abc
+import dataclasses
 import json
 import logging
 import os
@@ -17,10 +18,19 @@ import socket
 import time
 from collections.abc import Mapping
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from nearfield.basis import LerBasis
 from precoder.store import codec
-from precoder.store.base import BasisNotFound, BasisStore, CorruptRecord, StoredBasis, VersionInfo
+from precoder.store.base import (
+    BasisNotFound,
+    BasisStore,
+    BuildStatus,
+    CorruptRecord,
+    RuntimeDefinition,
+    StoredBasis,
+    VersionInfo,
+)
 
 DEFAULT_RETENTION = 3
 """Versions kept per LER (the current one always among them); older ones are deleted."""
@@ -103,6 +113,62 @@ def new_version_info(
         n_samples=basis.n_samples,
         metadata=extras,
     )
+
+
+def now_iso() -> str:
+    """Return the time now as ISO 8601 UTC with microseconds (``...Z``), as records carry it."""
+    return datetime.now(UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
+def definition_to_json(ler_id: str, definition: Mapping[str, Any], fingerprint: str) -> bytes:
+    """Return the stored JSON of a runtime LER's definition, stamped now."""
+    check_ler_id(ler_id)
+    record = RuntimeDefinition(ler_id, dict(definition), str(fingerprint), now_iso())
+    return json.dumps(dataclasses.asdict(record), sort_keys=True).encode()
+
+
+def definition_from_json(raw: bytes | str, where: str) -> RuntimeDefinition:
+    """Return the definition :func:`definition_to_json` wrote, or raise CorruptRecord."""
+    try:
+        data = json.loads(raw)
+        record = RuntimeDefinition(
+            ler_id=check_ler_id(data["ler_id"]),
+            definition=dict(data["definition"]),
+            fingerprint=str(data["fingerprint"]),
+            updated_at=str(data["updated_at"]),
+        )
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CorruptRecord(f"{where}: not a runtime LER definition ({exc})") from None
+    return record
+
+
+def status_to_json(status: BuildStatus) -> tuple[BuildStatus, bytes]:
+    """Return ``status`` stamped now and its stored JSON."""
+    check_ler_id(status.ler_id)
+    stamped = dataclasses.replace(
+        status, progress=min(max(float(status.progress), 0.0), 1.0), updated_at=now_iso()
+    )
+    data = {**dataclasses.asdict(stamped), "owner": dict(stamped.owner)}
+    return stamped, json.dumps(data, sort_keys=True).encode()
+
+
+def status_from_json(raw: bytes | str, where: str) -> BuildStatus:
+    """Return the status :func:`status_to_json` wrote, or raise CorruptRecord."""
+    try:
+        data = json.loads(raw)
+        if data["state"] not in ("building", "ready", "failed"):
+            raise ValueError(f"unknown state {data['state']!r}")
+        return BuildStatus(
+            ler_id=check_ler_id(data["ler_id"]),
+            state=data["state"],
+            fingerprint=str(data["fingerprint"]),
+            progress=float(data["progress"]),
+            reason=str(data["reason"]),
+            owner=dict(data["owner"]),
+            updated_at=str(data["updated_at"]),
+        )
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CorruptRecord(f"{where}: not a build status ({exc})") from None
 
 
 def parse_retention(raw: str | int | None) -> int:

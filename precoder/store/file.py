@@ -7,6 +7,9 @@ Layout under the root directory (default ``./.precoder-store``)::
         current.json       the current version's VersionInfo (small JSON)
         .write.lock        flock()ed by the writer holding the LER's write lock
         .pointer.lock      flock()ed for the instant the current pointer is switched
+    .runtime/              the LERs defined at runtime (not an LER id: it starts with a dot)
+        <ler_id>.definition.json   its RuntimeDefinition (small JSON)
+        <ler_id>.status.json       its BuildStatus (small JSON)
 
 Atomicity: a record is written to a temporary name in the same directory,
 fsynced, renamed to ``<version>.lerb`` and the directory fsynced; only then is
@@ -16,6 +19,13 @@ at worst a temporary file, removed by the next write). Readers open the file
 ``current.json`` names and check its whole content (codec), so they see the
 old version or the new one, never a mix. :meth:`FileStore.current` reads only
 ``current.json``.
+
+The runtime files are written to a temporary name, fsynced and renamed
+(``os.replace``), so a reader sees the previous content or the new one.
+:meth:`FileStore.delete_ler` removes the definition first, then the current
+pointer (under the pointer lock), the records and the status: a reader that
+finds no definition serves nothing, one that still finds it may find no basis.
+The LER directory and its lock files stay (``ler_ids`` needs ``current.json``).
 
 Retention: after each write the oldest versions beyond ``retention`` are
 deleted (never the current one). A reader that has opened a file keeps reading
@@ -37,12 +47,15 @@ import socket
 import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
+from typing import Any
 
 from nearfield.basis import LerBasis
 from precoder.store import codec
 from precoder.store.base import (
     BasisNotFound,
+    BuildStatus,
     CorruptRecord,
+    RuntimeDefinition,
     StoreLocked,
     StoreUnavailable,
     VersionInfo,
@@ -51,6 +64,8 @@ from precoder.store.common import (
     DEFAULT_RETENTION,
     RecordStore,
     check_ler_id,
+    definition_from_json,
+    definition_to_json,
     describe_lock_holder,
     is_ler_id,
     is_version,
@@ -59,12 +74,17 @@ from precoder.store.common import (
     pause_for_tests,
     pointer_is_older,
     process_alive,
+    status_from_json,
+    status_to_json,
 )
 
 """The default store: this directory, relative to the working directory."""
 
 RECORD_SUFFIX = ".lerb"
 CURRENT_FILE = "current.json"
+RUNTIME_DIR = ".runtime"
+DEFINITION_SUFFIX = ".definition.json"
+STATUS_SUFFIX = ".status.json"
 _TMP_MARK = ".tmp-"
 _STALE_TMP_AGE_S = 24 * 3600.0
 _LOCK_POLL_S = 0.05
@@ -294,6 +314,114 @@ class FileStore(RecordStore):
                 dead = writer_host == host and not process_alive(int(pid))
                 if dead or time.time() - path.stat().st_mtime > _STALE_TMP_AGE_S:
                     path.unlink()
+
+    # -- runtime LERs ------------------------------------------------------------------------
+
+    def _runtime_path(self, ler_id: str, suffix: str) -> Path:
+        return self.root / RUNTIME_DIR / f"{check_ler_id(ler_id)}{suffix}"
+
+    def _replace_small_file(self, path: Path, data: bytes) -> None:
+        """Write ``data`` to ``path`` atomically (temporary file, fsync, rename, fsync)."""
+        tmp = path.with_name(f".{path.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}")
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            _write_durably(tmp, [memoryview(data)])
+            os.replace(tmp, path)
+            _fsync_directory(path.parent)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+            raise StoreUnavailable(f"cannot write {path}: {exc}") from None
+
+    def _read_small_file(self, path: Path) -> bytes | None:
+        try:
+            return path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot read {path}: {exc}") from None
+
+    def put_definition(self, ler_id: str, definition: Mapping[str, Any], fingerprint: str) -> None:
+        """Write runtime LER ``ler_id``'s definition (``.runtime/<ler_id>.definition.json``)."""
+        data = definition_to_json(ler_id, definition, fingerprint)
+        self._replace_small_file(self._runtime_path(ler_id, DEFINITION_SUFFIX), data)
+
+    def definitions(self) -> dict[str, RuntimeDefinition]:
+        """Return every runtime LER's definition (damaged files skipped and logged)."""
+        directory = self.root / RUNTIME_DIR
+        try:
+            names = sorted(os.listdir(directory))
+        except FileNotFoundError:
+            return {}
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot list {directory}: {exc}") from None
+        out: dict[str, RuntimeDefinition] = {}
+        for name in names:
+            ler_id = name.removesuffix(DEFINITION_SUFFIX)
+            if not name.endswith(DEFINITION_SUFFIX) or not is_ler_id(ler_id):
+                continue
+            path = directory / name
+            raw = self._read_small_file(path)
+            if raw is None:
+                continue  # deleted meanwhile
+            try:
+                record = definition_from_json(raw, str(path))
+            except CorruptRecord as exc:
+                log.warning("skipping a damaged runtime LER definition: %s", exc)
+                continue
+            out[record.ler_id] = record
+        return out
+
+    def delete_ler(self, ler_id: str) -> bool:
+        """Remove ``ler_id``'s definition, pointer, records and status (in that order)."""
+        check_ler_id(ler_id)
+        found = False
+        try:
+            with contextlib.suppress(FileNotFoundError):
+                self._runtime_path(ler_id, DEFINITION_SUFFIX).unlink()
+                found = True
+            ler_dir = self.root / ler_id
+            if ler_dir.is_dir():
+                with _pointer_lock(ler_dir):
+                    with contextlib.suppress(FileNotFoundError):
+                        (ler_dir / CURRENT_FILE).unlink()
+                        found = True
+                    for version in self._stored_versions(ler_dir):
+                        with contextlib.suppress(FileNotFoundError):
+                            (ler_dir / f"{version}{RECORD_SUFFIX}").unlink()
+                            found = True
+                _fsync_directory(ler_dir)
+            with contextlib.suppress(FileNotFoundError):
+                self._runtime_path(ler_id, STATUS_SUFFIX).unlink()
+        except OSError as exc:
+            raise StoreUnavailable(
+                f"cannot delete LER {ler_id!r} from {self.root}: {exc}"
+            ) from None
+        return found
+
+    def put_build_status(self, status: BuildStatus) -> BuildStatus:
+        """Write the build status of its LER (``.runtime/<ler_id>.status.json``); return it."""
+        stamped, data = status_to_json(status)
+        self._replace_small_file(self._runtime_path(status.ler_id, STATUS_SUFFIX), data)
+        return stamped
+
+    def build_status(self, ler_id: str) -> BuildStatus | None:
+        """Return the build status of ``ler_id`` (None if none or damaged, logged)."""
+        if not is_ler_id(ler_id):
+            return None
+        path = self._runtime_path(ler_id, STATUS_SUFFIX)
+        raw = self._read_small_file(path)
+        if raw is None:
+            return None
+        try:
+            return status_from_json(raw, str(path))
+        except CorruptRecord as exc:
+            log.warning("ignoring a damaged build status: %s", exc)
+            return None
+
+    # -- locks -------------------------------------------------------------------------------
 
     @contextlib.contextmanager
     def write_lock(self, ler_id: str, timeout_s: float = 0.0) -> Iterator[None]:

@@ -10,6 +10,8 @@ Keys, under a prefix ``P`` (default ``precoder``; URL parameter ``prefix``)::
     P:ler:<ler_id>:current            string: the current version's VersionInfo JSON
     P:ler:<ler_id>:lock               string: the write lock's holder, with an expiry
     P:lers                            set: every LER with a current version
+    P:runtime:definitions             hash: ler_id -> RuntimeDefinition JSON (runtime LERs)
+    P:runtime:status                  hash: ler_id -> BuildStatus JSON (their builds)
     P:events                          pub/sub channel: "<ler_id> <version>" on each switch
 
 Atomicity: ``put`` first writes the record key (and its parts, if any: one
@@ -32,6 +34,11 @@ fill Redis. The switch checks, under WATCH, that its record key still exists:
 a record that expired or was deleted meanwhile fails the write instead of
 leaving a pointer to nothing.
 
+Runtime LERs: one HSET per definition or status write (atomic). ``delete_ler``
+removes the definition, the status, the pointer, the versions hash, the LER
+from ``P:lers`` and every record key of the LER (listed or not, parts
+included) in one MULTI/EXEC: a reader sees the LER whole or gone.
+
 Write lock: ``SET lock <holder> NX PX 30000``, renewed every 10 s by a daemon
 thread while held, released by a compare-and-delete script. The holder
 (host, pid, token) is in the value: a lock whose holder ran on this host and
@@ -47,6 +54,7 @@ import re
 import threading
 import time
 from collections.abc import Iterator, Mapping
+from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 import redis
@@ -56,7 +64,9 @@ from redis.retry import Retry
 from nearfield.basis import LerBasis
 from precoder.store import codec
 from precoder.store.base import (
+    BuildStatus,
     CorruptRecord,
+    RuntimeDefinition,
     StoreLocked,
     StoreUnavailable,
     VersionInfo,
@@ -65,6 +75,8 @@ from precoder.store.common import (
     DEFAULT_RETENTION,
     RecordStore,
     check_ler_id,
+    definition_from_json,
+    definition_to_json,
     describe_lock_holder,
     is_ler_id,
     lock_holder_is_dead,
@@ -72,6 +84,8 @@ from precoder.store.common import (
     new_version_info,
     pause_for_tests,
     pointer_is_older,
+    status_from_json,
+    status_to_json,
 )
 
 DEFAULT_PREFIX = "precoder"
@@ -311,6 +325,73 @@ class RedisStore(RecordStore):
             pipe.hdel(self._key(ler_id, "versions"), *doomed)
             pipe.execute()
 
+    # -- runtime LERs ------------------------------------------------------------------------
+
+    @property
+    def _definitions_key(self) -> str:
+        return f"{self.prefix}:runtime:definitions"
+
+    @property
+    def _status_key(self) -> str:
+        return f"{self.prefix}:runtime:status"
+
+    def put_definition(self, ler_id: str, definition: Mapping[str, Any], fingerprint: str) -> None:
+        """Write runtime LER ``ler_id``'s definition (one HSET)."""
+        data = definition_to_json(ler_id, definition, fingerprint)
+        with self._errors(f"write {self._definitions_key}[{ler_id}]"):
+            self._client.hset(self._definitions_key, ler_id, data)
+
+    def definitions(self) -> dict[str, RuntimeDefinition]:
+        """Return every runtime LER's definition (damaged entries skipped and logged)."""
+        with self._errors(f"read {self._definitions_key}"):
+            table = self._client.hgetall(self._definitions_key)
+        out: dict[str, RuntimeDefinition] = {}
+        for field_name, raw in sorted(table.items()):
+            where = f"{self._definitions_key}[{field_name.decode(errors='replace')}]"
+            try:
+                record = definition_from_json(raw, where)
+            except CorruptRecord as exc:
+                log.warning("skipping a damaged runtime LER definition: %s", exc)
+                continue
+            out[record.ler_id] = record
+        return out
+
+    def delete_ler(self, ler_id: str) -> bool:
+        """Remove ``ler_id``'s definition, status, pointer, versions and records (one MULTI)."""
+        check_ler_id(ler_id)
+        with self._errors(f"delete LER {ler_id!r}"):
+            _start, records = self._record_keys(ler_id)
+            pipe = self._client.pipeline(transaction=True)
+            pipe.hdel(self._definitions_key, ler_id)
+            pipe.hdel(self._status_key, ler_id)
+            pipe.delete(self._key(ler_id, "current"), self._key(ler_id, "versions"), *records)
+            pipe.srem(self._lers_key, ler_id)
+            removed_definition, _status, removed_keys, _member = pipe.execute()
+        return bool(removed_definition or removed_keys)
+
+    def put_build_status(self, status: BuildStatus) -> BuildStatus:
+        """Write the build status of its LER (one HSET); return it, stamped."""
+        stamped, data = status_to_json(status)
+        with self._errors(f"write {self._status_key}[{status.ler_id}]"):
+            self._client.hset(self._status_key, status.ler_id, data)
+        return stamped
+
+    def build_status(self, ler_id: str) -> BuildStatus | None:
+        """Return the build status of ``ler_id`` (None if none or damaged, logged)."""
+        if not is_ler_id(ler_id):
+            return None
+        with self._errors(f"read {self._status_key}[{ler_id}]"):
+            raw = self._client.hget(self._status_key, ler_id)
+        if raw is None:
+            return None
+        try:
+            return status_from_json(raw, f"{self._status_key}[{ler_id}]")
+        except CorruptRecord as exc:
+            log.warning("ignoring a damaged build status: %s", exc)
+            return None
+
+    # -- locks -------------------------------------------------------------------------------
+
     @contextlib.contextmanager
     def write_lock(self, ler_id: str, timeout_s: float = 0.0) -> Iterator[None]:
         """Hold ``ler_id``'s exclusive write lock (a Redis key with an expiry, renewed).
@@ -342,6 +423,12 @@ class RedisStore(RecordStore):
             with contextlib.suppress(redis.RedisError):
                 self._release(keys=[key], args=[value])
 
+    def _record_keys(self, ler_id: str) -> tuple[str, list[bytes]]:
+        """Return the record keys' common start and every record (and part) key of ``ler_id``."""
+        start = self.record_key(ler_id, "")
+        pattern = re.sub(r"([*?\[\]\\])", r"\\\1", start) + "*"
+        return start, list(self._client.scan_iter(match=pattern, count=1000))
+
     def _drop_unswitched_records(self, ler_id: str) -> None:
         """Delete the record keys of ``ler_id`` that no version lists (writers killed mid-write).
 
@@ -349,11 +436,10 @@ class RedisStore(RecordStore):
         lock is between its SET and its switch.
         """
         listed = set(self._version_table(ler_id))
-        start = self.record_key(ler_id, "")
-        pattern = re.sub(r"([*?\[\]\\])", r"\\\1", start) + "*"
+        start, keys = self._record_keys(ler_id)
         unswitched = [
             key
-            for key in self._client.scan_iter(match=pattern, count=1000)
+            for key in keys
             if key.decode()[len(start) :].split(":", 1)[0] not in listed  # a record or its parts
         ]
         if unswitched:
