@@ -139,7 +139,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -290,7 +291,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -441,7 +443,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -546,7 +549,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -740,7 +744,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -838,7 +843,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -869,9 +875,11 @@ paths:
     get:
       tags:
       - lers
-      summary: Every configured LER and its basis status
-      description: Return every configured LER with the status of its basis in this
-        worker.
+      summary: Every LER (configured and runtime) and its basis status
+      description: 'Return every LER, of the configuration file and defined at runtime
+        (`source`), with
+
+        the status of its basis in this worker.'
       operationId: get_lers
       responses:
         '200':
@@ -887,7 +895,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -917,7 +926,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -925,6 +935,241 @@ paths:
       security:
       - {}
       - APIKeyHeader: []
+  /lers/{ler_id}:
+    put:
+      tags:
+      - lers
+      summary: Define (or redefine) an LER at runtime; its basis builds in the background
+      description: 'Store the LER in the store and build its basis in the background;
+        answer 202 with
+
+        its status.
+
+
+        The body is checked as the configuration file''s LERs are (422 naming each
+        bad key).
+
+        An LER of the configuration file cannot be replaced (409). The same definition
+        again
+
+        starts no new build. A different one is rebuilt; until its basis is current
+        the
+
+        previous one is served. A new LER answers POST /precoder with 503 `basis_not_built`
+
+        (Retry-After) until its basis is built. Needs an admin key when API keys are
+        set.'
+      operationId: put_ler
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: ler_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
+          description: 'the LER id: 1-64 letters, digits, ''_'', ''.'' or ''-'', starting
+            with a letter or digit'
+          title: Ler Id
+        description: 'the LER id: 1-64 letters, digits, ''_'', ''.'' or ''-'', starting
+          with a letter or digit'
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              type: object
+              additionalProperties: true
+              description: 'one LER as in the configuration file''s `lers` (docs/configuration.md):
+                `access_point` (one of the configured ones), `regions`, `sampling_step`,
+                `threshold_db` (or `limit_w_per_m2`), in the access point''s unit'
+              examples:
+              - access_point: ap-wall
+                regions:
+                - kind: rectangle
+                  x:
+                  - 2000
+                  - 2200
+                  y:
+                  - 0
+                  - 200
+                sampling_step: 5
+                threshold_db: -80
+              title: Body
+      responses:
+        '202':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LerDetail'
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER is defined by the configuration file: it cannot be
+            replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '413':
+          description: request body larger than PRECODER_MAX_BODY_BYTES
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser), predicted compute beyond the request''s deadline
+            (`request_too_costly`, naming the limit and the largest batch that fits)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+    get:
+      tags:
+      - lers
+      summary: One LER's definition, source and build status
+      description: 'Return the LER''s definition, `source` (`config` or `runtime`)
+        and status: `building`
+
+        with a `progress` from 0 to 1, `ready`, or `failed` with the `reason`. Needs
+        an admin
+
+        key when API keys are set.'
+      operationId: get_ler
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: ler_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
+          description: 'the LER id: 1-64 letters, digits, ''_'', ''.'' or ''-'', starting
+            with a letter or digit'
+          title: Ler Id
+        description: 'the LER id: 1-64 letters, digits, ''_'', ''.'' or ''-'', starting
+          with a letter or digit'
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/LerDetail'
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          description: unknown LER
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser), predicted compute beyond the request''s deadline
+            (`request_too_costly`, naming the limit and the largest batch that fits)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+    delete:
+      tags:
+      - lers
+      summary: Delete a runtime LER and its bases
+      description: 'Remove a runtime LER, its definition and every basis version;
+        later requests for it
+
+        get 404 (every worker within a poll). An LER of the configuration file answers
+        409.
+
+        Needs an admin key when API keys are set.'
+      operationId: delete_ler
+      security:
+      - {}
+      - APIKeyHeader: []
+      parameters:
+      - name: ler_id
+        in: path
+        required: true
+        schema:
+          type: string
+          pattern: ^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$
+          description: 'the LER id: 1-64 letters, digits, ''_'', ''.'' or ''-'', starting
+            with a letter or digit'
+          title: Ler Id
+        description: 'the LER id: 1-64 letters, digits, ''_'', ''.'' or ''-'', starting
+          with a letter or digit'
+      responses:
+        '204':
+          description: deleted
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '404':
+          description: unknown LER
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER is defined by the configuration file: it cannot be
+            replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '422':
+          description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
+            wrong shapes or types, unknown fields, methods or query parameters, threshold
+            looser than the LER''s, batch too large, too many or duplicate users (POST
+            /precoder/multiuser), predicted compute beyond the request''s deadline
+            (`request_too_costly`, naming the limit and the largest batch that fits)'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
   /ler/{ler_id}/pattern:
     get:
       tags:
@@ -1152,7 +1397,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -1219,7 +1465,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '403':
-          description: invalid X-API-Key (only when PRECODER_API_KEYS is set)
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
           content:
             application/json:
               schema:
@@ -1616,11 +1863,110 @@ components:
       description: Answer of ``GET /healthz``.
       examples:
       - status: ok
+    LerDetail:
+      properties:
+        ler_id:
+          type: string
+          title: Ler Id
+        source:
+          type: string
+          enum:
+          - config
+          - runtime
+          title: Source
+          description: 'config: from the configuration file (read-only); runtime:
+            PUT /lers/{ler_id}'
+        definition:
+          additionalProperties: true
+          type: object
+          title: Definition
+          description: the LER as in the configuration file's `lers` (docs/configuration.md),
+            with the defaults filled in
+        fingerprint:
+          type: string
+          title: Fingerprint
+          description: the basis fingerprint the definition gives
+        status:
+          type: string
+          enum:
+          - building
+          - ready
+          - failed
+          title: Status
+          description: 'building: its basis is being built (`progress`); ready: its
+            basis is current in the store (served by every worker within a poll);
+            failed: `reason` says why'
+        progress:
+          type: number
+          maximum: 1.0
+          minimum: 0.0
+          title: Progress
+          description: share of the build done, 0 to 1
+        reason:
+          type: string
+          title: Reason
+          description: why it failed, or what the build is doing
+        basis_version:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Basis Version
+          description: 'the basis version this worker serves for it (None: none yet);
+            during the rebuild of a changed definition, the previous definition''s'
+        updated_at:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Updated At
+          description: when the definition or its build status last changed (runtime
+            LERs)
+      type: object
+      required:
+      - ler_id
+      - source
+      - definition
+      - fingerprint
+      - status
+      - progress
+      - reason
+      - basis_version
+      - updated_at
+      title: LerDetail
+      description: 'Answer of ``GET /lers/{ler_id}`` (and ``PUT``): an LER''s definition
+        and build status.'
+      examples:
+      - definition:
+          access_point: ap-wall
+          regions:
+          - kind: rectangle
+            x:
+            - 2000
+            - 2200
+            y:
+            - 0
+            - 200
+          sampling_step: 5.0
+          threshold_db: -80.0
+        fingerprint: 3f2a1b2c3f2a1b2c3f2a1b2c3f2a1b2c3f2a1b2c3f2a1b2c3f2a1b2c3f2a1b2c
+        ler_id: ward-1
+        progress: 0.25
+        reason: decompose
+        source: runtime
+        status: building
+        updated_at: '2025-01-01T12:00:00.000000Z'
     LerInfo:
       properties:
         ler_id:
           type: string
           title: Ler Id
+        source:
+          type: string
+          enum:
+          - config
+          - runtime
+          title: Source
+          description: 'config: from the configuration file; runtime: PUT /lers/{ler_id}'
+          default: config
         access_point:
           type: string
           title: Access Point
@@ -1698,7 +2044,8 @@ components:
       - warnings
       - status
       title: LerInfo
-      description: One configured LER and the state of its basis in this worker.
+      description: One LER (of the configuration file or defined at runtime) and its
+        basis in this worker.
     LersResponse:
       properties:
         lers:

@@ -444,9 +444,7 @@ def check_ler_against(
     ap = access_points.get(ler.access_point)
     if ap is None:
         known = ", ".join(sorted(access_points))
-        return (
-            f"{at}access_point: unknown access point {ler.access_point!r} (configured: {known})"
-        )
+        return f"{at}access_point: unknown access point {ler.access_point!r} (configured: {known})"
     if ler.limit_w_per_m2 is not None and not ap.absolute:
         return (
             f"{at}limit_w_per_m2: access point {ler.access_point!r} uses the phase model "

@@ -34,12 +34,11 @@ from precoder.config import (
 from precoder.config import resolve_ler as resolve_config_ler
 from precoder.jobs import BuildRequest, JobQueue, JobReport, JobResult, NoLiveWorkers
 from precoder.store import BasisStore
-from precompute.job import STAGES, BuildTask, Outcome, Status, build_one, unchanged
+from precompute.job import STAGES, BuildTask, Outcome, Status, build_when_free, unchanged
 from precompute.progress import BarProgress, PlainProgress
 
 LOCK_WAIT_S = 600.0
 """How long a worker waits for an LER's write lock held by another writer before reporting it."""
-_LOCK_POLL_S = 1.0
 _NO_SIZE_LIMIT = sys.maxsize
 
 log = logging.getLogger("precompute.worker")
@@ -135,22 +134,16 @@ class WorkerBuilder:
                 f"for {request.fingerprint[:12]}...: give the workers the submitter's "
                 f"configuration",
             )
-        task = BuildTask.from_site(site)
-        deadline = time.monotonic() + self.lock_wait_s
-        while True:
-            outcome = build_one(
-                self.store,
-                task,
-                force=request.force,
-                method=request.method,  # type: ignore[arg-type]
-                progress=lambda _ler, stage: progress(stage, stage_fraction(stage)),
-            )
-            if outcome.status is not Status.LOCKED or time.monotonic() > deadline:
-                break
-            # Another writer (a local run, or a repeated delivery) holds the lock: wait, then
-            # build_one sees what it wrote ("written meanwhile") or builds.
-            progress("waiting for the LER's write lock", 0.0)
-            time.sleep(_LOCK_POLL_S)
+        outcome = build_when_free(
+            self.store,
+            BuildTask.from_site(site),
+            lock_wait_s=self.lock_wait_s,
+            force=request.force,
+            method=request.method,  # type: ignore[arg-type]
+            progress=lambda _ler, stage: progress(stage, stage_fraction(stage)),
+            on_wait=lambda: progress("waiting for the LER's write lock", 0.0),
+        )
+        assert outcome is not None  # always wanted
         from precompute.cli import summary_line
 
         log.info("%s", summary_line(outcome))

@@ -263,6 +263,39 @@ def build_one(
         return finish(Status.STORE_ERROR, str(exc))
 
 
+def build_when_free(
+    store: BasisStore,
+    task: BuildTask,
+    *,
+    lock_wait_s: float,
+    force: bool = False,
+    method: BuildMethod = "randomized",
+    progress: ProgressSink | None = None,
+    on_wait: Callable[[], None] | None = None,
+    wanted: Callable[[], bool] = lambda: True,
+    poll_s: float = 1.0,
+) -> Outcome | None:
+    """Return :func:`build_one`'s outcome, waiting up to ``lock_wait_s`` s for a held lock.
+
+    While another writer (a local run, another worker, a repeated delivery)
+    holds the LER's write lock, ``on_wait`` is called and the build is tried
+    again every ``poll_s`` seconds; then ``build_one`` sees what that writer
+    wrote (``written meanwhile``) or builds. Returns None, without building,
+    as soon as ``wanted()`` turns False (a runtime LER redefined or deleted
+    meanwhile). After ``lock_wait_s`` the ``locked`` outcome is returned.
+    """
+    deadline = time.monotonic() + lock_wait_s
+    while True:
+        if not wanted():
+            return None
+        outcome = build_one(store, task, force=force, method=method, progress=progress)
+        if outcome.status is not Status.LOCKED or time.monotonic() > deadline:
+            return outcome
+        if on_wait is not None:
+            on_wait()
+        time.sleep(poll_s)
+
+
 def _describe(exc: BaseException) -> str:
     """Return an exception as a message: its own for ValueError, else prefixed by its type."""
     if isinstance(exc, ValueError) and str(exc):

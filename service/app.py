@@ -1,7 +1,8 @@
 """The app factory: :func:`create_app` builds the FastAPI app; its lifespan opens the store.
 
 At startup the lifespan loads the configuration, opens the store, loads the
-current basis of every configured LER (an LER without one answers 503 until
+current basis of every configured and runtime LER (:mod:`service.runtime`; the
+first poll starts the builds a runtime LER needs) (an LER without one answers 503 until
 the precompute writes it), starts the reloader thread and prepares the
 heavy-solver pool; at shutdown it stops and closes them. The OpenAPI
 document does not depend on the settings, so ``openapi.yaml`` is the same
@@ -28,7 +29,8 @@ from service.errors import install_error_handlers
 from service.heavy import HeavyPool
 from service.limits import BodySizeLimitMiddleware
 from service.operator import router as operator_routes
-from service.routes import health, protected
+from service.routes import admin, health, protected
+from service.runtime import RuntimeLers
 from service.settings import Settings
 from service.ui import install_ui
 
@@ -99,7 +101,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         config = load_config(settings.config)
         sites = resolve_lers(config)
         store = open_store(settings.store)
-        cache = BasisCache(sites, store, settings.poll_interval_s)
+        runtime = RuntimeLers(config, sites, str(settings.config), store, settings.store)
+        cache = BasisCache(sites, store, settings.poll_interval_s, runtime)
         heavy = HeavyPool(
             settings.heavy_concurrency,
             settings.heavy_timeout_s,
@@ -108,7 +111,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         )
         await run_in_threadpool(cache.refresh)
         cache.start()
-        app.state.engine = Engine(settings, sites, cache, heavy)
+        app.state.engine = Engine(settings, cache, heavy)
+        app.state.runtime = runtime
         states = ", ".join(f"{k}: {s.status}" for k, s in cache.states().items())
         log.info("serving %s from %s (%s)", settings.config, settings.store, states)
         try:
@@ -130,9 +134,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.api_keys = frozenset(k.encode() for k in settings.api_key_set)
+    app.state.admin_keys = frozenset(k.encode() for k in settings.admin_key_set)
     _document_optional_api_key(app)
     install_error_handlers(app)
     app.include_router(protected)
+    app.include_router(admin)
     app.include_router(operator_routes)
     app.include_router(health)
     install_ui(app)

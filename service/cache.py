@@ -8,6 +8,18 @@ version. The reloader thread polls ``store.current(ler_id)`` every
 ``poll_interval_s`` (1 s by default) and, when the current version changes,
 reads the new record, checks it and swaps the state in with one assignment.
 
+Runtime LERs (:mod:`service.runtime`): at each poll the cache first asks its
+``runtime`` source for the runtime LERs resolved against the configuration,
+adds the new ones (``not_built`` until their basis is current: 503
+``basis_not_built``), drops the deleted ones (404 from then on) and takes the
+new site of a redefined one. A runtime LER's basis is served only when the
+store's current version has its definition's fingerprint; while a changed
+definition is rebuilt, the basis loaded for the previous definition keeps
+being served (with that definition's site, so its own limit), and a worker
+that has none loaded (started meanwhile) serves nothing until the new one is
+current. Readiness (``ready``) counts the configuration file's LERs only: a
+runtime LER being built does not take a replica out of service.
+
 What happens when things go wrong:
 
 - store unreachable: every loaded basis keeps being served; ``store_ok`` is
@@ -38,6 +50,7 @@ import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 from nearfield.basis import LerBasis
 from nearfield.solvers import prepare
@@ -78,16 +91,32 @@ class LerState:
     message: str = ""
 
 
+class RuntimeSource(Protocol):
+    """Where the cache learns the runtime LERs (:class:`service.runtime.RuntimeLers`)."""
+
+    def poll(self) -> dict[str, LerSite]:
+        """Return every runtime LER resolved (StoreUnavailable if the store is down)."""
+        ...
+
+
 class BasisCache:
-    """The bases of every configured LER, kept current by a background poll of the store."""
+    """The bases of every configured and runtime LER, kept current by a poll of the store.
+
+    ``sites`` are the configuration file's LERs (fixed); ``runtime``, if
+    given, is polled for the runtime ones. :attr:`sites` is every LER served
+    now, replaced whole when it changes (readers never see it half-updated).
+    """
 
     def __init__(
         self,
         sites: Mapping[str, LerSite],
         store: BasisStore,
         poll_interval_s: float = 1.0,
+        runtime: RuntimeSource | None = None,
     ) -> None:
-        self.sites = dict(sites)
+        self.sites: dict[str, LerSite] = dict(sites)
+        self.config_ids = frozenset(sites)
+        self.runtime = runtime
         self.store = store
         self.poll_interval_s = poll_interval_s
         self._states: dict[str, LerState] = {
@@ -103,7 +132,7 @@ class BasisCache:
         self._refresh_lock = threading.Lock()
 
     def state(self, ler_id: str) -> LerState:
-        """Return the current state of a configured LER (KeyError if not configured)."""
+        """Return the current state of an LER (KeyError if it is unknown)."""
         return self._states[ler_id]
 
     def states(self) -> dict[str, LerState]:
@@ -130,14 +159,20 @@ class BasisCache:
 
     @property
     def ready(self) -> bool:
-        """True when the store answers and every LER has a basis served."""
-        return self.store_ok and all(s.status == "ready" for s in self._states.values())
+        """True when the store answers and every LER of the configuration has a basis served."""
+        states = self._states
+        return self.store_ok and all(states[ler_id].status == "ready" for ler_id in self.config_ids)
 
     def refresh(self) -> None:
         """Poll the store once for every LER and swap in any new valid version."""
         with self._refresh_lock:
             down: StoreError | None = None
-            for ler_id in self.sites:
+            if self.runtime is not None:
+                try:
+                    self._apply_runtime(self.runtime.poll())
+                except StoreUnavailable as exc:
+                    down = exc
+            for ler_id in list(self.sites) if down is None else ():
                 try:
                     self._refresh_one(ler_id)
                 except StoreUnavailable as exc:
@@ -162,6 +197,21 @@ class BasisCache:
                 self._store_message = ""
                 self._last_ok = time.monotonic()
             metrics.STORE_UP.set(1 if self._store_ok else 0)
+
+    def _apply_runtime(self, runtime: Mapping[str, LerSite]) -> None:
+        """Add, replace and drop the runtime LERs to match ``runtime`` (config LERs win)."""
+        sites = {ler_id: self.sites[ler_id] for ler_id in self.config_ids}
+        sites.update((k, v) for k, v in runtime.items() if k not in self.config_ids)
+        states = {k: v for k, v in self._states.items() if k in sites}
+        for ler_id in sites.keys() - self._states.keys():
+            states[ler_id] = LerState("not_built", message=_building_message(ler_id))
+        gone = {k: v for k, v in self._states.items() if k not in sites}
+        self.sites = sites  # each one assignment: a reader sees the old dict or the new
+        self._states = states
+        for ler_id, old in gone.items():
+            self._refused.pop(ler_id, None)
+            log.info("LER %s: deleted, no longer served", ler_id)
+            metrics.note_basis_swap(ler_id, old.served.version if old.served else None, None)
 
     def _note_problem(self, ler_id: str, exc: StoreError) -> None:
         """Record a store problem of one LER; keep serving what is loaded."""
@@ -194,21 +244,37 @@ class BasisCache:
         except CorruptRecord as exc:
             raise CorruptRecord(f"damaged current pointer, not followed: {exc}") from None
         if info is None:
-            if state.served is not None:
+            if state.served is not None and ler_id not in self.config_ids:
+                self._set(ler_id, LerState("not_built", message=_building_message(ler_id)))
+            elif state.served is not None:
                 message = (
                     f"the store holds no basis for {ler_id!r} any more; serving the loaded "
                     f"version {state.served.version}"
                 )
                 self._set(ler_id, LerState("ready", state.served, message))
-            else:
+            elif ler_id in self.config_ids:
                 self._set(ler_id, LerState("not_built", message=_not_built_message(site)))
-            return
-        if state.served is not None and state.served.version == info.version:
-            if state.message:
-                self._set(ler_id, LerState("ready", state.served))
+            else:
+                self._set(ler_id, LerState("not_built", message=_building_message(ler_id)))
             return
         if info.fingerprint != site.fingerprint:
-            self._set(ler_id, LerState("stale", message=_stale_message(site, info)))
+            if ler_id in self.config_ids:
+                self._set(ler_id, LerState("stale", message=_stale_message(site, info)))
+            elif state.served is not None:  # a redefined runtime LER: the previous one meanwhile
+                message = (
+                    f"the new definition of {ler_id!r} is being built; serving the previous "
+                    f"definition's basis {state.served.version} meanwhile"
+                )
+                self._set(ler_id, LerState("ready", state.served, message))
+            else:
+                self._set(ler_id, LerState("not_built", message=_building_message(ler_id)))
+            return
+        if state.served is not None and state.served.version == info.version:
+            if state.served.site is not site:  # redefined with the same basis (its limit, say)
+                served = ServedBasis(site, state.served.info, state.served.basis)
+                self._set(ler_id, LerState("ready", served))
+            elif state.message:
+                self._set(ler_id, LerState("ready", state.served))
             return
         if self._refused.get(ler_id) == info.version:
             return
@@ -250,6 +316,13 @@ class BasisCache:
         if self._thread is not None:
             self._thread.join(timeout=10)
             self._thread = None
+
+
+def _building_message(ler_id: str) -> str:
+    return (
+        f"the basis of runtime LER {ler_id!r} is being built (GET /lers/{ler_id} shows its "
+        f"progress); retry later"
+    )
 
 
 def _not_built_message(site: LerSite) -> str:

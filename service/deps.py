@@ -3,6 +3,8 @@
 - :data:`EngineDep`: the app's :class:`~service.engine.Engine` (built by the lifespan).
 - :func:`require_api_key`: when ``PRECODER_API_KEYS`` is set, a valid ``X-API-Key``
   header (401 when missing, 403 when wrong); every route but the health ones uses it.
+- :func:`require_admin`: the same, and the key must have the admin role (403
+  ``admin_role_required`` otherwise); the runtime-LER routes use it.
 - :class:`JsonRoute`: parses request bodies with orjson, which refuses
   ``NaN``, ``Infinity``, numbers that overflow to infinity (``1e309``) and
   nesting deeper than 1024 as invalid JSON (422), where the standard library
@@ -29,7 +31,7 @@ from fastapi.security import APIKeyHeader
 from starlette.responses import Response
 
 from service.engine import Engine
-from service.errors import Forbidden, InvalidRequest, Unauthorized
+from service.errors import AdminRequired, Forbidden, InvalidRequest, Unauthorized
 
 
 class _OrjsonRequest(Request):
@@ -88,6 +90,11 @@ api_key_header = APIKeyHeader(
 )
 
 
+def _matches(given: bytes, keys: frozenset[bytes]) -> bool:
+    """Return whether ``given`` is one of ``keys``, compared with every key in constant time."""
+    return bool(sum(hmac.compare_digest(given, k) for k in keys))
+
+
 async def require_api_key(
     request: Request, key: Annotated[str | None, Security(api_key_header)]
 ) -> None:
@@ -97,7 +104,20 @@ async def require_api_key(
         return
     if not key:
         raise Unauthorized("this server needs an API key: send it in the X-API-Key header")
-    given = key.encode("utf-8", "replace")
     # Compare with every key, in constant time each, so timing reveals nothing.
-    if not sum(hmac.compare_digest(given, k) for k in keys):
+    if not _matches(key.encode("utf-8", "replace"), keys):
         raise Forbidden("the X-API-Key header does not hold a valid API key")
+
+
+async def require_admin(
+    request: Request, key: Annotated[str | None, Security(api_key_header)]
+) -> None:
+    """Return if API keys are off or ``key`` has the admin role; raise 401/403 otherwise."""
+    await require_api_key(request, key)
+    if not request.app.state.api_keys:
+        return
+    assert key is not None  # require_api_key refused a missing one
+    if not _matches(key.encode("utf-8", "replace"), request.app.state.admin_keys):
+        raise AdminRequired(
+            "this route needs an API key with the admin role (PRECODER_API_KEYS: key:admin)"
+        )

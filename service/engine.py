@@ -108,17 +108,15 @@ class _Plan:
 
 
 class Engine:
-    """Check and run precoder requests for the configured LERs."""
+    """Check and run precoder requests for the configured and runtime LERs."""
 
     def __init__(
         self,
         settings: Settings,
-        sites: Mapping[str, LerSite],
         cache: BasisCache,
         heavy: HeavyPool,
     ) -> None:
         self.settings = settings
-        self.sites = dict(sites)
         self.cache = cache
         self.heavy = heavy
         self.heavy_methods = settings.heavy_method_set
@@ -126,6 +124,11 @@ class Engine:
         self.batch_threads = settings.batch_thread_count  # resolved once, not per request
         self.costs = CostModel()
         self._retry_after = {"Retry-After": str(settings.retry_after_s)}
+
+    @property
+    def sites(self) -> Mapping[str, LerSite]:
+        """Every LER served now: the configuration's and the runtime ones (the cache's)."""
+        return self.cache.sites
 
     # --- checks ------------------------------------------------------------------------
 
@@ -207,8 +210,11 @@ class Engine:
     ) -> _Plan:
         site = self.site(ler_id)
         method = self.method(implied, requested)
-        threshold_db, t_linear = self.threshold(site, threshold_db)
+        self.threshold(site, threshold_db)  # 422 before 503
         served = self.served(ler_id)
+        # The served basis' own LER: a redefined runtime LER's previous one while it rebuilds.
+        site = served.site
+        threshold_db, t_linear = self.threshold(site, threshold_db)
         self.check_cost(method, served.basis, len(users))
         users_wl = self.positions_wl(site, users)
         # Solvers work in the basis' internal power unit.

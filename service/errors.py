@@ -99,6 +99,20 @@ class Forbidden(ApiError):
     code = "invalid_api_key"
 
 
+class AdminRequired(ApiError):
+    """A valid ``X-API-Key`` without the admin role, on a route that needs it (403)."""
+
+    status = 403
+    code = "admin_role_required"
+
+
+class LerFromConfig(ApiError):
+    """A PUT or DELETE of an LER the configuration file defines (409)."""
+
+    status = 409
+    code = "ler_from_config"
+
+
 class UnknownLer(ApiError):
     """The LER id is not in the configuration (404)."""
 
@@ -172,8 +186,10 @@ class SolverTimeout(ApiError):
 #: Statuses the routes document; the OpenAPI document lists these for each route.
 ERROR_DESCRIPTIONS: Mapping[int, str] = {
     401: "missing X-API-Key (only when PRECODER_API_KEYS is set)",
-    403: "invalid X-API-Key (only when PRECODER_API_KEYS is set)",
+    403: "invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key without the admin role "
+    "(only when PRECODER_API_KEYS is set)",
     404: "unknown LER",
+    409: "the LER is defined by the configuration file: it cannot be replaced or deleted",
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "
     "unknown fields, methods or query parameters, threshold looser than the LER's, batch too "

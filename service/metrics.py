@@ -13,6 +13,10 @@ Metrics (all prefixed ``precoder_``):
   their record failed its checks (each worker counts its own refusal);
 - ``multiuser_unserved_users_total{ler_id}``: users of ``POST /precoder/multiuser``
   given no stream (inside the LER, in its shadow, inseparable from another user);
+- ``runtime_builds_total{where, outcome}``: builds of runtime LERs started by
+  this worker, by where they ran (``local``: a process of the worker;
+  ``workers``: the build workers' queue) and how they ended (``built``,
+  ``failed``, ``abandoned``: redefined or deleted meanwhile, ``died``);
 - ``store_up``: 1 while the last store poll succeeded;
 - ``heavy_inflight``: heavy solves running or waiting.
 
@@ -83,6 +87,12 @@ MULTIUSER_UNSERVED = Counter(
     "Users of POST /precoder/multiuser given no stream (inside the LER, in its shadow, "
     "inseparable from another user), by LER",
     ["ler_id"],
+)
+RUNTIME_BUILDS = Counter(
+    "precoder_runtime_builds_total",
+    "Builds of runtime LERs started by a worker, by where they ran (local, workers) and outcome "
+    "(built, failed, abandoned, died)",
+    ["where", "outcome"],
 )
 STORE_UP = Gauge(
     "precoder_store_up",

@@ -14,11 +14,11 @@ from collections.abc import Awaitable, Callable, Mapping
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Body, Depends, Path, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.deps import EngineDep, JsonRoute, require_api_key
+from service.deps import EngineDep, JsonRoute, require_admin, require_api_key
 from service.encoding import (
     BATCH_BINARY_DESCRIPTION,
     BINARY_HEADERS,
@@ -45,6 +45,7 @@ from service.schemas import (
     BatchResponse,
     ErrorResponse,
     Health,
+    LerDetail,
     LerInfo,
     LersResponse,
     PrecoderRequest,
@@ -81,6 +82,7 @@ _BINARY_200: dict[str, Any] = {
 }
 
 protected = APIRouter(route_class=JsonRoute, dependencies=[Depends(require_api_key)])
+admin = APIRouter(route_class=JsonRoute, dependencies=[Depends(require_admin)], tags=["lers"])
 health = APIRouter(route_class=JsonRoute, tags=["health"])
 
 
@@ -311,12 +313,13 @@ def _build_info(metadata: Mapping[str, object]) -> dict[str, object] | None:
     "/lers",
     response_model=LersResponse,
     responses=_errors(*_AUTH),
-    summary="Every configured LER and its basis status",
+    summary="Every LER (configured and runtime) and its basis status",
     operation_id="get_lers",
     tags=["lers"],
 )
 async def get_lers(engine: EngineDep) -> Response:
-    """Return every configured LER with the status of its basis in this worker."""
+    """Return every LER, of the configuration file and defined at runtime (`source`), with
+    the status of its basis in this worker."""
     states = engine.cache.states()
     lers = []
     for ler_id, site in engine.sites.items():
@@ -325,6 +328,7 @@ async def get_lers(engine: EngineDep) -> Response:
         lers.append(
             LerInfo(
                 ler_id=ler_id,
+                source="config" if ler_id in engine.cache.config_ids else "runtime",
                 access_point=site.access_point_id,
                 unit=site.unit,
                 elements=site.n_elements,
@@ -341,6 +345,111 @@ async def get_lers(engine: EngineDep) -> Response:
             ).model_dump()
         )
     return json_response({"lers": lers})
+
+
+LerId = Annotated[
+    str,
+    Path(
+        pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$",
+        description="the LER id: 1-64 letters, digits, '_', '.' or '-', starting with a letter "
+        "or digit",
+    ),
+]
+
+_LER_BODY_EXAMPLE = {
+    "access_point": "ap-wall",
+    "regions": [{"kind": "rectangle", "x": [2000, 2200], "y": [0, 200]}],
+    "sampling_step": 5,
+    "threshold_db": -80,
+}
+
+
+def _ler_view(request: Request, ler_id: str) -> dict[str, Any]:
+    """Return GET /lers/{ler_id}'s answer (raises 404) with this worker's served version."""
+    state = request.app.state.engine.cache.states().get(ler_id)
+    served = state.served if state is not None else None
+    view = request.app.state.runtime.view(
+        ler_id, served.version if served else None, state.message if state else ""
+    )
+    return LerDetail(
+        ler_id=view.ler_id,
+        source=view.source,
+        definition=dict(view.definition),
+        fingerprint=view.fingerprint,
+        status=view.status,
+        progress=view.progress,
+        reason=view.reason,
+        basis_version=view.basis_version,
+        updated_at=view.updated_at,
+    ).model_dump()
+
+
+@admin.put(
+    "/lers/{ler_id}",
+    status_code=202,
+    response_model=LerDetail,
+    responses=_errors(*_AUTH, 409, 413, 422),
+    summary="Define (or redefine) an LER at runtime; its basis builds in the background",
+    operation_id="put_ler",
+)
+def put_ler(
+    ler_id: LerId,
+    request: Request,
+    body: Annotated[
+        dict[str, Any],
+        Body(
+            description="one LER as in the configuration file's `lers` (docs/configuration.md): "
+            "`access_point` (one of the configured ones), `regions`, `sampling_step`, "
+            "`threshold_db` (or `limit_w_per_m2`), in the access point's unit",
+            examples=[_LER_BODY_EXAMPLE],
+        ),
+    ],
+) -> Response:
+    """Store the LER in the store and build its basis in the background; answer 202 with
+    its status.
+
+    The body is checked as the configuration file's LERs are (422 naming each bad key).
+    An LER of the configuration file cannot be replaced (409). The same definition again
+    starts no new build. A different one is rebuilt; until its basis is current the
+    previous one is served. A new LER answers POST /precoder with 503 `basis_not_built`
+    (Retry-After) until its basis is built. Needs an admin key when API keys are set.
+    """
+    runtime = request.app.state.runtime
+    site = runtime.check(ler_id, body)
+    runtime.put(site)
+    request.app.state.engine.cache.refresh()
+    return json_response(_ler_view(request, ler_id), status_code=202)
+
+
+@admin.get(
+    "/lers/{ler_id}",
+    response_model=LerDetail,
+    responses=_errors(*_AUTH, 404, 422),
+    summary="One LER's definition, source and build status",
+    operation_id="get_ler",
+)
+def get_ler(ler_id: LerId, request: Request) -> Response:
+    """Return the LER's definition, `source` (`config` or `runtime`) and status: `building`
+    with a `progress` from 0 to 1, `ready`, or `failed` with the `reason`. Needs an admin
+    key when API keys are set."""
+    return json_response(_ler_view(request, ler_id))
+
+
+@admin.delete(
+    "/lers/{ler_id}",
+    status_code=204,
+    response_class=Response,
+    responses={204: {"description": "deleted"}, **_errors(*_AUTH, 404, 409, 422)},
+    summary="Delete a runtime LER and its bases",
+    operation_id="delete_ler",
+)
+def delete_ler(ler_id: LerId, request: Request) -> Response:
+    """Remove a runtime LER, its definition and every basis version; later requests for it
+    get 404 (every worker within a poll). An LER of the configuration file answers 409.
+    Needs an admin key when API keys are set."""
+    request.app.state.runtime.delete(ler_id)
+    request.app.state.engine.cache.refresh()
+    return Response(status_code=204)
 
 
 @protected.get(

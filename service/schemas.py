@@ -11,7 +11,7 @@ the solver's result; the response models here document their shape.
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, Strict, create_model
 
@@ -257,9 +257,12 @@ class RadioInfo(BaseModel):
 
 
 class LerInfo(BaseModel):
-    """One configured LER and the state of its basis in this worker."""
+    """One LER (of the configuration file or defined at runtime) and its basis in this worker."""
 
     ler_id: str
+    source: Literal["config", "runtime"] = Field(
+        "config", description="config: from the configuration file; runtime: PUT /lers/{ler_id}"
+    )
     access_point: str
     unit: str = Field(description="unit of request coordinates for this LER: wavelength or m")
     elements: int = Field(description="N")
@@ -320,6 +323,56 @@ class LersResponse(BaseModel):
     )
 
     lers: list[LerInfo]
+
+
+class LerDetail(BaseModel):
+    """Answer of ``GET /lers/{ler_id}`` (and ``PUT``): an LER's definition and build status."""
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "ler_id": "ward-1",
+                    "source": "runtime",
+                    "definition": {
+                        "access_point": "ap-wall",
+                        "regions": [{"kind": "rectangle", "x": [2000, 2200], "y": [0, 200]}],
+                        "sampling_step": 5.0,
+                        "threshold_db": -80.0,
+                    },
+                    "fingerprint": "3f2a1b2c" * 8,
+                    "status": "building",
+                    "progress": 0.25,
+                    "reason": "decompose",
+                    "basis_version": None,
+                    "updated_at": "2025-01-01T12:00:00.000000Z",
+                }
+            ]
+        }
+    )
+
+    ler_id: str
+    source: Literal["config", "runtime"] = Field(
+        description="config: from the configuration file (read-only); runtime: PUT /lers/{ler_id}"
+    )
+    definition: dict[str, Any] = Field(
+        description="the LER as in the configuration file's `lers` (docs/configuration.md), "
+        "with the defaults filled in"
+    )
+    fingerprint: str = Field(description="the basis fingerprint the definition gives")
+    status: Literal["building", "ready", "failed"] = Field(
+        description="building: its basis is being built (`progress`); ready: its basis is "
+        "current in the store (served by every worker within a poll); failed: `reason` says why"
+    )
+    progress: float = Field(ge=0, le=1, description="share of the build done, 0 to 1")
+    reason: str = Field(description="why it failed, or what the build is doing")
+    basis_version: str | None = Field(
+        description="the basis version this worker serves for it (None: none yet); during "
+        "the rebuild of a changed definition, the previous definition's"
+    )
+    updated_at: str | None = Field(
+        description="when the definition or its build status last changed (runtime LERs)"
+    )
 
 
 class BuildInfo(BaseModel):

@@ -4,6 +4,14 @@ Every field is read from the environment variable ``PRECODER_<FIELD>`` (for
 example ``PRECODER_CONFIG``, ``PRECODER_STORE``, ``PRECODER_API_KEYS``);
 ``python -m service`` turns its flags into those variables so that every
 uvicorn worker process reads the same settings.
+
+API keys and roles: ``PRECODER_API_KEYS`` is a comma-separated list of keys;
+a key written with the suffix ``:admin`` (``PRECODER_API_KEYS="k1,k2:admin"``)
+has the admin role, sent as the key without the suffix (``X-API-Key: k2``).
+Every key is valid for every route but the runtime-LER ones
+(``PUT/GET/DELETE /lers/{ler_id}``), which need an admin key. Keys set
+before roles existed keep working as they did. A key cannot itself end in
+``:admin``. Without keys, every route is open.
 """
 
 from __future__ import annotations
@@ -17,6 +25,9 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from nearfield.parallel import default_threads
 from nearfield.solvers import MULTIUSER_SOLVERS, SOLVERS
 from precoder.store import DEFAULT_STORE_URL
+
+ADMIN_SUFFIX = ":admin"
+"""Written after a key in PRECODER_API_KEYS, gives it the admin role."""
 
 
 def _method_names(raw: str) -> frozenset[str]:
@@ -38,8 +49,9 @@ class Settings(BaseSettings):
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes")
     api_keys: SecretStr = Field(
         SecretStr(""),
-        description="comma-separated API keys; when set, every route but the health ones "
-        "needs a valid X-API-Key header",
+        description="comma-separated API keys, `:admin` after a key giving it the admin role "
+        "(key1,key2:admin); when set, every route but the health ones needs a valid X-API-Key "
+        "header, and PUT/GET/DELETE /lers/{ler_id} an admin key",
     )
     max_body_bytes: int = Field(
         1_048_576, gt=0, description="largest request body accepted, bytes (413 above)"
@@ -117,11 +129,26 @@ class Settings(BaseSettings):
             return self.batch_threads
         return max(default_threads() // self.workers, 1)
 
+    def _api_keys_with_roles(self) -> list[tuple[str, bool]]:
+        """Return ``(key, is_admin)`` for each configured key (its ``:admin`` suffix removed)."""
+        keys = []
+        for entry in self.api_keys.get_secret_value().split(","):
+            entry = entry.strip()
+            admin = entry.endswith(ADMIN_SUFFIX)
+            key = entry.removesuffix(ADMIN_SUFFIX).strip() if admin else entry
+            if key:
+                keys.append((key, admin))
+        return keys
+
     @property
     def api_key_set(self) -> frozenset[str]:
-        """Return the configured API keys (empty: no key needed)."""
-        raw = self.api_keys.get_secret_value()
-        return frozenset(key.strip() for key in raw.split(",") if key.strip())
+        """Return the configured API keys, every role (empty: no key needed)."""
+        return frozenset(key for key, _admin in self._api_keys_with_roles())
+
+    @property
+    def admin_key_set(self) -> frozenset[str]:
+        """Return the API keys with the admin role (``key:admin`` in PRECODER_API_KEYS)."""
+        return frozenset(key for key, admin in self._api_keys_with_roles() if admin)
 
     @property
     def inline_method_set(self) -> frozenset[str]:

@@ -1,0 +1,517 @@
+"""LERs managed at runtime (``PUT/GET/DELETE /lers/{ler_id}``): definitions, status, builds.
+
+A runtime LER lives in the store (:meth:`~precoder.store.base.BasisStore.put_definition`),
+so every replica and every restart of the service serves it. Each worker resolves
+the stored definitions against its configured access points with
+:func:`precoder.config.resolve_runtime_ler` (the build workers' function too) at
+every cache poll; :class:`service.cache.BasisCache` serves a runtime LER once the
+store's current version has its definition's fingerprint.
+
+Builds. The worker that gets the PUT writes the build status first (``building``,
+so the other workers do not start one), then the definition, then starts the
+build:
+
+- with a Redis store that has live build workers
+  (``JobQueue.for_store(store).live_workers()``), as a job of their queue
+  (:class:`precoder.jobs.BuildRequest` with the definition); a thread of this
+  worker copies the job's progress and end into the build status;
+- otherwise in a process of its own (multiprocessing ``spawn``) at a lower CPU
+  priority (``os.nice(BUILD_NICENESS)``) with one BLAS thread, as the heavy-solver
+  pool's are, so that the real-time path keeps its cores; it runs
+  :func:`precompute.job.build_when_free` and writes its progress to the build
+  status itself, rewriting it every :data:`HEARTBEAT_S` seconds.
+
+Either way the build goes through the store's write lock (``build_one``): two
+workers that both start a build of the same definition build it once (the second
+waits for the lock, then finds it ``written meanwhile``). A build whose
+definition changed or was deleted while it waited is abandoned; one that ends
+after its LER was deleted removes what it wrote.
+
+At startup and at every poll each worker looks for definitions whose basis is
+not current and whose build status is not a live build (no status, a
+``building`` status whose local process is gone, whose host has not rewritten it
+for :data:`STALE_AFTER_S`, or whose job has ended): it starts their build. A
+``failed`` build is retried at startup only (not at every poll: it would fail
+again), or by a new PUT.
+
+Status (``GET /lers/{ler_id}``): ``ready`` when the store's current version has
+the definition's fingerprint; else the build status of that fingerprint
+(``building`` with ``progress``, or ``failed`` with the ``reason``). For an LER of
+the configuration file: ``ready`` while this worker serves its basis, else
+``failed`` with why (``python -m precompute`` builds those).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import multiprocessing
+import os
+import socket
+import threading
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from typing import Any, Literal
+
+from precoder.config import ConfigError, LerSite, PrecoderConfig, resolve_runtime_ler
+from precoder.jobs import BuildRequest, JobQueue, JobReport, NotAQueueStore
+from precoder.store import BasisStore, BuildStatus, RuntimeDefinition, StoreError, open_store
+from precoder.store.common import check_ler_id, process_alive
+from service import metrics
+from service.errors import InvalidRequest, LerFromConfig, UnknownLer
+
+BUILD_NICENESS = 10
+"""How much lower than the server's a local build process' CPU priority is (``os.nice``)."""
+HEARTBEAT_S = 5.0
+"""How often a local build process rewrites its build status, seconds."""
+STALE_AFTER_S = 30.0
+"""A ``building`` status of another host not rewritten for this long is a dead build's."""
+LOCK_WAIT_S = 600.0
+"""How long a build waits for the LER's write lock held by another writer, seconds."""
+
+Source = Literal["config", "runtime"]
+
+log = logging.getLogger("service.runtime")
+
+
+@dataclasses.dataclass(frozen=True)
+class LerView:
+    """What ``GET /lers/{ler_id}`` says of one LER (see :class:`service.schemas.LerDetail`)."""
+
+    ler_id: str
+    source: Source
+    definition: Mapping[str, Any]
+    fingerprint: str
+    status: Literal["building", "ready", "failed"]
+    progress: float
+    reason: str
+    basis_version: str | None
+    updated_at: str | None
+
+
+def canonical(site: LerSite) -> dict[str, Any]:
+    """Return an LER's definition as stored and shown: the validated model, unset keys omitted."""
+    return site.spec.model_dump(mode="json", exclude_none=True)
+
+
+def _age_s(stamp: str) -> float:
+    try:
+        then = datetime.fromisoformat(stamp.replace("Z", "+00:00"))
+    except ValueError:
+        return float("inf")
+    return (datetime.now(UTC) - then).total_seconds()
+
+
+# -- the build process ------------------------------------------------------------------------
+
+
+def _build_process(
+    config_path: str, store_url: str, ler_id: str, fingerprint: str, blas_threads: int
+) -> None:
+    """Build runtime LER ``ler_id`` for ``fingerprint`` (a spawned process' entry point).
+
+    Exit status: 0 built (or already current), 1 failed, 2 abandoned
+    (redefined or deleted meanwhile).
+    """
+    from threadpoolctl import threadpool_limits
+
+    from precompute.distributed import stage_fraction
+    from precompute.job import BuildTask, Status, build_when_free
+
+    os.nice(BUILD_NICENESS)
+    threadpool_limits(blas_threads)
+    store = open_store(store_url)
+    owner = {"host": socket.gethostname(), "pid": os.getpid()}
+    record = store.definitions().get(ler_id)
+    if record is None or record.fingerprint != fingerprint:
+        os._exit(2)
+    from precoder.config import load_config
+
+    access_points = load_config(config_path).access_points
+    try:
+        site = resolve_runtime_ler(access_points, ler_id, dict(record.definition))
+    except ConfigError as exc:
+        store.put_build_status(BuildStatus(ler_id, "failed", fingerprint, 1.0, str(exc), owner))
+        os._exit(1)
+    last = BuildStatus(ler_id, "building", fingerprint, 0.0, "starting", owner)
+    lock = threading.Lock()
+
+    def wanted() -> bool:
+        current = store.definitions().get(ler_id)
+        return current is not None and current.fingerprint == fingerprint
+
+    def write(status: BuildStatus) -> None:
+        nonlocal last
+        with lock:
+            last = status
+            if wanted():
+                store.put_build_status(status)
+
+    stop = threading.Event()
+
+    def heartbeat() -> None:
+        while not stop.wait(HEARTBEAT_S):
+            try:
+                write(last)
+            except StoreError as exc:
+                log.warning("build of %s: heartbeat failed: %s", ler_id, exc)
+
+    write(last)
+    threading.Thread(target=heartbeat, daemon=True).start()
+    outcome = build_when_free(
+        store,
+        BuildTask.from_site(site),
+        lock_wait_s=LOCK_WAIT_S,
+        progress=lambda _ler, stage: write(
+            dataclasses.replace(last, progress=stage_fraction(stage), reason=stage)
+        ),
+        on_wait=lambda: write(dataclasses.replace(last, reason="waiting for the write lock")),
+        wanted=wanted,
+    )
+    stop.set()
+    if outcome is None:
+        os._exit(2)
+    if outcome.status in (Status.BUILT, Status.UNCHANGED):
+        if ler_id not in store.definitions():  # deleted while it built: leave nothing behind
+            store.delete_ler(ler_id)
+            os._exit(2)
+        write(BuildStatus(ler_id, "ready", fingerprint, 1.0, outcome.status.value, owner))
+        os._exit(0)
+    write(BuildStatus(ler_id, "failed", fingerprint, 1.0, outcome.message, owner))
+    os._exit(1)
+
+
+# -- the manager ------------------------------------------------------------------------------
+
+
+class RuntimeLers:
+    """The runtime LERs as one service worker sees them: resolution, status, builds.
+
+    Parameters
+    ----------
+    config : PrecoderConfig
+        The service's configuration: its access points resolve runtime LERs,
+        its LERs cannot be replaced or deleted.
+    config_sites : mapping
+        The configuration's LERs, resolved.
+    config_path : str
+        The configuration file, for build processes.
+    store : BasisStore
+        The service's store.
+    store_url : str
+        Its URL, for build processes.
+    """
+
+    def __init__(
+        self,
+        config: PrecoderConfig,
+        config_sites: Mapping[str, LerSite],
+        config_path: str,
+        store: BasisStore,
+        store_url: str,
+    ) -> None:
+        self.config_path = config_path
+        self.access_points = config.access_points
+        self.config_sites = dict(config_sites)
+        self.store = store
+        self.store_url = store_url
+        self._resolved: dict[str, tuple[Mapping[str, Any], LerSite]] = {}
+        self._problems: dict[str, str] = {}  # ler_id -> why its stored definition does not resolve
+        self._processes: dict[str, multiprocessing.process.BaseProcess] = {}
+        self._lock = threading.Lock()
+        self._started = False
+        self._host = socket.gethostname()
+
+    # -- resolution ------------------------------------------------------------------------
+
+    def check(self, ler_id: str, body: Any) -> LerSite:
+        """Return a PUT body resolved, or raise 422 (naming each bad key) / 409 (a config LER)."""
+        try:
+            check_ler_id(ler_id)
+        except ValueError as exc:
+            raise InvalidRequest(str(exc)) from None
+        if ler_id in self.config_sites:
+            raise LerFromConfig(
+                f"LER {ler_id!r} is defined by the configuration file: it cannot be replaced or "
+                f"deleted at runtime (edit the file and run python -m precompute)"
+            )
+        try:
+            return resolve_runtime_ler(self.access_points, ler_id, body)
+        except ConfigError as exc:
+            lines = str(exc).splitlines()
+            raise InvalidRequest(
+                "; ".join(line.strip().removeprefix("- ") for line in lines[1:]) or lines[0]
+            ) from None
+
+    def _site(self, record: RuntimeDefinition) -> LerSite | None:
+        """Return a stored definition resolved here (cached), or None (the problem noted)."""
+        cached = self._resolved.get(record.ler_id)
+        if cached is not None and cached[0] == record.definition:
+            return cached[1]
+        try:
+            site = resolve_runtime_ler(self.access_points, record.ler_id, dict(record.definition))
+        except ConfigError as exc:
+            if self._problems.get(record.ler_id) != str(exc):
+                log.error("runtime LER %s cannot be served here: %s", record.ler_id, exc)
+            self._problems[record.ler_id] = str(exc)
+            return None
+        self._problems.pop(record.ler_id, None)
+        self._resolved[record.ler_id] = (record.definition, site)
+        return site
+
+    def poll(self) -> dict[str, LerSite]:
+        """Return every runtime LER resolved here; start the builds that are needed.
+
+        Called by the cache at each poll (the first one: at startup, when a
+        failed build is retried too). StoreUnavailable propagates.
+        """
+        records = self.store.definitions()
+        sites: dict[str, LerSite] = {}
+        for ler_id, record in records.items():
+            if ler_id in self.config_sites:
+                continue  # the configuration file's LER wins
+            site = self._site(record)
+            if site is not None:
+                sites[ler_id] = site
+        for gone in set(self._resolved) - set(records):
+            self._resolved.pop(gone, None)
+            self._problems.pop(gone, None)
+        retry_failed = not self._started
+        self._started = True
+        for ler_id, site in sites.items():
+            try:
+                self._ensure_build(site, retry_failed=retry_failed)
+            except StoreError as exc:
+                log.warning("runtime LER %s: could not check its build: %s", ler_id, exc)
+        return sites
+
+    # -- status ------------------------------------------------------------------------------
+
+    def _live(self, status: BuildStatus) -> bool:
+        """Return whether a ``building`` status names a build still in progress."""
+        owner = status.owner
+        if "job" in owner:
+            report = self._queue_report(str(owner["job"]))
+            return report is not None and not report.finished
+        if owner.get("host") == self._host:
+            pid = owner.get("pid")
+            return isinstance(pid, int) and process_alive(pid)
+        return _age_s(status.updated_at) < STALE_AFTER_S
+
+    def _queue_report(self, job_id: str) -> JobReport | None:
+        try:
+            return JobQueue.for_store(self.store).report(job_id)
+        except NotAQueueStore:
+            return None
+
+    def _ensure_build(self, site: LerSite, retry_failed: bool) -> None:
+        current = self.store.current(site.ler_id)
+        if current is not None and current.fingerprint == site.fingerprint:
+            return
+        status = self.store.build_status(site.ler_id)
+        if status is not None and status.fingerprint == site.fingerprint:
+            if status.state == "building" and self._live(status):
+                return
+            if status.state == "failed" and not retry_failed:
+                return
+        self.start_build(site)
+
+    def view(self, ler_id: str, served_version: str | None, served_message: str) -> LerView:
+        """Return what GET /lers/{ler_id} says (404 if no such LER)."""
+        config_site = self.config_sites.get(ler_id)
+        if config_site is not None:
+            ready = served_version is not None
+            return LerView(
+                ler_id,
+                "config",
+                canonical(config_site),
+                config_site.fingerprint,
+                "ready" if ready else "failed",
+                1.0 if ready else 0.0,
+                "" if ready else served_message,
+                served_version,
+                None,
+            )
+        record = self.store.definitions().get(ler_id) if self._valid(ler_id) else None
+        if record is None:
+            raise UnknownLer(
+                f"unknown LER {ler_id[:64]!r}: neither configured nor defined at runtime"
+            )
+        view = LerView(
+            ler_id,
+            "runtime",
+            dict(record.definition),
+            record.fingerprint,
+            "building",
+            0.0,
+            "waiting for a build to start",
+            served_version,
+            record.updated_at,
+        )
+        if ler_id in self._problems:
+            return dataclasses.replace(
+                view, status="failed", progress=1.0, reason=self._problems[ler_id]
+            )
+        current = self.store.current(ler_id)
+        if current is not None and current.fingerprint == record.fingerprint:
+            return dataclasses.replace(view, status="ready", progress=1.0, reason="")
+        status = self.store.build_status(ler_id)
+        if status is None or status.fingerprint != record.fingerprint:
+            return view
+        progress, reason = status.progress, status.reason
+        if status.state == "building" and "job" in status.owner:
+            report = self._queue_report(str(status.owner["job"]))
+            if report is not None and not report.finished:
+                progress = report.progress
+                reason = report.stage or f"{report.state} on the build workers"
+        return dataclasses.replace(
+            view,
+            status=status.state,
+            progress=progress,
+            reason=reason,
+            updated_at=status.updated_at,
+        )
+
+    @staticmethod
+    def _valid(ler_id: str) -> bool:
+        try:
+            check_ler_id(ler_id)
+        except ValueError:
+            return False
+        return True
+
+    # -- writes ------------------------------------------------------------------------------
+
+    def put(self, site: LerSite) -> None:
+        """Store ``site``'s definition (checked by :meth:`check`) and start its build if needed.
+
+        The same definition again changes nothing: its build is not repeated
+        (a failed one is retried).
+        """
+        definition = canonical(site)
+        record = self.store.definitions().get(site.ler_id)
+        same = record is not None and record.definition == definition
+        current = self.store.current(site.ler_id)
+        if current is not None and current.fingerprint == site.fingerprint:
+            if not same:
+                self.store.put_definition(site.ler_id, definition, site.fingerprint)
+            return
+        status = self.store.build_status(site.ler_id)
+        building = (
+            status is not None
+            and status.fingerprint == site.fingerprint
+            and status.state == "building"
+            and self._live(status)
+        )
+        if same and building:
+            return
+        if not building:  # written before the definition: no other worker starts a build too
+            self.store.put_build_status(
+                BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, "starting",
+                            {"host": self._host, "pid": os.getpid()})
+            )  # fmt: skip
+        if not same:
+            self.store.put_definition(site.ler_id, definition, site.fingerprint)
+        if not building:
+            self.start_build(site)
+
+    def delete(self, ler_id: str) -> None:
+        """Delete runtime LER ``ler_id`` (404 if unknown, 409 for a configuration LER)."""
+        if ler_id in self.config_sites:
+            raise LerFromConfig(
+                f"LER {ler_id!r} is defined by the configuration file: it cannot be deleted at "
+                f"runtime (remove it from the file)"
+            )
+        if not self._valid(ler_id) or ler_id not in self.store.definitions():
+            raise UnknownLer(f"unknown runtime LER {ler_id[:64]!r}")
+        self.store.delete_ler(ler_id)
+        self._resolved.pop(ler_id, None)
+        self._problems.pop(ler_id, None)
+
+    # -- builds ------------------------------------------------------------------------------
+
+    def start_build(self, site: LerSite) -> None:
+        """Start building ``site``: on the build workers if any are alive, else locally."""
+        queue = self._live_queue()
+        if queue is not None:
+            request = BuildRequest(site.ler_id, site.fingerprint, definition=canonical(site))
+            job_id, joined = queue.submit(request)
+            self.store.put_build_status(
+                BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, "queued",
+                            {"job": job_id})
+            )  # fmt: skip
+            log.info("runtime LER %s: build job %s %s", site.ler_id, job_id[:8],
+                     "joined" if joined else "queued")  # fmt: skip
+            if not joined:
+                threading.Thread(
+                    target=self._follow_job, args=(queue, job_id, site), daemon=True
+                ).start()
+            return
+        # An older definition's build still running abandons itself at its next check (or
+        # finishes first): this one waits for the write lock meanwhile.
+        with self._lock:
+            context = multiprocessing.get_context("spawn")
+            process = context.Process(
+                target=_build_process,
+                args=(self.config_path, self.store_url, site.ler_id, site.fingerprint, 1),
+                name=f"build-{site.ler_id}",
+                daemon=True,
+            )
+            process.start()
+            self._processes[site.ler_id] = process
+        self.store.put_build_status(
+            BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, "starting",
+                        {"host": self._host, "pid": process.pid})
+        )  # fmt: skip
+        log.info("runtime LER %s: building in process %d", site.ler_id, process.pid)
+        threading.Thread(target=self._follow_process, args=(process, site), daemon=True).start()
+
+    def _live_queue(self) -> JobQueue | None:
+        try:
+            queue = JobQueue.for_store(self.store)
+        except NotAQueueStore:
+            return None
+        return queue if queue.live_workers() else None
+
+    def _follow_process(self, process: multiprocessing.process.BaseProcess, site: LerSite) -> None:
+        """Wait for a local build process; record its failure if it ended without a result."""
+        process.join()
+        outcome = {0: "built", 1: "failed", 2: "abandoned"}.get(process.exitcode or 0, "died")
+        try:
+            status = self.store.build_status(site.ler_id)
+            if (
+                status is not None
+                and status.state == "building"
+                and status.fingerprint == site.fingerprint
+                and status.owner.get("pid") == process.pid
+                and status.owner.get("host") == self._host
+            ):
+                outcome = "died" if outcome == "built" else outcome
+                reason = (
+                    f"the build process {process.pid} ended (exit status {process.exitcode}) "
+                    f"without a result; see the service's log"
+                )
+                self.store.put_build_status(
+                    dataclasses.replace(status, state="failed", progress=1.0, reason=reason)
+                )
+        except StoreError as exc:
+            log.warning("runtime LER %s: could not check its build's end: %s", site.ler_id, exc)
+        metrics.RUNTIME_BUILDS.labels("local", outcome).inc()
+        log.info("runtime LER %s: local build %s", site.ler_id, outcome)
+
+    def _follow_job(self, queue: JobQueue, job_id: str, site: LerSite) -> None:
+        try:
+            report = queue.wait([job_id])[job_id]
+        except StoreError as exc:
+            log.warning("runtime LER %s: lost track of job %s: %s", site.ler_id, job_id, exc)
+            return
+        record = self.store.definitions().get(site.ler_id)
+        if record is None or record.fingerprint != site.fingerprint:
+            metrics.RUNTIME_BUILDS.labels("workers", "abandoned").inc()
+            return
+        state = "ready" if report.state == "succeeded" else "failed"
+        reason = "" if state == "ready" else report.message or "the build job failed"
+        self.store.put_build_status(
+            BuildStatus(site.ler_id, state, site.fingerprint, 1.0, reason, {"job": job_id})
+        )
+        metrics.RUNTIME_BUILDS.labels("workers", "built" if state == "ready" else "failed").inc()
