@@ -264,9 +264,26 @@ async def _handle_validation(request: Request, exc: Exception) -> Response:
     return error_response(422, InvalidRequest.code, message)
 
 
-async def _handle_http(_request: Request, exc: Exception) -> Response:
+def _allowed_methods(request: Request) -> str:
+    """Return every method some route of the app answers at the request's path (``Allow``).
+
+    Starlette's own 405 names the methods of the first route whose path matched;
+    ``/lers/{ler_id}`` is three routes (PUT, GET, DELETE), one per operation.
+    """
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(request.scope["path"]):
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
+
+
+async def _handle_http(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, StarletteHTTPException)
     code = _STATUS_CODES.get(exc.status_code, "http_error")
+    if exc.status_code == 405:
+        headers = {**(exc.headers or {}), "Allow": _allowed_methods(request)}
+        return error_response(405, code, str(exc.detail), headers)
     if exc.status_code == 400:
         # FastAPI's answer to a body it could not even parse (e.g. absurd nesting).
         return error_response(422, InvalidRequest.code, f"body could not be parsed: {exc.detail}")

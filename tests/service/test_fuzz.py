@@ -51,8 +51,9 @@ from schemathesis.specs.openapi.checks import positive_data_acceptance
 
 from nearfield.basis import build_basis
 from nearfield.steering import steering_matrix
-from precoder.config import parse_config, resolve_lers
+from precoder.config import ConfigError, parse_config, resolve_lers, resolve_runtime_ler
 from precoder.store import open_store
+from precoder.store.common import is_ler_id
 from service.launch import ServerProcess
 from tests.conftest import ROOT
 from tests.service.test_batch_binary import decode as decode_batch_binary
@@ -72,7 +73,8 @@ lers:
     threshold_db: -80
 """
 LER_ID = "room-a"
-SITE = resolve_lers(parse_config(yaml.safe_load(FUZZ_CONFIG)))[LER_ID]
+CONFIG = parse_config(yaml.safe_load(FUZZ_CONFIG))
+SITE = resolve_lers(CONFIG)[LER_ID]
 #: The LER's steering matrix (N x Q), from first principles.
 A_LER = steering_matrix(SITE.array.positions_wl, SITE.points_wl)
 #: Generated cases per operation (the examples and coverage phases come on top).
@@ -88,6 +90,8 @@ BINARY_OPERATIONS = [
     "post_precoder_multiuser",
     "get_ler_basis",
 ]
+#: The fuzzed server's PRECODER_MAX_STEERING_BYTES: runtime LERs of at most ~20k samples.
+MAX_STEERING_BYTES = 32 * 20_000 * 48
 #: The fuzzed server's PRECODER_MAX_USERS (the default).
 MAX_USERS = 16
 
@@ -109,7 +113,12 @@ def fuzz_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProc
     store = open_store(store_url)
     store.put(LER_ID, build_basis(SITE.array.positions_wl, SITE.points_wl))
     store.close()
-    env = {"PRECODER_HEAVY_TIMEOUT_S": DEADLINE_S, "PRECODER_COMPUTE_BUDGET_S": DEADLINE_S}
+    env = {
+        "PRECODER_HEAVY_TIMEOUT_S": DEADLINE_S,
+        "PRECODER_COMPUTE_BUDGET_S": DEADLINE_S,
+        # A generated runtime LER that resolves builds in well under a second, or is refused.
+        "PRECODER_MAX_STEERING_BYTES": str(MAX_STEERING_BYTES),
+    }
     with ServerProcess(config, store_url, env=env) as server:
         yield server
 
@@ -269,6 +278,23 @@ def accepted_unless_threshold_too_loose(
         if len(window) == 4 and not (window[0] < window[1] and window[2] < window[3]):
             return True
     sent = case.body if isinstance(case.body, dict) else {}
+    if case.path == "/lers/{ler_id}" and case.method.upper() == "PUT":
+        # The document says "one LER as in the configuration file": the server's verdict is
+        # the configuration's own check, against its access points.
+        ler_id = (case.path_parameters or {}).get("ler_id")
+        if response.status_code == 409:
+            assert ler_id == LER_ID, f"409 for {ler_id!r}"
+            return True
+        media = (case.headers or {}).get("Content-Type", "application/json")
+        as_json = media.startswith("application/json") and isinstance(case.body, dict)
+        if response.status_code == 422 and is_ler_id(ler_id) and as_json:
+            with pytest.raises(ConfigError):
+                resolve_runtime_ler(
+                    CONFIG.access_points, str(ler_id), case.body, MAX_STEERING_BYTES
+                )
+            return True
+    if case.path == "/lers/{ler_id}" and response.status_code in (404, 409):
+        return True  # GET/DELETE of an LER that does not exist, or of the configuration's
     if response.status_code == 422 and case.path == "/precoder/multiuser":
         if code == "duplicate_users":  # the body was valid: users is a list of pairs
             users = [tuple(float(v) for v in u) for u in sent["users"]]
