@@ -253,3 +253,18 @@ def test_two_workers_on_redis_serve_it_once_built_and_after_a_restart(
             wait_for(lambda: not workers_serving(server.url, "ward"), 10, "both to drop it")
             assert {precoder(client).status_code for _ in range(10)} == {404}
     store.close()
+
+
+def test_with_live_build_workers_the_build_goes_to_them(tiny_config, redis_prefix, tmp_path):
+    from tests.test_distributed import running_workers
+
+    url = f"{REDIS_URL}?prefix={redis_prefix}-runtime-queue"
+    with running_workers(tiny_config, url, tmp_path, count=1) as (worker,):
+        settings = Settings(config=tiny_config, store=url)
+        with TestClient(create_app(settings)) as client:
+            assert client.put("/lers/ward", json=WARD).status_code == 202
+            wait_ready(client, "ward")
+            wait_for(lambda: client.get("/ler/ward/basis").status_code == 200, 10, "serving")
+            assert client.get("/ler/ward/basis").json()["build"]["pid"] == worker.pid
+            status = open_store(url).build_status("ward")
+            assert "job" in status.owner
