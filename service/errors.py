@@ -99,6 +99,20 @@ class Forbidden(ApiError):
     code = "invalid_api_key"
 
 
+class AdminRequired(ApiError):
+    """A valid ``X-API-Key`` without the admin role, on a route that needs it (403)."""
+
+    status = 403
+    code = "admin_role_required"
+
+
+class LerFromConfig(ApiError):
+    """A PUT or DELETE of an LER the configuration file defines (409)."""
+
+    status = 409
+    code = "ler_from_config"
+
+
 class UnknownLer(ApiError):
     """The LER id is not in the configuration (404)."""
 
@@ -172,8 +186,10 @@ class SolverTimeout(ApiError):
 #: Statuses the routes document; the OpenAPI document lists these for each route.
 ERROR_DESCRIPTIONS: Mapping[int, str] = {
     401: "missing X-API-Key (only when PRECODER_API_KEYS is set)",
-    403: "invalid X-API-Key (only when PRECODER_API_KEYS is set)",
+    403: "invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key without the admin role "
+    "(only when PRECODER_API_KEYS is set)",
     404: "unknown LER",
+    409: "the LER is defined by the configuration file: it cannot be replaced or deleted",
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "
     "unknown fields, methods or query parameters, threshold looser than the LER's, batch too "
@@ -248,9 +264,26 @@ async def _handle_validation(request: Request, exc: Exception) -> Response:
     return error_response(422, InvalidRequest.code, message)
 
 
-async def _handle_http(_request: Request, exc: Exception) -> Response:
+def _allowed_methods(request: Request) -> str:
+    """Return every method some route of the app answers at the request's path (``Allow``).
+
+    Starlette's own 405 names the methods of the first route whose path matched;
+    ``/lers/{ler_id}`` is three routes (PUT, GET, DELETE), one per operation.
+    """
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        regex = getattr(route, "path_regex", None)
+        if regex is not None and regex.match(request.scope["path"]):
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
+
+
+async def _handle_http(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, StarletteHTTPException)
     code = _STATUS_CODES.get(exc.status_code, "http_error")
+    if exc.status_code == 405:
+        headers = {**(exc.headers or {}), "Allow": _allowed_methods(request)}
+        return error_response(405, code, str(exc.detail), headers)
     if exc.status_code == 400:
         # FastAPI's answer to a body it could not even parse (e.g. absurd nesting).
         return error_response(422, InvalidRequest.code, f"body could not be parsed: {exc.detail}")
