@@ -3,6 +3,7 @@
 Run (from the repository root; not part of CI)::
 
     python -m loadtest.soak [--minutes 3] [--users 50] [--rate 5] [--store DIR] [--out DIR]
+        [--put-every 20]
 
 It builds the paper's basis into ``--store`` unless it is already there
 (default: a new temporary directory, so the run starts from nothing), starts
@@ -25,11 +26,19 @@ than ``--rss-growth-mb`` from the warm-up to the end. Exit status 0 when the
 real-time path (``POST /precoder``, batch, RZF) had no failure, its p99 met
 the target and memory was stable; 1 otherwise. Locust's CSV files and log
 stay in ``--out``.
+
+``--put-every S`` also PUTs a runtime LER the size of the paper's
+(``bench.runtime``'s, moved by another 10 wavelengths each time, so every PUT
+rebuilds it in the background) every S seconds of the run, and reports the
+PUTs, the time each took to be ``ready`` and any failure (a PUT not answered
+202, a build ``failed`` or not ready before the next PUT), which also make the
+exit status 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import os
 import re
@@ -47,6 +56,7 @@ import psutil
 
 from bench._common import PAPER_CONFIG
 from bench.http_latency import ensure_basis
+from bench.runtime import definition as runtime_definition
 from service.launch import ROOT, ServerProcess
 
 LOCUSTFILE = ROOT / "loadtest" / "locustfile.py"
@@ -173,6 +183,69 @@ class RssSampler:
         return min(self.samples, key=lambda s: abs(s[0] - when))[1]
 
 
+class RuntimePutter:
+    """A thread that PUTs a runtime LER every ``every_s`` seconds and times its builds."""
+
+    LER_ID = "soak-runtime"
+
+    def __init__(self, url: str, every_s: float) -> None:
+        self.url = url
+        self.every_s = every_s
+        self.ready_s: list[float] = []
+        self.failures: list[str] = []
+        self.puts = 0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="runtime-put", daemon=True)
+
+    def _wait_ready(self, client: httpx.Client, started: float) -> None:
+        deadline = started + self.every_s
+        while time.monotonic() < deadline and not self._stop.is_set():
+            body = client.get(f"{self.url}/lers/{self.LER_ID}").json()
+            if body["status"] == "ready":
+                self.ready_s.append(time.monotonic() - started)
+                return
+            if body["status"] == "failed":
+                self.failures.append(f"build failed: {body.get('reason')}")
+                return
+            time.sleep(0.1)
+        if not self._stop.is_set():
+            self.failures.append(f"PUT {self.puts}: not ready within {self.every_s:g} s")
+
+    def _run(self) -> None:
+        with httpx.Client(timeout=30) as client:
+            while not self._stop.wait(self.every_s if self.puts else 1.0):
+                started = time.monotonic()
+                self.puts += 1
+                body = runtime_definition(10.0 * self.puts)
+                try:
+                    put = client.put(f"{self.url}/lers/{self.LER_ID}", json=body)
+                except httpx.HTTPError as exc:
+                    self.failures.append(f"PUT {self.puts}: {exc}")
+                    continue
+                if put.status_code != 202:
+                    self.failures.append(f"PUT {self.puts}: {put.status_code} {put.text[:200]}")
+                    continue
+                self._wait_ready(client, started)
+
+    def __enter__(self) -> RuntimePutter:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+
+    def report(self) -> list[str]:
+        """Return the report's lines."""
+        times = sorted(self.ready_s)
+        line = f"runtime LER PUT every {self.every_s:g} s: {self.puts} PUTs, {len(times)} ready"
+        if times:
+            line += f", PUT -> ready median {times[len(times) // 2]:.1f} s, max {times[-1]:.1f} s"
+        return [line, f"runtime LER failures: {len(self.failures)}"] + [
+            f"  {f}" for f in self.failures
+        ]
+
+
 def run_locust(url: str, args: argparse.Namespace, prefix: Path) -> tuple[int, float]:
     """Run locust headless against ``url``; return its exit status and CPU seconds."""
     spawn_s = args.users / args.spawn_rate
@@ -233,6 +306,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--rss-growth-mb", type=float, default=20.0, help="largest RSS growth called stable"
     )
+    parser.add_argument(
+        "--put-every", type=float, help="PUT a paper-sized runtime LER every this many seconds"
+    )
     args = parser.parse_args(argv)
     scratch = tempfile.mkdtemp(prefix="precoder-soak-")
     store = args.store or str(Path(scratch) / "store")
@@ -253,7 +329,9 @@ def main(argv: list[str] | None = None) -> int:
             started = time.monotonic()
             print(f"locust: {args.users} users x {args.rate:g} req/s, mix {args.mix}, "
                   f"{args.minutes:g} min after spawning ...", flush=True)  # fmt: skip
-            code, locust_cpu = run_locust(server.url, args, prefix)
+            putter = RuntimePutter(server.url, args.put_every) if args.put_every else None
+            with putter or contextlib.nullcontext():
+                code, locust_cpu = run_locust(server.url, args, prefix)
             ended = time.monotonic()
             metrics_text = httpx.get(f"{server.url}/metrics", timeout=60).text
             workers_end, heavy_end = server_processes(server)
@@ -309,8 +387,12 @@ def main(argv: list[str] | None = None) -> int:
         f"average {load_before[0]:.1f} before, {load_after[0]:.1f} after; locust exit {code}; "
         f"CSV in {out}"
     )
+    runtime_ok = True
+    if putter is not None:
+        lines += putter.report()
+        runtime_ok = not putter.failures
     print("\n".join(lines))
-    return 0 if real_time_failures == 0 and p99_ok and stable else 1
+    return 0 if real_time_failures == 0 and p99_ok and stable and runtime_ok else 1
 
 
 def _mb(value: float | None) -> str:
