@@ -47,6 +47,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.domain import DIM, Radio
@@ -105,32 +106,43 @@ def _info_fields(info: VersionInfo) -> dict[str, Any]:
     }
 
 
-def _header_for(info: VersionInfo, basis: LerBasis) -> tuple[dict[str, Any], list[np.ndarray]]:
-    """Return the header (without payload checksum) and the arrays, in payload order."""
-    arrays: list[np.ndarray] = []
+def _header_for(
+    info: VersionInfo, basis: LerBasis
+) -> tuple[dict[str, Any], list[np.ndarray | None]]:
+    """Return the header (without payload checksum) and the arrays, in payload order.
+
+    ``S`` is None there: :func:`_rows_into` writes it from the basis' blocks.
+    """
+    arrays: list[np.ndarray | None] = []
     entries: list[dict[str, Any]] = []
     offset = 0
     for spec in _ARRAYS:
-        value = np.asarray(getattr(basis, spec.name))
         if spec.name == "S":
-            value = np.ascontiguousarray(value)  # a view of the basis' padded blocks
-        arr = (
-            np.asfortranarray(value, dtype=spec.dtype)
-            if spec.order == "F"
-            else np.ascontiguousarray(value, dtype=spec.dtype)
-        )
+            # Written from the basis' padded blocks by encode_parts: the (r, M) array
+            # (0.73 GB for a band over the paper's LER) is never made.
+            arr = None
+            shape = [basis.rank, basis.n_columns]
+            nbytes = basis.rank * basis.n_columns * np.dtype(spec.dtype).itemsize
+        else:
+            value = np.asarray(getattr(basis, spec.name))
+            arr = (
+                np.asfortranarray(value, dtype=spec.dtype)
+                if spec.order == "F"
+                else np.ascontiguousarray(value, dtype=spec.dtype)
+            )
+            shape, nbytes = list(arr.shape), arr.nbytes
         entries.append(
             {
                 "name": spec.name,
                 "dtype": spec.dtype,
                 "order": spec.order,
-                "shape": list(arr.shape),
+                "shape": shape,
                 "offset": offset,
-                "nbytes": arr.nbytes,
+                "nbytes": nbytes,
             }
         )
         arrays.append(arr)
-        offset = _align(offset + arr.nbytes)
+        offset = _align(offset + nbytes)
     header = {
         "format": "ler-basis",
         "format_version": FORMAT_VERSION,
@@ -179,11 +191,16 @@ def encode_parts(info: VersionInfo, basis: LerBasis) -> list[memoryview]:
         )
     header, arrays = _header_for(info, basis)
     payload_bytes = header["payload_bytes"]
-    payload = np.zeros(payload_bytes, dtype=np.uint8)
-    for entry, arr in zip(header["arrays"], arrays, strict=True):
-        start = entry["offset"]
-        # ravel(order="K") is a view in memory order, C or F: the raw bytes as they are.
-        payload[start : start + arr.nbytes] = arr.ravel(order="K").view(np.uint8)
+    payload = np.empty(payload_bytes, dtype=np.uint8)  # every byte written below: no zero fill
+    ends = [entry["offset"] for entry in header["arrays"][1:]] + [payload_bytes]
+    for entry, arr, end in zip(header["arrays"], arrays, ends, strict=True):
+        start, stop = entry["offset"], entry["offset"] + entry["nbytes"]
+        if arr is None:
+            _rows_into(payload[start:stop], basis)
+        else:
+            # ravel(order="K") is a view in memory order, C or F: the raw bytes as they are.
+            payload[start:stop] = arr.ravel(order="K").view(np.uint8)
+        payload[stop:end] = 0  # the alignment padding
     header["payload_sha256"] = hashlib.sha256(payload).hexdigest()
     try:
         header_bytes = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
@@ -193,6 +210,18 @@ def encode_parts(info: VersionInfo, basis: LerBasis) -> list[memoryview]:
     head = prefix + header_bytes
     head += bytes(_align(len(head)) - len(head))
     return [memoryview(head), memoryview(payload.data)]
+
+
+def _rows_into(region: NDArray[np.uint8], basis: LerBasis) -> None:
+    """Write ``S`` (``r x M``, C order, little-endian complex128) into ``region``, by blocks."""
+    rows = region.view("<c16").reshape(basis.rank, basis.n_columns)
+    blocks = basis.S_blocks
+    width = blocks.shape[2] if blocks.ndim == 3 else 0
+    for index in range(blocks.shape[0]):
+        lo = index * width
+        hi = min(lo + width, basis.n_columns)
+        if hi > lo:
+            rows[:, lo:hi] = blocks[index, :, : hi - lo]
 
 
 def _parse_header(prefix_and_header: bytes | memoryview, where: str) -> dict[str, Any]:
