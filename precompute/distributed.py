@@ -34,7 +34,16 @@ from precoder.config import (
 from precoder.config import resolve_ler as resolve_config_ler
 from precoder.jobs import BuildRequest, JobQueue, JobReport, JobResult, NoLiveWorkers
 from precoder.store import BasisStore
-from precompute.job import STAGES, BuildTask, Outcome, Status, build_when_free, unchanged
+from precompute.job import (
+    STAGES,
+    BuildTask,
+    Outcome,
+    Status,
+    build_when_free,
+    defined_as,
+    discard_if_deleted,
+    unchanged,
+)
 from precompute.progress import BarProgress, PlainProgress
 
 LOCK_WAIT_S = 600.0
@@ -118,6 +127,12 @@ class WorkerBuilder:
         # A runtime LER: its definition against this worker's access points, as the service does.
         return resolve_runtime_ler(config.access_points, request.ler_id, dict(request.definition))
 
+    def _wanted(self, request: BuildRequest) -> bool:
+        """Return whether the job is still to be built (a runtime LER: still so defined)."""
+        if request.definition is None:
+            return True
+        return defined_as(self.store, request.ler_id, request.fingerprint)
+
     def __call__(
         self, request: BuildRequest, progress: Any = lambda _stage, _fraction: None
     ) -> JobResult:
@@ -142,11 +157,30 @@ class WorkerBuilder:
             method=request.method,  # type: ignore[arg-type]
             progress=lambda _ler, stage: progress(stage, stage_fraction(stage)),
             on_wait=lambda: progress("waiting for the LER's write lock", 0.0),
+            wanted=lambda: self._wanted(request),
         )
-        assert outcome is not None  # always wanted
+        if outcome is None:
+            return JobResult(
+                False,
+                f"abandoned: runtime LER {request.ler_id!r} was redefined or deleted before its "
+                f"build started",
+            )
         from precompute.cli import summary_line
 
         log.info("%s", summary_line(outcome))
+        # A DELETE /lers/{id} that came while it built: leave nothing of it in the store.
+        if (
+            request.definition is not None
+            and outcome.status is Status.BUILT
+            and discard_if_deleted(self.store, request.ler_id)
+        ):
+            log.info("%s: deleted while it built; what it wrote was removed", request.ler_id)
+            return JobResult(
+                False,
+                f"abandoned: runtime LER {request.ler_id!r} was deleted while it built; the "
+                f"version it wrote was removed",
+                result=outcome_to_json(outcome),
+            )
         return JobResult(
             succeeded=outcome.status in (Status.BUILT, Status.UNCHANGED),
             message=outcome.message,

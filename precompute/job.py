@@ -296,6 +296,27 @@ def build_when_free(
         time.sleep(poll_s)
 
 
+def defined_as(store: BasisStore, ler_id: str, fingerprint: str) -> bool:
+    """Return whether runtime LER ``ler_id`` is defined in ``store`` with ``fingerprint``."""
+    record = store.definitions().get(ler_id)
+    return record is not None and record.fingerprint == fingerprint
+
+
+def discard_if_deleted(store: BasisStore, ler_id: str) -> bool:
+    """Return whether runtime LER ``ler_id`` was deleted meanwhile; if so, remove what it left.
+
+    Called by a runtime build once it has written: a ``DELETE /lers/{id}``
+    that came while it built must not leave versions behind it. Only a
+    deleted definition is acted on: a redefined one (another fingerprint)
+    keeps what was written until its own build replaces it, since removing
+    the LER would remove the new definition too.
+    """
+    if ler_id in store.definitions():
+        return False
+    store.delete_ler(ler_id)
+    return True
+
+
 def _describe(exc: BaseException) -> str:
     """Return an exception as a message: its own for ValueError, else prefixed by its type."""
     if isinstance(exc, ValueError) and str(exc):

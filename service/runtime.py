@@ -68,6 +68,8 @@ STALE_AFTER_S = 30.0
 """A ``building`` status of another host not rewritten for this long is a dead build's."""
 LOCK_WAIT_S = 600.0
 """How long a build waits for the LER's write lock held by another writer, seconds."""
+MAX_BUILD_ATTEMPTS = 3
+"""How many local build processes one definition gets when each dies without a result."""
 
 Source = Literal["config", "runtime"]
 
@@ -106,9 +108,17 @@ def _age_s(stamp: str) -> float:
 
 
 def _build_process(
-    config_path: str, store_url: str, ler_id: str, fingerprint: str, blas_threads: int
+    config_path: str,
+    store_url: str,
+    ler_id: str,
+    fingerprint: str,
+    blas_threads: int,
+    attempt: int = 1,
 ) -> None:
     """Build runtime LER ``ler_id`` for ``fingerprint`` (a spawned process' entry point).
+
+    ``attempt`` counts the build processes of this definition whose
+    predecessors died without a result; it is kept in the status' owner.
 
     Exit status: 0 built (or already current), 1 failed, 2 abandoned
     (redefined or deleted meanwhile).
@@ -116,12 +126,12 @@ def _build_process(
     from threadpoolctl import threadpool_limits
 
     from precompute.distributed import stage_fraction
-    from precompute.job import BuildTask, Status, build_when_free
+    from precompute.job import BuildTask, Status, build_when_free, defined_as, discard_if_deleted
 
     os.nice(BUILD_NICENESS)
     threadpool_limits(blas_threads)
     store = open_store(store_url)
-    owner = {"host": socket.gethostname(), "pid": os.getpid()}
+    owner = {"host": socket.gethostname(), "pid": os.getpid(), "attempt": attempt}
     record = store.definitions().get(ler_id)
     if record is None or record.fingerprint != fingerprint:
         os._exit(2)
@@ -137,8 +147,7 @@ def _build_process(
     lock = threading.Lock()
 
     def wanted() -> bool:
-        current = store.definitions().get(ler_id)
-        return current is not None and current.fingerprint == fingerprint
+        return defined_as(store, ler_id, fingerprint)
 
     def write(status: BuildStatus) -> None:
         nonlocal last
@@ -172,9 +181,8 @@ def _build_process(
     if outcome is None:
         os._exit(2)
     if outcome.status in (Status.BUILT, Status.UNCHANGED):
-        if ler_id not in store.definitions():  # deleted while it built: leave nothing behind
-            store.delete_ler(ler_id)
-            os._exit(2)
+        if outcome.status is Status.BUILT and discard_if_deleted(store, ler_id):
+            os._exit(2)  # deleted while it built: what it wrote is removed
         write(BuildStatus(ler_id, "ready", fingerprint, 1.0, outcome.status.value, owner))
         os._exit(0)
     write(BuildStatus(ler_id, "failed", fingerprint, 1.0, outcome.message, owner))
@@ -295,6 +303,9 @@ class RuntimeLers:
             return report is not None and not report.finished
         if owner.get("host") == self._host:
             pid = owner.get("pid")
+            followed = self._processes.get(status.ler_id)
+            if followed is not None and followed.pid == pid:
+                return True  # this worker's own build: _follow_process sees its end
             return isinstance(pid, int) and process_alive(pid)
         return _age_s(status.updated_at) < STALE_AFTER_S
 
@@ -313,6 +324,9 @@ class RuntimeLers:
             if status.state == "building" and self._live(status):
                 return
             if status.state == "failed" and not retry_failed:
+                return
+            if status.state == "building" and "pid" in status.owner:
+                self._rebuild_dead(site, status)  # a local build process that died
                 return
         self.start_build(site)
 
@@ -430,8 +444,12 @@ class RuntimeLers:
 
     # -- builds ------------------------------------------------------------------------------
 
-    def start_build(self, site: LerSite) -> None:
-        """Start building ``site``: on the build workers if any are alive, else locally."""
+    def start_build(self, site: LerSite, attempt: int = 1) -> None:
+        """Start building ``site``: on the build workers if any are alive, else locally.
+
+        ``attempt`` numbers the local build processes of this definition (see
+        :meth:`_rebuild_dead`); the build workers count their own attempts.
+        """
         queue = self._live_queue()
         if queue is not None:
             request = BuildRequest(site.ler_id, site.fingerprint, definition=canonical(site))
@@ -453,7 +471,7 @@ class RuntimeLers:
             context = multiprocessing.get_context("spawn")
             process = context.Process(
                 target=_build_process,
-                args=(self.config_path, self.store_url, site.ler_id, site.fingerprint, 1),
+                args=(self.config_path, self.store_url, site.ler_id, site.fingerprint, 1, attempt),
                 name=f"build-{site.ler_id}",
                 daemon=True,
             )
@@ -461,9 +479,10 @@ class RuntimeLers:
             self._processes[site.ler_id] = process
         self.store.put_build_status(
             BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, "starting",
-                        {"host": self._host, "pid": process.pid})
+                        {"host": self._host, "pid": process.pid, "attempt": attempt})
         )  # fmt: skip
-        log.info("runtime LER %s: building in process %d", site.ler_id, process.pid)
+        log.info("runtime LER %s: building in process %d (attempt %d)", site.ler_id, process.pid,
+                 attempt)  # fmt: skip
         threading.Thread(target=self._follow_process, args=(process, site), daemon=True).start()
 
     def _live_queue(self) -> JobQueue | None:
@@ -474,18 +493,28 @@ class RuntimeLers:
         return queue if queue.live_workers() else None
 
     def _follow_process(self, process: multiprocessing.process.BaseProcess, site: LerSite) -> None:
-        """Wait for a local build process; record its failure if it ended without a result."""
+        """Wait for a local build process; rebuild if it died, record a failure without a result.
+
+        Died: ended by a signal (SIGKILL, the OOM killer) or a crash, without
+        writing its end. Its store write was atomic, so no half-built version
+        is current; the build is started again (:meth:`_rebuild_dead`).
+        """
         process.join()
-        outcome = {0: "built", 1: "failed", 2: "abandoned"}.get(process.exitcode or 0, "died")
+        outcome = {0: "built", 1: "failed", 2: "abandoned"}.get(process.exitcode, "died")
         try:
             status = self.store.build_status(site.ler_id)
-            if (
+            unfinished = (  # the status still names this process building: it wrote no end
                 status is not None
                 and status.state == "building"
                 and status.fingerprint == site.fingerprint
                 and status.owner.get("pid") == process.pid
                 and status.owner.get("host") == self._host
-            ):
+            )
+            if unfinished and outcome == "died":
+                assert status is not None
+                self._rebuild_dead(site, status)
+            elif unfinished:
+                assert status is not None
                 outcome = "died" if outcome == "built" else outcome
                 reason = (
                     f"the build process {process.pid} ended (exit status {process.exitcode}) "
@@ -496,8 +525,34 @@ class RuntimeLers:
                 )
         except StoreError as exc:
             log.warning("runtime LER %s: could not check its build's end: %s", site.ler_id, exc)
+        with self._lock:
+            if self._processes.get(site.ler_id) is process:
+                del self._processes[site.ler_id]
         metrics.RUNTIME_BUILDS.labels("local", outcome).inc()
         log.info("runtime LER %s: local build %s", site.ler_id, outcome)
+
+    def _rebuild_dead(self, site: LerSite, status: BuildStatus) -> None:
+        """Start ``site``'s build again after its local build process died without a result.
+
+        After :data:`MAX_BUILD_ATTEMPTS` processes of this definition died (a
+        build the OOM killer ends every time), mark it ``failed`` instead: a
+        new PUT, or a restart, tries again.
+        """
+        attempt = status.owner.get("attempt", 1)
+        attempt = attempt if isinstance(attempt, int) else 1
+        if attempt >= MAX_BUILD_ATTEMPTS:
+            reason = (
+                f"the build process died without a result {attempt} times (the last one "
+                f"{status.owner.get('pid')} on {status.owner.get('host')}: killed, or out of "
+                f"memory?); see the service's log"
+            )
+            self.store.put_build_status(
+                dataclasses.replace(status, state="failed", progress=1.0, reason=reason)
+            )
+            return
+        log.warning("runtime LER %s: build process %s died without a result; building again "
+                    "(attempt %d)", site.ler_id, status.owner.get("pid"), attempt + 1)  # fmt: skip
+        self.start_build(site, attempt=attempt + 1)
 
     def _follow_job(self, queue: JobQueue, job_id: str, site: LerSite) -> None:
         try:
