@@ -7,7 +7,9 @@ multi-worker ones run a real ``python -m service --workers 2`` on the real Redis
 
 from __future__ import annotations
 
+import os
 import re
+import signal
 import time
 from pathlib import Path
 
@@ -16,8 +18,9 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from precoder.jobs import JobQueue
 from precoder.store import open_store
-from precoder.store.common import PAUSE_ENV
+from precoder.store.common import PAUSE_ENV, process_alive
 from service.app import create_app
 from service.launch import ServerProcess
 from service.settings import Settings
@@ -29,20 +32,79 @@ WARD = {
     "sampling_step": 2,
     "threshold_db": -40,
 }
+SLOW_WARD = {**WARD, "sampling_step": 0.1}
+"""WARD sampled 20 times finer (Q = 40,401): a build of a second or more, long enough to act."""
 USER = [80.0, 5.0]
 _LOADED = re.compile(r"^precoder_basis_loaded\{(?P<labels>[^}]*)\} 1\.0$", re.MULTILINE)
 
 
-def wait_ready(client, ler_id: str, timeout_s: float = 60.0) -> dict:
-    """Return GET /lers/{ler_id} once its status is ready (fail on failed or timeout)."""
+def wait_status(client, ler_id: str, want: str, timeout_s: float = 60.0) -> dict:
+    """Return GET /lers/{ler_id} once its status is ``want`` (fail on the other end, or timeout)."""
+    other = {"ready": "failed", "failed": "ready"}[want]
     deadline = time.monotonic() + timeout_s
     while True:
         body = client.get(f"/lers/{ler_id}").json()
-        assert body.get("status") != "failed", body
-        if body.get("status") == "ready":
+        assert body.get("status") != other, body
+        if body.get("status") == want:
             return body
-        assert time.monotonic() < deadline, f"not ready after {timeout_s} s: {body}"
+        assert time.monotonic() < deadline, f"not {want} after {timeout_s} s: {body}"
         time.sleep(0.2)
+
+
+def wait_ready(client, ler_id: str, timeout_s: float = 60.0) -> dict:
+    """Return GET /lers/{ler_id} once its status is ready (fail on failed or timeout)."""
+    return wait_status(client, ler_id, "ready", timeout_s)
+
+
+def wait_stage(client, ler_id: str, stages: tuple[str, ...], timeout_s: float = 60.0) -> dict:
+    """Return GET /lers/{ler_id} once it is building in one of ``stages`` (its reason)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        body = client.get(f"/lers/{ler_id}").json()
+        assert body.get("status") == "building", body
+        if body.get("reason") in stages:
+            return body
+        assert time.monotonic() < deadline, f"no stage {stages} within {timeout_s} s: {body}"
+        time.sleep(0.05)
+
+
+def children(pid: int) -> dict[int, str]:
+    """Return {pid: command line} of the processes whose parent is ``pid`` (from /proc)."""
+    found = {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue  # it ended meanwhile
+        if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+            found[int(entry.name)] = cmdline
+    return found
+
+
+def precomputed_answer(tmp_path: Path) -> dict:
+    """Return POST /precoder of WARD's user when WARD is built by python -m precompute."""
+    config = tmp_path / "with-ward.yaml"
+    config.write_text(
+        TINY_CONFIG
+        + "  ward:\n    access_point: ap-small\n    regions:\n"
+        + "      - {kind: rectangle, x: [40, 60], y: [-30, -10]}\n"
+        + "    sampling_step: 2\n    threshold_db: -40\n",
+        encoding="utf-8",
+    )
+    other_store = str(tmp_path / "precomputed")
+    run_precompute(other_store, config=config)
+    with TestClient(create_app(Settings(config=config, store=other_store))) as reference:
+        return precoder(reference).json()
+
+
+def assert_same_answer(served: dict, want: dict) -> None:
+    """Fail unless two precoder answers have the same k, rank and weights."""
+    assert (served["k"], served["rank"]) == (want["k"], want["rank"])
+    for part in ("re", "im"):
+        np.testing.assert_allclose(served["weights"][part], want["weights"][part], atol=1e-9)
 
 
 def wait_for(condition, timeout_s: float, what: str) -> None:
@@ -96,23 +158,8 @@ def test_put_builds_then_serves_what_the_precompute_builds(
     assert open_store(app_client.app.state.settings.store).current("ward").version == version
 
     # The same LER in a configuration file, built by python -m precompute: the same answer.
-    config = tmp_path / "with-ward.yaml"
-    config.write_text(
-        TINY_CONFIG
-        + "  ward:\n    access_point: ap-small\n    regions:\n"
-        + "      - {kind: rectangle, x: [40, 60], y: [-30, -10]}\n"
-        + "    sampling_step: 2\n    threshold_db: -40\n",
-        encoding="utf-8",
-    )
     monkeypatch.delenv(PAUSE_ENV)
-    other_store = str(tmp_path / "precomputed")
-    run_precompute(other_store, config=config)
-    with TestClient(create_app(Settings(config=config, store=other_store))) as reference:
-        want = precoder(reference).json()
-    assert served["k"] == want["k"]
-    assert served["rank"] == want["rank"]
-    for part in ("re", "im"):
-        np.testing.assert_allclose(served["weights"][part], want["weights"][part], atol=1e-9)
+    assert_same_answer(served, precomputed_answer(tmp_path))
 
 
 def test_bad_bodies_conflicts_and_unknown_lers(app_client):
@@ -268,3 +315,143 @@ def test_with_live_build_workers_the_build_goes_to_them(tiny_config, redis_prefi
             assert client.get("/ler/ward/basis").json()["build"]["pid"] == worker.pid
             status = open_store(url).build_status("ward")
             assert "job" in status.owner
+
+
+# -- builds killed, deleted or failing -----------------------------------------------------------
+
+
+def test_a_build_process_killed_mid_write_is_built_again_and_serves_a_normal_build(
+    tiny_config, tmp_path
+):
+    store_dir = tmp_path / "store"
+    # Every write of the build process pauses halfway (half the record on disk): the kill is
+    # certain to land in the middle of it.
+    server = ServerProcess(tiny_config, str(store_dir), env={PAUSE_ENV: "1.5"}, wait_ready=False)
+    with server:  # not ready: the configuration's LER box is not built in this store
+        assert server.process is not None
+        with httpx.Client(base_url=server.url, timeout=30) as client:
+            assert client.put("/lers/ward", json=WARD).status_code == 202
+            wait_stage(client, "ward", ("write",))
+            store = open_store(str(store_dir))
+            owner = store.build_status("ward").owner
+            builds = {
+                pid: cmd for pid, cmd in children(server.process.pid).items() if "spawn" in cmd
+            }
+            assert owner["pid"] in builds, (owner, builds)  # the server's own child
+            assert owner["attempt"] == 1
+            os.kill(owner["pid"], signal.SIGKILL)
+            wait_for(lambda: not process_alive(owner["pid"]), 10, "the kill")
+            assert list((store_dir / "ward").glob(".*.lerb.tmp-*"))  # the half-written record
+            meanwhile = client.get("/lers/ward").json()
+            assert meanwhile["status"] == "building", meanwhile  # never failed, never ready
+            assert store.current("ward") is None  # nothing half-built is current
+            assert precoder(client).json()["error"]["code"] == "basis_not_built"
+
+            wait_ready(client, "ward", timeout_s=30)
+            again = store.build_status("ward").owner
+            assert (again["attempt"], again["pid"] != owner["pid"]) == (2, True)
+            wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
+            served = precoder(client).json()
+            assert served["basis_version"] == store.current("ward").version
+            assert [info.version for info in store.versions("ward")] == [served["basis_version"]]
+            assert not list((store_dir / "ward").glob(".*.tmp-*"))  # the leftover was removed
+    assert_same_answer(served, precomputed_answer(tmp_path))
+
+
+def assert_gone(client, store, ler_id: str) -> None:
+    """Fail if anything of runtime LER ``ler_id`` is left in the store or served."""
+    assert (store.current(ler_id), store.versions(ler_id)) == (None, [])
+    assert ler_id not in store.definitions()
+    assert store.build_status(ler_id) is None
+    for _ in range(3):  # a few polls of the service's cache later: still unknown
+        assert client.get(f"/lers/{ler_id}").status_code == 404
+        assert precoder(client, ler_id).status_code == 404
+        time.sleep(0.5)
+
+
+def test_a_local_build_that_ends_after_its_delete_leaves_nothing(app_client):
+    assert app_client.put("/lers/ward", json=SLOW_WARD).status_code == 202
+    wait_stage(app_client, "ward", ("steering", "decompose"))
+    store = open_store(app_client.app.state.settings.store)
+    pid = store.build_status("ward").owner["pid"]
+    assert app_client.delete("/lers/ward").status_code == 204
+    wait_for(lambda: not process_alive(pid), 60, "the build process to end")
+    assert_gone(app_client, store, "ward")
+
+
+def test_a_build_worker_job_that_ends_after_its_delete_leaves_nothing(
+    tiny_config, redis_prefix, tmp_path
+):
+    from tests.test_distributed import running_workers
+
+    url = f"{REDIS_URL}?prefix={redis_prefix}-runtime-delete"
+    store = open_store(url)
+    queue = JobQueue.for_store(store)
+    app = create_app(Settings(config=tiny_config, store=url))
+    with running_workers(tiny_config, url, tmp_path, count=1), TestClient(app) as client:
+        # Deleted while the worker builds: its write comes after the DELETE.
+        assert client.put("/lers/ward", json=SLOW_WARD).status_code == 202
+        wait_stage(client, "ward", ("steering", "decompose"))
+        job = queue.latest("ward")
+        assert client.delete("/lers/ward").status_code == 204
+        wait_for(lambda: queue.report(job.job_id).finished, 60, "the job to end")
+        report = queue.report(job.job_id)
+        assert "was deleted while it built" in report.message, report
+        assert_gone(client, store, "ward")
+
+        # Deleted while the worker waits for the LER's write lock: it never builds.
+        with store.write_lock("ward"):
+            assert client.put("/lers/ward", json=WARD).status_code == 202
+            wait_stage(client, "ward", ("waiting for the LER's write lock",))
+            job = queue.latest("ward")
+            assert client.delete("/lers/ward").status_code == 204
+            wait_for(lambda: queue.report(job.job_id).finished, 30, "the job to end")
+        assert "before its build started" in queue.report(job.job_id).message
+        assert_gone(client, store, "ward")
+
+        # The same id defined again afterwards builds and is served.
+        assert client.put("/lers/ward", json=WARD).status_code == 202
+        wait_ready(client, "ward")
+        wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
+    store.close()
+
+
+def test_a_failed_build_says_why_and_a_later_good_put_builds(tiny_config, redis_prefix, tmp_path):
+    from tests.test_distributed import running_workers
+
+    # The service knows an access point the build worker does not, and the worker's size
+    # limit is lower than the service's.
+    service_config = tmp_path / "service.yaml"
+    service_config.write_text(
+        TINY_CONFIG.replace(
+            "access_points:\n",
+            "access_points:\n  ap-other:\n    unit: wavelength\n"
+            "    array: {kind: ula, elements: 16, spacing: 0.5, axis: y, center: [0, 0]}\n",
+        ),
+        encoding="utf-8",
+    )
+    url = f"{REDIS_URL}?prefix={redis_prefix}-runtime-failed"
+    limit = {"PRECODER_MAX_STEERING_BYTES": "1000000"}  # WARD needs 0.19 MB; step 0.5: 2.6 MB
+    app = create_app(Settings(config=service_config, store=url))
+    with running_workers(tiny_config, url, tmp_path, count=1, env=limit), TestClient(app) as client:
+        elsewhere = {**WARD, "access_point": "ap-other"}
+        assert client.put("/lers/ward", json=elsewhere).status_code == 202
+        failed = wait_status(client, "ward", "failed")
+        assert "unknown access point 'ap-other'" in failed["reason"], failed
+        assert failed["progress"] == 1.0
+        assert precoder(client).status_code == 503
+
+        too_large = {**WARD, "sampling_step": 0.5}
+        assert client.put("/lers/ward", json=too_large).status_code == 202
+        failed = wait_status(client, "ward", "failed")
+        assert "PRECODER_MAX_STEERING_BYTES" in failed["reason"], failed
+        assert failed["definition"]["sampling_step"] == 0.5
+
+        answer = client.put("/lers/ward", json=WARD)
+        assert (answer.status_code, answer.json()["status"]) == (202, "building")
+        ready = wait_ready(client, "ward")
+        assert (ready["reason"], ready["definition"]["sampling_step"]) == ("", 2.0)
+        wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
+        served = client.get("/lers/ward").json()["basis_version"]
+        assert precoder(client).json()["basis_version"] == served
+    open_store(url).close()
