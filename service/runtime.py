@@ -25,7 +25,13 @@ Either way the build goes through the store's write lock (``build_one``): two
 workers that both start a build of the same definition build it once (the second
 waits for the lock, then finds it ``written meanwhile``). A build whose
 definition changed or was deleted while it waited is abandoned; one that ends
-after its LER was deleted removes what it wrote.
+after its LER was deleted removes what it wrote (on the build workers too,
+:func:`precompute.job.discard_if_deleted`).
+
+A local build process that dies without a result (SIGKILL, the OOM killer) is
+started again by the worker that follows it (status still ``building``, the
+owner's ``attempt`` one more), up to :data:`MAX_BUILD_ATTEMPTS` processes per
+definition, then marked ``failed``.
 
 At startup and at every poll each worker looks for definitions whose basis is
 not current and whose build status is not a live build (no status, a

@@ -172,6 +172,7 @@ def test_distributed_run_builds_on_the_workers_and_prints_as_a_local_run(
         runtime = parse_config({"access_points": SMALL["access_points"],
                                 "lers": {"room-c": definition}})  # fmt: skip
         site_c = resolve_ler(runtime, "room-c")
+        store.put_definition("room-c", definition, site_c.fingerprint)  # as the service does
         good, _ = queue.submit(BuildRequest("room-c", site_c.fingerprint, definition=definition))
         bad_definition = {**definition, "access_point": "ap-nowhere"}
         bad, _ = queue.submit(BuildRequest("room-d", site_c.fingerprint, definition=bad_definition))
@@ -329,6 +330,9 @@ def test_a_runtime_lers_last_definition_wins(config, queue_url, tmp_path):
         sites.append(resolve_ler(parse_config(data), "room-c"))
         ids.append(queue.submit(BuildRequest("room-c", sites[-1].fingerprint,
                                              definition=definition))[0])  # fmt: skip
+    # As the service does: the last definition is in the store (a runtime job whose LER is not
+    # defined there any more is abandoned).
+    store.put_definition("room-c", definition, sites[-1].fingerprint)
     with running_workers(config, url, tmp_path, 1):
         reports = queue.wait(ids)
     older, newer = (reports[i] for i in ids)
