@@ -45,7 +45,9 @@ What happens when things go wrong:
 
 from __future__ import annotations
 
+import ctypes
 import logging
+import sys
 import threading
 import time
 from collections.abc import Mapping
@@ -130,6 +132,7 @@ class BasisCache:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._refresh_lock = threading.Lock()
+        self._released = False  # a basis was replaced or dropped since the last trim
 
     def state(self, ler_id: str) -> LerState:
         """Return the current state of an LER (KeyError if it is unknown)."""
@@ -197,6 +200,9 @@ class BasisCache:
                 self._store_message = ""
                 self._last_ok = time.monotonic()
             metrics.STORE_UP.set(1 if self._store_ok else 0)
+            if self._released:
+                self._released = False
+                release_freed_memory()
 
     def _apply_runtime(self, runtime: Mapping[str, LerSite]) -> None:
         """Add, replace and drop the runtime LERs to match ``runtime`` (config LERs win)."""
@@ -209,6 +215,7 @@ class BasisCache:
         self.sites = sites  # each one assignment: a reader sees the old dict or the new
         self._states = states
         for ler_id, old in gone.items():
+            self._released = self._released or old.served is not None
             self._refused.pop(ler_id, None)
             log.info("LER %s: deleted, no longer served", ler_id)
             metrics.note_basis_swap(ler_id, old.served.version if old.served else None, None)
@@ -232,6 +239,7 @@ class BasisCache:
         new_version = new.served.version if new.served else None
         self._states[ler_id] = new  # one assignment: readers see the old state or the new
         if old_version != new_version:
+            self._released = self._released or old_version is not None
             metrics.note_basis_swap(ler_id, old_version, new_version)
             log.info("LER %s: now serving %s (was %s)", ler_id, new_version, old_version)
 
@@ -323,6 +331,26 @@ def _building_message(ler_id: str) -> str:
         f"the basis of runtime LER {ler_id!r} is being built (GET /lers/{ler_id} shows its "
         f"progress); retry later"
     )
+
+
+_LIBC = ctypes.CDLL(None) if sys.platform.startswith("linux") else None
+_MALLOC_TRIM = getattr(_LIBC, "malloc_trim", None)
+
+
+def release_freed_memory() -> None:
+    """Give the C heap's free pages back to the system (glibc's ``malloc_trim``; else nothing).
+
+    Called after a poll that replaced or dropped a basis. glibc raises its mmap
+    threshold each time a large array is freed, so the arrays of the next basis
+    versions (tens of MB: ``S``, RZF's and auto's copies) come from the heap, whose
+    freed pages it keeps: a worker serving a runtime LER redefined every 20 s grew
+    by 36-61 MB in 3 minutes (``loadtest.soak --put-every 20``), and 90 MB over 12
+    replacements in one process, against none with the trim. The real-time path's
+    own allocations keep glibc's fast path (no fixed threshold, which would mmap
+    and page-fault every array above 128 KiB of every request).
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
 
 
 def _not_built_message(site: LerSite) -> str:
