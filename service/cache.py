@@ -132,7 +132,8 @@ class BasisCache:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._refresh_lock = threading.Lock()
-        self._released = False  # a basis was replaced or dropped since the last trim
+        self._released = False  # a basis was replaced or dropped since the last poll
+        self._trims_left = 0
 
     def state(self, ler_id: str) -> LerState:
         """Return the current state of an LER (KeyError if it is unknown)."""
@@ -200,8 +201,11 @@ class BasisCache:
                 self._store_message = ""
                 self._last_ok = time.monotonic()
             metrics.STORE_UP.set(1 if self._store_ok else 0)
-            if self._released:
+            if self._released:  # then at the next polls too: a request may have held the old one
                 self._released = False
+                self._trims_left = _TRIMS_AFTER_RELEASE
+            if self._trims_left:
+                self._trims_left -= 1
                 release_freed_memory()
 
     def _apply_runtime(self, runtime: Mapping[str, LerSite]) -> None:
@@ -333,6 +337,8 @@ def _building_message(ler_id: str) -> str:
     )
 
 
+#: Polls that give freed memory back after a basis was replaced or dropped.
+_TRIMS_AFTER_RELEASE = 3
 _LIBC = ctypes.CDLL(None) if sys.platform.startswith("linux") else None
 _MALLOC_TRIM = getattr(_LIBC, "malloc_trim", None)
 
@@ -340,7 +346,8 @@ _MALLOC_TRIM = getattr(_LIBC, "malloc_trim", None)
 def release_freed_memory() -> None:
     """Give the C heap's free pages back to the system (glibc's ``malloc_trim``; else nothing).
 
-    Called after a poll that replaced or dropped a basis. glibc raises its mmap
+    Called at the polls that follow one that replaced or dropped a basis (the
+    old arrays are freed when the last request using them ends). glibc raises its mmap
     threshold each time a large array is freed, so the arrays of the next basis
     versions (tens of MB: ``S``, RZF's and auto's copies) come from the heap, whose
     freed pages it keeps: a worker serving a runtime LER redefined every 20 s grew
