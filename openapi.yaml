@@ -1894,8 +1894,8 @@ components:
           - failed
           title: Status
           description: 'building: its basis is being built (`progress`); ready: its
-            basis is current in the store (served by every worker within a poll);
-            failed: `reason` says why'
+            basis is current in the store and this worker serves it (the others within
+            a poll); failed: `reason` says why'
         progress:
           type: number
           maximum: 1.0

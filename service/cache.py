@@ -143,6 +143,16 @@ class BasisCache:
         """Return a snapshot of every LER's state."""
         return dict(self._states)
 
+    def load_now(self, ler_id: str) -> None:
+        """Bring ``ler_id`` up to date now rather than at the next poll (if it is known here).
+
+        StoreError propagates; an LER this worker does not know yet (a runtime LER
+        defined since its last poll) is left to that poll.
+        """
+        with self._refresh_lock:
+            if ler_id in self.sites:
+                self._refresh_one(ler_id)
+
     def _poll_age_s(self) -> float:
         return time.monotonic() - self._last_ok
 

@@ -10,6 +10,7 @@ are raised, never built here (:mod:`service.errors` maps them).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Awaitable, Callable, Mapping
 from typing import Annotated, Any, Literal
 
@@ -365,12 +366,36 @@ _LER_BODY_EXAMPLE = {
 
 
 def _ler_view(request: Request, ler_id: str) -> dict[str, Any]:
-    """Return GET /lers/{ler_id}'s answer (raises 404) with this worker's served version."""
-    state = request.app.state.engine.cache.states().get(ler_id)
-    served = state.served if state is not None else None
-    view = request.app.state.runtime.view(
-        ler_id, served.version if served else None, state.message if state else ""
-    )
+    """Return GET /lers/{ler_id}'s answer (raises 404) with this worker's served version.
+
+    A runtime LER is ``ready`` only once this worker serves its basis: one whose basis
+    is in the store is loaded here at once (not at the next poll), so that a client
+    polling until ``ready`` is served by the worker that said so; other workers load
+    it within a poll.
+    """
+    cache = request.app.state.engine.cache
+
+    def look() -> Any:
+        state = cache.states().get(ler_id)
+        served = state.served if state is not None else None
+        return served, request.app.state.runtime.view(
+            ler_id, served.version if served else None, state.message if state else ""
+        )
+
+    served, view = look()
+    if (
+        view.source == "runtime"
+        and view.status == "ready"
+        and (served is None or served.info.fingerprint != view.fingerprint)
+    ):
+        cache.load_now(ler_id)
+        served, view = look()
+        if served is None or served.info.fingerprint != view.fingerprint:
+            view = dataclasses.replace(
+                view,
+                status="building",
+                reason="built; this worker loads it at its next poll of the store",
+            )
     return LerDetail(
         ler_id=view.ler_id,
         source=view.source,

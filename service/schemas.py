@@ -362,7 +362,8 @@ class LerDetail(BaseModel):
     fingerprint: str = Field(description="the basis fingerprint the definition gives")
     status: Literal["building", "ready", "failed"] = Field(
         description="building: its basis is being built (`progress`); ready: its basis is "
-        "current in the store (served by every worker within a poll); failed: `reason` says why"
+        "current in the store and this worker serves it (the others within a poll); failed: "
+        "`reason` says why"
     )
     progress: float = Field(ge=0, le=1, description="share of the build done, 0 to 1")
     reason: str = Field(description="why it failed, or what the build is doing")

@@ -144,8 +144,9 @@ def test_put_builds_then_serves_what_the_precompute_builds(
     assert "Retry-After" in refused.headers
     ready = wait_ready(app_client, "ward")
     assert ready["progress"] == 1.0
-    wait_for(lambda: precoder(app_client).status_code == 200, 10, "the basis to be served")
+    # ready means served by the worker that says so, not one poll later.
     served = precoder(app_client).json()
+    assert served["basis_version"] == ready["basis_version"], served
     assert app_client.get("/lers/ward").json()["basis_version"] == served["basis_version"]
     lers = {ler["ler_id"]: ler for ler in app_client.get("/lers").json()["lers"]}
     assert (lers["box"]["source"], lers["ward"]["source"]) == ("config", "runtime")
@@ -311,7 +312,6 @@ def test_with_live_build_workers_the_build_goes_to_them(tiny_config, redis_prefi
         with TestClient(create_app(settings)) as client:
             assert client.put("/lers/ward", json=WARD).status_code == 202
             wait_ready(client, "ward")
-            wait_for(lambda: client.get("/ler/ward/basis").status_code == 200, 10, "serving")
             assert client.get("/ler/ward/basis").json()["build"]["pid"] == worker.pid
             status = open_store(url).build_status("ward")
             assert "job" in status.owner
