@@ -42,7 +42,7 @@ import json
 import math
 import struct
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -118,7 +118,7 @@ def _header_for(
     offset = 0
     for spec in _ARRAYS:
         if spec.name == "S":
-            # Written from the basis' padded blocks by encode_parts: the (r, M) array
+            # Written from the basis' padded blocks by encode_streamed: the (r, M) array
             # (0.73 GB for a band over the paper's LER) is never made.
             arr = None
             shape = [basis.rank, basis.n_columns]
@@ -163,15 +163,48 @@ def _header_for(
 def encode(info: VersionInfo, basis: LerBasis) -> bytes:
     """Return the record of ``basis`` stored as version ``info``, as bytes.
 
-    The same bytes as :func:`encode_parts` joined.
+    The same bytes as :func:`encode_streamed`'s head and payload pieces, one after another.
     """
-    return b"".join(encode_parts(info, basis))
+    record = encode_streamed(info, basis)
+    out = bytearray(record.total_bytes)
+    view = memoryview(out)
+    at = 0
+    for piece in record.pieces():
+        view[at : at + len(piece)] = piece
+        at += len(piece)
+    return bytes(out)
 
 
-def encode_parts(info: VersionInfo, basis: LerBasis) -> list[memoryview]:
-    """Return the record of ``basis`` stored as version ``info``, as consecutive parts.
+#: The reused buffer ``S``'s rows are gathered into from the basis' blocks, bytes.
+_ROWS_BUFFER_BYTES = 32 * 2**20
 
-    Writing the parts one after the other saves joining them (a copy of the arrays).
+
+@dataclass(frozen=True, eq=False)
+class StreamedRecord:
+    """A record as pieces written one after the other, without the whole payload in memory.
+
+    ``pieces()`` yields the head (prefix, header with the payload's checksum) and then
+    the payload; a piece may be a view of a buffer the next one reuses, so each must be
+    written (or copied) before the next is asked for. ``total_bytes`` is their sum.
+    """
+
+    head: bytes
+    total_bytes: int
+    payload: Callable[[], Iterator[memoryview]]
+
+    def pieces(self) -> Iterator[memoryview]:
+        """Yield the record's bytes in order (see the class' note on reuse)."""
+        yield memoryview(self.head)
+        yield from self.payload()
+
+
+def encode_streamed(info: VersionInfo, basis: LerBasis) -> StreamedRecord:
+    """Return the record of ``basis`` stored as version ``info``, as pieces.
+
+    The payload is read twice, once for its checksum and once to write it; ``S``
+    (``r x M``: 0.73 GB for a band over the paper's LER) is gathered from the basis'
+    padded blocks a few rows at a time into one reused buffer of 32 MiB, so a record
+    never costs its size in memory again.
 
     Parameters
     ----------
@@ -191,17 +224,30 @@ def encode_parts(info: VersionInfo, basis: LerBasis) -> list[memoryview]:
         )
     header, arrays = _header_for(info, basis)
     payload_bytes = header["payload_bytes"]
-    payload = np.empty(payload_bytes, dtype=np.uint8)  # every byte written below: no zero fill
+    row_bytes = basis.n_columns * 16
+    rows_per_piece = max(1, _ROWS_BUFFER_BYTES // max(row_bytes, 1))
+    buffer = np.empty(min(rows_per_piece, max(basis.rank, 1)) * row_bytes, dtype=np.uint8)
     ends = [entry["offset"] for entry in header["arrays"][1:]] + [payload_bytes]
-    for entry, arr, end in zip(header["arrays"], arrays, ends, strict=True):
-        start, stop = entry["offset"], entry["offset"] + entry["nbytes"]
-        if arr is None:
-            _rows_into(payload[start:stop], basis)
-        else:
-            # ravel(order="K") is a view in memory order, C or F: the raw bytes as they are.
-            payload[start:stop] = arr.ravel(order="K").view(np.uint8)
-        payload[stop:end] = 0  # the alignment padding
-    header["payload_sha256"] = hashlib.sha256(payload).hexdigest()
+
+    def payload() -> Iterator[memoryview]:
+        for entry, arr, end in zip(header["arrays"], arrays, ends, strict=True):
+            if arr is None:
+                for first in range(0, basis.rank, rows_per_piece):
+                    last = min(first + rows_per_piece, basis.rank)
+                    piece = buffer[: (last - first) * row_bytes]
+                    _rows_into(piece, basis, first, last)
+                    yield memoryview(piece)
+            else:
+                # ravel(order="K") is a view in memory order, C or F: the raw bytes as they are.
+                yield memoryview(arr.ravel(order="K").view(np.uint8))
+            padding = end - entry["offset"] - entry["nbytes"]
+            if padding:
+                yield memoryview(bytes(padding))
+
+    digest = hashlib.sha256()
+    for piece in payload():
+        digest.update(piece)
+    header["payload_sha256"] = digest.hexdigest()
     try:
         header_bytes = json.dumps(header, allow_nan=False, separators=(",", ":")).encode()
     except (TypeError, ValueError) as exc:
@@ -209,19 +255,19 @@ def encode_parts(info: VersionInfo, basis: LerBasis) -> list[memoryview]:
     prefix = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(header_bytes), zlib.crc32(header_bytes))
     head = prefix + header_bytes
     head += bytes(_align(len(head)) - len(head))
-    return [memoryview(head), memoryview(payload.data)]
+    return StreamedRecord(head, len(head) + payload_bytes, payload)
 
 
-def _rows_into(region: NDArray[np.uint8], basis: LerBasis) -> None:
-    """Write ``S`` (``r x M``, C order, little-endian complex128) into ``region``, by blocks."""
-    rows = region.view("<c16").reshape(basis.rank, basis.n_columns)
+def _rows_into(region: NDArray[np.uint8], basis: LerBasis, first: int, last: int) -> None:
+    """Write rows ``first:last`` of ``S`` (C order, little-endian complex128) into ``region``."""
+    rows = region.view("<c16").reshape(last - first, basis.n_columns)
     blocks = basis.S_blocks
-    width = blocks.shape[2] if blocks.ndim == 3 else 0
+    width = blocks.shape[2]
     for index in range(blocks.shape[0]):
         lo = index * width
         hi = min(lo + width, basis.n_columns)
         if hi > lo:
-            rows[:, lo:hi] = blocks[index, :, : hi - lo]
+            rows[:, lo:hi] = blocks[index, first:last, : hi - lo]
 
 
 def _parse_header(prefix_and_header: bytes | memoryview, where: str) -> dict[str, Any]:

@@ -45,7 +45,7 @@ import logging
 import os
 import socket
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -101,11 +101,22 @@ def _fsync_directory(path: Path) -> None:
         os.close(fd)
 
 
-def _write_durably(path: Path, chunks: list[memoryview], pause_midway: bool = False) -> None:
-    """Write ``chunks`` to a new file ``path`` (must not exist) and fsync it."""
+def _write_durably(
+    path: Path,
+    chunks: Iterable[memoryview],
+    pause_midway: bool = False,
+    total: int | None = None,
+) -> None:
+    """Write ``chunks`` to a new file ``path`` (must not exist) and fsync it.
+
+    ``chunks`` may be an iterator whose pieces reuse one buffer (each is written
+    before the next is asked for); ``total`` is then their size in bytes.
+    """
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
     try:
-        total = sum(len(c) for c in chunks)
+        if total is None:
+            chunks = list(chunks)
+            total = sum(len(c) for c in chunks)
         written = 0
         for chunk in chunks:
             view = chunk
@@ -267,11 +278,11 @@ class FileStore(RecordStore):
         ler_dir = self._make_ler_dir(ler_id)
         existing = self._stored_versions(ler_dir)
         info = new_version_info(ler_id, basis, metadata, existing[-1] if existing else None)
-        record = codec.encode_parts(info, basis)
+        record = codec.encode_streamed(info, basis)
         final = ler_dir / f"{info.version}{RECORD_SUFFIX}"
         tmp = ler_dir / f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
         try:
-            _write_durably(tmp, record, pause_midway=True)
+            _write_durably(tmp, record.pieces(), pause_midway=True, total=record.total_bytes)
             os.replace(tmp, final)
             _fsync_directory(ler_dir)
             with _pointer_lock(ler_dir):
