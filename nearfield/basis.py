@@ -400,6 +400,12 @@ def truncation_rank(singular_values: NDArray[np.float64], sigma_rel_threshold: f
     return int(np.count_nonzero(singular_values > sigma_rel_threshold * singular_values[0]))
 
 
+def _row_norms_squared(block: NDArray[np.complex128]) -> FloatArray:
+    return np.einsum("ij,ij->i", block.real, block.real) + np.einsum(
+        "ij,ij->i", block.imag, block.imag
+    )
+
+
 def _column_norms(block: NDArray[np.complex128]) -> FloatArray:
     return np.sqrt(np.sum(block.real**2 + block.imag**2, axis=0))
 
@@ -774,6 +780,65 @@ def _tsqr_r(projected: NDArray[np.complex128], chunk: int) -> NDArray[np.complex
     return R
 
 
+#: Eigenvalues of the Gram matrix ``P P^H`` at least this fraction of the largest are
+#: trusted: rounding (about 1e-16 of the largest) turns their vectors by at most about
+#: 1e-7, which leaks at most about 3e-12 of the largest singular value into the other
+#: rows, well below the truncation's 1e-10. The rest go through a QR.
+_GRAM_TRUSTED = 1e-9
+
+
+def _rotate_to_singular_rows(
+    projected: NDArray[np.complex128],
+) -> tuple[NDArray[np.complex128], NDArray[np.float64]]:
+    """Return ``(U, sigma)`` of ``projected`` (``width x M``) and rotate it to ``U^H projected``.
+
+    ``U`` (``width x width``, unitary) holds its left singular vectors, ``sigma`` its
+    singular values, descending; on return row ``i`` of ``projected`` is ``u_i^H P``
+    (norm ``sigma_i``). The dominant directions come from the eigenvectors of the
+    Gram matrix ``P P^H`` (one product over the columns, far cheaper than a QR of the
+    ``M x width`` matrix: 6.4 s -> about 2 s for a band over the paper's LER), where
+    they are accurate: eigenvalues above :data:`_GRAM_TRUSTED` of the largest. The
+    others, whose Gram eigenvectors rounding mixes up, are the SVD of their rotated
+    rows, from a tall-skinny QR of those few rows only. Whatever the accuracy of
+    ``U``, the rotated rows are exact products, so the caller's residual (the norm of
+    the discarded rows) is exact too.
+    """
+    width, m = projected.shape
+    spans = list(_chunks(m, 8 * _STREAM_BLOCK))
+    gram = np.zeros((width, width), dtype=np.complex128)
+    for start, stop in spans:
+        part = projected[:, start:stop]
+        gram += part @ part.conj().T
+    gram = (gram + gram.conj().T) / 2
+    values, vectors = np.linalg.eigh(gram)
+    values, vectors = values[::-1], np.ascontiguousarray(vectors[:, ::-1])
+    trusted = int(np.count_nonzero(values >= _GRAM_TRUSTED * max(values[0], 0.0)))
+    rotation = vectors.conj().T
+    for start, stop in spans:
+        projected[:, start:stop] = rotation @ projected[:, start:stop]
+    U = vectors
+    norms = np.sqrt(sum(_row_norms_squared(projected[:trusted, a:b]) for a, b in spans))
+    if trusted < width:
+        rest = projected[trusted:]
+        R = _tsqr_r(rest, 8 * _STREAM_BLOCK)
+        with _one_blas_thread():
+            U_rest, sigma_rest, _ = np.linalg.svd(R.conj().T)
+        turn = U_rest.conj().T
+        for start, stop in spans:
+            rest[:, start:stop] = turn @ rest[:, start:stop]
+        U = np.concatenate([vectors[:, :trusted], vectors[:, trusted:] @ U_rest], axis=1)
+        sigma = np.concatenate([norms, sigma_rest])
+    else:
+        sigma = norms
+    order = np.argsort(-sigma, kind="stable")
+    moved = np.flatnonzero(order != np.arange(width))
+    if moved.size:  # only about the trusted / QR boundary: permute that range alone
+        lo, hi = int(moved[0]), int(moved[-1]) + 1
+        projected[lo:hi] = projected[order[lo:hi]]
+        U, sigma = U[:, order], sigma[order]
+    return U, sigma
+
+
 #: Frequencies whose columns sketch what a band adds to the carrier's basis (both edges, the
 #: quarter points): the rank hardly grows over a band, and the tail residual of every column
 #: is measured afterwards, so a sketch that missed something is seen, and redone in full.
@@ -807,8 +872,9 @@ def _streamed_basis(
     looks for what ``initial`` misses, from the columns of a few frequencies,
     and ``Q = [initial, orth(Y - initial initial^H Y)]``. Then one pass forms
     the projection ``P = Q^H A`` and each column's distance to ``span Q``; the
-    SVD of ``P`` comes from the R factor of ``P^H`` (tall-skinny QR), and the
-    residual of every column is at most its distance to ``span Q`` plus
+    SVD of ``P`` comes from the eigenvectors of ``P P^H`` for its dominant
+    directions and a tall-skinny QR of the rest (:func:`_rotate_to_singular_rows`),
+    and the residual of every column is at most its distance to ``span Q`` plus
     ``||P_m - U_r S_m||``.
     """
     n, m = source.n_rows, source.n_columns
@@ -847,9 +913,7 @@ def _streamed_basis(
             projected[:, start:stop] = basis_h @ block
             block -= basis @ projected[:, start:stop]
             distance[start:stop] = _column_norms(block)
-        R = _tsqr_r(projected, 8 * _STREAM_BLOCK)
-        with _one_blas_thread():
-            U_small, sigma, _ = np.linalg.svd(R.conj().T)
+        U_small, sigma = _rotate_to_singular_rows(projected)
         r = truncation_rank(sigma, sigma_rel_threshold)
         if (r + _OVERSAMPLING > width and width < cap) or (
             partial and float(distance.max()) > _RESIDUAL_TOLERANCE
@@ -862,17 +926,15 @@ def _streamed_basis(
             continue
         break
     notify("residual")
-    U_r = U_small[:, :r]
-    B = basis @ U_r
-    S = U_r.conj().T @ projected
-    # ||P_m - U_r S_m|| = ||U_perp^H P_m|| (U_small is unitary): a product with the
-    # width - r discarded directions instead of a difference of two r-wide ones.
-    U_perp_h = np.ascontiguousarray(U_small[:, r:].conj().T)
+    B = basis @ U_small[:, :r]
+    S = np.ascontiguousarray(projected[:r])  # = U_r^H P: the rows are rotated already
+    # The residual of column m is at most its distance to span Q plus ||U_perp^H P_m||, the
+    # norm of its discarded rows (exact products, whatever the accuracy of U_small).
     worst = 0.0
     for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
         inner = distance[start:stop]
-        if U_perp_h.shape[0]:
-            inner = inner + _column_norms(U_perp_h @ projected[:, start:stop])
+        if r < width:
+            inner = inner + _column_norms(projected[r:, start:stop])
         worst = max(worst, float(np.max(inner)))
     return B, S, sigma, worst
 
