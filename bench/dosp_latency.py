@@ -6,7 +6,7 @@ Times ``steering_vector`` + ``nearfield.solvers.solve("dosp", ...)`` (search,
 weights and the exposure certificate: everything ``POST /precoder`` computes)
 for many random user positions around the LER, with the basis prebuilt. The
 baseline, run in the same process on the same users, is the plain incremental
-search of DESIGN.md (one O(Q) row update and one max per step, no bound).
+step-by-step search (one O(Q) row update and one max per step, no bound).
 
 The exposure certificate's share of the real-time path is measured too: the
 same DoSP without ``finalize`` (the raw solver, whose ``w`` is never returned
@@ -32,9 +32,9 @@ PAPER_REALTIME_MS = 700.0  # Table I: DoSP real-time compute 0.7 s
 
 
 def plain_incremental_dosp(basis: LerBasis, a_us: np.ndarray, t: float) -> int:
-    """Return k_opt by DESIGN.md's step-by-step search (the baseline).
+    """Return k_opt by the step-by-step search (the baseline).
 
-    ``P_us(k)`` is summed from ``||a_us - B c||^2`` up, as in nearfield: DESIGN.md's
+    ``P_us(k)`` is summed from ``||a_us - B c||^2`` up, as in nearfield: the textbook
     ``1 - sum_{j<k} |c_j|^2`` cancels to rounding noise for users in the LER's
     "shadow" (``P_us`` ~ 1e-12) and would give those a different k.
     """

@@ -2,8 +2,8 @@
 
 Run: ``python -m bench.optimal [--repeats 3] [--threads 1] [--clarabel-method faer]``
 
-Both solve the same reduced problem (DESIGN.md: 2r + 1 real variables, Q
-three-dimensional cones and one norm cone), in the same process, back to
+Both solve the same reduced problem (P2 of nearfield/solvers/optimal.py: 2r + 1
+real variables, Q three-dimensional cones and one norm cone), in the same process, back to
 back, ``--repeats`` times, with the same BLAS/solver thread limit:
 
 - :func:`nearfield.solvers.optimal.solve_clarabel`: Clarabel's direct Python

@@ -14,7 +14,7 @@ from tests.conftest import PAPER_T, PAPER_USER_WL
 def test_paper_grid_and_rank(paper_site, paper_basis):
     assert paper_site.n_elements == 1000
     assert paper_site.n_samples == 10201
-    # DESIGN.md: r = 152 at sigma_th = 1e-10 sigma_1 (the paper reports k_init = 156).
+    # r = 152 at sigma_th = 1e-10 sigma_1 (the paper reports k_init = 156).
     assert paper_basis.rank == 152
 
 

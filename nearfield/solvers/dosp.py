@@ -12,7 +12,7 @@ With ``c = B^H a_us`` and ``k`` basis vectors kept,
 search starts at ``k = r`` (``amp_r = 0``: always feasible) and stops at the
 first infeasible ``k``; the last feasible one is ``k_opt``.
 
-Speed. DESIGN.md's update ``amp_{k-1} = amp_k + conj(c_{k-1}) S[k-1, :]``
+Speed. The step-by-step update ``amp_{k-1} = amp_k + conj(c_{k-1}) S[k-1, :]``
 costs O(Q) per step. This implementation gives the same ``k`` while touching
 far less of ``S``: the samples are split into blocks ``g`` of 512, and for
 each block the triangle inequality bounds

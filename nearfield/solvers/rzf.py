@@ -3,8 +3,8 @@
 What is implemented
 -------------------
 The paper's baseline ([RZF_SOPC] in its bibliography) could not be identified
-from its citation key, so this module implements the textbook RZF precoder of
-DESIGN.md, with its one parameter chosen for the LER constraint:
+from its citation key, so this module implements the textbook RZF precoder,
+with its one parameter chosen for the LER constraint:
 
 ``w(mu) = v(mu) / ||v(mu)||``, ``v(mu) ∝ (A A^H + mu I)^-1 a_us``.
 
