@@ -83,8 +83,14 @@ HEARTBEAT_TIMEOUT_MS = 15_000
 """Dramatiq: a worker silent this long is dead and its messages go back to the queue."""
 MAINTENANCE_CHANCE = 250_000
 """Dramatiq: broker commands out of a million that also run its maintenance (requeueing)."""
-POLL_MS = 250
-"""Dramatiq: the longest a worker's consumers sleep between fetches (idle, or after a build)."""
+POLL_MS = 50
+"""Dramatiq: the longest a worker's consumers sleep between fetches (idle, or after a build).
+
+While a build runs the consumer finds its one prefetch slot taken and backs off up to this
+long, so a worker starts its next job on average half of it after the last one ends: at 250
+ms, about 0.5 s of 4 consecutive paper-sized builds (2.6 s each). An idle worker costs Redis
+one fetch per interval.
+"""
 WORKER_BEAT_S = 2.0
 """How often a worker renews its entry in ``N:workers``."""
 WORKER_TIMEOUT_S = 10.0
