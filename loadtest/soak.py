@@ -21,8 +21,9 @@ and the bucket of the server's own latency histogram that holds its p99
 (the time inside the app, without locust's share of the 2 cores);
 the RSS of each worker (and heavy-solver process) after startup, after the
 warm-up (the first sixth of the run) and at the end; the CPU the server
-used; the load average. Memory is called stable when no worker grew by more
-than ``--rss-growth-mb`` from the warm-up to the end. Exit status 0 when the
+used; the load average. Memory is called stable when no worker's median RSS
+over the last sixth of the run exceeds its median over the sixth after the
+warm-up by more than ``--rss-growth-mb``. Exit status 0 when the
 real-time path (``POST /precoder``, batch, RZF) had no failure, its p99 met
 the target and memory was stable; 1 otherwise. Locust's CSV files and log
 stay in ``--out``.
@@ -182,6 +183,11 @@ class RssSampler:
         """Return the sample taken closest to ``when`` (a ``time.monotonic()``)."""
         return min(self.samples, key=lambda s: abs(s[0] - when))[1]
 
+    def median(self, pid: int, start: float, stop: float) -> float | None:
+        """Return the median RSS (MiB) of ``pid`` over the samples taken in ``[start, stop]``."""
+        values = sorted(s[1][pid] for s in self.samples if start <= s[0] <= stop and pid in s[1])
+        return values[len(values) // 2] if values else None
+
 
 class RuntimePutter:
     """A thread that PUTs a runtime LER every ``every_s`` seconds and times its builds."""
@@ -338,7 +344,9 @@ def main(argv: list[str] | None = None) -> int:
             cpu_used = cpu_seconds(workers_end + heavy_end) - cpu_start
             at_end = rss.take()
         spawn_s = args.users / args.spawn_rate
-        at_warm = rss.at(started + spawn_s + args.minutes * 60 / 6)
+        warm_at = started + spawn_s + args.minutes * 60 / 6
+        at_warm = rss.at(warm_at)
+        sixth = args.minutes * 60 / 6
     load_after = os.getloadavg()
 
     rows = read_stats(prefix)
@@ -372,12 +380,18 @@ def main(argv: list[str] | None = None) -> int:
     names = {w.pid: "worker" for w in workers_end} | {p.pid: "heavy solver" for p in heavy_end}
     for pid, name in sorted(names.items(), key=lambda kv: kv[1], reverse=True):
         start_mb, warm_mb, end_mb = (s.get(pid) for s in (at_start, at_warm, at_end))
-        growth = end_mb - warm_mb if end_mb is not None and warm_mb is not None else None
+        # A worker's RSS moves by tens of MB for a moment while it loads a basis version (the
+        # record and the new caches): the growth compares medians over a sixth of the run
+        # each, after the warm-up and at the end, not two single samples.
+        early = rss.median(pid, warm_at, warm_at + sixth)
+        late = rss.median(pid, ended - sixth, ended + 1.0)
+        growth = late - early if late is not None and early is not None else None
         if name == "worker" and (growth is None or growth > args.rss_growth_mb):
             stable = False
         lines.append(
             f"RSS {name} {pid}: after startup {_mb(start_mb)}, after warm-up {_mb(warm_mb)}, "
-            f"at the end {_mb(end_mb)} (growth since warm-up {_mb(growth)})"
+            f"at the end {_mb(end_mb)}; medians after the warm-up {_mb(early)}, over the last "
+            f"sixth {_mb(late)} (growth {_mb(growth)})"
         )
     lines.append(f"memory {'stable' if stable else 'NOT stable'} (limit {args.rss_growth_mb:g} MB)")
     wall = ended - started
