@@ -796,7 +796,7 @@ def _rotate_to_singular_rows(
     singular values, descending; on return row ``i`` of ``projected`` is ``u_i^H P``
     (norm ``sigma_i``). The dominant directions come from the eigenvectors of the
     Gram matrix ``P P^H`` (one product over the columns, far cheaper than a QR of the
-    ``M x width`` matrix: 6.4 s -> about 2 s for a band over the paper's LER), where
+    ``M x width`` matrix: 2.9 s instead of 6.4 s for a band over the paper's LER), where
     they are accurate: eigenvalues above :data:`_GRAM_TRUSTED` of the largest. The
     others, whose Gram eigenvectors rounding mixes up, are the SVD of their rotated
     rows, from a tall-skinny QR of those few rows only. Whatever the accuracy of

@@ -146,12 +146,18 @@ class BasisCache:
     def load_now(self, ler_id: str) -> None:
         """Bring ``ler_id`` up to date now rather than at the next poll (if it is known here).
 
-        StoreError propagates; an LER this worker does not know yet (a runtime LER
+        StoreUnavailable propagates; a record that fails its checks is refused and
+        reported as at a poll; an LER this worker does not know yet (a runtime LER
         defined since its last poll) is left to that poll.
         """
         with self._refresh_lock:
             if ler_id in self.sites:
-                self._refresh_one(ler_id)
+                try:
+                    self._refresh_one(ler_id)
+                except StoreUnavailable:
+                    raise
+                except StoreError as exc:  # this LER's pointer or record only
+                    self._note_problem(ler_id, exc)
 
     def _poll_age_s(self) -> float:
         return time.monotonic() - self._last_ok
