@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import sys
 import tempfile
 import time
@@ -33,10 +32,9 @@ import httpx
 import yaml
 
 from bench._common import PAPER_CONFIG, measured_run
-from service.launch import ServerProcess
+from service.launch import ServerProcess, workers_serving
 
 LER_ID = "bench-runtime"
-_LOADED = re.compile(r"^precoder_basis_loaded\{(?P<labels>[^}]*)\} 1\.0$", re.MULTILINE)
 
 
 def definition(shift_wl: float) -> dict[str, Any]:
@@ -52,17 +50,6 @@ def definition(shift_wl: float) -> dict[str, Any]:
 def state_of(body: dict[str, Any]) -> tuple[str, str]:
     """Return ``(status, reason)`` of a ``GET /lers/{id}`` answer."""
     return str(body["status"]), str(body.get("reason") or "")
-
-
-def workers_serving(url: str, ler_id: str) -> dict[str, str]:
-    """Return {worker pid: version} of ``ler_id`` from the multiprocess ``/metrics``."""
-    text = httpx.get(f"{url}/metrics", timeout=30).text
-    serving = {}
-    for match in _LOADED.finditer(text):
-        labels = dict(re.findall(r'(\w+)="([^"]*)"', match["labels"]))
-        if labels.get("ler_id") == ler_id:
-            serving[labels["pid"]] = labels["version"]
-    return serving
 
 
 def baseline(directory: Path, shift_wl: float) -> float:

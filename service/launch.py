@@ -11,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import http.client
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -20,6 +21,7 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
+from urllib.parse import urlsplit
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -43,6 +45,31 @@ def get_status(port: int, path: str, timeout_s: float = 5.0) -> int | None:
         return None
     finally:
         conn.close()
+
+
+_LOADED = re.compile(r"^precoder_basis_loaded\{(?P<labels>[^}]*)\} 1\.0$", re.MULTILINE)
+_LABEL = re.compile(r'(\w+)="([^"]*)"')
+
+
+def workers_serving(url: str, ler_id: str, timeout_s: float = 30.0) -> dict[str, str]:
+    """Return ``{worker pid: basis version}`` of ``ler_id`` from a server's ``/metrics``.
+
+    ``url`` is the server's ``http://host:port``; its multiprocess metrics name every
+    worker's loaded version (``precoder_basis_loaded``).
+    """
+    parts = urlsplit(url)
+    conn = http.client.HTTPConnection(parts.hostname or "127.0.0.1", parts.port, timeout=timeout_s)
+    try:
+        conn.request("GET", "/metrics")
+        text = conn.getresponse().read().decode()
+    finally:
+        conn.close()
+    serving = {}
+    for match in _LOADED.finditer(text):
+        labels = dict(_LABEL.findall(match["labels"]))
+        if labels.get("ler_id") == ler_id:
+            serving[labels["pid"]] = labels["version"]
+    return serving
 
 
 class ServerProcess:

@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
-import re
+import functools
 import shutil
 import time
 
 import httpx
 
 from precoder.store import open_store
-from service.launch import ServerProcess
+from service.launch import ServerProcess, workers_serving
 from tests.conftest import PAPER_CONFIG
 from tests.service.conftest import run_precompute
 
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
-_LOADED = re.compile(r"^precoder_basis_loaded\{(?P<labels>[^}]*)\} 1\.0$", re.MULTILINE)
-
-
-def workers_serving(url: str) -> dict[str, str]:
-    """Return {worker pid: version} of room-a from the multiprocess /metrics."""
-    text = httpx.get(f"{url}/metrics", timeout=30).text
-    serving = {}
-    for match in _LOADED.finditer(text):
-        labels = dict(re.findall(r'(\w+)="([^"]*)"', match["labels"]))
-        if labels.get("ler_id") == "room-a":
-            serving[labels["pid"]] = labels["version"]
-    return serving
 
 
 def versions_answered(url: str, count: int) -> set[str]:
@@ -52,17 +40,16 @@ def test_force_rebuild_is_served_by_every_worker(paper_file_store, tmp_path):
     shutil.copytree(paper_file_store, store_url)
     old = open_store(store_url).current("room-a").version
     with ServerProcess(PAPER_CONFIG, store_url, workers=2) as server:
-        wait_for(lambda: len(workers_serving(server.url)) == 2, 120, "both workers to load")
-        assert set(workers_serving(server.url).values()) == {old}
+        serving = functools.partial(workers_serving, server.url, "room-a")  # {pid: version}
+        wait_for(lambda: len(serving()) == 2, 120, "both workers to load")
+        assert set(serving().values()) == {old}
         assert versions_answered(server.url, 10) == {old}
 
         run_precompute(store_url, "--force")
         new = open_store(store_url).current("room-a").version
         assert new != old
 
-        took = wait_for(
-            lambda: set(workers_serving(server.url).values()) == {new}, 60, "the new version"
-        )
+        took = wait_for(lambda: set(serving().values()) == {new}, 60, "the new version")
         print(f"both workers served {new} {took:.1f} s after the precompute ended")
-        assert len(workers_serving(server.url)) == 2
+        assert len(serving()) == 2
         assert versions_answered(server.url, 30) == {new}

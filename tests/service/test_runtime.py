@@ -22,7 +22,7 @@ from precoder.jobs import JobQueue
 from precoder.store import open_store
 from precoder.store.common import PAUSE_ENV, process_alive
 from service.app import create_app
-from service.launch import ServerProcess
+from service.launch import ServerProcess, workers_serving
 from service.settings import Settings
 from tests.service.conftest import REDIS_URL, TINY_CONFIG, run_precompute
 
@@ -35,7 +35,6 @@ WARD = {
 SLOW_WARD = {**WARD, "sampling_step": 0.1}
 """WARD sampled 20 times finer (Q = 40,401): a build of a second or more, long enough to act."""
 USER = [80.0, 5.0]
-_LOADED = re.compile(r"^precoder_basis_loaded\{(?P<labels>[^}]*)\} 1\.0$", re.MULTILINE)
 
 
 def wait_status(client, ler_id: str, want: str, timeout_s: float = 60.0) -> dict:
@@ -253,17 +252,6 @@ def test_the_runtime_routes_need_the_admin_role(tiny_config, tiny_store):
 
 
 # -- a real server, two workers, on Redis ------------------------------------------------------
-
-
-def workers_serving(url: str, ler_id: str) -> dict[str, str]:
-    """Return {worker pid: version} of ``ler_id`` from the multiprocess /metrics."""
-    text = httpx.get(f"{url}/metrics", timeout=30).text
-    serving = {}
-    for match in _LOADED.finditer(text):
-        labels = dict(re.findall(r'(\w+)="([^"]*)"', match["labels"]))
-        if labels.get("ler_id") == ler_id:
-            serving[labels["pid"]] = labels["version"]
-    return serving
 
 
 def runtime_builds(url: str) -> float:
