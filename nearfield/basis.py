@@ -72,6 +72,7 @@ from nearfield.domain import (
     as_points,
     frozen,
     is_planar,
+    row_norms_squared,
 )
 from nearfield.parallel import default_threads, executor
 from nearfield.steering import distances_wl
@@ -398,12 +399,6 @@ def truncation_rank(singular_values: NDArray[np.float64], sigma_rel_threshold: f
     if singular_values.size == 0 or singular_values[0] <= 0:
         return 0
     return int(np.count_nonzero(singular_values > sigma_rel_threshold * singular_values[0]))
-
-
-def _row_norms_squared(block: NDArray[np.complex128]) -> FloatArray:
-    return np.einsum("ij,ij->i", block.real, block.real) + np.einsum(
-        "ij,ij->i", block.imag, block.imag
-    )
 
 
 def _column_norms(block: NDArray[np.complex128]) -> FloatArray:
@@ -817,7 +812,7 @@ def _rotate_to_singular_rows(
     for start, stop in spans:
         projected[:, start:stop] = rotation @ projected[:, start:stop]
     U = vectors
-    norms = np.sqrt(sum(_row_norms_squared(projected[:trusted, a:b]) for a, b in spans))
+    norms = np.sqrt(sum(row_norms_squared(projected[:trusted, a:b]) for a, b in spans))
     if trusted < width:
         rest = projected[trusted:]
         R = _tsqr_r(rest, 8 * _STREAM_BLOCK)

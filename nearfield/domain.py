@@ -83,6 +83,12 @@ def as_point(value: ArrayLike, name: str = "position") -> FloatArray:
     return as_points(arr.reshape(1, -1), name)[0]
 
 
+def row_norms_squared(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """Return ``||row||^2`` of every row of a complex ``(U, N)`` array (one pass, no temporary)."""
+    flat = np.ascontiguousarray(rows).view(np.float64)
+    return np.einsum("ij,ij->i", flat, flat)
+
+
 def frozen(arr: NDArray[Any]) -> NDArray[Any]:
     """Return ``arr`` marked read-only (values that travel must not change under a reader)."""
     arr.setflags(write=False)

@@ -39,7 +39,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.domain import BatchSolution, Precoder, Solution
+from nearfield.domain import BatchSolution, Precoder, Solution, row_norms_squared
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.units import linear_to_db
 
@@ -334,12 +334,6 @@ def certified_max_power_many(
     if basis.band_bound is not None:
         bound = basis.band_bound.amplitudes(bound, norms)
     return bound * bound
-
-
-def row_norms_squared(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
-    """Return ``||row||^2`` of every row of a complex ``(U, N)`` array (one pass, no temporary)."""
-    flat = np.ascontiguousarray(rows).view(np.float64)
-    return np.einsum("ij,ij->i", flat, flat)
 
 
 def _row_norms(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
