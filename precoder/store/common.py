@@ -16,7 +16,7 @@ import re
 import secrets
 import socket
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -106,7 +106,7 @@ def new_version_info(
     return VersionInfo(
         ler_id=ler_id,
         version=version,
-        created_at=now.isoformat(timespec="microseconds").replace("+00:00", "Z"),
+        created_at=iso_utc(now),
         fingerprint=basis.fingerprint,
         rank=basis.rank,
         n_elements=basis.n_elements,
@@ -115,9 +115,14 @@ def new_version_info(
     )
 
 
+def iso_utc(moment: datetime) -> str:
+    """Return a UTC time as ISO 8601 with microseconds (``...Z``), as records carry it."""
+    return moment.isoformat(timespec="microseconds").replace("+00:00", "Z")
+
+
 def now_iso() -> str:
-    """Return the time now as ISO 8601 UTC with microseconds (``...Z``), as records carry it."""
-    return datetime.now(UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
+    """Return the time now as :func:`iso_utc` writes it."""
+    return iso_utc(datetime.now(UTC))
 
 
 def definition_to_json(ler_id: str, definition: Mapping[str, Any], fingerprint: str) -> bytes:
@@ -140,6 +145,22 @@ def definition_from_json(raw: bytes | str, where: str) -> RuntimeDefinition:
     except (ValueError, KeyError, TypeError) as exc:
         raise CorruptRecord(f"{where}: not a runtime LER definition ({exc})") from None
     return record
+
+
+def definitions_from(entries: Iterable[tuple[str, bytes | str]]) -> dict[str, RuntimeDefinition]:
+    """Return the runtime definitions of stored ``(where, raw JSON)`` entries, by LER id.
+
+    A damaged entry is skipped and logged (one bad definition must not hide the others).
+    """
+    out: dict[str, RuntimeDefinition] = {}
+    for where, raw in entries:
+        try:
+            record = definition_from_json(raw, where)
+        except CorruptRecord as exc:
+            log.warning("skipping a damaged runtime LER definition: %s", exc)
+            continue
+        out[record.ler_id] = record
+    return out
 
 
 def status_to_json(status: BuildStatus) -> tuple[BuildStatus, bytes]:

@@ -64,8 +64,8 @@ from precoder.store.common import (
     DEFAULT_RETENTION,
     RecordStore,
     check_ler_id,
-    definition_from_json,
     definition_to_json,
+    definitions_from,
     describe_lock_holder,
     is_ler_id,
     is_version,
@@ -368,22 +368,16 @@ class FileStore(RecordStore):
             return {}
         except OSError as exc:
             raise StoreUnavailable(f"cannot list {directory}: {exc}") from None
-        out: dict[str, RuntimeDefinition] = {}
+        entries = []
         for name in names:
             ler_id = name.removesuffix(DEFINITION_SUFFIX)
             if not name.endswith(DEFINITION_SUFFIX) or not is_ler_id(ler_id):
                 continue
             path = directory / name
             raw = self._read_small_file(path)
-            if raw is None:
-                continue  # deleted meanwhile
-            try:
-                record = definition_from_json(raw, str(path))
-            except CorruptRecord as exc:
-                log.warning("skipping a damaged runtime LER definition: %s", exc)
-                continue
-            out[record.ler_id] = record
-        return out
+            if raw is not None:  # else deleted meanwhile
+                entries.append((str(path), raw))
+        return definitions_from(entries)
 
     def delete_ler(self, ler_id: str) -> bool:
         """Remove ``ler_id``'s definition, pointer, records and status (in that order)."""

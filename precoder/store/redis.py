@@ -75,8 +75,8 @@ from precoder.store.common import (
     DEFAULT_RETENTION,
     RecordStore,
     check_ler_id,
-    definition_from_json,
     definition_to_json,
+    definitions_from,
     describe_lock_holder,
     is_ler_id,
     lock_holder_is_dead,
@@ -345,16 +345,10 @@ class RedisStore(RecordStore):
         """Return every runtime LER's definition (damaged entries skipped and logged)."""
         with self._errors(f"read {self._definitions_key}"):
             table = self._client.hgetall(self._definitions_key)
-        out: dict[str, RuntimeDefinition] = {}
-        for field_name, raw in sorted(table.items()):
-            where = f"{self._definitions_key}[{field_name.decode(errors='replace')}]"
-            try:
-                record = definition_from_json(raw, where)
-            except CorruptRecord as exc:
-                log.warning("skipping a damaged runtime LER definition: %s", exc)
-                continue
-            out[record.ler_id] = record
-        return out
+        return definitions_from(
+            (f"{self._definitions_key}[{name.decode(errors='replace')}]", raw)
+            for name, raw in sorted(table.items())
+        )
 
     def delete_ler(self, ler_id: str) -> bool:
         """Remove ``ler_id``'s definition, status, pointer, versions and records (one MULTI)."""
