@@ -389,6 +389,7 @@ class Radio:
         from nearfield.steering import element_columns
 
         object.__setattr__(self, "_columns", element_columns(self.elements_wl))
+        object.__setattr__(self, "_gain", self._make_gain())
 
     @property
     def n_elements(self) -> int:
@@ -405,17 +406,18 @@ class Radio:
 
         Made once per radio (the real-time path asks for it on every steering vector).
         """
-        cached = self.__dict__.get("_gain", self)
-        if cached is self:
-            cached = self._make_gain()
-            object.__setattr__(self, "_gain", cached)
-        return cached  # type: ignore[return-value]
+        return self._gain  # type: ignore[attr-defined, no-any-return]
 
     def __getstate__(self) -> dict[str, Any]:
-        """Return the pickled state: everything but the gain closure (made again on use)."""
+        """Return the pickled state: everything but the gain closure (made again on load)."""
         state = dict(self.__dict__)
         state.pop("_gain", None)
         return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled radio and make its gain closure again."""
+        self.__dict__.update(state)
+        object.__setattr__(self, "_gain", self._make_gain())
 
     def _make_gain(self) -> GainFunction | None:
         if self.pattern.isotropic and not self.propagation.absolute:
