@@ -132,8 +132,7 @@ class BasisCache:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._refresh_lock = threading.Lock()
-        self._released = False  # a basis was replaced or dropped since the last poll
-        self._trims_left = 0
+        self._trims_left = 0  # polls that still give freed memory back (a basis was replaced)
 
     def state(self, ler_id: str) -> LerState:
         """Return the current state of an LER (KeyError if it is unknown)."""
@@ -217,10 +216,7 @@ class BasisCache:
                 self._store_message = ""
                 self._last_ok = time.monotonic()
             metrics.STORE_UP.set(1 if self._store_ok else 0)
-            if self._released:  # then at the next polls too: a request may have held the old one
-                self._released = False
-                self._trims_left = _TRIMS_AFTER_RELEASE
-            if self._trims_left:
+            if self._trims_left:  # this poll and the next: a request may still hold the old one
                 self._trims_left -= 1
                 release_freed_memory()
 
@@ -235,7 +231,8 @@ class BasisCache:
         self.sites = sites  # each one assignment: a reader sees the old dict or the new
         self._states = states
         for ler_id, old in gone.items():
-            self._released = self._released or old.served is not None
+            if old.served is not None:
+                self._trims_left = _TRIMS_AFTER_RELEASE
             self._refused.pop(ler_id, None)
             log.info("LER %s: deleted, no longer served", ler_id)
             metrics.note_basis_swap(ler_id, old.served.version if old.served else None, None)
@@ -259,7 +256,8 @@ class BasisCache:
         new_version = new.served.version if new.served else None
         self._states[ler_id] = new  # one assignment: readers see the old state or the new
         if old_version != new_version:
-            self._released = self._released or old_version is not None
+            if old_version is not None:
+                self._trims_left = _TRIMS_AFTER_RELEASE
             metrics.note_basis_swap(ler_id, old_version, new_version)
             log.info("LER %s: now serving %s (was %s)", ler_id, new_version, old_version)
 
