@@ -166,13 +166,7 @@ def encode(info: VersionInfo, basis: LerBasis) -> bytes:
     The same bytes as :func:`encode_streamed`'s head and payload pieces, one after another.
     """
     record = encode_streamed(info, basis)
-    out = bytearray(record.total_bytes)
-    view = memoryview(out)
-    at = 0
-    for piece in record.pieces():
-        view[at : at + len(piece)] = piece
-        at += len(piece)
-    return bytes(out)
+    return bytes(next(record.chunks(record.total_bytes)))
 
 
 #: The reused buffer ``S``'s rows are gathered into from the basis' blocks, bytes.
@@ -196,6 +190,25 @@ class StreamedRecord:
         """Yield the record's bytes in order (see the class' note on reuse)."""
         yield memoryview(self.head)
         yield from self.payload()
+
+    def chunks(self, size: int) -> Iterator[memoryview]:
+        """Yield the record's bytes in chunks of ``size`` (the last one shorter), in order.
+
+        Each chunk is a view of one reused buffer: use it before asking for the next.
+        """
+        buffer = memoryview(bytearray(min(size, self.total_bytes)))
+        filled = 0
+        for piece in self.pieces():
+            while piece:
+                n = min(len(piece), len(buffer) - filled)
+                buffer[filled : filled + n] = piece[:n]
+                filled += n
+                piece = piece[n:]
+                if filled == len(buffer):
+                    yield buffer
+                    filled = 0
+        if filled:
+            yield buffer[:filled]
 
 
 def encode_streamed(info: VersionInfo, basis: LerBasis) -> StreamedRecord:

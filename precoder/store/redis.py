@@ -274,15 +274,13 @@ class RedisStore(RecordStore):
         table = self._version_table(ler_id)
         info = new_version_info(ler_id, basis, metadata, max(table) if table else None)
         record_key = self.record_key(ler_id, info.version)
-        record = memoryview(codec.encode(info, basis))
+        record = codec.encode_streamed(info, basis)  # written part by part, never whole
         keys = [record_key] + [
-            f"{record_key}:part:{index}" for index in range(1, -(-len(record) // PART_BYTES))
+            f"{record_key}:part:{index}" for index in range(1, -(-record.total_bytes // PART_BYTES))
         ]
         with self._errors(f"write {record_key}"):
-            for index, key in enumerate(keys):
-                part = record[index * PART_BYTES : (index + 1) * PART_BYTES]
-                self._client.set(key, bytes(part), ex=ORPHAN_TTL_S)
-        del record
+            for key, part in zip(keys, record.chunks(PART_BYTES), strict=True):
+                self._client.set(key, part, ex=ORPHAN_TTL_S)
         pause_for_tests()
         current_key = self._key(ler_id, "current")
         versions_key = self._key(ler_id, "versions")
