@@ -91,6 +91,8 @@ ProgressCallback = Callable[[str], None]
 
 _RANDOMIZED_START = 192
 _SEARCH_BLOCK = 512
+#: Columns per fine block of the compiled search and certificate (nearfield.solvers.kernels).
+FINE_BLOCK = 128
 _OVERSAMPLING = 24
 _RESIDUAL_CHUNK = 2048
 #: Columns of A computed at once by the streamed builder (N x 4096 complex128: 64 MB for N = 1000).
@@ -222,7 +224,13 @@ class LerBasis:
         block at a time, and a contiguous block is 5-25x faster to multiply
         than the same columns strided in ``S``.
     block_row_max : ndarray, shape (r, G)
-        ``max_{m in g} |S[j, m]|``: the per-block bound the search skips steps with.
+        ``max_{m in g} |S[j, m]|``: the per-block bound of the batched search
+        and certificate.
+    fine_row_max : ndarray, shape (r, G P)
+        The same maximum over each fine block of ``ceil(512 / P)`` columns (``P =
+        ceil(512 / FINE_BLOCK)`` per block; fine block ``b`` is part ``b % P`` of
+        block ``b // P``): the bound of the one-user search and certificate
+        (:mod:`nearfield.solvers.kernels`), tighter, so less of ``S`` is read.
     """
 
     radio: Radio
@@ -238,6 +246,7 @@ class LerBasis:
     spread_wl: float = 0.0
     S_blocks: NDArray[np.complex128] = field(init=False, repr=False)
     block_row_max: NDArray[np.float64] = field(init=False, repr=False)
+    fine_row_max: NDArray[np.float64] = field(init=False, repr=False)
     B_conj: NDArray[np.complex128] = field(init=False, repr=False)
     band_bound: BandBound | None = field(init=False, repr=False)
     _derived: dict[str, NDArray[np.complex128]] = field(init=False, repr=False)
@@ -269,12 +278,18 @@ class LerBasis:
         width = min(columns, _SEARCH_BLOCK) or 1
         n_blocks = -(-columns // width)
         S_blocks = np.zeros((n_blocks, r, width), dtype=np.complex128)
-        block_row_max = np.empty((r, n_blocks))
+        per = -(-width // FINE_BLOCK)
+        fine = -(-width // per)
+        fine_row_max = np.empty((r, n_blocks * per))
         for g in range(n_blocks):
             part = np.asarray(S[:, g * width : (g + 1) * width], dtype=np.complex128)
             S_blocks[g, :, : part.shape[1]] = part
             block = S_blocks[g]
-            block_row_max[:, g] = np.sqrt(np.max(block.real**2 + block.imag**2, axis=1))
+            magnitude = np.sqrt(block.real**2 + block.imag**2)
+            for p in range(per):
+                part_max = np.max(magnitude[:, p * fine : (p + 1) * fine], axis=1)
+                fine_row_max[:, g * per + p] = part_max
+        block_row_max = np.ascontiguousarray(fine_row_max.reshape(r, n_blocks, per).max(axis=2))
         derived: dict[str, NDArray[np.complex128]] = {}
         small = columns <= _KEEP_S_COLUMNS
         if small and isinstance(S, np.ndarray) and S.dtype == np.complex128 and S.flags.owndata:
@@ -283,7 +298,7 @@ class LerBasis:
         # users' rows a_u): conjugating the small basis once spares conjugating every
         # batch of steering vectors or weights (a U x N copy).
         B_conj = np.conj(B)
-        for arr in (B, singular_values, S_blocks, block_row_max, B_conj):
+        for arr in (B, singular_values, S_blocks, block_row_max, fine_row_max, B_conj):
             arr.setflags(write=False)
         bound = None if band is None else BandBound.of(band, self.spread_wl, 1.0)
         for name, value in (
@@ -292,6 +307,7 @@ class LerBasis:
             ("singular_values", singular_values),
             ("S_blocks", S_blocks),
             ("block_row_max", block_row_max),
+            ("fine_row_max", fine_row_max),
             ("B_conj", B_conj),
             ("band_bound", bound),
             ("_derived", derived),

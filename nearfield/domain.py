@@ -575,6 +575,10 @@ class Solution:
         Solver-specific figures (iterations, mu, ...), JSON-friendly.
     warnings : tuple of str
         Solver-specific warnings.
+    coefficients : ndarray, shape (r,), complex128, or None
+        ``conj(B^H a_us)`` if the solver computed it: the weak-user bound of
+        :func:`nearfield.solvers.base.finalize` reuses it (the certificate
+        never does: it works from ``weights`` alone).
     """
 
     weights: NDArray[np.complex128]
@@ -582,6 +586,7 @@ class Solution:
     orthogonal_rows: int = 0
     details: Details = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    coefficients: NDArray[np.complex128] | None = None
 
 
 @dataclass(frozen=True, eq=False)

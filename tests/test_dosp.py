@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 from nearfield.basis import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, solve
+from nearfield.solvers import dosp as dosp_module
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import random_array
 
@@ -69,7 +70,8 @@ def test_dosp_equals_brute_force_on_random_geometries(seed):
     np.testing.assert_allclose(dosp.weights, weights[k_dec], rtol=0, atol=1e-12)
     np.testing.assert_allclose(exhaustive.weights, weights[k_exh], rtol=0, atol=1e-12)
     assert dosp.max_ler_power == pytest.approx(max_power[k_dec], rel=1e-6, abs=1e-15)
-    assert exhaustive.user_power >= dosp.user_power
+    # Equal k (the usual case): the same power, to the rounding of two ways of forming w.
+    assert exhaustive.user_power >= dosp.user_power * (1 - 1e-12)
 
 
 def test_every_k_below_k_opt_was_infeasible_or_skipped_by_the_definition():
@@ -150,3 +152,79 @@ def test_unknown_method_names_the_known_ones(small_scene):
     elements, _, _, basis, _ = small_scene
     with pytest.raises(KeyError, match="dosp"):
         solve("magic", basis, steering_vector(elements, (50.0, 0.0)), 1e-6)
+
+
+def shadow_case(seed):
+    """A random array and LER, with users inside the LER and behind it (cancelled projections)."""
+    rng = np.random.default_rng(300 + seed)
+    n = int(rng.integers(24, 64))
+    elements = random_array(rng, n)
+    side, x0, y0 = rng.uniform(6, 14), rng.uniform(20, 50), rng.uniform(-15, 5)
+    region = Rectangle(x0, x0 + side, y0, y0 + side)
+    centre = np.array([x0 + side / 2, y0 + side / 2])
+    # Inside the LER, and along the array-to-LER direction behind it (its "shadow").
+    samples = region.sample(1.0)[:, :2]
+    inside = samples[:: max(1, samples.shape[0] // 6)]
+    behind = centre[None, :] * rng.uniform(1.3, 2.5, 12)[:, None] + rng.normal(0, 1.0, (12, 2))
+    return elements, region.sample(rng.uniform(0.6, 1.2)), np.vstack([inside, behind])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dosp_equals_brute_force_for_users_inside_and_behind_the_ler(seed):
+    elements, points, users = shadow_case(seed)
+    basis = build_basis(elements, points)
+    A = steering_matrix(elements, points)
+    undecided = 0
+    for t in (1e-3, 1e-6):
+        for user in users:
+            a_us = steering_vector(elements, user)
+            k_dec, _, weights, max_power = brute_force(basis.B, A, a_us, t)
+            if any(abs(p - t) <= TIE_MARGIN * t for p in max_power.values()):
+                continue
+            p = solve("dosp", basis, a_us, t)
+            assert p.k == k_dec
+            # ||a_proj|| can be 1e-6 here: w is accurate to u ||a|| / ||a_proj||.
+            np.testing.assert_allclose(p.weights, weights[k_dec], rtol=0, atol=1e-7)
+            c_conj, tail, norm2, p_perp = dosp_module._coefficients(basis, a_us)
+            if p_perp < dosp_module._CANCELLATION_FLOOR * norm2:
+                powers = dosp_module._powers_by_k(tail, p_perp)
+                uncertainty = dosp_module.projection_uncertainty(basis, norm2)
+                undecided += not dosp_module._search(basis, c_conj, powers, t, uncertainty)[1]
+    assert undecided > 0  # the exact a_perp path was taken too, and gave the same k
+
+
+def test_projection_uncertainty_bounds_the_rounding_of_p_perp():
+    elements, points, users = shadow_case(0)
+    basis = build_basis(elements, points)
+    rng = np.random.default_rng(1)
+    users = np.vstack([users, np.column_stack([rng.uniform(5, 90, 50), rng.uniform(-50, 50, 50)])])
+    for user in users:
+        a_us = steering_vector(elements, user) * rng.uniform(0.1, 3.0)  # any norm
+        _, _, norm2, p_perp = dosp_module._coefficients(basis, a_us)
+        a_perp = a_us - basis.B @ (basis.B.conj().T @ a_us)
+        exact = float(np.vdot(a_perp, a_perp).real)
+        bound = dosp_module.projection_uncertainty(basis, norm2)
+        assert abs(p_perp - exact) <= bound
+        assert bound < 1e-11 * norm2 * basis.n_elements  # a bound of rounding, not a blanket
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_search_with_uncertain_powers_decides_against_the_pessimistic_limits(seed):
+    rng = np.random.default_rng(seed)
+    elements, points, users = shadow_case(seed)
+    basis = build_basis(elements, points)
+    for user in users[::3]:
+        a_us = steering_vector(elements, user)
+        c_conj, tail, _, p_perp = dosp_module._coefficients(basis, a_us)
+        powers = dosp_module._powers_by_k(tail, max(p_perp, 0.0))
+        amplitude = dosp_module.max_amplitude_by_k(basis, c_conj)  # exhaustive, every k
+        t = 10 ** rng.uniform(-8, -2)
+        uncertainty = float(rng.uniform(0.0, 2.0) * powers[basis.rank // 2])
+        k, certain = dosp_module._search(basis, c_conj, powers, t, uncertainty)
+        low = np.sqrt(t * np.maximum(powers - uncertainty, 0.0))
+        high = np.sqrt(t * (powers + uncertainty))
+        expected = basis.rank
+        while expected > 0 and amplitude[expected - 1] <= low[expected - 1]:
+            expected -= 1
+        assert k == expected
+        assert certain == (k == 0 or bool(amplitude[k - 1] > high[k - 1]))

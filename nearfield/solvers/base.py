@@ -18,9 +18,10 @@ orthogonal to the first ``h`` basis vectors by construction (DoSP, with
 is then rounding noise and the bound is tight to ~1e-15.
 
 The maximum over ``q`` of the evaluated part is exact, found by branch and
-bound over the basis' blocks of samples: blocks are evaluated in decreasing
+bound over the basis' fine blocks of 128 samples
+(:func:`nearfield.solvers.kernels.tail_max`): they are evaluated in decreasing
 order of their triangle-inequality bound until no remaining bound exceeds the
-maximum found (on the paper's LER, 2 blocks of 20 for a typical DoSP ``w``).
+maximum found (on the paper's LER, a few of 80 for a typical DoSP ``w``).
 
 With a frequency band the columns of ``S`` are every sample at every node of
 the band, and the maximum over them becomes a bound over the whole band
@@ -40,6 +41,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.domain import BatchSolution, Precoder, Solution, row_norms_squared
+from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.units import linear_to_db
 
@@ -77,14 +79,7 @@ def certified_max_power(
     """
     h = min(max(int(orthogonal_rows), 0), basis.rank)
     x_conj = np.dot(np.conj(w), basis.B)  # (B^H w)^*, without copying B
-    tail = x_conj[h:]
-    tail_max = 0.0
-    if tail.size:
-        upper = np.dot(np.abs(tail), basis.block_row_max[h:]) * _BOUND_SLACK
-        for g in np.argsort(-upper):
-            if upper[g] <= tail_max:
-                break
-            tail_max = max(tail_max, max_abs(np.dot(tail, basis.S_blocks[g, h:])))
+    tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
     head = float(np.linalg.norm(x_conj[:h])) if h else 0.0
     w_norm = float(np.linalg.norm(w))
     bound = basis.band_amplitude(tail_max + head + w_norm * basis.residual, w_norm)
@@ -115,7 +110,11 @@ def finalize(
     if factor != 1.0:
         w = w * factor
     user_power = float(abs(np.vdot(w, a_us)) ** 2)
-    best_possible = power_upper_bound(basis, a_us, t_linear) if user_power <= t_linear else None
+    best_possible = (
+        power_upper_bound(basis, a_us, t_linear, solution.coefficients)
+        if user_power <= t_linear
+        else None
+    )
     return _precoder(
         basis, w, warnings, scale, factor, bound, user_power, t_linear, method,
         solution.k, solution.details, best_possible,

@@ -57,6 +57,7 @@ def power_upper_bound(
     basis: LerBasis,
     a_us: NDArray[np.complex128],
     t_linear: float,
+    c_conj: NDArray[np.complex128] | None = None,
 ) -> float:
     """Return an upper bound of ``|w^H a_us|^2`` over every ``w`` meeting ``t_linear``, linear.
 
@@ -72,13 +73,19 @@ def power_upper_bound(
         The user's steering vector (any norm).
     t_linear : float
         Threshold ``t``, linear, > 0.
+    c_conj : ndarray, shape (r,), optional
+        ``conj(B^H a_us)`` if already computed (spares a product with ``B``).
     """
     rows = np.asarray(a_us, dtype=np.complex128).reshape(1, -1)
-    return float(power_upper_bounds(basis, rows, t_linear)[0])
+    c = None if c_conj is None else np.asarray(c_conj).reshape(1, -1)
+    return float(power_upper_bounds(basis, rows, t_linear, c)[0])
 
 
 def power_upper_bounds(
-    basis: LerBasis, a_rows: NDArray[np.complex128], t_linear: float
+    basis: LerBasis,
+    a_rows: NDArray[np.complex128],
+    t_linear: float,
+    coefficients: NDArray[np.complex128] | None = None,
 ) -> NDArray[np.float64]:
     """Return :func:`power_upper_bound` of every user, one steering vector per row, linear.
 
@@ -86,6 +93,9 @@ def power_upper_bounds(
     ----------
     a_rows : ndarray, shape (U, N), complex128
         The users' steering vectors, one per row.
+    coefficients : ndarray, shape (U, r), optional
+        ``B^H a_u`` of each user or its conjugate, if already computed (only
+        the magnitudes are used).
 
     Other parameters as :func:`power_upper_bound`.
     """
@@ -96,7 +106,8 @@ def power_upper_bounds(
     if r == 0 or not np.any(usable):
         return out
     rows = a_rows[usable]
-    c = rows @ basis.B_conj  # (U, r): row u is (B^H a_u)^T
+    # (U, r): row u is (B^H a_u)^T
+    c = rows @ basis.B_conj if coefficients is None else coefficients[usable]
     c_power = c.real**2 + c.imag**2
     beta2 = np.maximum(mrt[usable] - c_power.sum(axis=1), 0.0)
     sigma2 = basis.singular_values[:r] ** 2

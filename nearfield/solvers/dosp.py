@@ -13,17 +13,19 @@ search starts at ``k = r`` (``amp_r = 0``: always feasible) and stops at the
 first infeasible ``k``; the last feasible one is ``k_opt``.
 
 Speed. The step-by-step update ``amp_{k-1} = amp_k + conj(c_{k-1}) S[k-1, :]``
-costs O(Q) per step. This implementation gives the same ``k`` while touching
-far less of ``S``: the samples are split into blocks ``g`` of 512, and for
-each block the triangle inequality bounds
-``max_{q in g} |amp_k[q]| <= M_g + sum_{k <= j < k_g} |c_j| max_{q in g} |S[j, q]|``
-from the exact maximum ``M_g`` at the last ``k_g`` where block ``g`` was
-evaluated. Steps where every block's bound is below the limit are feasible
-for O(blocks) work; at the first step where some block's bound is not, only
-those blocks are brought up to date exactly (one BLAS call each) and checked.
-A step is declared infeasible only from an exact evaluation, so ``k_opt`` is
-the step-by-step search's. On the paper's scenario the bounds prove ``k >=
-134`` feasible outright and a few blocks at ``k = 133`` show the violation.
+costs O(Q) per step. The search (:func:`nearfield.solvers.kernels.decreasing_search`,
+compiled) gives the same ``k`` while touching far less of ``S``: the samples
+are split into fine blocks ``b`` of 128 and for each the triangle inequality
+bounds ``max_{q in b} |amp_k[q]| <= M_b + sum_{k <= j < k_b} |c_j| max_{q in b}
+|S[j, q]|`` from the exact maximum ``M_b`` at the last ``k_b`` where ``b``
+was evaluated. Steps where every bound is below the limit are feasible for
+O(blocks) work; a fine block whose bound is not is brought up to date exactly
+(rows ``k..k_b`` only) and checked. A step is declared infeasible only from
+an exact evaluation, so ``k_opt`` is the step-by-step search's. On the
+paper's scenario the bounds prove ``k >= 134`` feasible outright and a few
+blocks at ``k = 133`` show the violation. The batched search
+(:func:`decreasing_search_batch`) runs the same algorithm over 512-sample
+blocks with matrix products over users.
 
 Vector-matrix products here (and in the certificate and RZF) are written
 ``np.dot``, not ``@``: both call the same BLAS routine (the same bits), but
@@ -33,33 +35,68 @@ loop) were serialised: two threads of 400 such products took 2.6x as long
 as one, against 1.6x with ``np.dot``.
 
 ``p_perp`` is ``||a_us||^2 - ||c||^2`` when that is above ``1e-4 ||a_us||^2``
-(rounding then costs less than 1e-12 relative) and ``||a_us - B c||^2``,
-exact, otherwise (users inside the LER or in its "shadow", where ``P_us`` can
-be 1e-12). Nothing assumes ``||a_us|| = 1`` (element patterns and spherical
-spreading give other norms): ``P_us(k) = ||a_proj||^2`` because ``a_proj`` is
-orthogonal to ``B_k c_k``.
+(rounding then costs at most 2e-7 relative, the worst case of
+:func:`projection_uncertainty`; about 1e-11 seen).
+Below it (users inside the LER or in its "shadow", where ``P_us`` can be
+1e-12) the search runs with that uncertainty on ``p_perp`` and the exact
+``||a_us - B c||^2`` is computed only when it could change ``k``, or when
+``w`` must be built from ``a_us - B c`` because ``P_us(k)`` is below the
+floor too (:func:`_solve_one`). Nothing assumes ``||a_us|| = 1`` (element
+patterns and spherical spreading give other norms): ``P_us(k) = ||a_proj||^2``
+because ``a_proj`` is orthogonal to ``B_k c_k``.
 """
 
 from __future__ import annotations
+
+import math
+import weakref
 
 import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.solvers import kernels
 from nearfield.solvers.base import (
     BatchSolution,
     Solution,
-    max_abs,
     row_norms_squared,
     sorted_groups,
 )
 
 _EXHAUSTIVE_BLOCK = 16
-#: Rows of the search's tail bound computed in its first round, from the top (doubling after).
-_SEARCH_ROWS = 16
 _CANCELLATION_FLOOR = 1e-4
 #: Bounds are inflated by this much so that their own rounding never makes them unsafe.
 _BOUND_SLACK = 1.0 + 1e-12
+
+
+def _coefficients(
+    basis: LerBasis, a_us: NDArray[np.complex128]
+) -> tuple[NDArray[np.complex128], NDArray[np.float64], float, float]:
+    """Return ``(conj(c), tail, ||a_us||^2, ||a_us||^2 - ||c||^2)``.
+
+    ``tail[k] = sum_{j >= k} |c_j|^2`` for ``k = 0..r-1``.
+    """
+    c_conj = np.dot(np.conj(a_us), basis.B)
+    c_power = c_conj.real**2 + c_conj.imag**2
+    tail = np.cumsum(c_power[::-1])[::-1]
+    norm2 = float(np.vdot(a_us, a_us).real)
+    return c_conj, tail, norm2, norm2 - float(tail[0]) if tail.size else norm2
+
+
+def _powers_by_k(tail: NDArray[np.float64], p_perp: float) -> NDArray[np.float64]:
+    """Return ``P_us(k) = p_perp + sum_{j >= k} |c_j|^2`` for ``k = 0..r``."""
+    user_power_by_k = np.empty(tail.size + 1)
+    user_power_by_k[-1] = p_perp
+    user_power_by_k[:-1] = p_perp + tail
+    return user_power_by_k
+
+
+def _exact_perp(
+    basis: LerBasis, a_us: NDArray[np.complex128], c_conj: NDArray[np.complex128]
+) -> tuple[NDArray[np.complex128], float]:
+    """Return ``(a_perp, ||a_perp||^2)`` with ``a_perp = a_us - B c``."""
+    a_perp = a_us - np.dot(basis.B, np.conj(c_conj))
+    return a_perp, float(np.vdot(a_perp, a_perp).real)
 
 
 def _projection(
@@ -67,22 +104,16 @@ def _projection(
 ) -> tuple[NDArray[np.complex128], NDArray[np.complex128] | None, NDArray[np.float64]]:
     """Return ``(conj(c), a_perp or None, P_us(k) for k = 0..r)``.
 
-    ``a_perp = a_us - B c`` is computed (and returned) only when ``1 - ||c||^2``
-    is too small to be trusted.
+    ``a_perp = a_us - B c`` is computed (and returned) whenever ``||a_us||^2 -
+    ||c||^2`` is below the cancellation floor, where it is too small to be
+    trusted (RZF and the exhaustive search use it; DoSP's :func:`solve` needs
+    it less often).
     """
-    c_conj = np.dot(np.conj(a_us), basis.B)
-    c_power = c_conj.real**2 + c_conj.imag**2
-    tail = np.cumsum(c_power[::-1])[::-1]
-    norm2 = float(np.vdot(a_us, a_us).real)
-    p_perp = norm2 - float(tail[0]) if tail.size else norm2
+    c_conj, tail, norm2, p_perp = _coefficients(basis, a_us)
     a_perp = None
     if p_perp < _CANCELLATION_FLOOR * norm2:
-        a_perp = a_us - np.dot(basis.B, np.conj(c_conj))
-        p_perp = float(np.vdot(a_perp, a_perp).real)
-    user_power_by_k = np.empty(basis.rank + 1)
-    user_power_by_k[-1] = p_perp
-    user_power_by_k[:-1] = p_perp + tail
-    return c_conj, a_perp, user_power_by_k
+        a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
+    return c_conj, a_perp, _powers_by_k(tail, p_perp)
 
 
 def _weights(
@@ -123,70 +154,30 @@ def decreasing_search(
     t_linear : float
         Threshold ``t``, linear.
     """
-    r = basis.rank
-    n_blocks = basis.S_blocks.shape[0]
-    if r == 0 or n_blocks == 0:
-        return 0  # an empty basis (an LER no element reaches): nothing to project out
-    limit = np.sqrt(t_linear * user_power_by_k)
-    # tail_bound[k, g] = sum_{j >= k} |c_j| max_{q in g} |S[j, q]|, computed from the top
-    # (k = r - 1 down) _SEARCH_ROWS rows, then twice as many each round, as far as the
-    # search needs: on the paper's LER it ends a few steps below r, so the rows below are
-    # seldom wanted (a banded basis has 578 blocks: the whole table cost more than the rest
-    # of the search); the XL box's goes 180 steps down, in 4 rounds rather than 12.
-    abs_c = np.abs(c_conj)
-    row_max = basis.block_row_max
-    tail_bound = np.empty((r + 1, n_blocks))
-    tail_bound[r] = 0.0
-    running = np.zeros(n_blocks)  # the unscaled sum over j >= done
-    done = r  # rows done..r of tail_bound are known
-    evaluated_at = np.full(n_blocks, r)  # k_g: where block g's amplitudes are exact
-    exact_max = np.zeros(n_blocks)  # M_g
-    offset = np.zeros(n_blocks)  # M_g - tail_bound[k_g, g]
-    amplitudes: list[NDArray[np.complex128] | None] = [None] * n_blocks
-    # highest[g]: the highest step k' < k_g at which block g's bound exceeds the limit (-1:
-    # none), among the known rows; pending[g]: none among them, the rows below unread. The
-    # highest undecided step is their maximum; only the blocks evaluated there change, so
-    # only theirs are looked at again (O(blocks + flagged * r) a round, not O(blocks r)).
-    highest = np.full(n_blocks, -1)
-    pending = np.ones(n_blocks, dtype=bool)
-    chunk = _SEARCH_ROWS
-    while True:
-        while done > 0 and pending.any() and highest.max() < done:
-            low = max(done - chunk, 0)
-            chunk *= 2  # a search that goes deep pays O(log r) rounds of numpy calls, not O(r)
-            rows = np.empty((done - low + 1, n_blocks))
-            rows[0] = running
-            np.multiply(abs_c[low:done][::-1, None], row_max[low:done][::-1], out=rows[1:])
-            np.cumsum(rows, axis=0, out=rows)
-            running = rows[-1].copy()
-            np.multiply(rows[:0:-1], _BOUND_SLACK, out=tail_bound[low:done])
-            open_blocks = np.flatnonzero(pending)
-            exceeds = (
-                tail_bound[low:done, open_blocks] + offset[open_blocks] > limit[low:done, None]
-            )
-            found = exceeds.any(axis=0)
-            top = done - 1 - np.argmax(exceeds[::-1], axis=0)
-            highest[open_blocks[found]] = top[found]
-            pending[open_blocks[found]] = False
-            done = low
-        step = int(highest.max())
-        if step < 0:
-            return 0  # no step left to decide: every k >= 0 is feasible
-        flagged = np.flatnonzero(highest == step)
-        for g in flagged:
-            rows_g = slice(step, int(evaluated_at[g]))
-            update = np.dot(c_conj[rows_g], basis.S_blocks[g, rows_g])
-            previous = amplitudes[g]
-            amplitudes[g] = update if previous is None else np.add(previous, update, out=previous)
-            evaluated_at[g] = step
-            exact_max[g] = max_abs(amplitudes[g])
-            if exact_max[g] > limit[step]:
-                return step + 1
-        for g in flagged:
-            offset[g] = exact_max[g] - tail_bound[step, g]
-            over = np.flatnonzero(tail_bound[done:step, g] + offset[g] > limit[done:step])
-            highest[g] = done + over[-1] if over.size else -1
-            pending[g] = not over.size and done > 0
+    return _search(basis, c_conj, user_power_by_k, t_linear)[0]
+
+
+def _search(
+    basis: LerBasis,
+    c_conj: NDArray[np.complex128],
+    user_power_by_k: NDArray[np.float64],
+    t_linear: float,
+    uncertainty: float = 0.0,
+) -> tuple[int, bool]:
+    """Return ``(k_opt, certain)``: the search with ``P_us(k)`` known to ``+- uncertainty``.
+
+    Feasibility is decided against the pessimistic ``P_us(k) - uncertainty``, so
+    every step above ``k_opt`` is feasible for the exact powers too; ``certain``
+    says the step that stopped the search is infeasible for the optimistic
+    ``P_us(k) + uncertainty`` as well, i.e. ``k_opt`` is the exact powers' own.
+    """
+    low = np.maximum(user_power_by_k - uncertainty, 0.0) if uncertainty else user_power_by_k
+    limit = np.sqrt(t_linear * low)
+    high = np.sqrt(t_linear * (user_power_by_k + uncertainty)) if uncertainty else limit
+    k, certain = kernels.decreasing_search(
+        np.ascontiguousarray(c_conj), limit, high, basis.S_blocks, basis.fine_row_max
+    )
+    return int(k), bool(certain)
 
 
 def max_amplitude_by_k(basis: LerBasis, c_conj: NDArray[np.complex128]) -> NDArray[np.float64]:
@@ -227,14 +218,81 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
     t_linear : float
         Threshold ``t`` on ``|w^H a_q|^2``, linear (``10**(threshold_db/10)``).
     """
-    c_conj, a_perp, user_power_by_k = _projection(basis, a_us)
-    k = decreasing_search(basis, c_conj, user_power_by_k, t_linear)
+    weights, k, c_conj = _solve_one(basis, a_us, t_linear)
     return Solution(
-        weights=_weights(basis, a_us, c_conj, a_perp, k),
+        weights=weights,
         k=k,
         orthogonal_rows=k,
         details={"k_init": basis.rank},
+        coefficients=c_conj,
     )
+
+
+def _solve_one(
+    basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float
+) -> tuple[NDArray[np.complex128], int, NDArray[np.complex128]]:
+    """Return ``(w, k, conj(c))`` of DoSP for one user (see the module notes on ``p_perp``).
+
+    ``p_perp = ||a_us||^2 - ||c||^2`` is used as it is when it is above the
+    cancellation floor. Below it (users in the LER's shadow) the search is run
+    with ``p_perp`` known to :func:`projection_uncertainty`, and the exact
+    ``a_perp = a_us - B c`` (one more product with ``B``) is computed only
+    when that uncertainty could decide ``k``: the search is then run again
+    with the exact powers (on the 32 x 32 array's box: for 179 of 400 users
+    around it, 136 of whom DoSP cannot serve above ``t``). ``w`` is ``a_perp +
+    B[:, k:] c[k:]`` when ``a_perp`` is known, ``a_us - B[:, :k] c[:k]``
+    otherwise: both have rounding errors of the order of ``u ||a_us||``,
+    whatever ``||a_proj||`` (the certificate bounds their leak into the LER
+    exactly, through ``B^H w``).
+    """
+    c_conj, tail, norm2, p_perp = _coefficients(basis, a_us)
+    user_power_by_k = _powers_by_k(tail, p_perp)
+    floor = _CANCELLATION_FLOOR * norm2
+    if p_perp >= floor:
+        k = decreasing_search(basis, c_conj, user_power_by_k, t_linear)
+        return _weights(basis, a_us, c_conj, None, k), k, c_conj
+    uncertainty = projection_uncertainty(basis, norm2)
+    a_perp = None
+    k, certain = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
+    if not certain:
+        a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
+        k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
+    return _weights(basis, a_us, c_conj, a_perp, k), k, c_conj
+
+
+#: ``||B^H B - I||_F`` of each basis (computed once, by :func:`projection_uncertainty`).
+_ORTHONORMALITY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
+_UNIT_ROUNDOFF = 2.0**-53
+
+
+def projection_uncertainty(basis: LerBasis, norm2: float) -> float:
+    """Return a bound of the error of ``p_perp = ||a||^2 - ||B^H a||^2`` as computed, linear.
+
+    For ``||a||^2 = norm2``: each entry of ``c = B^H a`` is off by at most
+    ``gamma_N ||a||`` (``gamma_n = n u / (1 - n u)``, ``u = 2^-53``; unit
+    columns of ``B``), so ``||c||^2`` by ``2 sqrt(r) gamma_N norm2`` and the
+    two sums by ``gamma_(N + r) norm2``; ``B``'s columns are orthonormal only to
+    ``eta = ||B^H B - I||_F``, which moves ``||a - B c||^2`` from ``||a||^2 -
+    ||c||^2`` by at most ``eta norm2``. The sum, times 4 for complex
+    arithmetic, is about ``2e-11 norm2`` on a 1024-element basis: 1e4 times the
+    errors seen, and 2e-7 of the least ``p_perp`` the floor takes as it is.
+    """
+    eta = _ORTHONORMALITY.get(basis)
+    if eta is None:
+        B = basis.B
+        gram = np.dot(basis.B_conj.T, B)
+        gram[np.diag_indices_from(gram)] -= 1.0
+        eta = float(np.linalg.norm(gram))
+        _ORTHONORMALITY[basis] = eta
+    n, r = basis.B.shape
+    gamma_n, gamma_nr = (m * _UNIT_ROUNDOFF / (1.0 - m * _UNIT_ROUNDOFF) for m in (n, n + r))
+    return 4.0 * norm2 * (2.0 * math.sqrt(r) * gamma_n + gamma_nr + eta)
+
+
+def prepare(basis: LerBasis) -> None:
+    """Compile the search's kernel and measure ``B``'s orthonormality for ``basis`` now."""
+    kernels.warm_up(basis.S_blocks, basis.fine_row_max)
+    projection_uncertainty(basis, 1.0)
 
 
 def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Solution:
@@ -315,8 +373,8 @@ def _projection_batch(
 
     ``conj(c)`` and ``P_us(k)`` have one column per user (shapes ``(r, U)`` and
     ``(r + 1, U)``). ``cancelled`` flags the users whose ``1 - ||c||^2`` is below
-    the cancellation floor: :func:`solve_rows` recomputes theirs with
-    :func:`_projection` itself, since their ``w`` is so sensitive to rounding
+    the cancellation floor: :func:`solve_rows` solves them with
+    :func:`_solve_one` itself, since their ``w`` is so sensitive to rounding
     (``||a_proj||`` can be 1e-12) that it must come from the very same
     operations as one-by-one DoSP's.
     """
@@ -466,8 +524,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         search and the weights are the same computations, done as matrix
         products over users (:func:`batch_users` at a time) instead of vector
         products. The users whose projection cancels (inside the LER or in its
-        shadow) get :func:`_projection` and :func:`_weights` themselves, and
-        the batched search.
+        shadow) are solved one by one, by the very code of :func:`solve`.
     """
     rows = np.asarray(rows, dtype=np.complex128)
     if rows.ndim != 2 or rows.shape[1] != basis.n_elements:
@@ -481,19 +538,20 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         stop = min(start + chunk, n_users)
         part, out = rows[start:stop], weights[start:stop]
         c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
-        exact: dict[int, tuple[NDArray[np.complex128], NDArray[np.complex128] | None]] = {}
-        for u in np.flatnonzero(cancelled):
-            c_conj[:, u], a_perp, user_power_by_k[:, u] = _projection(basis, part[u])
-            exact[int(u)] = (c_conj[:, u].copy(), a_perp)
-        k_part = decreasing_search_batch(basis, c_conj, user_power_by_k, t_linear)
+        k_part = np.zeros(stop - start, dtype=np.intp)
+        plain = np.flatnonzero(~cancelled)
+        if plain.size:
+            k_part[plain] = decreasing_search_batch(
+                basis, c_conj[:, plain], user_power_by_k[:, plain], t_linear
+            )
         # w = (a - B c_kept) / ||.||, written straight into the output rows.
         kept = np.arange(basis.rank)[None, :] < k_part[:, None]
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
         out += part
         norms = np.sqrt(row_norms_squared(out))
         out /= np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
-        for u, (c_u, a_perp) in exact.items():
-            out[u] = _weights(basis, part[u], c_u, a_perp, int(k_part[u]))
+        for u in np.flatnonzero(cancelled):
+            out[u], k_part[u], _ = _solve_one(basis, part[u], t_linear)
         k[start:stop] = k_part
     return BatchSolution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 

@@ -1,0 +1,173 @@
+"""Compiled inner loops of DoSP's search and of the exposure certificate (numba).
+
+Both walk the basis' blocks of samples (``LerBasis.S_blocks``, ``(G, r, W)``)
+in *fine blocks* of :data:`nearfield.basis.FINE_BLOCK` columns, with the
+per-fine-block row maxima ``LerBasis.fine_row_max`` (``(r, G P)``, ``P`` fine
+blocks per block, fine block ``b`` being columns ``(b % P) f .. (b % P + 1) f``
+of block ``b // P``). Written as plain loops rather than numpy calls: the
+search makes a few hundred small decisions per user (about 110 numpy calls
+cost 0.3 ms on the 32 x 32 array's basis), and fine blocks (a tighter bound,
+less of ``S`` read) only pay off without a call's overhead per block.
+
+Measured on the 32 x 32 array's basis (r = 369, Q = 35,301, 69 blocks), one
+thread, for 400 users around the box: the search 0.12 ms against 0.51 ms for
+the numpy version, the certificate's branch and bound 0.14 ms against 0.33 ms.
+
+The kernels release the GIL (``nogil``) and are compiled on first use and
+cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache);
+:func:`warm_up` compiles them for a basis' array types ahead of a request.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+from numpy.typing import NDArray
+
+#: Bounds are inflated by this much so that their own rounding never makes them unsafe.
+BOUND_SLACK = 1.0 + 1e-12
+
+
+@njit(cache=True, nogil=True)
+def _fine_block(b: int, per: int, fine: int, width: int) -> tuple[int, int, int]:
+    """Return ``(block, first column, end column)`` of fine block ``b``."""
+    start = (b % per) * fine
+    return b // per, start, min(start + fine, width)
+
+
+@njit(cache=True, nogil=True)
+def _accumulate(
+    amp: NDArray[np.complex128],
+    coefficients: NDArray[np.complex128],
+    block: NDArray[np.complex128],
+    lo: int,
+    hi: int,
+    start: int,
+    stop: int,
+) -> float:
+    """Add ``sum_{lo <= j < hi} coefficients[j] block[j, start:stop]`` to ``amp``.
+
+    Returns ``max |amp|`` after the addition.
+    """
+    for j in range(lo, hi):
+        coefficient = coefficients[j]
+        row = block[j, start:stop]
+        for q in range(stop - start):
+            amp[q] += coefficient * row[q]
+    peak = 0.0
+    for q in range(stop - start):
+        peak = max(peak, amp[q].real * amp[q].real + amp[q].imag * amp[q].imag)
+    return math.sqrt(peak)
+
+
+@njit(cache=True, nogil=True)
+def decreasing_search(
+    c_conj: NDArray[np.complex128],
+    limit: NDArray[np.float64],
+    limit_high: NDArray[np.float64],
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+) -> tuple[int, bool]:
+    """Return ``(k_opt, certain)`` of DoSP's decreasing search from ``k = r``.
+
+    Step ``k`` is feasible when ``max_q |amp_k[q]| <= limit[k]``, with
+    ``amp_k = sum_{j >= k} conj(c_j) S[j, :]``; ``k_opt`` is the last feasible
+    step going down (0 if all are). Per fine block ``b`` the bound
+    ``M_b + sum_{k <= j < k_b} |c_j| max_{q in b} |S[j, q]|`` (``M_b`` the exact
+    maximum where ``b`` was last evaluated, at ``k_b``) is kept up to date step
+    by step; a fine block is evaluated exactly (rows ``k..k_b``, added to its
+    amplitudes) only when its bound exceeds the limit, and a step is
+    infeasible only from an exact evaluation: ``k_opt`` is the step-by-step
+    search's.
+
+    ``limit_high >= limit`` is a second, optimistic limit (the same array when
+    ``limit`` is exact): ``certain`` is False when the exact maximum that
+    stopped the search lies between the two, i.e. when the limits' own
+    uncertainty could decide the step.
+    """
+    n_blocks, r, width = blocks.shape
+    n_fine = fine_row_max.shape[1]
+    if r == 0 or n_blocks == 0:
+        return 0, True
+    per = n_fine // n_blocks
+    fine = -(-width // per)
+    bound = np.zeros(n_fine)
+    evaluated_at = np.full(n_fine, r)
+    slot = np.full(n_fine, -1)
+    amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
+    used = 0
+    for k in range(r - 1, -1, -1):
+        weight = abs(c_conj[k])
+        row_max = fine_row_max[k]
+        for b in range(n_fine):
+            bound[b] += weight * row_max[b]
+        lim = limit[k]
+        for b in range(n_fine):
+            if bound[b] * BOUND_SLACK <= lim:
+                continue
+            g, start, stop = _fine_block(b, per, fine, width)
+            s = slot[b]
+            if s < 0:
+                s = used
+                used += 1
+                slot[b] = s
+                amplitudes[s, :] = 0.0
+            peak = _accumulate(amplitudes[s], c_conj, blocks[g], k, evaluated_at[b], start, stop)
+            evaluated_at[b] = k
+            if peak > lim:
+                return k + 1, peak > limit_high[k]
+            bound[b] = peak
+    return 0, True
+
+
+@njit(cache=True, nogil=True)
+def tail_max(
+    x_conj: NDArray[np.complex128],
+    h: int,
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+) -> float:
+    """Return ``max_q |x[h:]^H S[h:, q]|`` over every column of ``S`` (``x_conj = conj(x)``).
+
+    Branch and bound over fine blocks: each one's triangle-inequality bound
+    ``sum_{j >= h} |x_j| max_{q in b} |S[j, q]|`` is computed, and fine blocks
+    are evaluated exactly in decreasing order of it until no remaining bound
+    exceeds the maximum found. The maximum is exact (to rounding).
+    """
+    n_blocks, r, width = blocks.shape
+    n_fine = fine_row_max.shape[1]
+    if h >= r or n_blocks == 0:
+        return 0.0
+    per = n_fine // n_blocks
+    fine = -(-width // per)
+    upper = np.zeros(n_fine)
+    for j in range(h, r):
+        weight = abs(x_conj[j])
+        row_max = fine_row_max[j]
+        for b in range(n_fine):
+            upper[b] += weight * row_max[b]
+    order = np.argsort(-upper)
+    best = 0.0
+    amp = np.empty(fine, dtype=np.complex128)
+    for i in range(n_fine):
+        b = order[i]
+        if upper[b] * BOUND_SLACK <= best:
+            break
+        g, start, stop = _fine_block(b, per, fine, width)
+        amp[:] = 0.0
+        best = max(best, _accumulate(amp, x_conj, blocks[g], h, r, start, stop))
+    return best
+
+
+def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -> None:
+    """Compile (or load from the disk cache) both kernels for these arrays' types."""
+    r = blocks.shape[1]
+    c = np.zeros(r, dtype=np.complex128)
+    limit = np.ones(r + 1)
+    decreasing_search(c, limit, limit, blocks, fine_row_max)
+    tail_max(c, 0, blocks, fine_row_max)
+
+
+__all__ = ["BOUND_SLACK", "decreasing_search", "tail_max", "warm_up"]

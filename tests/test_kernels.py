@@ -1,0 +1,73 @@
+"""The compiled search and certificate kernels against direct evaluation on S itself."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nearfield.basis import FINE_BLOCK, build_basis
+from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.solvers import kernels
+from nearfield.solvers.base import certified_max_power
+from nearfield.steering import steering_matrix
+
+
+def basis_with_samples(step: float):
+    """A 48-element ULA's basis for a square LER sampled every ``step`` wavelengths."""
+    elements = ArrayGeometry.ula(48, 0.5, "y").positions_wl
+    points = Rectangle(30, 52, -8, 14).sample(step)
+    return elements, points, build_basis(elements, points)
+
+
+# Q = 2116, 529, 144 and 64: several blocks of 512 with a zero-padded last one, one
+# block cut into fine blocks of uneven widths, and blocks narrower than a fine block.
+STEPS = (0.47, 0.95, 2.0, 3.0)
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_row_maxima_are_those_of_the_columns_of_each_block(step):
+    _, points, basis = basis_with_samples(step)
+    S = basis.S
+    n_blocks, r, width = basis.S_blocks.shape
+    per = basis.fine_row_max.shape[1] // n_blocks
+    fine = -(-width // per)
+    assert fine <= FINE_BLOCK
+    for g in range(n_blocks):
+        columns = np.arange(g * width, min((g + 1) * width, points.shape[0]))
+        np.testing.assert_allclose(
+            basis.block_row_max[:, g], np.abs(S[:, columns]).max(axis=1), rtol=1e-15
+        )
+        for p in range(per):
+            start = g * width + p * fine
+            part = columns[(columns >= start) & (columns < start + fine)]
+            expected = np.abs(S[:, part]).max(axis=1) if part.size else np.zeros(r)
+            np.testing.assert_allclose(basis.fine_row_max[:, g * per + p], expected, rtol=1e-15)
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_tail_max_is_the_maximum_over_every_sample(step):
+    basis = basis_with_samples(step)[2]
+    rng = np.random.default_rng(int(step * 100))
+    S = basis.S
+    for h in (0, 1, basis.rank // 3, basis.rank - 1, basis.rank):
+        for _ in range(5):
+            x = rng.standard_normal(basis.rank) + 1j * rng.standard_normal(basis.rank)
+            got = kernels.tail_max(x, h, basis.S_blocks, basis.fine_row_max)
+            direct = float(np.abs(x[h:] @ S[h:]).max()) if h < basis.rank else 0.0
+            assert got == pytest.approx(direct, rel=1e-13, abs=1e-300)
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_certificate_bounds_the_power_on_every_sample(step):
+    elements, points, basis = basis_with_samples(step)
+    A = steering_matrix(elements, points)
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        w = rng.standard_normal(basis.n_elements) + 1j * rng.standard_normal(basis.n_elements)
+        w /= np.linalg.norm(w)
+        direct = float(np.max(np.abs(w.conj() @ A) ** 2))
+        bound = certified_max_power(basis, w)
+        assert direct <= bound
+        # h = 0: the bound is the exact maximum plus the residual's share only.
+        slack = (np.sqrt(direct) + basis.residual) ** 2
+        assert bound <= slack * (1 + 1e-9)
