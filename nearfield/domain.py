@@ -89,6 +89,15 @@ def row_norms_squared(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
     return np.einsum("ij,ij->i", flat, flat)
 
 
+def vector_norm(vector: NDArray[np.complex128]) -> float:
+    """Return ``||vector||`` of a 1-D array, from one BLAS dot.
+
+    ``numpy.linalg.norm`` of a complex vector costs 5-10 us more (copies of its
+    real and imaginary parts), which the real-time path pays several times.
+    """
+    return math.sqrt(np.vdot(vector, vector).real)
+
+
 def frozen(arr: NDArray[Any]) -> NDArray[Any]:
     """Return ``arr`` marked read-only (values that travel must not change under a reader)."""
     arr.setflags(write=False)

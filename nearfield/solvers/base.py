@@ -40,7 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.domain import BatchSolution, Precoder, Solution, row_norms_squared
+from nearfield.domain import BatchSolution, Precoder, Solution, row_norms_squared, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.units import linear_to_db
@@ -80,8 +80,8 @@ def certified_max_power(
     h = min(max(int(orthogonal_rows), 0), basis.rank)
     x_conj = np.dot(np.conj(w), basis.B)  # (B^H w)^*, without copying B
     tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
-    head = float(np.linalg.norm(x_conj[:h])) if h else 0.0
-    w_norm = float(np.linalg.norm(w))
+    head = vector_norm(x_conj[:h]) if h else 0.0
+    w_norm = vector_norm(w)
     bound = basis.band_amplitude(tail_max + head + w_norm * basis.residual, w_norm)
     return bound * bound
 
@@ -128,10 +128,13 @@ def _checked_weights(
     w = np.asarray(weights, dtype=np.complex128)
     warnings = list(notes)
     scale = 1.0
-    if w.shape != (basis.n_elements,) or not np.all(np.isfinite(w)):
+    right_shape = w.shape == (basis.n_elements,)
+    norm = vector_norm(w) if right_shape else math.nan
+    # A finite norm means finite entries; an infinite one may also come of huge finite ones.
+    if not right_shape or (not math.isfinite(norm) and not np.all(np.isfinite(w))):
         warnings.append(f"{method} produced invalid weights; returning zero weights (no power)")
         w = np.zeros(basis.n_elements, dtype=np.complex128)
-    norm = float(np.linalg.norm(w))
+        norm = 0.0
     if norm > 1.0:
         scale /= norm
         w = w / norm

@@ -55,6 +55,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.domain import vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.base import (
     BatchSolution,
@@ -128,7 +129,7 @@ def _weights(
         a_proj = a_us - np.dot(basis.B[:, :k], np.conj(c_conj[:k]))
     else:
         a_proj = a_perp + np.dot(basis.B[:, k:], np.conj(c_conj[k:]))
-    norm = float(np.linalg.norm(a_proj))
+    norm = vector_norm(a_proj)
     if norm == 0.0:
         return np.zeros_like(a_proj)
     a_proj /= norm

@@ -63,6 +63,22 @@ def _accumulate(
 
 
 @njit(cache=True, nogil=True)
+def _raise_bounds(
+    bound: NDArray[np.float64], weight: float, row_max: NDArray[np.float64], level: float
+) -> bool:
+    """Add ``weight * row_max`` to ``bound``; return whether some bound exceeds ``level``.
+
+    The answer is an integer OR over the blocks, which the compiler vectorises
+    (a floating-point maximum it would not, without reordering licence).
+    """
+    over = 0
+    for b in range(bound.size):
+        bound[b] += weight * row_max[b]
+        over |= bound[b] > level
+    return over != 0
+
+
+@njit(cache=True, nogil=True)
 def decreasing_search(
     c_conj: NDArray[np.complex128],
     limit: NDArray[np.float64],
@@ -99,11 +115,9 @@ def decreasing_search(
     amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
     used = 0
     for k in range(r - 1, -1, -1):
-        weight = abs(c_conj[k])
-        row_max = fine_row_max[k]
-        for b in range(n_fine):
-            bound[b] += weight * row_max[b]
         lim = limit[k]
+        if not _raise_bounds(bound, abs(c_conj[k]), fine_row_max[k], lim / BOUND_SLACK):
+            continue  # every fine block's bound proves step k feasible
         for b in range(n_fine):
             if bound[b] * BOUND_SLACK <= lim:
                 continue
@@ -148,13 +162,13 @@ def tail_max(
         row_max = fine_row_max[j]
         for b in range(n_fine):
             upper[b] += weight * row_max[b]
-    order = np.argsort(-upper)
     best = 0.0
     amp = np.empty(fine, dtype=np.complex128)
-    for i in range(n_fine):
-        b = order[i]
+    for _ in range(n_fine):
+        b = np.argmax(upper)  # a few are evaluated: selecting beats sorting them all
         if upper[b] * BOUND_SLACK <= best:
             break
+        upper[b] = -1.0
         g, start, stop = _fine_block(b, per, fine, width)
         amp[:] = 0.0
         best = max(best, _accumulate(amp, x_conj, blocks[g], h, r, start, stop))
