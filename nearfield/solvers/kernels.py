@@ -28,6 +28,8 @@ from numpy.typing import NDArray
 
 #: Bounds are inflated by this much so that their own rounding never makes them unsafe.
 BOUND_SLACK = 1.0 + 1e-12
+#: Rows of a fine block the certificate adds before it checks whether the block can be dropped.
+_CERTIFICATE_ROWS = 16
 
 
 @njit(cache=True, nogil=True)
@@ -147,8 +149,12 @@ def tail_max(
 
     Branch and bound over fine blocks: each one's triangle-inequality bound
     ``sum_{j >= h} |x_j| max_{q in b} |S[j, q]|`` is computed, and fine blocks
-    are evaluated exactly in decreasing order of it until no remaining bound
-    exceeds the maximum found. The maximum is exact (to rounding).
+    are evaluated in decreasing order of it until no remaining bound exceeds
+    the maximum found. A block is evaluated :data:`_CERTIFICATE_ROWS` rows at a
+    time and dropped as soon as the maximum of its partial sums plus the
+    triangle bound of its remaining rows cannot exceed that maximum: after the
+    first block, most are dropped after a few rows (the first rows weigh most,
+    ``S[j, :] = sigma_j v_j^H``). The maximum is exact (to rounding).
     """
     n_blocks, r, width = blocks.shape
     n_fine = fine_row_max.shape[1]
@@ -164,14 +170,26 @@ def tail_max(
             upper[b] += weight * row_max[b]
     best = 0.0
     amp = np.empty(fine, dtype=np.complex128)
+    rest = np.empty(r + 1)  # rest[j]: the triangle bound of rows j.. of the block evaluated
     for _ in range(n_fine):
         b = np.argmax(upper)  # a few are evaluated: selecting beats sorting them all
         if upper[b] * BOUND_SLACK <= best:
             break
         upper[b] = -1.0
         g, start, stop = _fine_block(b, per, fine, width)
+        rest[r] = 0.0
+        for j in range(r - 1, h - 1, -1):
+            rest[j] = rest[j + 1] + abs(x_conj[j]) * fine_row_max[j, b]
         amp[:] = 0.0
-        best = max(best, _accumulate(amp, x_conj, blocks[g], h, r, start, stop))
+        lo = h
+        while lo < r:
+            hi = min(lo + _CERTIFICATE_ROWS, r)
+            peak = _accumulate(amp, x_conj, blocks[g], lo, hi, start, stop)
+            lo = hi
+            if (peak + rest[hi]) * BOUND_SLACK <= best:
+                break  # this block cannot hold the maximum
+        else:
+            best = max(best, peak)
     return best
 
 
