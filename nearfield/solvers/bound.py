@@ -35,21 +35,21 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 
-#: Grid of ``rho_E sigma_1^2`` (log10) searched for the least bound, then refined once.
-_GRID_LOG10 = np.linspace(-4.0, 14.0, 37)
-_REFINE_POINTS = 13
+#: Grid of ``rho_E sigma_1^2`` searched for the least bound (1e-4 to 1e14), then refined once.
+_GRID = 10.0 ** np.linspace(-4.0, 14.0, 37)
+#: Geometric steps of the refinement between the best grid point's neighbours.
+_STEPS = np.linspace(0.0, 1.0, 13)
 
 
 def _amplitude_bounds(
     c_power: NDArray[np.float64],
     sigma2: NDArray[np.float64],
-    beta2: NDArray[np.float64],
+    beta2: float,
     energy: float,
     rho: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """Return ``U(rho_E)`` per user (rows of ``c_power``) and ``rho_E`` (columns of ``rho``)."""
-    weights = 1.0 / (1.0 + rho[:, :, None] * sigma2[None, None, :])  # (U, K, r)
-    inner = np.einsum("ukr,ur->uk", weights, c_power) + beta2[:, None]
+    """Return ``U(rho_E)`` for each ``rho_E`` of ``rho`` (1-D)."""
+    inner = np.dot(1.0 / (1.0 + rho[:, None] * sigma2[None, :]), c_power) + beta2
     return np.sqrt(inner * (1.0 + rho * energy))
 
 
@@ -74,60 +74,29 @@ def power_upper_bound(
     t_linear : float
         Threshold ``t``, linear, > 0.
     c_conj : ndarray, shape (r,), optional
-        ``conj(B^H a_us)`` if already computed (spares a product with ``B``).
+        ``conj(B^H a_us)`` if already computed (spares a product with ``B``;
+        only its magnitudes are used).
     """
-    rows = np.asarray(a_us, dtype=np.complex128).reshape(1, -1)
-    c = None if c_conj is None else np.asarray(c_conj).reshape(1, -1)
-    return float(power_upper_bounds(basis, rows, t_linear, c)[0])
-
-
-def power_upper_bounds(
-    basis: LerBasis,
-    a_rows: NDArray[np.complex128],
-    t_linear: float,
-    coefficients: NDArray[np.complex128] | None = None,
-) -> NDArray[np.float64]:
-    """Return :func:`power_upper_bound` of every user, one steering vector per row, linear.
-
-    Parameters
-    ----------
-    a_rows : ndarray, shape (U, N), complex128
-        The users' steering vectors, one per row.
-    coefficients : ndarray, shape (U, r), optional
-        ``B^H a_u`` of each user or its conjugate, if already computed (only
-        the magnitudes are used).
-
-    Other parameters as :func:`power_upper_bound`.
-    """
-    mrt = np.einsum("un,un->u", a_rows.conj(), a_rows).real
+    a_us = np.asarray(a_us, dtype=np.complex128)
+    mrt = float(np.vdot(a_us, a_us).real)
     r = basis.rank
-    out = mrt.copy()
-    usable = np.isfinite(mrt) & (mrt > 0.0)
-    if r == 0 or not np.any(usable):
-        return out
-    rows = a_rows[usable]
-    # (U, r): row u is (B^H a_u)^T
-    c = rows @ basis.B_conj if coefficients is None else coefficients[usable]
+    if r == 0 or not (math.isfinite(mrt) and mrt > 0.0):
+        return mrt
+    c = np.dot(np.conj(a_us), basis.B) if c_conj is None else np.asarray(c_conj)
     c_power = c.real**2 + c.imag**2
-    beta2 = np.maximum(mrt[usable] - c_power.sum(axis=1), 0.0)
+    beta2 = max(mrt - float(c_power.sum()), 0.0)
     sigma2 = basis.singular_values[:r] ** 2
     limit = math.sqrt(t_linear) + basis.residual
     energy = basis.n_samples * limit * limit
-    grid = np.concatenate([[0.0], 10.0**_GRID_LOG10 / float(sigma2[0])])
-    rho = np.broadcast_to(grid, (rows.shape[0], grid.size))
-    bounds = _amplitude_bounds(c_power, sigma2, beta2, energy, rho)
-    best = np.argmin(bounds, axis=1)
-    # Refine between the grid neighbours of each user's best point (geometric steps).
-    low = np.where(best > 1, grid[np.maximum(best - 1, 0)], 0.1 * grid[1])
-    high = grid[np.minimum(best + 1, grid.size - 1)]
-    steps = np.linspace(0.0, 1.0, _REFINE_POINTS)[None, :]
-    fine = low[:, None] * (high / low)[:, None] ** steps
-    refined = _amplitude_bounds(c_power, sigma2, beta2, energy, fine)
-    amplitude = np.minimum(
-        np.minimum(bounds.min(axis=1), refined.min(axis=1)), np.sqrt(mrt[usable])
-    )
-    out[usable] = amplitude * amplitude
-    return out
+    grid = np.concatenate([[0.0], _GRID / float(sigma2[0])])
+    bounds = _amplitude_bounds(c_power, sigma2, beta2, energy, grid)
+    best = int(np.argmin(bounds))
+    # Refine between the grid neighbours of the best point (geometric steps).
+    low = float(grid[best - 1]) if best > 1 else 0.1 * float(grid[1])
+    high = float(grid[min(best + 1, grid.size - 1)])
+    refined = _amplitude_bounds(c_power, sigma2, beta2, energy, low * (high / low) ** _STEPS)
+    amplitude = min(float(bounds.min()), float(refined.min()), math.sqrt(mrt))
+    return amplitude * amplitude
 
 
-__all__ = ["power_upper_bound", "power_upper_bounds"]
+__all__ = ["power_upper_bound"]
