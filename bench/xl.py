@@ -38,7 +38,7 @@ import orjson
 from threadpoolctl import threadpool_limits
 
 from bench._common import MeasuredRun, measured_run, time_each
-from nearfield.solvers import solve
+from nearfield.solvers import prepare, solve
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
 from service.launch import ServerProcess
@@ -115,6 +115,7 @@ def dosp_latency(config: Path, store: str) -> None:
     t = 10 ** (T_DB / 10)
     users = users_around(400)
     with threadpool_limits(1):
+        prepare(basis)  # as the service does when it loads a basis (compiled kernels and all)
         timing = time_each(lambda u: solve("dosp", basis, basis.steering_vector(u), t), users)
         powers = [solve("dosp", basis, basis.steering_vector(u), t).user_power for u in users[:200]]
     print(

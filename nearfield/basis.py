@@ -62,6 +62,7 @@ from functools import cache
 from typing import Literal
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
@@ -427,8 +428,9 @@ def _residual(
     """Return ``max_m ||A[:, m] - B S[:, m]||``, computed in chunks of columns."""
     worst = 0.0
     for start, stop in _chunks(A.shape[1], _RESIDUAL_CHUNK):
-        diff = A[:, start:stop] - B @ S[:, start:stop]
-        worst = max(worst, float(np.sqrt(np.max(np.sum(np.abs(diff) ** 2, axis=0)))))
+        diff = B @ S[:, start:stop]
+        diff -= A[:, start:stop]
+        worst = max(worst, float(np.max(_column_norms(diff))))
     return worst
 
 
@@ -564,12 +566,15 @@ class ColumnSource:
 
     def materialise(self) -> NDArray[np.complex128]:
         """Return the whole ``N x M`` matrix (the radio's own steering vectors, scaled)."""
-        A = np.empty((self.n_rows, self.n_columns), dtype=np.complex128)
-        q = self.n_samples
-        for i, ratio in enumerate(self.ratios):
-            A[:, i * q : (i + 1) * q] = self.radio.steering_matrix(
-                self.points_wl, frequency_ratio=float(ratio)
-            )
+        if self.ratios.size == 1:  # one frequency: the matrix itself, not a copy of it
+            A = self.radio.steering_matrix(self.points_wl, frequency_ratio=float(self.ratios[0]))
+        else:
+            A = np.empty((self.n_rows, self.n_columns), dtype=np.complex128)
+            q = self.n_samples
+            for i, ratio in enumerate(self.ratios):
+                A[:, i * q : (i + 1) * q] = self.radio.steering_matrix(
+                    self.points_wl, frequency_ratio=float(ratio)
+                )
         if self.scale != 1.0:
             A *= self.scale
         return A
@@ -710,43 +715,124 @@ def _orthonormal(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
         return np.linalg.qr(Y, mode="reduced")[0]
 
 
+#: Columns at least this many times their width are orthonormalised by :func:`_orthonormal_tall`.
+_TALL = 32
+#: ... whose R factor's diagonal spans at most this ratio (else the Householder QR itself).
+_TALL_CONDITION = 1e12
+
+
+def _orthonormal_tall(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """Return an orthonormal basis of the columns of a tall ``Y`` (``M x l``, ``M >> l``).
+
+    ``R`` from a tall-skinny QR on all cores (:func:`_tsqr_r`), ``Y R^-1``
+    (orthonormal to about ``u cond(Y)``, spanning what the Householder ``Q``
+    would, to the same backward error), then one CholeskyQR step, which brings
+    its orthogonality to rounding: 1.1 s instead of the 2.0 s of a one-thread
+    Householder QR forming ``Q`` for ``35,301 x 226``. Columns too close to
+    dependent (the diagonal of ``R`` over :data:`_TALL_CONDITION`, or a
+    Cholesky factorisation that fails) get the Householder QR.
+    """
+    R = _tsqr(lambda start, stop: Y[start:stop], Y.shape[0], Y.shape[1], 8 * _STREAM_BLOCK)
+    diagonal = np.abs(np.diag(R))
+    if diagonal.size and diagonal.min() * _TALL_CONDITION > diagonal.max():
+        Q = _right_divide(Y, R)
+        try:
+            L = np.linalg.cholesky(Q.conj().T @ Q)  # Q^H Q = L L^H
+        except np.linalg.LinAlgError:
+            pass
+        else:
+            return _right_divide(Q, L.conj().T)
+    return _orthonormal(Y)
+
+
+def _right_divide(Y: NDArray[np.complex128], R: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """Return ``Y R^-1`` for an upper triangular ``R`` (``R^T X^T = Y^T``, a BLAS-3 solve)."""
+    return scipy.linalg.solve_triangular(R, Y.T, trans="T", check_finite=False).T
+
+
+def _orthonormal_extension(
+    Q: NDArray[np.complex128], Y: NDArray[np.complex128]
+) -> NDArray[np.complex128]:
+    """Return orthonormal columns spanning what ``Y`` adds to the orthonormal columns ``Q``.
+
+    Block Gram-Schmidt, done twice (the second pass removes what rounding left
+    of ``span Q`` after the first), then a QR of the remainder (tall ones by
+    :func:`_orthonormal_tall`).
+    """
+    if Q.shape[1]:
+        for _ in range(2):
+            Y -= Q @ (Q.conj().T @ Y)
+    if Y.shape[0] >= _TALL * Y.shape[1]:
+        return _orthonormal_tall(Y)
+    return _orthonormal(Y)
+
+
 def _randomized_basis(
     A: NDArray[np.complex128], sigma_rel_threshold: float, rng: np.random.Generator
 ) -> tuple[NDArray[np.complex128], NDArray[np.complex128], NDArray[np.float64]]:
-    """Return ``(B, S, sigma)`` from a growing randomized range finder of ``A``."""
+    """Return ``(B, S, sigma)`` from a growing randomized range finder of ``A``.
+
+    The range finder with one step of subspace iteration (Halko et al., alg.
+    4.4): ``Q1 = orth(A Omega)``, ``Q2 = orth(A^H Q1)``, ``Q3 = orth(A Q2)``,
+    ``P = Q3^H A``, re-orthonormalised at each step so that small singular
+    values are not lost to rounding. When the sketch proves too small, it
+    grows by new random columns only: each of ``Q1``, ``Q2``, ``Q3`` is
+    extended by the orthonormal part of the new columns' products
+    (:func:`_orthonormal_extension`) and ``P`` by their rows, which spans
+    exactly the subspace a single sketch of all the columns would (the XL
+    box, rank 369, in 2 rounds instead of 3 whole ones). The SVD of ``P``
+    comes from :func:`_rotate_to_singular_rows`; ``Q3`` is rotated with it, so
+    that the next round appends to ``[Q3 U, U^H P]``, the same subspace.
+    """
     n, q = A.shape
-    size = min(n, q, _RANDOMIZED_START)
+    cap = min(n, q)
+    size = min(cap, _RANDOMIZED_START)
+    Q1 = np.empty((n, 0), dtype=np.complex128)
+    Q2 = np.empty((q, 0), dtype=np.complex128)
+    Q3 = np.empty((n, 0), dtype=np.complex128)
+    projected = np.empty((0, q), dtype=np.complex128)
     while True:
+        new = size - Q3.shape[1]
         # Complex Gaussian sketch: pairs of standard normals viewed as (re, im).
-        omega = rng.standard_normal((q, 2 * size)).view(np.complex128)
-        basis = _orthonormal(A @ omega)
-        # One step of subspace iteration, re-orthonormalised so that small
-        # singular values are not lost to rounding (Halko et al., alg. 4.4).
-        # A^H basis is formed as (basis^H A)^H: no conjugated copy of A.
-        basis = _orthonormal(A @ _orthonormal((basis.conj().T @ A).conj().T))
-        projected = basis.conj().T @ A
-        # SVD of the l x Q projection through the R factor of its transpose:
-        # the same singular values and left vectors, at a fraction of the cost.
-        with _one_blas_thread():
-            R = np.linalg.qr(projected.conj().T, mode="r")
-            U_small, sigma, _ = np.linalg.svd(R[:size].conj().T)
+        omega = rng.standard_normal((q, 2 * new)).view(np.complex128)
+        Q1_new = _orthonormal_extension(Q1, A @ omega)
+        # A^H Q1 is formed as (Q1^H A)^H: no conjugated copy of A.
+        Q2_new = _orthonormal_extension(Q2, (Q1_new.conj().T @ A).conj().T)
+        Q3_new = _orthonormal_extension(Q3, A @ Q2_new)
+        Q1 = np.concatenate([Q1, Q1_new], axis=1)
+        Q2 = np.concatenate([Q2, Q2_new], axis=1)
+        projected = np.concatenate([projected, Q3_new.conj().T @ A])
+        Q3 = np.concatenate([Q3, Q3_new], axis=1)
+        eigen = _gram_eigen(projected)
+        values = eigen[0]
+        if size < cap and values[-1] >= _GRAM_TRUSTED * values[0] > 0.0:
+            # Every singular value is well above the truncation (and accurate from the Gram
+            # matrix): the sketch must grow; no need to rotate to the singular rows yet.
+            size = _next_size(np.sqrt(values), sigma_rel_threshold, size, cap)
+            continue
+        U_small, sigma = _rotate_to_singular_rows(projected, eigen)
+        Q3 = Q3 @ U_small
         r = truncation_rank(sigma, sigma_rel_threshold)
-        if r + _OVERSAMPLING <= size or size >= min(n, q):
+        if r + _OVERSAMPLING <= size or size >= cap:
             break
-        size = _next_size(sigma, sigma_rel_threshold, size, min(n, q))
-    B = basis @ U_small[:, :r]
-    S = U_small[:, :r].conj().T @ projected
-    return B, S, sigma
+        size = _next_size(sigma, sigma_rel_threshold, size, cap)
+    return np.ascontiguousarray(Q3[:, :r]), np.ascontiguousarray(projected[:r]), sigma
 
 
 def _next_size(sigma: FloatArray, sigma_rel_threshold: float, size: int, cap: int) -> int:
-    """Return the next sketch size after one too small: twice, or less if the decay tells.
+    """Return the next sketch size after one too small: twice, or what the decay tells.
 
-    The sketch's singular values estimate the leading ones; where their log
-    decays steadily over the last quarter, the index where it would cross the
+    The sketch's singular values estimate the leading ones. When the truncation
+    falls inside the sketch (only the oversampling was short), it grows to the
+    rank plus twice the oversampling. Otherwise, where their log decays
+    steadily over the last quarter, the index where it would cross the
     truncation is extrapolated, and the sketch grows to it plus twice the
-    oversampling (at least 1.25x, at most 2x, at most ``cap``).
+    oversampling (at least 1.25x, at most 3x: the XL box's 192 values
+    extrapolate to 418 for a rank of 369), else twice; at most ``cap``.
     """
+    r = truncation_rank(sigma, sigma_rel_threshold)
+    if r < size:  # the truncation is inside the sketch already: grow to it plus the margin
+        return min(cap, max(size + 1, r + 2 * _OVERSAMPLING))
     grown = 2 * size
     tail = sigma[size - size // 4 :]
     if tail.size >= 8 and np.all(tail > 0) and sigma[0] > 0:
@@ -754,7 +840,7 @@ def _next_size(sigma: FloatArray, sigma_rel_threshold: float, size: int, cap: in
         if slope < 0:
             steps = math.log(sigma_rel_threshold * sigma[0] / tail[-1]) / slope
             guess = size + math.ceil(steps) + 2 * _OVERSAMPLING
-            grown = min(grown, max(guess, int(1.25 * size)))
+            grown = min(3 * size, max(guess, int(1.25 * size)))
     return min(cap, grown)
 
 
@@ -769,14 +855,26 @@ def _tsqr_r(projected: NDArray[np.complex128], chunk: int) -> NDArray[np.complex
     (all the caller uses: its singular values and right vectors) does not see.
     """
     width, m = projected.shape
-    spans = list(_chunks(m, chunk))
-    workers = max(min(default_threads(), len(spans)), 1)
+    return _tsqr(lambda start, stop: projected[:, start:stop].conj().T, m, width, chunk)
+
+
+def _tsqr(
+    piece: Callable[[int, int], NDArray[np.complex128]], m: int, width: int, chunk: int
+) -> NDArray[np.complex128]:
+    """Return the R factor of the ``m x width`` matrix whose rows ``start:stop`` are ``piece``'s.
+
+    See :func:`_tsqr_r`; at most ``chunk`` rows a piece, as many pieces per core.
+    """
+    # 35,301 rows in pieces of 32,768 left one core all the work: 1.45 s against 0.74 s.
+    threads = max(default_threads(), 1)
+    per_core = -(-m // threads)
+    spans = list(_chunks(m, -(-per_core // -(-per_core // chunk))))
+    workers = max(min(threads, len(spans)), 1)
 
     def reduce(part: Sequence[tuple[int, int]]) -> NDArray[np.complex128]:
         R = np.zeros((0, width), dtype=np.complex128)
         for start, stop in part:
-            R = np.linalg.qr(np.concatenate([R, projected[:, start:stop].conj().T]), mode="r")
-            R = R[:width]
+            R = np.linalg.qr(np.concatenate([R, piece(start, stop)]), mode="r")[:width]
         return R
 
     with _one_blas_thread():
@@ -798,8 +896,23 @@ def _tsqr_r(projected: NDArray[np.complex128], chunk: int) -> NDArray[np.complex
 _GRAM_TRUSTED = 1e-9
 
 
+def _gram_eigen(
+    projected: NDArray[np.complex128],
+) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
+    """Return the eigenvalues (descending) and eigenvectors of ``P P^H`` (``P``: ``width x M``)."""
+    width, m = projected.shape
+    gram = np.zeros((width, width), dtype=np.complex128)
+    for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
+        part = projected[:, start:stop]
+        gram += part @ part.conj().T
+    gram = (gram + gram.conj().T) / 2
+    values, vectors = np.linalg.eigh(gram)
+    return values[::-1], np.ascontiguousarray(vectors[:, ::-1])
+
+
 def _rotate_to_singular_rows(
     projected: NDArray[np.complex128],
+    eigen: tuple[NDArray[np.float64], NDArray[np.complex128]] | None = None,
 ) -> tuple[NDArray[np.complex128], NDArray[np.float64]]:
     """Return ``(U, sigma)`` of ``projected`` (``width x M``) and rotate it to ``U^H projected``.
 
@@ -812,17 +925,12 @@ def _rotate_to_singular_rows(
     others, whose Gram eigenvectors rounding mixes up, are the SVD of their rotated
     rows, from a tall-skinny QR of those few rows only. Whatever the accuracy of
     ``U``, the rotated rows are exact products, so the caller's residual (the norm of
-    the discarded rows) is exact too.
+    the discarded rows) is exact too. ``eigen`` is :func:`_gram_eigen` of
+    ``projected`` if the caller has it already.
     """
     width, m = projected.shape
     spans = list(_chunks(m, 8 * _STREAM_BLOCK))
-    gram = np.zeros((width, width), dtype=np.complex128)
-    for start, stop in spans:
-        part = projected[:, start:stop]
-        gram += part @ part.conj().T
-    gram = (gram + gram.conj().T) / 2
-    values, vectors = np.linalg.eigh(gram)
-    values, vectors = values[::-1], np.ascontiguousarray(vectors[:, ::-1])
+    values, vectors = _gram_eigen(projected) if eigen is None else eigen
     trusted = int(np.count_nonzero(values >= _GRAM_TRUSTED * max(values[0], 0.0)))
     rotation = vectors.conj().T
     for start, stop in spans:
