@@ -27,9 +27,10 @@ Builders:
   the ``l x M`` projection ``Q_l^H A``. It works on ``A`` itself, not on the
   Gram matrix ``A A^H``, so it resolves singular values down to the same
   floor as the full SVD (about ``1e-13 sigma_1`` here) and keeps the same
-  truncation ``sigma_th``. The sketch grows until at least ``oversampling`` of
-  its values fall below ``sigma_th``; at ``l = N`` it is exact. On the
-  paper's LER it keeps rank 152, like the full SVD.
+  truncation ``sigma_th``. The sketch grows (by new vectors only: the
+  factors computed so far are extended, not redone) until at least
+  ``oversampling`` of its values fall below ``sigma_th``; at ``l = N`` it is
+  exact. On the paper's LER it keeps rank 152, like the full SVD.
 
 Memory. When ``A`` fits in ``memory_limit_bytes`` (complex128, default 1 GiB)
 it is built once and decomposed as above. Otherwise (3-D volumes, bands) it
@@ -44,7 +45,8 @@ docs/performance.md gives the sizes: ``16 N M`` bytes for ``A``, ``16 r M``
 for ``S``, ``16 l M`` for the projection.
 
 Both run their LAPACK factorisations (QR, SVD) with one BLAS thread and their
-matrix products with all of them: OpenBLAS's threaded factorisations
+matrix products with all of them (tall-skinny QRs share their pieces between
+the cores, each factored on one thread): OpenBLAS's threaded factorisations
 synchronise their threads at every panel, and when the cores are shared with
 other processes (the 2-core machines this runs on) each synchronisation can
 wait for a time slice: measured 5-50x slower than one thread, while the

@@ -197,7 +197,12 @@ def test_a_format_1_record_written_before_3d_is_read_at_z_zero_with_its_fingerpr
     assert not basis.elements_wl[:, 2].any()
     np.testing.assert_array_equal(basis.points_wl, points)
     assert info.fingerprint == basis.fingerprint == basis_fingerprint(elements, points)
+    # Today's builder gives the same basis on 2-D, to rounding and a unitary turn of its
+    # vectors (the SVD of the sketch is taken another way since): the record stays valid.
     today = build_basis(elements, points)
-    np.testing.assert_array_equal(basis.S, today.S)  # the builder is unchanged on 2-D
-    np.testing.assert_array_equal(basis.B, today.B)
+    assert basis.rank == today.rank
+    r = basis.rank
+    np.testing.assert_allclose(basis.singular_values[:r], today.singular_values[:r], rtol=1e-12)
+    np.testing.assert_allclose(basis.B @ basis.B.conj().T, today.B @ today.B.conj().T, atol=1e-13)
+    np.testing.assert_allclose(basis.B @ basis.S, today.B @ today.S, atol=1e-12)
     assert basis.radio.is_paper_model

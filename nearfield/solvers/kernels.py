@@ -10,8 +10,9 @@ cost 0.3 ms on the 32 x 32 array's basis), and fine blocks (a tighter bound,
 less of ``S`` read) only pay off without a call's overhead per block.
 
 Measured on the 32 x 32 array's basis (r = 369, Q = 35,301, 69 blocks), one
-thread, for 400 users around the box: the search 0.12 ms against 0.51 ms for
-the numpy version, the certificate's branch and bound 0.14 ms against 0.33 ms.
+thread, for 400 users around the box: the search 0.09 ms against 0.51 ms for
+the numpy version over blocks of 512, the certificate's branch and bound
+0.07 ms against 0.33 ms.
 
 The kernels release the GIL (``nogil``) and are compiled on first use and
 cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache);
