@@ -646,15 +646,31 @@ def build_basis(
         raise ValueError("the LER has no sample points")
     notify = progress or (lambda _stage: None)
     notify("steering")
-    stats = sample_statistics(radio, points, need_spread=radio.band is not None)
-    power_scale = 1.0
-    if radio.propagation.absolute and stats.max_column_power > 0:
-        power_scale = stats.max_column_power
     ratios = np.ones(1) if radio.band is None else radio.band.node_ratios()
-    source = ColumnSource(radio, points, ratios, power_scale)
-    whole = 16 * source.n_rows * source.n_columns <= memory_limit_bytes
-    if method == "svd" or (whole and radio.band is None):
-        A = source.materialise()
+    whole = 16 * radio.n_elements * points.shape[0] * ratios.size <= memory_limit_bytes
+    power_scale, spread = 1.0, 0.0
+    held_whole = radio.band is None and (method == "svd" or whole)
+    if held_whole:
+        # One frequency, held whole: the largest column power is read off A itself (a pass
+        # over the samples of its own cost 0.28 s of a 2 s build with spherical spreading).
+        A = ColumnSource(radio, points, ratios, 1.0).materialise()
+        if radio.propagation.absolute:
+            peak = max(
+                (float(np.max(_column_norms(A[:, a:b]))) for a, b in _chunks(A.shape[1], 4096)),
+                default=0.0,
+            )
+            if peak > 0:
+                power_scale = peak * peak
+                A *= 1.0 / peak
+    else:
+        stats = sample_statistics(radio, points, need_spread=radio.band is not None)
+        if radio.propagation.absolute and stats.max_column_power > 0:
+            power_scale = stats.max_column_power
+        spread = stats.spread_wl
+        source = ColumnSource(radio, points, ratios, power_scale)
+    if held_whole or method == "svd":
+        if not held_whole:
+            A = source.materialise()
         notify("decompose")
         if method == "svd":
             with _one_blas_thread():
@@ -697,7 +713,7 @@ def build_basis(
         fingerprint=basis_fingerprint(radio, points, sigma_rel_threshold),
         method=method,
         power_scale=power_scale,
-        spread_wl=stats.spread_wl,
+        spread_wl=spread,
     )
 
 
