@@ -65,6 +65,7 @@ from typing import Literal
 
 import numpy as np
 import scipy.linalg
+import scipy.linalg.blas
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import ThreadpoolController
 
@@ -919,11 +920,18 @@ def _gram_eigen(
 ) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
     """Return the eigenvalues (descending) and eigenvectors of ``P P^H`` (``P``: ``width x M``)."""
     width, m = projected.shape
-    gram = np.zeros((width, width), dtype=np.complex128)
-    for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
-        part = projected[:, start:stop]
-        gram += part @ part.conj().T
-    gram = (gram + gram.conj().T) / 2
+    if projected.flags.c_contiguous:
+        # P P^H = conj(a^H a) for a = P^T, an F-ordered view: one Hermitian rank-k update
+        # (half a product's work), without the conjugated copy of P a product needs.
+        upper = scipy.linalg.blas.zherk(1.0, projected.T, trans=2)
+        gram = np.triu(upper) + np.triu(upper, 1).conj().T
+        gram = gram.conj()
+    else:
+        gram = np.zeros((width, width), dtype=np.complex128)
+        for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
+            part = projected[:, start:stop]
+            gram += part @ part.conj().T
+        gram = (gram + gram.conj().T) / 2
     values, vectors = np.linalg.eigh(gram)
     return values[::-1], np.ascontiguousarray(vectors[:, ::-1])
 
