@@ -64,9 +64,8 @@ from functools import cache
 from typing import Literal
 
 import numpy as np
-import scipy.linalg
-import scipy.linalg.blas
 from numpy.typing import ArrayLike, NDArray
+from scipy.linalg import blas
 from threadpoolctl import ThreadpoolController
 
 from nearfield.domain import (
@@ -741,32 +740,33 @@ _TALL_CONDITION = 1e12
 
 
 def _orthonormal_tall(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
-    """Return an orthonormal basis of the columns of a tall ``Y`` (``M x l``, ``M >> l``).
+    """Return an F-ordered orthonormal basis of the columns of ``Y`` (F-ordered, ``M x l``).
 
-    ``R`` from a tall-skinny QR on all cores (:func:`_tsqr_r`), ``Y R^-1``
-    (orthonormal to about ``u cond(Y)``, spanning what the Householder ``Q``
-    would, to the same backward error), then one CholeskyQR step, which brings
-    its orthogonality to rounding: 1.1 s instead of the 2.0 s of a one-thread
-    Householder QR forming ``Q`` for ``35,301 x 226``. Columns too close to
-    dependent (the diagonal of ``R`` over :data:`_TALL_CONDITION`, or a
-    Cholesky factorisation that fails) get the Householder QR.
+    For a tall ``Y`` (``M >= 32 l``): ``R`` from a tall-skinny QR on all cores
+    (:func:`_tsqr`), ``Y R^-1`` (orthonormal to about ``u cond(Y)``, spanning
+    what the Householder ``Q`` would, to the same backward error), then one
+    CholeskyQR step, which brings its orthogonality to rounding; the
+    triangular solves and the Gram matrix are BLAS-3 calls on the F-ordered
+    arrays (no copies): about 1 s instead of the 2.0 s of a one-thread
+    Householder QR forming ``Q`` for ``35,301 x 226``. Other shapes, and
+    columns too close to dependent (the diagonal of ``R`` over
+    :data:`_TALL_CONDITION`, or a Cholesky factorisation that fails), get the
+    Householder QR.
     """
-    R = _tsqr(lambda start, stop: Y[start:stop], Y.shape[0], Y.shape[1], 8 * _STREAM_BLOCK)
-    diagonal = np.abs(np.diag(R))
-    if diagonal.size and diagonal.min() * _TALL_CONDITION > diagonal.max():
-        Q = _right_divide(Y, R)
-        try:
-            L = np.linalg.cholesky(Q.conj().T @ Q)  # Q^H Q = L L^H
-        except np.linalg.LinAlgError:
-            pass
-        else:
-            return _right_divide(Q, L.conj().T)
-    return _orthonormal(Y)
-
-
-def _right_divide(Y: NDArray[np.complex128], R: NDArray[np.complex128]) -> NDArray[np.complex128]:
-    """Return ``Y R^-1`` for an upper triangular ``R`` (``R^T X^T = Y^T``, a BLAS-3 solve)."""
-    return scipy.linalg.solve_triangular(R, Y.T, trans="T", check_finite=False).T
+    m, width = Y.shape
+    if m >= _TALL * width and width:
+        R = _tsqr(lambda start, stop: Y[start:stop], m, width, 8 * _STREAM_BLOCK)
+        diagonal = np.abs(np.diag(R))
+        if diagonal.min() * _TALL_CONDITION > diagonal.max():
+            Q = blas.ztrsm(1.0, R, Y, side=1)  # X R = Y
+            upper = blas.zherk(1.0, Q, trans=2)  # the upper triangle of Q^H Q
+            try:
+                L = np.linalg.cholesky(np.triu(upper) + np.triu(upper, 1).conj().T)
+            except np.linalg.LinAlgError:
+                pass
+            else:
+                return blas.ztrsm(1.0, L.conj().T, Q, side=1, overwrite_b=1)  # Q L^-H
+    return np.asfortranarray(_orthonormal(Y))
 
 
 def _orthonormal_extension(
@@ -775,15 +775,28 @@ def _orthonormal_extension(
     """Return orthonormal columns spanning what ``Y`` adds to the orthonormal columns ``Q``.
 
     Block Gram-Schmidt, done twice (the second pass removes what rounding left
-    of ``span Q`` after the first), then a QR of the remainder (tall ones by
-    :func:`_orthonormal_tall`).
+    of ``span Q`` after the first), then a Householder QR of the remainder.
     """
     if Q.shape[1]:
         for _ in range(2):
             Y -= Q @ (Q.conj().T @ Y)
-    if Y.shape[0] >= _TALL * Y.shape[1]:
-        return _orthonormal_tall(Y)
     return _orthonormal(Y)
+
+
+def _tall_extension(
+    blocks: Sequence[NDArray[np.complex128]], Y: NDArray[np.complex128]
+) -> NDArray[np.complex128]:
+    """:func:`_orthonormal_extension` for F-ordered tall columns, against F-ordered blocks.
+
+    The projections are BLAS calls on the F-ordered arrays (``Q^H Y`` as a
+    conjugate-transposed operand, ``Y -= Q H`` in place): numpy's products would
+    copy ``Q`` conjugated at every pass.
+    """
+    for _ in range(2):
+        for Q in blocks:
+            H = blas.zgemm(1.0, Q, Y, trans_a=2)
+            Y = blas.zgemm(-1.0, Q, H, beta=1.0, c=Y, overwrite_c=1)
+    return _orthonormal_tall(Y)
 
 
 def _randomized_basis(
@@ -802,25 +815,34 @@ def _randomized_basis(
     box, rank 369, in 2 rounds instead of 3 whole ones). The SVD of ``P``
     comes from :func:`_rotate_to_singular_rows`; ``Q3`` is rotated with it, so
     that the next round appends to ``[Q3 U, U^H P]``, the same subspace.
+
+    The tall factor (``M x l``) is kept conjugated, F-ordered, in one block a
+    round: ``conj(A^H Q1) = A^T conj(Q1)`` and ``A Q2 = (conj(Q2)^H A^T)^T``
+    are then BLAS products on ``A``'s transposed view, and nothing of size
+    ``M x l`` is ever conjugated or copied (``conj`` commutes with the
+    orthonormalisation).
     """
+    A = np.ascontiguousarray(A)
     n, q = A.shape
     cap = min(n, q)
     size = min(cap, _RANDOMIZED_START)
     Q1 = np.empty((n, 0), dtype=np.complex128)
-    Q2 = np.empty((q, 0), dtype=np.complex128)
+    Q2_conj: list[NDArray[np.complex128]] = []
     Q3 = np.empty((n, 0), dtype=np.complex128)
     projected = np.empty((0, q), dtype=np.complex128)
     while True:
-        new = size - Q3.shape[1]
+        old = Q3.shape[1]
         # Complex Gaussian sketch: pairs of standard normals viewed as (re, im).
-        omega = rng.standard_normal((q, 2 * new)).view(np.complex128)
+        omega = rng.standard_normal((q, 2 * (size - old))).view(np.complex128)
         Q1_new = _orthonormal_extension(Q1, A @ omega)
-        # A^H Q1 is formed as (Q1^H A)^H: no conjugated copy of A.
-        Q2_new = _orthonormal_extension(Q2, (Q1_new.conj().T @ A).conj().T)
-        Q3_new = _orthonormal_extension(Q3, A @ Q2_new)
+        Q2_new = _tall_extension(Q2_conj, blas.zgemm(1.0, A.T, np.conj(Q1_new)))
+        Q3_new = _orthonormal_extension(Q3, blas.zgemm(1.0, Q2_new, A.T, trans_a=2).T)
         Q1 = np.concatenate([Q1, Q1_new], axis=1)
-        Q2 = np.concatenate([Q2, Q2_new], axis=1)
-        projected = np.concatenate([projected, Q3_new.conj().T @ A])
+        Q2_conj.append(Q2_new)
+        grown = np.empty((size, q), dtype=np.complex128)
+        grown[:old] = projected
+        np.matmul(Q3_new.conj().T, A, out=grown[old:])
+        projected = grown
         Q3 = np.concatenate([Q3, Q3_new], axis=1)
         eigen = _gram_eigen(projected)
         values = eigen[0]
@@ -923,7 +945,7 @@ def _gram_eigen(
     if projected.flags.c_contiguous:
         # P P^H = conj(a^H a) for a = P^T, an F-ordered view: one Hermitian rank-k update
         # (half a product's work), without the conjugated copy of P a product needs.
-        upper = scipy.linalg.blas.zherk(1.0, projected.T, trans=2)
+        upper = blas.zherk(1.0, projected.T, trans=2)
         gram = np.triu(upper) + np.triu(upper, 1).conj().T
         gram = gram.conj()
     else:
