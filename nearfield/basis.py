@@ -747,7 +747,7 @@ def _orthonormal_tall(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
     what the Householder ``Q`` would, to the same backward error), then one
     CholeskyQR step, which brings its orthogonality to rounding; the
     triangular solves and the Gram matrix are BLAS-3 calls on the F-ordered
-    arrays (no copies): about 1 s instead of the 2.0 s of a one-thread
+    arrays (no copies): 1.2-1.6 s against 1.8-2.0 s for a one-thread
     Householder QR forming ``Q`` for ``35,301 x 226``. Other shapes, and
     columns too close to dependent (the diagonal of ``R`` over
     :data:`_TALL_CONDITION`, or a Cholesky factorisation that fails), get the
