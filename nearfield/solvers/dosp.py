@@ -39,9 +39,8 @@ as one, against 1.6x with ``np.dot``.
 :func:`projection_uncertainty`; about 1e-11 seen).
 Below it (users inside the LER or in its "shadow", where ``P_us`` can be
 1e-12) the search runs with that uncertainty on ``p_perp`` and the exact
-``||a_us - B c||^2`` is computed only when it could change ``k``, or when
-``w`` must be built from ``a_us - B c`` because ``P_us(k)`` is below the
-floor too (:func:`_solve_one`). Nothing assumes ``||a_us|| = 1`` (element
+``||a_us - B c||^2`` is computed only when it could change ``k``
+(:func:`_solve_one`). Nothing assumes ``||a_us|| = 1`` (element
 patterns and spherical spreading give other norms): ``P_us(k) = ||a_proj||^2``
 because ``a_proj`` is orthogonal to ``B_k c_k``.
 """
@@ -175,6 +174,8 @@ def _search(
     low = np.maximum(user_power_by_k - uncertainty, 0.0) if uncertainty else user_power_by_k
     limit = np.sqrt(t_linear * low)
     high = np.sqrt(t_linear * (user_power_by_k + uncertainty)) if uncertainty else limit
+    # (p_perp as computed can be slightly negative inside the LER: P + uncertainty is not,
+    # since the uncertainty bounds that rounding.)
     k, certain = kernels.decreasing_search(
         np.ascontiguousarray(c_conj), limit, high, basis.S_blocks, basis.fine_row_max
     )
