@@ -173,9 +173,10 @@ def _search(
     """
     low = np.maximum(user_power_by_k - uncertainty, 0.0) if uncertainty else user_power_by_k
     limit = np.sqrt(t_linear * low)
-    high = np.sqrt(t_linear * (user_power_by_k + uncertainty)) if uncertainty else limit
-    # (p_perp as computed can be slightly negative inside the LER: P + uncertainty is not,
-    # since the uncertainty bounds that rounding.)
+    # (p_perp as computed can be slightly negative inside the LER: both limits stay real.)
+    high = (
+        np.sqrt(t_linear * np.maximum(user_power_by_k + uncertainty, 0.0)) if uncertainty else limit
+    )
     k, certain = kernels.decreasing_search(
         np.ascontiguousarray(c_conj), limit, high, basis.S_blocks, basis.fine_row_max
     )
