@@ -174,7 +174,6 @@ def test_dosp_equals_brute_force_for_users_inside_and_behind_the_ler(seed):
     elements, points, users = shadow_case(seed)
     basis = build_basis(elements, points)
     A = steering_matrix(elements, points)
-    undecided = 0
     for t in (1e-3, 1e-6):
         for user in users:
             a_us = steering_vector(elements, user)
@@ -185,12 +184,32 @@ def test_dosp_equals_brute_force_for_users_inside_and_behind_the_ler(seed):
             assert p.k == k_dec
             # ||a_proj|| can be 1e-6 here: w is accurate to u ||a|| / ||a_proj||.
             np.testing.assert_allclose(p.weights, weights[k_dec], rtol=0, atol=1e-7)
+
+
+def test_a_shadowed_users_k_is_the_exact_powers_own_whether_or_not_a_perp_is_computed():
+    # At -120 dB, for users inside the LER (p_perp down to 1e-30), the rounding of p_perp
+    # decides some searches: those compute a - B c. (A brute force over A itself cannot
+    # referee here: its w_k are rounding noise and the basis' 1e-10 tail weighs more.)
+    t, certain, undecided = 1e-12, 0, 0
+    for seed in range(6):
+        elements, points, users = shadow_case(seed)
+        basis = build_basis(elements, points)
+        for user in users:
+            a_us = steering_vector(elements, user)
             c_conj, tail, norm2, p_perp = dosp_module._coefficients(basis, a_us)
-            if p_perp < dosp_module._CANCELLATION_FLOOR * norm2:
-                powers = dosp_module._powers_by_k(tail, p_perp)
-                uncertainty = dosp_module.projection_uncertainty(basis, norm2)
-                undecided += not dosp_module._search(basis, c_conj, powers, t, uncertainty)[1]
-    assert undecided > 0  # the exact a_perp path was taken too, and gave the same k
+            if p_perp >= dosp_module._CANCELLATION_FLOOR * norm2:
+                continue
+            a_perp = a_us - basis.B @ (basis.B.conj().T @ a_us)
+            exact = dosp_module._powers_by_k(tail, float(np.vdot(a_perp, a_perp).real))
+            k_exact = dosp_module.decreasing_search(basis, c_conj, exact, t)
+            assert solve("dosp", basis, a_us, t).k == k_exact
+            uncertainty = dosp_module.projection_uncertainty(basis, norm2)
+            powers = dosp_module._powers_by_k(tail, p_perp)
+            decided = dosp_module._search(basis, c_conj, powers, t, uncertainty)[1]
+            certain += decided
+            undecided += not decided
+    assert certain > 0  # both paths were taken
+    assert undecided > 0
 
 
 def test_projection_uncertainty_bounds_the_rounding_of_p_perp():
@@ -221,7 +240,8 @@ def test_search_with_uncertain_powers_decides_against_the_pessimistic_limits(see
         t = 10 ** rng.uniform(-8, -2)
         uncertainty = float(rng.uniform(0.0, 2.0) * powers[basis.rank // 2])
         k, certain = dosp_module._search(basis, c_conj, powers, t, uncertainty)
-        low = np.sqrt(t * np.maximum(powers - uncertainty, 0.0))
+        # Only p_perp (powers[-1]) is uncertain, and it is a norm: never below 0.
+        low = np.sqrt(t * (powers - min(uncertainty, powers[-1])))
         high = np.sqrt(t * (powers + uncertainty))
         expected = basis.rank
         while expected > 0 and amplitude[expected - 1] <= low[expected - 1]:

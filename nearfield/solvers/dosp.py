@@ -164,19 +164,24 @@ def _search(
     t_linear: float,
     uncertainty: float = 0.0,
 ) -> tuple[int, bool]:
-    """Return ``(k_opt, certain)``: the search with ``P_us(k)`` known to ``+- uncertainty``.
+    """Return ``(k_opt, certain)``: the search with ``p_perp`` known to ``+- uncertainty``.
 
-    Feasibility is decided against the pessimistic ``P_us(k) - uncertainty``, so
-    every step above ``k_opt`` is feasible for the exact powers too; ``certain``
+    Feasibility is decided against the pessimistic ``P_us(k) - min(uncertainty,
+    p_perp)`` (the exact ``p_perp`` is a norm, at least 0), so every step above
+    ``k_opt`` is feasible for the exact powers too; ``certain``
     says the step that stopped the search is infeasible for the optimistic
     ``P_us(k) + uncertainty`` as well, i.e. ``k_opt`` is the exact powers' own.
     """
-    low = np.maximum(user_power_by_k - uncertainty, 0.0) if uncertainty else user_power_by_k
-    limit = np.sqrt(t_linear * low)
-    # (p_perp as computed can be slightly negative inside the LER: both limits stay real.)
-    high = (
-        np.sqrt(t_linear * np.maximum(user_power_by_k + uncertainty, 0.0)) if uncertainty else limit
-    )
+    if uncertainty:
+        # P_us(k) = p_perp + tail[k], and the exact p_perp is a norm: at least 0 and at least
+        # the computed one less the uncertainty. Only the p_perp part is lowered, so that the
+        # steps near r, where tail[k] is tiny too, are not all refused for a tiny p_perp.
+        p_perp = float(user_power_by_k[-1])
+        low = user_power_by_k - min(uncertainty, p_perp)
+        limit = np.sqrt(t_linear * low)
+        high = np.sqrt(t_linear * np.maximum(user_power_by_k + uncertainty, 0.0))
+    else:
+        limit = high = np.sqrt(t_linear * user_power_by_k)
     k, certain = kernels.decreasing_search(
         np.ascontiguousarray(c_conj), limit, high, basis.S_blocks, basis.fine_row_max
     )
@@ -241,8 +246,10 @@ def _solve_one(
     with ``p_perp`` known to :func:`projection_uncertainty`, and the exact
     ``a_perp = a_us - B c`` (one more product with ``B``) is computed only
     when that uncertainty could decide ``k``: the search is then run again
-    with the exact powers (on the 32 x 32 array's box: for 179 of 400 users
-    around it, 136 of whom DoSP cannot serve above ``t``). ``w`` is ``a_perp +
+    with the exact powers (on the 32 x 32 array's box: for 42 of 400 users
+    around it, all of whom DoSP cannot serve above ``t``; lowering the whole
+    ``P_us(k)`` by the uncertainty instead of its ``p_perp`` part sent 179
+    there). ``w`` is ``a_perp +
     B[:, k:] c[k:]`` when ``a_perp`` is known, ``a_us - B[:, :k] c[:k]``
     otherwise: both have rounding errors of the order of ``u ||a_us||``,
     whatever ``||a_proj||`` (the certificate bounds their leak into the LER
