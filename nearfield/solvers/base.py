@@ -43,12 +43,11 @@ from nearfield.basis import LerBasis
 from nearfield.domain import BatchSolution, Precoder, Solution, row_norms_squared, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
+from nearfield.solvers.kernels import BOUND_SLACK
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding.
 _SCALE_MARGIN = 1.0 - 1e-9
-#: Block bounds are inflated by this much so that their rounding never prunes a maximum.
-_BOUND_SLACK = 1.0 + 1e-12
 
 
 def max_abs(values: NDArray[np.complex128]) -> float:
@@ -313,7 +312,7 @@ def certified_max_power_many(
     n_users = weights.shape[0]
     tail_max = np.zeros(n_users)
     if r:
-        upper = (np.abs(tail) @ basis.block_row_max) * _BOUND_SLACK  # (U, G)
+        upper = (np.abs(tail) @ basis.block_row_max) * BOUND_SLACK  # (U, G)
         order = np.argsort(-upper, axis=1)
         active = np.arange(n_users)
         for position in range(upper.shape[1]):

@@ -62,11 +62,10 @@ from nearfield.solvers.base import (
     row_norms_squared,
     sorted_groups,
 )
+from nearfield.solvers.kernels import BOUND_SLACK
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
-#: Bounds are inflated by this much so that their own rounding never makes them unsafe.
-_BOUND_SLACK = 1.0 + 1e-12
 
 
 def _coefficients(
@@ -356,7 +355,7 @@ class _TailBounds:
 
     def __init__(self, basis: LerBasis, c_abs: NDArray[np.float64]) -> None:
         r, n_users = c_abs.shape
-        self._row_max = basis.block_row_max * _BOUND_SLACK  # (r, G)
+        self._row_max = basis.block_row_max * BOUND_SLACK  # (r, G)
         self._c_abs = c_abs  # (r, U)
         self.array = np.empty((r + 1, n_users, self._row_max.shape[1]))
         self.array[r] = 0.0

@@ -67,8 +67,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.solvers.kernels import BOUND_SLACK
 from nearfield.solvers.multiuser_base import (
-    BOUND_SLACK,
     MultiPrecoder,
     MultiSolution,
     MultiSolverFunction,

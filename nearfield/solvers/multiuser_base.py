@@ -36,13 +36,12 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.solvers.base import max_abs, row_norms_squared
+from nearfield.solvers.kernels import BOUND_SLACK
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding
 #: (as the single-user certificate does).
 SCALE_MARGIN = 1.0 - 1e-9
-#: Block bounds are inflated by this much so that their rounding never prunes a maximum.
-BOUND_SLACK = 1.0 + 1e-12
 #: Default ``min_zf_gain``: a user keeps less than this fraction of its MRT power once the
 #: LER's whole dominant subspace and the other users are nulled -> not served.
 MIN_ZF_GAIN = 1e-2
