@@ -34,6 +34,15 @@ _CERTIFICATE_ROWS = 16
 
 
 @njit(cache=True, nogil=True)
+def _fine_layout(
+    blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]
+) -> tuple[int, int]:
+    """Return ``(P, f)``: fine blocks per block and their width, as the basis laid them out."""
+    per = fine_row_max.shape[1] // blocks.shape[0]
+    return per, -(-blocks.shape[2] // per)
+
+
+@njit(cache=True, nogil=True)
 def _fine_block(b: int, per: int, fine: int, width: int) -> tuple[int, int, int]:
     """Return ``(block, first column, end column)`` of fine block ``b``."""
     start = (b % per) * fine
@@ -110,13 +119,10 @@ def decreasing_search(
     n_fine = fine_row_max.shape[1]
     if r == 0 or n_blocks == 0:
         return 0, True
-    per = n_fine // n_blocks
-    fine = -(-width // per)
+    per, fine = _fine_layout(blocks, fine_row_max)
     bound = np.zeros(n_fine)
-    evaluated_at = np.full(n_fine, r)
-    slot = np.full(n_fine, -1)
+    evaluated_at = np.full(n_fine, r)  # r: never evaluated (its amplitudes not yet zeroed)
     amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
-    used = 0
     for k in range(r - 1, -1, -1):
         lim = limit[k]
         if not _raise_bounds(bound, abs(c_conj[k]), fine_row_max[k], lim / BOUND_SLACK):
@@ -125,13 +131,9 @@ def decreasing_search(
             if bound[b] * BOUND_SLACK <= lim:
                 continue
             g, start, stop = _fine_block(b, per, fine, width)
-            s = slot[b]
-            if s < 0:
-                s = used
-                used += 1
-                slot[b] = s
-                amplitudes[s, :] = 0.0
-            peak = _accumulate(amplitudes[s], c_conj, blocks[g], k, evaluated_at[b], start, stop)
+            if evaluated_at[b] == r:
+                amplitudes[b, :] = 0.0
+            peak = _accumulate(amplitudes[b], c_conj, blocks[g], k, evaluated_at[b], start, stop)
             evaluated_at[b] = k
             if peak > lim:
                 return k + 1, peak > limit_high[k]
@@ -161,8 +163,7 @@ def tail_max(
     n_fine = fine_row_max.shape[1]
     if h >= r or n_blocks == 0:
         return 0.0
-    per = n_fine // n_blocks
-    fine = -(-width // per)
+    per, fine = _fine_layout(blocks, fine_row_max)
     upper = np.zeros(n_fine)
     for j in range(h, r):
         weight = abs(x_conj[j])
