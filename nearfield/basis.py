@@ -733,23 +733,23 @@ def _orthonormal(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
         return np.linalg.qr(Y, mode="reduced")[0]
 
 
-#: Columns at least this many times their width are orthonormalised by :func:`_orthonormal_tall`.
+#: Columns at least this many times their width are orthonormalised by a tall-skinny QR.
 _TALL = 32
 #: ... whose R factor's diagonal spans at most this ratio (else the Householder QR itself).
 _TALL_CONDITION = 1e12
 
 
-def _orthonormal_tall(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
-    """Return an F-ordered orthonormal basis of the columns of ``Y`` (F-ordered, ``M x l``).
+def _orthonormal_columns(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """Return an F-ordered orthonormal basis of the columns of ``Y`` (``M x l``).
 
     For a tall ``Y`` (``M >= 32 l``): ``R`` from a tall-skinny QR on all cores
     (:func:`_tsqr`), ``Y R^-1`` (orthonormal to about ``u cond(Y)``, spanning
     what the Householder ``Q`` would, to the same backward error), then one
     CholeskyQR step, which brings its orthogonality to rounding; the
-    triangular solves and the Gram matrix are BLAS-3 calls on the F-ordered
-    arrays (no copies): 1.2-1.6 s against 1.8-2.0 s for a one-thread
-    Householder QR forming ``Q`` for ``35,301 x 226``. Other shapes, and
-    columns too close to dependent (the diagonal of ``R`` over
+    triangular solves and the Gram matrix are BLAS-3 calls on F-ordered
+    arrays (no copies when ``Y`` is F-ordered): 1.2-1.6 s against 1.8-2.0 s
+    for a one-thread Householder QR forming ``Q`` for ``35,301 x 226``. Other
+    shapes, and columns too close to dependent (the diagonal of ``R`` over
     :data:`_TALL_CONDITION`, or a Cholesky factorisation that fails), get the
     Householder QR.
     """
@@ -770,33 +770,21 @@ def _orthonormal_tall(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
 
 
 def _orthonormal_extension(
-    Q: NDArray[np.complex128], Y: NDArray[np.complex128]
-) -> NDArray[np.complex128]:
-    """Return orthonormal columns spanning what ``Y`` adds to the orthonormal columns ``Q``.
-
-    Block Gram-Schmidt, done twice (the second pass removes what rounding left
-    of ``span Q`` after the first), then a Householder QR of the remainder.
-    """
-    if Q.shape[1]:
-        for _ in range(2):
-            Y -= Q @ (Q.conj().T @ Y)
-    return _orthonormal(Y)
-
-
-def _tall_extension(
     blocks: Sequence[NDArray[np.complex128]], Y: NDArray[np.complex128]
 ) -> NDArray[np.complex128]:
-    """:func:`_orthonormal_extension` for F-ordered tall columns, against F-ordered blocks.
+    """Return orthonormal columns spanning what ``Y`` adds to ``blocks`` (orthonormal, F-ordered).
 
-    The projections are BLAS calls on the F-ordered arrays (``Q^H Y`` as a
-    conjugate-transposed operand, ``Y -= Q H`` in place): numpy's products would
-    copy ``Q`` conjugated at every pass.
+    Block Gram-Schmidt against each block, done twice (the second pass removes
+    what rounding left of their span after the first), as BLAS calls (``Q^H Y``
+    with a conjugate-transposed operand, ``Y -= Q H`` in place: numpy's
+    products would copy ``Q`` conjugated at every pass), then
+    :func:`_orthonormal_columns` of the remainder.
     """
     for _ in range(2):
         for Q in blocks:
             H = blas.zgemm(1.0, Q, Y, trans_a=2)
             Y = blas.zgemm(-1.0, Q, H, beta=1.0, c=Y, overwrite_c=1)
-    return _orthonormal_tall(Y)
+    return _orthonormal_columns(Y)
 
 
 def _randomized_basis(
@@ -816,34 +804,32 @@ def _randomized_basis(
     comes from :func:`_rotate_to_singular_rows`; ``Q3`` is rotated with it, so
     that the next round appends to ``[Q3 U, U^H P]``, the same subspace.
 
-    The tall factor (``M x l``) is kept conjugated, F-ordered, in one block a
-    round: ``conj(A^H Q1) = A^T conj(Q1)`` and ``A Q2 = (conj(Q2)^H A^T)^T``
-    are then BLAS products on ``A``'s transposed view, and nothing of size
-    ``M x l`` is ever conjugated or copied (``conj`` commutes with the
-    orthonormalisation).
+    Each factor is kept as its F-ordered blocks, one a round, and the tall one
+    (``M x l``) conjugated: ``conj(A^H Q1) = A^T conj(Q1)`` and ``A Q2 =
+    (conj(Q2)^H A^T)^T`` are then BLAS products on ``A``'s transposed view, and
+    nothing of size ``M x l`` is ever conjugated or copied (``conj`` commutes
+    with the orthonormalisation).
     """
     A = np.ascontiguousarray(A)
     n, q = A.shape
     cap = min(n, q)
     size = min(cap, _RANDOMIZED_START)
-    Q1 = np.empty((n, 0), dtype=np.complex128)
+    # Each factor as its F-ordered blocks, one a round (Q2 conjugated).
+    Q1: list[NDArray[np.complex128]] = []
     Q2_conj: list[NDArray[np.complex128]] = []
-    Q3 = np.empty((n, 0), dtype=np.complex128)
+    Q3: list[NDArray[np.complex128]] = []
     projected = np.empty((0, q), dtype=np.complex128)
     while True:
-        old = Q3.shape[1]
+        old = projected.shape[0]
         # Complex Gaussian sketch: pairs of standard normals viewed as (re, im).
         omega = rng.standard_normal((q, 2 * (size - old))).view(np.complex128)
-        Q1_new = _orthonormal_extension(Q1, A @ omega)
-        Q2_new = _tall_extension(Q2_conj, blas.zgemm(1.0, A.T, np.conj(Q1_new)))
-        Q3_new = _orthonormal_extension(Q3, blas.zgemm(1.0, Q2_new, A.T, trans_a=2).T)
-        Q1 = np.concatenate([Q1, Q1_new], axis=1)
-        Q2_conj.append(Q2_new)
+        Q1.append(_orthonormal_extension(Q1, A @ omega))
+        Q2_conj.append(_orthonormal_extension(Q2_conj, blas.zgemm(1.0, A.T, np.conj(Q1[-1]))))
+        Q3.append(_orthonormal_extension(Q3, blas.zgemm(1.0, Q2_conj[-1], A.T, trans_a=2).T))
         grown = np.empty((size, q), dtype=np.complex128)
         grown[:old] = projected
-        np.matmul(Q3_new.conj().T, A, out=grown[old:])
+        np.matmul(Q3[-1].conj().T, A, out=grown[old:])
         projected = grown
-        Q3 = np.concatenate([Q3, Q3_new], axis=1)
         eigen = _gram_eigen(projected)
         values = eigen[0]
         if size < cap and values[-1] >= _GRAM_TRUSTED * values[0] > 0.0:
@@ -852,12 +838,12 @@ def _randomized_basis(
             size = _next_size(np.sqrt(values), sigma_rel_threshold, size, cap)
             continue
         U_small, sigma = _rotate_to_singular_rows(projected, eigen)
-        Q3 = Q3 @ U_small
+        Q3 = [np.asfortranarray(np.concatenate(Q3, axis=1) @ U_small)]
         r = truncation_rank(sigma, sigma_rel_threshold)
         if r + _OVERSAMPLING <= size or size >= cap:
             break
         size = _next_size(sigma, sigma_rel_threshold, size, cap)
-    return np.ascontiguousarray(Q3[:, :r]), np.ascontiguousarray(projected[:r]), sigma
+    return np.ascontiguousarray(Q3[0][:, :r]), np.ascontiguousarray(projected[:r]), sigma
 
 
 def _next_size(sigma: FloatArray, sigma_rel_threshold: float, size: int, cap: int) -> int:
@@ -941,19 +927,10 @@ def _gram_eigen(
     projected: NDArray[np.complex128],
 ) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
     """Return the eigenvalues (descending) and eigenvectors of ``P P^H`` (``P``: ``width x M``)."""
-    width, m = projected.shape
-    if projected.flags.c_contiguous:
-        # P P^H = conj(a^H a) for a = P^T, an F-ordered view: one Hermitian rank-k update
-        # (half a product's work), without the conjugated copy of P a product needs.
-        upper = blas.zherk(1.0, projected.T, trans=2)
-        gram = np.triu(upper) + np.triu(upper, 1).conj().T
-        gram = gram.conj()
-    else:
-        gram = np.zeros((width, width), dtype=np.complex128)
-        for start, stop in _chunks(m, 8 * _STREAM_BLOCK):
-            part = projected[:, start:stop]
-            gram += part @ part.conj().T
-        gram = (gram + gram.conj().T) / 2
+    # P P^H = conj(a^H a) for a = P^T, an F-ordered view of the C-ordered P both builders
+    # hold: one Hermitian rank-k update (half a product's work), no conjugated copy of P.
+    upper = blas.zherk(1.0, np.ascontiguousarray(projected).T, trans=2)
+    gram = (np.triu(upper) + np.triu(upper, 1).conj().T).conj()
     values, vectors = np.linalg.eigh(gram)
     return values[::-1], np.ascontiguousarray(vectors[:, ::-1])
 
@@ -1063,7 +1040,7 @@ def _streamed_basis(
             Z = np.empty((m, basis.shape[1]), dtype=np.complex128)
             for start, stop, block in source.blocks():
                 Z[start:stop] = (basis.conj().T @ block).conj().T
-            Z = _orthonormal(Z)
+            Z = _orthonormal_columns(Z)
             Y = np.zeros((n, basis.shape[1]), dtype=np.complex128)
             for start, stop, block in source.blocks():
                 Y += block @ Z[start:stop]
