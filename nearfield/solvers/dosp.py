@@ -248,11 +248,10 @@ def _solve_one(
     with the exact powers (on the 32 x 32 array's box: for 42 of 400 users
     around it, all of whom DoSP cannot serve above ``t``; lowering the whole
     ``P_us(k)`` by the uncertainty instead of its ``p_perp`` part sent 179
-    there). ``w`` is ``a_perp +
-    B[:, k:] c[k:]`` when ``a_perp`` is known, ``a_us - B[:, :k] c[:k]``
-    otherwise: both have rounding errors of the order of ``u ||a_us||``,
-    whatever ``||a_proj||`` (the certificate bounds their leak into the LER
-    exactly, through ``B^H w``).
+    there). ``w`` is ``a_perp + B[:, k:] c[k:]`` when ``a_perp`` is known,
+    ``a_us - B[:, :k] c[:k]`` otherwise: both have rounding errors of the order
+    of ``u ||a_us||``, whatever ``||a_proj||`` (the certificate bounds their
+    leak into the LER exactly, through ``B^H w``).
     """
     c_conj, tail, norm2, p_perp = _coefficients(basis, a_us)
     user_power_by_k = _powers_by_k(tail, p_perp)
@@ -261,16 +260,16 @@ def _solve_one(
         k = decreasing_search(basis, c_conj, user_power_by_k, t_linear)
         return _weights(basis, a_us, c_conj, None, k), k, c_conj
     uncertainty = projection_uncertainty(basis, norm2)
-    a_perp = None
     k, certain = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
+    a_perp = None
     if not certain:
         a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
         k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
     return _weights(basis, a_us, c_conj, a_perp, k), k, c_conj
 
 
-#: ``||B^H B - I||_F`` of each basis (computed once, by :func:`projection_uncertainty`).
-_ORTHONORMALITY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
+#: :func:`projection_uncertainty` per unit ``||a||^2`` of each basis (computed once).
+_UNCERTAINTY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
 _UNIT_ROUNDOFF = 2.0**-53
 
 
@@ -286,16 +285,16 @@ def projection_uncertainty(basis: LerBasis, norm2: float) -> float:
     arithmetic, is about ``2e-11 norm2`` on a 1024-element basis: 1e4 times the
     errors seen, and 2e-7 of the least ``p_perp`` the floor takes as it is.
     """
-    eta = _ORTHONORMALITY.get(basis)
-    if eta is None:
-        B = basis.B
-        gram = np.dot(basis.B_conj.T, B)
+    relative = _UNCERTAINTY.get(basis)
+    if relative is None:
+        gram = np.dot(basis.B_conj.T, basis.B)
         gram[np.diag_indices_from(gram)] -= 1.0
         eta = float(np.linalg.norm(gram))
-        _ORTHONORMALITY[basis] = eta
-    n, r = basis.B.shape
-    gamma_n, gamma_nr = (m * _UNIT_ROUNDOFF / (1.0 - m * _UNIT_ROUNDOFF) for m in (n, n + r))
-    return 4.0 * norm2 * (2.0 * math.sqrt(r) * gamma_n + gamma_nr + eta)
+        n, r = basis.B.shape
+        gamma_n, gamma_nr = (m * _UNIT_ROUNDOFF / (1.0 - m * _UNIT_ROUNDOFF) for m in (n, n + r))
+        relative = 4.0 * (2.0 * math.sqrt(r) * gamma_n + gamma_nr + eta)
+        _UNCERTAINTY[basis] = relative
+    return relative * norm2
 
 
 def prepare(basis: LerBasis) -> None:
