@@ -71,3 +71,14 @@ def test_certificate_bounds_the_power_on_every_sample(step):
         # h = 0: the bound is the exact maximum plus the residual's share only.
         slack = (np.sqrt(direct) + basis.residual) ** 2
         assert bound <= slack * (1 + 1e-9)
+
+
+def test_strided_coefficients_are_refused_not_misread():
+    # BLAS reads the coefficients with unit stride: a strided view would be read wrongly.
+    basis = basis_with_samples(2.0)[2]
+    strided = np.ones(2 * basis.rank, dtype=np.complex128)[::2]
+    limit = np.ones(basis.rank + 1)
+    with pytest.raises(ValueError, match="x_conj must be contiguous"):
+        kernels.tail_max(strided, 0, basis.S_blocks, basis.fine_row_max)
+    with pytest.raises(ValueError, match="c_conj must be contiguous"):
+        kernels.decreasing_search(strided, limit, limit, basis.S_blocks, basis.fine_row_max)

@@ -14,6 +14,17 @@ thread, for 400 users around the box: the search 0.09 ms against 0.51 ms for
 the numpy version over blocks of 512, the certificate's branch and bound
 0.07 ms against 0.33 ms.
 
+The exact evaluation of a fine block (``amp += S[lo:hi, b]^T c[lo:hi]``) is
+one BLAS ``zgemv`` on the block's rows in place (leading dimension the
+block's width, no copy), called through SciPy's ``cython_blas`` as an
+external symbol (so the kernels stay cacheable): 0.25 ns per complex
+multiply-add against 0.7 ns for the compiled loop, whose complex arithmetic
+the compiler does not vectorise. Measured in one process on the box's users,
+the two versions alternating, the cache flushed before each call: the
+search's median 0.101 -> 0.081 ms, the certificate's 0.104 -> 0.084 ms.
+The coefficients must be contiguous (``incx = 1``): the callers pass the
+products they just computed.
+
 The kernels release the GIL (``nogil``) and are compiled on first use and
 cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache);
 :func:`warm_up` compiles them for a basis' array types ahead of a request.
@@ -23,14 +34,23 @@ from __future__ import annotations
 
 import math
 
+import llvmlite.binding as llvm
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import get_cython_function_address
 from numpy.typing import NDArray
 
 #: Bounds are inflated by this much so that their own rounding never makes them unsafe.
 BOUND_SLACK = 1.0 + 1e-12
 #: Rows of a fine block the certificate adds before it checks whether the block can be dropped.
 _CERTIFICATE_ROWS = 16
+
+# SciPy's Fortran-convention zgemv (all arguments by address, 32-bit integers), registered
+# under a name of ours: the kernels refer to it by that name, so numba can cache them.
+_ZGEMV = "nearfield_kernels_zgemv"
+llvm.add_symbol(_ZGEMV, get_cython_function_address("scipy.linalg.cython_blas", "zgemv"))
+_zgemv = types.ExternalFunction(_ZGEMV, types.void(*([types.voidptr] * 11)))
+_NO_TRANSPOSE = ord("N")
 
 
 @njit(cache=True, nogil=True)
@@ -50,6 +70,19 @@ def _fine_block(b: int, per: int, fine: int, width: int) -> tuple[int, int, int]
 
 
 @njit(cache=True, nogil=True)
+def _gemv_scalars() -> tuple[NDArray[np.int32], NDArray[np.complex128], NDArray[np.uint8]]:
+    """Return the by-address scalars of :func:`_accumulate`'s zgemv: ``(ints, ones, "N")``.
+
+    ``ints`` holds ``m, n, lda, 1`` (the first three set per call); ``ones`` is
+    ``alpha = beta = 1``.
+    """
+    ints = np.ones(4, dtype=np.int32)
+    ones = np.ones(1, dtype=np.complex128)
+    trans = np.full(1, _NO_TRANSPOSE, dtype=np.uint8)
+    return ints, ones, trans
+
+
+@njit(cache=True, nogil=True)
 def _accumulate(
     amp: NDArray[np.complex128],
     coefficients: NDArray[np.complex128],
@@ -58,16 +91,25 @@ def _accumulate(
     hi: int,
     start: int,
     stop: int,
+    scalars: tuple[NDArray[np.int32], NDArray[np.complex128], NDArray[np.uint8]],
 ) -> float:
     """Add ``sum_{lo <= j < hi} coefficients[j] block[j, start:stop]`` to ``amp``.
 
-    Returns ``max |amp|`` after the addition.
+    ``block`` is C-ordered ``(r, W)``: read as a Fortran ``(W, r)`` matrix, its
+    rows ``start:stop`` and columns ``lo:hi`` are the operand of one
+    ``zgemv("N")`` with leading dimension ``W``. Returns ``max |amp|`` after
+    the addition.
     """
-    for j in range(lo, hi):
-        coefficient = coefficients[j]
-        row = block[j, start:stop]
-        for q in range(stop - start):
-            amp[q] += coefficient * row[q]
+    if hi > lo:
+        ints, ones, trans = scalars
+        ints[0] = stop - start
+        ints[1] = hi - lo
+        ints[2] = block.shape[1]
+        _zgemv(
+            trans.ctypes, ints[0:].ctypes, ints[1:].ctypes, ones.ctypes,
+            block[lo:, start:].ctypes, ints[2:].ctypes, coefficients[lo:].ctypes,
+            ints[3:].ctypes, ones.ctypes, amp.ctypes, ints[3:].ctypes,
+        )  # fmt: skip
     peak = 0.0
     for q in range(stop - start):
         peak = max(peak, amp[q].real * amp[q].real + amp[q].imag * amp[q].imag)
@@ -119,10 +161,13 @@ def decreasing_search(
     n_fine = fine_row_max.shape[1]
     if r == 0 or n_blocks == 0:
         return 0, True
+    if c_conj.strides[0] != c_conj.itemsize:
+        raise ValueError("c_conj must be contiguous (BLAS reads it with unit stride)")
     per, fine = _fine_layout(blocks, fine_row_max)
     bound = np.zeros(n_fine)
     evaluated_at = np.full(n_fine, r)  # r: never evaluated (its amplitudes not yet zeroed)
     amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
+    scalars = _gemv_scalars()
     for k in range(r - 1, -1, -1):
         lim = limit[k]
         if not _raise_bounds(bound, abs(c_conj[k]), fine_row_max[k], lim / BOUND_SLACK):
@@ -133,7 +178,9 @@ def decreasing_search(
             g, start, stop = _fine_block(b, per, fine, width)
             if evaluated_at[b] == r:
                 amplitudes[b, :] = 0.0
-            peak = _accumulate(amplitudes[b], c_conj, blocks[g], k, evaluated_at[b], start, stop)
+            peak = _accumulate(
+                amplitudes[b], c_conj, blocks[g], k, evaluated_at[b], start, stop, scalars
+            )
             evaluated_at[b] = k
             if peak > lim:
                 return k + 1, peak > limit_high[k]
@@ -163,6 +210,8 @@ def tail_max(
     n_fine = fine_row_max.shape[1]
     if h >= r or n_blocks == 0:
         return 0.0
+    if x_conj.strides[0] != x_conj.itemsize:
+        raise ValueError("x_conj must be contiguous (BLAS reads it with unit stride)")
     per, fine = _fine_layout(blocks, fine_row_max)
     upper = np.zeros(n_fine)
     for j in range(h, r):
@@ -173,6 +222,7 @@ def tail_max(
     best = 0.0
     amp = np.empty(fine, dtype=np.complex128)
     rest = np.empty(r + 1)  # rest[j]: the triangle bound of rows j.. of the block evaluated
+    scalars = _gemv_scalars()
     for _ in range(n_fine):
         b = np.argmax(upper)  # a few are evaluated: selecting beats sorting them all
         if upper[b] * BOUND_SLACK <= best:
@@ -186,7 +236,7 @@ def tail_max(
         lo = h
         while lo < r:
             hi = min(lo + _CERTIFICATE_ROWS, r)
-            peak = _accumulate(amp, x_conj, blocks[g], lo, hi, start, stop)
+            peak = _accumulate(amp, x_conj, blocks[g], lo, hi, start, stop, scalars)
             lo = hi
             if (peak + rest[hi]) * BOUND_SLACK <= best:
                 break  # this block cannot hold the maximum
