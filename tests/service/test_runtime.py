@@ -346,6 +346,46 @@ def test_a_build_process_killed_mid_write_is_built_again_and_serves_a_normal_bui
     assert_same_answer(served, precomputed_answer(tmp_path))
 
 
+def test_a_build_process_killed_before_its_redis_switch_is_built_again_and_leaves_no_orphan(
+    tiny_config, redis_client, redis_prefix, tmp_path
+):
+    url = f"{REDIS_URL}?prefix={redis_prefix}-runtime-kill"
+    store = open_store(url)
+    # Every write of the build process pauses between its record's SETs (with a TTL: an
+    # orphan until switched) and the pointer switch: the kill lands between the two.
+    server = ServerProcess(tiny_config, url, env={PAUSE_ENV: "1.5"}, wait_ready=False)
+    with server, httpx.Client(base_url=server.url, timeout=30) as client:
+        assert server.process is not None
+        assert client.put("/lers/ward", json=WARD).status_code == 202
+        pattern = f"{store.prefix}:ler:ward:record:*"
+        wait_for(lambda: any(redis_client.scan_iter(match=pattern)), 60, "the record's SET")
+        owner = store.build_status("ward").owner
+        assert owner["pid"] in children(server.process.pid)
+        assert owner["attempt"] == 1
+        os.kill(owner["pid"], signal.SIGKILL)
+        wait_for(lambda: not process_alive(owner["pid"]), 10, "the kill")
+        orphans = list(redis_client.scan_iter(match=pattern))
+        assert orphans
+        assert all(0 < redis_client.ttl(key) <= 3600 for key in orphans)
+        meanwhile = client.get("/lers/ward").json()
+        assert meanwhile["status"] == "building", meanwhile  # never failed, never ready
+        assert store.current("ward") is None  # nothing half-built is current
+        assert precoder(client).json()["error"]["code"] == "basis_not_built"
+
+        wait_ready(client, "ward", timeout_s=60)
+        again = store.build_status("ward").owner
+        assert (again["attempt"], again["pid"] != owner["pid"]) == (2, True)
+        wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
+        served = precoder(client).json()
+        assert served["basis_version"] == store.current("ward").version
+        assert [info.version for info in store.versions("ward")] == [served["basis_version"]]
+        # The orphan went with the next write under the LER's lock; what is left is persisted.
+        assert not any(redis_client.exists(key) for key in orphans)
+        assert all(redis_client.ttl(key) == -1 for key in redis_client.scan_iter(match=pattern))
+    store.close()
+    assert_same_answer(served, precomputed_answer(tmp_path))
+
+
 def assert_gone(client, store, ler_id: str) -> None:
     """Fail if anything of runtime LER ``ler_id`` is left in the store or served."""
     assert (store.current(ler_id), store.versions(ler_id)) == (None, [])
