@@ -308,6 +308,26 @@ def test_with_live_build_workers_the_build_goes_to_them(tiny_config, redis_prefi
 # -- builds killed, deleted or failing -----------------------------------------------------------
 
 
+def assert_built_again(client, store, owner: dict) -> dict:
+    """Return the answer served once the build that replaced the killed one (``owner``) ends.
+
+    Meanwhile the LER is still building (never failed, never ready) and nothing
+    half-built is current; afterwards the second attempt's version is the only one.
+    """
+    meanwhile = client.get("/lers/ward").json()
+    assert meanwhile["status"] == "building", meanwhile
+    assert store.current("ward") is None
+    assert precoder(client).json()["error"]["code"] == "basis_not_built"
+    wait_ready(client, "ward", timeout_s=60)
+    again = store.build_status("ward").owner
+    assert (again["attempt"], again["pid"] != owner["pid"]) == (2, True)
+    wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
+    served = precoder(client).json()
+    assert served["basis_version"] == store.current("ward").version
+    assert [info.version for info in store.versions("ward")] == [served["basis_version"]]
+    return served
+
+
 def test_a_build_process_killed_mid_write_is_built_again_and_serves_a_normal_build(
     tiny_config, tmp_path
 ):
@@ -330,18 +350,7 @@ def test_a_build_process_killed_mid_write_is_built_again_and_serves_a_normal_bui
             os.kill(owner["pid"], signal.SIGKILL)
             wait_for(lambda: not process_alive(owner["pid"]), 10, "the kill")
             assert list((store_dir / "ward").glob(".*.lerb.tmp-*"))  # the half-written record
-            meanwhile = client.get("/lers/ward").json()
-            assert meanwhile["status"] == "building", meanwhile  # never failed, never ready
-            assert store.current("ward") is None  # nothing half-built is current
-            assert precoder(client).json()["error"]["code"] == "basis_not_built"
-
-            wait_ready(client, "ward", timeout_s=30)
-            again = store.build_status("ward").owner
-            assert (again["attempt"], again["pid"] != owner["pid"]) == (2, True)
-            wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
-            served = precoder(client).json()
-            assert served["basis_version"] == store.current("ward").version
-            assert [info.version for info in store.versions("ward")] == [served["basis_version"]]
+            served = assert_built_again(client, store, owner)
             assert not list((store_dir / "ward").glob(".*.tmp-*"))  # the leftover was removed
     assert_same_answer(served, precomputed_answer(tmp_path))
 
@@ -367,18 +376,7 @@ def test_a_build_process_killed_before_its_redis_switch_is_built_again_and_leave
         orphans = list(redis_client.scan_iter(match=pattern))
         assert orphans
         assert all(0 < redis_client.ttl(key) <= 3600 for key in orphans)
-        meanwhile = client.get("/lers/ward").json()
-        assert meanwhile["status"] == "building", meanwhile  # never failed, never ready
-        assert store.current("ward") is None  # nothing half-built is current
-        assert precoder(client).json()["error"]["code"] == "basis_not_built"
-
-        wait_ready(client, "ward", timeout_s=60)
-        again = store.build_status("ward").owner
-        assert (again["attempt"], again["pid"] != owner["pid"]) == (2, True)
-        wait_for(lambda: precoder(client).status_code == 200, 10, "the basis to be served")
-        served = precoder(client).json()
-        assert served["basis_version"] == store.current("ward").version
-        assert [info.version for info in store.versions("ward")] == [served["basis_version"]]
+        served = assert_built_again(client, store, owner)
         # The orphan went with the next write under the LER's lock; what is left is persisted.
         assert not any(redis_client.exists(key) for key in orphans)
         assert all(redis_client.ttl(key) == -1 for key in redis_client.scan_iter(match=pattern))
