@@ -443,8 +443,12 @@ class Radio:
                 assert propagation.metres_per_wavelength is not None
                 scale = math.sqrt(propagation.tx_power_w / (4.0 * math.pi))
                 scale /= propagation.metres_per_wavelength
-                # A point on an element (d = 0) radiates nothing defined: 0 there.
-                out = np.divide(scale, d_wl, out=np.zeros_like(d_wl), where=d_wl > 0)
+                # A point on an element (d = 0) radiates nothing defined: 0 there. The
+                # masked division only then (it is 3x the plain one: 6 us of a steering vector).
+                if d_wl.size and d_wl.min() > 0:
+                    out = scale / d_wl
+                else:
+                    out = np.divide(scale, d_wl, out=np.zeros_like(d_wl), where=d_wl > 0)
             else:
                 out = np.full(d_wl.shape, 1.0 / math.sqrt(n))
             if not pattern.isotropic:
@@ -555,7 +559,10 @@ def pattern_gain(
         projection = along[:, None] - offset[None, :]
     else:
         projection = along[None, :] - offset[:, None]
-    cosine = np.divide(projection, d_wl, out=np.zeros_like(projection), where=d_wl > 0)
+    if d_wl.size and d_wl.min() > 0:  # the same quotients as the masked division's, faster
+        cosine = np.divide(projection, d_wl, out=projection)
+    else:
+        cosine = np.divide(projection, d_wl, out=np.zeros_like(projection), where=d_wl > 0)
     np.maximum(cosine, 0.0, out=cosine)
     if pattern.exponent != 1.0:
         np.power(cosine, pattern.exponent, out=cosine)
