@@ -14,7 +14,8 @@ each in a process of its own (wall time and peak resident memory):
    ``numpy.linalg.svd(A, full_matrices=False)``, side by side (``--skip-plain`` skips
    it: for C = 64 it takes many minutes); the ratio of the two;
 3. DoSP's real-time compute (steering vector, search, weights, certificate), one BLAS
-   thread, for users around the box: median and p99;
+   thread, for 400 users around the box, three passes over them: median and p99, and
+   beside it one read of the basis ``B`` (``conj(a)^T B``), the memory floor;
 4. ``POST /precoder`` round trips on a started ``python -m service`` (one worker, one
    keep-alive connection): p50 and p99.
 
@@ -108,19 +109,34 @@ def precompute(config: Path, store: str) -> MeasuredRun:
     return run
 
 
-def dosp_latency(config: Path, store: str) -> None:
-    """Print DoSP's real-time compute (one BLAS thread) for users around the box."""
+def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
+    """Print DoSP's real-time compute (one BLAS thread) for users around the box.
+
+    Each of the 400 users is timed ``passes`` times, in passes over all of them
+    (this machine's speed drifts by 10 % over minutes: one pass is a sample of
+    one moment). Beside it, in the same loop, one product ``conj(a)^T B``:
+    one read of the basis, the memory floor the answer's 2.5 reads of ``B``
+    stand on (``B^H a``, the weights' first ``k`` columns, ``B^H w``).
+    """
     site = resolve_lers(load_config(config))["box"]
     basis = open_store(store).get("box").basis
     t = 10 ** (T_DB / 10)
     users = users_around(400)
     with threadpool_limits(1):
         prepare(basis)  # as the service does when it loads a basis (compiled kernels and all)
-        timing = time_each(lambda u: solve("dosp", basis, basis.steering_vector(u), t), users)
+        every = np.concatenate([users] * passes)
+        timing = time_each(lambda u: solve("dosp", basis, basis.steering_vector(u), t), every)
+        vectors = [basis.steering_vector(u) for u in users]
+        one_read = time_each(lambda a: np.dot(np.conj(a), basis.B), np.array(vectors * passes))
         powers = [solve("dosp", basis, basis.steering_vector(u), t).user_power for u in users[:200]]
     print(
         f"DoSP compute N={site.n_elements} Q={site.n_samples} rank={basis.rank}: {timing}; "
         f"user power median {100 * np.median(powers):.1f} % of MRT"
+    )
+    reads = timing.median_ms / one_read.median_ms
+    print(
+        f"one read of B ({basis.B.nbytes / 2**20:.1f} MiB, conj(a)^T B): median "
+        f"{one_read.median_ms:.3f} ms; DoSP median = {reads:.2f} reads"
     )
 
 
