@@ -129,6 +129,8 @@ def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
         vectors = [basis.steering_vector(u) for u in users]
         one_read = time_each(lambda a: np.dot(np.conj(a), basis.B), np.array(vectors * passes))
         powers = [solve("dosp", basis, basis.steering_vector(u), t).user_power for u in users[:200]]
+    with threadpool_limits(2):  # PRECODER_BLAS_THREADS=2: both cores on one answer
+        two = time_each(lambda u: solve("dosp", basis, basis.steering_vector(u), t), users)
     print(
         f"DoSP compute N={site.n_elements} Q={site.n_samples} rank={basis.rank}: {timing}; "
         f"user power median {100 * np.median(powers):.1f} % of MRT"
@@ -138,6 +140,7 @@ def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
         f"one read of B ({basis.B.nbytes / 2**20:.1f} MiB, conj(a)^T B): median "
         f"{one_read.median_ms:.3f} ms; DoSP median = {reads:.2f} reads"
     )
+    print(f"DoSP compute with two BLAS threads (one pass): {two}")
 
 
 def http_latency(config: Path, store: str, requests: int = 1000) -> None:

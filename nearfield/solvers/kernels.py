@@ -51,6 +51,10 @@ _ZGEMV = "nearfield_kernels_zgemv"
 llvm.add_symbol(_ZGEMV, get_cython_function_address("scipy.linalg.cython_blas", "zgemv"))
 _zgemv = types.ExternalFunction(_ZGEMV, types.void(*([types.voidptr] * 11)))
 _NO_TRANSPOSE = ord("N")
+#: Rows per zgemv call: 128 x 16 = 2048 entries stays below OpenBLAS's threading threshold
+#: (1024 x GEMM_MULTITHREAD_THRESHOLD = 4096 entries): with two BLAS threads, calls on a
+#: whole fine block (128 x 190) were threaded and the search took 3.7 ms instead of 0.07.
+_BLAS_ROWS = 16
 
 
 @njit(cache=True, nogil=True)
@@ -96,18 +100,19 @@ def _accumulate(
     """Add ``sum_{lo <= j < hi} coefficients[j] block[j, start:stop]`` to ``amp``.
 
     ``block`` is C-ordered ``(r, W)``: read as a Fortran ``(W, r)`` matrix, its
-    rows ``start:stop`` and columns ``lo:hi`` are the operand of one
-    ``zgemv("N")`` with leading dimension ``W``. Returns ``max |amp|`` after
-    the addition.
+    rows ``start:stop`` and columns ``lo:hi`` are the operand of ``zgemv("N")``
+    with leading dimension ``W``, :data:`_BLAS_ROWS` columns a call (each call
+    on one thread, whatever the BLAS threads). Returns ``max |amp|`` after the
+    addition.
     """
-    if hi > lo:
-        ints, ones, trans = scalars
-        ints[0] = stop - start
-        ints[1] = hi - lo
-        ints[2] = block.shape[1]
+    ints, ones, trans = scalars
+    ints[0] = stop - start
+    ints[2] = block.shape[1]
+    for first in range(lo, hi, _BLAS_ROWS):
+        ints[1] = min(_BLAS_ROWS, hi - first)
         _zgemv(
             trans.ctypes, ints[0:].ctypes, ints[1:].ctypes, ones.ctypes,
-            block[lo:, start:].ctypes, ints[2:].ctypes, coefficients[lo:].ctypes,
+            block[first:, start:].ctypes, ints[2:].ctypes, coefficients[first:].ctypes,
             ints[3:].ctypes, ones.ctypes, amp.ctypes, ints[3:].ctypes,
         )  # fmt: skip
     peak = 0.0
