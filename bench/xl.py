@@ -1,6 +1,6 @@
 """XL-MIMO scale in 3-D: a planar array and a volume LER of 35,301 samples, end to end.
 
-Run: ``python -m bench.xl [--columns 32] [--rounds 1] [--skip-plain] [--skip-http] [--also 64]``
+Run: ``python -m bench.xl [--columns 32] [--rounds 3] [--skip-plain] [--skip-http] [--also 64]``
 
 The scenario (DESIGN of issue 11): a ``C x C`` uniform planar array, half-wavelength
 spaced, in the plane ``x = 0``, and a box ``[300, 500] x [-100, 100] x [-50, 50]``
@@ -12,7 +12,8 @@ each in a process of its own (wall time and peak resident memory):
    randomized range finder);
 2. a plain script that builds ``A`` whole (``nearfield.steering``) and calls
    ``numpy.linalg.svd(A, full_matrices=False)``, side by side (``--skip-plain`` skips
-   it: for C = 64 it takes many minutes); the ratio of the two;
+   it: for C = 64 it takes many minutes); the ratio of the two, over ``--rounds``
+   pairs in alternating order;
 3. DoSP's real-time compute (steering vector, search, weights, certificate), one BLAS
    thread, for 400 users around the box, three passes over them: median and p99, and
    beside it one read of the basis ``B`` (``conj(a)^T B``), the memory floor;
@@ -109,6 +110,40 @@ def precompute(config: Path, store: str) -> MeasuredRun:
     return run
 
 
+def plain_svd(config: Path) -> MeasuredRun:
+    """Run the plain script (``steering_matrix`` + ``numpy.linalg.svd``); print its figures."""
+    plain = measured_run([sys.executable, "-c", PLAIN_SVD_SCRIPT, str(config)])
+    parts = orjson.loads(plain.stdout)
+    print(
+        f"plain numpy.linalg.svd process: {plain.seconds:.1f} s, peak {plain.peak_gib:.2f} GiB "
+        f"(steering {parts['steering_s']:.1f} s, svd {parts['svd_s']:.1f} s, rank {parts['rank']})"
+    )
+    return plain
+
+
+def side_by_side(config: Path, store: str, rounds: int) -> None:
+    """Print precompute / plain over ``rounds`` pairs, each pair in the other order than the last.
+
+    The first large allocation after a while costs more (the kernel finds and
+    clears the pages: 1.2 s instead of 0.7 for the steering matrix of the
+    first of three builds in a row), so whichever runs first pays it; pairs
+    alternate, and the ratio is that of the medians.
+    """
+    fast, plain = [], []
+    for index in range(max(rounds, 1)):
+        if index % 2 == 0:
+            fast.append(precompute(config, store).seconds)
+            plain.append(plain_svd(config).seconds)
+        else:
+            plain.append(plain_svd(config).seconds)
+            fast.append(precompute(config, store).seconds)
+    ratios = ", ".join(f"{f / p:.2f}" for f, p in zip(fast, plain, strict=True))
+    print(
+        f"precompute / plain = {np.median(fast) / np.median(plain):.2f} (medians "
+        f"{np.median(fast):.1f} vs {np.median(plain):.1f} s; per pair {ratios}; target <= 0.6)"
+    )
+
+
 def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
     """Print DoSP's real-time compute (one BLAS thread) for users around the box.
 
@@ -174,6 +209,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--skip-plain", action="store_true", help="skip the plain SVD script")
     parser.add_argument("--skip-http", action="store_true", help="skip the HTTP round trips")
     parser.add_argument("--also", type=int, nargs="*", default=[], help="more C to build (64)")
+    parser.add_argument(
+        "--rounds", type=int, default=1, help="precompute / plain pairs, order alternating"
+    )
     args = parser.parse_args(argv)
     print(f"cpus {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}")
     with tempfile.TemporaryDirectory(prefix="bench-xl-") as tmp:
@@ -181,16 +219,10 @@ def main(argv: list[str] | None = None) -> None:
             config = write_config(Path(tmp), columns)
             store = str(Path(tmp) / f"store-{columns}")
             print(f"--- UPA {columns} x {columns} (N = {columns * columns}), box of 35,301 samples")
-            fast = precompute(config, store)
-            if not args.skip_plain and columns == args.columns:
-                plain = measured_run([sys.executable, "-c", PLAIN_SVD_SCRIPT, str(config)])
-                parts = orjson.loads(plain.stdout)
-                print(
-                    f"plain numpy.linalg.svd process: {plain.seconds:.1f} s, peak "
-                    f"{plain.peak_gib:.2f} GiB (steering {parts['steering_s']:.1f} s, svd "
-                    f"{parts['svd_s']:.1f} s, rank {parts['rank']}); precompute / plain = "
-                    f"{fast.seconds / plain.seconds:.2f} (target <= 0.6)"
-                )
+            if args.skip_plain or columns != args.columns:
+                precompute(config, store)
+            else:
+                side_by_side(config, store, args.rounds)
             dosp_latency(config, store)
             if not args.skip_http and columns == args.columns:
                 http_latency(config, store)
