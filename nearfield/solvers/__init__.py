@@ -60,13 +60,15 @@ _MIN_USERS_PER_THREAD = 150
 def prepare(basis: LerBasis) -> None:
     """Build now what the solvers would otherwise build on their first call for ``basis``.
 
-    DoSP's and the certificate's compiled kernels (compiled once per process,
-    or loaded from numba's disk cache) and ``B``'s orthonormality error (one
+    The compiled kernels of the steering vector, DoSP and the certificate
+    (compiled once per process, or loaded from numba's disk cache: one steering
+    vector is computed) and ``B``'s orthonormality error (one
     ``r x r`` Gram matrix), RZF's complex64 copy of ``S``, auto's sample-major
     one (about 20 ms and 12.5 MB each on the paper's LER) and the multi-user
     certificate's column norms of ``S`` (r + 1 floats): a server calls this
     when it loads a basis, so that no request pays for it.
     """
+    basis.steering_vector(np.ones(3))
     dosp.prepare(basis)
     rzf.prepare(basis)
     auto.prepare(basis)
