@@ -399,6 +399,17 @@ class Radio:
 
         object.__setattr__(self, "_columns", element_columns(self.elements_wl))
         object.__setattr__(self, "_gain", self._make_gain())
+        box = frozen(np.stack([self.elements_wl.min(axis=0), self.elements_wl.max(axis=0)]))
+        object.__setattr__(self, "_element_box", box)
+
+    @property
+    def element_box(self) -> FloatArray:
+        """Return the elements' bounding box, ``[[x, y, z] min, [x, y, z] max]``, wavelengths.
+
+        Computed once (the service checks every user against it: two reductions over
+        the ``(N, 3)`` positions cost 50 us a request).
+        """
+        return self._element_box  # type: ignore[attr-defined, no-any-return]
 
     @property
     def n_elements(self) -> int:

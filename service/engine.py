@@ -359,8 +359,8 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
     inside = site.region.contains(users_wl)
     radio = site.radio
     nearest = np.full(users_wl.shape[0], np.inf)
-    lo = radio.elements_wl.min(axis=0) - _ON_ARRAY_WL
-    hi = radio.elements_wl.max(axis=0) + _ON_ARRAY_WL
+    lo = radio.element_box[0] - _ON_ARRAY_WL
+    hi = radio.element_box[1] + _ON_ARRAY_WL
     near = np.flatnonzero(np.all((users_wl >= lo) & (users_wl <= hi), axis=1))
     if near.size:  # distances only for users within the array's bounding box
         nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)

@@ -128,6 +128,20 @@ def test_user_inside_the_ler_gets_a_valid_w_and_a_warning(client, tiny_site):
     assert 10 * np.log10(max(ler_power(tiny_site, body["weights"]).max(), 1e-300)) <= -40.0
 
 
+def test_a_user_on_the_array_is_warned_and_one_beside_it_is_not(client, tiny_site):
+    # Within half a wavelength of an element: the point-source model does not hold there.
+    elements = tiny_site.array.positions_wl
+    end = elements[np.argmax(elements[:, 1])]  # the last element along the ULA's axis
+    for offset, warned in (([0.3, 0.0], True), ([0.0, 0.4], True), ([0.0, 0.6], False)):
+        user = [float(end[0] + offset[0]), float(end[1] + offset[1])]
+        notes = client.post("/precoder", json={"ler_id": "box", "user": user}).json()["warnings"]
+        on_array = [w for w in notes if "from an element, on the array" in w]
+        assert bool(on_array) is warned, (user, notes)
+        if warned:
+            gap = float(np.min(np.linalg.norm(elements[:, :2] - np.asarray(user), axis=1)))
+            assert f"the user is {gap:.3g} wavelengths from an element" in on_array[0]
+
+
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_of_the_api_answers_or_says_not_implemented(client, tiny_site, method):
     response = client.post("/precoder", json={"ler_id": "box", "user": USER, "method": method})
