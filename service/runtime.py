@@ -26,7 +26,9 @@ workers that both start a build of the same definition build it once (the second
 waits for the lock, then finds it ``written meanwhile``). A build whose
 definition changed or was deleted while it waited is abandoned; one that ends
 after its LER was deleted removes what it wrote (on the build workers too,
-:func:`precompute.job.discard_if_deleted`).
+:func:`precompute.job.discard_if_deleted`). The builds' status writes are
+conditional on their definition, atomically with a DELETE
+(``put_build_status(..., if_defined_as=fingerprint)``): none is left behind it.
 
 A local build process that dies without a result (SIGKILL, the OOM killer) is
 started again by the worker that follows it (status still ``building``, the
@@ -147,7 +149,8 @@ def _build_process(
     try:
         site = resolve_runtime_ler(access_points, ler_id, dict(record.definition))
     except ConfigError as exc:
-        store.put_build_status(BuildStatus(ler_id, "failed", fingerprint, 1.0, str(exc), owner))
+        failed = BuildStatus(ler_id, "failed", fingerprint, 1.0, str(exc), owner)
+        store.put_build_status(failed, if_defined_as=fingerprint)
         os._exit(1)
     last = BuildStatus(ler_id, "building", fingerprint, 0.0, "starting", owner)
     lock = threading.Lock()
@@ -159,8 +162,9 @@ def _build_process(
         nonlocal last
         with lock:
             last = status
-            if wanted():
-                store.put_build_status(status)
+            # Only while the definition is this one, atomically: checked apart from the
+            # write, a DELETE landing between the two left this status behind it.
+            store.put_build_status(status, if_defined_as=fingerprint)
 
     stop = threading.Event()
 
@@ -527,7 +531,8 @@ class RuntimeLers:
                     f"without a result; see the service's log"
                 )
                 self.store.put_build_status(
-                    dataclasses.replace(status, state="failed", progress=1.0, reason=reason)
+                    dataclasses.replace(status, state="failed", progress=1.0, reason=reason),
+                    if_defined_as=site.fingerprint,
                 )
         except StoreError as exc:
             log.warning("runtime LER %s: could not check its build's end: %s", site.ler_id, exc)
@@ -553,7 +558,8 @@ class RuntimeLers:
                 f"memory?); see the service's log"
             )
             self.store.put_build_status(
-                dataclasses.replace(status, state="failed", progress=1.0, reason=reason)
+                dataclasses.replace(status, state="failed", progress=1.0, reason=reason),
+                if_defined_as=site.fingerprint,
             )
             return
         log.warning("runtime LER %s: build process %s died without a result; building again "
@@ -573,6 +579,7 @@ class RuntimeLers:
         state = "ready" if report.state == "succeeded" else "failed"
         reason = "" if state == "ready" else report.message or "the build job failed"
         self.store.put_build_status(
-            BuildStatus(site.ler_id, state, site.fingerprint, 1.0, reason, {"job": job_id})
+            BuildStatus(site.ler_id, state, site.fingerprint, 1.0, reason, {"job": job_id}),
+            if_defined_as=site.fingerprint,
         )
         metrics.RUNTIME_BUILDS.labels("workers", "built" if state == "ready" else "failed").inc()

@@ -19,6 +19,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 import zlib
 from pathlib import Path
 
@@ -374,6 +375,46 @@ class StoreContract:
         store.put_build_status(BuildStatus("ward-1", "failed", "f" * 64, 1.0, "out of memory"))
         assert store.build_status("ward-1").reason == "out of memory"
         assert store.build_status("../etc") is None
+
+    def test_a_conditional_build_status_is_written_only_while_so_defined(self, make_store):
+        store = make_store()
+        status = BuildStatus("ward-1", "building", "f" * 64, 0.5)
+        assert store.put_build_status(status, if_defined_as="f" * 64) is None  # not defined
+        assert store.build_status("ward-1") is None
+        store.put_definition("ward-1", {"access_point": "ap-wall"}, "f" * 64)
+        written = store.put_build_status(status, if_defined_as="f" * 64)
+        assert written is not None
+        assert make_store.reopen(store).build_status("ward-1") == written
+        later = BuildStatus("ward-1", "building", "f" * 64, 0.9)
+        assert store.put_build_status(later, if_defined_as="e" * 64) is None  # redefined
+        assert store.build_status("ward-1").progress == 0.5
+        store.delete_ler("ward-1")
+        assert store.put_build_status(later, if_defined_as="f" * 64) is None  # deleted
+        assert store.build_status("ward-1") is None
+
+    def test_a_delete_racing_conditional_status_writes_leaves_no_status(self, make_store):
+        # A build rewrites its status in a loop while its LER is deleted: each write is
+        # atomic with the delete (before it, and removed by it, or after it, and refused).
+        store = make_store()
+        status = BuildStatus("ward-1", "building", "f" * 64, 0.5)
+        for _ in range(10):
+            store.put_definition("ward-1", {"access_point": "ap-wall"}, "f" * 64)
+            stop = threading.Event()
+            written = []
+
+            def build(stop=stop, written=written) -> None:
+                while not stop.is_set():
+                    written.append(store.put_build_status(status, if_defined_as="f" * 64))
+
+            writer = threading.Thread(target=build)
+            writer.start()
+            while not written:
+                time.sleep(0.001)
+            store.delete_ler("ward-1")
+            stop.set()
+            writer.join(timeout=30)
+            assert written[0] is not None  # it wrote while defined
+            assert store.build_status("ward-1") is None
 
     def test_delete_ler_removes_definition_status_versions_and_pointer(self, make_store):
         store = make_store(retention=5)

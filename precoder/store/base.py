@@ -218,8 +218,17 @@ class BasisStore(abc.ABC):
         """
 
     @abc.abstractmethod
-    def put_build_status(self, status: BuildStatus) -> BuildStatus:
-        """Store ``status`` as its LER's (``updated_at`` stamped now), replacing any; return it."""
+    def put_build_status(
+        self, status: BuildStatus, *, if_defined_as: str | None = None
+    ) -> BuildStatus | None:
+        """Store ``status`` as its LER's (``updated_at`` stamped now), replacing any; return it.
+
+        With ``if_defined_as`` (a fingerprint), only while the LER's runtime
+        definition has that fingerprint, atomically with :meth:`delete_ler` and
+        :meth:`put_definition`: a build that writes its progress just as its LER
+        is deleted or redefined leaves no status behind. Returns None when it
+        did not write.
+        """
 
     @abc.abstractmethod
     def build_status(self, ler_id: str) -> BuildStatus | None:

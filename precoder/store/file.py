@@ -10,6 +10,8 @@ Layout under the root directory (default ``./.precoder-store``)::
     .runtime/              the LERs defined at runtime (not an LER id: it starts with a dot)
         <ler_id>.definition.json   its RuntimeDefinition (small JSON)
         <ler_id>.status.json       its BuildStatus (small JSON)
+        <ler_id>.lock              flock()ed while its definition or status is written or
+                                   deleted (a conditional status write reads under it)
 
 Atomicity: a record is written to a temporary name in the same directory,
 fsynced, renamed to ``<version>.lerb`` and the directory fsynced; only then is
@@ -64,6 +66,7 @@ from precoder.store.common import (
     DEFAULT_RETENTION,
     RecordStore,
     check_ler_id,
+    definition_from_json,
     definition_to_json,
     definitions_from,
     describe_lock_holder,
@@ -85,6 +88,7 @@ CURRENT_FILE = "current.json"
 RUNTIME_DIR = ".runtime"
 DEFINITION_SUFFIX = ".definition.json"
 STATUS_SUFFIX = ".status.json"
+RUNTIME_LOCK_SUFFIX = ".lock"
 _TMP_MARK = ".tmp-"
 _STALE_TMP_AGE_S = 24 * 3600.0
 _LOCK_POLL_S = 0.05
@@ -354,10 +358,25 @@ class FileStore(RecordStore):
         except OSError as exc:
             raise StoreUnavailable(f"cannot read {path}: {exc}") from None
 
+    @contextlib.contextmanager
+    def _runtime_lock(self, ler_id: str) -> Iterator[None]:
+        """Hold the flock that orders ``ler_id``'s definition and status writes (an instant)."""
+        path = self._runtime_path(ler_id, RUNTIME_LOCK_SUFFIX)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd = _acquire_flock(path, timeout_s=None)
+        except OSError as exc:
+            raise StoreUnavailable(f"cannot lock {path}: {exc}") from None
+        try:
+            yield
+        finally:
+            os.close(fd)
+
     def put_definition(self, ler_id: str, definition: Mapping[str, Any], fingerprint: str) -> None:
         """Write runtime LER ``ler_id``'s definition (``.runtime/<ler_id>.definition.json``)."""
         data = definition_to_json(ler_id, definition, fingerprint)
-        self._replace_small_file(self._runtime_path(ler_id, DEFINITION_SUFFIX), data)
+        with self._runtime_lock(ler_id):
+            self._replace_small_file(self._runtime_path(ler_id, DEFINITION_SUFFIX), data)
 
     def definitions(self) -> dict[str, RuntimeDefinition]:
         """Return every runtime LER's definition (damaged files skipped and logged)."""
@@ -382,6 +401,10 @@ class FileStore(RecordStore):
     def delete_ler(self, ler_id: str) -> bool:
         """Remove ``ler_id``'s definition, pointer, records and status (in that order)."""
         check_ler_id(ler_id)
+        with self._runtime_lock(ler_id):
+            return self._delete_ler_locked(ler_id)
+
+    def _delete_ler_locked(self, ler_id: str) -> bool:
         found = False
         try:
             with contextlib.suppress(FileNotFoundError):
@@ -406,10 +429,29 @@ class FileStore(RecordStore):
             ) from None
         return found
 
-    def put_build_status(self, status: BuildStatus) -> BuildStatus:
-        """Write the build status of its LER (``.runtime/<ler_id>.status.json``); return it."""
+    def put_build_status(
+        self, status: BuildStatus, *, if_defined_as: str | None = None
+    ) -> BuildStatus | None:
+        """Write the build status of its LER (``.runtime/<ler_id>.status.json``); return it.
+
+        With ``if_defined_as``, the definition is read and the status written
+        under the LER's runtime flock, which :meth:`delete_ler` and
+        :meth:`put_definition` hold too.
+        """
         stamped, data = status_to_json(status)
-        self._replace_small_file(self._runtime_path(status.ler_id, STATUS_SUFFIX), data)
+        path = self._runtime_path(status.ler_id, STATUS_SUFFIX)
+        if if_defined_as is None:
+            self._replace_small_file(path, data)
+            return stamped
+        with self._runtime_lock(status.ler_id):
+            raw = self._read_small_file(self._runtime_path(status.ler_id, DEFINITION_SUFFIX))
+            try:
+                record = None if raw is None else definition_from_json(raw, str(path))
+            except CorruptRecord:
+                record = None
+            if record is None or record.fingerprint != if_defined_as:
+                return None
+            self._replace_small_file(path, data)
         return stamped
 
     def build_status(self, ler_id: str) -> BuildStatus | None:

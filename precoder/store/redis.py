@@ -139,6 +139,18 @@ def redis_errors(url: str, action: str) -> Iterator[None]:
         raise StoreUnavailable(f"Redis at {url} refused to {action}: {exc}") from None
 
 
+#: Writes a build status only while the LER's definition has the given fingerprint
+#: (KEYS: definitions, statuses; ARGV: LER id, fingerprint, status JSON).
+_PUT_STATUS_IF_DEFINED = """
+local raw = redis.call('HGET', KEYS[1], ARGV[1])
+if not raw then return 0 end
+local ok, record = pcall(cjson.decode, raw)
+if not ok or type(record) ~= 'table' or record['fingerprint'] ~= ARGV[2] then return 0 end
+redis.call('HSET', KEYS[2], ARGV[1], ARGV[3])
+return 1
+"""
+
+
 class RedisStore(RecordStore):
     """A :class:`BasisStore` on a Redis server (redis-py, binary-safe).
 
@@ -361,12 +373,25 @@ class RedisStore(RecordStore):
             removed_definition, _status, removed_keys, _member = pipe.execute()
         return bool(removed_definition or removed_keys)
 
-    def put_build_status(self, status: BuildStatus) -> BuildStatus:
-        """Write the build status of its LER (one HSET); return it, stamped."""
+    def put_build_status(
+        self, status: BuildStatus, *, if_defined_as: str | None = None
+    ) -> BuildStatus | None:
+        """Write the build status of its LER (one HSET); return it, stamped.
+
+        With ``if_defined_as``, one Lua script checks the definition's
+        fingerprint and writes: atomic with :meth:`delete_ler`'s MULTI and
+        :meth:`put_definition`'s HSET.
+        """
         stamped, data = status_to_json(status)
         with self._errors(f"write {self._status_key}[{status.ler_id}]"):
-            self._client.hset(self._status_key, status.ler_id, data)
-        return stamped
+            if if_defined_as is None:
+                self._client.hset(self._status_key, status.ler_id, data)
+                return stamped
+            written = self._client.eval(
+                _PUT_STATUS_IF_DEFINED, 2, self._definitions_key, self._status_key,
+                status.ler_id, str(if_defined_as), data,
+            )  # fmt: skip
+        return stamped if written == 1 else None
 
     def build_status(self, ler_id: str) -> BuildStatus | None:
         """Return the build status of ``ler_id`` (None if none or damaged, logged)."""
