@@ -442,18 +442,37 @@ class Radio:
     def _make_gain(self) -> GainFunction | None:
         if self.pattern.isotropic and not self.propagation.absolute:
             return None
+        from nearfield.steering import one_point_gain
+
         pattern, propagation, n = self.pattern, self.propagation, self.n_elements
         own = (self.elements_wl, self._columns.stacked)  # type: ignore[attr-defined]
         own_offset = None if pattern.isotropic else pattern_offset(pattern, self.elements_wl)
+        scale = 1.0 / math.sqrt(n)
+        if propagation.absolute:
+            assert propagation.tx_power_w is not None
+            assert propagation.metres_per_wavelength is not None
+            scale = math.sqrt(propagation.tx_power_w / (4.0 * math.pi))
+            scale /= propagation.metres_per_wavelength
+        # One position of this radio's own array (the real-time steering vector): one compiled
+        # pass with the operations below, in their order (the same bits), 13 us less at N = 1000.
+        # A pattern's power (exponent other than 1) stays numpy's, whose bits it must match.
+        compiled = pattern.isotropic or pattern.exponent == 1.0
+        offsets = np.zeros(0) if own_offset is None else own_offset
+        normal = (0.0, 0.0, 0.0) if pattern.isotropic else pattern.normal
 
         def amplitude(
             elements: FloatArray, points: FloatArray, d_wl: FloatArray, points_first: bool
         ) -> FloatArray:
+            if compiled and points.shape[0] == 1 and any(elements is e for e in own):
+                (px, py, pz), (nx, ny, nz) = points[0], normal
+                along = px * nx + py * ny + pz * nz  # pattern_offset's sum, in its order
+                out = np.empty(d_wl.shape)
+                one_point_gain(
+                    d_wl.reshape(-1), offsets, along, scale, propagation.absolute,
+                    out.reshape(-1),
+                )  # fmt: skip
+                return out
             if propagation.absolute:
-                assert propagation.tx_power_w is not None
-                assert propagation.metres_per_wavelength is not None
-                scale = math.sqrt(propagation.tx_power_w / (4.0 * math.pi))
-                scale /= propagation.metres_per_wavelength
                 # A point on an element (d = 0) radiates nothing defined: 0 there. The
                 # masked division only then (it is 3x the plain one: 6 us of a steering vector).
                 if d_wl.size and d_wl.min() > 0:
@@ -461,7 +480,7 @@ class Radio:
                 else:
                     out = np.divide(scale, d_wl, out=np.zeros_like(d_wl), where=d_wl > 0)
             else:
-                out = np.full(d_wl.shape, 1.0 / math.sqrt(n))
+                out = np.full(d_wl.shape, scale)
             if not pattern.isotropic:
                 # The elements' offsets along the normal, computed once for this radio's own
                 # array (the same bits as computing them again).

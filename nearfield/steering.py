@@ -132,6 +132,35 @@ def _point_phase(
         phase[n] = frac * (-2.0 * np.pi)
 
 
+@njit(cache=True, nogil=True)
+def one_point_gain(
+    distances: NDArray[np.float64],
+    offsets: NDArray[np.float64],
+    along: float,
+    scale: float,
+    spreading: bool,
+    out: NDArray[np.float64],
+) -> None:
+    """Write the amplitudes of one point's steering vector into ``out`` (real, per element).
+
+    The operations of :meth:`nearfield.domain.Radio.gain` for a pattern of
+    exponent 1 or none, element by element and in their order (the same bits):
+    ``scale / d`` with spherical ``spreading`` (0 where ``d = 0``), else
+    ``scale``; times ``max(0, (along - offsets[n]) / d)`` when ``offsets``
+    (each element's position along the pattern's normal) is not empty, ``along``
+    being the point's (0 where ``d = 0``; ``-0`` becomes ``+0``, as ``np.maximum``
+    makes it).
+    """
+    patterned = offsets.size > 0
+    for n in range(distances.size):
+        d = distances[n]
+        value = (scale / d if d > 0.0 else 0.0) if spreading else scale
+        if patterned:
+            cosine = (along - offsets[n]) / d if d > 0.0 else 0.0
+            value *= cosine if cosine > 0.0 else 0.0
+        out[n] = value
+
+
 def _fill(
     elements: NDArray[np.float64],
     pts: NDArray[np.float64],

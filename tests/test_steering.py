@@ -171,24 +171,37 @@ def test_other_frequencies_scale_the_phase_only():
         )
 
 
-@pytest.mark.parametrize("model", ["phase", "spherical-cosine"])
+SPHERICAL = Propagation(kind="spherical", tx_power_w=2.0, metres_per_wavelength=0.01)
+#: Radio models beyond the paper's: a pattern's power 1 goes through the compiled one-point
+#: amplitudes, 1.5 through numpy's; each with and without spherical spreading.
+RADIO_MODELS = {
+    "spherical-cosine": (ElementPattern(kind="cosine", exponent=1.5, normal=(1.0, 0.2, 0.0)),
+                         SPHERICAL),
+    "spherical-cosine-1": (ElementPattern(kind="cosine", exponent=1.0, normal=(1.0, 0.2, 0.0)),
+                           SPHERICAL),
+    "spherical-isotropic": (ElementPattern(), SPHERICAL),
+    "cosine-1": (ElementPattern(kind="cosine", exponent=1.0, normal=(0.6, 0.0, 0.8)),
+                 Propagation()),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("model", ["phase", *RADIO_MODELS])
 @pytest.mark.parametrize("kind", [*sorted(ARRAYS_3D), "ula-y-planar"])
 def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind, model):
     """The radio's one-position path (cached element columns) against the matrix's column,
     for planar and non-planar arrays, points in and out of z = 0, another frequency, and
-    the absolute model (spherical spreading and a cosine pattern: amplitudes per element)."""
+    the absolute model (spherical spreading and a cosine pattern: amplitudes per element),
+    a point on an element and one behind the pattern's normal included."""
     geometry = ARRAYS_3D.get(kind) or ArrayGeometry.ula(33, 0.5, "y")
     if model == "phase":
         radio = Radio(geometry.positions_wl)
     else:
-        radio = Radio(
-            geometry.positions_wl,
-            ElementPattern(kind="cosine", exponent=1.5, normal=(1.0, 0.2, 0.0)),
-            Propagation(kind="spherical", tx_power_w=2.0, metres_per_wavelength=0.01),
-        )
+        radio = Radio(geometry.positions_wl, *RADIO_MODELS[model])
     rng = np.random.default_rng(7)
     points = rng.uniform(-40, 40, (10, 3)) + np.array([60.0, 0.0, 0.0])
     points[::2, 2] = 0.0
+    points[3] = geometry.positions_wl[1]  # d = 0 for one element: its amplitude is 0
+    points[5] = -points[5]  # behind the normal: every amplitude 0 for a pattern
     for ratio in (1.0, 1.05):
         A = radio.steering_matrix(points, frequency_ratio=ratio)
         for j, point in enumerate(points):
