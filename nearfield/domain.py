@@ -454,7 +454,8 @@ class Radio:
             scale = math.sqrt(propagation.tx_power_w / (4.0 * math.pi))
             scale /= propagation.metres_per_wavelength
         # One position of this radio's own array (the real-time steering vector): one compiled
-        # pass with the operations below, in their order (the same bits), 13 us less at N = 1000.
+        # pass with the operations below, in their order (the same bits): 33 -> 24 us for a
+        # spherical steering vector at N = 1000.
         # A pattern's power (exponent other than 1) stays numpy's, whose bits it must match.
         compiled = pattern.isotropic or pattern.exponent == 1.0
         offsets = np.zeros(0) if own_offset is None else own_offset
