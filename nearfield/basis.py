@@ -739,6 +739,11 @@ _TALL = 32
 _TALL_CONDITION = 1e12
 
 
+def _hermitian(upper: NDArray[np.complex128]) -> NDArray[np.complex128]:
+    """Return the Hermitian matrix whose upper triangle ``zherk`` wrote into ``upper``."""
+    return np.triu(upper) + np.triu(upper, 1).conj().T
+
+
 def _orthonormal_columns(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
     """Return an F-ordered orthonormal basis of the columns of ``Y`` (``M x l``).
 
@@ -761,7 +766,7 @@ def _orthonormal_columns(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
             Q = blas.ztrsm(1.0, R, Y, side=1)  # X R = Y
             upper = blas.zherk(1.0, Q, trans=2)  # the upper triangle of Q^H Q
             try:
-                L = np.linalg.cholesky(np.triu(upper) + np.triu(upper, 1).conj().T)
+                L = np.linalg.cholesky(_hermitian(upper))
             except np.linalg.LinAlgError:
                 pass
             else:
@@ -930,7 +935,7 @@ def _gram_eigen(
     # P P^H = conj(a^H a) for a = P^T, an F-ordered view of the C-ordered P both builders
     # hold: one Hermitian rank-k update (half a product's work), no conjugated copy of P.
     upper = blas.zherk(1.0, np.ascontiguousarray(projected).T, trans=2)
-    gram = (np.triu(upper) + np.triu(upper, 1).conj().T).conj()
+    gram = _hermitian(upper).conj()
     values, vectors = np.linalg.eigh(gram)
     return values[::-1], np.ascontiguousarray(vectors[:, ::-1])
 

@@ -454,19 +454,17 @@ class Radio:
             scale = math.sqrt(propagation.tx_power_w / (4.0 * math.pi))
             scale /= propagation.metres_per_wavelength
         # One position of this radio's own array (the real-time steering vector): one compiled
-        # pass with the operations below, in their order (the same bits): 33 -> 24 us for a
+        # pass with the operations below, in their order (the same bits): 33 -> 25 us for a
         # spherical steering vector at N = 1000.
         # A pattern's power (exponent other than 1) stays numpy's, whose bits it must match.
         compiled = pattern.isotropic or pattern.exponent == 1.0
         offsets = np.zeros(0) if own_offset is None else own_offset
-        normal = (0.0, 0.0, 0.0) if pattern.isotropic else pattern.normal
 
         def amplitude(
             elements: FloatArray, points: FloatArray, d_wl: FloatArray, points_first: bool
         ) -> FloatArray:
             if compiled and points.shape[0] == 1 and any(elements is e for e in own):
-                (px, py, pz), (nx, ny, nz) = points[0], normal
-                along = px * nx + py * ny + pz * nz  # pattern_offset's sum, in its order
+                along = 0.0 if own_offset is None else float(pattern_offset(pattern, points)[0])
                 out = np.empty(d_wl.shape)
                 one_point_gain(
                     d_wl.reshape(-1), offsets, along, scale, propagation.absolute,

@@ -4,7 +4,8 @@ Both walk the basis' blocks of samples (``LerBasis.S_blocks``, ``(G, r, W)``)
 in *fine blocks* of :data:`nearfield.basis.FINE_BLOCK` columns, with the
 per-fine-block row maxima ``LerBasis.fine_row_max`` (``(r, G P)``, ``P`` fine
 blocks per block, fine block ``b`` being columns ``(b % P) f .. (b % P + 1) f``
-of block ``b // P``). Written as plain loops rather than numpy calls: the
+of block ``b // P``). Written as compiled loops rather than numpy calls (BLAS
+only for a fine block's exact evaluation, see below): the
 search makes a few hundred small decisions per user (about 110 numpy calls
 cost 0.3 ms on the 32 x 32 array's basis), and fine blocks (a tighter bound,
 less of ``S`` read) only pay off without a call's overhead per block.
