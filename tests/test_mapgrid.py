@@ -8,6 +8,7 @@ import pytest
 from nearfield.geometry import ArrayGeometry
 from nearfield.mapgrid import array_line, map_power, plan_map
 from tests.test_pattern import direct_power, random_weights
+from tests.tolerance import assert_close
 
 
 def test_array_line_of_ulas_and_sparse_lines():
@@ -85,7 +86,7 @@ def test_fft_grids_cover_the_window_on_the_lattice(name, elements, window, nx, n
     np.testing.assert_allclose(across, np.linspace(alo, ahi, across.size))
     # Along it: evenly spaced, K lattice steps of pitch / m apart, centred, grown by <= 5 %.
     step = np.diff(along)
-    np.testing.assert_allclose(step, plan.stride * plan.lattice_wl, rtol=1e-12)
+    assert_close(step, np.full(step.shape, plan.stride * plan.lattice_wl), rel=1e-12)
     m = line.pitch_wl / plan.lattice_wl
     assert abs(m - round(m)) < 1e-9
     assert 1 <= round(m) <= 16
@@ -127,7 +128,7 @@ def test_long_rows_are_evaluated_in_blocks(monkeypatch):
     w = random_weights(16, 1, seed=9)[0]
     whole = map_power(w, elements, plan)
     monkeypatch.setattr(mapgrid, "_BLOCK_TAPS", plan.fft_length * 5)  # 5 rows a block
-    np.testing.assert_allclose(map_power(w, elements, plan), whole, rtol=1e-12, atol=1e-15)
+    assert_close(map_power(w, elements, plan), whole, rel=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -18,6 +18,7 @@ from nearfield.solvers import optimal, solve
 from nearfield.solvers.base import finalize
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import PAPER_USER_WL, random_array
+from tests.tolerance import assert_close
 
 POWER_RTOL = 1e-6
 WEIGHTS_ATOL = 1e-4
@@ -224,7 +225,7 @@ def test_nesterov_todd_scaling_maps_y_and_s_to_the_same_point(dim):
             [W.apply_inverse(W.apply_inverse(np.tile(eye[j], (20, 1))))[k] for j in range(dim)]
         )
         expected = d[k] * np.eye(dim - 1) + e[k] * np.outer(W.w[k, 1:], W.w[k, 1:])
-        np.testing.assert_allclose(W2.T[1:, 1:], expected, rtol=1e-12, atol=1e-12)
+        assert_close(W2.T[1:, 1:], expected, rel=1e-12)
 
 
 def test_max_step_is_the_distance_to_the_cone_boundary():
@@ -271,7 +272,7 @@ def test_adjoint_is_the_transpose_of_the_constraint_map():
     )
     # The LER part is x^H S / limit, as Re and Im.
     x = z[:5] + 1j * z[5:10]
-    np.testing.assert_allclose(Gz[0][:, 1] + 1j * Gz[0][:, 2], x.conj() @ G.S / 0.5, rtol=1e-12)
+    assert_close(Gz[0][:, 1] + 1j * Gz[0][:, 2], x.conj() @ G.S / 0.5, rel=1e-12)
 
 
 def test_schur_complement_equals_the_explicit_product():
@@ -287,15 +288,15 @@ def test_schur_complement_equals_the_explicit_product():
         )
 
     explicit = np.column_stack([explicit_column(j) for j in range(n)])
-    np.testing.assert_allclose(G.schur(W), explicit, rtol=1e-12, atol=1e-9)
+    assert_close(G.schur(W), explicit, rel=1e-12)
     # Single precision is only a preconditioner: close, not exact; CG recovers the rest.
     single = G.schur(W, np.inf, 0.0)
     np.testing.assert_allclose(single, explicit, rtol=1e-4, atol=1e-3)
     rhs = np.arange(1.0, n + 1)
     x, Gx, _, converged = optimal._pcg(G, W, scipy.linalg.cho_factor(single), rhs)
     assert converged
-    np.testing.assert_allclose(explicit @ x, rhs, rtol=1e-10)
-    np.testing.assert_allclose(Gx[0], G.forward(x)[0], rtol=1e-10, atol=1e-12)
+    assert_close(explicit @ x, rhs, rel=1e-10)
+    assert_close(Gx[0], G.forward(x)[0], rel=1e-10)
 
 
 # ------------------------------------------------------------------------------------

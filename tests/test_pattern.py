@@ -11,6 +11,7 @@ from nearfield.pattern import max_power_on_grid, power_map, received_power
 from nearfield.solvers import solve
 from nearfield.steering import steering_vector
 from tests.conftest import PAPER_T, PAPER_USER_WL
+from tests.tolerance import assert_close
 
 
 def direct_power(w, elements, points):
@@ -76,12 +77,12 @@ def test_both_paths_equal_the_definition(name, elements, region, step):
     assert direct.method == "direct"
     assert fft.n_points == direct.n_points == len(points)
     for result in (fft, direct):
-        np.testing.assert_allclose(result.max_power, expected.max(axis=1), rtol=1e-10)
+        assert_close(result.max_power, expected.max(axis=1), rel=1e-10)
         # The reported location is where the maximum is.
         at = np.stack(
             [direct_power(wk, elements, p[None]) for wk, p in zip(w, result.argmax_wl, strict=True)]
         )
-        np.testing.assert_allclose(at[:, 0], expected.max(axis=1), rtol=1e-10)
+        assert_close(at[:, 0], expected.max(axis=1), rel=1e-10)
 
 
 def test_fft_path_resolves_low_powers_exactly():

@@ -8,6 +8,7 @@ import pytest
 from nearfield.domain import ElementPattern, Propagation, Radio
 from nearfield.geometry import ArrayGeometry
 from nearfield.steering import steering_matrix, steering_vector
+from tests.tolerance import assert_close
 
 
 def _per_element(elements, point):
@@ -41,7 +42,7 @@ def test_steering_vector_is_the_matrix_column_and_unit_norm(geometry):
     for j in (0, 7, 19):
         a = steering_vector(elements, points[j])
         np.testing.assert_array_equal(a, A[:, j])
-    np.testing.assert_allclose(np.linalg.norm(A, axis=0), 1.0, rtol=1e-13)
+    assert_close(np.linalg.norm(A, axis=0), np.ones(A.shape[1]), rel=1e-13)
 
 
 def test_complex64_steering_is_accurate_to_float32_rounding(geometry):
@@ -144,7 +145,7 @@ def test_coherent_sum_of_n_elements_at_the_focus():
     d_m = math.hypot(300.0, 10.0) * lam
     assert abs(np.vdot(w, a)) ** 2 == pytest.approx(n * 2.0 / (4 * math.pi * d_m**2), rel=1e-12)
     expected = _radio_formula(ring.tolist(), focus.tolist(), tx_power_w=2.0, lam_m=lam)
-    np.testing.assert_allclose(a, expected, rtol=1e-12)
+    assert_close(a, expected, rel=1e-12)
 
 
 def test_cosine_pattern_is_zero_behind_the_array_and_matches_the_formula():

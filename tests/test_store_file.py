@@ -18,6 +18,7 @@ from precoder.store import (
 )
 from precoder.store.file import CURRENT_FILE, FileStore
 from tests.store_contract import StoreContract, assert_same_bits, small_basis
+from tests.tolerance import assert_close
 
 
 class _Factory:
@@ -202,7 +203,12 @@ def test_a_format_1_record_written_before_3d_is_read_at_z_zero_with_its_fingerpr
     today = build_basis(elements, points)
     assert basis.rank == today.rank
     r = basis.rank
-    np.testing.assert_allclose(basis.singular_values[:r], today.singular_values[:r], rtol=1e-12)
-    np.testing.assert_allclose(basis.B @ basis.B.conj().T, today.B @ today.B.conj().T, atol=1e-13)
+    # Relative to sigma_1: the smallest kept values (1e-9 of it) move with the BLAS path.
+    assert_close(basis.singular_values[:r], today.singular_values[:r], rel=1e-12)
+    # The subspace of the well-separated values only: a direction whose singular value is
+    # 1e-9 of sigma_1 is fixed only to about eps / 1e-9 (the reconstruction B S is exact).
+    well = int(np.count_nonzero(basis.singular_values[:r] > 1e-6 * basis.singular_values[0]))
+    old, new = basis.B[:, :well], today.B[:, :well]
+    assert_close(old @ old.conj().T, new @ new.conj().T, rel=1e-10, scale=1.0)
     np.testing.assert_allclose(basis.B @ basis.S, today.B @ today.S, atol=1e-12)
     assert basis.radio.is_paper_model

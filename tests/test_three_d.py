@@ -11,6 +11,7 @@ import pytest
 from nearfield.basis import build_basis
 from nearfield.solvers import solve
 from precoder.config import ConfigError, parse_config, resolve_lers
+from tests.tolerance import assert_close
 
 LAMBDA_M = 299792458 / 28e9
 
@@ -99,7 +100,7 @@ def test_metres_and_wavelengths_give_the_same_samples():
     wl = resolve_lers(parse_config(config(ARRAYS["upa"], REGIONS["prism"])))["ler"]
     m = resolve_lers(parse_config(config(ARRAYS["upa"], REGIONS["prism"], "m")))["ler"]
     assert wl.n_samples == m.n_samples
-    np.testing.assert_allclose(m.points_wl, wl.points_wl, rtol=1e-12, atol=1e-9)
+    assert_close(m.points_wl, wl.points_wl, rel=1e-12)
     np.testing.assert_allclose(m.array.positions_wl, wl.array.positions_wl, atol=1e-12)
 
 

@@ -21,6 +21,7 @@ from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.pattern import band_power
 from nearfield.solvers import solve
 from precoder.config import ConfigError, parse_config, resolve_lers
+from tests.tolerance import assert_close
 
 RELATIVE_BANDWIDTH = 0.05  # a wide band for a small array, so that off-carrier leakage is large
 T = 1e-6  # -60 dB
@@ -135,7 +136,7 @@ def test_user_power_over_the_band_by_recurrence_equals_the_definition(scenario):
     got = band_power(w, banded.radio, np.array([*USER, 0.0]), ratios)
     d = np.hypot(USER[0] - elements[:, 0], USER[1] - elements[:, 1])
     expected = [abs(np.vdot(w, np.exp(-2j * np.pi * f * d) / 8.0)) ** 2 for f in ratios]
-    np.testing.assert_allclose(got, expected, rtol=1e-10)
+    assert_close(got, expected, rel=1e-10)
 
 
 # --- configuration --------------------------------------------------------------------

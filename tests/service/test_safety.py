@@ -38,6 +38,7 @@ from precoder.store import open_store
 from service.launch import ServerProcess
 from tests.service.test_app import assert_error
 from tests.service.test_batch_binary import decode as decode_batch_binary
+from tests.tolerance import assert_close
 
 WAVELENGTH_M = 299792458 / 28.0e9
 #: 24 elements in metres, a slightly irregular line along y (steering-vector order).
@@ -338,7 +339,7 @@ def test_a_w_above_the_limit_is_returned_scaled_down_never_as_is(room, many):
         power = np.abs(p.weights.conj() @ A) ** 2
         assert power.max() <= t
         # The same direction, every power lowered by one factor: sqrt(t / max) at most.
-        np.testing.assert_allclose(p.weights, p.scale * raw, rtol=1e-12, atol=0)
+        assert_close(p.weights, p.scale * raw, rel=1e-12)
         factor = p.scale * norm
         assert factor <= np.sqrt(t / raw_max)
         assert factor == pytest.approx(np.sqrt(t / raw_max), rel=1e-3)
