@@ -68,16 +68,10 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import blas
 from threadpoolctl import ThreadpoolController
 
-from nearfield.domain import (
-    BandBound,
-    FloatArray,
-    Radio,
-    as_points,
-    frozen,
-    is_planar,
-    row_norms_squared,
-)
+from nearfield.band import BandBound
 from nearfield.parallel import default_threads, executor
+from nearfield.points import FloatArray, as_points, frozen, is_planar, row_norms_squared
+from nearfield.radio import Radio
 from nearfield.steering import distances_wl
 
 SIGMA_REL_THRESHOLD = 1e-10
@@ -256,7 +250,7 @@ class LerBasis:
 
     def __post_init__(self, S: NDArray[np.complex128]) -> None:
         if not isinstance(self.radio, Radio):
-            raise TypeError(f"radio must be a nearfield.domain.Radio, got {type(self.radio)}")
+            raise TypeError(f"radio must be a nearfield.radio.Radio, got {type(self.radio)}")
         n, r = self.B.shape
         if self.radio.n_elements != n:
             raise ValueError(f"the radio has {self.radio.n_elements} elements, B has {n} rows")

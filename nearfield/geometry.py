@@ -1,7 +1,7 @@
 """Geometry: antenna arrays, low exposure regions (LERs) and their sample grids, in 3-D.
 
 All coordinates are in wavelengths; positions are ``(P, 3)`` float64 arrays
-(:func:`nearfield.domain.as_points`: a 2-D ``[x, y]`` is ``[x, y, 0]``).
+(:func:`nearfield.points.as_points`: a 2-D ``[x, y]`` is ``[x, y, 0]``).
 
 Arrays (:class:`ArrayGeometry`): a uniform linear array along x, y or z
 (:meth:`ArrayGeometry.ula`), a uniform planar array (:meth:`ArrayGeometry.upa`,
@@ -34,7 +34,7 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nearfield.domain import DIM, FloatArray, as_points, frozen
+from nearfield.points import DIM, FloatArray, as_points, frozen
 
 #: A side that is a multiple of the step up to this relative error keeps its far edge.
 _EDGE_TOLERANCE = 1e-9

@@ -32,8 +32,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from nearfield.domain import Radio
 from nearfield.pattern import power_map, received_power
+from nearfield.radio import Radio
 
 #: Largest lattice refinement tried: the FFT lattice's step is the element pitch / m.
 _MAX_REFINEMENT = 16

@@ -2,7 +2,7 @@
 
 ``P(r) = |w^H a(r)|^2`` (docs/api.md, "Conventions") for positions in
 wavelengths, in the radio's own units: relative to MRT for the paper's model,
-W/m^2 with spherical propagation. ``radio`` is a :class:`~nearfield.domain.Radio`
+W/m^2 with spherical propagation. ``radio`` is a :class:`~nearfield.radio.Radio`
 or element positions (the paper's model). Several weight vectors can be
 evaluated at once: the steering vectors, which dominate the cost, are then
 computed once. ``frequency_ratio`` evaluates at ``f = frequency_ratio fc``.
@@ -45,7 +45,6 @@ import scipy.fft
 from numpy.typing import ArrayLike, NDArray
 from threadpoolctl import threadpool_limits
 
-from nearfield.domain import DIM, FloatArray, Radio, as_points
 from nearfield.geometry import (
     Polygon,
     Prism,
@@ -55,6 +54,8 @@ from nearfield.geometry import (
     _axis_points,
 )
 from nearfield.parallel import default_threads
+from nearfield.points import DIM, FloatArray, as_points
+from nearfield.radio import Radio
 from nearfield.units import linear_to_db
 
 Region = Shape | RegionUnion

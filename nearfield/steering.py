@@ -6,7 +6,7 @@ centre wavelengths and ``g_n`` the real amplitude of element ``n`` at ``r``:
 column of :func:`steering_matrix` has unit norm and MRT towards ``r``
 (``w = a(r)``) gives ``P(r) = |w^H a(r)|^2 = 1`` (0 dB). Element patterns and
 spherical spreading give other amplitudes through ``gain`` (built by
-:meth:`nearfield.domain.Radio.gain`).
+:meth:`nearfield.radio.Radio.gain`).
 
 Positions are ``(P, 3)`` (``(P, 2)`` means ``z = 0``). When every element and
 point lies in ``z = 0`` the distances are computed from ``x`` and ``y`` alone,
@@ -16,14 +16,15 @@ so 2-D geometry gives exactly the values it gave before 3-D existed.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Literal, NamedTuple
 
 import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from nearfield.domain import DIM, GainFunction, as_points
 from nearfield.parallel import default_threads, executor
+from nearfield.points import DIM, FloatArray, as_points
 
 _CHUNK_POINTS = 256
 """Points per chunk: keeps each chunk's temporaries in cache (about 4x faster than one pass)."""
@@ -92,6 +93,11 @@ def _unit_phasors(phase: NDArray[np.floating], out: NDArray[np.complexfloating])
 
 _NO_Z = np.zeros(0)
 
+#: ``gain(elements (N, 3), points (P, 3), distances, points_first) -> amplitudes``: the real
+#: amplitude of every (element, point) pair, laid out as ``distances`` (``(N, P)``, or
+#: ``(P, N)`` when ``points_first``). :meth:`nearfield.radio.Radio.gain` makes them.
+GainFunction = Callable[[FloatArray, FloatArray, FloatArray, bool], FloatArray]
+
 
 @njit(cache=True, nogil=True)
 def _point_phase(
@@ -130,35 +136,6 @@ def _point_phase(
         frac = d * frequency_ratio if frequency_ratio != 1.0 else d
         frac -= np.rint(frac)
         phase[n] = frac * (-2.0 * np.pi)
-
-
-@njit(cache=True, nogil=True)
-def one_point_gain(
-    distances: NDArray[np.float64],
-    offsets: NDArray[np.float64],
-    along: float,
-    scale: float,
-    spreading: bool,
-    out: NDArray[np.float64],
-) -> None:
-    """Write the amplitudes of one point's steering vector into ``out`` (real, per element).
-
-    The operations of :meth:`nearfield.domain.Radio.gain` for a pattern of
-    exponent 1 or none, element by element and in their order (the same bits):
-    ``scale / d`` with spherical ``spreading`` (0 where ``d = 0``), else
-    ``scale``; times ``max(0, (along - offsets[n]) / d)`` when ``offsets``
-    (each element's position along the pattern's normal) is not empty, ``along``
-    being the point's (0 where ``d = 0``; ``-0`` becomes ``+0``, as ``np.maximum``
-    makes it).
-    """
-    patterned = offsets.size > 0
-    for n in range(distances.size):
-        d = distances[n]
-        value = (scale / d if d > 0.0 else 0.0) if spreading else scale
-        if patterned:
-            cosine = (along - offsets[n]) / d if d > 0.0 else 0.0
-            value *= cosine if cosine > 0.0 else 0.0
-        out[n] = value
 
 
 def _fill(
@@ -213,7 +190,7 @@ def steering_matrix(
         wavelength the positions are in (1: the carrier).
     gain : callable, optional
         Real amplitude of each (element, point) pair
-        (:meth:`nearfield.domain.Radio.gain`); default ``1/sqrt(N)``.
+        (:meth:`nearfield.radio.Radio.gain`); default ``1/sqrt(N)``.
 
     Notes
     -----

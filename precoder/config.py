@@ -36,15 +36,8 @@ from pydantic import (
     model_validator,
 )
 
+from nearfield.band import MAX_BAND_NODES, Band, choose_band_nodes
 from nearfield.basis import SIGMA_REL_THRESHOLD, basis_fingerprint, sample_statistics
-from nearfield.domain import (
-    MAX_BAND_NODES,
-    Band,
-    ElementPattern,
-    Propagation,
-    Radio,
-    choose_band_nodes,
-)
 from nearfield.geometry import (
     ArrayGeometry,
     Box,
@@ -54,6 +47,7 @@ from nearfield.geometry import (
     RegionUnion,
     Shape,
 )
+from nearfield.radio import ElementPattern, Propagation, Radio
 from nearfield.units import (
     SPEED_OF_LIGHT_M_PER_S,
     Unit,

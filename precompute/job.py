@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from nearfield.basis import BuildMethod, build_basis
-from nearfield.domain import Radio
 from nearfield.parallel import default_threads
+from nearfield.radio import Radio
 from precoder.config import LerSite
 from precoder.store import (
     BasisNotFound,

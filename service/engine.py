@@ -22,8 +22,8 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from nearfield.basis import LerBasis
-from nearfield.domain import as_points
 from nearfield.pattern import band_power
+from nearfield.points import as_points
 from nearfield.solvers import SOLVERS, Precoder, solve, solve_many
 from nearfield.steering import distances_wl
 from nearfield.units import db_to_linear, linear_to_db

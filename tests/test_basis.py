@@ -69,7 +69,8 @@ def test_empty_sample_set_is_refused():
 def test_a_streamed_build_bounds_its_residual_and_keeps_the_rank(band):
     """A build that never holds A (as for XL arrays and bands): its residual is an upper bound
     of every column's error, close to the direct one, and its rank is the full SVD's."""
-    from nearfield.domain import Band, Radio
+    from nearfield.band import Band
+    from nearfield.radio import Radio
 
     elements, points = small_case(n=64, side=40.0, step=1.0)
     radio = Radio(elements, band=Band(0.02, 9) if band else None)
@@ -89,8 +90,9 @@ def test_a_streamed_build_bounds_its_residual_and_keeps_the_rank(band):
 def test_streamed_band_columns_are_the_steering_vectors_at_each_frequency(absolute):
     """The streamed builder's columns (mirrored frequencies share one exponential) against
     the radio's own steering vectors at each node, every node and a subset."""
+    from nearfield.band import Band
     from nearfield.basis import ColumnSource
-    from nearfield.domain import Band, ElementPattern, Propagation, Radio
+    from nearfield.radio import ElementPattern, Propagation, Radio
 
     elements, points = small_case(n=40, side=20.0, step=2.0)
     radio = Radio(

@@ -5,8 +5,8 @@ import pickle
 import numpy as np
 import pytest
 
-from nearfield.domain import ElementPattern, Propagation, Radio
 from nearfield.geometry import ArrayGeometry
+from nearfield.radio import ElementPattern, Propagation, Radio
 from nearfield.steering import steering_matrix, steering_vector
 from tests.tolerance import assert_close
 

@@ -8,17 +8,11 @@ import math
 import numpy as np
 import pytest
 
+from nearfield.band import Band, BandBound, chebyshev_tail, choose_band_nodes, lobatto_points
 from nearfield.basis import basis_fingerprint, build_basis, sample_statistics
-from nearfield.domain import (
-    Band,
-    BandBound,
-    Radio,
-    chebyshev_tail,
-    choose_band_nodes,
-    lobatto_points,
-)
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.pattern import band_power
+from nearfield.radio import Radio
 from nearfield.solvers import solve
 from precoder.config import ConfigError, parse_config, resolve_lers
 from tests.tolerance import assert_close

@@ -1,7 +1,7 @@
 """The exposure certificate every result passes, and the solver signatures.
 
 A solver is a function ``solve(basis, a_us, t_linear) -> Solution`` (the
-result types live in :mod:`nearfield.domain`). The
+result types live in :mod:`nearfield.solvers.results`). The
 registry (:mod:`nearfield.solvers`) never hands a raw :class:`Solution` out:
 :func:`finalize` turns it into a :class:`Precoder` only after checking, from
 ``w`` itself, that the power on every LER sample stays below ``t``.
@@ -40,10 +40,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.domain import BatchSolution, Precoder, Solution, row_norms_squared, vector_norm
+from nearfield.points import row_norms_squared, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.kernels import BOUND_SLACK
+from nearfield.solvers.results import BatchSolution, Precoder, Solution
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding.

@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.domain import vector_norm
+from nearfield.points import vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.base import (
     BatchSolution,

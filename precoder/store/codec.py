@@ -50,7 +50,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.domain import DIM, Radio
+from nearfield.points import DIM
+from nearfield.radio import Radio
 from precoder.store.base import CorruptRecord, VersionInfo
 
 MAGIC = b"LERBASIS"

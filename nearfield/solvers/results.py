@@ -1,0 +1,146 @@
+"""What a solver returns: its raw answer, a batch of them, and the certified precoder.
+
+Every solver of :mod:`nearfield.solvers` returns a :class:`Solution` (or a
+:class:`BatchSolution` for many users); :func:`nearfield.solvers.base.finalize`
+turns it into a :class:`Precoder` only after the exposure certificate. Powers
+are internal: relative to the basis' reference power
+(:attr:`nearfield.basis.LerBasis.power_scale`; 1 for the paper's model, so
+relative to MRT).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from nearfield.units import linear_to_db
+
+Details = Mapping[str, Any]
+
+
+@dataclass(frozen=True, eq=False)
+class Solution:
+    """A solver's raw answer, before the exposure certificate.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (N,), complex128
+        The paper's ``w`` (not its conjugate).
+    k : int or None
+        DoSP's number of basis vectors kept; None for other methods.
+    orthogonal_rows : int
+        ``h`` such that ``w`` is orthogonal to ``B[:, :h]`` by construction
+        (0 when nothing is known); only makes the certificate cheaper.
+    details : mapping
+        Solver-specific figures (iterations, mu, ...), JSON-friendly.
+    warnings : tuple of str
+        Solver-specific warnings.
+    coefficients : ndarray, shape (r,), complex128, or None
+        ``conj(B^H a_us)`` if the solver computed it: the weak-user bound of
+        :func:`nearfield.solvers.base.finalize` reuses it (the certificate
+        never does: it works from ``weights`` alone).
+    """
+
+    weights: NDArray[np.complex128]
+    k: int | None = None
+    orthogonal_rows: int = 0
+    details: Details = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+    coefficients: NDArray[np.complex128] | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class BatchSolution:
+    """A batch solver's raw answers for ``U`` users, one row per user.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (U, N), complex128
+        Row ``u`` is user ``u``'s ``w``.
+    k : ndarray of int, shape (U,), or None
+        DoSP's basis vectors kept per user; None for other methods.
+    orthogonal_rows : ndarray of int, shape (U,)
+        ``h`` of each row (see :class:`Solution`).
+    details : mapping
+        Solver-specific figures, the same for every user.
+    warnings : sequence of tuple of str, optional
+        Each user's warnings (None: no warnings).
+    """
+
+    weights: NDArray[np.complex128]
+    k: NDArray[np.intp] | None
+    orthogonal_rows: NDArray[np.intp]
+    details: Details = field(default_factory=dict)
+    warnings: Sequence[tuple[str, ...]] | None = None
+
+    def solutions(self) -> list[Solution]:
+        """Return one :class:`Solution` per user (its weights a view of the row)."""
+        n_users = self.weights.shape[0]
+        notes = self.warnings if self.warnings is not None else [()] * n_users
+        ks = [None] * n_users if self.k is None else self.k.tolist()
+        rows = self.orthogonal_rows.tolist()
+        return [
+            Solution(weights=w, k=k, orthogonal_rows=h, details=self.details, warnings=n)
+            for w, k, h, n in zip(self.weights, ks, rows, notes, strict=True)
+        ]
+
+
+@dataclass(frozen=True, eq=False)
+class Precoder:
+    """A certified precoder.
+
+    Powers are internal (relative to the basis' reference power: MRT for the
+    paper's model); :attr:`nearfield.basis.LerBasis.power_scale` converts them.
+
+    Attributes
+    ----------
+    weights : ndarray, shape (N,), complex128
+        The paper's ``w``, ``||w|| <= 1``.
+    method : str
+        Registry name of the solver.
+    user_power : float
+        ``|w^H a_us|^2`` at the carrier, internal, linear.
+    max_ler_power : float
+        Certified upper bound of ``|w^H a(r_q, f)|^2`` over the LER samples
+        (and, with a band, over every frequency of it), internal, linear.
+    threshold : float
+        The threshold ``t`` it was computed for, internal, linear.
+    k, rank : int or None
+        DoSP's basis vectors kept and the basis rank (None for other methods).
+    scale : float
+        Factor the certificate applied to the solver's ``w`` (1 if none).
+    details : mapping
+        Solver-specific figures.
+    warnings : tuple of str
+        Human-readable warnings (user inside the LER, weights scaled, ...).
+    """
+
+    weights: NDArray[np.complex128]
+    method: str
+    user_power: float
+    max_ler_power: float
+    threshold: float
+    k: int | None = None
+    rank: int | None = None
+    scale: float = 1.0
+    details: Details = field(default_factory=dict)
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def user_power_db(self) -> float:
+        """User power in dB, internal."""
+        return linear_to_db(self.user_power)
+
+    @property
+    def max_ler_power_db(self) -> float:
+        """Certified max LER power in dB, internal."""
+        return linear_to_db(self.max_ler_power)
+
+    @property
+    def threshold_db(self) -> float:
+        """Threshold in dB, internal."""
+        return linear_to_db(self.threshold)
