@@ -4,7 +4,7 @@ The precompute (``python -m precompute --distributed``) and the service submit
 :class:`BuildRequest` values; build workers (``python -m precompute worker``,
 any number, on any machine that reaches the Redis) run them with a handler
 (:mod:`precompute.distributed`, which resolves the LER and calls
-:func:`precompute.job.build_one`, exactly what a local run does). A job
+:func:`precoder.build.build_one`, exactly what a local run does). A job
 carries names and small JSON (LER id, fingerprint, flags, and for a runtime LER
 its config-file mapping), never arrays.
 

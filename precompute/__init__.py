@@ -2,7 +2,7 @@
 
 Run it as ``python -m precompute --config FILE [--store URL] [--ler ID ...]
 [--force] [--jobs N]`` (:mod:`precompute.cli`); the work itself is
-:func:`precompute.job.run`. ``python -m precompute worker`` runs a build
+:func:`precoder.build.run`. ``python -m precompute worker`` runs a build
 worker and ``--distributed`` hands the builds to such workers
 (:mod:`precompute.distributed`).
 """

@@ -4,26 +4,37 @@ The job queue is :class:`precoder.jobs.JobQueue` (Dramatiq on the store's
 Redis). A worker resolves each job's LER from its own configuration file (or,
 for a runtime LER, the job's definition against its configuration's access
 points), checks that it gives the fingerprint the submitter asked for, and
-builds it with :func:`precompute.job.build_one`: the same code, the same
+builds it with :func:`precoder.build.build_one`: the same code, the same
 locks, the same atomic write as a local run. ``--distributed`` submits one job
 per LER that needs one, waits, and turns each job's result back into the
-:class:`precompute.job.Outcome` a local run would have printed.
+:class:`precoder.build.Outcome` a local run would have printed.
 """
 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import logging
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from precoder.build import (
+    BuildTask,
+    Outcome,
+    Status,
+    build_when_free,
+    defined_as,
+    discard_if_deleted,
+    outcome_from_json,
+    outcome_to_json,
+    stage_fraction,
+    unchanged,
+)
 from precoder.config import (
     ConfigError,
     LerSite,
@@ -34,16 +45,6 @@ from precoder.config import (
 from precoder.config import resolve_ler as resolve_config_ler
 from precoder.jobs import BuildRequest, JobQueue, JobReport, JobResult, NoLiveWorkers
 from precoder.store import BasisStore
-from precompute.job import (
-    STAGES,
-    BuildTask,
-    Outcome,
-    Status,
-    build_when_free,
-    defined_as,
-    discard_if_deleted,
-    unchanged,
-)
 from precompute.progress import BarProgress, PlainProgress
 
 LOCK_WAIT_S = 600.0
@@ -51,24 +52,6 @@ LOCK_WAIT_S = 600.0
 _NO_SIZE_LIMIT = sys.maxsize
 
 log = logging.getLogger("precompute.worker")
-
-
-def outcome_to_json(outcome: Outcome) -> dict[str, Any]:
-    """Return an outcome as JSON-ready data (its status by value)."""
-    return {**dataclasses.asdict(outcome), "status": outcome.status.value}
-
-
-def outcome_from_json(data: Mapping[str, Any]) -> Outcome:
-    """Return the outcome :func:`outcome_to_json` gave (keys this version lacks are ignored)."""
-    known = {f.name for f in dataclasses.fields(Outcome)}
-    values = {k: v for k, v in data.items() if k in known}
-    values["status"] = Status(values["status"])
-    return Outcome(**values)
-
-
-def stage_fraction(stage: str) -> float:
-    """Return how much of a build is done when ``stage`` (one of STAGES) starts, from 0 to 1."""
-    return STAGES.index(stage) / len(STAGES) if stage in STAGES else 0.0
 
 
 # -- the worker -----------------------------------------------------------------------------------
@@ -165,7 +148,7 @@ class WorkerBuilder:
                 f"abandoned: runtime LER {request.ler_id!r} was redefined or deleted before its "
                 f"build started",
             )
-        from precompute.cli import summary_line
+        from precompute.kit import summary_line
 
         log.info("%s", summary_line(outcome))
         # A DELETE /lers/{id} that came while it built: leave nothing of it in the store.
@@ -189,7 +172,7 @@ class WorkerBuilder:
 
 
 def _worker_parser() -> argparse.ArgumentParser:
-    from precompute.cli import add_config_and_store, positive_int, seconds
+    from precompute.kit import add_config_and_store, positive_int, seconds
 
     parser = argparse.ArgumentParser(
         prog="python -m precompute worker",
@@ -225,7 +208,7 @@ def _worker_parser() -> argparse.ArgumentParser:
 def worker_main(argv: Sequence[str], stderr: TextIO) -> int:
     """Run ``python -m precompute worker``; return its exit status."""
     from precoder.store import InvalidStoreUrl, StoreUnavailable, open_store
-    from precompute.cli import CONFIG_ENV, EXIT_OK, EXIT_STORE, EXIT_USAGE, fail
+    from precompute.kit import CONFIG_ENV, EXIT_OK, EXIT_STORE, EXIT_USAGE, fail
 
     args = _worker_parser().parse_args(argv)
     if not args.config:

@@ -8,7 +8,7 @@ import threading
 import time
 from typing import Any, TextIO
 
-from precompute.job import STAGES, Outcome, Status
+from precoder.build import STAGES, Outcome, Status
 
 
 class PlainProgress:

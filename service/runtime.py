@@ -18,7 +18,7 @@ build:
 - otherwise in a process of its own (multiprocessing ``spawn``) at a lower CPU
   priority (``os.nice(BUILD_NICENESS)``) with one BLAS thread, as the heavy-solver
   pool's are, so that the real-time path keeps its cores; it runs
-  :func:`precompute.job.build_when_free` and writes its progress to the build
+  :func:`precoder.build.build_when_free` and writes its progress to the build
   status itself, rewriting it every :data:`HEARTBEAT_S` seconds.
 
 Either way the build goes through the store's write lock (``build_one``): two
@@ -26,7 +26,7 @@ workers that both start a build of the same definition build it once (the second
 waits for the lock, then finds it ``written meanwhile``). A build whose
 definition changed or was deleted while it waited is abandoned; one that ends
 after its LER was deleted removes what it wrote (on the build workers too,
-:func:`precompute.job.discard_if_deleted`). The builds' status writes are
+:func:`precoder.build.discard_if_deleted`). The builds' status writes are
 conditional on their definition, atomically with a DELETE
 (``put_build_status(..., if_defined_as=fingerprint)``): none is left behind it.
 
@@ -133,8 +133,14 @@ def _build_process(
     """
     from threadpoolctl import threadpool_limits
 
-    from precompute.distributed import stage_fraction
-    from precompute.job import BuildTask, Status, build_when_free, defined_as, discard_if_deleted
+    from precoder.build import (
+        BuildTask,
+        Status,
+        build_when_free,
+        defined_as,
+        discard_if_deleted,
+        stage_fraction,
+    )
 
     os.nice(BUILD_NICENESS)
     threadpool_limits(blas_threads)

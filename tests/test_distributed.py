@@ -32,8 +32,8 @@ from precoder.config import load_config, parse_config, resolve_ler, resolve_lers
 from precoder.jobs import BuildRequest, JobQueue
 from precoder.store import open_store
 from precoder.store.common import PAUSE_ENV
-from precompute.cli import EXIT_BUILD_FAILED, EXIT_STORE
 from precompute.distributed import WorkerBuilder
+from precompute.kit import EXIT_BUILD_FAILED, EXIT_STORE
 from service.app import create_app
 from service.settings import Settings
 from tests.conftest import ROOT

@@ -18,12 +18,13 @@ import pytest
 import redis
 import yaml
 
+from precoder.build import BuildTask, Status, build_one
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
 from precoder.store.common import PAUSE_ENV
 from precoder.store.file import FileStore
-from precompute.cli import EXIT_LOCKED, EXIT_STORE, EXIT_USAGE, main
-from precompute.job import BuildTask, Status, build_one
+from precompute.cli import main
+from precompute.kit import EXIT_LOCKED, EXIT_STORE, EXIT_USAGE
 from tests.conftest import ROOT
 from tests.store_contract import assert_same_bits
 from tests.test_store_redis import REDIS_URL

@@ -37,7 +37,7 @@ import redis
 
 from precoder.store import open_store
 from precoder.store.common import PAUSE_ENV
-from precompute.cli import EXIT_STORE
+from precompute.kit import EXIT_STORE
 from service.launch import ServerProcess
 from tests.conftest import PAPER_CONFIG, ROOT
 from tests.faults import Load, RedisServer, summarize, wait_for

@@ -1,4 +1,7 @@
-"""The precompute job: decide which LERs need a basis, build them, write them to the store.
+"""The build, as a library: decide which LERs need a basis, build them, write them to the store.
+
+Used by ``python -m precompute`` (locally and in its build workers) and by the
+service's runtime LERs alike.
 
 One LER's work is :func:`build_one`: skip it if the store's current version
 has the same fingerprint (and its record reads back intact) unless forced;
@@ -11,6 +14,7 @@ outcome says what happened.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import os
 import platform
@@ -18,7 +22,7 @@ import queue
 import socket
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any
@@ -435,3 +439,21 @@ def run(
         relay_thread.join()
         events.close()
     return outcomes
+
+
+def outcome_to_json(outcome: Outcome) -> dict[str, Any]:
+    """Return an outcome as JSON-ready data (its status by value)."""
+    return {**dataclasses.asdict(outcome), "status": outcome.status.value}
+
+
+def outcome_from_json(data: Mapping[str, Any]) -> Outcome:
+    """Return the outcome :func:`outcome_to_json` gave (keys this version lacks are ignored)."""
+    known = {f.name for f in dataclasses.fields(Outcome)}
+    values = {k: v for k, v in data.items() if k in known}
+    values["status"] = Status(values["status"])
+    return Outcome(**values)
+
+
+def stage_fraction(stage: str) -> float:
+    """Return how much of a build is done when ``stage`` (one of STAGES) starts, from 0 to 1."""
+    return STAGES.index(stage) / len(STAGES) if stage in STAGES else 0.0
