@@ -23,7 +23,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from nearfield.parallel import default_threads
-from nearfield.solvers import MULTIUSER_SOLVERS, SOLVERS
+from nearfield.solvers import METHODS, MULTIUSER_METHODS
 from precoder.store import DEFAULT_STORE_URL
 
 ADMIN_SUFFIX = ":admin"
@@ -32,6 +32,12 @@ ADMIN_SUFFIX = ":admin"
 
 def _method_names(raw: str) -> frozenset[str]:
     return frozenset(m.strip() for m in raw.split(",") if m.strip())
+
+
+def _declared(flag: str) -> str:
+    """Return the methods whose descriptor sets ``flag`` (``heavy``, ``inline``), as a list."""
+    every = (*METHODS.values(), *MULTIUSER_METHODS.values())
+    return ",".join(m.name for m in every if getattr(m, flag))
 
 
 class Settings(BaseSettings):
@@ -64,11 +70,12 @@ class Settings(BaseSettings):
         16, ge=2, le=128, description="most users served at once by one POST /precoder/multiuser"
     )
     heavy_methods: str = Field(
-        "optimal",
-        description="comma-separated methods run in the heavy-solver process pool, not inline",
+        _declared("heavy"),
+        description="comma-separated methods run in the heavy-solver process pool, not inline "
+        "(default: those their solver declares heavy, `optimal`)",
     )
     inline_methods: str = Field(
-        "dosp",
+        _declared("inline"),
         description="comma-separated methods computed on the event loop for a single user: "
         "their compute (~0.3 ms) is shorter than a hop to the thread pool (~0.5 ms on "
         "loopback); other methods and batches run in the thread pool; a multi-user method "
@@ -113,7 +120,7 @@ class Settings(BaseSettings):
     @classmethod
     def _registered(cls, raw: str) -> str:
         """Refuse a method that no solver is registered for (a typo would move solves)."""
-        known = set(SOLVERS) | set(MULTIUSER_SOLVERS)
+        known = set(METHODS) | set(MULTIUSER_METHODS)
         unknown = sorted(_method_names(raw) - known)
         if unknown:
             raise ValueError(

@@ -1,6 +1,8 @@
 """Solvers of problem P1, by name, each certified before it is returned.
 
-``SOLVERS`` maps a method name to ``solve(basis, a_us, t_linear) -> Solution``;
+``METHODS`` maps a method name to its :class:`~nearfield.solvers.method.Method`
+(the solver and its facts, declared beside it); ``SOLVERS`` to its
+``solve(basis, a_us, t_linear) -> Solution``;
 :func:`solve` is the only way the rest of the product gets a precoder, and it
 always passes the result through :func:`nearfield.solvers.base.finalize`.
 ``MULTIUSER_SOLVERS`` and :func:`solve_multiuser` do the same for K users served
@@ -29,26 +31,24 @@ from nearfield.solvers.base import (
     finalize_batch,
     finalize_many,
 )
-from nearfield.solvers.multiuser import MULTIUSER_SOLVERS, solve_multiuser
+from nearfield.solvers.method import Cost, Method
+from nearfield.solvers.multiuser import MULTIUSER_METHODS, MULTIUSER_SOLVERS, solve_multiuser
 from nearfield.solvers.multiuser_base import (
     MIN_SIR_DB,
     MultiPrecoder,
     MultiuserOptions,
 )
 
-SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
-    {
-        "dosp": dosp.solve,
-        "dosp-exhaustive": dosp.solve_exhaustive,
-        "rzf": rzf.solve,
-        "optimal": optimal.solve,
-        "auto": auto.solve,
-    }
+#: The single-user methods by name, in the API's order: each one's facts beside its solver.
+METHODS: MappingProxyType[str, Method] = MappingProxyType(
+    {m.name: m for m in (dosp.METHOD, dosp.EXHAUSTIVE, rzf.METHOD, optimal.METHOD, auto.METHOD)}
 )
-
+SOLVERS: MappingProxyType[str, SolverFunction] = MappingProxyType(
+    {name: m.solve for name, m in METHODS.items()}
+)
 #: Methods with a vectorised-over-users solver (rows in, :class:`BatchSolution` out).
 BATCH_SOLVERS: MappingProxyType[str, BatchSolverFunction] = MappingProxyType(
-    {"dosp": dosp.solve_rows}
+    {name: m.solve_rows for name, m in METHODS.items() if m.solve_rows is not None}
 )
 
 #: Fewest users per thread worth a thread of their own in :func:`solve_many`: smaller parts
@@ -95,18 +95,17 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
     KeyError
         If ``method`` is not a registered solver.
     """
-    solver = _solver(method)
-    return finalize(
-        basis, a_us, solver(basis, a_us, basis.node_threshold(t_linear)), t_linear, method
-    )
+    info = _method(method)
+    solution = info.solve(basis, a_us, basis.node_threshold(t_linear))
+    return finalize(basis, a_us, solution, t_linear, method, info.weak_user)
 
 
-def _solver(method: str) -> SolverFunction:
-    """Return ``SOLVERS[method]``, or raise KeyError naming the known methods."""
+def _method(method: str) -> Method:
+    """Return ``METHODS[method]``, or raise KeyError naming the known methods."""
     try:
-        return SOLVERS[method]
+        return METHODS[method]
     except KeyError:
-        known = ", ".join(sorted(SOLVERS))
+        known = ", ".join(sorted(METHODS))
         raise KeyError(f"unknown method {method!r}; expected one of {known}") from None
 
 
@@ -136,8 +135,8 @@ def solve_many(
     certificate runs vectorised over users
     (:func:`nearfield.solvers.base.finalize_batch`, same semantics).
     """
-    solver = _solver(method)
-    batch = BATCH_SOLVERS.get(method)
+    info = _method(method)
+    solver, batch = info.solve, info.solve_rows
     t_nodes = basis.node_threshold(t_linear)
     if batch is None:
 
@@ -147,14 +146,16 @@ def solve_many(
         users = range(a_users.shape[1])
         workers = max(min(int(threads), len(users)), 1)
         solutions = list(executor(workers).map(one, users) if workers > 1 else map(one, users))
-        return finalize_many(basis, a_users, solutions, t_linear, method)
+        return finalize_many(basis, a_users, solutions, t_linear, method, info.weak_user)
     if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
         raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
     rows = np.ascontiguousarray(np.asarray(a_users, dtype=np.complex128).T)
 
     def run(part: NDArray[np.complex128]) -> list[Precoder]:
         raw = batch(basis, part, t_nodes)
-        return finalize_batch(basis, part, raw, t_linear, method, overwrite=True)
+        return finalize_batch(
+            basis, part, raw, t_linear, method, overwrite=True, weak_user=info.weak_user
+        )
 
     parts = max(min(int(threads), rows.shape[0] // _MIN_USERS_PER_THREAD), 1)
     if parts == 1:
@@ -166,10 +167,14 @@ def solve_many(
 
 __all__ = [
     "BATCH_SOLVERS",
+    "METHODS",
     "MIN_SIR_DB",
+    "MULTIUSER_METHODS",
     "MULTIUSER_SOLVERS",
     "SOLVERS",
     "BatchSolution",
+    "Cost",
+    "Method",
     "MultiPrecoder",
     "MultiuserOptions",
     "Precoder",

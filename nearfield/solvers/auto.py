@@ -73,6 +73,7 @@ from nearfield.basis import LerBasis
 from nearfield.solvers import dosp, rzf
 from nearfield.solvers.base import Solution
 from nearfield.solvers.bound import power_upper_bound
+from nearfield.solvers.method import Cost, Method
 from nearfield.units import linear_to_db
 
 #: Default time budget of one solve, seconds. With the steering vector and the exposure
@@ -635,3 +636,15 @@ def _gap_db(upper: float, power: float) -> float:
 
 
 __all__ = ["DEFAULT_BUDGET_S", "solve"]
+
+
+METHOD = Method(
+    name="auto",
+    summary="the best certified precoder found within the real-time budget (DoSP, RZF and a "
+    "refinement; details.chosen says which)",
+    solve=solve,
+    # Its worst case: RZF's passes over S plus its refinement's budget.
+    cost=Cost(lambda n, r, m: r * m, paper_seconds=17e-3, floor_seconds=5e-3),
+    weak_user=" with the best certified precoder found in real time (details.chosen){bound}; "
+    "method `optimal` gives the exact optimum",
+)

@@ -44,6 +44,7 @@ from nearfield.points import row_norms_squared, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.kernels import BOUND_SLACK
+from nearfield.solvers.method import DEFAULT_WEAK_USER
 from nearfield.solvers.results import BatchSolution, Precoder, Solution
 from nearfield.units import linear_to_db
 
@@ -92,8 +93,12 @@ def finalize(
     solution: Solution,
     t_linear: float,
     method: str,
+    weak_user: str = DEFAULT_WEAK_USER,
 ) -> Precoder:
     """Return the certified :class:`Precoder` of a raw solution.
+
+    ``method`` names the solver in the answer and its warnings; ``weak_user`` is
+    its :attr:`~nearfield.solvers.method.Method.weak_user` template.
 
     What is returned when the solver's ``w`` fails the checks:
 
@@ -117,7 +122,7 @@ def finalize(
     )
     return _precoder(
         basis, w, warnings, scale, factor, bound, user_power, t_linear, method,
-        solution.k, solution.details, best_possible,
+        solution.k, solution.details, best_possible, weak_user,
     )  # fmt: skip
 
 
@@ -159,6 +164,7 @@ def _precoder(
     k: int | None,
     details: Mapping[str, float | int | str],
     best_possible: float | None = None,
+    weak_user: str = DEFAULT_WEAK_USER,
 ) -> Precoder:
     """Return the :class:`Precoder` of checked weights ``w``, already multiplied by ``factor``.
 
@@ -177,7 +183,9 @@ def _precoder(
     if user_power <= t_linear:
         unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
         warnings.append(
-            weak_user_warning(method, user_power, t_linear, best_possible, basis.power_scale, unit)
+            weak_user_warning(
+                method, user_power, t_linear, best_possible, basis.power_scale, unit, weak_user
+            )
         )
     return Precoder(
         weights=w,
@@ -193,18 +201,6 @@ def _precoder(
     )
 
 
-#: Why a method's answer can fall below the threshold where a better precoder would not.
-_METHOD_LIMITS = {
-    "dosp": "DoSP's projection out of the LER's dominant subspace removes (almost) all of the "
-    "user's steering vector here (the user is inside the LER or in its shadow)",
-    "dosp-exhaustive": "DoSP's projection out of the LER's dominant subspace removes (almost) "
-    "all of the user's steering vector here, for every number of basis vectors kept (the user "
-    "is inside the LER or in its shadow)",
-    "rzf": "no regularisation of zero-forcing does better here (the user is inside the LER or "
-    "in its shadow)",
-}
-
-
 def _db_text(value: float, scale: float = 1.0, unit: str = "dB") -> str:
     """Return ``value * scale`` (linear) in dB with two decimals and ``unit``, never "-0.00"."""
     return f"{round(linear_to_db(value * scale), 2) + 0.0:.2f} {unit}"
@@ -217,15 +213,15 @@ def weak_user_warning(
     best_possible: float | None,
     power_scale: float = 1.0,
     unit: str = "dB",
+    template: str = DEFAULT_WEAK_USER,
 ) -> str:
     """Return the warning of a user whose power does not exceed the threshold.
 
     It says whose limit that is. ``best_possible`` is an upper bound of the
     user power of every precoder meeting ``t`` (None if not known): where it
     does not exceed ``t`` either, no precoder can serve the user; otherwise
-    the method's own limit is named, with the bound, and ``auto`` (the best
-    certified precoder in real time) or ``optimal`` (the exact one) proposed.
-    ``optimal``'s answer is the optimum of the sampled problem itself. Powers
+    the method's own limit is named by its ``template``
+    (:attr:`nearfield.solvers.method.Method.weak_user`), with the bound. Powers
     are internal; ``power_scale`` and ``unit`` give them in the LER's unit.
     """
 
@@ -239,27 +235,13 @@ def weak_user_warning(
             f"reaches at most {db(best_possible)} (a bound from the total "
             f"exposure the LER's samples allow); the user is inside the LER or in its shadow"
         )
-    if method == "optimal":
-        return (
-            f"{head} with the exact optimum: no precoder serves this user (it is inside the LER "
-            f"or in its shadow)"
-        )
     bound = (
         f"; a precoder meeting the threshold may reach up to {db(best_possible)} here "
         f"(an upper bound)"
         if best_possible is not None
         else ""
     )
-    if method == "auto":
-        return (
-            f"{head} with the best certified precoder found in real time (details.chosen){bound}; "
-            f"method `optimal` gives the exact optimum"
-        )
-    limit = _METHOD_LIMITS.get(method, f"that is {method}'s result")
-    return (
-        f"{head}: {limit}. That is this method's limit, not necessarily the geometry's{bound}: "
-        f"method `auto` gives the best certified precoder in real time, `optimal` the exact one"
-    )
+    return head + template.format(method=method, bound=bound)
 
 
 def sorted_groups(keys: NDArray[np.intp], size: int) -> list[NDArray[np.intp]]:
@@ -349,6 +331,7 @@ def finalize_many(
     solutions: Sequence[Solution],
     t_linear: float,
     method: str,
+    weak_user: str = DEFAULT_WEAK_USER,
 ) -> list[Precoder]:
     """Return :func:`finalize` of every solution, with the certificate vectorised over users.
 
@@ -380,6 +363,7 @@ def finalize_many(
         t_linear,
         method,
         overwrite=True,
+        weak_user=weak_user,
     )
 
 
@@ -390,6 +374,7 @@ def finalize_batch(
     t_linear: float,
     method: str,
     overwrite: bool = False,
+    weak_user: str = DEFAULT_WEAK_USER,
 ) -> list[Precoder]:
     """Return :func:`finalize` of every row of a :class:`BatchSolution`, vectorised.
 
@@ -420,6 +405,7 @@ def finalize_batch(
         t_linear,
         method,
         overwrite,
+        weak_user,
     )
 
 
@@ -434,6 +420,7 @@ def _finalize_rows(
     t_linear: float,
     method: str,
     overwrite: bool,
+    weak_user: str = DEFAULT_WEAK_USER,
 ) -> list[Precoder]:
     """Return :func:`finalize_batch` of raw weights rows, with each row's notes, k and details."""
     weights = raw
@@ -470,6 +457,7 @@ def _finalize_rows(
         _precoder(
             basis, w, warnings[u], float(scales[u]), float(factors[u]), float(bounds[u]),
             float(user_power[u]), t_linear, method, ks[u], details[u], best_possible[u],
+            weak_user,
         )
         for u, w in enumerate(weights)
     ]  # fmt: skip

@@ -63,6 +63,7 @@ from nearfield.solvers.base import (
     sorted_groups,
 )
 from nearfield.solvers.kernels import BOUND_SLACK
+from nearfield.solvers.method import Cost, Method, method_limit
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
@@ -582,3 +583,40 @@ def solve_batch(
     if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
         raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
     return solve_rows(basis, a_users.T, t_linear).solutions()
+
+
+def _dosp_units(n: int, r: int, m: int) -> float:
+    # Two N x r products, then a search and a certificate touching a few blocks of S.
+    return n * r + m
+
+
+def _pass_units(n: int, r: int, m: int) -> float:
+    # Passes over the whole of S (r x M).
+    return r * m
+
+
+METHOD = Method(
+    name="dosp",
+    summary="DoSP, the paper's real-time path: the user's steering vector projected off the "
+    "k dominant basis vectors, k by the decreasing search",
+    solve=solve,
+    solve_rows=solve_rows,
+    cost=Cost(_dosp_units, paper_seconds=0.3e-3, floor_seconds=50e-6),
+    inline=True,
+    weak_user=method_limit(
+        "DoSP's projection out of the LER's dominant subspace removes (almost) all of the "
+        "user's steering vector here (the user is inside the LER or in its shadow)"
+    ),
+)
+
+EXHAUSTIVE = Method(
+    name="dosp-exhaustive",
+    summary="DoSP with the smallest feasible k over every k (never less user power than dosp)",
+    solve=solve_exhaustive,
+    cost=Cost(_pass_units, paper_seconds=10e-3, floor_seconds=0.5e-3),
+    weak_user=method_limit(
+        "DoSP's projection out of the LER's dominant subspace removes (almost) all of the "
+        "user's steering vector here, for every number of basis vectors kept (the user is "
+        "inside the LER or in its shadow)"
+    ),
+)

@@ -68,6 +68,7 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.solvers.kernels import BOUND_SLACK
+from nearfield.solvers.method import Cost, Method
 from nearfield.solvers.multiuser_base import (
     MultiPrecoder,
     MultiSolution,
@@ -628,8 +629,35 @@ def solve_dosp_rzf(
     return _solve_dosp_family(basis, a_users, t_linear, options or MultiuserOptions(), _Regularised)
 
 
+def _pass_units(n: int, r: int, m: int) -> float:
+    # Each user's columns against the LER's whole subspace (the search over the common k).
+    return r * m
+
+
+ZERO_FORCING = Method(
+    name="dosp-zf",
+    summary="zero-forcing among the users in the complement of the LER's dominant subspace, "
+    "interference cancelled, the power split max-min",
+    solve=solve_dosp_zf,
+    cost=Cost(_pass_units, paper_seconds=0.45e-3, floor_seconds=0.1e-3),
+    multiuser=True,
+)
+
+REGULARISED = Method(
+    name="dosp-rzf",
+    summary="regularised zero-forcing in the complement of the LER's dominant subspace, the "
+    "interference allowed down to min_sir_db below each user's power",
+    solve=solve_dosp_rzf,
+    cost=Cost(_pass_units, paper_seconds=1.3e-3, floor_seconds=0.3e-3),
+    multiuser=True,
+)
+
+#: The multi-user methods by name, in the API's order.
+MULTIUSER_METHODS: MappingProxyType[str, Method] = MappingProxyType(
+    {m.name: m for m in (ZERO_FORCING, REGULARISED)}
+)
 MULTIUSER_SOLVERS: MappingProxyType[str, MultiSolverFunction] = MappingProxyType(
-    {"dosp-zf": solve_dosp_zf, "dosp-rzf": solve_dosp_rzf}
+    {name: m.solve for name, m in MULTIUSER_METHODS.items()}
 )
 
 

@@ -76,6 +76,7 @@ from scipy.linalg import blas
 
 from nearfield.basis import LerBasis
 from nearfield.solvers.base import Solution
+from nearfield.solvers.method import Cost, Method
 
 #: Default bound on the relative suboptimality of the user amplitude at which :func:`solve` stops.
 GAP_TOL = 1e-9
@@ -891,3 +892,16 @@ def solve(
         },
         warnings=warnings,
     )
+
+
+METHOD = Method(
+    name="optimal",
+    summary="the exact optimum of the sampled problem (an interior-point method in the LER's "
+    "subspace; seconds)",
+    solve=solve,
+    # The Schur complements of the interior-point method: r^2 M a step.
+    cost=Cost(lambda n, r, m: r * r * m, paper_seconds=1.3, floor_seconds=30e-3),
+    heavy=True,
+    weak_user=" with the exact optimum: no precoder serves this user (it is inside the LER "
+    "or in its shadow)",
+)

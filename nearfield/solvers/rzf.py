@@ -81,6 +81,7 @@ from numpy.typing import NDArray
 from nearfield.basis import LerBasis
 from nearfield.solvers.base import Solution
 from nearfield.solvers.dosp import _projection
+from nearfield.solvers.method import Cost, Method, method_limit
 
 #: Strongest samples of each full pass kept as candidates of the exact search.
 _CANDIDATES = 256
@@ -364,3 +365,16 @@ def search(
 
 
 __all__ = ["search", "solve"]
+
+
+METHOD = Method(
+    name="rzf",
+    summary="regularised zero-forcing over the LER's samples, the regularisation searched for "
+    "the most user power that meets the threshold",
+    solve=solve,
+    cost=Cost(lambda n, r, m: r * m, paper_seconds=3e-3, floor_seconds=0.5e-3),
+    weak_user=method_limit(
+        "no regularisation of zero-forcing does better here (the user is inside the LER or in "
+        "its shadow)"
+    ),
+)

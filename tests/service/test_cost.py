@@ -5,7 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from service.cost import FLOOR_SECONDS, CostModel
+from nearfield.solvers import METHODS
+from service.cost import CostModel
 from tests.service.test_app import USER, assert_error, client_for
 
 
@@ -33,7 +34,7 @@ def test_a_batch_of_optimal_users_beyond_the_deadline_is_refused_at_once(
 def test_when_not_even_one_user_fits_the_message_says_what_to_do(
     tiny_config: Path, tiny_store: str
 ):
-    limit = FLOOR_SECONDS["optimal"] / 2
+    limit = METHODS["optimal"].cost.floor_seconds / 2
     with client_for(tiny_config, tiny_store, heavy_timeout_s=limit) as client:
         response = client.post("/precoder/optimal", json={"ler_id": "box", "user": USER})
         message = assert_error(response, 422, "request_too_costly")["error"]["message"]
