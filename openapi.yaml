@@ -33,6 +33,7 @@ paths:
     post:
       tags:
       - precoder
+      - precoder
       summary: Precoder for one user (DoSP, the real-time path)
       description: 'Return the certified precoder of one user of an LER.
 
@@ -151,6 +152,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '413':
           description: request body larger than PRECODER_MAX_BODY_BYTES
           content:
@@ -173,14 +182,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '501':
-          description: method not implemented yet (no solver registered)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -198,10 +202,10 @@ paths:
     post:
       tags:
       - precoder
+      - precoder
       summary: Precoder for one user, method optimal
       description: Return the certified `optimal` precoder of one user; same body
-        as POST /precoder (`method` may be omitted; another value is refused). 501
-        while no `optimal` solver is registered.
+        as POST /precoder (`method` may be omitted; another value is refused).
       operationId: post_precoder_optimal
       requestBody:
         content:
@@ -303,6 +307,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '413':
           description: request body larger than PRECODER_MAX_BODY_BYTES
           content:
@@ -325,14 +337,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '501':
-          description: method not implemented yet (no solver registered)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -350,10 +357,10 @@ paths:
     post:
       tags:
       - precoder
+      - precoder
       summary: Precoder for one user, method rzf
       description: Return the certified `rzf` precoder of one user; same body as POST
-        /precoder (`method` may be omitted; another value is refused). 501 while no
-        `rzf` solver is registered.
+        /precoder (`method` may be omitted; another value is refused).
       operationId: post_precoder_rzf
       requestBody:
         content:
@@ -455,6 +462,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '413':
           description: request body larger than PRECODER_MAX_BODY_BYTES
           content:
@@ -477,14 +492,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '501':
-          description: method not implemented yet (no solver registered)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -501,6 +511,7 @@ paths:
   /precoder/batch:
     post:
       tags:
+      - precoder
       - precoder
       summary: Precoders for many users of one LER
       description: 'Return one certified precoder per user, in order, all from one
@@ -561,6 +572,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '413':
           description: request body larger than PRECODER_MAX_BODY_BYTES
           content:
@@ -583,14 +602,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '501':
-          description: method not implemented yet (no solver registered)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -607,6 +621,7 @@ paths:
   /precoder/multiuser:
     post:
       tags:
+      - precoder
       - precoder
       summary: Precoders for K users served at once, the summed exposure under the
         limit
@@ -756,6 +771,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '413':
           description: request body larger than PRECODER_MAX_BODY_BYTES
           content:
@@ -772,14 +795,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '501':
-          description: method not implemented yet (no solver registered)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -790,6 +808,7 @@ paths:
   /ler/{ler_id}/basis:
     get:
       tags:
+      - lers
       - lers
       summary: Inspect the basis served for an LER
       description: Return the metadata of the basis being served, or one of its matrices
@@ -855,6 +874,14 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
@@ -866,7 +893,8 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -874,6 +902,7 @@ paths:
   /lers:
     get:
       tags:
+      - lers
       - lers
       summary: Every LER (configured and runtime) and its basis status
       description: 'Return every LER, of the configuration file and defined at runtime
@@ -888,37 +917,6 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/LersResponse'
-        '401':
-          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
-        '403':
-          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
-            without the admin role (only when PRECODER_API_KEYS is set)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
-      security:
-      - {}
-      - APIKeyHeader: []
-  /metrics:
-    get:
-      tags:
-      - health
-      summary: Prometheus metrics
-      description: Return the Prometheus metrics (every worker's, aggregated, with
-        several workers).
-      operationId: get_metrics
-      responses:
-        '200':
-          description: Prometheus text exposition format
-          content:
-            text/plain:
-              schema:
-                type: string
         '401':
           description: missing X-API-Key (only when PRECODER_API_KEYS is set)
           content:
@@ -955,7 +953,7 @@ paths:
         starts no new build. A different one is rebuilt; until its basis is current
         the
 
-        previous one is served. A new LER answers POST /precoder with 503 `basis_not_built`
+        previous one is served. A new LER answers POST /precoder with 409 `basis_not_built`
 
         (Retry-After) until its basis is built. Needs an admin key when API keys are
         set.'
@@ -1019,8 +1017,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
-          description: 'the LER is defined by the configuration file: it cannot be
-            replaced or deleted'
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -1154,8 +1153,9 @@ paths:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
-          description: 'the LER is defined by the configuration file: it cannot be
-            replaced or deleted'
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -1173,6 +1173,7 @@ paths:
   /ler/{ler_id}/pattern:
     get:
       tags:
+      - operator
       - operator
       summary: Received power map of one user's precoder (PNG or JSON)
       description: 'Return the received power map P(r) = |w^H a(r)|^2 of one user''s
@@ -1409,6 +1410,20 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
+        '409':
+          description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
+            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
+            defined by the configuration file and cannot be replaced or deleted'
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '413':
+          description: request body larger than PRECODER_MAX_BODY_BYTES
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
         '422':
           description: 'invalid request: malformed or non-JSON body, NaN/Infinity,
             wrong shapes or types, unknown fields, methods or query parameters, threshold
@@ -1425,14 +1440,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ErrorResponse'
-        '501':
-          description: method not implemented yet (no solver registered)
-          content:
-            application/json:
-              schema:
-                $ref: '#/components/schemas/ErrorResponse'
         '503':
-          description: basis not built yet, stale or unreadable (Retry-After)
+          description: the store is unreachable and no basis of the LER is loaded
+            (Retry-After)
           content:
             application/json:
               schema:
@@ -1447,9 +1457,10 @@ paths:
     get:
       tags:
       - operator
+      - operator
       summary: The methods this server can run
-      description: Return the methods of the API that have a solver here, the default
-        and the heavy ones.
+      description: Return the methods of the API, the default and the heavy ones,
+        each with its summary.
       operationId: get_methods
       responses:
         '200':
@@ -1458,6 +1469,38 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/MethodsResponse'
+        '401':
+          description: missing X-API-Key (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+        '403':
+          description: invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key
+            without the admin role (only when PRECODER_API_KEYS is set)
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ErrorResponse'
+      security:
+      - {}
+      - APIKeyHeader: []
+  /metrics:
+    get:
+      tags:
+      - health
+      - health
+      summary: Prometheus metrics
+      description: Return the Prometheus metrics (every worker's, aggregated, with
+        several workers).
+      operationId: get_metrics
+      responses:
+        '200':
+          description: Prometheus text exposition format
+          content:
+            text/plain:
+              schema:
+                type: string
         '401':
           description: missing X-API-Key (only when PRECODER_API_KEYS is set)
           content:
@@ -2084,7 +2127,7 @@ components:
             type: string
           type: array
           title: Methods
-          description: methods of the API with a registered solver
+          description: methods of POST /precoder and the batch
         default:
           type: string
           title: Default
@@ -2095,11 +2138,25 @@ components:
           type: array
           title: Heavy
           description: methods run in the heavy-solver processes (seconds, not milliseconds)
+        multiuser:
+          items:
+            type: string
+          type: array
+          title: Multiuser
+          description: methods of POST /precoder/multiuser
+        summaries:
+          additionalProperties:
+            type: string
+          type: object
+          title: Summaries
+          description: what each method computes, one line
       type: object
       required:
       - methods
       - default
       - heavy
+      - multiuser
+      - summaries
       title: MethodsResponse
       description: 'Answer of ``GET /methods``: the methods this server can run.'
     MultiuserRequest:

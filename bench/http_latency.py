@@ -39,7 +39,7 @@ import orjson
 
 from bench._common import PAPER_CONFIG, paper_site, user_positions
 from precoder.store import DEFAULT_STORE_URL, open_store
-from service.launch import ServerProcess
+from tests.launch import ServerProcess
 
 TARGET_P50_MS = 2.0
 TARGET_P99_MS = 10.0

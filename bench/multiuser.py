@@ -43,7 +43,7 @@ from nearfield.solvers import MultiuserOptions, solve, solve_multiuser
 from nearfield.solvers.multiuser_base import finalize_multiuser
 from nearfield.steering import steering_matrix, steering_vector
 from precoder.config import LerSite
-from service.launch import ServerProcess
+from tests.launch import ServerProcess
 
 T_LINEAR = 1e-8  # -80 dB
 PAIR = [(2200.0, -200.0), (1500.0, 800.0)]

@@ -34,8 +34,8 @@ from nearfield.pattern import received_power
 from nearfield.solvers import solve
 from nearfield.steering import steering_vector
 from precoder.store import DEFAULT_STORE_URL
-from service.launch import ServerProcess
-from service.operator import DEFAULT_WINDOW_STEP_GROWTH, default_window
+from service.maps import DEFAULT_WINDOW_STEP_GROWTH, default_window
+from tests.launch import ServerProcess
 
 TARGET_SERVER_S = 0.5
 TARGET_PAGE_S = 1.0

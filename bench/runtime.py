@@ -32,7 +32,7 @@ import httpx
 import yaml
 
 from bench._common import PAPER_CONFIG, measured_run
-from service.launch import ServerProcess, workers_serving
+from tests.launch import ServerProcess, workers_serving
 
 LER_ID = "bench-runtime"
 

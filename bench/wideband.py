@@ -36,7 +36,7 @@ from nearfield.pattern import max_power_on_grid
 from nearfield.solvers import solve
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
-from service.launch import ServerProcess
+from tests.launch import ServerProcess
 
 WIDEBAND = ROOT / "config" / "paper-wideband.yaml"
 NARROWBAND = ROOT / "config" / "paper.yaml"

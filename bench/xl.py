@@ -43,7 +43,7 @@ from bench._common import MeasuredRun, measured_run, time_each
 from nearfield.solvers import prepare, solve
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
-from service.launch import ServerProcess
+from tests.launch import ServerProcess
 
 T_DB = -80.0
 BOX = {"kind": "box", "x": [300, 500], "y": [-100, 100], "z": [-50, 50]}

@@ -58,7 +58,7 @@ import psutil
 from bench._common import PAPER_CONFIG
 from bench.http_latency import ensure_basis
 from bench.runtime import definition as runtime_definition
-from service.launch import ROOT, ServerProcess
+from tests.launch import ROOT, ServerProcess
 
 LOCUSTFILE = ROOT / "loadtest" / "locustfile.py"
 DEFAULT_MIX = "dosp=94,batch=4,rzf=2,optimal=0.03"

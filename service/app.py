@@ -28,11 +28,9 @@ from service.engine import Engine
 from service.errors import install_error_handlers
 from service.heavy import HeavyPool
 from service.limits import BodySizeLimitMiddleware
-from service.operator import router as operator_routes
-from service.routes import admin, health, protected
+from service.routes import install_routes
 from service.runtime import RuntimeLers
 from service.settings import Settings
-from service.ui import install_ui
 
 log = logging.getLogger("service")
 
@@ -137,11 +135,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.admin_keys = frozenset(k.encode() for k in settings.admin_key_set)
     _document_optional_api_key(app)
     install_error_handlers(app)
-    app.include_router(protected)
-    app.include_router(admin)
-    app.include_router(operator_routes)
-    app.include_router(health)
-    install_ui(app)
+    install_routes(app)
     # The last added middleware runs first: metrics see every answer, 413s included.
     app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
     app.add_middleware(metrics.MetricsMiddleware)

@@ -10,7 +10,7 @@ reads the new record, checks it and swaps the state in with one assignment.
 
 Runtime LERs (:mod:`service.runtime`): at each poll the cache first asks its
 ``runtime`` source for the runtime LERs resolved against the configuration,
-adds the new ones (``not_built`` until their basis is current: 503
+adds the new ones (``not_built`` until their basis is current: 409
 ``basis_not_built``), drops the deleted ones (404 from then on) and takes the
 new site of a redefined one. A runtime LER's basis is served only when the
 store's current version has its definition's fingerprint; while a changed
@@ -27,12 +27,12 @@ What happens when things go wrong:
   (a stopped server, a partition dropping packets: the poll waits for its
   socket timeout, minutes with retries) counts as unreachable once no poll
   has succeeded for ``stale_after_s`` (5 polls, at least 5 s);
-- no basis stored yet: ``not_built`` (requests answer 503 with Retry-After);
+- no basis stored yet: ``not_built`` (requests answer 409 with Retry-After);
   a basis that disappears from the store later (e.g. Redis restarted empty)
   keeps being served, with a message;
 - the stored basis' fingerprint differs from the configured LER's (the
   configuration changed and the precompute was not rerun, or was run with
-  another configuration): ``stale``, and it is NOT served (503 ``basis_stale``)
+  another configuration): ``stale``, and it is NOT served (409 ``basis_stale``)
   whatever was loaded before: the store's current version is the truth, and
   disagreeing with it means the LER the service protects is not the one the
   basis describes;
@@ -244,6 +244,8 @@ class BasisCache:
             new = LerState(
                 "ready", state.served, f"{exc}; serving the loaded version {state.served.version}"
             )
+        elif isinstance(exc, CorruptRecord):  # the store answers; its record is unusable
+            new = LerState("not_built", message=f"{exc}; rebuild it (python -m precompute --force)")
         else:
             new = LerState("unavailable", message=str(exc))
         if new.message != state.message:  # once per problem, not at every poll

@@ -30,8 +30,7 @@ import numpy as np
 import orjson
 from starlette.responses import Response, StreamingResponse
 
-from service.engine import Computed
-from service.multiuser import MultiuserComputed
+from service.engine import Computed, MultiuserComputed
 
 JSON = "application/json"
 OCTET_STREAM = "application/octet-stream"

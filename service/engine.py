@@ -1,14 +1,21 @@
-"""What a precoder request does, between the HTTP layer and the solvers.
+"""What a precoder request does, between the HTTP layer and the solvers: one pipeline.
 
-:class:`Engine` checks a request against the configuration (LER, threshold,
-method), takes one :class:`~service.cache.ServedBasis` for the whole
-computation, converts the user position to wavelengths, and runs the solver
-named by the request through ``nearfield.solvers`` (the registry): on the
+Every precoder request (one user, a batch, K users at once) goes through the
+same steps of :class:`Engine`: it is checked against the configuration (LER,
+method, threshold: :meth:`Engine.plan`), takes one
+:class:`~service.cache.ServedBasis` for the whole computation, has its cost
+predicted and refused at once if it cannot meet its deadline, converts the
+user positions to wavelengths and the threshold to the basis' internal power
+unit, and runs the solver named by the request through ``nearfield.solvers``
+(the registry; each method's facts are its
+:class:`~nearfield.solvers.Method`): on the
 event loop itself for one user of ``PRECODER_INLINE_METHODS`` (DoSP: its
 ~0.3 ms of compute is cheaper than the ~0.5 ms a thread-pool hop adds to a
 loopback round trip, measured by ``bench.http_latency``), in a thread of the
 server's pool for the other real-time methods and for batches, and in the
 heavy-solver process pool (:mod:`service.heavy`) for ``PRECODER_HEAVY_METHODS``.
+Multi-user methods run on the loop when named in ``PRECODER_INLINE_METHODS``, in
+the thread pool otherwise.
 """
 
 from __future__ import annotations
@@ -24,7 +31,17 @@ from starlette.concurrency import run_in_threadpool
 from nearfield.basis import LerBasis
 from nearfield.pattern import band_power
 from nearfield.points import as_points
-from nearfield.solvers import SOLVERS, Precoder, solve, solve_many
+from nearfield.solvers import (
+    METHODS,
+    MIN_SIR_DB,
+    MULTIUSER_METHODS,
+    MultiPrecoder,
+    MultiuserOptions,
+    Precoder,
+    solve,
+    solve_many,
+    solve_multiuser,
+)
 from nearfield.steering import distances_wl
 from nearfield.units import db_to_linear, linear_to_db
 from precoder.config import LerSite
@@ -36,18 +53,21 @@ from service.errors import (
     BasisStale,
     BasisUnavailable,
     BatchTooLarge,
+    DuplicateUsers,
     InvalidRequest,
-    MethodNotImplemented,
     PositionNotComputable,
     RequestTooCostly,
     ThresholdTooLoose,
+    TooManyUsers,
     UnknownLer,
 )
 from service.heavy import HeavyJob, HeavyPool
-from service.schemas import METHODS
 from service.settings import Settings
 
 DEFAULT_METHOD = "dosp"
+DEFAULT_MULTIUSER_METHOD = "dosp-zf"
+#: The method ``min_sir_db`` applies to.
+_SIR_METHOD = "dosp-rzf"
 _ID_IN_MESSAGES = 64
 
 
@@ -96,6 +116,55 @@ class Computed:
         return linear_to_db(self.precoder.max_ler_power * self.served.basis.power_scale)
 
 
+@dataclass(frozen=True, eq=False)
+class MultiuserComputed:
+    """K certified streams and everything their answer reports.
+
+    Attributes
+    ----------
+    precoder : MultiPrecoder
+        The solver's certified result (internal powers).
+    served : ServedBasis
+        The basis version it was computed with.
+    threshold_db : float
+        The threshold asked for (or the LER's), dB (relative to MRT, or to 1 W/m^2).
+    compute_ms : float
+        Steering vectors, solve and certificate, ms.
+    warnings : tuple of str
+        The precoder's warnings plus the service's (users inside the LER, on the array, ...).
+    """
+
+    precoder: MultiPrecoder
+    served: ServedBasis
+    threshold_db: float
+    compute_ms: float
+    warnings: tuple[str, ...]
+
+    @property
+    def _scale(self) -> float:
+        return self.served.basis.power_scale
+
+    @property
+    def user_power(self) -> np.ndarray:
+        """Each user's power, linear, in the LER's power unit (relative to MRT, or W/m^2)."""
+        return self.precoder.user_power * self._scale
+
+    @property
+    def user_power_db(self) -> list[float]:
+        """Each user's power, dB, in the LER's power unit."""
+        return [linear_to_db(float(p)) for p in self.user_power]
+
+    @property
+    def interference_db(self) -> list[float]:
+        """The interference each user receives, dB, in the LER's power unit."""
+        return [linear_to_db(float(p) * self._scale) for p in self.precoder.interference]
+
+    @property
+    def max_ler_power_db(self) -> float:
+        """The certified max summed power over the LER (and band), dB, in its power unit."""
+        return linear_to_db(self.precoder.max_ler_power * self._scale)
+
+
 @dataclass(frozen=True)
 class _Plan:
     """A checked request: which basis, method and threshold, users in wavelengths."""
@@ -142,7 +211,7 @@ class Engine:
         return site
 
     def served(self, ler_id: str) -> ServedBasis:
-        """Return the basis served for ``ler_id`` now, or raise the fitting 404/503 error."""
+        """Return the basis served for ``ler_id`` now, or raise the fitting 404/409/503 error."""
         self.site(ler_id)
         state = self.cache.state(ler_id)
         if state.served is not None and state.status == "ready":
@@ -164,7 +233,7 @@ class Engine:
 
     @staticmethod
     def method(implied: str | None, requested: str | None) -> str:
-        """Return the method to run, or raise InvalidRequest (422) / MethodNotImplemented (501).
+        """Return the single-user method to run, or raise InvalidRequest (422).
 
         ``implied`` is the endpoint's (``/precoder/rzf`` implies ``rzf``), ``requested``
         the body's ``method``; they must agree when both are given.
@@ -177,11 +246,19 @@ class Engine:
         method = implied or requested or DEFAULT_METHOD
         if method not in METHODS:
             raise InvalidRequest(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-        if method not in SOLVERS:
-            available = ", ".join(sorted(SOLVERS))
-            raise MethodNotImplemented(
-                f"method {method!r} is not implemented yet: no solver is registered for it "
-                f"(available: {available})"
+        return method
+
+    @staticmethod
+    def multiuser_method(requested: str | None, min_sir_db: float | None) -> str:
+        """Return the multi-user method to run, or raise InvalidRequest (422)."""
+        method = requested or DEFAULT_MULTIUSER_METHOD
+        if method not in MULTIUSER_METHODS:
+            known = ", ".join(MULTIUSER_METHODS)
+            raise InvalidRequest(f"unknown multi-user method {method!r}; expected one of {known}")
+        if min_sir_db is not None and method != _SIR_METHOD:
+            raise InvalidRequest(
+                f"min_sir_db applies to method {_SIR_METHOD!r} only ({method!r} cancels the "
+                f"interference); omit it or use method {_SIR_METHOD!r}"
             )
         return method
 
@@ -200,17 +277,22 @@ class Engine:
             )
         return float(threshold_db), db_to_linear(threshold_db)
 
-    def _plan(
+    def plan(
         self,
         ler_id: str,
-        users: Sequence[tuple[float, float]],
+        users: Sequence[Sequence[float]],
         threshold_db: float | None,
-        implied: str | None,
-        requested: str | None,
+        method: str,
     ) -> _Plan:
+        """Return the checked plan of a request for ``users`` of LER ``ler_id`` by ``method``.
+
+        The one pipeline of every precoder request: the LER (404), a threshold only
+        stricter than the LER's (422, before the basis' 409/503), the basis served
+        now, the predicted cost (422 when it cannot meet its deadline) and the
+        positions in wavelengths. ``method`` is already checked.
+        """
         site = self.site(ler_id)
-        method = self.method(implied, requested)
-        self.threshold(site, threshold_db)  # 422 before 503
+        self.threshold(site, threshold_db)  # 422 before 409
         served = self.served(ler_id)
         # The served basis' own LER: a redefined runtime LER's previous one while it rebuilds.
         site = served.site
@@ -322,7 +404,8 @@ class Engine:
         implied_method: str | None = None,
     ) -> Computed:
         """Return the certified precoder for one user (position in the LER's AP unit)."""
-        plan = self._plan(ler_id, [user], threshold_db, implied_method, requested_method)
+        method = self.method(implied_method, requested_method)
+        plan = self.plan(ler_id, [user], threshold_db, method)
         return (await self._run(plan))[0]
 
     async def batch(
@@ -338,8 +421,74 @@ class Engine:
                 f"batch of {len(users)} users exceeds the limit of {self.settings.max_batch} "
                 f"(PRECODER_MAX_BATCH); split it"
             )
-        plan = self._plan(ler_id, users, threshold_db, None, requested_method)
+        plan = self.plan(ler_id, users, threshold_db, self.method(None, requested_method))
         return await self._run(plan)
+
+    async def multiuser(
+        self,
+        ler_id: str,
+        users: Sequence[Sequence[float]],
+        threshold_db: float | None,
+        requested_method: str | None,
+        min_sir_db: float | None = None,
+    ) -> MultiuserComputed:
+        """Return the certified streams of K users of one LER served at once."""
+        self.site(ler_id)
+        method = self.multiuser_method(requested_method, min_sir_db)
+        limit = self.settings.max_users
+        if len(users) > limit:
+            raise TooManyUsers(
+                f"{len(users)} users exceed the limit of {limit} served at once "
+                f"(PRECODER_MAX_USERS); split them into groups"
+            )
+        plan = self.plan(ler_id, users, threshold_db, method)
+        _check_distinct(plan.users_wl)
+        options = MultiuserOptions(min_sir_db=MIN_SIR_DB if min_sir_db is None else min_sir_db)
+        if method in self.inline_methods:
+            precoder, compute_ms = self._solve_multiuser(plan, options)
+        else:
+            precoder, compute_ms = await run_in_threadpool(self._solve_multiuser, plan, options)
+        figures = (*precoder.user_power.tolist(), precoder.max_ler_power, precoder.scale)
+        if not all(math.isfinite(v) for v in figures):
+            raise PositionNotComputable(
+                f"no finite precoders for the users {plan.users_wl.tolist()} (wavelengths)"
+            )
+        unserved = len(precoder.served) - sum(precoder.served)
+        if unserved:
+            metrics.MULTIUSER_UNSERVED.labels(plan.served.site.ler_id).inc(unserved)
+        notes = position_warnings(plan.served.site, plan.users_wl)
+        numbered = [
+            f"user {u}: {note}" for u, user_notes in enumerate(notes) for note in user_notes
+        ]
+        warnings = (*numbered, *precoder.warnings)
+        return MultiuserComputed(precoder, plan.served, plan.threshold_db, compute_ms, warnings)
+
+    def _solve_multiuser(
+        self, plan: _Plan, options: MultiuserOptions
+    ) -> tuple[MultiPrecoder, float]:
+        """Return the certified streams and the compute time, ms (steering vectors included)."""
+        basis = plan.served.basis
+        start = time.perf_counter()
+        a_users = basis.steering_matrix(plan.users_wl, threads=1, order="F")
+        precoder = solve_multiuser(plan.method, basis, a_users, plan.t_linear, options)
+        elapsed = time.perf_counter() - start
+        metrics.SOLVER_SECONDS.labels(plan.method).observe(elapsed)
+        self.costs.observe(plan.method, basis, len(precoder.served), elapsed)
+        return precoder, elapsed * 1e3
+
+
+def _check_distinct(users_wl: np.ndarray) -> None:
+    """Raise DuplicateUsers naming the first two users at the same position."""
+    _, first, inverse = np.unique(users_wl, axis=0, return_index=True, return_inverse=True)
+    if first.size == users_wl.shape[0]:
+        return
+    for later, group in enumerate(inverse.ravel().tolist()):
+        earlier = int(first[group])
+        if earlier != later:
+            raise DuplicateUsers(
+                f"users {earlier} and {later} are at the same position; one stream per "
+                f"position (merge them, or move one)"
+            )
 
 
 def users_in_wavelengths(

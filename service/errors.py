@@ -141,29 +141,26 @@ class SolverBusy(ApiError):
     code = "solver_busy"
 
 
-class MethodNotImplemented(ApiError):
-    """The method is part of the API but no solver is registered for it yet (501)."""
-
-    status = 501
-    code = "method_not_implemented"
-
-
 class BasisNotBuilt(ApiError):
-    """The LER has no stored basis yet (503, with Retry-After)."""
+    """The LER has no usable basis yet: not built, being built, or refused (409, Retry-After).
 
-    status = 503
+    A resource not ready, not a server fault: a 4xx, so that a load balancer ejecting
+    hosts on 5xx keeps a healthy server.
+    """
+
+    status = 409
     code = "basis_not_built"
 
 
 class BasisStale(ApiError):
-    """The stored basis was built for another configuration of the LER (503, with Retry-After)."""
+    """The stored basis was built for another configuration of the LER (409, Retry-After)."""
 
-    status = 503
+    status = 409
     code = "basis_stale"
 
 
 class BasisUnavailable(ApiError):
-    """The LER's basis cannot be read (store down or record corrupt) and none is loaded (503)."""
+    """The store is unreachable and no basis of the LER is loaded (503, with Retry-After)."""
 
     status = 503
     code = "basis_unavailable"
@@ -189,7 +186,9 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     403: "invalid X-API-Key, or (PUT/DELETE/GET /lers/{ler_id}) a key without the admin role "
     "(only when PRECODER_API_KEYS is set)",
     404: "unknown LER",
-    409: "the LER is defined by the configuration file: it cannot be replaced or deleted",
+    409: "the LER's basis is not built yet, being built, or stale (`basis_not_built`, "
+    "`basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is defined by the "
+    "configuration file and cannot be replaced or deleted",
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "
     "unknown fields, methods or query parameters, threshold looser than the LER's, batch too "
@@ -197,8 +196,7 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     "the request's deadline (`request_too_costly`, naming the limit and the largest batch that "
     "fits)",
     429: "too many heavy solves waiting (Retry-After)",
-    501: "method not implemented yet (no solver registered)",
-    503: "basis not built yet, stale or unreadable (Retry-After)",
+    503: "the store is unreachable and no basis of the LER is loaded (Retry-After)",
     504: "heavy solve exceeded PRECODER_HEAVY_TIMEOUT_S",
 }
 
@@ -293,13 +291,12 @@ async def _handle_http(request: Request, exc: Exception) -> Response:
 async def _handle_store(request: Request, exc: Exception) -> Response:
     assert isinstance(exc, StoreError)
     retry_after = str(request.app.state.settings.retry_after_s)
-    if isinstance(exc, BasisNotFound):
-        code = BasisNotBuilt.code
-    elif isinstance(exc, CorruptRecord | StoreUnavailable):
+    status, code = 503, "store_error"
+    if isinstance(exc, BasisNotFound | CorruptRecord):  # the store answered: nothing usable
+        status, code = BasisNotBuilt.status, BasisNotBuilt.code
+    elif isinstance(exc, StoreUnavailable):
         code = BasisUnavailable.code
-    else:
-        code = "store_error"
-    return error_response(503, code, str(exc), {"Retry-After": retry_after})
+    return error_response(status, code, str(exc), {"Retry-After": retry_after})
 
 
 async def _handle_unexpected(_request: Request, exc: Exception) -> Response:

@@ -3,7 +3,7 @@
 The document does not depend on the settings or the configuration, so the
 one generated here is the one every server serves at ``/openapi.json``
 (``tests/test_service_openapi.py`` checks that ``openapi.yaml`` equals it).
-``--check`` exits 1 if ``openapi.yaml`` at the repository root is out of date.
+``--check`` exits 1 if ``openapi.yaml`` (run from the repository's root) is out of date.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ import yaml
 from service.app import create_app
 from service.settings import Settings
 
-ROOT = Path(__file__).resolve().parents[1]
-OPENAPI_YAML = ROOT / "openapi.yaml"
+#: The committed document, relative to the working directory (the repository's root).
+OPENAPI_YAML = Path("openapi.yaml")
 
 
 def openapi_document() -> dict[str, Any]:

@@ -30,7 +30,8 @@ import numpy as np
 import pytest
 import redis
 
-from service.launch import free_port
+from precoder.store.common import WRITE_PAUSE_PARAM
+from tests.launch import free_port
 
 T = TypeVar("T")
 
@@ -57,6 +58,17 @@ def shared_redis_prefix(name: str) -> Iterator[tuple[str, redis.Redis]]:
         if keys:
             client.delete(*keys)
         client.close()
+
+
+def paused(url: str, seconds: float) -> str:
+    """Return the store URL ``url`` whose writes pause ``seconds`` midway (fault injection).
+
+    A plain directory becomes ``file://DIR`` (only URLs take parameters).
+    """
+    if "://" not in url:
+        url = f"file://{url}"
+    joiner = "&" if "?" in url else "?"
+    return f"{url}{joiner}{WRITE_PAUSE_PARAM}={seconds:g}"
 
 
 def wait_for(

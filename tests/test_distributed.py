@@ -31,13 +31,12 @@ from nearfield.basis import build_basis
 from precoder.config import load_config, parse_config, resolve_ler, resolve_lers
 from precoder.jobs import BuildRequest, JobQueue
 from precoder.store import open_store
-from precoder.store.common import PAUSE_ENV
 from precompute.distributed import WorkerBuilder
 from precompute.kit import EXIT_BUILD_FAILED, EXIT_STORE
 from service.app import create_app
 from service.settings import Settings
 from tests.conftest import ROOT
-from tests.faults import shared_redis_prefix, wait_for
+from tests.faults import paused, shared_redis_prefix, wait_for
 from tests.store_contract import assert_same_bits
 from tests.test_precompute import SMALL, run_main, write_config
 
@@ -206,7 +205,7 @@ def test_a_worker_killed_mid_build_loses_no_job_and_leaves_no_partial_version(
         assert run_main("--config", str(config), "--store", url, "--ler", "room-a")[0] == 0
     before = store.get("room-a")
     queue = JobQueue.for_store(store)
-    with running_workers(config, url, tmp_path, env={PAUSE_ENV: "2"}) as workers:
+    with running_workers(config, paused(url, 2), tmp_path) as workers:
         submitter = _precompute(
             "--config", str(config), "--store", url, "--distributed", "--force", "--ler", "room-a",
             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -261,7 +260,7 @@ def test_a_duplicate_job_is_joined_not_built_twice(config, queue_url, tmp_path):
     assert run_main("--config", str(config), "--store", url, "--ler", "room-a")[0] == 0
     before = store.current("room-a")
     args = ("--config", str(config), "--store", url, "--distributed", "--force", "--ler", "room-a")
-    with running_workers(config, url, tmp_path, env={PAUSE_ENV: "2"}):
+    with running_workers(config, paused(url, 2), tmp_path):
         first = _precompute(*args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         running = wait_for(
             lambda: (r := queue.latest("room-a")) is not None and r.state == "running" and r,
@@ -373,7 +372,7 @@ def test_sigterm_lets_the_current_build_finish(config, queue_url, tmp_path):
     url, client = queue_url
     store = open_store(url)
     queue = JobQueue.for_store(store)
-    with running_workers(config, url, tmp_path, 1, {PAUSE_ENV: "2"}) as (worker,):
+    with running_workers(config, paused(url, 2), tmp_path, 1) as (worker,):
         submitter = _precompute(
             "--config", str(config), "--store", url, "--distributed", "--ler", "room-a",
             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -400,8 +399,8 @@ def test_sigterm_past_the_shutdown_timeout_hands_the_build_back(config, queue_ur
     url, client = queue_url
     store = open_store(url)
     queue = JobQueue.for_store(store)
-    env = {PAUSE_ENV: "2"}
-    with running_workers(config, url, tmp_path, 2, env, "--shutdown-timeout", "0.5") as workers:
+    slow = paused(url, 2)
+    with running_workers(config, slow, tmp_path, 2, {}, "--shutdown-timeout", "0.5") as workers:
         submitter = _precompute(
             "--config", str(config), "--store", url, "--distributed", "--ler", "room-a",
             stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -21,11 +21,11 @@ import yaml
 from precoder.build import BuildTask, Status, build_one
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
-from precoder.store.common import PAUSE_ENV
 from precoder.store.file import FileStore
 from precompute.cli import main
 from precompute.kit import EXIT_LOCKED, EXIT_STORE, EXIT_USAGE
 from tests.conftest import ROOT
+from tests.faults import paused
 from tests.store_contract import assert_same_bits
 from tests.test_store_redis import REDIS_URL
 
@@ -352,9 +352,10 @@ def test_two_runs_at_once_one_wins_the_other_reports_the_lock(config, crash_stor
     args = ("--config", str(config), "--store", url, "--ler", "room-a")
     assert run_main(*args)[0] == 0
     before = store.get("room-a")
+    slow = ("--config", str(config), "--store", paused(url, 4), "--ler", "room-a")
     # Both start at the same moment; whichever takes the lock pauses half-way through its
     # write, so the other surely finds the lock taken.
-    runs = [start_process(*args, "--force", env={PAUSE_ENV: "4"}) for _ in range(2)]
+    runs = [start_process(*slow, "--force") for _ in range(2)]
     done = [(run.pid, *run.communicate(timeout=120), run.returncode) for run in runs]
     (winner, won, _, won_code), (_, lost, lost_err, lost_code) = sorted(done, key=lambda d: d[3])
     assert (won_code, lost_code) == (0, EXIT_LOCKED), done
@@ -409,7 +410,8 @@ def test_kill_mid_write_keeps_the_previous_version_and_a_rerun_completes(config,
     assert run_main(*args)[0] == 0
     before = store.get("room-a")
 
-    victim = start_process(*args, "--force", env={PAUSE_ENV: "60"})
+    slow = ("--config", str(config), "--store", paused(url, 60), "--ler", "room-a")
+    victim = start_process(*slow, "--force")
     try:
         wait_for(lambda: partly_written(before.info.version), what="a partly written record")
     finally:

@@ -20,7 +20,6 @@ from precoder.store import (
     StoreUnavailable,
     open_store,
 )
-from precoder.store.common import PAUSE_ENV
 from precoder.store.redis import RedisStore
 from tests.store_contract import StoreContract, assert_same_bits, small_basis
 
@@ -139,7 +138,7 @@ def test_a_record_gone_before_the_switch_fails_the_write_and_switches_nothing(
 ):
     store = make_store()
     first = store.put("room-a", small_basis())
-    monkeypatch.setenv(PAUSE_ENV, "1.5")  # the writer pauses between its SET and its switch
+    store.write_pause_s = 1.5  # the writer pauses between its SETs and its switch
     failures: list[BaseException] = []
 
     def write() -> None:

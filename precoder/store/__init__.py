@@ -27,7 +27,7 @@ from precoder.store.base import (
     StoreUnavailable,
     VersionInfo,
 )
-from precoder.store.common import parse_retention
+from precoder.store.common import WRITE_PAUSE_PARAM, parse_retention, parse_write_pause
 
 __all__ = [
     "DEFAULT_STORE_URL",
@@ -74,6 +74,13 @@ def _retention(url: str, params: dict[str, str]) -> int:
         raise InvalidStoreUrl(f"store URL {url!r}: {exc}") from None
 
 
+def _write_pause(url: str, params: dict[str, str]) -> float:
+    try:
+        return parse_write_pause(params.pop(WRITE_PAUSE_PARAM, None))
+    except ValueError as exc:
+        raise InvalidStoreUrl(f"store URL {url!r}: {exc}") from None
+
+
 def _refuse_unknown(url: str, params: dict[str, str], known: str) -> None:
     if params:
         raise InvalidStoreUrl(
@@ -90,7 +97,8 @@ def open_store(url: str | None = None) -> BasisStore:
     url : str or None
         ``None``/``""`` (the default ``./.precoder-store``), ``file://DIR``, a
         directory path, or ``redis://host:port/db``; optional ``?retention=N``
-        (and ``prefix=P`` for Redis).
+        (and ``prefix=P`` for Redis; ``write_pause_s=S``, for fault-injection
+        tests only: :data:`~precoder.store.common.WRITE_PAUSE_PARAM`).
 
     Raises
     ------
@@ -106,10 +114,11 @@ def open_store(url: str | None = None) -> BasisStore:
 
         base, params = _split_query(url)
         retention = _retention(url, params)
+        pause = _write_pause(url, params)
         prefix = params.pop("prefix", None)
-        _refuse_unknown(url, params, "retention, prefix")
+        _refuse_unknown(url, params, f"retention, prefix, {WRITE_PAUSE_PARAM}")
         try:
-            return RedisStore(base, retention=retention, prefix=prefix)
+            return RedisStore(base, retention=retention, prefix=prefix, write_pause_s=pause)
         except ValueError as exc:
             raise InvalidStoreUrl(f"store URL {url!r}: {exc}; {_HELP}") from None
     if scheme in ("", "file"):
@@ -117,9 +126,10 @@ def open_store(url: str | None = None) -> BasisStore:
 
         base, params = _split_query(url) if scheme == "file" else (url, {})
         retention = _retention(url, params)
-        _refuse_unknown(url, params, "retention")
+        pause = _write_pause(url, params)
+        _refuse_unknown(url, params, f"retention, {WRITE_PAUSE_PARAM}")
         path = base[len("file://") :] if scheme == "file" else base
         if not path:
             raise InvalidStoreUrl(f"store URL {url!r} names no directory; {_HELP}")
-        return FileStore(path, retention=retention)
+        return FileStore(path, retention=retention, write_pause_s=pause)
     raise InvalidStoreUrl(f"unsupported store URL {url!r} (scheme {scheme!r}); {_HELP}")

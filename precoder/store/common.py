@@ -11,11 +11,11 @@ import abc
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
 import secrets
 import socket
-import time
 from collections.abc import Iterable, Mapping
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -35,13 +35,15 @@ from precoder.store.base import (
 DEFAULT_RETENTION = 3
 """Versions kept per LER (the current one always among them); older ones are deleted."""
 
-PAUSE_ENV = "PRECODER_STORE_TEST_PAUSE_S"
-"""Test hook: seconds a ``put`` sleeps in the middle of writing a record (unset: no pause).
+WRITE_PAUSE_PARAM = "write_pause_s"
+"""Store URL parameter: seconds each ``put`` sleeps in the middle of writing a record.
 
-It lets the crash test SIGKILL a writer reliably inside the window where the
-record is partly written (file store: half of the temporary file on disk;
-Redis: the record key written, the pointer not yet switched). Nothing else
-reads it.
+For fault injection (0, the default, in production): it opens a window in
+which a writer killed leaves a record partly written (file store: half of the
+temporary file on disk; Redis: the record's parts written, the pointer not yet
+switched), so that crash recovery can be tested. A URL carries it to every
+process that opens the store (the precompute, build workers, the service's
+build processes).
 """
 
 _GET_ATTEMPTS = 5
@@ -211,11 +213,17 @@ def parse_retention(raw: str | int | None) -> int:
     return value
 
 
-def pause_for_tests() -> None:
-    """Sleep :data:`PAUSE_ENV` seconds if that variable is set (the crash test's window)."""
-    raw = os.environ.get(PAUSE_ENV)
-    if raw:
-        time.sleep(float(raw))
+def parse_write_pause(raw: str | None) -> float:
+    """Return the :data:`WRITE_PAUSE_PARAM` seconds of a store URL (0 when absent)."""
+    if raw is None:
+        return 0.0
+    try:
+        value = float(raw)
+    except ValueError:
+        value = math.nan
+    if not 0.0 <= value <= 3600.0:
+        raise ValueError(f"{WRITE_PAUSE_PARAM} must be seconds from 0 to 3600, got {raw!r}")
+    return value
 
 
 def process_alive(pid: int) -> bool:

@@ -74,7 +74,6 @@ from precoder.store.common import (
     is_version,
     lock_holder_value,
     new_version_info,
-    pause_for_tests,
     pointer_is_older,
     process_alive,
     status_from_json,
@@ -108,7 +107,7 @@ def _fsync_directory(path: Path) -> None:
 def _write_durably(
     path: Path,
     chunks: Iterable[memoryview],
-    pause_midway: bool = False,
+    pause_midway_s: float = 0.0,
     total: int | None = None,
 ) -> None:
     """Write ``chunks`` to a new file ``path`` (must not exist) and fsync it.
@@ -128,9 +127,9 @@ def _write_durably(
                 n = os.write(fd, view[: 1 << 24])
                 view = view[n:]
                 written += n
-                if pause_midway and written >= total // 2:
-                    pause_midway = False
-                    pause_for_tests()
+                if pause_midway_s and written >= total // 2:
+                    time.sleep(pause_midway_s)
+                    pause_midway_s = 0.0
         os.fsync(fd)
     finally:
         os.close(fd)
@@ -147,9 +146,15 @@ class FileStore(RecordStore):
         Versions kept per LER, at least 1 (the current one is always kept).
     """
 
-    def __init__(self, root: str | os.PathLike[str], retention: int = DEFAULT_RETENTION) -> None:
+    def __init__(
+        self,
+        root: str | os.PathLike[str],
+        retention: int = DEFAULT_RETENTION,
+        write_pause_s: float = 0.0,
+    ) -> None:
         if retention < 1:
             raise ValueError(f"retention must be >= 1, got {retention}")
+        self.write_pause_s = write_pause_s
         self.root = Path(root)
         self.retention = retention
         self.url = f"file://{self.root}"
@@ -286,7 +291,9 @@ class FileStore(RecordStore):
         final = ler_dir / f"{info.version}{RECORD_SUFFIX}"
         tmp = ler_dir / f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
         try:
-            _write_durably(tmp, record.pieces(), pause_midway=True, total=record.total_bytes)
+            _write_durably(
+                tmp, record.pieces(), pause_midway_s=self.write_pause_s, total=record.total_bytes
+            )
             os.replace(tmp, final)
             _fsync_directory(ler_dir)
             with _pointer_lock(ler_dir):

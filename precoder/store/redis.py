@@ -82,7 +82,6 @@ from precoder.store.common import (
     lock_holder_is_dead,
     lock_holder_value,
     new_version_info,
-    pause_for_tests,
     pointer_is_older,
     status_from_json,
     status_to_json,
@@ -165,10 +164,15 @@ class RedisStore(RecordStore):
     """
 
     def __init__(
-        self, url: str, retention: int = DEFAULT_RETENTION, prefix: str | None = None
+        self,
+        url: str,
+        retention: int = DEFAULT_RETENTION,
+        prefix: str | None = None,
+        write_pause_s: float = 0.0,
     ) -> None:
         if retention < 1:
             raise ValueError(f"retention must be >= 1, got {retention}")
+        self.write_pause_s = write_pause_s
         self.url = _redact(url)
         self.retention = retention
         self.prefix = prefix or DEFAULT_PREFIX
@@ -293,7 +297,8 @@ class RedisStore(RecordStore):
         with self._errors(f"write {record_key}"):
             for key, part in zip(keys, record.chunks(PART_BYTES), strict=True):
                 self._client.set(key, part, ex=ORPHAN_TTL_S)
-        pause_for_tests()
+        if self.write_pause_s:
+            time.sleep(self.write_pause_s)
         current_key = self._key(ler_id, "current")
         versions_key = self._key(ler_id, "versions")
         info_json = codec.info_to_json(info)

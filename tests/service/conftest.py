@@ -24,8 +24,8 @@ import redis
 from nearfield.basis import build_basis
 from precoder.config import LerSite, load_config, resolve_lers
 from precoder.store import open_store
-from service.launch import ServerProcess
 from tests.conftest import PAPER_CONFIG, ROOT
+from tests.launch import ServerProcess
 
 REDIS_URL = os.environ.get("PRECODER_TEST_SERVICE_REDIS_URL", "redis://127.0.0.1:6379/11")
 

@@ -319,13 +319,13 @@ def test_lers_health_readiness_and_metrics(client):
     assert "precoder_store_up 1.0" in text
 
 
-def test_not_built_is_503_with_retry_after_until_the_basis_is_written(
+def test_not_built_is_409_with_retry_after_until_the_basis_is_written(
     tiny_config, tiny_site, tmp_path
 ):
     store_url = str(tmp_path / "empty-store")
     with client_for(tiny_config, store_url, retry_after_s=7) as client:
         response = client.post("/precoder", json={"ler_id": "box", "user": USER})
-        assert_error(response, 503, "basis_not_built")
+        assert_error(response, 409, "basis_not_built")
         assert response.headers["retry-after"] == "7"
         assert "python -m precompute" in response.json()["error"]["message"]
         assert client.get("/readyz").status_code == 503
@@ -344,10 +344,10 @@ def test_a_basis_built_for_another_configuration_is_not_served(tiny_config, tiny
     store.put("box", build_basis(tiny_site.array.positions_wl, moved))
     with client_for(tiny_config, store_url) as client:
         response = client.post("/precoder", json={"ler_id": "box", "user": USER})
-        body = assert_error(response, 503, "basis_stale")
+        body = assert_error(response, 409, "basis_stale")
         assert "rerun" in body["error"]["message"]
         assert "retry-after" in response.headers
-        assert_error(client.get("/ler/box/basis"), 503, "basis_stale")
+        assert_error(client.get("/ler/box/basis"), 409, "basis_stale")
         assert client.get("/readyz").status_code == 503
         assert client.get("/lers").json()["lers"][0]["status"] == "stale"
         store.put("box", build_basis(tiny_site.array.positions_wl, tiny_site.points_wl))

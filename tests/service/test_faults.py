@@ -42,9 +42,9 @@ from precoder.store import BasisStore, codec, open_store
 from precoder.store.common import new_version_info
 from precoder.store.file import CURRENT_FILE, FileStore
 from precoder.store.redis import RedisStore
-from service.launch import ServerProcess
 from tests.conftest import PAPER_CONFIG
 from tests.faults import Load, shared_redis_prefix, summarize, wait_for
+from tests.launch import ServerProcess
 from tests.store_contract import rewrite_header
 
 TINY_BODY = {"ler_id": "box", "user": [30.0, -10.0]}

@@ -54,8 +54,8 @@ from nearfield.steering import steering_matrix
 from precoder.config import ConfigError, parse_config, resolve_lers, resolve_runtime_ler
 from precoder.store import open_store
 from precoder.store.common import is_ler_id
-from service.launch import ServerProcess
 from tests.conftest import ROOT
+from tests.launch import ServerProcess
 from tests.service.test_batch_binary import decode as decode_batch_binary
 
 #: The fuzzed server's configuration: the document's example LER id, a small array.

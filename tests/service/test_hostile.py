@@ -20,8 +20,8 @@ import httpx
 import orjson
 import pytest
 
-from service.launch import ServerProcess
 from tests.conftest import PAPER_CONFIG
+from tests.launch import ServerProcess
 from tests.service.test_app import USER, assert_error
 from tests.service.test_cli import run_service
 

@@ -18,8 +18,8 @@ import yaml
 from nearfield.solvers import SOLVERS
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite
-from service.launch import ServerProcess
 from tests.conftest import PAPER_USER_WL, ROOT
+from tests.launch import ServerProcess
 
 PAPER_BODY = {"ler_id": "room-a", "user": list(PAPER_USER_WL)}
 

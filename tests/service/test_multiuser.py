@@ -171,10 +171,10 @@ def test_duplicate_message_names_the_two_users(client):
     assert "users 0 and 2" in message["error"]["message"]
 
 
-def test_not_built_is_503(tiny_config, tmp_path):
+def test_not_built_is_409(tiny_config, tmp_path):
     with client_for(tiny_config, str(tmp_path / "empty")) as client:
         response = client.post("/precoder/multiuser", json={"ler_id": "box", "users": USERS})
-    assert_error(response, 503, "basis_not_built")
+    assert_error(response, 409, "basis_not_built")
     assert response.headers["retry-after"]
 
 

@@ -23,7 +23,7 @@ from nearfield.solvers import SOLVERS
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite
 from service.encoding import preferred
-from service.operator import default_user
+from service.maps import default_user
 from service.ui import STATIC_DIR
 from tests.conftest import ROOT
 from tests.service.test_app import USER, assert_error, client_for
@@ -194,7 +194,7 @@ def test_unknown_ler_is_404(client):
 
 
 def test_a_direct_map_over_its_limit_is_refused(client, monkeypatch):
-    import service.operator as operator
+    import service.maps as operator
 
     # An odd window: far too small for the FFT lattice, so the map would be direct.
     query = "user=30,-10&window=30,30.001,-10,-9.999&nx=100&ny=100"

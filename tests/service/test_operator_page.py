@@ -19,7 +19,7 @@ import pytest
 import requests
 from PIL import Image
 
-from service.launch import ServerProcess
+from tests.launch import ServerProcess
 from tests.service.browser import RequestLog, chromium, chromium_available
 
 KEY = "operator-key"

@@ -9,8 +9,8 @@ import time
 import httpx
 
 from precoder.store import open_store
-from service.launch import ServerProcess, workers_serving
 from tests.conftest import PAPER_CONFIG
+from tests.launch import ServerProcess, workers_serving
 from tests.service.conftest import run_precompute
 
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}

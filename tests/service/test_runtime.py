@@ -7,6 +7,7 @@ multi-worker ones run a real ``python -m service --workers 2`` on the real Redis
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import signal
@@ -20,10 +21,11 @@ from fastapi.testclient import TestClient
 
 from precoder.jobs import JobQueue
 from precoder.store import open_store
-from precoder.store.common import PAUSE_ENV, process_alive
+from precoder.store.common import process_alive
 from service.app import create_app
-from service.launch import ServerProcess, workers_serving
 from service.settings import Settings
+from tests.faults import paused
+from tests.launch import ServerProcess, workers_serving
 from tests.service.conftest import REDIS_URL, TINY_CONFIG, run_precompute
 
 WARD = {
@@ -128,17 +130,27 @@ def app_client(tiny_config: Path, store_url: str):
         yield client
 
 
-def test_put_builds_then_serves_what_the_precompute_builds(
-    app_client, tiny_config, tmp_path, monkeypatch
-):
-    monkeypatch.setenv(PAUSE_ENV, "1.0")  # the build process' write waits: 503 meanwhile
+@pytest.fixture
+def slow_client(tiny_config: Path, store_url: str):
+    """Return a client factory whose store's writes pause midway (the build's window)."""
+    with contextlib.ExitStack() as stack:
+
+        def make(seconds: float) -> TestClient:
+            app = create_app(Settings(config=tiny_config, store=paused(store_url, seconds)))
+            return stack.enter_context(TestClient(app))
+
+        yield make
+
+
+def test_put_builds_then_serves_what_the_precompute_builds(slow_client, tmp_path):
+    app_client = slow_client(1.0)  # the build process' write waits: 409 meanwhile
     answer = app_client.put("/lers/ward", json=WARD)
     assert answer.status_code == 202, answer.text
     body = answer.json()
     assert (body["source"], body["status"]) == ("runtime", "building")
     assert body["definition"]["access_point"] == "ap-small"
     refused = precoder(app_client)
-    assert refused.status_code == 503
+    assert refused.status_code == 409
     assert refused.json()["error"]["code"] == "basis_not_built"
     assert "Retry-After" in refused.headers
     ready = wait_ready(app_client, "ward")
@@ -158,7 +170,6 @@ def test_put_builds_then_serves_what_the_precompute_builds(
     assert open_store(app_client.app.state.settings.store).current("ward").version == version
 
     # The same LER in a configuration file, built by python -m precompute: the same answer.
-    monkeypatch.delenv(PAUSE_ENV)
     assert_same_answer(served, precomputed_answer(tmp_path))
 
 
@@ -209,12 +220,12 @@ def test_delete_then_404_everywhere(app_client):
     assert (store.current("ward"), store.versions("ward"), store.definitions()) == (None, [], {})
 
 
-def test_a_changed_definition_keeps_serving_the_previous_basis_until_ready(app_client, monkeypatch):
+def test_a_changed_definition_keeps_serving_the_previous_basis_until_ready(slow_client):
+    app_client = slow_client(3.0)  # every build's write waits: the rebuild takes a while
     assert app_client.put("/lers/ward", json=WARD).status_code == 202
     wait_ready(app_client, "ward")
     wait_for(lambda: precoder(app_client).status_code == 200, 10, "the first basis")
     first = precoder(app_client).json()
-    monkeypatch.setenv(PAUSE_ENV, "3.0")
     moved = {**WARD, "regions": [{"kind": "rectangle", "x": [40, 60], "y": [-34, -14]}]}
     answer = app_client.put("/lers/ward", json=moved)
     assert answer.json()["status"] == "building"
@@ -334,7 +345,7 @@ def test_a_build_process_killed_mid_write_is_built_again_and_serves_a_normal_bui
     store_dir = tmp_path / "store"
     # Every write of the build process pauses halfway (half the record on disk): the kill is
     # certain to land in the middle of it.
-    server = ServerProcess(tiny_config, str(store_dir), env={PAUSE_ENV: "1.5"}, wait_ready=False)
+    server = ServerProcess(tiny_config, paused(str(store_dir), 1.5), wait_ready=False)
     with server:  # not ready: the configuration's LER box is not built in this store
         assert server.process is not None
         with httpx.Client(base_url=server.url, timeout=30) as client:
@@ -362,7 +373,7 @@ def test_a_build_process_killed_before_its_redis_switch_is_built_again_and_leave
     store = open_store(url)
     # Every write of the build process pauses between its record's SETs (with a TTL: an
     # orphan until switched) and the pointer switch: the kill lands between the two.
-    server = ServerProcess(tiny_config, url, env={PAUSE_ENV: "1.5"}, wait_ready=False)
+    server = ServerProcess(tiny_config, paused(url, 1.5), wait_ready=False)
     with server, httpx.Client(base_url=server.url, timeout=30) as client:
         assert server.process is not None
         assert client.put("/lers/ward", json=WARD).status_code == 202
@@ -465,7 +476,7 @@ def test_a_failed_build_says_why_and_a_later_good_put_builds(tiny_config, redis_
         failed = wait_status(client, "ward", "failed")
         assert "unknown access point 'ap-other'" in failed["reason"], failed
         assert failed["progress"] == 1.0
-        assert precoder(client).status_code == 503
+        assert precoder(client).status_code == 409
 
         too_large = {**WARD, "sampling_step": 0.5}
         assert client.put("/lers/ward", json=too_large).status_code == 202

@@ -35,7 +35,7 @@ from nearfield.solvers.base import Solution, finalize, finalize_many
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite, load_config, resolve_lers
 from precoder.store import open_store
-from service.launch import ServerProcess
+from tests.launch import ServerProcess
 from tests.service.test_app import assert_error
 from tests.service.test_batch_binary import decode as decode_batch_binary
 from tests.tolerance import assert_close

@@ -36,11 +36,10 @@ import pytest
 import redis
 
 from precoder.store import open_store
-from precoder.store.common import PAUSE_ENV
 from precompute.kit import EXIT_STORE
-from service.launch import ServerProcess
 from tests.conftest import PAPER_CONFIG, ROOT
-from tests.faults import Load, RedisServer, summarize, wait_for
+from tests.faults import Load, RedisServer, paused, summarize, wait_for
+from tests.launch import ServerProcess
 
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
 
@@ -103,7 +102,7 @@ def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
         wait_for(lambda: len(load.requests()) > 20, what="the load to start")
 
         # A precompute that pauses between writing its record and switching the pointer.
-        writer = precompute(own_redis.url, "--force", env={PAUSE_ENV: "4"})
+        writer = precompute(paused(own_redis.url, 4), "--force")
         wait_for(
             lambda: [k for k in probe.keys(b"precoder:ler:room-a:record:*") if first not in str(k)],
             timeout_s=300,

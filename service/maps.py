@@ -1,4 +1,4 @@
-"""The operator's view over HTTP: ``GET /ler/{ler_id}/pattern`` and ``GET /methods``.
+"""The power maps of ``GET /ler/{ler_id}/pattern``: parameters, window, evaluation, drawing.
 
 ``GET /ler/{ler_id}/pattern`` draws the received power ``P(r) = |w^H a(r)|^2``
 of one user's precoder around the array, the LER and the user: the precoder is
@@ -25,7 +25,7 @@ Decisions (also in the OpenAPI document):
   The LER's shapes are outlined by their footprint (x, y).
 - Powers are in the LER's unit: dB relative to MRT, or dBW/m^2 with spherical
   propagation (the colour bar says which).
-- One map at a time per worker (:func:`_map_limiter`): a map takes a core for a
+- One map at a time per worker (:func:`map_limiter`): a map takes a core for a
   few tenths of a second, and operators clicking must not take both cores from
   the real-time path. The map and the PNG are computed in a worker thread, off
   the event loop.
@@ -35,40 +35,27 @@ from __future__ import annotations
 
 import math
 import time
-from functools import partial
-from typing import Annotated, Any
+from typing import Any
 
 import anyio
 import anyio.to_thread
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request
-from pydantic import BaseModel, Field
+from fastapi import Request
 from starlette.responses import Response
 
 from nearfield.geometry import Polygon, Prism
 from nearfield.mapgrid import MAX_STEP_GROWTH, MapPlan, map_power, plan_map
 from nearfield.units import linear_to_db_array
 from precoder.config import LerSite
-from service.deps import EngineDep, JsonRoute, require_api_key
-from service.encoding import JSON, json_response, precoder_json, preferred
-from service.engine import DEFAULT_METHOD, Computed, Engine
-from service.errors import ERROR_DESCRIPTIONS, ApiError, InvalidRequest
+from service.encoding import json_response, precoder_json
+from service.engine import Computed
+from service.errors import InvalidRequest
 from service.render import (
-    MAX_HEIGHT,
-    MAX_WIDTH,
-    MIN_HEIGHT,
-    MIN_WIDTH,
     fitted_height,
     render_power_map,
 )
 from service.schemas import (
     MAX_ABS_COORDINATE,
-    MAX_THRESHOLD_DB,
-    METHODS,
-    MIN_THRESHOLD_DB,
-    ErrorResponse,
-    Method,
-    PrecoderResponse,
 )
 
 PNG = "image/png"
@@ -89,48 +76,6 @@ DEFAULT_WINDOW_STEP_GROWTH = 0.25
 _NUMBER = r" *-?[0-9]{1,9}(\.[0-9]{1,12})? *"
 USER_PATTERN = rf"^{_NUMBER},{_NUMBER}(,{_NUMBER})?$"
 WINDOW_PATTERN = rf"^{_NUMBER},{_NUMBER},{_NUMBER},{_NUMBER}$"
-
-router = APIRouter(route_class=JsonRoute, dependencies=[Depends(require_api_key)])
-
-
-class MethodsResponse(BaseModel):
-    """Answer of ``GET /methods``: the methods this server can run."""
-
-    methods: list[str] = Field(description="methods of the API with a registered solver")
-    default: str = Field(description="the method used when a request names none")
-    heavy: list[str] = Field(
-        description="methods run in the heavy-solver processes (seconds, not milliseconds)"
-    )
-
-
-class PatternResponse(BaseModel):
-    """Answer of ``GET /ler/{ler_id}/pattern`` with ``Accept: application/json``."""
-
-    ler_id: str
-    method: str
-    unit: str = Field(description="unit of every coordinate here: the LER's (wavelength or m)")
-    user: list[float] = Field(description="the user position used, [x, y] or [x, y, z]")
-    window: list[float] = Field(
-        description="[x_min, x_max, y_min, y_max] of the grid points (pass it back as `window` "
-        "for the same grid)"
-    )
-    extent: list[float] = Field(
-        description="[x_min, x_max, y_min, y_max] of the grid's cells (half a step beyond the "
-        "points): the map's axes limits in the PNG"
-    )
-    x: list[float] = Field(description="the nx grid x coordinates, increasing")
-    y: list[float] = Field(description="the ny grid y coordinates, increasing")
-    power_db: list[list[float]] = Field(
-        description="ny rows of nx values: power_db[i][j] is P at (x[j], y[i]) on the "
-        "horizontal slice through the user, dB relative to MRT, or dBW/m^2 with spherical "
-        "propagation (>= -300)"
-    )
-    threshold_db: float = Field(description="the threshold the precoder was computed for, dB")
-    path: str = Field(description="how the map was evaluated: `fft` (exact FFT rows) or `direct`")
-    map_ms: float = Field(description="time to evaluate the map, ms")
-    precoder: PrecoderResponse = Field(description="the precoder drawn, as POST /precoder")
-    warnings: list[str] = Field(description="the precoder's warnings and the map's")
-
 
 # --- parameters ----------------------------------------------------------------------------
 
@@ -210,7 +155,7 @@ def _outlines(site: LerSite) -> list[np.ndarray]:
     return outlines
 
 
-def _plan(
+def plan_for(
     site: LerSite, window: tuple[float, float, float, float], nx: int, ny: int, asked: bool
 ) -> MapPlan:
     """Return the map's plan (window in the LER's unit), or raise InvalidRequest if too costly."""
@@ -229,7 +174,7 @@ def _plan(
     return plan
 
 
-def _map_limiter(request: Request) -> anyio.CapacityLimiter:
+def map_limiter(request: Request) -> anyio.CapacityLimiter:
     """Return this worker's limiter of maps computed at once (one)."""
     state = request.app.state
     limiter = getattr(state, "pattern_limiter", None)
@@ -245,7 +190,7 @@ def _csv(values: Any) -> str:
     return ",".join(repr(float(v)) for v in values)
 
 
-def _draw(
+def draw_map(
     result: Computed,
     plan: MapPlan,
     user: tuple[float, ...],
@@ -324,166 +269,3 @@ def _draw(
         "Cache-Control": "no-store",
     }
     return Response(rendered.png, media_type=PNG, headers=headers)
-
-
-def _errors(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    return {s: {"model": ErrorResponse, "description": ERROR_DESCRIPTIONS[s]} for s in statuses}
-
-
-_PNG_HEADERS: dict[str, str] = {
-    "X-Pattern-Extent": "x_min,x_max,y_min,y_max of the map's axes (its cells' edges), in the "
-    "LER's unit",
-    "X-Pattern-Axes": "left,top,width,height of the map's axes in the PNG, pixels from its "
-    "top-left corner: a pixel (px, py) is x = x_min + (px - left) / width * (x_max - x_min), "
-    "y = y_max - (py - top) / height * (y_max - y_min)",
-    "X-Pattern-Window": "x_min,x_max,y_min,y_max of the grid points (pass it back as `window`)",
-    "X-Pattern-User": "the user position drawn, x,y or x,y,z",
-    "X-Pattern-Path": "fft or direct: how the map was evaluated",
-    "Server-Timing": "precoder, map and render durations, ms",
-}
-
-PATTERN_DESCRIPTION = f"""\
-Return the received power map P(r) = |w^H a(r)|^2 of one user's precoder.
-
-The precoder is the one POST /precoder returns for the same LER, user, `method` and
-`threshold_db`. The map covers `window` (default: the bounding box of the array, the LER
-and the user, grown by 10 % of its longer side on every side) with `nx` x `ny` points. Along
-the array's axis the step is rounded up so that the exact FFT evaluation applies (the window
-then grows about its centre by at most 5 % when asked for, 25 % by default); the answer
-gives the grid computed. At most {MAX_POINTS} x {MAX_POINTS} points; where the exact FFT rows do
-not apply (an array that is not a linear array on a lattice), N x nx x ny must stay within
-{MAX_DIRECT_EXPONENTIALS} (422 otherwise).
-
-The map is the horizontal slice through the user (z of `user`, 0 with two coordinates).
-PNG by default: the map in dB relative to MRT (dBW/m^2 with spherical propagation) with
-the LER outlined by its footprint, the array (white dots)
-and the user (red cross) drawn, the threshold marked in red on the colour bar; the headers
-give the axes' box and its extent, to turn a pixel into a position. `Accept:
-application/json` gives the grid itself and the precoder. Without `user`, the map is drawn
-for a user beside the LER: one LER side from its centre along the array's axis, towards the
-array's centre. Schema-valid queries refused: a `window` whose minimum is not below its
-maximum and a direct map over its limit (422 `invalid_request`), a looser `threshold_db`
-(422 `threshold_too_loose`).
-"""
-
-
-@router.get(
-    "/ler/{ler_id}/pattern",
-    response_model=PatternResponse,
-    responses={
-        200: {
-            "description": "The map: PNG by default, JSON with `Accept: application/json`.",
-            "content": {PNG: {"schema": {"type": "string", "format": "binary"}}},
-            "headers": {
-                name: {"description": f"(PNG answer only) {text}", "schema": {"type": "string"}}
-                for name, text in _PNG_HEADERS.items()
-            },
-        },
-        **_errors(401, 403, 404, 422, 429, 501, 503, 504),
-    },
-    summary="Received power map of one user's precoder (PNG or JSON)",
-    description=PATTERN_DESCRIPTION,
-    operation_id="get_ler_pattern",
-    tags=["operator"],
-)
-async def get_ler_pattern(
-    ler_id: str,
-    engine: EngineDep,
-    request: Request,
-    user: Annotated[
-        str | None,
-        Query(
-            description="x,y or x,y,z in the LER's unit (the map is the horizontal slice "
-            "through it); default: a user beside the LER (see above)",
-            json_schema_extra={"pattern": USER_PATTERN},
-            examples=["2200,-200"],
-        ),
-    ] = None,
-    method: Annotated[
-        Method | None, Query(description=f"solver; default `{DEFAULT_METHOD}`")
-    ] = None,
-    threshold_db: Annotated[
-        float | None,
-        Query(
-            ge=MIN_THRESHOLD_DB,
-            le=MAX_THRESHOLD_DB,
-            allow_inf_nan=False,
-            description="dB relative to MRT (or to 1 W/m^2 with spherical propagation); "
-            "default the LER's, which it may only make stricter",
-        ),
-    ] = None,
-    window: Annotated[
-        str | None,
-        Query(
-            description="x_min,x_max,y_min,y_max in the LER's unit, x_min < x_max and "
-            "y_min < y_max; default: around the array, the LER and the user",
-            json_schema_extra={"pattern": WINDOW_PATTERN},
-            examples=["-250,2750,-550,800"],
-        ),
-    ] = None,
-    nx: Annotated[int, Query(ge=2, le=MAX_POINTS, description="grid points along x")] = (
-        DEFAULT_POINTS
-    ),
-    ny: Annotated[int, Query(ge=2, le=MAX_POINTS, description="grid points along y")] = (
-        DEFAULT_POINTS
-    ),
-    width: Annotated[
-        int, Query(ge=MIN_WIDTH, le=MAX_WIDTH, description="PNG width, pixels")
-    ] = DEFAULT_WIDTH,
-    height: Annotated[
-        int | None,
-        Query(
-            ge=MIN_HEIGHT,
-            le=MAX_HEIGHT,
-            description="PNG height, pixels; default: the map fills the width at equal x and y "
-            "scales",
-        ),
-    ] = None,
-) -> Response:
-    """Return the received power map of one user's precoder (PNG, or JSON on request)."""
-    site = engine.site(ler_id)
-    position = parse_numbers("user", user, (2, 3), "x,y or x,y,z") if user is not None else None
-    position = position if position is not None else default_user(site)
-    asked = window is not None
-    bounds = parse_window(window) if window is not None else default_window(site, position)
-    plan = _plan(site, bounds, nx, ny, asked)
-    start = time.perf_counter()
-    result = await engine.precoder(ler_id, list(position), threshold_db, method)
-    precoder_ms = (time.perf_counter() - start) * 1e3
-    want_json = preferred(request.headers.get("accept"), (PNG, JSON)) == JSON
-    draw = partial(
-        _draw,
-        result,
-        plan,
-        position,
-        want_json,
-        width,
-        height,
-        engine.batch_threads,
-        precoder_ms,
-    )
-    return await anyio.to_thread.run_sync(draw, limiter=_map_limiter(request))
-
-
-def _runs(engine: Engine, method: str) -> bool:
-    """Return whether ``engine`` runs ``method`` (the precoder endpoints' own check)."""
-    try:
-        engine.method(None, method)
-    except ApiError:
-        return False
-    return True
-
-
-@router.get(
-    "/methods",
-    response_model=MethodsResponse,
-    responses=_errors(401, 403),
-    summary="The methods this server can run",
-    operation_id="get_methods",
-    tags=["operator"],
-)
-async def get_methods(engine: EngineDep) -> Response:
-    """Return the methods of the API that have a solver here, the default and the heavy ones."""
-    methods = [m for m in METHODS if _runs(engine, m)]
-    heavy = [m for m in methods if m in engine.heavy_methods]
-    return json_response({"methods": methods, "default": DEFAULT_METHOD, "heavy": heavy})
