@@ -49,7 +49,7 @@ matrix products with all of them (tall-skinny QRs share their pieces between
 the cores, each factored on one thread): OpenBLAS's threaded factorisations
 synchronise their threads at every panel, and when the cores are shared with
 other processes (the 2-core machines this runs on) each synchronisation can
-wait for a time slice: measured 5-50x slower than one thread, while the
+wait for a time slice, many times slower than one thread, while the
 products keep their speed-up.
 """
 
@@ -746,8 +746,8 @@ def _orthonormal_columns(Y: NDArray[np.complex128]) -> NDArray[np.complex128]:
     what the Householder ``Q`` would, to the same backward error), then one
     CholeskyQR step, which brings its orthogonality to rounding; the
     triangular solves and the Gram matrix are BLAS-3 calls on F-ordered
-    arrays (no copies when ``Y`` is F-ordered): 1.2-1.6 s against 1.8-2.0 s
-    for a one-thread Householder QR forming ``Q`` for ``35,301 x 226``. Other
+    arrays (no copies when ``Y`` is F-ordered), faster than a one-thread
+    Householder QR forming ``Q`` for the tall shapes of the streamed builder. Other
     shapes, and columns too close to dependent (the diagonal of ``R`` over
     :data:`_TALL_CONDITION`, or a Cholesky factorisation that fails), get the
     Householder QR.
@@ -891,7 +891,7 @@ def _tsqr(
 
     See :func:`_tsqr_r`; at most ``chunk`` rows a piece, as many pieces per core.
     """
-    # 35,301 rows in pieces of 32,768 left one core all the work: 1.45 s against 0.74 s.
+    # As many pieces per core: one piece nearly as tall as the matrix leaves a core idle.
     threads = max(default_threads(), 1)
     per_core = -(-m // threads)
     spans = list(_chunks(m, -(-per_core // -(-per_core // chunk))))
@@ -944,7 +944,7 @@ def _rotate_to_singular_rows(
     singular values, descending; on return row ``i`` of ``projected`` is ``u_i^H P``
     (norm ``sigma_i``). The dominant directions come from the eigenvectors of the
     Gram matrix ``P P^H`` (one product over the columns, far cheaper than a QR of the
-    ``M x width`` matrix: 2.9 s instead of 6.4 s for a band over the paper's LER), where
+    ``M x width`` matrix), where
     they are accurate: eigenvalues above :data:`_GRAM_TRUSTED` of the largest. The
     others, whose Gram eigenvectors rounding mixes up, are the SVD of their rotated
     rows, from a tall-skinny QR of those few rows only. Whatever the accuracy of

@@ -149,7 +149,7 @@ class Radio:
         """Return the elements' bounding box, ``[[x, y, z] min, [x, y, z] max]``, wavelengths.
 
         Computed once (the service checks every user against it: two reductions over
-        the ``(N, 3)`` positions cost 50 us a request).
+        the ``(N, 3)`` positions on every request would be wasted work).
         """
         return self._element_box  # type: ignore[attr-defined, no-any-return]
 

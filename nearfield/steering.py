@@ -115,8 +115,8 @@ def _point_phase(
 
     Element by element, the operations of :func:`distances_wl` and
     :func:`_phase_fraction` in their order (IEEE operations, no contraction:
-    the same bits), without their numpy temporaries: a 1024-element steering
-    vector in 20 us instead of 25 (warm). ``z`` is empty when every element
+    the same bits), without their numpy temporaries (the real-time path
+    computes one such vector a request). ``z`` is empty when every element
     lies in ``z = 0`` (the ``z`` term is then ``pz^2``, left out for ``pz =
     0``, as ``distances_wl`` leaves it).
     """

@@ -196,8 +196,8 @@ def batch_json(summary: Mapping[str, Any], results: list[Computed]) -> Response:
 
     Streamed (chunked transfer encoding) in pieces of :data:`_JSON_PIECE`
     results, encoded on the event loop: sending a piece overlaps encoding the
-    next (17 MB for 400 users of the paper's array; measured 86 -> 78 ms with
-    curl), and other requests are served between pieces.
+    next (a batch of the paper's array is tens of megabytes), and other
+    requests are served between pieces.
     """
     # The summary with an empty "results" last, cut before its "[]}": ends with '"results":['.
     head = orjson.dumps({**summary, "results": []}, option=orjson.OPT_SERIALIZE_NUMPY)[:-2]

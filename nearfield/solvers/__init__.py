@@ -52,8 +52,7 @@ BATCH_SOLVERS: MappingProxyType[str, BatchSolverFunction] = MappingProxyType(
 )
 
 #: Fewest users per thread worth a thread of their own in :func:`solve_many`: smaller parts
-#: lose more to contention for the GIL than they gain (measured on the paper's LER: 2 threads
-#: are 0.77x as fast as 1 at 128 users, 1.08x at 256, 1.3x at 400).
+#: lose more to contention for the GIL than they gain (docs/performance.md, batches).
 _MIN_USERS_PER_THREAD = 150
 
 

@@ -76,9 +76,8 @@ from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.method import Cost, Method
 from nearfield.units import linear_to_db
 
-#: Default time budget of one solve, seconds. With the steering vector and the exposure
-#: certificate, the compute measured 19-21 ms p99 on the paper's LER at t = -40 dB on the
-#: shared 2-core machine at a load average of 2-3 (bench.auto_gap, docs/auto.md).
+#: Default time budget of one solve, seconds: with the steering vector and the exposure
+#: certificate on top it keeps the answer within the real-time budget docs/auto.md states.
 DEFAULT_BUDGET_S = 0.014
 #: A candidate within this factor of an upper bound (0.1 dB) is returned at once.
 NEAR_BOUND = 10.0 ** (-0.1 / 10.0)

@@ -6,25 +6,18 @@ per-fine-block row maxima ``LerBasis.fine_row_max`` (``(r, G P)``, ``P`` fine
 blocks per block, fine block ``b`` being columns ``(b % P) f .. (b % P + 1) f``
 of block ``b // P``). Written as compiled loops rather than numpy calls (BLAS
 only for a fine block's exact evaluation, see below): the
-search makes a few hundred small decisions per user (about 110 numpy calls
-cost 0.3 ms on the 32 x 32 array's basis), and fine blocks (a tighter bound,
-less of ``S`` read) only pay off without a call's overhead per block.
-
-Measured on the 32 x 32 array's basis (r = 369, Q = 35,301, 69 blocks), one
-thread, for 400 users around the box: the search 0.09 ms against 0.51 ms for
-the numpy version over blocks of 512, the certificate's branch and bound
-0.07 ms against 0.33 ms.
+search makes a few hundred small decisions per user, each a numpy call's
+overhead if written in numpy, and fine blocks (a tighter bound, less of ``S``
+read) only pay off without a call's overhead per block (docs/performance.md
+has the figures).
 
 The exact evaluation of a fine block (``amp += S[lo:hi, b]^T c[lo:hi]``) is
 one BLAS ``zgemv`` on the block's rows in place (leading dimension the
 block's width, no copy), called through SciPy's ``cython_blas`` as an
-external symbol (so the kernels stay cacheable): 0.25 ns per complex
-multiply-add against 0.7 ns for the compiled loop, whose complex arithmetic
-the compiler does not vectorise. Measured in one process on the box's users,
-the two versions alternating, the cache flushed before each call: the
-search's median 0.101 -> 0.081 ms, the certificate's 0.104 -> 0.084 ms.
-The coefficients must be contiguous (``incx = 1``): the callers pass the
-products they just computed.
+external symbol (so the kernels stay cacheable): BLAS is about three times
+as fast per complex multiply-add as the compiled loop, whose complex
+arithmetic the compiler does not vectorise. The coefficients must be
+contiguous (``incx = 1``): the callers pass the products they just computed.
 
 The kernels release the GIL (``nogil``) and are compiled on first use and
 cached on disk (``cache=True``; ``NUMBA_CACHE_DIR`` moves the cache);
@@ -54,7 +47,7 @@ _zgemv = types.ExternalFunction(_ZGEMV, types.void(*([types.voidptr] * 11)))
 _NO_TRANSPOSE = ord("N")
 #: Rows per zgemv call: 128 x 16 = 2048 entries stays below OpenBLAS's threading threshold
 #: (1024 x GEMM_MULTITHREAD_THRESHOLD = 4096 entries): with two BLAS threads, calls on a
-#: whole fine block (128 x 190) were threaded and the search took 3.7 ms instead of 0.07.
+#: whole fine block were threaded, and the thread start-up cost far more than the product.
 _BLAS_ROWS = 16
 
 

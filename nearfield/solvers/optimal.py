@@ -53,7 +53,7 @@ bench.optimal``), and reaches 99.295 % of MRT, the same to 5e-11.
 
 Stopping rule and feasibility tolerance
 ---------------------------------------
-See :data:`STOPPING_RULE`, quoted by the service. In short: primal iterates
+Primal iterates
 are feasible and dual iterates give a certified upper bound on the user
 amplitude; the solver stops at a relative gap of ``gap_tol`` (1e-9) and
 returns a ``w`` that meets the limit on all Q samples exactly (no tolerance).
@@ -80,18 +80,6 @@ from nearfield.solvers.method import Cost, Method
 
 #: Default bound on the relative suboptimality of the user amplitude at which :func:`solve` stops.
 GAP_TOL = 1e-9
-#: What :func:`solve` guarantees, in words the API description quotes.
-STOPPING_RULE = (
-    "The optimum is computed by a primal-dual interior-point method on P2 reduced to the "
-    "LER basis. Every primal iterate is feasible and every dual iterate gives a certified "
-    "upper bound on the user amplitude |w^H a_us|; the method stops when the amplitude is "
-    "within a relative 1e-9 of that bound (user power within 2e-9 of the optimum of the "
-    "sampled problem), or reports the gap it reached in a warning if rounding stalls it "
-    "first (degenerate cases: a user inside the LER or its shadow). Feasibility tolerance: "
-    "none. The returned w is checked on all Q samples and scaled onto the limit if rounding "
-    "left it above; the limit is sqrt(t) minus the basis' tail residual, so the exposure "
-    "certificate (max power on the samples <= t) holds without further scaling."
-)
 #: Default iteration limit of :func:`solve`.
 MAX_ITERATIONS = 60
 #: The dual start (any interior point with G^T y = f would do; these took the fewest

@@ -112,8 +112,8 @@ def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
 
     Half the memory of ``S`` (12.5 MB on the paper's LER), built on the first
     RZF call for a basis unless :func:`prepare` built it before. ``x @ S64``
-    is the fastest layout for the full passes (about 0.25 ms here, against
-    0.3-0.45 ms for ``S64^T`` rows).
+    is the fastest layout for the full passes (faster than products with
+    ``S64^T`` rows).
     """
     cached = _S64_CACHE.get(basis)
     if cached is None:

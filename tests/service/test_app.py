@@ -17,7 +17,7 @@ from fastapi.testclient import TestClient
 
 from nearfield.basis import build_basis
 from nearfield.parallel import default_threads
-from nearfield.solvers import SOLVERS, rzf
+from nearfield.solvers import rzf
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite, load_config, resolve_lers
 from precoder.store import open_store
@@ -143,11 +143,8 @@ def test_a_user_on_the_array_is_warned_and_one_beside_it_is_not(client, tiny_sit
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_every_method_of_the_api_answers_or_says_not_implemented(client, tiny_site, method):
+def test_every_method_of_the_api_answers_certified(client, tiny_site, method):
     response = client.post("/precoder", json={"ler_id": "box", "user": USER, "method": method})
-    if method not in SOLVERS:
-        assert_error(response, 501, "method_not_implemented")
-        return
     assert response.status_code == 200, response.text
     body = response.json()
     assert body["method"] == method
@@ -157,11 +154,8 @@ def test_every_method_of_the_api_answers_or_says_not_implemented(client, tiny_si
 @pytest.mark.parametrize("method", ["rzf", "optimal"])
 def test_method_endpoints_imply_their_method(client, method):
     response = client.post(f"/precoder/{method}", json={"ler_id": "box", "user": USER})
-    if method not in SOLVERS:
-        assert_error(response, 501, "method_not_implemented")
-    else:
-        assert response.status_code == 200, response.text
-        assert response.json()["method"] == method
+    assert response.status_code == 200, response.text
+    assert response.json()["method"] == method
     conflict = client.post(
         f"/precoder/{method}", json={"ler_id": "box", "user": USER, "method": "dosp"}
     )

@@ -15,7 +15,6 @@ import orjson
 import pytest
 import yaml
 
-from nearfield.solvers import SOLVERS
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite
 from tests.conftest import PAPER_USER_WL, ROOT
@@ -110,9 +109,6 @@ def test_other_inline_methods_are_certified(api, paper_site, paper_A, method):
     path = "/precoder/rzf" if method == "rzf" else "/precoder"
     body = dict(PAPER_BODY) if method == "rzf" else {**PAPER_BODY, "method": method}
     response = api.post(path, json=body)
-    if method not in SOLVERS:
-        assert response.status_code == 501
-        return
     assert response.status_code == 200, response.text
     result = response.json()
     user_power, max_ler_db = check_from_first_principles(
@@ -167,9 +163,6 @@ def test_basis_lers_readiness_metrics_and_openapi(api):
 def test_optimal_runs_aside_while_the_real_time_path_answers(
     api, paper_server, paper_site, paper_A
 ):
-    if "optimal" not in SOLVERS:
-        assert api.post("/precoder/optimal", json=PAPER_BODY).status_code == 501
-        return
     with concurrent.futures.ThreadPoolExecutor(1) as pool:
         optimal = pool.submit(
             httpx.post, f"{paper_server.url}/precoder/optimal", json=PAPER_BODY, timeout=300
