@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nearfield.basis import LerBasis, build_basis
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
 from precoder.config import LerSite, load_config, resolve_lers
 
 ROOT = Path(__file__).resolve().parents[1]

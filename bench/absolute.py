@@ -9,7 +9,7 @@ paper's unit-amplitude steering vectors (``config/paper.yaml``), and ``spherical
 the room, the LER held below 1e-9 W/m^2 (-90 dBW/m^2). The maths is the same on
 scaled columns, so both should cost the same (target: within 10 %):
 
-1. the basis build (``nearfield.basis.build_basis`` in this process, one BLAS thread
+1. the basis build (``nearfield.decompose.build_basis`` in this process, one BLAS thread
    and all of them, rounds interleaved): the time ratio spherical / phase;
 2. DoSP's real-time compute (steering vector, search, weights, certificate: what
    ``POST /precoder`` computes), one BLAS thread, the same user positions for both,
@@ -25,7 +25,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import user_positions
-from nearfield.basis import LerBasis, build_basis
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
 from nearfield.solvers import solve
 from precoder.config import LerSite, parse_config, resolve_lers
 

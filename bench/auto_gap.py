@@ -43,7 +43,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_CONFIG, ROOT
-from nearfield.basis import LerBasis, build_basis
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
 from nearfield.solvers import Precoder, auto, prepare, solve
 from nearfield.solvers.base import finalize
 from nearfield.steering import steering_vector

@@ -40,7 +40,8 @@ from tqdm import tqdm
 
 from bench import scenes
 from bench._common import PAPER_USER_WL, ROOT, paper_basis
-from nearfield.basis import LerBasis, build_basis
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
 from nearfield.geometry import Rectangle
 from nearfield.parallel import default_threads
 from nearfield.pattern import max_power_on_grid, power_map

@@ -30,7 +30,8 @@ from matplotlib.patches import Rectangle as RectanglePatch
 from threadpoolctl import threadpool_limits
 
 from bench._common import ROOT
-from nearfield.basis import LerBasis, build_basis
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
 from nearfield.pattern import max_power_on_grid, power_map, received_power
 from nearfield.solvers import solve
 from precoder.config import LerSite, load_config, resolve_lers

@@ -3,7 +3,7 @@
 Run: ``python -m bench.table1 [--repeats 20] [--out docs/table1.md]``
 
 One run of the paper's scenario (config/paper.yaml, user (2200, -200), t =
--80 dB): it times the real :func:`nearfield.basis.build_basis` (the
+-80 dB): it times the real :func:`nearfield.decompose.build_basis` (the
 precompute), then for each method ``solve(method, ...)`` from the user's
 position (steering vector, solver and exposure certificate: what the service
 computes per request), with one BLAS thread as a service worker has. It
@@ -28,7 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_USER_WL, ROOT, paper_site
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.pattern import max_power_on_grid
 from nearfield.solvers import SOLVERS, Precoder, solve
 from nearfield.steering import steering_vector

@@ -29,7 +29,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bench._common import PAPER_CONFIG, PAPER_USER_WL
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.geometry import Box, Prism, RegionUnion
 from nearfield.pattern import max_power_on_grid
 from nearfield.solvers import SOLVERS, solve

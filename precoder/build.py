@@ -6,7 +6,7 @@ service's runtime LERs alike.
 One LER's work is :func:`build_one`: skip it if the store's current version
 has the same fingerprint (and its record reads back intact) unless forced;
 otherwise take the LER's write lock, build the basis
-(:func:`nearfield.basis.build_basis`), write it as a new version and report
+(:func:`nearfield.decompose.build_basis`), write it as a new version and report
 an :class:`Outcome`. :func:`run` does that for every LER, in this process or
 in ``jobs`` worker processes, and never raises for one LER's failure: each
 outcome says what happened.
@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from nearfield.basis import BuildMethod, build_basis
+from nearfield.decompose import BuildMethod, build_basis
 from nearfield.parallel import default_threads
 from nearfield.radio import Radio
 from precoder.config import LerSite

@@ -5,7 +5,7 @@ invalid with a :class:`ConfigError` whose message names each bad key and the
 reason (and, where a value cannot be meant, the likely mistake: a frequency
 in GHz written as Hz, a polygon whose edges cross). :func:`resolve_lers` turns
 a valid config into :class:`LerSite` values in wavelengths, ready for
-:func:`nearfield.basis.build_basis` and the solvers; each site carries the
+:func:`nearfield.decompose.build_basis` and the solvers; each site carries the
 warnings its configuration deserves (a sampling step above half a
 wavelength, a tiny grid, an element spacing that looks like metres, an LER
 behind the array).

@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from nearfield.basis import LerBasis, build_basis
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from precoder.store import BasisNotFound, BuildStatus, CorruptRecord, StoreLocked, codec
 

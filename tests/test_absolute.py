@@ -10,7 +10,7 @@ import pytest
 import yaml
 from fastapi.testclient import TestClient
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.solvers import solve
 from precoder.config import ConfigError, parse_config, resolve_lers
 from precoder.store import open_store

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from threadpoolctl import threadpool_limits
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, auto, solve, solve_many
 from nearfield.solvers.base import finalize

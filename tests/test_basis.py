@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from nearfield.basis import basis_fingerprint, build_basis, truncation_rank
+from nearfield.basis import basis_fingerprint, truncation_rank
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.steering import steering_matrix
 
@@ -91,7 +92,7 @@ def test_streamed_band_columns_are_the_steering_vectors_at_each_frequency(absolu
     """The streamed builder's columns (mirrored frequencies share one exponential) against
     the radio's own steering vectors at each node, every node and a subset."""
     from nearfield.band import Band
-    from nearfield.basis import ColumnSource
+    from nearfield.decompose import ColumnSource
     from nearfield.radio import ElementPattern, Propagation, Radio
 
     elements, points = small_case(n=40, side=20.0, step=2.0)

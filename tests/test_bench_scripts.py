@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bench import absolute, auto_gap, distributed, figures, multiuser, table1
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.solvers import solve, solve_multiuser
 from nearfield.steering import steering_matrix, steering_vector
 from precoder.config import load_config, parse_config, resolve_lers

@@ -27,7 +27,7 @@ import yaml
 from fastapi.testclient import TestClient
 from threadpoolctl import threadpool_limits
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from precoder.config import load_config, parse_config, resolve_ler, resolve_lers
 from precoder.jobs import BuildRequest, JobQueue
 from precoder.store import open_store

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nearfield.basis import FINE_BLOCK, build_basis
+from nearfield.basis import FINE_BLOCK
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import kernels
 from nearfield.solvers.base import certified_max_power

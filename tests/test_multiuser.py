@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.optimize import linprog
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import MULTIUSER_SOLVERS, MultiuserOptions, solve_multiuser
 from nearfield.solvers.multiuser_base import MultiSolution, finalize_multiuser

@@ -12,7 +12,7 @@ import pytest
 import scipy.linalg
 import scipy.sparse
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import optimal, solve
 from nearfield.solvers.base import finalize

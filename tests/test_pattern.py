@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Polygon, Rectangle, RegionUnion
 from nearfield.pattern import max_power_on_grid, power_map, received_power
 from nearfield.solvers import solve

@@ -165,7 +165,7 @@ def test_threshold_change_keeps_the_basis_but_a_new_grid_rebuilds(tmp_path, conf
 
 
 def test_stored_basis_is_the_one_the_config_gives(tmp_path, config):
-    from nearfield.basis import build_basis
+    from nearfield.decompose import build_basis
 
     store_dir = str(tmp_path / "store")
     assert run_main("--config", str(config), "--store", store_dir, "--ler", "room-a")[0] == 0

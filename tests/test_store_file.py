@@ -186,7 +186,8 @@ def test_default_store_is_relative_to_the_working_directory(tmp_path, monkeypatc
 def test_a_format_1_record_written_before_3d_is_read_at_z_zero_with_its_fingerprint():
     # tests/data/format1-record.lerb: written by the code before 3-D (format 1: positions
     # (N, 2) and (Q, 2)) for a 16-element ULA and a 4 x 4 wavelength box.
-    from nearfield.basis import basis_fingerprint, build_basis
+    from nearfield.basis import basis_fingerprint
+    from nearfield.decompose import build_basis
     from nearfield.geometry import ArrayGeometry, Rectangle
     from precoder.store import codec
 

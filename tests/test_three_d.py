@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.solvers import solve
 from precoder.config import ConfigError, parse_config, resolve_lers
 from tests.tolerance import assert_close

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from nearfield.band import Band, BandBound, chebyshev_tail, choose_band_nodes, lobatto_points
-from nearfield.basis import basis_fingerprint, build_basis, sample_statistics
+from nearfield.basis import basis_fingerprint, sample_statistics
+from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.pattern import band_power
 from nearfield.radio import Radio

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 import redis
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from precoder.config import LerSite, load_config, resolve_lers
 from precoder.store import open_store
 from tests.conftest import PAPER_CONFIG, ROOT

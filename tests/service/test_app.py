@@ -15,7 +15,7 @@ import pytest
 import yaml
 from fastapi.testclient import TestClient
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.parallel import default_threads
 from nearfield.solvers import rzf
 from nearfield.steering import steering_matrix

@@ -53,7 +53,7 @@ def test_the_compute_budget_holds_the_threaded_methods(tiny_config: Path, tiny_s
 
 
 def test_the_model_learns_a_slower_host(tiny_site):
-    from nearfield.basis import build_basis
+    from nearfield.decompose import build_basis
 
     basis = build_basis(tiny_site.radio, tiny_site.points_wl)
     model = CostModel()

@@ -49,7 +49,7 @@ from hypothesis import strategies as st
 from schemathesis.checks import CheckContext
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.steering import steering_matrix
 from precoder.config import ConfigError, parse_config, resolve_lers, resolve_runtime_ler
 from precoder.store import open_store

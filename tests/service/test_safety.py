@@ -30,7 +30,7 @@ import httpx
 import numpy as np
 import pytest
 
-from nearfield.basis import build_basis
+from nearfield.decompose import build_basis
 from nearfield.solvers.base import Solution, finalize, finalize_many
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite, load_config, resolve_lers
