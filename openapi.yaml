@@ -995,6 +995,26 @@ paths:
                   - 200
                 sampling_step: 5
                 threshold_db: -80
+              required:
+              - access_point
+              - regions
+              - sampling_step
+              properties:
+                access_point:
+                  type: string
+                regions:
+                  type: array
+                  minItems: 1
+                  items:
+                    type: object
+                sampling_step:
+                  type: number
+                  exclusiveMinimum: 0
+                threshold_db:
+                  type: number
+                limit_w_per_m2:
+                  type: number
+                  exclusiveMinimum: 0
               title: Body
       responses:
         '202':

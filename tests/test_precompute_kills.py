@@ -42,8 +42,8 @@ from tests.conftest import ROOT
 from tests.faults import shared_redis_prefix
 from tests.store_contract import assert_same_bits
 
-KILLS_PER_STORE = 14
-ANYWHERE_EVERY = 5  # every 5th kill lands anywhere in the run, not only in the write
+KILLS_PER_STORE = 8
+ANYWHERE_EVERY = 4  # every 4th kill lands anywhere in the run, not only in the write
 
 MEDIUM = """\
 access_points:

@@ -237,6 +237,18 @@ def put_ler(
             "`access_point` (one of the configured ones), `regions`, `sampling_step`, "
             "`threshold_db` (or `limit_w_per_m2`), in the access point's unit",
             examples=[_LER_BODY_EXAMPLE],
+            # The keys every LER needs (the configuration's checks do the rest, 422 naming
+            # each bad key), so that a client generated from the document knows them.
+            json_schema_extra={
+                "required": ["access_point", "regions", "sampling_step"],
+                "properties": {
+                    "access_point": {"type": "string"},
+                    "regions": {"type": "array", "minItems": 1, "items": {"type": "object"}},
+                    "sampling_step": {"type": "number", "exclusiveMinimum": 0},
+                    "threshold_db": {"type": "number"},
+                    "limit_w_per_m2": {"type": "number", "exclusiveMinimum": 0},
+                },
+            },
         ),
     ],
 ) -> Response:
