@@ -1011,10 +1011,14 @@ paths:
                   type: number
                   exclusiveMinimum: 0
                 threshold_db:
-                  type: number
+                  anyOf:
+                  - type: number
+                  - type: 'null'
                 limit_w_per_m2:
-                  type: number
-                  exclusiveMinimum: 0
+                  anyOf:
+                  - type: number
+                    exclusiveMinimum: 0
+                  - type: 'null'
               title: Body
       responses:
         '202':

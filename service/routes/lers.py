@@ -245,8 +245,10 @@ def put_ler(
                     "access_point": {"type": "string"},
                     "regions": {"type": "array", "minItems": 1, "items": {"type": "object"}},
                     "sampling_step": {"type": "number", "exclusiveMinimum": 0},
-                    "threshold_db": {"type": "number"},
-                    "limit_w_per_m2": {"type": "number", "exclusiveMinimum": 0},
+                    "threshold_db": {"anyOf": [{"type": "number"}, {"type": "null"}]},
+                    "limit_w_per_m2": {
+                        "anyOf": [{"type": "number", "exclusiveMinimum": 0}, {"type": "null"}]
+                    },
                 },
             },
         ),
