@@ -62,8 +62,7 @@ def test_paper_user_gets_the_papers_precoder(api, paper_site, paper_A):
     assert body["user_power"] == pytest.approx(user_power, rel=1e-9)
     assert body["max_ler_power_db"] == pytest.approx(max_ler_db, abs=0.01)
     assert body["max_ler_power_db"] >= max_ler_db - 1e-9  # a certificate: never below the truth
-    assert body["k"] == 134
-    assert body["rank"] == 152
+    assert (body["k"], body["rank"]) == (134, 152)  # regression pins (tests/test_paper_scenario.py)
     assert body["method"] == "dosp"
     assert body["threshold_db"] == -80.0
     assert body["basis_version"]
@@ -144,7 +143,7 @@ def test_hostile_bodies_get_their_4xx(api, raw, status):
 
 def test_basis_lers_readiness_metrics_and_openapi(api):
     info = api.get("/ler/room-a/basis").json()
-    assert info["rank"] == 152
+    assert info["rank"] == 152  # regression pin
     assert info["elements"] == 1000
     assert info["samples"] == 10201
     assert info["access_point"] == "ap-wall"
