@@ -1,0 +1,364 @@
+"""A fast exposure certificate for any weights, built for quantised (emitted) ones.
+
+:func:`nearfield.solvers.base.certified_max_power` is tight and fast for
+weights that, like DoSP's, are orthogonal to most of the basis: only a few
+rows of ``S`` are evaluated and its branch and bound reads a few blocks. An
+emitted ``w`` is not: its quantisation error has components on every row,
+the triangle-inequality bounds of the blocks are 20 dB loose, and the branch
+and bound reads all of ``S`` (3.2 ms on the paper's LER, against 0.07 ms).
+Splitting the rows (bound some by Cauchy-Schwarz, evaluate the rest) fails
+too: at the maximum, the parts cancel each other.
+
+What is done instead: every sample is evaluated, from a compressed ``S``.
+
+- The columns of ``S`` are grouped into *tiles* of nearby samples (recursive
+  bisection of the LER along the axis spanning the most resolution cells:
+  extent times the spread of the direction cosines over the array; with a
+  band, a tile holds all the frequencies of its samples). A tile's columns
+  are nearly dependent: ``S_b = U_b T_b`` with ``p_b`` of about 20 rows for
+  128 columns on the paper's LER (its SVD truncated at 1e-7 of the largest
+  column norm).
+- The amplitudes are ``x^T S_q`` with ``x = conj(B^H w)``; per tile, ``zeta_b =
+  U_b^T x`` (one complex64 matrix-vector product over all tiles, ``sum p_b x
+  r``) and ``amp_q = zeta_b^T T_b[:, q]`` (a compiled loop, ``sum p_b n_b``):
+  about 0.45 M complex multiply-adds instead of ``r M`` = 1.55 M, stored in
+  complex64 (4 MB).
+
+The bound is rigorous (it is the certificate the service returns):
+
+``|w^H a_q| <= (1 + 4u) |amp'_q| + ||x|| res_b + gamma sum_j |x_j| K_j
++ c ||w|| + ||w|| rho``
+
+with ``amp'`` the computed amplitude, ``res_b = max_{q in b} ||S_q - U'_b T'_b[:, q]||``
+measured at build time for the stored (complex64) factors ``U'``, ``T'`` in
+float64, ``K_j = max_q sum_i |U'_ji| |T'_iq|`` and ``gamma = gamma_(2r+4) +
+gamma_(2p+4) (1 + gamma_(2r+4)) + 2u`` the float32 rounding of both products
+and of ``x`` (Higham's bounds, valid in any summation order; ``u = 2^-24``),
+``c`` the float64 rounding of ``x = conj(B^H w)`` and ``rho`` the basis' tail
+residual. On the paper's LER the rounding terms are about 1e-9 of the
+amplitude and ``res_b`` about 1e-7 per unit ``||x||``: the bound is the exact
+maximum to about 0.01 dB at -80 dB. With a band, the maximum over the nodes
+becomes a bound over the band as in ``certified_max_power``.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import ArrayLike, NDArray
+
+from nearfield.basis import LerBasis
+
+#: Columns per tile, at most (all frequencies of a tile's samples count).
+DEFAULT_TILE_COLUMNS = 128
+#: A tile keeps the singular values above this fraction of the largest column norm of S.
+DEFAULT_TILE_TOLERANCE = 1e-7
+_U32 = 2.0**-24
+_U64 = 2.0**-53
+
+
+def _gamma(n: int, unit: float) -> float:
+    """Return Higham's ``gamma_n = n u / (1 - n u)``."""
+    return n * unit / (1.0 - n * unit)
+
+
+@dataclass(frozen=True, eq=False)
+class EmissionTiles:
+    """The compressed ``S`` of one basis (see the module notes).
+
+    Attributes
+    ----------
+    columns : ndarray of int, shape (M,)
+        Column indices of ``S`` in tile order (tile ``b`` holds
+        ``columns[column_start[b]:column_start[b + 1]]``).
+    column_start : ndarray of int, shape (G + 1,)
+        Where each tile's columns start.
+    row_start : ndarray of int, shape (G + 1,)
+        Where each tile's rows start in ``projection`` and the ``T`` arrays.
+    projection : ndarray, shape (P, r), complex64
+        The stacked ``U_b^T``: ``zeta = projection @ x``.
+    t_real, t_imag : ndarray, shape (P, W), float32
+        The stacked ``T_b`` (real and imaginary parts, zero-padded to the
+        widest tile): row ``row_start[b] + i`` is row ``i`` of ``T_b``.
+    residual : ndarray, shape (G,), float64
+        ``res_b``, per unit ``||x||``.
+    rounding : ndarray, shape (r,), float64
+        ``K_j``.
+    gamma : float
+        The float32 rounding factor of the bound.
+    largest_column : float
+        ``max_q ||S_q||``.
+    """
+
+    columns: NDArray[np.intp]
+    column_start: NDArray[np.intp]
+    row_start: NDArray[np.intp]
+    projection: NDArray[np.complex64]
+    t_real: NDArray[np.float32]
+    t_imag: NDArray[np.float32]
+    residual: NDArray[np.float64]
+    rounding: NDArray[np.float64]
+    gamma: float
+    largest_column: float
+
+    @property
+    def n_tiles(self) -> int:
+        """Number of tiles G."""
+        return int(self.column_start.size - 1)
+
+    @property
+    def work(self) -> int:
+        """Complex multiply-adds of one evaluation (both products)."""
+        widths = np.diff(self.column_start)
+        ranks = np.diff(self.row_start)
+        return int(self.projection.size + np.dot(widths, ranks))
+
+
+_TILES: weakref.WeakKeyDictionary[LerBasis, EmissionTiles] = weakref.WeakKeyDictionary()
+
+
+def _tile_samples(
+    elements_wl: NDArray[np.float64], points_wl: NDArray[np.float64], per_tile: int
+) -> list[NDArray[np.intp]]:
+    """Return groups of at most ``per_tile`` sample indices, nearby samples together.
+
+    Recursive bisection at the median, along the axis with the most
+    resolution cells: the node's extent along the axis times the spread, over
+    the elements, of the direction cosine from the node's centre (how much the
+    phase of a distant sample varies along that axis, element to element).
+    """
+    groups: list[NDArray[np.intp]] = []
+    stack = [np.arange(points_wl.shape[0], dtype=np.intp)]
+    while stack:
+        node = stack.pop()
+        if node.size <= per_tile:
+            groups.append(node)
+            continue
+        pts = points_wl[node]
+        centre = pts.mean(axis=0)
+        offsets = centre[None, :] - elements_wl
+        distance = np.sqrt(np.sum(offsets**2, axis=1))
+        cosines = offsets / np.where(distance > 0, distance, 1.0)[:, None]
+        spread = cosines.max(axis=0) - cosines.min(axis=0)
+        extent = pts.max(axis=0) - pts.min(axis=0)
+        cells = extent * np.maximum(spread, 1e-12)
+        axis = int(np.argmax(cells)) if np.any(extent > 0) else 0
+        order = np.argsort(pts[:, axis], kind="stable")
+        half = node.size // 2
+        # Depth first, the lower half first: tiles come out in space order.
+        stack.append(node[order[half:]])
+        stack.append(node[order[:half]])
+    return groups
+
+
+def emission_tiles(
+    basis: LerBasis,
+    tile_columns: int = DEFAULT_TILE_COLUMNS,
+    tolerance: float = DEFAULT_TILE_TOLERANCE,
+) -> EmissionTiles:
+    """Return the compressed ``S`` of ``basis`` for :func:`certified_emitted_power` (cached).
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    tile_columns : int
+        Most columns per tile (all ``F`` frequencies of a tile's samples count).
+    tolerance : float
+        Singular values of a tile above ``tolerance`` times the largest column
+        norm of ``S`` are kept.
+
+    Notes
+    -----
+    About 0.3 s on the paper's basis (80 SVDs of 152 x 128 and the exact
+    residual of every column).
+    """
+    cached = _TILES.get(basis)
+    if cached is not None:
+        return cached
+    r, q_count, f_count = basis.rank, basis.n_samples, basis.n_frequencies
+    per_tile = max(1, int(tile_columns) // f_count)
+    groups = _tile_samples(basis.radio.elements_wl, basis.points_wl, per_tile)
+    S = basis.S
+    largest = float(np.sqrt(np.max(np.sum(S.real**2 + S.imag**2, axis=0)))) if S.size else 0.0
+    factors_u: list[NDArray[np.complex64]] = []
+    factors_t: list[NDArray[np.complex64]] = []
+    columns: list[NDArray[np.intp]] = []
+    residual = np.zeros(len(groups))
+    rounding = np.zeros(r)
+    widest_rank = 1
+    for b, samples in enumerate(groups):
+        cols = (np.arange(f_count)[:, None] * q_count + samples[None, :]).reshape(-1)
+        block = S[:, cols]
+        u_full, sv, vh = np.linalg.svd(block, full_matrices=False)
+        p = max(1, int(np.count_nonzero(sv > tolerance * largest)))
+        u32 = u_full[:, :p].astype(np.complex64)
+        t32 = (sv[:p, None] * vh[:p]).astype(np.complex64)
+        u64, t64 = u32.astype(np.complex128), t32.astype(np.complex128)
+        difference = block - u64 @ t64
+        norms = np.sqrt(np.sum(difference.real**2 + difference.imag**2, axis=0))
+        chain = np.abs(u64) @ np.abs(t64)  # K for this tile: (r, n)
+        # The float64 evaluation of the difference is off by at most gamma_(p+2) K per entry.
+        slack = _gamma(2 * p + 4, _U64) * float(np.sqrt(np.max(np.sum(chain**2, axis=0))))
+        residual[b] = float(norms.max()) + slack
+        np.maximum(rounding, chain.max(axis=1), out=rounding)
+        factors_u.append(u32)
+        factors_t.append(t32)
+        columns.append(cols.astype(np.intp))
+        widest_rank = max(widest_rank, p)
+    ranks = np.array([u.shape[1] for u in factors_u], dtype=np.intp)
+    widths = np.array([c.size for c in columns], dtype=np.intp)
+    row_start = np.concatenate([[0], np.cumsum(ranks)]).astype(np.intp)
+    column_start = np.concatenate([[0], np.cumsum(widths)]).astype(np.intp)
+    projection = np.ascontiguousarray(np.concatenate([u.T for u in factors_u]))
+    width = int(widths.max())
+    t_real = np.zeros((int(row_start[-1]), width), dtype=np.float32)
+    t_imag = np.zeros_like(t_real)
+    for b, t32 in enumerate(factors_t):
+        t_real[row_start[b] : row_start[b + 1], : t32.shape[1]] = t32.real
+        t_imag[row_start[b] : row_start[b + 1], : t32.shape[1]] = t32.imag
+    gamma_x = _gamma(2 * r + 4, _U32)
+    gamma = gamma_x + _gamma(2 * widest_rank + 4, _U32) * (1.0 + gamma_x) + 2.0 * _U32
+    tiles = EmissionTiles(
+        columns=np.concatenate(columns),
+        column_start=column_start,
+        row_start=row_start,
+        projection=projection,
+        t_real=t_real,
+        t_imag=t_imag,
+        residual=residual,
+        rounding=rounding,
+        gamma=gamma,
+        largest_column=largest,
+    )
+    _TILES[basis] = tiles
+    return tiles
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
+def _tile_maximum(
+    zeta: NDArray[np.complex64],
+    t_real: NDArray[np.float32],
+    t_imag: NDArray[np.float32],
+    row_start: NDArray[np.intp],
+    column_start: NDArray[np.intp],
+    extra: NDArray[np.float64],
+) -> tuple[float, int]:
+    """Return ``(max_b (max_{q in b} |amp'_q| + extra[b]), position of its sample)``.
+
+    ``amp'_q = sum_i zeta_i T[i, q]`` in float32, tile by tile; the position is
+    the index into the tiles' column order. Reassociation only changes the
+    order of the sums, which the rounding bound allows.
+    """
+    width = t_real.shape[1]
+    amp_re = np.empty(width, dtype=np.float32)
+    amp_im = np.empty(width, dtype=np.float32)
+    best = -1.0
+    where = 0
+    for b in range(row_start.size - 1):
+        n = column_start[b + 1] - column_start[b]
+        for k in range(n):
+            amp_re[k] = 0.0
+            amp_im[k] = 0.0
+        for i in range(row_start[b], row_start[b + 1]):
+            zr = zeta[i].real
+            zi = zeta[i].imag
+            tr = t_real[i]
+            ti = t_imag[i]
+            for k in range(n):
+                amp_re[k] += zr * tr[k] - zi * ti[k]
+                amp_im[k] += zr * ti[k] + zi * tr[k]
+        peak = np.float32(0.0)
+        at = 0
+        for k in range(n):
+            power = amp_re[k] * amp_re[k] + amp_im[k] * amp_im[k]
+            if power > peak:
+                peak = power
+                at = k
+        value = math.sqrt(float(peak)) + extra[b]
+        if value > best:
+            best = value
+            where = column_start[b] + at
+    return best, where
+
+
+@dataclass(frozen=True)
+class EmittedBound:
+    """A rigorous bound of the LER amplitude of some weights, and where it peaks.
+
+    Attributes
+    ----------
+    node_amplitude : float
+        Upper bound of ``max_m |w^H a_m|`` over the columns of ``S`` (every
+        sample at every node of the band), basis tail included.
+    amplitude : float
+        The same over the whole band (``node_amplitude`` without a band).
+    w_norm : float
+        ``||w||``.
+    peak_column : int
+        Column of ``S`` where the evaluated amplitude peaks.
+    """
+
+    node_amplitude: float
+    amplitude: float
+    w_norm: float
+    peak_column: int
+
+    @property
+    def power(self) -> float:
+        """The bound of ``max |w^H a|^2``, internal linear power."""
+        return self.amplitude * self.amplitude
+
+
+def emitted_bound(
+    basis: LerBasis, w: ArrayLike, tiles: EmissionTiles | None = None
+) -> EmittedBound:
+    """Return a rigorous bound of the LER amplitude of ``w`` (see the module notes).
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    w : array_like, shape (N,)
+        Any weights (emitted ones in particular), internal units.
+    tiles : EmissionTiles, optional
+        :func:`emission_tiles` of ``basis``, if the caller holds them.
+    """
+    w = np.ascontiguousarray(w, dtype=np.complex128)
+    if w.shape != (basis.n_elements,):
+        raise ValueError(f"w must have shape ({basis.n_elements},), got {w.shape}")
+    if tiles is None:
+        tiles = emission_tiles(basis)
+    x_conj = np.dot(np.conj(w), basis.B)  # conj(B^H w): amplitudes are x_conj^T S
+    w_norm = math.sqrt(float(np.vdot(w, w).real))
+    x_norm = math.sqrt(float(np.vdot(x_conj, x_conj).real))
+    if not (math.isfinite(w_norm) and math.isfinite(x_norm)):
+        return EmittedBound(math.inf, math.inf, w_norm, 0)
+    zeta = np.dot(tiles.projection, x_conj.astype(np.complex64))
+    peak, position = _tile_maximum(
+        zeta, tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start,
+        tiles.residual * x_norm,
+    )  # fmt: skip
+    peak = max(peak, 0.0)
+    rounding = tiles.gamma * float(np.dot(np.abs(x_conj), tiles.rounding))
+    # x itself is float64 arithmetic over N terms: off by gamma_N ||w|| per entry (unit
+    # columns of B), which moves an amplitude by at most that times sqrt(r) max_q ||S_q||.
+    projection = _gamma(4 * basis.n_elements + 4, _U64) * math.sqrt(basis.rank) * w_norm
+    projection *= tiles.largest_column
+    node = peak * (1.0 + 4.0 * _U32) + rounding + projection + w_norm * basis.residual + 1e-300
+    amplitude = basis.band_amplitude(node, w_norm)
+    return EmittedBound(node, amplitude, w_norm, int(tiles.columns[position]))
+
+
+def certified_emitted_power(basis: LerBasis, w: ArrayLike) -> float:
+    """Return a rigorous upper bound of ``max_q |w^H a_q|^2`` over the LER (and band), linear.
+
+    Equivalent in meaning to :func:`nearfield.solvers.base.certified_max_power`
+    with no orthogonal rows, and within about 0.01 dB of it, but about 15x
+    faster for weights that are not orthogonal to the basis.
+    """
+    return emitted_bound(basis, w).power

@@ -1,0 +1,368 @@
+"""Quantisation designed for the LER: error feedback that shapes the error out of it.
+
+Rounding each element's weight to the nearest code leaves an error ``e`` whose
+LER power ``sum_q |e^H a_q|^2`` is that of white noise (-49 dB on the paper's
+scenario with 6-bit phases and 0.5 dB steps, 30 dB above its -80 dB limit).
+The quantiser here (a time-varying error-feedback quantiser, "noise shaping")
+takes the elements one by one along the array and cancels each one's error,
+as far as the next ``L`` elements can, inside the LER's weighted subspace:
+
+- metric ``M = G^(1/2) B^H`` (``r x N``) with ``G = S diag(omega) S^H``, so that
+  ``||M e||^2 = sum_q omega_q |e^H a_q|^2`` up to the basis' tail;
+- element ``n``'s error ``e_n`` moves the targets of elements ``n+1 .. n+L`` by
+  ``h_n e_n``, ``h_n = -(M_L^H M_L + lambda ||m_n||^2 I)^-1 M_L^H m_n`` (``M_L`` the
+  next ``L`` columns of ``M``, ``m_n`` column ``n``): the regularised
+  least-squares change of the next elements that cancels ``m_n e_n``.
+
+The taps ``h_n`` depend only on the basis (:func:`quantiser_taps`, computed
+once per basis and cached); the real-time part (:func:`quantise`) is one
+compiled pass, O(N L).
+
+Design choices, measured on the paper's scenario (HARDWARE_NOTES.md gives the
+tables):
+
+- Sample weights ``omega_q`` = the sample's leverage ``sum_j |S[j, q]|^2 /
+  sigma_j^2``: the samples the LER's subspace controls least (its edges and
+  corners) are where the shaped error peaks; weighting them moves the maximum
+  down by 2-3 dB against ``omega = 1`` (plain ``M = diag(sigma) B^H``).
+- ``L = 8``, ``lambda = 1e-5``: without regularisation ``L >= 4`` diverges;
+  larger ``lambda`` leaves more of the error in the LER (1e-4: 2 dB worse).
+- The scale puts the largest target 6 dB below attenuation code 0, so that the
+  feedback never asks for more than the strongest setting: clipping there fed
+  errors back that made the 5- and 4-bit passes diverge. The attenuators' dB
+  steps make every other common scale equivalent (up to the range's bottom).
+- Each element takes the Euclidean-nearest code: the nearest phase, then the
+  attenuation level nearest (in amplitude, not dB) to the target's
+  projection on it, which together minimise ``|code - target|``.
+
+Phase-only hardware (all amplitudes equal) cannot follow a complex feedback;
+its pass keeps the feedback tangential: the next elements' phases turn by the
+real least-squares rotations that best cancel the error (a small real system
+per element). It cannot cancel what the target's amplitude variation leaves,
+which is why phase-only designs stay far above the gain-stepped ones.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from numpy.typing import ArrayLike, NDArray
+
+from nearfield.basis import LerBasis
+from nearfield.hardware.model import Codes, Hardware
+
+#: Elements whose errors each element's feedback cancels (measured: see the module notes).
+DEFAULT_FEEDBACK_LENGTH = 8
+#: Tikhonov regularisation of each least-squares step, relative to ``||m_n||^2``.
+DEFAULT_REGULARISATION = 1e-5
+#: Neighbours the phase-only pass turns (its real system is solved per element).
+PHASE_ONLY_FEEDBACK_LENGTH = 4
+#: Largest target amplitude sits this far below attenuation code 0, dB.
+HEADROOM_DB = 6.0
+
+
+@dataclass(frozen=True, eq=False)
+class QuantiserTaps:
+    """The error-feedback filter of one basis (see the module notes).
+
+    Attributes
+    ----------
+    taps : ndarray, shape (N, L), complex128
+        ``h_n``: element ``n``'s error ``e_n`` adds ``taps[n, l] e_n`` to the
+        target of element ``n + 1 + l`` (zero past the array's end).
+    gram : ndarray, shape (N, L, L), complex128
+        ``M_L^H M_L + lambda ||m_n||^2 I`` of each step (the phase-only pass
+        solves its own real system from it).
+    cross : ndarray, shape (N, L), complex128
+        ``M_L^H m_n`` of each step.
+    regularisation : float
+        ``lambda``.
+    """
+
+    taps: NDArray[np.complex128]
+    gram: NDArray[np.complex128]
+    cross: NDArray[np.complex128]
+    regularisation: float
+
+    @property
+    def feedback_length(self) -> int:
+        """``L``, elements each error is fed to."""
+        return int(self.taps.shape[1])
+
+
+_TAPS: weakref.WeakKeyDictionary[LerBasis, dict[tuple[int, float], QuantiserTaps]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def leverage_metric(basis: LerBasis) -> NDArray[np.complex128]:
+    """Return ``M = G^(1/2) B^H`` (``r x N``) with ``G = S diag(leverage) S^H``.
+
+    ``leverage_q = sum_j |S[j, q]|^2 / sigma_j^2`` (the squared norm of row
+    ``q`` of ``V``): ``||M e||^2`` is the LER power of ``e`` summed over the
+    samples, each weighted by how little the basis controls it.
+    """
+    sigma = basis.singular_values[: basis.rank]
+    r = basis.rank
+    gram = np.zeros((r, r), dtype=np.complex128)
+    inverse = np.where(sigma > 0, 1.0 / np.where(sigma > 0, sigma, 1.0), 0.0) ** 2
+    for block in basis.S_blocks:  # zero padding has zero leverage: harmless
+        power = block.real**2 + block.imag**2
+        leverage = inverse @ power
+        gram += (block * leverage[None, :]) @ block.conj().T
+    values, vectors = np.linalg.eigh(0.5 * (gram + gram.conj().T))
+    root = np.sqrt(np.maximum(values, 0.0))
+    return (root[:, None] * vectors.conj().T) @ basis.B.conj().T
+
+
+def quantiser_taps(
+    basis: LerBasis,
+    feedback_length: int = DEFAULT_FEEDBACK_LENGTH,
+    regularisation: float = DEFAULT_REGULARISATION,
+) -> QuantiserTaps:
+    """Return the error-feedback taps of ``basis`` (computed once per basis and cached).
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    feedback_length : int
+        ``L``, at least 1.
+    regularisation : float
+        ``lambda`` > 0, relative to ``||m_n||^2``.
+
+    Notes
+    -----
+    About 0.3 s on the paper's basis (``r = 152``, ``N = 1000``, ``L = 8``):
+    ``G`` is one pass over ``S`` (``r^2 M`` operations), the ``N`` small
+    least-squares problems are batched.
+    """
+    if int(feedback_length) != feedback_length or feedback_length < 1:
+        raise ValueError(f"feedback_length must be a positive integer, got {feedback_length!r}")
+    if not (math.isfinite(regularisation) and regularisation > 0):
+        raise ValueError(f"regularisation must be finite and > 0, got {regularisation!r}")
+    key = (int(feedback_length), float(regularisation))
+    cached = _TAPS.setdefault(basis, {})
+    if key in cached:
+        return cached[key]
+    metric = leverage_metric(basis)
+    r, n = metric.shape
+    length = int(feedback_length)
+    padded = np.concatenate([metric, np.zeros((r, length), dtype=np.complex128)], axis=1)
+    # windows[n] = the L columns after n (zero past the end): (N, r, L).
+    windows = np.lib.stride_tricks.sliding_window_view(padded[:, 1:], length, axis=1)
+    windows = np.moveaxis(windows[:, :n], 1, 0)
+    gram = np.einsum("nrl,nrk->nlk", windows.conj(), windows)
+    cross = np.einsum("nrl,rn->nl", windows.conj(), metric)
+    column_power = np.sum(metric.real**2 + metric.imag**2, axis=0)
+    ridge = regularisation * np.where(column_power > 0, column_power, 1.0)
+    gram[:, np.arange(length), np.arange(length)] += ridge[:, None]
+    taps = -np.linalg.solve(gram, cross[:, :, None])[:, :, 0]
+    result = QuantiserTaps(
+        taps=np.ascontiguousarray(taps),
+        gram=np.ascontiguousarray(gram),
+        cross=np.ascontiguousarray(cross),
+        regularisation=float(regularisation),
+    )
+    cached[key] = result
+    return result
+
+
+@njit(cache=True, nogil=True)
+def _angle(re: float, im: float) -> float:
+    """Return ``atan2(im, re)`` to about 1e-5 rad (a polynomial: 4x cheaper than libm's)."""
+    ax = abs(re)
+    ay = abs(im)
+    if ax == 0.0 and ay == 0.0:
+        return 0.0
+    swap = ay > ax
+    t = ax / ay if swap else ay / ax
+    s = t * t
+    a = t * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    if swap:
+        a = 0.5 * math.pi - a
+    if re < 0.0:
+        a = math.pi - a
+    return -a if im < 0.0 else a
+
+
+@njit(cache=True, nogil=True)
+def _nearest_phase(z: complex, phasors: NDArray[np.complex128], per_radian: float) -> int:
+    """Return the phase code nearest to ``z``: the rounded angle, checked against its neighbours.
+
+    The check makes the approximate angle's errors near a decision boundary
+    harmless: the returned code has the largest projection ``Re(z conj(phasor))``.
+    """
+    n_phase = phasors.size
+    p = int(math.floor(_angle(z.real, z.imag) * per_radian + 0.5)) % n_phase
+    best = p
+    along = z.real * phasors[p].real + z.imag * phasors[p].imag
+    for q in ((p + 1) % n_phase, (p + n_phase - 1) % n_phase):
+        other = z.real * phasors[q].real + z.imag * phasors[q].imag
+        if other > along:
+            along = other
+            best = q
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _shape_with_gain(
+    target: NDArray[np.complex128],
+    taps: NDArray[np.complex128],
+    phasors: NDArray[np.complex128],
+    levels: NDArray[np.float64],
+    phase_out: NDArray[np.int64],
+    gain_out: NDArray[np.int64],
+) -> None:
+    """Quantise ``target`` (amplitudes relative to code 0) with complex error feedback."""
+    n = target.size
+    length = taps.shape[1]
+    top = levels.size - 1
+    u = target.copy()
+    per_radian = phasors.size / (2.0 * math.pi)
+    for i in range(n):
+        z = u[i]
+        p = _nearest_phase(z, phasors, per_radian)
+        unit = phasors[p]
+        # |g unit - z|^2 = g^2 - 2 g along + |z|^2 is least for the level nearest to
+        # along = Re(z conj(unit)): bisect the (decreasing) levels' midpoints.
+        along = z.real * unit.real + z.imag * unit.imag
+        lo = 0
+        hi = top
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if along >= 0.5 * (levels[mid] + levels[mid + 1]):
+                hi = mid
+            else:
+                lo = mid + 1
+        phase_out[i] = p
+        gain_out[i] = lo
+        error = levels[lo] * unit - z
+        for k in range(min(length, n - 1 - i)):
+            u[i + 1 + k] += taps[i, k] * error
+
+
+@njit(cache=True, nogil=True)
+def _shape_phase_only(
+    target: NDArray[np.complex128],
+    gram: NDArray[np.complex128],
+    cross: NDArray[np.complex128],
+    length: int,
+    phasors: NDArray[np.complex128],
+    phase_out: NDArray[np.int64],
+) -> None:
+    """Quantise ``target`` (amplitudes relative to 1) to unit phasors, feedback tangential.
+
+    The next elements can only turn: ``u_k -> u_k exp(j t_k)``, ``t`` real. To
+    first order that adds ``j u_k t_k``; ``t`` minimises ``||m_n e + M_L (j u t)||^2
+    + lambda ||m_n||^2 ||t||^2`` (the regulariser of the taps), a real ``l x l``
+    system, and the turns are applied exactly (moduli stay 1).
+    """
+    n = target.size
+    u = target.copy()
+    per_radian = phasors.size / (2.0 * math.pi)
+    system = np.empty((length, length))
+    rhs = np.empty(length)
+    turn = np.empty(length, dtype=np.complex128)
+    for i in range(n):
+        z = u[i]
+        p = _nearest_phase(z, phasors, per_radian)
+        phase_out[i] = p
+        error = phasors[p] - z
+        m = min(length, n - 1 - i)
+        if m == 0:
+            continue
+        for k in range(m):
+            turn[k] = 1j * u[i + 1 + k]
+        for k in range(m):
+            rhs[k] = -(np.conj(error) * np.conj(cross[i, k]) * turn[k]).real
+            for l in range(m):
+                system[k, l] = (np.conj(turn[k]) * gram[i, k, l] * turn[l]).real
+        # Cholesky solve of the (symmetric positive definite) m x m system.
+        for k in range(m):
+            for l in range(k):
+                system[k, k] -= system[k, l] * system[k, l]
+            if system[k, k] <= 0.0:
+                m = k  # numerically singular from here: turn only the first k
+                break
+            system[k, k] = math.sqrt(system[k, k])
+            for l in range(k + 1, m):
+                for s in range(k):
+                    system[l, k] -= system[l, s] * system[k, s]
+                system[l, k] /= system[k, k]
+        for k in range(m):
+            for s in range(k):
+                rhs[k] -= system[k, s] * rhs[s]
+            rhs[k] /= system[k, k]
+        for k in range(m - 1, -1, -1):
+            for s in range(k + 1, m):
+                rhs[k] -= system[s, k] * rhs[s]
+            rhs[k] /= system[k, k]
+        for k in range(m):
+            u[i + 1 + k] *= complex(math.cos(rhs[k]), math.sin(rhs[k]))
+
+
+def _headroom_db(hardware: Hardware, magnitude: NDArray[np.float64], peak: float) -> float:
+    """Return how far below code 0 the largest target goes: :data:`HEADROOM_DB` if the range allows.
+
+    Less when the targets' own spread (dB, down to their smallest non-zero
+    amplitude) would otherwise fall off the range's bottom.
+    """
+    smallest = float(np.min(magnitude[magnitude > 0]))
+    spread_db = 20.0 * math.log10(peak / smallest)
+    room = float(hardware.gain_range_db or 0.0) - spread_db
+    return min(HEADROOM_DB, max(room, 0.0))
+
+
+def quantise(
+    basis: LerBasis,
+    hardware: Hardware,
+    w: ArrayLike,
+    taps: QuantiserTaps | None = None,
+) -> Codes:
+    """Return codes for the target ``w`` whose emitted weights keep the LER dark.
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis (its taps are computed on first use if ``taps`` is None).
+    hardware : Hardware
+        Phase resolution and attenuator steps (calibration is not used here).
+    w : array_like, shape (N,)
+        The ideal weights of any method (DoSP, RZF, ...), any norm.
+    taps : QuantiserTaps, optional
+        :func:`quantiser_taps` of ``basis``, if the caller holds them.
+
+    Returns
+    -------
+    Codes
+        With ``scale`` such that the emitted weights have ``||w|| = 1`` (full
+        power; a back-off lowers it). The emitted weights' LER power is not
+        checked here: certify them (:func:`nearfield.hardware.certified_emitted_power`).
+    """
+    target = np.ascontiguousarray(w, dtype=np.complex128)
+    if target.shape != (basis.n_elements,):
+        raise ValueError(f"w must have shape ({basis.n_elements},), got {target.shape}")
+    magnitude = np.abs(target)
+    peak = float(magnitude.max()) if target.size else 0.0
+    if not (math.isfinite(peak) and peak > 0):
+        raise ValueError("cannot quantise weights that are all zero or not finite")
+    if taps is None:
+        taps = quantiser_taps(basis)
+    phasors = hardware.phasors()
+    phase = np.empty(target.size, dtype=np.int64)
+    gain = np.zeros(target.size, dtype=np.int64)
+    if hardware.phase_only:
+        reference = math.sqrt(float(np.mean(magnitude**2)))
+        length = min(PHASE_ONLY_FEEDBACK_LENGTH, taps.feedback_length)
+        _shape_phase_only(target / reference, taps.gram, taps.cross, length, phasors, phase)
+        return Codes(phase, gain, 1.0 / math.sqrt(target.size))
+    levels = hardware.gain_levels()
+    reference = peak * 10.0 ** (_headroom_db(hardware, magnitude, peak) / 20.0)
+    _shape_with_gain(target / reference, taps.taps, phasors, levels, phase, gain)
+    amplitude = levels[gain]
+    return Codes(phase, gain, 1.0 / math.sqrt(float(np.dot(amplitude, amplitude))))
