@@ -1,5 +1,38 @@
-"""Real hardware: quantised phase shifters and attenuators, and calibration errors."""
+"""Real hardware: quantised phase shifters and attenuators, and calibration errors.
 
+A radio with ``hardware`` (CONTRACT.md, "Real hardware") cannot emit any complex
+weights: element ``n`` emits ``scale * g_n * exp(j 2 pi p_n / 2**phase_bits)``.
+This package turns any method's ideal weights into codes designed for the LER
+and certifies what is emitted:
+
+- :mod:`~nearfield.hardware.model`: :class:`Hardware` (the configuration's
+  ``hardware`` block), :class:`Codes`, :func:`emitted_weights`, and the
+  rounding baseline :func:`nearest_codes`;
+- :mod:`~nearfield.hardware.quantiser`: the error-feedback quantiser that
+  shapes the quantisation error out of the LER (:func:`quantise`, with taps
+  computed once per basis by :func:`quantiser_taps`);
+- :mod:`~nearfield.hardware.certificate`: a rigorous certificate of any
+  weights' LER power, fast for weights that are not orthogonal to the basis
+  (:func:`certified_emitted_power`, :func:`emitted_bound`);
+- :mod:`~nearfield.hardware.calibration`: the bound on the realised power
+  under calibration errors that holds with the hardware's confidence
+  (:func:`calibration_bound`), and the LER's calibration floor;
+- :mod:`~nearfield.hardware.emission`: all of it for one answer, with the
+  back-off and its warning (:func:`emit`, :func:`emit_with_margin`).
+
+:func:`prepare` computes what is per basis (taps, tiles, amplitude limits)
+ahead of the first request.
+"""
+
+from nearfield.basis import LerBasis
+from nearfield.hardware.calibration import (
+    AmplitudeLimits,
+    CalibrationBound,
+    amplitude_limits,
+    calibration_bound,
+    calibration_floor,
+    sample_realised,
+)
 from nearfield.hardware.certificate import (
     EmissionTiles,
     EmittedBound,
@@ -7,20 +40,49 @@ from nearfield.hardware.certificate import (
     emission_tiles,
     emitted_bound,
 )
-from nearfield.hardware.model import Codes, Hardware, emitted_weights, nearest_codes
+from nearfield.hardware.emission import Emission, emit, emit_with_margin
+from nearfield.hardware.model import (
+    Codes,
+    Hardware,
+    check_codes,
+    emitted_weights,
+    nearest_codes,
+)
 from nearfield.hardware.quantiser import QuantiserTaps, quantise, quantiser_taps
 
+
+def prepare(basis: LerBasis) -> None:
+    """Compute ``basis``'s quantiser taps, certificate tiles and amplitude limits now.
+
+    About 1 s on the paper's basis; without it the first request pays for it.
+    """
+    quantiser_taps(basis)
+    emission_tiles(basis)
+    amplitude_limits(basis)
+
+
 __all__ = [
+    "AmplitudeLimits",
+    "CalibrationBound",
     "Codes",
+    "Emission",
     "EmissionTiles",
     "EmittedBound",
     "Hardware",
     "QuantiserTaps",
+    "amplitude_limits",
+    "calibration_bound",
+    "calibration_floor",
     "certified_emitted_power",
+    "check_codes",
     "emission_tiles",
+    "emit",
+    "emit_with_margin",
     "emitted_bound",
     "emitted_weights",
     "nearest_codes",
+    "prepare",
     "quantise",
     "quantiser_taps",
+    "sample_realised",
 ]

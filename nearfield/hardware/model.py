@@ -256,7 +256,9 @@ class Hardware:
         """Return a short string that changes whenever anything the answers depend on does."""
         parts = [f"bits={self.phase_bits}"]
         parts.append(
-            "gain=fixed" if self.phase_only else f"gain={self.gain_step_db!r}/{self.gain_range_db!r}"
+            "gain=fixed"
+            if self.phase_only
+            else f"gain={self.gain_step_db!r}/{self.gain_range_db!r}"
         )
         if self.calibrated:
             parts.append(f"cal={self.phase_rms_deg!r}deg/{self.gain_rms_db!r}dB")
@@ -356,7 +358,9 @@ def nearest_codes(hardware: Hardware, w: ArrayLike) -> Codes:
         with np.errstate(divide="ignore"):
             attenuation_db = -20.0 * np.log10(np.abs(w) / peak)
         steps = np.rint(attenuation_db / float(hardware.gain_step_db))
-        gain = np.clip(np.nan_to_num(steps, posinf=hardware.max_gain_code), 0, hardware.max_gain_code)
+        gain = np.clip(
+            np.nan_to_num(steps, posinf=hardware.max_gain_code), 0, hardware.max_gain_code
+        )
         gain = gain.astype(np.int64)
         scale = peak
     return Codes(phase, gain, scale)

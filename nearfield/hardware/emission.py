@@ -1,0 +1,224 @@
+"""From ideal weights to what the radio is told: codes, certificate, calibration, back-off.
+
+:func:`emit` is the step a solver's answer goes through on a radio with
+``hardware``: quantise (:func:`nearfield.hardware.quantise`), certify the
+emitted weights (:func:`nearfield.hardware.emitted_bound`), bound the
+calibration errors (:func:`nearfield.hardware.calibration_bound`) and, where
+the governing bound exceeds the threshold, lower ``scale`` until it holds
+(every term is linear in ``scale``: the bound's power scales with
+``scale^2``). :func:`emit_with_margin` adds the one thing the quantiser needs
+from the solver: an ideal answer held a few dB below the threshold, so that
+the quantisation error fits in between.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from nearfield.basis import LerBasis
+from nearfield.hardware.calibration import calibration_bound, calibration_floor
+from nearfield.hardware.certificate import emitted_bound
+from nearfield.hardware.model import Codes, Hardware, emitted_weights
+from nearfield.hardware.quantiser import QuantiserTaps, quantise
+from nearfield.units import linear_to_db
+
+#: Scaled this little further below the threshold, against rounding (as the solvers do).
+_SCALE_MARGIN = 1.0 - 1e-9
+#: How far below the threshold the ideal answer is first asked for, then again, dB.
+DEFAULT_MARGINS_DB = (3.0, 6.0, 10.0)
+
+
+@dataclass(frozen=True, eq=False)
+class Emission:
+    """What a radio with hardware emits for one answer, certified.
+
+    Attributes
+    ----------
+    codes : Codes
+        Phase and attenuation codes and the final ``scale`` (after any back-off).
+    weights : ndarray, shape (N,), complex128
+        The emitted weights (:func:`nearfield.hardware.emitted_weights` of ``codes``).
+    max_ler_power : float
+        Certified ``max |w^H a|^2`` over the LER (and band) of ``weights``, internal linear.
+    max_ler_power_hardware : float or None
+        The calibration bound of ``weights`` (holds with the hardware's
+        confidence), internal linear; None without a calibration model.
+    backoff : float
+        Power factor applied to reach the threshold (1: none).
+    floor : float
+        :func:`nearfield.hardware.calibration_floor` (0 without calibration), internal linear.
+    threshold : float
+        The threshold ``t`` checked, internal linear.
+    margin_db : float
+        How far below ``t`` the ideal weights were asked for (0 when given directly).
+    user_power : float or None
+        ``|w^H a_us|^2`` of ``weights``, when the user's steering vector was given.
+    warnings : tuple of str
+        What the caller should pass on (back-offs, with the figures).
+    """
+
+    codes: Codes
+    weights: NDArray[np.complex128]
+    max_ler_power: float
+    max_ler_power_hardware: float | None
+    backoff: float
+    floor: float
+    threshold: float
+    margin_db: float
+    user_power: float | None
+    warnings: tuple[str, ...]
+
+    @property
+    def governing_power(self) -> float:
+        """The bound held below the threshold: the calibration bound if there is one."""
+        if self.max_ler_power_hardware is not None:
+            return self.max_ler_power_hardware
+        return self.max_ler_power
+
+
+def _db(value: float, basis: LerBasis) -> str:
+    """Return an internal power in the LER's unit, two decimals (as the solvers' warnings)."""
+    unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+    return f"{round(linear_to_db(value * basis.power_scale), 2) + 0.0:.2f} {unit}"
+
+
+def _calibration_text(hardware: Hardware) -> str:
+    return (
+        f"phase {hardware.phase_rms_deg:g} deg rms, gain {hardware.gain_rms_db:g} dB rms, "
+        f"at {100.0 * hardware.confidence:g} % confidence"
+    )
+
+
+def emit(
+    basis: LerBasis,
+    hardware: Hardware,
+    w: ArrayLike,
+    t_linear: float,
+    *,
+    a_us: ArrayLike | None = None,
+    taps: QuantiserTaps | None = None,
+    margin_db: float = 0.0,
+) -> Emission:
+    """Return the certified emission of the ideal weights ``w`` on ``hardware``.
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    hardware : Hardware
+        The radio.
+    w : array_like, shape (N,)
+        Any method's ideal weights.
+    t_linear : float
+        The threshold the governing bound must meet, internal linear.
+    a_us : array_like, shape (N,), optional
+        The user's steering vector (to report the user power).
+    taps : QuantiserTaps, optional
+        The basis' quantiser taps, if the caller holds them.
+    margin_db : float
+        Recorded in the result: how far below ``t`` ``w`` was designed.
+    """
+    if not (math.isfinite(t_linear) and t_linear > 0):
+        raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
+    codes = quantise(basis, hardware, w, taps)
+    weights = emitted_weights(hardware, codes)
+    certified = emitted_bound(basis, weights)
+    hardware_bound = None
+    governing = certified.power
+    if hardware.calibrated:
+        hardware_bound = calibration_bound(basis, hardware, weights, certified.node_amplitude).power
+        governing = hardware_bound
+    floor = calibration_floor(basis, hardware)
+    warnings: list[str] = []
+    backoff = 1.0
+    power = certified.power
+    if governing > t_linear:
+        factor = math.sqrt(t_linear / governing) * _SCALE_MARGIN
+        backoff = factor * factor
+        codes = codes.scaled(factor)
+        weights = weights * factor
+        power *= backoff
+        if hardware_bound is not None:
+            hardware_bound *= backoff
+        by = f"{-linear_to_db(backoff):.2f} dB"
+        if floor > t_linear:
+            warnings.append(
+                f"this radio's calibration ({_calibration_text(hardware)}) holds at best "
+                f"{_db(floor, basis)} here (its calibration floor); the limit is "
+                f"{_db(t_linear, basis)}: weights backed off by {by}"
+            )
+        elif hardware_bound is not None:
+            warnings.append(
+                f"the calibration bound of the emitted weights ({_calibration_text(hardware)}) "
+                f"was {_db(governing, basis)}, above the limit {_db(t_linear, basis)}: "
+                f"weights backed off by {by}"
+            )
+        else:
+            warnings.append(
+                f"the quantised weights' certified LER power {_db(governing, basis)} exceeded "
+                f"the limit {_db(t_linear, basis)}: weights backed off by {by}"
+            )
+    user_power = None
+    if a_us is not None:
+        user_power = float(abs(np.vdot(weights, np.asarray(a_us, dtype=np.complex128))) ** 2)
+    return Emission(
+        codes=codes,
+        weights=weights,
+        max_ler_power=power,
+        max_ler_power_hardware=hardware_bound,
+        backoff=backoff,
+        floor=floor,
+        threshold=t_linear,
+        margin_db=margin_db,
+        user_power=user_power,
+        warnings=tuple(warnings),
+    )
+
+
+def emit_with_margin(
+    basis: LerBasis,
+    hardware: Hardware,
+    solve: Callable[[float], ArrayLike],
+    t_linear: float,
+    *,
+    a_us: ArrayLike | None = None,
+    margins_db: Sequence[float] = DEFAULT_MARGINS_DB,
+    taps: QuantiserTaps | None = None,
+) -> Emission:
+    """Return :func:`emit` of ``solve(t * 10**(-margin / 10))``, the margin grown until it fits.
+
+    Parameters
+    ----------
+    solve : callable
+        ``solve(t') -> w``: the method's ideal weights for the threshold ``t'``
+        (e.g. ``lambda t: dosp.solve(basis, a_us, t).weights``).
+    margins_db : sequence of float
+        Margins tried in turn (dB below ``t``); the first whose emitted
+        weights' certificate meets ``t`` without a back-off is returned (the
+        calibration floor's back-off does not count: no margin removes it).
+        If none does, the emission that needed the smallest back-off.
+
+    Other parameters as :func:`emit`. On the paper's scenario the first margin
+    (3 dB) suffices for 37 of 37 users served above -3 dB with 6-bit phases and
+    0.5 dB steps (HARDWARE_NOTES.md); the ideal answer costs as much as usual.
+    """
+    if not margins_db:
+        raise ValueError("margins_db needs at least one margin")
+    best: Emission | None = None
+    for margin in margins_db:
+        emission = emit(
+            basis, hardware, solve(t_linear * 10.0 ** (-margin / 10.0)), t_linear,
+            a_us=a_us, taps=taps, margin_db=float(margin),
+        )  # fmt: skip
+        undone = emission.max_ler_power / emission.backoff
+        if undone <= t_linear:
+            return emission
+        if best is None or emission.backoff > best.backoff:
+            best = emission
+    assert best is not None
+    return best
