@@ -140,7 +140,7 @@ class Hardware:
         if self.gain_step_db is None or self.gain_range_db is None:
             return 0
         # The ratio of two decimal settings (31 / 0.5) may round just below an integer.
-        return int(math.floor(self.gain_range_db / self.gain_step_db * (1.0 + 1e-12)))
+        return math.floor(self.gain_range_db / self.gain_step_db * (1.0 + 1e-12))
 
     @property
     def calibrated(self) -> bool:
@@ -167,6 +167,29 @@ class Hardware:
     def phasors(self) -> NDArray[np.complex128]:
         """Return ``exp(j 2 pi p / 2**phase_bits)`` for every phase code ``p`` (read-only)."""
         return self._phasors
+
+    def level_midpoints(self) -> NDArray[np.float64]:
+        """Return the midpoints of consecutive :meth:`gain_levels` (read-only), decreasing."""
+        return self._level_midpoints
+
+    def phase_tables(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Return the real and imaginary parts of :meth:`phasors` (read-only)."""
+        return self._phase_tables
+
+    @cached_property
+    def _level_midpoints(self) -> NDArray[np.float64]:
+        levels = self._gain_levels
+        midpoints = 0.5 * (levels[:-1] + levels[1:])
+        midpoints.flags.writeable = False
+        return midpoints
+
+    @cached_property
+    def _phase_tables(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        cos = np.ascontiguousarray(self._phasors.real)
+        sin = np.ascontiguousarray(self._phasors.imag)
+        cos.flags.writeable = False
+        sin.flags.writeable = False
+        return cos, sin
 
     @cached_property
     def _gain_levels(self) -> NDArray[np.float64]:

@@ -63,6 +63,11 @@ DEFAULT_REGULARISATION = 1e-5
 PHASE_ONLY_FEEDBACK_LENGTH = 4
 #: Largest target amplitude sits this far below attenuation code 0, dB.
 HEADROOM_DB = 6.0
+#: The phase-only pass' extra regulariser of its turns, relative to ``||m_n||^2``.
+PHASE_ONLY_REGULARISATION = 1e-2
+#: Greedy sweeps over the last elements after the pass, at most.
+_END_SWEEPS = 3
+_UNIT_LEVEL = np.ones(1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,6 +84,11 @@ class QuantiserTaps:
         solves its own real system from it).
     cross : ndarray, shape (N, L), complex128
         ``M_L^H m_n`` of each step.
+    column_power : ndarray, shape (N,), float64
+        ``||m_n||^2``.
+    end_gram : ndarray, shape (E, N), complex128
+        The last ``E = min(N, 2 L)`` rows of ``M^H M``: the end refinement's
+        objective (see :func:`quantise`).
     regularisation : float
         ``lambda``.
     """
@@ -86,6 +96,8 @@ class QuantiserTaps:
     taps: NDArray[np.complex128]
     gram: NDArray[np.complex128]
     cross: NDArray[np.complex128]
+    column_power: NDArray[np.float64]
+    end_gram: NDArray[np.complex128]
     regularisation: float
 
     @property
@@ -162,10 +174,13 @@ def quantiser_taps(
     ridge = regularisation * np.where(column_power > 0, column_power, 1.0)
     gram[:, np.arange(length), np.arange(length)] += ridge[:, None]
     taps = -np.linalg.solve(gram, cross[:, :, None])[:, :, 0]
+    end = metric[:, n - min(n, 2 * length) :]
     result = QuantiserTaps(
         taps=np.ascontiguousarray(taps),
         gram=np.ascontiguousarray(gram),
         cross=np.ascontiguousarray(cross),
+        column_power=column_power,
+        end_gram=np.ascontiguousarray(end.conj().T @ metric),
         regularisation=float(regularisation),
     )
     cached[key] = result
@@ -191,30 +206,38 @@ def _angle(re: float, im: float) -> float:
 
 
 @njit(cache=True, nogil=True)
-def _nearest_phase(z: complex, phasors: NDArray[np.complex128], per_radian: float) -> int:
-    """Return the phase code nearest to ``z``: the rounded angle, checked against its neighbours.
+def _nearest_phase(re: float, im: float, cos: NDArray[np.float64], sin: NDArray[np.float64]) -> int:
+    """Return the phase code nearest to ``re + j im``: the rounded angle, checked against its
+    neighbours.
 
     The check makes the approximate angle's errors near a decision boundary
     harmless: the returned code has the largest projection ``Re(z conj(phasor))``.
     """
-    n_phase = phasors.size
-    p = int(math.floor(_angle(z.real, z.imag) * per_radian + 0.5)) % n_phase
-    best = p
-    along = z.real * phasors[p].real + z.imag * phasors[p].imag
-    for q in ((p + 1) % n_phase, (p + n_phase - 1) % n_phase):
-        other = z.real * phasors[q].real + z.imag * phasors[q].imag
-        if other > along:
-            along = other
-            best = q
-    return best
+    n_phase = cos.size
+    p = math.floor(_angle(re, im) * (n_phase / (2.0 * math.pi)) + 0.5)
+    if p >= n_phase:
+        p -= n_phase
+    elif p < 0:
+        p += n_phase
+    up = p + 1 if p + 1 < n_phase else 0
+    down = p - 1 if p > 0 else n_phase - 1
+    along = re * cos[p] + im * sin[p]
+    if re * cos[up] + im * sin[up] > along:
+        along = re * cos[up] + im * sin[up]
+        p = up
+    if re * cos[down] + im * sin[down] > along:
+        p = down
+    return p
 
 
 @njit(cache=True, nogil=True)
 def _shape_with_gain(
     target: NDArray[np.complex128],
     taps: NDArray[np.complex128],
-    phasors: NDArray[np.complex128],
+    cos: NDArray[np.float64],
+    sin: NDArray[np.float64],
     levels: NDArray[np.float64],
+    midpoints: NDArray[np.float64],
     phase_out: NDArray[np.int64],
     gain_out: NDArray[np.int64],
 ) -> None:
@@ -223,25 +246,24 @@ def _shape_with_gain(
     length = taps.shape[1]
     top = levels.size - 1
     u = target.copy()
-    per_radian = phasors.size / (2.0 * math.pi)
     for i in range(n):
-        z = u[i]
-        p = _nearest_phase(z, phasors, per_radian)
-        unit = phasors[p]
+        re = u[i].real
+        im = u[i].imag
+        p = _nearest_phase(re, im, cos, sin)
         # |g unit - z|^2 = g^2 - 2 g along + |z|^2 is least for the level nearest to
         # along = Re(z conj(unit)): bisect the (decreasing) levels' midpoints.
-        along = z.real * unit.real + z.imag * unit.imag
+        along = re * cos[p] + im * sin[p]
         lo = 0
         hi = top
         while lo < hi:
-            mid = (lo + hi) // 2
-            if along >= 0.5 * (levels[mid] + levels[mid + 1]):
+            mid = (lo + hi) >> 1
+            if along >= midpoints[mid]:
                 hi = mid
             else:
                 lo = mid + 1
         phase_out[i] = p
         gain_out[i] = lo
-        error = levels[lo] * unit - z
+        error = complex(levels[lo] * cos[p] - re, levels[lo] * sin[p] - im)
         for k in range(min(length, n - 1 - i)):
             u[i + 1 + k] += taps[i, k] * error
 
@@ -252,27 +274,28 @@ def _shape_phase_only(
     gram: NDArray[np.complex128],
     cross: NDArray[np.complex128],
     length: int,
-    phasors: NDArray[np.complex128],
+    ridge: NDArray[np.float64],
+    cos: NDArray[np.float64],
+    sin: NDArray[np.float64],
     phase_out: NDArray[np.int64],
 ) -> None:
     """Quantise ``target`` (amplitudes relative to 1) to unit phasors, feedback tangential.
 
     The next elements can only turn: ``u_k -> u_k exp(j t_k)``, ``t`` real. To
     first order that adds ``j u_k t_k``; ``t`` minimises ``||m_n e + M_L (j u t)||^2
-    + lambda ||m_n||^2 ||t||^2`` (the regulariser of the taps), a real ``l x l``
+    + ridge_n ||t||^2`` (on top of the taps' own regulariser), a real ``l x l``
     system, and the turns are applied exactly (moduli stay 1).
     """
     n = target.size
     u = target.copy()
-    per_radian = phasors.size / (2.0 * math.pi)
     system = np.empty((length, length))
     rhs = np.empty(length)
     turn = np.empty(length, dtype=np.complex128)
     for i in range(n):
         z = u[i]
-        p = _nearest_phase(z, phasors, per_radian)
+        p = _nearest_phase(z.real, z.imag, cos, sin)
         phase_out[i] = p
-        error = phasors[p] - z
+        error = complex(cos[p], sin[p]) - z
         m = min(length, n - 1 - i)
         if m == 0:
             continue
@@ -280,20 +303,21 @@ def _shape_phase_only(
             turn[k] = 1j * u[i + 1 + k]
         for k in range(m):
             rhs[k] = -(np.conj(error) * np.conj(cross[i, k]) * turn[k]).real
-            for l in range(m):
-                system[k, l] = (np.conj(turn[k]) * gram[i, k, l] * turn[l]).real
+            for c in range(m):
+                system[k, c] = (np.conj(turn[k]) * gram[i, k, c] * turn[c]).real
+            system[k, k] += ridge[i]
         # Cholesky solve of the (symmetric positive definite) m x m system.
         for k in range(m):
-            for l in range(k):
-                system[k, k] -= system[k, l] * system[k, l]
+            for c in range(k):
+                system[k, k] -= system[k, c] * system[k, c]
             if system[k, k] <= 0.0:
                 m = k  # numerically singular from here: turn only the first k
                 break
             system[k, k] = math.sqrt(system[k, k])
-            for l in range(k + 1, m):
+            for c in range(k + 1, m):
                 for s in range(k):
-                    system[l, k] -= system[l, s] * system[k, s]
-                system[l, k] /= system[k, k]
+                    system[c, k] -= system[c, s] * system[k, s]
+                system[c, k] /= system[k, k]
         for k in range(m):
             for s in range(k):
                 rhs[k] -= system[k, s] * rhs[s]
@@ -304,6 +328,71 @@ def _shape_phase_only(
             rhs[k] /= system[k, k]
         for k in range(m):
             u[i + 1 + k] *= complex(math.cos(rhs[k]), math.sin(rhs[k]))
+
+
+@njit(cache=True, nogil=True)
+def _refine_end(
+    phase: NDArray[np.int64],
+    gain: NDArray[np.int64],
+    levels: NDArray[np.float64],
+    cos: NDArray[np.float64],
+    sin: NDArray[np.float64],
+    end_gram: NDArray[np.complex128],
+    sweeps: int,
+) -> None:
+    """Move the last ``E`` elements' codes to neighbours while ``||M q||^2`` falls (greedy).
+
+    ``q_n = levels[gain_n] exp(j 2 pi phase_n / P)``; each element in turn takes
+    the best of its neighbouring codes (phase +-1, attenuation +-1 and both) if
+    it lowers ``||M q||^2 = q^H (M^H M) q``, whose change for ``q_n += d`` is
+    ``2 Re(conj(d) (M^H M q)_n) + |d|^2 (M^H M)_nn``; ``(M^H M q)`` is kept for
+    the last ``E`` elements only (all that moves).
+    """
+    e, n = end_gram.shape
+    first = n - e
+    n_phase = cos.size
+    top = levels.size - 1
+    q = np.empty(n, dtype=np.complex128)
+    for i in range(n):
+        q[i] = levels[gain[i]] * complex(cos[phase[i]], sin[phase[i]])
+    field = np.empty(e, dtype=np.complex128)
+    for j in range(e):
+        acc = 0j
+        for i in range(n):
+            acc += end_gram[j, i] * q[i]
+        field[j] = acc
+    for _ in range(sweeps):
+        moved = False
+        for j in range(e):
+            i = first + j
+            diagonal = end_gram[j, i].real
+            best = 0.0
+            best_p = phase[i]
+            best_a = gain[i]
+            for dp in (-1, 0, 1):
+                p = (phase[i] + dp + n_phase) % n_phase
+                for da in (-1, 0, 1):
+                    a = gain[i] + da
+                    if (dp == 0 and da == 0) or a < 0 or a > top:
+                        continue
+                    d = levels[a] * complex(cos[p], sin[p]) - q[i]
+                    change = 2.0 * (np.conj(d) * field[j]).real + diagonal * (
+                        d.real * d.real + d.imag * d.imag
+                    )
+                    if change < best:
+                        best = change
+                        best_p = p
+                        best_a = a
+            if best < 0.0:
+                d = levels[best_a] * complex(cos[best_p], sin[best_p]) - q[i]
+                q[i] += d
+                phase[i] = best_p
+                gain[i] = best_a
+                for k in range(e):
+                    field[k] += end_gram[k, i] * d
+                moved = True
+        if not moved:
+            break
 
 
 def _headroom_db(hardware: Hardware, magnitude: NDArray[np.float64], peak: float) -> float:
@@ -353,16 +442,20 @@ def quantise(
         raise ValueError("cannot quantise weights that are all zero or not finite")
     if taps is None:
         taps = quantiser_taps(basis)
-    phasors = hardware.phasors()
+    cos, sin = hardware.phase_tables()
     phase = np.empty(target.size, dtype=np.int64)
     gain = np.zeros(target.size, dtype=np.int64)
     if hardware.phase_only:
         reference = math.sqrt(float(np.mean(magnitude**2)))
         length = min(PHASE_ONLY_FEEDBACK_LENGTH, taps.feedback_length)
-        _shape_phase_only(target / reference, taps.gram, taps.cross, length, phasors, phase)
+        ridge = PHASE_ONLY_REGULARISATION * taps.column_power
+        _shape_phase_only(target / reference, taps.gram, taps.cross, length, ridge, cos, sin, phase)
+        _refine_end(phase, gain, _UNIT_LEVEL, cos, sin, taps.end_gram, _END_SWEEPS)
         return Codes(phase, gain, 1.0 / math.sqrt(target.size))
     levels = hardware.gain_levels()
     reference = peak * 10.0 ** (_headroom_db(hardware, magnitude, peak) / 20.0)
-    _shape_with_gain(target / reference, taps.taps, phasors, levels, phase, gain)
+    midpoints = hardware.level_midpoints()
+    _shape_with_gain(target / reference, taps.taps, cos, sin, levels, midpoints, phase, gain)
+    _refine_end(phase, gain, levels, cos, sin, taps.end_gram, _END_SWEEPS)
     amplitude = levels[gain]
     return Codes(phase, gain, 1.0 / math.sqrt(float(np.dot(amplitude, amplitude))))
