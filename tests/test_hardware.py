@@ -235,9 +235,7 @@ def test_back_off_brings_the_calibration_bound_to_the_threshold(paper_basis, pap
     bound_full = calibration_bound(
         paper_basis, hw, full, emitted_bound(paper_basis, full).node_amplitude
     ).power
-    assert emission.max_ler_power_hardware == pytest.approx(
-        bound_full * emission.backoff, rel=1e-9
-    )
+    assert emission.max_ler_power_hardware == pytest.approx(bound_full * emission.backoff, rel=1e-9)
     assert floor <= bound_full
 
 

@@ -1,0 +1,228 @@
+"""Real hardware on the paper's scenario: quantisation, calibration, real-time cost.
+
+Run: ``python -m bench.hardware [--users 40] [--draws 10000] [--timing 400]``
+
+On the paper's LER (t = -80 dB), with the basis prebuilt:
+
+1. the paper's user (2200, -200): rounding against the designed quantiser
+   (``nearfield.hardware.emit_with_margin`` on DoSP) for 7, 6, 5 and 4 phase bits
+   with 0.5 dB attenuator steps over 31 dB, and phase-only (``gain: fixed``):
+   max LER power certified (``emitted_bound``) and true (``w^H A`` over the full
+   steering matrix), user power (dB relative to MRT); then the same over
+   ``--users`` random users served above -3 dB (median and worst);
+2. a Monte Carlo of the calibration model (1 deg / 0.2 dB rms, confidence
+   0.999) on the 6-bit answer: ``--draws`` realisations of the errors, the
+   measured rate at which some LER sample exceeds the limit the bound was
+   backed off to, against ``1 - confidence``, and the bound against the
+   measured 99.9th percentile of the maximum;
+3. the real-time cost of DoSP with hardware (steering vector, DoSP, quantiser,
+   certificate of the emitted weights, calibration bound) against DoSP
+   without (``solve("dosp", ...)``, its own certificate included), one BLAS
+   thread, the same users, interleaved in one process: medians and ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from bench._common import PAPER_USER_WL, paper_basis, time_each, user_positions
+from nearfield.basis import LerBasis
+from nearfield.hardware import (
+    Emission,
+    Hardware,
+    calibration_bound,
+    emit,
+    emit_with_margin,
+    emitted_bound,
+    emitted_weights,
+    nearest_codes,
+    prepare,
+)
+from nearfield.solvers import dosp, solve
+from nearfield.steering import steering_matrix
+from nearfield.units import linear_to_db
+
+GAIN = {"step_db": 0.5, "range_db": 31.0}
+CALIBRATION = {"phase_rms_deg": 1.0, "gain_rms_db": 0.2}
+#: The quantiser's first margin: DoSP asked for t - 3 dB (emit_with_margin's default).
+MARGIN = 10.0 ** (-3.0 / 10.0)
+
+
+def radios() -> list[tuple[str, Hardware]]:
+    """Return the hardware compared: 7..4 bits with 0.5 dB steps, and 6-bit phase-only."""
+    out = [(f"{bits}-bit + 0.5 dB", Hardware.from_dict({"phase_bits": bits, "gain": GAIN}))
+           for bits in (7, 6, 5, 4)]  # fmt: skip
+    out.append(("6-bit phase-only", Hardware.from_dict({"phase_bits": 6, "gain": "fixed"})))
+    return out
+
+
+def db(value: float) -> float:
+    """Return ``value`` (linear) in dB."""
+    return linear_to_db(value)
+
+
+def rounded(basis: LerBasis, hw: Hardware, a_us: np.ndarray, t: float) -> np.ndarray:
+    """Return what a radio emits for DoSP's weights at ``t`` by rounding each element, unit norm."""
+    w = emitted_weights(hw, nearest_codes(hw, dosp.solve(basis, a_us, t).weights))
+    return w / np.linalg.norm(w)
+
+
+def designed(basis: LerBasis, hw: Hardware, a_us: np.ndarray, t: float) -> Emission:
+    """Return the designed emission of DoSP for ``hw`` (margin grown until it fits)."""
+    return emit_with_margin(
+        basis, hw, lambda t_prime: dosp.solve(basis, a_us, t_prime).weights, t, a_us=a_us
+    )
+
+
+def quantisation_table(basis: LerBasis, A: np.ndarray, a_us: np.ndarray, t: float) -> None:
+    """Print rounding against the design at the paper's user, certified and true maxima."""
+    print(f"\n1. the paper's user {PAPER_USER_WL}, t = {db(t):.0f} dB")
+    ideal = dosp.solve(basis, a_us, t).weights
+    print(
+        f"   ideal DoSP: max LER {db(np.max(np.abs(ideal.conj() @ A) ** 2)):.2f} dB, "
+        f"user {db(abs(np.vdot(ideal, a_us)) ** 2):.3f} dB"
+    )
+    header = "   | hardware | method | max LER certified | max LER true | user power | margin |"
+    print(header + "\n   |---|---|---|---|---|---|")
+    for name, hw in radios():
+        w = rounded(basis, hw, a_us, t)
+        bound = emitted_bound(basis, w).power
+        true = float(np.max(np.abs(w.conj() @ A) ** 2))
+        user = abs(np.vdot(w, a_us)) ** 2
+        print(f"   | {name} | rounded | {db(bound):.2f} dB | {db(true):.2f} dB | "
+              f"{db(user):.3f} dB | - |")  # fmt: skip
+        em = designed(basis, hw, a_us, t)
+        true = float(np.max(np.abs(em.weights.conj() @ A) ** 2))
+        note = "" if em.backoff == 1.0 else f" (backed off {-db(em.backoff):.2f} dB)"
+        print(f"   | {name} | designed | {db(em.max_ler_power):.2f} dB | {db(true):.2f} dB | "
+              f"{db(em.user_power):.3f} dB{note} | {em.margin_db:g} dB |")  # fmt: skip
+
+
+def users_table(
+    basis: LerBasis, A: np.ndarray, site_users: np.ndarray, t: float, count: int
+) -> None:
+    """Print the design's median and worst over random users DoSP serves above -3 dB."""
+    chosen = []
+    for u in site_users:
+        a_us = basis.steering_vector(u)
+        if db(abs(np.vdot(dosp.solve(basis, a_us, t).weights, a_us)) ** 2) > -3.0:
+            chosen.append(a_us)
+        if len(chosen) == count:
+            break
+    print(f"\n   over {len(chosen)} random users served above -3 dB by ideal DoSP:")
+    print("   | hardware | method | max LER median / worst | user power median / worst |"
+          " meets t | backed off |\n   |---|---|---|---|---|---|")  # fmt: skip
+    for name, hw in radios():
+        for method in ("rounded", "designed"):
+            ler, user, backed = [], [], 0
+            for a_us in chosen:
+                if method == "rounded":
+                    w = rounded(basis, hw, a_us, t)
+                else:
+                    em = designed(basis, hw, a_us, t)
+                    w, backed = em.weights, backed + (em.backoff < 1.0)
+                ler.append(float(np.max(np.abs(w.conj() @ A) ** 2)))
+                user.append(abs(np.vdot(w, a_us)) ** 2)
+            ler_db, user_db = np.array([db(v) for v in ler]), np.array([db(v) for v in user])
+            print(
+                f"   | {name} | {method} | {np.median(ler_db):.1f} / {ler_db.max():.1f} dB | "
+                f"{np.median(user_db):.3f} / {user_db.min():.2f} dB | "
+                f"{int(np.sum(ler_db <= db(t) + 1e-9))}/{len(chosen)} | "
+                f"{backed if method == 'designed' else '-'} |"
+            )
+
+
+def calibration_monte_carlo(basis: LerBasis, a_us: np.ndarray, t: float, draws: int) -> None:
+    """Print the calibration bound against a Monte Carlo of the error model on one answer."""
+    hw = Hardware.from_dict(
+        {"phase_bits": 6, "gain": GAIN, "calibration": CALIBRATION, "confidence": 0.999}
+    )
+    em = designed(basis, hw, a_us, t)
+    full = em.weights / np.sqrt(em.backoff)
+    bound = calibration_bound(basis, hw, full, emitted_bound(basis, full).node_amplitude)
+    print(f"\n2. calibration {CALIBRATION}, confidence {hw.confidence}: {draws} draws")
+    print(f"   floor {db(em.floor):.2f} dB; bound at full power {db(bound.power):.2f} dB "
+          f"(coherent {20 * np.log10(bound.coherent):.1f}, Gaussian "
+          f"{20 * np.log10(bound.gaussian):.1f}, rest {20 * np.log10(bound.remainder):.1f} dB "
+          f"amplitudes); backed off by {-db(em.backoff):.2f} dB to {db(t):.0f} dB; "
+          f"user power {db(em.user_power):.2f} dB")  # fmt: skip
+    rng = np.random.default_rng(2024)
+    worst = np.empty(draws)
+    chunk = 250
+    start = time.perf_counter()
+    sd, sf = hw.gain_sigma, hw.phase_sigma_rad
+    for first in range(0, draws, chunk):
+        count = min(chunk, draws - first)
+        d = rng.standard_normal((count, full.size)) * sd
+        f = rng.standard_normal((count, full.size)) * sf
+        realised = em.weights[None, :] * (1.0 + d) * np.exp(1j * f)
+        # Amplitudes through the basis: off by at most ||w|| * residual (1.7e-10 here).
+        x = np.conj(realised) @ basis.B
+        worst[first : first + count] = np.max(np.abs(x @ basis.S) ** 2, axis=1)
+    seconds = time.perf_counter() - start
+    rate = float(np.mean(worst > t))
+    quantile = float(np.quantile(worst, 0.999)) / em.backoff
+    print(
+        f"   measured rate of some sample above the limit: {rate:.5f} "
+        f"(1 - confidence = {1 - hw.confidence:.3f}; {int(rate * draws)} of {draws})"
+    )
+    median = db(float(np.median(worst)) / em.backoff)
+    print(f"   measured 99.9th percentile of the max at full power: {db(quantile):.2f} dB; "
+          f"the bound is {db(bound.power) - db(quantile):.2f} dB above it "
+          f"(median {median:.2f} dB) [{seconds:.1f} s]")  # fmt: skip
+
+
+def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
+    """Print DoSP's real-time cost with and without hardware, interleaved in one process."""
+    print(f"\n3. real-time cost, one BLAS thread, {len(users)} users x {repeats} rounds")
+    calibrated = Hardware.from_dict({"phase_bits": 6, "gain": GAIN, "calibration": CALIBRATION})
+    for name, hw in [*radios()[1:2], ("6-bit + 0.5 dB + calibration", calibrated)]:
+
+        def plain(u: np.ndarray) -> None:
+            solve("dosp", basis, basis.steering_vector(u), t)
+
+        def with_hardware(u: np.ndarray, hw: Hardware = hw) -> None:
+            a_us = basis.steering_vector(u)
+            emit(basis, hw, dosp.solve(basis, a_us, t * MARGIN).weights, t, a_us=a_us)
+
+        plains, hards = [], []
+        for _ in range(repeats):
+            plains.append(time_each(plain, users, warmup=5).median_ms)
+            hards.append(time_each(with_hardware, users, warmup=5).median_ms)
+        p, h = float(np.median(plains)), float(np.median(hards))
+        print(f"   {name}: DoSP {p:.3f} ms, DoSP with hardware {h:.3f} ms (medians of "
+              f"{repeats} rounds' medians): ratio {h / p:.2f}x")  # fmt: skip
+
+
+def main() -> None:
+    """Print the benchmark's figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--users", type=int, default=40, help="random users for the table")
+    parser.add_argument("--draws", type=int, default=10_000, help="Monte Carlo draws")
+    parser.add_argument("--timing", type=int, default=400, help="users timed")
+    parser.add_argument("--rounds", type=int, default=5, help="timing rounds (interleaved)")
+    args = parser.parse_args()
+
+    site, basis = paper_basis()
+    t = site.threshold_linear
+    start = time.perf_counter()
+    prepare(basis)
+    print(
+        f"hardware precompute (taps, tiles, amplitude limits): {time.perf_counter() - start:.2f} s"
+    )
+    A = steering_matrix(site.array.positions_wl, site.points_wl)
+    a_us = basis.steering_vector(PAPER_USER_WL)
+    with threadpool_limits(1):
+        quantisation_table(basis, A, a_us, t)
+        users_table(basis, A, user_positions(site, 4 * args.users, seed=3), t, args.users)
+        timing(basis, user_positions(site, args.timing, seed=11), t, args.rounds)
+    del A
+    calibration_monte_carlo(basis, a_us, t, args.draws)
+
+
+if __name__ == "__main__":
+    main()
