@@ -15,14 +15,14 @@ What is done instead: every sample is evaluated, from a compressed ``S``.
   bisection of the LER along the axis spanning the most resolution cells:
   extent times the spread of the direction cosines over the array; with a
   band, a tile holds all the frequencies of its samples). A tile's columns
-  are nearly dependent: ``S_b = U_b T_b`` with ``p_b`` of about 20 rows for
-  128 columns on the paper's LER (its SVD truncated at 1e-7 of the largest
+  are nearly dependent: ``S_b = U_b T_b`` with ``p_b`` of about 22 rows for
+  160 columns on the paper's LER (its SVD truncated at 1e-6 of the largest
   column norm).
 - The amplitudes are ``x^T S_q`` with ``x = conj(B^H w)``; per tile, ``zeta_b =
   U_b^T x`` (one complex64 matrix-vector product over all tiles, ``sum p_b x
   r``) and ``amp_q = zeta_b^T T_b[:, q]`` (a compiled loop, ``sum p_b n_b``):
-  about 0.45 M complex multiply-adds instead of ``r M`` = 1.55 M, stored in
-  complex64 (4 MB).
+  about 0.44 M complex multiply-adds instead of ``r M`` = 1.55 M, stored in
+  complex64 (3.5 MB).
 
 The bound is rigorous (it is the certificate the service returns):
 
@@ -36,8 +36,8 @@ gamma_(2p+4) (1 + gamma_(2r+4)) + 2u`` the float32 rounding of both products
 and of ``x`` (Higham's bounds, valid in any summation order; ``u = 2^-24``),
 ``c`` the float64 rounding of ``x = conj(B^H w)`` and ``rho`` the basis' tail
 residual. On the paper's LER the rounding terms are about 1e-9 of the
-amplitude and ``res_b`` about 1e-7 per unit ``||x||``: the bound is the exact
-maximum to about 0.01 dB at -80 dB. With a band, the maximum over the nodes
+amplitude and ``res_b`` about 1e-6 per unit ``||x||``: the bound is the exact
+maximum to about 0.03 dB at -80 dB. With a band, the maximum over the nodes
 becomes a bound over the band as in ``certified_max_power``.
 """
 
@@ -53,10 +53,12 @@ from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 
-#: Columns per tile, at most (all frequencies of a tile's samples count).
-DEFAULT_TILE_COLUMNS = 128
-#: A tile keeps the singular values above this fraction of the largest column norm of S.
-DEFAULT_TILE_TOLERANCE = 1e-7
+#: Columns per tile, at most (all frequencies of a tile's samples count). On the paper's LER
+#: 256 (tiles of 160 samples, 22 rows each) reads 3.5 MB an evaluation, 128 read 4.6 MB.
+DEFAULT_TILE_COLUMNS = 256
+#: A tile keeps the singular values above this fraction of the largest column norm of S: the
+#: residual it leaves is added to the bound (about 1e-6 ||B^H w||: 0.03 dB at -80 dB here).
+DEFAULT_TILE_TOLERANCE = 1e-6
 _U32 = 2.0**-24
 _U64 = 2.0**-53
 
@@ -118,7 +120,9 @@ class EmissionTiles:
         return int(self.projection.size + np.dot(widths, ranks))
 
 
-_TILES: weakref.WeakKeyDictionary[LerBasis, EmissionTiles] = weakref.WeakKeyDictionary()
+_TILES: weakref.WeakKeyDictionary[LerBasis, dict[tuple[int, float], EmissionTiles]] = (
+    weakref.WeakKeyDictionary()
+)
 
 
 def _tile_samples(
@@ -174,12 +178,13 @@ def emission_tiles(
 
     Notes
     -----
-    About 0.3 s on the paper's basis (80 SVDs of 152 x 128 and the exact
+    About 0.5 s on the paper's basis (64 SVDs of 152 x 160 and the exact
     residual of every column).
     """
-    cached = _TILES.get(basis)
-    if cached is not None:
-        return cached
+    key = (int(tile_columns), float(tolerance))
+    cached = _TILES.setdefault(basis, {})
+    if key in cached:
+        return cached[key]
     r, q_count, f_count = basis.rank, basis.n_samples, basis.n_frequencies
     per_tile = max(1, int(tile_columns) // f_count)
     groups = _tile_samples(basis.radio.elements_wl, basis.points_wl, per_tile)
@@ -235,7 +240,7 @@ def emission_tiles(
         gamma=gamma,
         largest_column=largest,
     )
-    _TILES[basis] = tiles
+    cached[key] = tiles
     return tiles
 
 

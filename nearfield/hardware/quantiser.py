@@ -79,6 +79,8 @@ class QuantiserTaps:
     taps : ndarray, shape (N, L), complex128
         ``h_n``: element ``n``'s error ``e_n`` adds ``taps[n, l] e_n`` to the
         target of element ``n + 1 + l`` (zero past the array's end).
+    taps_re, taps_im : ndarray, shape (N, L), float64
+        Its real and imaginary parts (what the compiled pass reads).
     gram : ndarray, shape (N, L, L), complex128
         ``M_L^H M_L + lambda ||m_n||^2 I`` of each step (the phase-only pass
         solves its own real system from it).
@@ -94,6 +96,8 @@ class QuantiserTaps:
     """
 
     taps: NDArray[np.complex128]
+    taps_re: NDArray[np.float64]
+    taps_im: NDArray[np.float64]
     gram: NDArray[np.complex128]
     cross: NDArray[np.complex128]
     column_power: NDArray[np.float64]
@@ -177,6 +181,8 @@ def quantiser_taps(
     end = metric[:, n - min(n, 2 * length) :]
     result = QuantiserTaps(
         taps=np.ascontiguousarray(taps),
+        taps_re=np.ascontiguousarray(taps.real),
+        taps_im=np.ascontiguousarray(taps.imag),
         gram=np.ascontiguousarray(gram),
         cross=np.ascontiguousarray(cross),
         column_power=column_power,
@@ -205,35 +211,35 @@ def _angle(re: float, im: float) -> float:
     return -a if im < 0.0 else a
 
 
+#: Where the approximate angle is this close (in codes) to a decision boundary, the
+#: neighbouring codes are compared exactly (the angle is good to 1e-5 rad: 1e-4 code at 16 bits).
+_BOUNDARY = 1e-3
+
+
 @njit(cache=True, nogil=True)
 def _nearest_phase(re: float, im: float, cos: NDArray[np.float64], sin: NDArray[np.float64]) -> int:
-    """Return the phase code nearest to ``re + j im``: the rounded angle, checked against its
-    neighbours.
+    """Return the phase code nearest to ``re + j im`` (largest ``Re(z conj(phasor))``).
 
-    The check makes the approximate angle's errors near a decision boundary
-    harmless: the returned code has the largest projection ``Re(z conj(phasor))``.
+    The rounded approximate angle, except near a decision boundary, where the
+    two codes around it are compared exactly: the answer is always the nearest.
     """
     n_phase = cos.size
-    p = math.floor(_angle(re, im) * (n_phase / (2.0 * math.pi)) + 0.5)
-    if p >= n_phase:
-        p -= n_phase
-    elif p < 0:
-        p += n_phase
-    up = p + 1 if p + 1 < n_phase else 0
-    down = p - 1 if p > 0 else n_phase - 1
-    along = re * cos[p] + im * sin[p]
-    if re * cos[up] + im * sin[up] > along:
-        along = re * cos[up] + im * sin[up]
-        p = up
-    if re * cos[down] + im * sin[down] > along:
-        p = down
+    position = _angle(re, im) * (n_phase / (2.0 * math.pi))
+    p = math.floor(position + 0.5)
+    offset = position + 0.5 - p
+    p %= n_phase
+    if offset < _BOUNDARY or offset > 1.0 - _BOUNDARY:
+        other = (p - 1) % n_phase if offset < 0.5 else (p + 1) % n_phase
+        if re * cos[other] + im * sin[other] > re * cos[p] + im * sin[p]:
+            p = other
     return p
 
 
 @njit(cache=True, nogil=True)
 def _shape_with_gain(
     target: NDArray[np.complex128],
-    taps: NDArray[np.complex128],
+    taps_re: NDArray[np.float64],
+    taps_im: NDArray[np.float64],
     cos: NDArray[np.float64],
     sin: NDArray[np.float64],
     levels: NDArray[np.float64],
@@ -241,31 +247,37 @@ def _shape_with_gain(
     phase_out: NDArray[np.int64],
     gain_out: NDArray[np.int64],
 ) -> None:
-    """Quantise ``target`` (amplitudes relative to code 0) with complex error feedback."""
+    """Quantise ``target`` (amplitudes relative to code 0) with complex error feedback.
+
+    ``|g unit - z|^2 = g^2 - 2 g along + |z|^2`` is least for the level nearest to
+    ``along = Re(z conj(unit))``: found by walking the (decreasing) levels'
+    midpoints from the previous element's level (the targets vary slowly
+    along the array: a step or two).
+    """
     n = target.size
-    length = taps.shape[1]
+    length = taps_re.shape[1]
     top = levels.size - 1
-    u = target.copy()
+    u_re = target.real.copy()
+    u_im = target.imag.copy()
+    a = 0
     for i in range(n):
-        re = u[i].real
-        im = u[i].imag
+        re = u_re[i]
+        im = u_im[i]
         p = _nearest_phase(re, im, cos, sin)
-        # |g unit - z|^2 = g^2 - 2 g along + |z|^2 is least for the level nearest to
-        # along = Re(z conj(unit)): bisect the (decreasing) levels' midpoints.
         along = re * cos[p] + im * sin[p]
-        lo = 0
-        hi = top
-        while lo < hi:
-            mid = (lo + hi) >> 1
-            if along >= midpoints[mid]:
-                hi = mid
-            else:
-                lo = mid + 1
+        while a > 0 and along >= midpoints[a - 1]:
+            a -= 1
+        while a < top and along < midpoints[a]:
+            a += 1
         phase_out[i] = p
-        gain_out[i] = lo
-        error = complex(levels[lo] * cos[p] - re, levels[lo] * sin[p] - im)
+        gain_out[i] = a
+        error_re = levels[a] * cos[p] - re
+        error_im = levels[a] * sin[p] - im
         for k in range(min(length, n - 1 - i)):
-            u[i + 1 + k] += taps[i, k] * error
+            tr = taps_re[i, k]
+            ti = taps_im[i, k]
+            u_re[i + 1 + k] += tr * error_re - ti * error_im
+            u_im[i + 1 + k] += tr * error_im + ti * error_re
 
 
 @njit(cache=True, nogil=True)
@@ -455,7 +467,9 @@ def quantise(
     levels = hardware.gain_levels()
     reference = peak * 10.0 ** (_headroom_db(hardware, magnitude, peak) / 20.0)
     midpoints = hardware.level_midpoints()
-    _shape_with_gain(target / reference, taps.taps, cos, sin, levels, midpoints, phase, gain)
+    _shape_with_gain(
+        target / reference, taps.taps_re, taps.taps_im, cos, sin, levels, midpoints, phase, gain
+    )
     _refine_end(phase, gain, levels, cos, sin, taps.end_gram, _END_SWEEPS)
     amplitude = levels[gain]
     return Codes(phase, gain, 1.0 / math.sqrt(float(np.dot(amplitude, amplitude))))
