@@ -330,3 +330,82 @@ def test_calibration_bound_holds_with_its_confidence(phase_rms_deg, gain_rms_db,
     assert exceed <= delta + 3 * math.sqrt(delta * (1 - delta) / draws)
     quantile = float(np.quantile(worst, hw.confidence))
     assert 0.0 < db(bound) - db(quantile) < looseness_db
+
+
+# --- other radio models: a band, spherical propagation with element patterns ---
+
+
+def _site(access_point: dict, region: dict, step: float):
+    """Return the one LER of a small configuration (built by the config loader)."""
+    from precoder.config import parse_config, resolve_lers
+
+    config = {
+        "access_points": {"ap": access_point},
+        "lers": {
+            "room": {"access_point": "ap", "regions": [region], "sampling_step": step,
+                     "threshold_db": -60},
+        },
+    }  # fmt: skip
+    return resolve_lers(parse_config(config))["room"]
+
+
+def _band_max(w: np.ndarray, basis: LerBasis, ratios: np.ndarray) -> float:
+    """Return ``max |w^H a(r, f)|^2`` over the LER's samples and the frequencies ``ratios``."""
+    return max(
+        max_power(w, basis.steering_matrix(basis.points_wl, frequency_ratio=float(f)))
+        for f in ratios
+    )
+
+
+def test_certificates_cover_a_whole_band():
+    site = _site(
+        {"unit": "wavelength", "frequency_hz": 30e9, "band": {"bandwidth_hz": 1.5e9},
+         "array": {"kind": "ula", "elements": 64, "spacing": 0.5, "axis": "y"}},
+        {"kind": "rectangle", "x": [100, 130], "y": [0, 30]}, 2.0,
+    )  # fmt: skip
+    basis = build_basis(site.radio, site.points_wl)
+    assert basis.n_frequencies > 1
+    a = basis.steering_vector((115.0, -40.0))
+    w = projected(basis, a, basis.rank - 4)
+    dense = np.linspace(1 - 0.025, 1 + 0.025, 41)
+    hw = Hardware(5, 0.5, 20.0, phase_rms_deg=1.0, gain_rms_db=0.1, confidence=0.99)
+    emitted = emitted_weights(hw, quantise(basis, hw, w))
+    for v in (w, emitted):
+        bound = emitted_bound(basis, v)
+        assert _band_max(v, basis, dense) <= bound.power
+        assert _band_max(v, basis, basis.frequency_ratios()) <= bound.node_amplitude**2
+    calibrated = calibration_bound(basis, hw, emitted, emitted_bound(basis, emitted).node_amplitude)
+    realised = sample_realised(hw, emitted, 200, np.random.default_rng(3))
+    worst = max(
+        float(np.max(np.abs(np.conj(realised) @ basis.steering_matrix(
+            basis.points_wl, frequency_ratio=float(f))) ** 2))
+        for f in dense[::4]
+    )  # fmt: skip
+    assert worst <= calibrated.power
+
+
+def test_calibration_bound_with_spherical_propagation_and_patterns():
+    site = _site(
+        {"unit": "m", "frequency_hz": 28e9, "propagation": "spherical", "tx_power_w": 1.0,
+         "element": {"pattern": "cosine", "exponent": 1.5},
+         "array": {"kind": "ula", "elements": 32, "spacing": 0.5, "axis": "y"}},
+        {"kind": "rectangle", "x": [0.5, 0.7], "y": [-0.1, 0.1]}, 0.04,
+    )  # fmt: skip
+    basis = build_basis(site.radio, site.points_wl)
+    assert basis.power_scale != 1.0
+    A = basis.steering_matrix(basis.points_wl)  # internal units, like the basis
+    amplitudes = np.abs(A) ** 2
+    a = basis.steering_vector((0.6 * site.wavelengths_per_unit, -0.4 * site.wavelengths_per_unit))
+    w = projected(basis, a, basis.rank // 2)
+    hw = Hardware(6, phase_rms_deg=2.0, gain_rms_db=0.3, confidence=0.99)
+    from nearfield.hardware import amplitude_limits
+
+    limits = amplitude_limits(basis)
+    assert limits.element_max2 == pytest.approx(float(amplitudes.max()), rel=1e-12)
+    assert limits.column_max2 == pytest.approx(float(amplitudes.sum(axis=0).max()), rel=1e-12)
+    bound = calibration_bound(basis, hw, w, emitted_bound(basis, w).node_amplitude).power
+    realised = sample_realised(hw, w, 20_000, np.random.default_rng(11))
+    worst = np.max(np.abs(np.conj(realised) @ A) ** 2, axis=1)
+    delta = 1 - hw.confidence
+    assert float(np.mean(worst > bound)) <= delta + 3 * math.sqrt(delta * (1 - delta) / 20_000)
+    assert db(bound) - db(float(np.quantile(worst, hw.confidence))) < 6.0
