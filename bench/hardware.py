@@ -18,7 +18,8 @@ On the paper's LER (t = -80 dB), with the basis prebuilt:
 3. the real-time cost of DoSP with hardware (steering vector, DoSP, quantiser,
    certificate of the emitted weights, calibration bound) against DoSP
    without (``solve("dosp", ...)``, its own certificate included), one BLAS
-   thread, the same users, interleaved in one process: medians and ratio.
+   thread, the same users, interleaved call by call in one process: medians
+   and their ratio.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_USER_WL, paper_basis, time_each, user_positions
+from bench._common import PAPER_USER_WL, paper_basis, user_positions
 from nearfield.basis import LerBasis
 from nearfield.hardware import (
     Emission,
@@ -177,7 +178,11 @@ def calibration_monte_carlo(basis: LerBasis, a_us: np.ndarray, t: float, draws: 
 
 
 def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
-    """Print DoSP's real-time cost with and without hardware, interleaved in one process."""
+    """Print DoSP's real-time cost with and without hardware, interleaved call by call.
+
+    Each user is solved without then with hardware, in turn, ``repeats`` times over:
+    both see the same load (the machine is shared), and the ratio is of the medians.
+    """
     print(f"\n3. real-time cost, one BLAS thread, {len(users)} users x {repeats} rounds")
     calibrated = Hardware.from_dict({"phase_bits": 6, "gain": GAIN, "calibration": CALIBRATION})
     for name, hw in [*radios()[1:2], ("6-bit + 0.5 dB + calibration", calibrated)]:
@@ -189,13 +194,19 @@ def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
             a_us = basis.steering_vector(u)
             emit(basis, hw, dosp.solve(basis, a_us, t * MARGIN).weights, t, a_us=a_us)
 
-        plains, hards = [], []
-        for _ in range(repeats):
-            plains.append(time_each(plain, users, warmup=5).median_ms)
-            hards.append(time_each(with_hardware, users, warmup=5).median_ms)
-        p, h = float(np.median(plains)), float(np.median(hards))
-        print(f"   {name}: DoSP {p:.3f} ms, DoSP with hardware {h:.3f} ms (medians of "
-              f"{repeats} rounds' medians): ratio {h / p:.2f}x")  # fmt: skip
+        for u in users[:10]:
+            plain(u)
+            with_hardware(u)
+        times = np.empty((2, repeats * len(users)))
+        for i, u in enumerate(np.tile(users, (repeats, 1))):
+            for row, func in enumerate((plain, with_hardware)):
+                start = time.perf_counter()
+                func(u)
+                times[row, i] = time.perf_counter() - start
+        p, h = np.median(times, axis=1) * 1e3
+        p99 = np.percentile(times, 99, axis=1) * 1e3
+        print(f"   {name}: DoSP median {p:.3f} ms (p99 {p99[0]:.3f}), with hardware median "
+              f"{h:.3f} ms (p99 {p99[1]:.3f}): ratio {h / p:.2f}x")  # fmt: skip
 
 
 def main() -> None:

@@ -238,6 +238,9 @@ def calibration_bound(
     return CalibrationBound(amplitude * amplitude, coherent, gaussian, rest)
 
 
+_FLOORS: weakref.WeakKeyDictionary[LerBasis, dict[Hardware, float]] = weakref.WeakKeyDictionary()
+
+
 def calibration_floor(basis: LerBasis, hardware: Hardware) -> float:
     """Return the lowest value the calibration bound takes for any ``w`` at full power, linear.
 
@@ -250,11 +253,13 @@ def calibration_floor(basis: LerBasis, hardware: Hardware) -> float:
     """
     if not hardware.calibrated:
         return 0.0
-    n = basis.n_elements
-    norms = _Norms(l1=1.0, l2=1.0, l4_squared=1.0 / math.sqrt(n), linf=1.0 / math.sqrt(n))
-    gaussian, rest = _parts(basis, hardware, norms, _failure_shares(basis, hardware))
-    amplitude = gaussian + rest
-    return amplitude * amplitude
+    cached = _FLOORS.setdefault(basis, {})
+    if hardware not in cached:
+        n = basis.n_elements
+        norms = _Norms(l1=1.0, l2=1.0, l4_squared=1.0 / math.sqrt(n), linf=1.0 / math.sqrt(n))
+        gaussian, rest = _parts(basis, hardware, norms, _failure_shares(basis, hardware))
+        cached[hardware] = (gaussian + rest) ** 2
+    return cached[hardware]
 
 
 def sample_realised(

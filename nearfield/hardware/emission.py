@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 from nearfield.basis import LerBasis
 from nearfield.hardware.calibration import calibration_bound, calibration_floor
 from nearfield.hardware.certificate import emitted_bound
-from nearfield.hardware.model import Codes, Hardware, emitted_weights
+from nearfield.hardware.model import Codes, Hardware, unchecked_weights
 from nearfield.hardware.quantiser import QuantiserTaps, quantise
 from nearfield.units import linear_to_db
 
@@ -126,7 +126,7 @@ def emit(
     if not (math.isfinite(t_linear) and t_linear > 0):
         raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
     codes = quantise(basis, hardware, w, taps)
-    weights = emitted_weights(hardware, codes)
+    weights = unchecked_weights(hardware, codes)
     certified = emitted_bound(basis, weights)
     hardware_bound = None
     governing = certified.power

@@ -355,6 +355,11 @@ def emitted_weights(hardware: Hardware, codes: Codes) -> NDArray[np.complex128]:
         The paper's ``w`` (not its conjugate), in internal units.
     """
     check_codes(hardware, codes)
+    return unchecked_weights(hardware, codes)
+
+
+def unchecked_weights(hardware: Hardware, codes: Codes) -> NDArray[np.complex128]:
+    """Return :func:`emitted_weights` of codes known to be in range (what the quantiser made)."""
     amplitude = codes.scale * hardware.gain_levels()[codes.gain]
     return amplitude * hardware.phasors()[codes.phase]
 

@@ -89,7 +89,7 @@ class QuantiserTaps:
     column_power : ndarray, shape (N,), float64
         ``||m_n||^2``.
     end_gram : ndarray, shape (E, N), complex128
-        The last ``E = min(N, 2 L)`` rows of ``M^H M``: the end refinement's
+        The last ``E = min(N, L)`` rows of ``M^H M``: the end refinement's
         objective (see :func:`quantise`).
     regularisation : float
         ``lambda``.
@@ -178,7 +178,7 @@ def quantiser_taps(
     ridge = regularisation * np.where(column_power > 0, column_power, 1.0)
     gram[:, np.arange(length), np.arange(length)] += ridge[:, None]
     taps = -np.linalg.solve(gram, cross[:, :, None])[:, :, 0]
-    end = metric[:, n - min(n, 2 * length) :]
+    end = metric[:, n - min(n, length) :]
     result = QuantiserTaps(
         taps=np.ascontiguousarray(taps),
         taps_re=np.ascontiguousarray(taps.real),
@@ -407,14 +407,28 @@ def _refine_end(
             break
 
 
-def _headroom_db(hardware: Hardware, magnitude: NDArray[np.float64], peak: float) -> float:
+@njit(cache=True, nogil=True)
+def _power_range(target: NDArray[np.complex128]) -> tuple[float, float, float]:
+    """Return ``(max |z|^2, min of the non-zero |z|^2, sum |z|^2)`` (inf or nan if not finite)."""
+    peak = 0.0
+    smallest = math.inf
+    total = 0.0
+    for z in target:
+        power = z.real * z.real + z.imag * z.imag
+        total += power
+        peak = max(peak, power)
+        if power > 0.0:
+            smallest = min(smallest, power)
+    return peak, smallest, total
+
+
+def _headroom_db(hardware: Hardware, peak_power: float, smallest_power: float) -> float:
     """Return how far below code 0 the largest target goes: :data:`HEADROOM_DB` if the range allows.
 
     Less when the targets' own spread (dB, down to their smallest non-zero
     amplitude) would otherwise fall off the range's bottom.
     """
-    smallest = float(np.min(magnitude[magnitude > 0]))
-    spread_db = 20.0 * math.log10(peak / smallest)
+    spread_db = 10.0 * math.log10(peak_power / smallest_power)
     room = float(hardware.gain_range_db or 0.0) - spread_db
     return min(HEADROOM_DB, max(room, 0.0))
 
@@ -448,9 +462,8 @@ def quantise(
     target = np.ascontiguousarray(w, dtype=np.complex128)
     if target.shape != (basis.n_elements,):
         raise ValueError(f"w must have shape ({basis.n_elements},), got {target.shape}")
-    magnitude = np.abs(target)
-    peak = float(magnitude.max()) if target.size else 0.0
-    if not (math.isfinite(peak) and peak > 0):
+    peak_power, smallest_power, total_power = _power_range(target)
+    if not (math.isfinite(total_power) and peak_power > 0):
         raise ValueError("cannot quantise weights that are all zero or not finite")
     if taps is None:
         taps = quantiser_taps(basis)
@@ -458,14 +471,15 @@ def quantise(
     phase = np.empty(target.size, dtype=np.int64)
     gain = np.zeros(target.size, dtype=np.int64)
     if hardware.phase_only:
-        reference = math.sqrt(float(np.mean(magnitude**2)))
+        reference = math.sqrt(total_power / target.size)
         length = min(PHASE_ONLY_FEEDBACK_LENGTH, taps.feedback_length)
         ridge = PHASE_ONLY_REGULARISATION * taps.column_power
         _shape_phase_only(target / reference, taps.gram, taps.cross, length, ridge, cos, sin, phase)
         _refine_end(phase, gain, _UNIT_LEVEL, cos, sin, taps.end_gram, _END_SWEEPS)
         return Codes(phase, gain, 1.0 / math.sqrt(target.size))
     levels = hardware.gain_levels()
-    reference = peak * 10.0 ** (_headroom_db(hardware, magnitude, peak) / 20.0)
+    headroom_db = _headroom_db(hardware, peak_power, smallest_power)
+    reference = math.sqrt(peak_power) * 10.0 ** (headroom_db / 20.0)
     midpoints = hardware.level_midpoints()
     _shape_with_gain(
         target / reference, taps.taps_re, taps.taps_im, cos, sin, levels, midpoints, phase, gain
