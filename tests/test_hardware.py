@@ -19,6 +19,7 @@ from nearfield.hardware import (
     calibration_bound,
     calibration_floor,
     certified_emitted_power,
+    codes_bound,
     emit,
     emit_with_margin,
     emitted_bound,
@@ -409,3 +410,16 @@ def test_calibration_bound_with_spherical_propagation_and_patterns():
     delta = 1 - hw.confidence
     assert float(np.mean(worst > bound)) <= delta + 3 * math.sqrt(delta * (1 - delta) / 20_000)
     assert db(bound) - db(float(np.quantile(worst, hw.confidence))) < 6.0
+
+
+def test_the_bound_from_the_codes_is_the_bound_of_their_weights(paper_basis, paper_A, paper_target):
+    _, w = paper_target
+    for hw in (SIX_BITS, Hardware(4, 1.0, 20.0), Hardware(6)):
+        codes = quantise(paper_basis, hw, w)
+        weights = emitted_weights(hw, codes)
+        from_codes = codes_bound(paper_basis, hw, codes)
+        from_weights = emitted_bound(paper_basis, weights)
+        assert from_codes.power >= max_power(weights, paper_A)
+        # The complex64 copy of B adds ||B - B32||_2 ||w|| (4e-8) to the amplitude bound.
+        assert 0.0 <= db(from_codes.power) - db(from_weights.power) < 0.02
+        assert from_codes.w_norm == pytest.approx(1.0, rel=1e-12)

@@ -13,7 +13,8 @@ and certifies what is emitted:
   computed once per basis by :func:`quantiser_taps`);
 - :mod:`~nearfield.hardware.certificate`: a rigorous certificate of any
   weights' LER power, fast for weights that are not orthogonal to the basis
-  (:func:`certified_emitted_power`, :func:`emitted_bound`);
+  (:func:`certified_emitted_power`, :func:`emitted_bound`, and
+  :func:`codes_bound` straight from the codes);
 - :mod:`~nearfield.hardware.calibration`: the bound on the realised power
   under calibration errors that holds with the hardware's confidence
   (:func:`calibration_bound`), and the LER's calibration floor;
@@ -37,6 +38,7 @@ from nearfield.hardware.certificate import (
     EmissionTiles,
     EmittedBound,
     certified_emitted_power,
+    codes_bound,
     emission_tiles,
     emitted_bound,
 )
@@ -75,6 +77,7 @@ __all__ = [
     "calibration_floor",
     "certified_emitted_power",
     "check_codes",
+    "codes_bound",
     "emission_tiles",
     "emit",
     "emit_with_margin",

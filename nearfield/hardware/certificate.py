@@ -52,6 +52,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.hardware.model import Codes, Hardware, check_codes
 
 #: Columns per tile, at most (all frequencies of a tile's samples count). On the paper's LER
 #: 256 (tiles of 160 samples, 22 rows each) reads 3.5 MB an evaluation, 128 read 4.6 MB.
@@ -94,6 +95,11 @@ class EmissionTiles:
         The float32 rounding factor of the bound.
     largest_column : float
         ``max_q ||S_q||``.
+    basis_re, basis_im : ndarray, shape (N, r), float32
+        ``B`` rounded to complex64, split (C-ordered rows: one element's row is
+        contiguous), for :func:`codes_bound`.
+    basis_error : float
+        ``||B - B32||_2``, the spectral norm of that rounding (float64).
     """
 
     columns: NDArray[np.intp]
@@ -106,6 +112,9 @@ class EmissionTiles:
     rounding: NDArray[np.float64]
     gamma: float
     largest_column: float
+    basis_re: NDArray[np.float32]
+    basis_im: NDArray[np.float32]
+    basis_error: float
 
     @property
     def n_tiles(self) -> int:
@@ -123,6 +132,14 @@ class EmissionTiles:
 _TILES: weakref.WeakKeyDictionary[LerBasis, dict[tuple[int, float], EmissionTiles]] = (
     weakref.WeakKeyDictionary()
 )
+
+
+def _rounding_norm(B: NDArray[np.complex128]) -> float:
+    """Return ``||B - complex64(B)||_2`` with a margin for its own float64 evaluation."""
+    difference = B - B.astype(np.complex64).astype(np.complex128)
+    if not difference.size:
+        return 0.0
+    return float(np.linalg.norm(difference, 2)) * (1.0 + 1e-6) + 1e-300
 
 
 def _tile_samples(
@@ -239,6 +256,9 @@ def emission_tiles(
         rounding=rounding,
         gamma=gamma,
         largest_column=largest,
+        basis_re=np.ascontiguousarray(basis.B.real, dtype=np.float32),
+        basis_im=np.ascontiguousarray(basis.B.imag, dtype=np.float32),
+        basis_error=_rounding_norm(basis.B),
     )
     cached[key] = tiles
     return tiles
@@ -319,6 +339,44 @@ class EmittedBound:
         return self.amplitude * self.amplitude
 
 
+def _bound(
+    basis: LerBasis,
+    tiles: EmissionTiles,
+    x_conj: NDArray[np.complex128],
+    w_norm: float,
+    projection_error: float,
+) -> EmittedBound:
+    """Return the bound from ``x_conj = conj(B^H w)``, off by at most ``projection_error``.
+
+    ``projection_error`` bounds ``max_q |(x_conj - conj(B^H w))^T S_q|``: how far the
+    computed ``x`` may move an amplitude.
+    """  # fmt: skip
+    x_norm = math.sqrt(float(np.vdot(x_conj, x_conj).real))
+    if not (math.isfinite(w_norm) and math.isfinite(x_norm)):
+        return EmittedBound(math.inf, math.inf, w_norm, 0)
+    zeta = np.dot(tiles.projection, x_conj.astype(np.complex64))
+    peak, position = _tile_maximum(
+        zeta, tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start,
+        tiles.residual * x_norm,
+    )  # fmt: skip
+    peak = max(peak, 0.0)
+    rounding = tiles.gamma * float(np.dot(np.abs(x_conj), tiles.rounding))
+    node = peak * (1.0 + 4.0 * _U32) + rounding + projection_error + w_norm * basis.residual
+    node += 1e-300
+    amplitude = basis.band_amplitude(node, w_norm)
+    return EmittedBound(node, amplitude, w_norm, int(tiles.columns[position]))
+
+
+def _accumulation_error(basis: LerBasis, tiles: EmissionTiles, w_norm: float) -> float:
+    """Return how far float64 sums over N elements can move ``x``'s amplitudes.
+
+    Each entry of ``x`` is off by at most ``gamma_N ||w||`` (columns of ``B`` of unit
+    norm), so an amplitude by that times ``sqrt(r) max_q ||S_q||``.
+    """
+    scale = math.sqrt(basis.rank) * tiles.largest_column * w_norm
+    return _gamma(4 * basis.n_elements + 4, _U64) * scale
+
+
 def emitted_bound(
     basis: LerBasis, w: ArrayLike, tiles: EmissionTiles | None = None
 ) -> EmittedBound:
@@ -340,23 +398,71 @@ def emitted_bound(
         tiles = emission_tiles(basis)
     x_conj = np.dot(np.conj(w), basis.B)  # conj(B^H w): amplitudes are x_conj^T S
     w_norm = math.sqrt(float(np.vdot(w, w).real))
-    x_norm = math.sqrt(float(np.vdot(x_conj, x_conj).real))
-    if not (math.isfinite(w_norm) and math.isfinite(x_norm)):
-        return EmittedBound(math.inf, math.inf, w_norm, 0)
-    zeta = np.dot(tiles.projection, x_conj.astype(np.complex64))
-    peak, position = _tile_maximum(
-        zeta, tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start,
-        tiles.residual * x_norm,
-    )  # fmt: skip
-    peak = max(peak, 0.0)
-    rounding = tiles.gamma * float(np.dot(np.abs(x_conj), tiles.rounding))
-    # x itself is float64 arithmetic over N terms: off by gamma_N ||w|| per entry (unit
-    # columns of B), which moves an amplitude by at most that times sqrt(r) max_q ||S_q||.
-    projection = _gamma(4 * basis.n_elements + 4, _U64) * math.sqrt(basis.rank) * w_norm
-    projection *= tiles.largest_column
-    node = peak * (1.0 + 4.0 * _U32) + rounding + projection + w_norm * basis.residual + 1e-300
-    amplitude = basis.band_amplitude(node, w_norm)
-    return EmittedBound(node, amplitude, w_norm, int(tiles.columns[position]))
+    return _bound(basis, tiles, x_conj, w_norm, _accumulation_error(basis, tiles, w_norm))
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
+def _code_projection(
+    phase: NDArray[np.int64],
+    gain: NDArray[np.int64],
+    levels: NDArray[np.float64],
+    cos: NDArray[np.float64],
+    sin: NDArray[np.float64],
+    basis_re: NDArray[np.float32],
+    basis_im: NDArray[np.float32],
+) -> tuple[NDArray[np.complex128], float]:
+    """Return ``(conj(B32^H q), ||q||)`` for ``q_n = levels[gain_n] exp(j 2 pi phase_n / P)``.
+
+    Float32 basis rows, float64 sums (in any order: the bound allows it).
+    """
+    n, r = basis_re.shape
+    x_re = np.zeros(r)
+    x_im = np.zeros(r)
+    power = 0.0
+    for i in range(n):
+        g = levels[gain[i]]
+        q_re = g * cos[phase[i]]
+        q_im = g * sin[phase[i]]
+        power += g * g
+        row_re = basis_re[i]
+        row_im = basis_im[i]
+        for j in range(r):
+            # conj(q) B = (q_re - j q_im)(b_re + j b_im)
+            x_re[j] += q_re * row_re[j] + q_im * row_im[j]
+            x_im[j] += q_re * row_im[j] - q_im * row_re[j]
+    out = np.empty(r, dtype=np.complex128)
+    for j in range(r):
+        out[j] = complex(x_re[j], x_im[j])
+    return out, math.sqrt(power)
+
+
+def codes_bound(
+    basis: LerBasis, hardware: Hardware, codes: Codes, tiles: EmissionTiles | None = None
+) -> EmittedBound:
+    """Return :func:`emitted_bound` of the weights ``codes`` emit, from the codes themselves.
+
+    The same bound, with ``B^H w`` summed from a complex64 copy of ``B`` (half
+    the memory read): its rounding moves an amplitude by at most ``||B -
+    B32||_2 ||w|| max_q ||S_q||`` (about 1e-7 of ``||w||`` here), which is added,
+    as is the rounding of the tables ``g_a`` and ``exp(j 2 pi p / P)`` (a few
+    ulps of each weight).
+    """
+    if tiles is None:
+        tiles = emission_tiles(basis)
+    check_codes(hardware, codes)
+    if codes.phase.shape != (basis.n_elements,):
+        raise ValueError(f"codes must be for {basis.n_elements} elements, got {codes.phase.shape}")
+    cos, sin = hardware.phase_tables()
+    x_conj, q_norm = _code_projection(
+        codes.phase, codes.gain, hardware.gain_levels(), cos, sin, tiles.basis_re, tiles.basis_im
+    )
+    x_conj *= codes.scale
+    w_norm = q_norm * codes.scale
+    error = _accumulation_error(basis, tiles, w_norm)
+    error += tiles.basis_error * w_norm * tiles.largest_column
+    # The tables' values are the formula's to a few ulps: |dw_n| <= 8 u |w_n|.
+    error += 8.0 * _U64 * w_norm * (tiles.largest_column + basis.residual)
+    return _bound(basis, tiles, x_conj, w_norm, error)
 
 
 def certified_emitted_power(basis: LerBasis, w: ArrayLike) -> float:

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.hardware.calibration import calibration_bound, calibration_floor
-from nearfield.hardware.certificate import emitted_bound
+from nearfield.hardware.certificate import codes_bound
 from nearfield.hardware.model import Codes, Hardware, unchecked_weights
 from nearfield.hardware.quantiser import QuantiserTaps, quantise
 from nearfield.units import linear_to_db
@@ -127,7 +127,7 @@ def emit(
         raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
     codes = quantise(basis, hardware, w, taps)
     weights = unchecked_weights(hardware, codes)
-    certified = emitted_bound(basis, weights)
+    certified = codes_bound(basis, hardware, codes)
     hardware_bound = None
     governing = certified.power
     if hardware.calibrated:
