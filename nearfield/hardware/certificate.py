@@ -469,7 +469,8 @@ def certified_emitted_power(basis: LerBasis, w: ArrayLike) -> float:
     """Return a rigorous upper bound of ``max_q |w^H a_q|^2`` over the LER (and band), linear.
 
     Equivalent in meaning to :func:`nearfield.solvers.base.certified_max_power`
-    with no orthogonal rows, and within about 0.01 dB of it, but about 15x
-    faster for weights that are not orthogonal to the basis.
+    with no orthogonal rows, and within about 0.03 dB of it, but about 14x
+    faster for weights that are not orthogonal to the basis (0.22 against 3.2 ms
+    on the paper's LER, caches warm).
     """
     return emitted_bound(basis, w).power

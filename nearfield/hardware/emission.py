@@ -204,8 +204,8 @@ def emit_with_margin(
         If none does, the emission that needed the smallest back-off.
 
     Other parameters as :func:`emit`. On the paper's scenario the first margin
-    (3 dB) suffices for 37 of 37 users served above -3 dB with 6-bit phases and
-    0.5 dB steps (HARDWARE_NOTES.md); the ideal answer costs as much as usual.
+    (3 dB) suffices for 40 of 40 users served above -3 dB with 5 to 7-bit phases
+    and 0.5 dB steps (HARDWARE_NOTES.md); the ideal answer costs as much as usual.
     """
     if not margins_db:
         raise ValueError("margins_db needs at least one margin")

@@ -24,7 +24,7 @@ tables):
 - Sample weights ``omega_q`` = the sample's leverage ``sum_j |S[j, q]|^2 /
   sigma_j^2``: the samples the LER's subspace controls least (its edges and
   corners) are where the shaped error peaks; weighting them moves the maximum
-  down by 2-3 dB against ``omega = 1`` (plain ``M = diag(sigma) B^H``).
+  down by 3-5 dB against ``omega = 1`` (plain ``M = diag(sigma) B^H``).
 - ``L = 8``, ``lambda = 1e-5``: without regularisation ``L >= 4`` diverges;
   larger ``lambda`` leaves more of the error in the LER (1e-4: 2 dB worse).
 - The scale puts the largest target 6 dB below attenuation code 0, so that the
@@ -34,12 +34,20 @@ tables):
 - Each element takes the Euclidean-nearest code: the nearest phase, then the
   attenuation level nearest (in amplitude, not dB) to the target's
   projection on it, which together minimise ``|code - target|``.
+- The last elements' errors are fed nowhere (the array ends): after the pass,
+  a greedy sweep moves the last ``L`` elements to neighbouring codes while
+  ``||M q||^2`` falls. Nothing on the paper's array (its maximum is set well
+  inside); 5-10 dB on a 10-element one. Full sweeps over the array did nothing
+  on the paper either (the maximum, not the sum, is what matters) and cost an
+  ``N r`` pass.
 
 Phase-only hardware (all amplitudes equal) cannot follow a complex feedback;
 its pass keeps the feedback tangential: the next elements' phases turn by the
 real least-squares rotations that best cancel the error (a small real system
-per element). It cannot cancel what the target's amplitude variation leaves,
-which is why phase-only designs stay far above the gain-stepped ones.
+per element, ``L = 4``, regularised by ``1e-2 ||m_n||^2``: the best of 1e-3 to
+0.3 and ``L`` 4 or 8, within 2 dB). It cannot cancel what the target's
+amplitude variation leaves (12 % rms for DoSP's), which is why phase-only
+designs stay near -57 dB, far above the gain-stepped ones.
 """
 
 from __future__ import annotations
@@ -153,7 +161,7 @@ def quantiser_taps(
 
     Notes
     -----
-    About 0.3 s on the paper's basis (``r = 152``, ``N = 1000``, ``L = 8``):
+    About 0.2 s on the paper's basis (``r = 152``, ``N = 1000``, ``L = 8``):
     ``G`` is one pass over ``S`` (``r^2 M`` operations), the ``N`` small
     least-squares problems are batched.
     """
