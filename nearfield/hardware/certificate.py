@@ -62,6 +62,7 @@ DEFAULT_TILE_COLUMNS = 256
 DEFAULT_TILE_TOLERANCE = 1e-6
 _U32 = 2.0**-24
 _U64 = 2.0**-53
+_UNDERFLOW = 2.0**-126
 
 
 def _gamma(n: int, unit: float) -> float:
@@ -362,7 +363,8 @@ def _bound(
     peak = max(peak, 0.0)
     rounding = tiles.gamma * float(np.dot(np.abs(x_conj), tiles.rounding))
     node = peak * (1.0 + 4.0 * _U32) + rounding + projection_error + w_norm * basis.residual
-    node += 1e-300
+    # float32 underflow (flushed or gradual) loses at most 2^-126 an operation.
+    node += _UNDERFLOW * (tiles.projection.shape[1] + tiles.t_real.shape[0])
     amplitude = basis.band_amplitude(node, w_norm)
     return EmittedBound(node, amplitude, w_norm, int(tiles.columns[position]))
 
