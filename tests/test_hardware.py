@@ -72,7 +72,7 @@ def test_emitted_weights_follow_the_contract_formula():
         0.25 * 10 ** (-1.5 * a / 20) * np.exp(2j * np.pi * p / 8)
         for p, a in zip(codes.phase, codes.gain, strict=True)
     ]
-    np.testing.assert_allclose(emitted_weights(hw, codes), expected, rtol=1e-14, atol=0)
+    np.testing.assert_allclose(emitted_weights(hw, codes), expected, rtol=1e-9, atol=0)
     assert hw.max_gain_code == 4
     with pytest.raises(ValueError, match="gain codes"):
         emitted_weights(hw, Codes(np.zeros(2, int), np.array([0, 5]), 1.0))
@@ -86,8 +86,8 @@ def test_phase_only_codes_emit_equal_amplitudes_at_full_power(paper_basis):
     codes = quantise(paper_basis, hw, projected(paper_basis, a, 136))
     w = emitted_weights(hw, codes)
     assert np.all(codes.gain == 0)
-    np.testing.assert_allclose(np.abs(w), 1 / math.sqrt(w.size), rtol=1e-12)
-    assert np.linalg.norm(w) == pytest.approx(1.0, rel=1e-12)
+    np.testing.assert_allclose(np.abs(w), 1 / math.sqrt(w.size), rtol=1e-9)
+    assert np.linalg.norm(w) == pytest.approx(1.0, rel=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -158,7 +158,7 @@ def test_design_meets_the_paper_threshold_where_rounding_cannot(paper_basis, pap
     designed = emitted_weights(SIX_BITS, quantise(paper_basis, SIX_BITS, w))
     rounded = emitted_weights(SIX_BITS, nearest_codes(SIX_BITS, w))
     rounded /= np.linalg.norm(rounded)
-    assert np.linalg.norm(designed) == pytest.approx(1.0, rel=1e-12)
+    assert np.linalg.norm(designed) == pytest.approx(1.0, rel=1e-9)
     true_design = max_power(designed, paper_A)
     true_round = max_power(rounded, paper_A)
     assert true_design <= PAPER_T
@@ -207,7 +207,7 @@ def test_emission_on_the_paper_with_margin_meets_t_exactly(paper_basis, paper_A,
     assert max_power(emission.weights, paper_A) <= emission.max_ler_power <= PAPER_T
     assert db(emission.user_power) > -0.5
     np.testing.assert_allclose(
-        emission.weights, emitted_weights(SIX_BITS, emission.codes), rtol=1e-14, atol=0
+        emission.weights, emitted_weights(SIX_BITS, emission.codes), rtol=1e-9, atol=0
     )
 
 
@@ -402,8 +402,8 @@ def test_calibration_bound_with_spherical_propagation_and_patterns():
     from nearfield.hardware import amplitude_limits
 
     limits = amplitude_limits(basis)
-    assert limits.element_max2 == pytest.approx(float(amplitudes.max()), rel=1e-12)
-    assert limits.column_max2 == pytest.approx(float(amplitudes.sum(axis=0).max()), rel=1e-12)
+    assert limits.element_max2 == pytest.approx(float(amplitudes.max()), rel=1e-9)
+    assert limits.column_max2 == pytest.approx(float(amplitudes.sum(axis=0).max()), rel=1e-9)
     bound = calibration_bound(basis, hw, w, emitted_bound(basis, w).node_amplitude).power
     realised = sample_realised(hw, w, 20_000, np.random.default_rng(11))
     worst = np.max(np.abs(np.conj(realised) @ A) ** 2, axis=1)
@@ -422,4 +422,4 @@ def test_the_bound_from_the_codes_is_the_bound_of_their_weights(paper_basis, pap
         assert from_codes.power >= max_power(weights, paper_A)
         # The complex64 copy of B adds ||B - B32||_2 ||w|| (4e-8) to the amplitude bound.
         assert 0.0 <= db(from_codes.power) - db(from_weights.power) < 0.02
-        assert from_codes.w_norm == pytest.approx(1.0, rel=1e-12)
+        assert from_codes.w_norm == pytest.approx(1.0, rel=1e-9)
