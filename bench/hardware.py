@@ -5,7 +5,7 @@ Run: ``python -m bench.hardware [--users 40] [--draws 10000] [--timing 400]``
 On the paper's LER (t = -80 dB), with the basis prebuilt:
 
 1. the paper's user (2200, -200): rounding against the designed quantiser
-   (``nearfield.hardware.emit_with_margin`` on DoSP) for 7, 6, 5 and 4 phase bits
+   (``nearfield.solvers.hardware.emit_with_margin`` on DoSP) for 7, 6, 5 and 4 phase bits
    with 0.5 dB attenuator steps over 31 dB, and phase-only (``gain: fixed``):
    max LER power certified (``emitted_bound``) and true (``w^H A`` over the full
    steering matrix), user power (dB relative to MRT); then the same over
@@ -32,7 +32,8 @@ from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_USER_WL, paper_basis, user_positions
 from nearfield.basis import LerBasis
-from nearfield.hardware import (
+from nearfield.solvers import dosp, solve
+from nearfield.solvers.hardware import (
     Emission,
     Hardware,
     calibration_bound,
@@ -43,7 +44,6 @@ from nearfield.hardware import (
     nearest_codes,
     prepare,
 )
-from nearfield.solvers import dosp, solve
 from nearfield.steering import steering_matrix
 from nearfield.units import linear_to_db
 

@@ -12,8 +12,10 @@ import math
 import numpy as np
 import pytest
 
-from nearfield.basis import LerBasis, build_basis
-from nearfield.hardware import (
+from nearfield.basis import LerBasis
+from nearfield.decompose import build_basis
+from nearfield.solvers.base import certified_max_power
+from nearfield.solvers.hardware import (
     Codes,
     Hardware,
     calibration_bound,
@@ -28,7 +30,6 @@ from nearfield.hardware import (
     quantise,
     sample_realised,
 )
-from nearfield.solvers.base import certified_max_power
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import PAPER_T, PAPER_USER_WL
 
@@ -399,7 +400,7 @@ def test_calibration_bound_with_spherical_propagation_and_patterns():
     a = basis.steering_vector((0.6 * site.wavelengths_per_unit, -0.4 * site.wavelengths_per_unit))
     w = projected(basis, a, basis.rank // 2)
     hw = Hardware(6, phase_rms_deg=2.0, gain_rms_db=0.3, confidence=0.99)
-    from nearfield.hardware import amplitude_limits
+    from nearfield.solvers.hardware import amplitude_limits
 
     limits = amplitude_limits(basis)
     assert limits.element_max2 == pytest.approx(float(amplitudes.max()), rel=1e-9)

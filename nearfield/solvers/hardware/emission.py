@@ -1,9 +1,9 @@
 """From ideal weights to what the radio is told: codes, certificate, calibration, back-off.
 
 :func:`emit` is the step a solver's answer goes through on a radio with
-``hardware``: quantise (:func:`nearfield.hardware.quantise`), certify the
-emitted weights (:func:`nearfield.hardware.emitted_bound`), bound the
-calibration errors (:func:`nearfield.hardware.calibration_bound`) and, where
+``hardware``: quantise (:func:`nearfield.solvers.hardware.quantise`), certify the
+emitted weights (:func:`nearfield.solvers.hardware.emitted_bound`), bound the
+calibration errors (:func:`nearfield.solvers.hardware.calibration_bound`) and, where
 the governing bound exceeds the threshold, lower ``scale`` until it holds
 (every term is linear in ``scale``: the bound's power scales with
 ``scale^2``). :func:`emit_with_margin` adds the one thing the quantiser needs
@@ -21,10 +21,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.hardware.calibration import calibration_bound, calibration_floor
-from nearfield.hardware.certificate import codes_bound
-from nearfield.hardware.model import Codes, Hardware, unchecked_weights
-from nearfield.hardware.quantiser import QuantiserTaps, quantise
+from nearfield.hardware import Codes, Hardware, unchecked_weights
+from nearfield.solvers.hardware.calibration import calibration_bound, calibration_floor
+from nearfield.solvers.hardware.certificate import codes_bound
+from nearfield.solvers.hardware.quantiser import QuantiserTaps, quantise
 from nearfield.units import linear_to_db
 
 #: Scaled this little further below the threshold, against rounding (as the solvers do).
@@ -51,7 +51,8 @@ class Emission:
     backoff : float
         Power factor applied to reach the threshold (1: none).
     floor : float
-        :func:`nearfield.hardware.calibration_floor` (0 without calibration), internal linear.
+        :func:`nearfield.solvers.hardware.calibration_floor` (0 without calibration),
+        internal linear.
     threshold : float
         The threshold ``t`` checked, internal linear.
     margin_db : float

@@ -1,24 +1,24 @@
 """Real hardware: quantised phase shifters and attenuators, and calibration errors.
 
-A radio with ``hardware`` (CONTRACT.md, "Real hardware") cannot emit any complex
+A radio with ``hardware`` (docs/hardware.md) cannot emit any complex
 weights: element ``n`` emits ``scale * g_n * exp(j 2 pi p_n / 2**phase_bits)``.
 This package turns any method's ideal weights into codes designed for the LER
 and certifies what is emitted:
 
-- :mod:`~nearfield.hardware.model`: :class:`Hardware` (the configuration's
+- :mod:`~nearfield.hardware`: :class:`Hardware` (the configuration's
   ``hardware`` block), :class:`Codes`, :func:`emitted_weights`, and the
   rounding baseline :func:`nearest_codes`;
-- :mod:`~nearfield.hardware.quantiser`: the error-feedback quantiser that
+- :mod:`~nearfield.solvers.hardware.quantiser`: the error-feedback quantiser that
   shapes the quantisation error out of the LER (:func:`quantise`, with taps
   computed once per basis by :func:`quantiser_taps`);
-- :mod:`~nearfield.hardware.certificate`: a rigorous certificate of any
+- :mod:`~nearfield.solvers.hardware.certificate`: a rigorous certificate of any
   weights' LER power, fast for weights that are not orthogonal to the basis
   (:func:`certified_emitted_power`, :func:`emitted_bound`, and
   :func:`codes_bound` straight from the codes);
-- :mod:`~nearfield.hardware.calibration`: the bound on the realised power
+- :mod:`~nearfield.solvers.hardware.calibration`: the bound on the realised power
   under calibration errors that holds with the hardware's confidence
   (:func:`calibration_bound`), and the LER's calibration floor;
-- :mod:`~nearfield.hardware.emission`: all of it for one answer, with the
+- :mod:`~nearfield.solvers.hardware.emission`: all of it for one answer, with the
   back-off and its warning (:func:`emit`, :func:`emit_with_margin`).
 
 :func:`prepare` computes what is per basis (taps, tiles, amplitude limits)
@@ -26,7 +26,14 @@ ahead of the first request.
 """
 
 from nearfield.basis import LerBasis
-from nearfield.hardware.calibration import (
+from nearfield.hardware import (
+    Codes,
+    Hardware,
+    check_codes,
+    emitted_weights,
+    nearest_codes,
+)
+from nearfield.solvers.hardware.calibration import (
     AmplitudeLimits,
     CalibrationBound,
     amplitude_limits,
@@ -34,7 +41,7 @@ from nearfield.hardware.calibration import (
     calibration_floor,
     sample_realised,
 )
-from nearfield.hardware.certificate import (
+from nearfield.solvers.hardware.certificate import (
     EmissionTiles,
     EmittedBound,
     certified_emitted_power,
@@ -42,15 +49,8 @@ from nearfield.hardware.certificate import (
     emission_tiles,
     emitted_bound,
 )
-from nearfield.hardware.emission import Emission, emit, emit_with_margin
-from nearfield.hardware.model import (
-    Codes,
-    Hardware,
-    check_codes,
-    emitted_weights,
-    nearest_codes,
-)
-from nearfield.hardware.quantiser import QuantiserTaps, quantise, quantiser_taps
+from nearfield.solvers.hardware.emission import Emission, emit, emit_with_margin
+from nearfield.solvers.hardware.quantiser import QuantiserTaps, quantise, quantiser_taps
 
 
 def prepare(basis: LerBasis) -> None:

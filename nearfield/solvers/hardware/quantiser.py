@@ -61,7 +61,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.hardware.model import Codes, Hardware
+from nearfield.hardware import Codes, Hardware
 
 #: Elements whose errors each element's feedback cancels (measured: see the module notes).
 DEFAULT_FEEDBACK_LENGTH = 8
@@ -465,7 +465,7 @@ def quantise(
     Codes
         With ``scale`` such that the emitted weights have ``||w|| = 1`` (full
         power; a back-off lowers it). The emitted weights' LER power is not
-        checked here: certify them (:func:`nearfield.hardware.certified_emitted_power`).
+        checked here: certify them (:func:`nearfield.solvers.hardware.certified_emitted_power`).
     """
     target = np.ascontiguousarray(w, dtype=np.complex128)
     if target.shape != (basis.n_elements,):

@@ -52,7 +52,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.hardware.model import Codes, Hardware, check_codes
+from nearfield.hardware import Codes, Hardware, check_codes
 
 #: Columns per tile, at most (all frequencies of a tile's samples count). On the paper's LER
 #: 256 (tiles of 160 samples, 22 rows each) reads 3.5 MB an evaluation, 128 read 4.6 MB.

@@ -8,7 +8,7 @@ node of the band) the amplitude is ``A_m = sum_n c_mn (1 + d_n) exp(-j f_n)``,
 ``A_m = w^H a_m + Z_m + sum_n c_mn R_n``.
 
 - ``w^H a_m``: the coherent part, bounded by the emitted weights' certificate
-  (:mod:`nearfield.hardware.certificate`).
+  (:mod:`nearfield.solvers.hardware.certificate`).
 - ``Z_m = sum_n c_mn (d_n - j f_n)``: a real two-dimensional Gaussian, circular
   only when ``sd = sf``. Its covariance is ``sum_n |c_mn|^2 R_n diag(sd^2, sf^2)
   R_n^T`` (``R_n`` the rotation by ``c_mn``), whose largest eigenvalue is at most
@@ -49,7 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.hardware.model import Hardware
+from nearfield.hardware import Hardware
 
 #: Share of ``1 - confidence`` each minor event of the bound gets (see the module notes).
 _MINOR_SHARE = 0.01

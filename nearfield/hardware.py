@@ -4,7 +4,7 @@ Element ``n`` emits ``w_n = scale * g_n * exp(j 2 pi p_n / 2**phase_bits)`` with
 integer phase code ``p_n`` in ``0 .. 2**phase_bits - 1``, an attenuation
 ``g_n = 10**(-step_db * a_n / 20)`` with an integer code ``a_n`` in
 ``0 .. floor(range_db / step_db)`` (all 0 for phase-only hardware) and one common
-real ``scale > 0`` (CONTRACT.md, "Real hardware"). After calibration each element
+real ``scale > 0`` (docs/hardware.md). After calibration each element
 still has a random gain and phase error: it radiates ``w_n (1 + d_n) exp(j f_n)``
 with ``d_n ~ N(0, sd^2)``, ``sd = gain_rms_db ln(10) / 20`` and ``f_n ~ N(0, sf^2)``,
 ``sf = radians(phase_rms_deg)``, all independent.
