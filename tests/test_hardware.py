@@ -16,6 +16,7 @@ from nearfield.basis import LerBasis, build_basis
 from nearfield.hardware import (
     Codes,
     Hardware,
+    back_off,
     calibration_bound,
     calibration_floor,
     certified_emitted_power,
@@ -423,3 +424,21 @@ def test_the_bound_from_the_codes_is_the_bound_of_their_weights(paper_basis, pap
         # The complex64 copy of B adds ||B - B32||_2 ||w|| (4e-8) to the amplitude bound.
         assert 0.0 <= db(from_codes.power) - db(from_weights.power) < 0.02
         assert from_codes.w_norm == pytest.approx(1.0, rel=1e-9)
+
+
+def test_back_off_of_given_codes(paper_basis, paper_target):
+    _, w = paper_target
+    codes = quantise(paper_basis, SIX_BITS, w)
+    held = back_off(paper_basis, SIX_BITS, codes, PAPER_T)
+    assert held.factor == 1.0
+    assert held.warning is None
+    assert held.codes is codes
+    strict = 1e-10  # -100 dB: the 6-bit answer (-89 dB) must back off by about 11 dB
+    held = back_off(paper_basis, SIX_BITS, codes, strict)
+    assert held.max_ler_power <= strict
+    assert held.max_ler_power == pytest.approx(strict, rel=1e-6)
+    assert held.codes.scale == pytest.approx(codes.scale * held.factor, rel=1e-9)
+    assert np.array_equal(held.codes.phase, codes.phase)
+    assert held.backoff_db == pytest.approx(db(held.governing_before) - db(strict), abs=1e-6)
+    assert "certified LER power" in held.warning
+    assert "-100.00 dB" in held.warning

@@ -18,8 +18,9 @@ and certifies what is emitted:
 - :mod:`~nearfield.hardware.calibration`: the bound on the realised power
   under calibration errors that holds with the hardware's confidence
   (:func:`calibration_bound`), and the LER's calibration floor;
-- :mod:`~nearfield.hardware.emission`: all of it for one answer, with the
-  back-off and its warning (:func:`emit`, :func:`emit_with_margin`).
+- :mod:`~nearfield.hardware.emission`: the back-off of given codes and its
+  warning (:func:`back_off`), and all of it for one answer (:func:`emit`,
+  :func:`emit_with_margin`).
 
 :func:`prepare` computes what is per basis (taps, tiles, amplitude limits)
 ahead of the first request.
@@ -42,7 +43,7 @@ from nearfield.hardware.certificate import (
     emission_tiles,
     emitted_bound,
 )
-from nearfield.hardware.emission import Emission, emit, emit_with_margin
+from nearfield.hardware.emission import BackOff, Emission, back_off, emit, emit_with_margin
 from nearfield.hardware.model import (
     Codes,
     Hardware,
@@ -65,6 +66,7 @@ def prepare(basis: LerBasis) -> None:
 
 __all__ = [
     "AmplitudeLimits",
+    "BackOff",
     "CalibrationBound",
     "Codes",
     "Emission",
@@ -73,6 +75,7 @@ __all__ = [
     "Hardware",
     "QuantiserTaps",
     "amplitude_limits",
+    "back_off",
     "calibration_bound",
     "calibration_floor",
     "certified_emitted_power",

@@ -94,6 +94,108 @@ def _calibration_text(hardware: Hardware) -> str:
     )
 
 
+@dataclass(frozen=True, eq=False)
+class BackOff:
+    """The scale that holds the governing bound below the threshold, and the figures of it.
+
+    Attributes
+    ----------
+    codes : Codes
+        The codes given, with ``scale`` multiplied by ``factor``.
+    factor : float
+        Amplitude factor applied to ``scale`` (1: no back-off).
+    max_ler_power : float
+        Certified LER power of the backed-off weights, internal linear.
+    max_ler_power_hardware : float or None
+        Their calibration bound (None without a calibration model), internal linear.
+    governing_before : float
+        The governing bound before the back-off, internal linear.
+    floor : float
+        :func:`nearfield.hardware.calibration_floor`, internal linear.
+    threshold : float
+        ``t``, internal linear.
+    warning : str or None
+        The text for the answer's warnings (None without a back-off).
+    """
+
+    codes: Codes
+    factor: float
+    max_ler_power: float
+    max_ler_power_hardware: float | None
+    governing_before: float
+    floor: float
+    threshold: float
+    warning: str | None
+
+    @property
+    def backoff_db(self) -> float:
+        """The back-off in dB (0 without one)."""
+        return -linear_to_db(self.factor * self.factor)
+
+
+def back_off(basis: LerBasis, hardware: Hardware, codes: Codes, t_linear: float) -> BackOff:
+    """Return the scale at which the codes' governing bound meets ``t_linear``, with its figures.
+
+    The governing bound is the calibration bound with a calibration model, the
+    certified LER power of the emitted weights otherwise. Every term of both is
+    linear in ``scale``, so the power factor is ``t / bound`` (times ``1 - 1e-9``
+    against rounding) when the bound exceeds ``t``, and the codes are kept.
+
+    Parameters
+    ----------
+    basis : LerBasis
+        The LER's basis.
+    hardware : Hardware
+        The radio.
+    codes : Codes
+        The codes to emit (e.g. :func:`nearfield.hardware.quantise`'s).
+    t_linear : float
+        The threshold, internal linear.
+    """
+    if not (math.isfinite(t_linear) and t_linear > 0):
+        raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
+    certified = codes_bound(basis, hardware, codes)
+    power = certified.power
+    hardware_bound = None
+    if hardware.calibrated:
+        weights = unchecked_weights(hardware, codes)
+        hardware_bound = calibration_bound(basis, hardware, weights, certified.node_amplitude).power
+    governing = power if hardware_bound is None else hardware_bound
+    floor = calibration_floor(basis, hardware)
+    if governing <= t_linear:
+        return BackOff(codes, 1.0, power, hardware_bound, governing, floor, t_linear, None)
+    factor = math.sqrt(t_linear / governing) * _SCALE_MARGIN
+    backoff = factor * factor
+    by = f"{-linear_to_db(backoff):.2f} dB"
+    if floor > t_linear:
+        warning = (
+            f"this radio's calibration ({_calibration_text(hardware)}) holds at best "
+            f"{_db(floor, basis)} here (its calibration floor); the limit is "
+            f"{_db(t_linear, basis)}: weights backed off by {by}"
+        )
+    elif hardware_bound is not None:
+        warning = (
+            f"the calibration bound of the emitted weights ({_calibration_text(hardware)}) "
+            f"was {_db(governing, basis)}, above the limit {_db(t_linear, basis)}: "
+            f"weights backed off by {by}"
+        )
+    else:
+        warning = (
+            f"the quantised weights' certified LER power {_db(governing, basis)} exceeded "
+            f"the limit {_db(t_linear, basis)}: weights backed off by {by}"
+        )
+    return BackOff(
+        codes=codes.scaled(factor),
+        factor=factor,
+        max_ler_power=power * backoff,
+        max_ler_power_hardware=None if hardware_bound is None else hardware_bound * backoff,
+        governing_before=governing,
+        floor=floor,
+        threshold=t_linear,
+        warning=warning,
+    )
+
+
 def emit(
     basis: LerBasis,
     hardware: Hardware,
@@ -105,6 +207,8 @@ def emit(
     margin_db: float = 0.0,
 ) -> Emission:
     """Return the certified emission of the ideal weights ``w`` on ``hardware``.
+
+    :func:`nearfield.hardware.quantise`, then :func:`back_off`.
 
     Parameters
     ----------
@@ -125,58 +229,22 @@ def emit(
     """
     if not (math.isfinite(t_linear) and t_linear > 0):
         raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
-    codes = quantise(basis, hardware, w, taps)
-    weights = unchecked_weights(hardware, codes)
-    certified = codes_bound(basis, hardware, codes)
-    hardware_bound = None
-    governing = certified.power
-    if hardware.calibrated:
-        hardware_bound = calibration_bound(basis, hardware, weights, certified.node_amplitude).power
-        governing = hardware_bound
-    floor = calibration_floor(basis, hardware)
-    warnings: list[str] = []
-    backoff = 1.0
-    power = certified.power
-    if governing > t_linear:
-        factor = math.sqrt(t_linear / governing) * _SCALE_MARGIN
-        backoff = factor * factor
-        codes = codes.scaled(factor)
-        weights = weights * factor
-        power *= backoff
-        if hardware_bound is not None:
-            hardware_bound *= backoff
-        by = f"{-linear_to_db(backoff):.2f} dB"
-        if floor > t_linear:
-            warnings.append(
-                f"this radio's calibration ({_calibration_text(hardware)}) holds at best "
-                f"{_db(floor, basis)} here (its calibration floor); the limit is "
-                f"{_db(t_linear, basis)}: weights backed off by {by}"
-            )
-        elif hardware_bound is not None:
-            warnings.append(
-                f"the calibration bound of the emitted weights ({_calibration_text(hardware)}) "
-                f"was {_db(governing, basis)}, above the limit {_db(t_linear, basis)}: "
-                f"weights backed off by {by}"
-            )
-        else:
-            warnings.append(
-                f"the quantised weights' certified LER power {_db(governing, basis)} exceeded "
-                f"the limit {_db(t_linear, basis)}: weights backed off by {by}"
-            )
+    held = back_off(basis, hardware, quantise(basis, hardware, w, taps), t_linear)
+    weights = unchecked_weights(hardware, held.codes)
     user_power = None
     if a_us is not None:
         user_power = float(abs(np.vdot(weights, np.asarray(a_us, dtype=np.complex128))) ** 2)
     return Emission(
-        codes=codes,
+        codes=held.codes,
         weights=weights,
-        max_ler_power=power,
-        max_ler_power_hardware=hardware_bound,
-        backoff=backoff,
-        floor=floor,
+        max_ler_power=held.max_ler_power,
+        max_ler_power_hardware=held.max_ler_power_hardware,
+        backoff=held.factor * held.factor,
+        floor=held.floor,
         threshold=t_linear,
         margin_db=margin_db,
         user_power=user_power,
-        warnings=tuple(warnings),
+        warnings=() if held.warning is None else (held.warning,),
     )
 
 
