@@ -118,11 +118,23 @@ paths:
                 type: string
             X-Precoder-Scale:
               description: (binary answer only) factor the certificate applied to
-                w
+                w; with hardware, the codes' common scale
               schema:
                 type: string
             X-Precoder-Warnings:
               description: (binary answer only) the warnings, as a JSON array (ASCII)
+              schema:
+                type: string
+            X-Precoder-Codes:
+              description: '(binary answer only) with hardware only: `uint32`: after
+                the N weights the body holds N little-endian uint32 phase codes, then
+                N uint32 gain codes (empty without hardware)'
+              schema:
+                type: string
+            X-Precoder-Max-Ler-Power-Hardware-Db:
+              description: '(binary answer only) with a calibration model only: the
+                bound of the realised power on every LER sample at the hardware''s
+                confidence, dB (empty otherwise)'
               schema:
                 type: string
           content:
@@ -273,11 +285,23 @@ paths:
                 type: string
             X-Precoder-Scale:
               description: (binary answer only) factor the certificate applied to
-                w
+                w; with hardware, the codes' common scale
               schema:
                 type: string
             X-Precoder-Warnings:
               description: (binary answer only) the warnings, as a JSON array (ASCII)
+              schema:
+                type: string
+            X-Precoder-Codes:
+              description: '(binary answer only) with hardware only: `uint32`: after
+                the N weights the body holds N little-endian uint32 phase codes, then
+                N uint32 gain codes (empty without hardware)'
+              schema:
+                type: string
+            X-Precoder-Max-Ler-Power-Hardware-Db:
+              description: '(binary answer only) with a calibration model only: the
+                bound of the realised power on every LER sample at the hardware''s
+                confidence, dB (empty otherwise)'
               schema:
                 type: string
           content:
@@ -428,11 +452,23 @@ paths:
                 type: string
             X-Precoder-Scale:
               description: (binary answer only) factor the certificate applied to
-                w
+                w; with hardware, the codes' common scale
               schema:
                 type: string
             X-Precoder-Warnings:
               description: (binary answer only) the warnings, as a JSON array (ASCII)
+              schema:
+                type: string
+            X-Precoder-Codes:
+              description: '(binary answer only) with hardware only: `uint32`: after
+                the N weights the body holds N little-endian uint32 phase codes, then
+                N uint32 gain codes (empty without hardware)'
+              schema:
+                type: string
+            X-Precoder-Max-Ler-Power-Hardware-Db:
+              description: '(binary answer only) with a calibration model only: the
+                bound of the realised power on every LER sample at the hardware''s
+                confidence, dB (empty otherwise)'
               schema:
                 type: string
           content:
@@ -1686,6 +1722,19 @@ components:
           type: array
           title: Matrices
           description: 'values of the `matrix` query parameter for Accept: application/x-npy'
+        calibration_floor_db:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Calibration Floor Db
+          description: 'as in GET /lers: the LER''s calibration floor, dB (null without
+            one)'
+        warnings:
+          items:
+            type: string
+          type: array
+          title: Warnings
+          description: a calibration floor above the LER's limit
       type: object
       required:
       - ler_id
@@ -1888,6 +1937,28 @@ components:
       - seconds
       title: BuildInfo
       description: Who built a stored basis version.
+    CodesModel:
+      properties:
+        phase:
+          items:
+            type: integer
+          type: array
+          title: Phase
+          description: 'each element''s phase code p_n, 0 .. 2**phase_bits - 1: phase
+            2 pi p_n / 2**phase_bits'
+        gain:
+          items:
+            type: integer
+          type: array
+          title: Gain
+          description: 'each element''s attenuation code a_n: gain 10**(-step_db a_n
+            / 20) (all 0 for `gain: fixed`)'
+      type: object
+      required:
+      - phase
+      - gain
+      title: CodesModel
+      description: What a radio with hardware is programmed with (docs/hardware.md).
     ErrorDetail:
       properties:
         code:
@@ -2067,7 +2138,16 @@ components:
             type: string
           type: array
           title: Warnings
-          description: what is suspicious in the LER's configuration
+          description: what is suspicious in the LER's configuration, and a calibration
+            floor above its limit
+        calibration_floor_db:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Calibration Floor Db
+          description: 'with a hardware calibration model: the lowest bound of the
+            realised power any full-power weights reach on this LER, dB in its power
+            unit (docs/hardware.md); null without one or while no basis is loaded'
         status:
           type: string
           enum:
@@ -2714,7 +2794,8 @@ components:
           type: number
           title: Scale
           description: 'factor the exposure certificate applied to the solver''s w
-            (1: none; < 1: scaled down to meet the threshold)'
+            (1: none; < 1: scaled down to meet the threshold); with hardware, the
+            codes'' common scale'
         details:
           additionalProperties:
             anyOf:
@@ -2726,7 +2807,32 @@ components:
           description: 'solver-specific figures; `auto`: `chosen` (`dosp`, `rzf` or
             `refined`), `gap_db_bound` (dB: how far below the best possible user power
             the answer can be), `upper_bound_db`, each candidate''s `*_power_db`,
-            `stopped`, `elapsed_ms`'
+            `stopped`, `elapsed_ms`; with hardware: `design_margin_db` (how far below
+            the threshold the ideal answer was designed), `backoff_db` (the scale''s
+            back-off, if any)'
+        codes:
+          anyOf:
+          - $ref: '#/components/schemas/CodesModel'
+          - type: 'null'
+          description: 'only for an access point with `hardware`: the codes the radio
+            is programmed with; `weights` is exactly scale * g_n * exp(j 2 pi p_n
+            / 2**phase_bits) and `scale` is their common real scale'
+        max_ler_power_hardware_db:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Max Ler Power Hardware Db
+          description: 'only with a `hardware.calibration` model: a bound of the realised
+            power on every LER sample at once that holds with probability >= `hardware.confidence`
+            over the calibration errors, dB; this bound stays <= `threshold_db`'
+        calibration_floor_db:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Calibration Floor Db
+          description: 'only with a calibration model: the lowest such bound any full-power
+            weights reach on this LER, dB (above the threshold, the answer is backed
+            off)'
       type: object
       required:
       - ler_id
@@ -2814,6 +2920,14 @@ components:
           - type: 'null'
           title: Tx Power W
           description: total radiated power, spherical only
+        hardware:
+          anyOf:
+          - additionalProperties: true
+            type: object
+          - type: 'null'
+          title: Hardware
+          description: 'what the radio can emit (the configuration''s `hardware`:
+            phase_bits, gain, calibration, confidence); null for ideal complex weights'
       type: object
       required:
       - propagation

@@ -23,6 +23,7 @@ The builders are :mod:`nearfield.decompose`'s.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 import math
 from dataclasses import InitVar, dataclass, field
@@ -32,6 +33,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.band import BandBound
+from nearfield.hardware import Hardware
 from nearfield.parallel import default_threads, executor
 from nearfield.points import FloatArray, as_points, frozen, is_planar
 from nearfield.radio import Radio
@@ -352,6 +354,20 @@ class LerBasis:
         if self.band_bound is None:
             return node_amplitude
         return self.band_bound.amplitude(node_amplitude, w_norm)
+
+
+def with_hardware(basis: LerBasis, hardware: Hardware | None) -> LerBasis:
+    """Return ``basis`` whose radio has ``hardware`` (the same arrays, shared, not copied).
+
+    A stored basis records no hardware (it does not depend on it): the service
+    attaches its access point's from the configuration when it serves it.
+    """
+    if basis.radio.hardware == hardware:
+        return basis
+    twin = copy.copy(basis)
+    object.__setattr__(twin, "radio", basis.radio.with_hardware(hardware))
+    object.__setattr__(twin, "_derived", basis._derived)
+    return twin
 
 
 LerBasis.S = property(  # type: ignore[attr-defined]

@@ -27,6 +27,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.band import Band
+from nearfield.hardware import Hardware
 from nearfield.points import DIM, FloatArray, as_points, frozen
 from nearfield.steering import GainFunction, element_columns, steering_matrix, steering_vector
 
@@ -127,12 +128,18 @@ class Radio:
         The paper's phase model by default.
     band : Band or None
         The frequency band; None for one frequency (the paper's).
+    hardware : Hardware or None
+        What the radio can emit (quantised phases and gains, calibration
+        errors; docs/hardware.md); None for ideal complex weights. The basis
+        does not depend on it: it is not part of the fingerprint, and a served
+        basis takes its access point's hardware from the configuration.
     """
 
     elements_wl: FloatArray
     pattern: ElementPattern = field(default_factory=ElementPattern)
     propagation: Propagation = field(default_factory=Propagation)
     band: Band | None = None
+    hardware: Hardware | None = None
 
     def __post_init__(self) -> None:
         elements = as_points(self.elements_wl, "array positions")
@@ -245,8 +252,17 @@ class Radio:
             self._columns, point_wl, frequency_ratio=frequency_ratio, gain=self.gain()
         )
 
+    def with_hardware(self, hardware: Hardware | None) -> Radio:
+        """Return this radio with ``hardware`` instead of its own (the same positions)."""
+        if hardware == self.hardware:
+            return self
+        return Radio(self.elements_wl, self.pattern, self.propagation, self.band, hardware)
+
     def fingerprint_token(self) -> str:
-        """Return what the basis fingerprint must add for this model ('' for the paper's)."""
+        """Return what the basis fingerprint must add for this model ('' for the paper's).
+
+        The hardware is not part of it: the basis does not depend on it.
+        """
         if self.is_paper_model:
             return ""
         parts = {**self.pattern.as_dict(), **self.propagation.as_dict()}
@@ -255,7 +271,11 @@ class Radio:
         return "/radio=" + repr(sorted(parts.items()))
 
     def as_dict(self) -> dict[str, Any]:
-        """Return pattern, propagation and band as JSON-friendly values (no positions)."""
+        """Return pattern, propagation and band as JSON-friendly values (no positions).
+
+        What a stored basis records of its radio: not the hardware (the
+        configuration's is attached to a basis when it is served).
+        """
         return {
             "element": self.pattern.as_dict(),
             **self.propagation.as_dict(),

@@ -29,9 +29,11 @@ from typing import Any
 
 import numpy as np
 
+from nearfield.basis import LerBasis, with_hardware
 from nearfield.decompose import BuildMethod, build_basis
 from nearfield.parallel import default_threads
 from nearfield.radio import Radio
+from nearfield.solvers.hardware.calibration import floor_report
 from precoder.config import LerSite
 from precoder.store import (
     BasisNotFound,
@@ -98,6 +100,11 @@ class BuildTask:
         """Number of sample points Q."""
         return int(self.points_wl.shape[0])
 
+    @property
+    def threshold_db(self) -> float:
+        """The LER's limit, dB in its power unit (from the metadata; 0 if absent)."""
+        return float(self.metadata.get("threshold_db", 0.0))
+
     @classmethod
     def from_site(cls, site: LerSite) -> BuildTask:
         """Return the task of a resolved LER."""
@@ -141,6 +148,11 @@ class Outcome:
         Seconds per stage of :data:`STAGES` (built only).
     message : str
         Why, for every status but built.
+    calibration_floor_db : float or None
+        With a hardware calibration model: the lowest bound of the realised LER
+        power any full-power weights reach (docs/hardware.md), in the LER's unit.
+    warnings : tuple of str
+        What the build found (a calibration floor above the LER's limit).
     """
 
     ler_id: str
@@ -152,6 +164,9 @@ class Outcome:
     seconds: float = 0.0
     stage_seconds: dict[str, float] = field(default_factory=dict)
     message: str = ""
+    calibration_floor_db: float | None = None
+    power_unit: str = "dB"
+    warnings: tuple[str, ...] = ()
 
 
 def _stored_and_intact(store: BasisStore, task: BuildTask) -> tuple[int, str] | None:
@@ -216,13 +231,31 @@ def build_one(
             **extra,
         )
 
+    def floor(basis: LerBasis) -> dict[str, Any]:
+        hardware = task.radio.hardware
+        if hardware is None or not hardware.calibrated:
+            return {}
+        floor_db, warning = floor_report(with_hardware(basis, hardware), task.threshold_db)
+        unit = "dBW/m^2" if task.radio.propagation.absolute else "dB"
+        return {
+            "calibration_floor_db": floor_db,
+            "power_unit": unit,
+            "warnings": (warning,) if warning else (),
+        }
+
+    def unchanged(message: str, rank: int, version: str) -> Outcome:
+        extra: dict[str, Any] = {}
+        if task.radio.hardware is not None and task.radio.hardware.calibrated:
+            extra = floor(store.get(task.ler_id, version).basis)
+        return finish(Status.UNCHANGED, message, rank=rank, version=version, **extra)
+
     try:
         if not force and (kept := _stored_and_intact(store, task)) is not None:
-            return finish(Status.UNCHANGED, "fingerprint matches", rank=kept[0], version=kept[1])
+            return unchanged("fingerprint matches", *kept)
         with store.write_lock(task.ler_id):
             # Another run may have written it while we waited for the lock.
             if not force and (kept := _stored_and_intact(store, task)) is not None:
-                return finish(Status.UNCHANGED, "written meanwhile", rank=kept[0], version=kept[1])
+                return unchanged("written meanwhile", *kept)
             stamps: list[tuple[str, float]] = []
 
             def stage(name: str) -> None:
@@ -260,6 +293,7 @@ def build_one(
                 rank=info.rank,
                 version=info.version,
                 stage_seconds=dict(_durations(stamps[:-1], stamps[-1][1])),
+                **floor(basis),
             )
     except StoreLocked as exc:
         return finish(Status.LOCKED, str(exc))
@@ -451,6 +485,7 @@ def outcome_from_json(data: Mapping[str, Any]) -> Outcome:
     known = {f.name for f in dataclasses.fields(Outcome)}
     values = {k: v for k, v in data.items() if k in known}
     values["status"] = Status(values["status"])
+    values["warnings"] = tuple(values.get("warnings", ()))
     return Outcome(**values)
 
 

@@ -47,6 +47,14 @@ from nearfield.geometry import (
     RegionUnion,
     Shape,
 )
+from nearfield.hardware import (
+    DEFAULT_CONFIDENCE,
+    MAX_GAIN_RMS_DB,
+    MAX_PHASE_BITS,
+    MAX_PHASE_RMS_DEG,
+    MIN_CONFIDENCE,
+    Hardware,
+)
 from nearfield.radio import ElementPattern, Propagation, Radio
 from nearfield.units import (
     SPEED_OF_LIGHT_M_PER_S,
@@ -61,6 +69,9 @@ _MAX_LATTICE_POINTS = 50_000_000
 _BUILD_BYTES_PER_ENTRY = 48  # three complex128 N x M matrices' worth
 #: Frequencies below this cannot be meant for a near-field array (a GHz value written as Hz).
 MIN_FREQUENCY_HZ = 1e6
+#: Largest attenuator step and range accepted, dB (a step beyond 6 dB is no attenuator).
+MAX_GAIN_STEP_DB = 6.0
+MAX_GAIN_RANGE_DB = 60.0
 #: Configured elements at most (a 256 x 256 panel).
 MAX_ELEMENTS = 65_536
 #: Most points of a polygon or prism outline.
@@ -211,8 +222,68 @@ class ElementSpec(_Strict):
         return ElementPattern(self.pattern, float(self.exponent), normal)
 
 
+class GainSpec(_Strict):
+    """Per-element attenuators: ``step_db`` steps over ``range_db`` below the strongest."""
+
+    step_db: float = Field(gt=0, le=MAX_GAIN_STEP_DB, description="attenuator step, dB")
+    range_db: float = Field(gt=0, le=MAX_GAIN_RANGE_DB, description="attenuator range, dB")
+
+    @model_validator(mode="after")
+    def _at_least_one_step(self) -> GainSpec:
+        if self.range_db < self.step_db:
+            raise ValueError(
+                f"range_db {self.range_db:g} dB is smaller than step_db {self.step_db:g} dB"
+            )
+        return self
+
+
+class CalibrationSpec(_Strict):
+    """The residual error of each element after calibration, rms."""
+
+    phase_rms_deg: float = Field(0.0, ge=0, le=MAX_PHASE_RMS_DEG, description="degrees rms")
+    gain_rms_db: float = Field(0.0, ge=0, le=MAX_GAIN_RMS_DB, description="dB rms")
+
+
+class HardwareSpec(_Strict):
+    """What the radio can emit: quantised phases and gains, and their calibration."""
+
+    phase_bits: int = Field(ge=1, le=MAX_PHASE_BITS, description="bits of each phase shifter")
+    gain: GainSpec | None = Field(
+        None, description="attenuators {step_db, range_db}, or `fixed` (phase-only, the default)"
+    )
+    calibration: CalibrationSpec | None = None
+    confidence: float = Field(
+        DEFAULT_CONFIDENCE,
+        ge=MIN_CONFIDENCE,
+        lt=1.0,
+        description="probability that the limit holds at every LER sample at once",
+    )
+
+    @field_validator("gain", mode="before")
+    @classmethod
+    def _fixed_or_steps(cls, value: Any) -> Any:
+        if value == "fixed" or value is None:
+            return None
+        if not isinstance(value, dict):
+            raise ValueError(f"must be `fixed` or {{step_db, range_db}}, got {value!r}")
+        return value
+
+    def model(self) -> Hardware:
+        """Return the hardware of the maths layer."""
+        gain = self.gain
+        calibration = self.calibration
+        return Hardware(
+            phase_bits=self.phase_bits,
+            gain_step_db=None if gain is None else gain.step_db,
+            gain_range_db=None if gain is None else gain.range_db,
+            phase_rms_deg=None if calibration is None else calibration.phase_rms_deg,
+            gain_rms_db=None if calibration is None else calibration.gain_rms_db,
+            confidence=self.confidence,
+        )
+
+
 class AccessPointSpec(_Strict):
-    """An access point: unit, carrier frequency, array, band, propagation and element."""
+    """An access point: unit, carrier frequency, array, band, propagation, element, hardware."""
 
     unit: Unit = "wavelength"
     frequency_hz: float | None = Field(None, gt=0)
@@ -221,6 +292,7 @@ class AccessPointSpec(_Strict):
     propagation: Literal["phase", "spherical"] = "phase"
     tx_power_w: float | None = Field(None, gt=0, le=1e6, description="total radiated power, W")
     element: ElementSpec | None = None
+    hardware: HardwareSpec | None = None
 
     @field_validator("frequency_hz")
     @classmethod
@@ -280,6 +352,10 @@ class AccessPointSpec(_Strict):
     def pattern_model(self) -> ElementPattern:
         """Return the element pattern (isotropic by default)."""
         return ElementPattern() if self.element is None else self.element.pattern_model()
+
+    def hardware_model(self) -> Hardware | None:
+        """Return the radio's hardware (None: ideal complex weights)."""
+        return None if self.hardware is None else self.hardware.model()
 
 
 class RectangleSpec(_Strict):
@@ -537,6 +613,8 @@ class LerSite:
         }
         if self.radio.propagation.absolute:
             described["tx_power_w"] = self.radio.propagation.tx_power_w
+        hardware = self.radio.hardware
+        described["hardware"] = None if hardware is None else hardware.as_dict()
         if band is not None and self.frequency_hz is not None:
             described["band"] = {
                 "center_hz": self.frequency_hz,
@@ -645,7 +723,9 @@ def load_config(
 
 def _radio(ap: AccessPointSpec, array: ArrayGeometry) -> Radio:
     """Return the access point's radio model, without its band."""
-    return Radio(array.positions_wl, ap.pattern_model(), ap.propagation_model())
+    return Radio(
+        array.positions_wl, ap.pattern_model(), ap.propagation_model(), None, ap.hardware_model()
+    )
 
 
 def resolve_ler(
@@ -716,7 +796,8 @@ def resolve_spec(
         if nodes is None:
             spread = sample_statistics(radio, points).spread_wl
             nodes = choose_band_nodes(relative, spread)
-        radio = Radio(radio.elements_wl, radio.pattern, radio.propagation, Band(relative, nodes))
+        band = Band(relative, nodes)
+        radio = Radio(radio.elements_wl, radio.pattern, radio.propagation, band, radio.hardware)
     columns = points.shape[0] * (1 if radio.band is None else int(radio.band.nodes))
     need = array.n_elements * columns * _BUILD_BYTES_PER_ENTRY
     if need > limit:

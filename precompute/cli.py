@@ -195,7 +195,10 @@ def _run(args: argparse.Namespace, out: TextIO, err: TextIO) -> int:
         store.close()
     for outcome in outcomes:
         out.write(summary_line(outcome) + "\n")
+        for note in outcome.warnings:
+            err.write(f"precompute: warning: {outcome.ler_id}: {note}\n")
     out.flush()
+    err.flush()
     statuses = {o.status for o in outcomes}
     code = EXIT_OK
     if Status.STORE_ERROR in statuses:

@@ -78,6 +78,8 @@ def summary_line(outcome: Outcome) -> str:
     from precoder.build import Status
 
     sizes = f"N={outcome.n_elements} Q={outcome.n_samples}"
+    if outcome.calibration_floor_db is not None:
+        sizes += f" calibration floor {outcome.calibration_floor_db:.2f} {outcome.power_unit}"
     if outcome.status is Status.BUILT:
         stages = ", ".join(f"{k} {v:.2f}" for k, v in outcome.stage_seconds.items())
         return (

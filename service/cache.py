@@ -54,7 +54,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Protocol
 
-from nearfield.basis import LerBasis
+from nearfield.basis import LerBasis, with_hardware
 from nearfield.solvers import prepare
 from precoder.config import LerSite
 from precoder.store.base import (
@@ -299,7 +299,10 @@ class BasisCache:
             return
         if state.served is not None and state.served.version == info.version:
             if state.served.site is not site:  # redefined with the same basis (its limit, say)
-                served = ServedBasis(site, state.served.info, state.served.basis)
+                basis = with_hardware(state.served.basis, site.radio.hardware)
+                if basis is not state.served.basis:
+                    prepare(basis)
+                served = ServedBasis(site, state.served.info, basis)
                 self._set(ler_id, LerState("ready", served))
             elif state.message:
                 self._set(ler_id, LerState("ready", state.served))
@@ -321,6 +324,8 @@ class BasisCache:
         ):
             self._set(ler_id, LerState("stale", message=_stale_message(site, stored.info)))
             return
+        # A stored basis records no hardware: its access point's comes from the configuration.
+        basis = with_hardware(basis, site.radio.hardware)
         prepare(basis)  # the solvers' per-basis caches, built here rather than by a request
         self._set(ler_id, LerState("ready", ServedBasis(site, stored.info, basis)))
 

@@ -51,8 +51,13 @@ BINARY_HEADERS: Mapping[str, str] = {
     "X-Precoder-Threshold-Db": "threshold, dB",
     "X-Precoder-Basis-Version": "basis version",
     "X-Precoder-Compute-Ms": "solver compute time, ms",
-    "X-Precoder-Scale": "factor the certificate applied to w",
+    "X-Precoder-Scale": "factor the certificate applied to w; with hardware, the codes' common "
+    "scale",
     "X-Precoder-Warnings": "the warnings, as a JSON array (ASCII)",
+    "X-Precoder-Codes": "with hardware only: `uint32`: after the N weights the body holds N "
+    "little-endian uint32 phase codes, then N uint32 gain codes (empty without hardware)",
+    "X-Precoder-Max-Ler-Power-Hardware-Db": "with a calibration model only: the bound of the "
+    "realised power on every LER sample at the hardware's confidence, dB (empty otherwise)",
 }
 
 
@@ -126,21 +131,36 @@ def precoder_json(result: Computed, weights: bool = True) -> dict[str, Any]:
     item: dict[str, Any] = {"ler_id": result.served.site.ler_id, "method": p.method}
     if weights:
         item["weights"] = {"re": np.ascontiguousarray(w.real), "im": np.ascontiguousarray(w.imag)}
-    return item | {
-        "k": p.k,
-        "rank": p.rank,
-        "user_power": result.user_power,
-        "user_power_db": result.user_power_db,
-        "user_power_band_db": result.user_power_band_db,
-        "max_ler_power_db": result.max_ler_power_db,
-        "threshold_db": result.threshold_db,
-        "basis_version": result.served.version,
-        "compute_ms": result.compute_ms,
-        "warnings": list(result.warnings),
-        "elements": int(w.shape[0]),
-        "scale": p.scale,
-        "details": dict(p.details),
-    }
+    return (
+        item
+        | {
+            "k": p.k,
+            "rank": p.rank,
+            "user_power": result.user_power,
+            "user_power_db": result.user_power_db,
+            "user_power_band_db": result.user_power_band_db,
+            "max_ler_power_db": result.max_ler_power_db,
+            "threshold_db": result.threshold_db,
+            "basis_version": result.served.version,
+            "compute_ms": result.compute_ms,
+            "warnings": list(result.warnings),
+            "elements": int(w.shape[0]),
+            "scale": p.scale,
+            "details": dict(p.details),
+        }
+        | (_hardware_json(result) if p.codes is not None else {})
+    )
+
+
+def _hardware_json(result: Computed) -> dict[str, Any]:
+    """Return the fields of an answer for a radio with hardware (docs/hardware.md)."""
+    p = result.precoder
+    assert p.codes is not None
+    item: dict[str, Any] = {"codes": {"phase": p.codes.phase, "gain": p.codes.gain}}
+    if p.max_ler_power_hardware is not None:
+        item["max_ler_power_hardware_db"] = result.max_ler_power_hardware_db
+        item["calibration_floor_db"] = result.calibration_floor_db
+    return item
 
 
 def _answer_headers(result: Computed | MultiuserComputed) -> dict[str, str]:
@@ -170,8 +190,15 @@ def precoder_binary(result: Computed) -> Response:
         ),
         "X-Precoder-Max-Ler-Power-Db": repr(result.max_ler_power_db),
         **_answer_headers(result),
+        "X-Precoder-Codes": "" if p.codes is None else "uint32",
+        "X-Precoder-Max-Ler-Power-Hardware-Db": (
+            "" if p.max_ler_power_hardware is None else repr(result.max_ler_power_hardware_db)
+        ),
     }
     body = np.ascontiguousarray(p.weights, dtype="<c16").tobytes()
+    if p.codes is not None:
+        body += np.asarray(p.codes.phase, dtype="<u4").tobytes()
+        body += np.asarray(p.codes.gain, dtype="<u4").tobytes()
     return Response(body, media_type=OCTET_STREAM, headers=headers)
 
 

@@ -115,6 +115,18 @@ class Computed:
         """Certified max power over the LER's samples (and band), dB, in its power unit."""
         return linear_to_db(self.precoder.max_ler_power * self.served.basis.power_scale)
 
+    @property
+    def max_ler_power_hardware_db(self) -> float | None:
+        """With a calibration model: the bound of the realised power, dB, in its power unit."""
+        bound = self.precoder.max_ler_power_hardware
+        return None if bound is None else linear_to_db(bound * self.served.basis.power_scale)
+
+    @property
+    def calibration_floor_db(self) -> float | None:
+        """With a calibration model: the LER's calibration floor, dB, in its power unit."""
+        floor = self.precoder.calibration_floor
+        return None if floor is None else linear_to_db(floor * self.served.basis.power_scale)
+
 
 @dataclass(frozen=True, eq=False)
 class MultiuserComputed:
@@ -381,6 +393,7 @@ class Engine:
             method=plan.method,
             users_wl=plan.users_wl,
             t_linear=plan.t_linear,
+            hardware=served.basis.radio.hardware,
         )
         result = await self.heavy.run(job, served.basis)
         metrics.SOLVER_SECONDS.labels(plan.method).observe(result.compute_ms / 1e3)
@@ -442,6 +455,13 @@ class Engine:
                 f"(PRECODER_MAX_USERS); split them into groups"
             )
         plan = self.plan(ler_id, users, threshold_db, method)
+        if plan.served.site.radio.hardware is not None:
+            raise InvalidRequest(
+                f"LER {ler_id!r}'s access point {plan.served.site.access_point_id!r} has "
+                f"hardware (quantised phase shifters): phase shifters steer one stream, so it "
+                f"cannot serve several users at once; use POST /precoder/batch for each user's "
+                f"own precoder"
+            )
         _check_distinct(plan.users_wl)
         options = MultiuserOptions(min_sir_db=MIN_SIR_DB if min_sir_db is None else min_sir_db)
         if method in self.inline_methods:

@@ -45,7 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from nearfield.basis import LerBasis
+from nearfield.basis import LerBasis, with_hardware
+from nearfield.hardware import Hardware
 from nearfield.solvers import Precoder, solve_many
 from precoder.store.base import BasisStore, StoreError
 from service import metrics
@@ -74,6 +75,7 @@ class HeavyJob:
     users_wl: NDArray[np.float64]
     t_linear: float
     basis: LerBasis | None = None
+    hardware: Hardware | None = None
 
 
 class _ProcessDied(Exception):
@@ -91,7 +93,7 @@ class HeavyResult:
 # --- in the worker process ----------------------------------------------------------------
 
 _worker_store: BasisStore | None = None
-_worker_bases: OrderedDict[tuple[str, str], LerBasis] = OrderedDict()
+_worker_bases: OrderedDict[tuple[str, str, str], LerBasis] = OrderedDict()
 
 
 def _serve(conn: multiprocessing.connection.Connection, blas_threads: int) -> None:
@@ -123,7 +125,8 @@ def _worker_basis(job: HeavyJob) -> LerBasis:
     Raises StoreError if it has to be read and the store cannot give it.
     """
     global _worker_store
-    key = (job.ler_id, job.version)
+    hardware = "" if job.hardware is None else job.hardware.fingerprint_token()
+    key = (job.ler_id, job.version, hardware)
     basis = _worker_bases.get(key)
     if basis is not None:
         _worker_bases.move_to_end(key)
@@ -141,6 +144,8 @@ def _worker_basis(job: HeavyJob) -> LerBasis:
             f"basis {job.ler_id}/{job.version} has fingerprint {basis.fingerprint[:12]}, "
             f"expected {job.fingerprint[:12]}"
         )
+    # Kept with its hardware attached: the quantiser's per-basis tables are built once.
+    basis = with_hardware(basis, job.hardware)
     _worker_bases[key] = basis
     while len(_worker_bases) > _BASES_KEPT:
         _worker_bases.popitem(last=False)

@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.parallel import executor
-from nearfield.solvers import auto, dosp, multiuser_base, optimal, rzf
+from nearfield.solvers import auto, dosp, hardware, multiuser_base, optimal, rzf
 from nearfield.solvers.base import (
     BatchSolution,
     BatchSolverFunction,
@@ -31,6 +31,7 @@ from nearfield.solvers.base import (
     finalize_batch,
     finalize_many,
 )
+from nearfield.solvers.emitted import solve_emitted
 from nearfield.solvers.method import Cost, Method
 from nearfield.solvers.multiuser import MULTIUSER_METHODS, MULTIUSER_SOLVERS, solve_multiuser
 from nearfield.solvers.multiuser_base import (
@@ -68,6 +69,8 @@ def prepare(basis: LerBasis) -> None:
     when it loads a basis, so that no request pays for it.
     """
     basis.steering_vector(np.ones(3))
+    if basis.radio.hardware is not None:
+        hardware.prepare(basis)
     dosp.prepare(basis)
     rzf.prepare(basis)
     auto.prepare(basis)
@@ -95,6 +98,8 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
         If ``method`` is not a registered solver.
     """
     info = _method(method)
+    if basis.radio.hardware is not None:
+        return solve_emitted(info.solve, basis, a_us, t_linear, method, info.weak_user)
     solution = info.solve(basis, a_us, basis.node_threshold(t_linear))
     return finalize(basis, a_us, solution, t_linear, method, info.weak_user)
 
@@ -135,6 +140,8 @@ def solve_many(
     (:func:`nearfield.solvers.base.finalize_batch`, same semantics).
     """
     info = _method(method)
+    if basis.radio.hardware is not None:  # each user's codes designed on their own
+        return [solve(method, basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
     solver, batch = info.solve, info.solve_rows
     t_nodes = basis.node_threshold(t_linear)
     if batch is None:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from nearfield.hardware import Codes
 from nearfield.units import linear_to_db
 
 Details = Mapping[str, Any]
@@ -117,6 +118,17 @@ class Precoder:
         Solver-specific figures.
     warnings : tuple of str
         Human-readable warnings (user inside the LER, weights scaled, ...).
+    codes : Codes or None
+        On a radio with hardware: what it is programmed with (phase and gain
+        codes, and the common ``scale``); ``weights`` is exactly their value and
+        ``scale`` is ``codes.scale``. None for ideal complex weights.
+    max_ler_power_hardware : float or None
+        With a calibration model: the bound of the realised power on every LER
+        sample at once that holds with the hardware's confidence, internal,
+        linear; it is this bound that stays below ``threshold``.
+    calibration_floor : float or None
+        With a calibration model: the lowest such bound any ``w`` with
+        ``||w|| = 1`` reaches on this LER, internal, linear.
     """
 
     weights: NDArray[np.complex128]
@@ -129,6 +141,9 @@ class Precoder:
     scale: float = 1.0
     details: Details = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
+    codes: Codes | None = None
+    max_ler_power_hardware: float | None = None
+    calibration_floor: float | None = None
 
     @property
     def user_power_db(self) -> float:

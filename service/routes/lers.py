@@ -11,6 +11,7 @@ from fastapi import Body, Path, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from nearfield.solvers.hardware import floor_report
 from service.deps import EngineDep
 from service.encoding import (
     NPY,
@@ -80,6 +81,7 @@ async def get_ler_basis(
         }
         filename = f"{ler_id}-{served.version}-{matrix}.npy"
         return await run_in_threadpool(npy_response, arrays[matrix], filename)
+    floor_db, floor_note = floor_report(basis, site.threshold_db)
     return json_response(
         {
             "ler_id": ler_id,
@@ -102,6 +104,8 @@ async def get_ler_basis(
             "build": _build_info(info.metadata),
             "metadata": dict(info.metadata),
             "matrices": list(MATRICES),
+            "calibration_floor_db": floor_db,
+            "warnings": [floor_note] if floor_note else [],
         }
     )
 
@@ -136,6 +140,9 @@ async def get_lers(engine: EngineDep) -> Response:
     for ler_id, site in engine.sites.items():
         state = states[ler_id]
         served = state.served
+        floor_db, floor_note = (
+            floor_report(served.basis, site.threshold_db) if served else (None, None)
+        )
         lers.append(
             LerInfo(
                 ler_id=ler_id,
@@ -147,7 +154,8 @@ async def get_lers(engine: EngineDep) -> Response:
                 threshold_db=site.threshold_db,
                 limit_w_per_m2=site.threshold_linear if site.absolute else None,
                 radio=site.describe_radio(),
-                warnings=list(site.warnings),
+                warnings=[*site.warnings, *([floor_note] if floor_note else [])],
+                calibration_floor_db=floor_db,
                 status=state.status,
                 basis_version=served.version if served else None,
                 created_at=served.info.created_at if served else None,

@@ -28,6 +28,11 @@ class RadioInfo(BaseModel):
     power_unit: Literal["relative to MRT", "W/m^2"]
     band: BandInfo | None
     tx_power_w: float | None = Field(None, description="total radiated power, spherical only")
+    hardware: dict[str, object] | None = Field(
+        None,
+        description="what the radio can emit (the configuration's `hardware`: phase_bits, "
+        "gain, calibration, confidence); null for ideal complex weights",
+    )
 
 
 class LerInfo(BaseModel):
@@ -49,7 +54,16 @@ class LerInfo(BaseModel):
         None, description="the same limit in W/m^2 (spherical propagation only)"
     )
     radio: RadioInfo
-    warnings: list[str] = Field(description="what is suspicious in the LER's configuration")
+    warnings: list[str] = Field(
+        description="what is suspicious in the LER's configuration, and a calibration floor "
+        "above its limit"
+    )
+    calibration_floor_db: float | None = Field(
+        None,
+        description="with a hardware calibration model: the lowest bound of the realised power "
+        "any full-power weights reach on this LER, dB in its power unit (docs/hardware.md); "
+        "null without one or while no basis is loaded",
+    )
     status: LerStatus = Field(
         description="ready: served; not_built: run the precompute; stale: the stored basis is "
         "for another configuration, rerun the precompute; unavailable: store unreadable and "
@@ -221,4 +235,10 @@ class BasisMetadata(BaseModel):
     metadata: dict[str, object] = Field(description="what the precompute stored with it")
     matrices: list[str] = Field(
         description="values of the `matrix` query parameter for Accept: application/x-npy"
+    )
+    calibration_floor_db: float | None = Field(
+        None, description="as in GET /lers: the LER's calibration floor, dB (null without one)"
+    )
+    warnings: list[str] = Field(
+        default_factory=list, description="a calibration floor above the LER's limit"
     )

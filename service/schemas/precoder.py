@@ -91,6 +91,19 @@ PRECODER_RESPONSE_EXAMPLE = {
 }
 
 
+class CodesModel(BaseModel):
+    """What a radio with hardware is programmed with (docs/hardware.md)."""
+
+    phase: list[int] = Field(
+        description="each element's phase code p_n, 0 .. 2**phase_bits - 1: phase 2 pi p_n / "
+        "2**phase_bits"
+    )
+    gain: list[int] = Field(
+        description="each element's attenuation code a_n: gain 10**(-step_db a_n / 20) (all 0 "
+        "for `gain: fixed`)"
+    )
+
+
 class PrecoderResponse(BaseModel):
     """A certified precoder: weights, powers, the basis version it was computed with.
 
@@ -136,12 +149,31 @@ class PrecoderResponse(BaseModel):
     elements: int = Field(description="N, the number of weights")
     scale: float = Field(
         description="factor the exposure certificate applied to the solver's w (1: none; "
-        "< 1: scaled down to meet the threshold)"
+        "< 1: scaled down to meet the threshold); with hardware, the codes' common scale"
     )
     details: dict[str, float | int | str] = Field(
         description="solver-specific figures; `auto`: `chosen` (`dosp`, `rzf` or `refined`), "
         "`gap_db_bound` (dB: how far below the best possible user power the answer can be), "
-        "`upper_bound_db`, each candidate's `*_power_db`, `stopped`, `elapsed_ms`"
+        "`upper_bound_db`, each candidate's `*_power_db`, `stopped`, `elapsed_ms`; with "
+        "hardware: `design_margin_db` (how far below the threshold the ideal answer was "
+        "designed), `backoff_db` (the scale's back-off, if any)"
+    )
+    codes: CodesModel | None = Field(
+        None,
+        description="only for an access point with `hardware`: the codes the radio is "
+        "programmed with; `weights` is exactly scale * g_n * exp(j 2 pi p_n / 2**phase_bits) "
+        "and `scale` is their common real scale",
+    )
+    max_ler_power_hardware_db: float | None = Field(
+        None,
+        description="only with a `hardware.calibration` model: a bound of the realised power "
+        "on every LER sample at once that holds with probability >= `hardware.confidence` "
+        "over the calibration errors, dB; this bound stays <= `threshold_db`",
+    )
+    calibration_floor_db: float | None = Field(
+        None,
+        description="only with a calibration model: the lowest such bound any full-power "
+        "weights reach on this LER, dB (above the threshold, the answer is backed off)",
     )
 
 

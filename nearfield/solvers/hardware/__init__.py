@@ -40,6 +40,8 @@ from nearfield.solvers.hardware.calibration import (
     amplitude_limits,
     calibration_bound,
     calibration_floor,
+    floor_report,
+    floor_warning,
     sample_realised,
 )
 from nearfield.solvers.hardware.certificate import (
@@ -86,6 +88,8 @@ __all__ = [
     "emit_with_margin",
     "emitted_bound",
     "emitted_weights",
+    "floor_report",
+    "floor_warning",
     "nearest_codes",
     "prepare",
     "quantise",

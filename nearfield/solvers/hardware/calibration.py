@@ -50,6 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.hardware import Hardware
+from nearfield.units import linear_to_db
 
 #: Share of ``1 - confidence`` each minor event of the bound gets (see the module notes).
 _MINOR_SHARE = 0.01
@@ -274,3 +275,32 @@ def sample_realised(
     d = rng.standard_normal((draws, w.size)) * hardware.gain_sigma
     f = rng.standard_normal((draws, w.size)) * hardware.phase_sigma_rad
     return w[None, :] * (1.0 + d) * np.exp(1j * f)
+
+
+def floor_warning(hardware: Hardware, floor_db: float, limit_db: float, unit: str) -> str | None:
+    """Return the warning of an LER whose calibration floor is above its limit (else None).
+
+    ``floor_db`` and ``limit_db`` in the LER's power unit ``unit`` (dB or dBW/m^2).
+    """
+    if floor_db <= limit_db:
+        return None
+    return (
+        f"this radio's calibration (phase {hardware.phase_rms_deg:g} deg rms, gain "
+        f"{hardware.gain_rms_db:g} dB rms, at {100.0 * hardware.confidence:g} % confidence) "
+        f"holds at best {floor_db:.2f} {unit} here; the limit is {limit_db:.2f} {unit}: every "
+        f"answer is backed off by at least {floor_db - limit_db:.2f} dB"
+    )
+
+
+def floor_report(basis: LerBasis, limit_db: float) -> tuple[float | None, str | None]:
+    """Return ``(floor_db, warning)`` of ``basis``'s radio: its calibration floor, LER unit.
+
+    ``(None, None)`` without a calibration model; the warning is None when the
+    floor is at or below ``limit_db``.
+    """
+    hardware = basis.radio.hardware
+    if hardware is None or not hardware.calibrated:
+        return None, None
+    floor_db = linear_to_db(calibration_floor(basis, hardware) * basis.power_scale)
+    unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+    return floor_db, floor_warning(hardware, floor_db, limit_db, unit)

@@ -249,6 +249,21 @@ def emit(
     )
 
 
+def design_threshold(basis: LerBasis, hardware: Hardware, t_linear: float) -> float:
+    """Return the threshold the ideal answer's coherent part is designed below (before margins).
+
+    With a calibration model the bound is about ``(|w^H a| + sqrt(floor))^2`` at
+    full power: where the floor leaves room below ``t``, the coherent part is held
+    below ``(sqrt(t) - sqrt(floor))^2`` so that the sum fits without a back-off.
+    Where it does not (floor >= t), ``t`` itself: the back-off then scales both
+    parts, and a coherent part held below ``t`` is far below the floor already.
+    """
+    floor = calibration_floor(basis, hardware)
+    if 0.0 < floor < t_linear:
+        return (math.sqrt(t_linear) - math.sqrt(floor)) ** 2
+    return t_linear
+
+
 def emit_with_margin(
     basis: LerBasis,
     hardware: Hardware,
@@ -279,9 +294,10 @@ def emit_with_margin(
     if not margins_db:
         raise ValueError("margins_db needs at least one margin")
     best: Emission | None = None
+    base = design_threshold(basis, hardware, t_linear)
     for margin in margins_db:
         emission = emit(
-            basis, hardware, solve(t_linear * 10.0 ** (-margin / 10.0)), t_linear,
+            basis, hardware, solve(base * 10.0 ** (-margin / 10.0)), t_linear,
             a_us=a_us, taps=taps, margin_db=float(margin),
         )  # fmt: skip
         undone = emission.max_ler_power / emission.backoff
