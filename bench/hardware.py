@@ -30,7 +30,7 @@ import time
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_USER_WL, paper_basis, user_positions
+from bench._common import PAPER_USER_WL, ROOT, paper_basis, user_positions
 from nearfield.basis import LerBasis
 from nearfield.solvers import dosp, solve
 from nearfield.solvers.hardware import (
@@ -209,6 +209,36 @@ def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
               f"{h:.3f} ms (p99 {p99[1]:.3f}): ratio {h / p:.2f}x")  # fmt: skip
 
 
+FIGURE = ROOT / "docs" / "figures" / "hardware_pattern.png"
+
+
+def figure() -> None:
+    """Draw the emitted pattern of config/paper-hardware.yaml's room-a-45 by the pattern route."""
+    import tempfile
+
+    from fastapi.testclient import TestClient
+
+    from precoder.build import BuildTask, build_one
+    from precoder.config import load_config, resolve_lers
+    from precoder.store import open_store
+    from service.app import create_app
+    from service.settings import Settings
+
+    config = ROOT / "config" / "paper-hardware.yaml"
+    with tempfile.TemporaryDirectory() as store_dir:
+        store = open_store(store_dir)
+        site = resolve_lers(load_config(config))["room-a-45"]
+        build_one(store, BuildTask.from_site(site))
+        store.close()
+        app = create_app(Settings(config=config, store=store_dir))
+        with TestClient(app) as client:
+            query = {"user": "2200,-200", "width": 900}
+            answer = client.get("/ler/room-a-45/pattern", params=query)
+            answer.raise_for_status()
+    FIGURE.write_bytes(answer.content)
+    print(f"wrote {FIGURE.relative_to(ROOT)} ({len(answer.content)} bytes)")
+
+
 def main() -> None:
     """Print the benchmark's figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -216,7 +246,15 @@ def main() -> None:
     parser.add_argument("--draws", type=int, default=10_000, help="Monte Carlo draws")
     parser.add_argument("--timing", type=int, default=400, help="users timed")
     parser.add_argument("--rounds", type=int, default=5, help="timing rounds (interleaved)")
+    parser.add_argument(
+        "--figure",
+        action="store_true",
+        help="only draw docs/figures/hardware_pattern.png (config/paper-hardware.yaml)",
+    )
     args = parser.parse_args()
+    if args.figure:
+        figure()
+        return
 
     site, basis = paper_basis()
     t = site.threshold_linear

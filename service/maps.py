@@ -243,6 +243,16 @@ def draw_map(
         f"{result.user_power_db:.2f} {db}, max LER {result.max_ler_power_db:.2f} {db} "
         f"(t = {result.threshold_db:g} {db}){k}"
     )
+    if precoder.codes is not None:  # the emitted pattern: say what emits it
+        hardware = site.radio.hardware
+        assert hardware is not None
+        steps = "phase-only" if hardware.phase_only else f"{hardware.gain_step_db:g} dB steps"
+        title += f"\nemitted by {hardware.phase_bits}-bit phases, {steps}"
+        if result.max_ler_power_hardware_db is not None:
+            title += (
+                f"; with calibration errors <= {result.max_ler_power_hardware_db:.2f} {db} "
+                f"(floor {result.calibration_floor_db:.2f} {db})"
+            )
     rendered = render_power_map(
         power_db,
         extent,

@@ -32,8 +32,9 @@ from numpy.typing import NDArray
 
 #: Dots per inch of the figure: sizes are asked in pixels, fonts are 10 pt.
 _DPI = 100
-#: Margins around the map, pixels: left (y labels), right (colour bar), top (title), bottom.
-_LEFT, _RIGHT, _TOP, _BOTTOM = 70, 100, 44, 46
+#: Margins around the map, pixels: left (y labels), right (colour bar), top (a title of up
+#: to three lines), bottom.
+_LEFT, _RIGHT, _TOP, _BOTTOM = 70, 100, 58, 46
 #: Colour bar width and its gap to the map, pixels.
 _BAR_WIDTH, _BAR_GAP = 14, 12
 #: Colour range below the threshold shown, dB.
@@ -133,7 +134,7 @@ def render_power_map(
     threshold_db : float
         The threshold, dB: marked on the colour bar.
     title : str
-        One or two lines above the map.
+        One to three lines above the map.
     unit : str
         Axis unit, for the labels.
     colorbar_label : str
