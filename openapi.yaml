@@ -1367,24 +1367,28 @@ paths:
         in: query
         required: false
         schema:
-          type: integer
-          maximum: 500
-          minimum: 2
-          description: grid points along x
-          default: 400
+          anyOf:
+          - type: integer
+            maximum: 500
+            minimum: 2
+          - type: 'null'
+          description: grid points along x; default 400, fewer where the map needs
+            the direct evaluation (N x nx x ny within 40000000)
           title: Nx
-        description: grid points along x
+        description: grid points along x; default 400, fewer where the map needs the
+          direct evaluation (N x nx x ny within 40000000)
       - name: ny
         in: query
         required: false
         schema:
-          type: integer
-          maximum: 500
-          minimum: 2
-          description: grid points along y
-          default: 400
+          anyOf:
+          - type: integer
+            maximum: 500
+            minimum: 2
+          - type: 'null'
+          description: grid points along y; default as `nx`
           title: Ny
-        description: grid points along y
+        description: grid points along y; default as `nx`
       - name: width
         in: query
         required: false
@@ -1805,8 +1809,8 @@ components:
           items:
             items:
               type: number
-              maximum: 1000000000.0
-              minimum: -1000000000.0
+              maximum: 10000000.0
+              minimum: -10000000.0
               description: a coordinate in the access point's unit (wavelength or
                 m)
             type: array
@@ -2273,8 +2277,8 @@ components:
           items:
             items:
               type: number
-              maximum: 1000000000.0
-              minimum: -1000000000.0
+              maximum: 10000000.0
+              minimum: -10000000.0
               description: a coordinate in the access point's unit (wavelength or
                 m)
             type: array
@@ -2525,8 +2529,8 @@ components:
         user:
           items:
             type: number
-            maximum: 1000000000.0
-            minimum: -1000000000.0
+            maximum: 10000000.0
+            minimum: -10000000.0
             description: a coordinate in the access point's unit (wavelength or m)
           type: array
           maxItems: 3
@@ -2670,8 +2674,8 @@ components:
         user:
           items:
             type: number
-            maximum: 1000000000.0
-            minimum: -1000000000.0
+            maximum: 10000000.0
+            minimum: -10000000.0
             description: a coordinate in the access point's unit (wavelength or m)
           type: array
           maxItems: 3
@@ -2990,8 +2994,8 @@ components:
         user:
           items:
             type: number
-            maximum: 1000000000.0
-            minimum: -1000000000.0
+            maximum: 10000000.0
+            minimum: -10000000.0
             description: a coordinate in the access point's unit (wavelength or m)
           type: array
           maxItems: 3

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from typing import Literal, Protocol
 
 import numpy as np
+from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.points import DIM, FloatArray, as_points, frozen
@@ -435,22 +436,13 @@ class _Outline:
 
     def contains_xy(self, pts: FloatArray, tolerance_wl: float = 0.0) -> NDArray[np.bool_]:
         """Return which points' ``(x, y)`` lie inside (even-odd) or within tolerance of an edge."""
-        px, py = pts[:, 0], pts[:, 1]
-        inside = np.zeros(pts.shape[0], dtype=bool)
-        on_edge = np.zeros(pts.shape[0], dtype=bool)
+        px = np.ascontiguousarray(pts[:, 0], dtype=np.float64)
+        py = np.ascontiguousarray(pts[:, 1], dtype=np.float64)
+        v = np.ascontiguousarray(self.vertices_wl, dtype=np.float64)
+        out = np.empty(px.size, dtype=np.bool_)
         tol = max(float(tolerance_wl), 0.0)
-        v = self.vertices_wl
-        for (ax, ay), (bx, by) in zip(v, np.roll(v, -1, axis=0), strict=True):
-            crosses = (ay > py) != (by > py)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                x_at = ax + (py - ay) * (bx - ax) / (by - ay)
-            inside ^= crosses & (px < x_at)
-            ex, ey = bx - ax, by - ay
-            length2 = ex * ex + ey * ey
-            u = np.clip(((px - ax) * ex + (py - ay) * ey) / length2, 0.0, 1.0)
-            dist2 = (px - ax - u * ex) ** 2 + (py - ay - u * ey) ** 2
-            on_edge |= dist2 <= tol * tol + 1e-24 * length2
-        return inside | on_edge
+        _inside_or_on_edge(px, py, v[:, 0].copy(), v[:, 1].copy(), tol * tol, out)
+        return out
 
     def sample_xy(self, step: float) -> FloatArray:
         """Return the lattice points (anchored at the bounding box's lower-left corner) inside."""
@@ -611,3 +603,48 @@ def unique_points(points_wl: FloatArray, resolution_wl: float) -> FloatArray:
     keys = np.round(points_wl / resolution_wl).astype(np.int64)
     _, first = np.unique(keys, axis=0, return_index=True)
     return points_wl[np.sort(first)]
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _inside_or_on_edge(
+    px: NDArray[np.float64],
+    py: NDArray[np.float64],
+    vx: NDArray[np.float64],
+    vy: NDArray[np.float64],
+    tol2: float,
+    out: NDArray[np.bool_],
+) -> None:
+    """Write whether each point is inside the polygon ``(vx, vy)`` (even-odd) or on an edge.
+
+    A point is on an edge when its squared distance to it is at most ``tol2`` (plus
+    ``1e-24`` of the edge's squared length). Compiled, point by point over the edges:
+    the cost of a polygon of many vertices is its bounding box's grid points times its
+    vertices, with no per-edge array operations.
+    """
+    m = vx.size
+    for i in range(px.size):
+        x = px[i]
+        y = py[i]
+        inside = False
+        on_edge = False
+        for j in range(m):
+            ax, ay = vx[j], vy[j]
+            k = j + 1 if j + 1 < m else 0
+            bx, by = vx[k], vy[k]
+            if (ay > y) != (by > y):
+                x_at = ax + (y - ay) * (bx - ax) / (by - ay)
+                if x < x_at:
+                    inside = not inside
+            ex = bx - ax
+            ey = by - ay
+            length2 = ex * ex + ey * ey
+            u = ((x - ax) * ex + (y - ay) * ey) / length2
+            if u < 0.0:
+                u = 0.0
+            elif u > 1.0:
+                u = 1.0
+            dx = x - ax - u * ex
+            dy = y - ay - u * ey
+            if dx * dx + dy * dy <= tol2 + 1e-24 * length2:
+                on_edge = True
+        out[i] = inside or on_edge

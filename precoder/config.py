@@ -65,7 +65,16 @@ from nearfield.units import (
 )
 
 DEFAULT_MAX_STEERING_BYTES = 16 * 1024**3
-_MAX_LATTICE_POINTS = 50_000_000
+#: The most grid points an LER's shapes may span before they are sampled (a polygon's or a
+#: prism's bounding box counts whole), and the most sample points an LER may have.
+_MAX_LATTICE_POINTS = 20_000_000
+MAX_SAMPLES = 2_000_000
+#: The most point-in-polygon tests (bounding-box grid points x vertices) a polygon may need.
+_MAX_POLYGON_WORK = 400_000_000
+#: Smallest sampling step accepted, in the AP's unit.
+MIN_SAMPLING_STEP = 1e-6
+#: Smallest band accepted, Hz: a bandwidth below a kHz is a unit mistake (MHz written as Hz).
+MIN_BANDWIDTH_HZ = 1e3
 _BUILD_BYTES_PER_ENTRY = 48  # three complex128 N x M matrices' worth
 #: Frequencies below this cannot be meant for a near-field array (a GHz value written as Hz).
 MIN_FREQUENCY_HZ = 1e6
@@ -83,9 +92,13 @@ _TIGHT_SPACING_WL = 0.1
 MAX_LIMIT_W_PER_M2 = 1e6
 
 Identifier = Annotated[str, StringConstraints(pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")]
-Interval = tuple[float, float]
-Position = Annotated[list[float], Field(min_length=2, max_length=3)]
-Point2 = tuple[float, float]
+#: Largest coordinate magnitude of a configuration, in the AP's unit (10,000 km in metres):
+#: every geometric number is bounded before any work, so no product or area overflows.
+MAX_COORDINATE = 1e7
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+Interval = tuple[Coordinate, Coordinate]
+Position = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
+Point2 = tuple[Coordinate, Coordinate]
 
 
 class ConfigError(ValueError):
@@ -191,6 +204,17 @@ class BandSpec(_Strict):
     """The frequency band ``[fc - B/2, fc + B/2]`` the LERs' limits hold on."""
 
     bandwidth_hz: float = Field(gt=0, description="B, in Hz")
+
+    @field_validator("bandwidth_hz")
+    @classmethod
+    def _plausible_bandwidth(cls, bandwidth_hz: float) -> float:
+        if bandwidth_hz < MIN_BANDWIDTH_HZ:
+            raise ValueError(
+                f"{bandwidth_hz:g} Hz cannot be meant (below {MIN_BANDWIDTH_HZ:g} Hz); "
+                f"bandwidth_hz is in Hz: did you mean {bandwidth_hz:g}e9 (GHz) or "
+                f"{bandwidth_hz:g}e6 (MHz)?"
+            )
+        return bandwidth_hz
     frequencies: int | None = Field(
         None,
         ge=2,
@@ -364,7 +388,7 @@ class RectangleSpec(_Strict):
     kind: Literal["rectangle"]
     x: Interval
     y: Interval
-    z: float = 0.0
+    z: Coordinate = 0.0
 
     @field_validator("x", "y")
     @classmethod
@@ -405,7 +429,7 @@ class PolygonSpec(_Strict):
 
     kind: Literal["polygon"]
     points: list[Point2] = Field(min_length=3, max_length=MAX_POLYGON_POINTS)
-    z: float = 0.0
+    z: Coordinate = 0.0
 
     @field_validator("points")
     @classmethod
@@ -454,7 +478,9 @@ class LerSpec(_Strict):
 
     access_point: Identifier
     regions: list[RegionSpec] = Field(min_length=1, max_length=256)
-    sampling_step: float = Field(gt=0, description="grid step, in the AP's unit")
+    sampling_step: float = Field(
+        ge=MIN_SAMPLING_STEP, le=MAX_COORDINATE, description="grid step, in the AP's unit"
+    )
     threshold_db: float | None = Field(
         None, ge=-300, le=90, description="exposure limit, dB (rel. MRT, or rel. 1 W/m^2)"
     )
@@ -775,14 +801,14 @@ def resolve_spec(
     except ValueError as exc:  # e.g. a polygon that scaling made degenerate
         raise ConfigError(f"{at}regions: {exc}") from None
     step_wl = ler.sampling_step * scale
-    candidates = sum(s.lattice_bound(step_wl) for s in shapes)
-    if candidates > _MAX_LATTICE_POINTS:
-        raise ConfigError(
-            f"{at}sampling_step: the grid would have up to {candidates} points (more than "
-            f"{_MAX_LATTICE_POINTS}); use a larger sampling_step or a smaller region"
-        )
+    _check_sampling_cost(shapes, step_wl, at)
     region = RegionUnion(shapes)
     points = region.sample(step_wl)
+    if points.shape[0] > MAX_SAMPLES:
+        raise ConfigError(
+            f"{at}sampling_step: the LER has {points.shape[0]} sample points (more than "
+            f"{MAX_SAMPLES}); use a larger sampling_step or a smaller region"
+        )
     if points.shape[0] == 0:
         raise ConfigError(
             f"{at}regions: the region holds no sample point at sampling_step "
@@ -857,6 +883,32 @@ def resolve_runtime_ler(
         return resolve_spec(access_points, ler_id, spec, max_steering_bytes, key="")
     except ConfigError as exc:
         raise ConfigError(f"{heading}\n  - {exc}") from None
+
+
+def _check_sampling_cost(shapes: tuple[Shape, ...], step_wl: float, at: str) -> None:
+    """Raise ConfigError when sampling ``shapes`` would cost too much: before any sampling.
+
+    The grid points each shape spans (a polygon's bounding box) are counted from the
+    geometry alone, and a polygon's point-in-polygon work (those points times its
+    vertices) too; both are refused above documented limits (docs/configuration.md).
+    """
+    candidates = sum(s.lattice_bound(step_wl) for s in shapes)
+    if candidates > _MAX_LATTICE_POINTS:
+        raise ConfigError(
+            f"{at}sampling_step: the grid would span up to {candidates} points (more than "
+            f"{_MAX_LATTICE_POINTS}); use a larger sampling_step or a smaller region"
+        )
+    for index, shape in enumerate(shapes):
+        vertices = getattr(shape, "vertices_wl", None)
+        if vertices is None:
+            continue
+        work = shape.lattice_bound(step_wl) * int(vertices.shape[0])
+        if work > _MAX_POLYGON_WORK:
+            raise ConfigError(
+                f"{at}regions.{index}: sampling this polygon of {vertices.shape[0]} vertices at "
+                f"this step needs {work:.3g} point-in-polygon tests (more than "
+                f"{_MAX_POLYGON_WORK:.3g}); use a larger sampling_step or fewer vertices"
+            )
 
 
 def _site_warnings(

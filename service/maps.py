@@ -156,13 +156,35 @@ def _outlines(site: LerSite) -> list[np.ndarray]:
 
 
 def plan_for(
-    site: LerSite, window: tuple[float, float, float, float], nx: int, ny: int, asked: bool
+    site: LerSite,
+    window: tuple[float, float, float, float],
+    nx: int | None,
+    ny: int | None,
+    asked: bool,
 ) -> MapPlan:
-    """Return the map's plan (window in the LER's unit), or raise InvalidRequest if too costly."""
+    """Return the map's plan (window in the LER's unit), or raise InvalidRequest if too costly.
+
+    ``nx`` or ``ny`` None: :data:`DEFAULT_POINTS`, or fewer where the map needs the
+    direct evaluation (a planar array, positions off a lattice), so that the default map
+    always fits :data:`MAX_DIRECT_EXPONENTIALS`.
+    """
     scale = site.wavelengths_per_unit
     growth = MAX_STEP_GROWTH if asked else DEFAULT_WINDOW_STEP_GROWTH
     window_wl = (window[0] * scale, window[1] * scale, window[2] * scale, window[3] * scale)
-    plan = plan_map(site.array.positions_wl, window_wl, nx, ny, max_step_growth=growth)
+    elements = site.array.positions_wl
+    want_x, want_y = nx or DEFAULT_POINTS, ny or DEFAULT_POINTS
+    plan = plan_map(elements, window_wl, want_x, want_y, max_step_growth=growth)
+    if plan.path == "direct" and (nx is None or ny is None):
+        # Keep the asked side, shrink the default one(s) until N nx ny fits the limit.
+        budget = MAX_DIRECT_EXPONENTIALS / max(site.n_elements, 1)
+        if nx is None and ny is None:
+            want_x = want_y = max(2, min(DEFAULT_POINTS, int(math.sqrt(budget))))
+        elif nx is None:
+            want_x = max(2, min(DEFAULT_POINTS, int(budget / want_y)))
+        else:
+            want_y = max(2, min(DEFAULT_POINTS, int(budget / want_x)))
+        plan = plan_map(elements, window_wl, want_x, want_y, max_step_growth=growth)
+    nx, ny = want_x, want_y
     if plan.path == "direct" and plan.direct_cost > MAX_DIRECT_EXPONENTIALS:
         most = int(math.sqrt(MAX_DIRECT_EXPONENTIALS / site.n_elements))
         raise InvalidRequest(

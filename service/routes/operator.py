@@ -166,12 +166,19 @@ async def get_ler_pattern(
             examples=["-250,2750,-550,800"],
         ),
     ] = None,
-    nx: Annotated[int, Query(ge=2, le=MAX_POINTS, description="grid points along x")] = (
-        DEFAULT_POINTS
-    ),
-    ny: Annotated[int, Query(ge=2, le=MAX_POINTS, description="grid points along y")] = (
-        DEFAULT_POINTS
-    ),
+    nx: Annotated[
+        int | None,
+        Query(
+            ge=2,
+            le=MAX_POINTS,
+            description=f"grid points along x; default {DEFAULT_POINTS}, fewer where the map "
+            f"needs the direct evaluation (N x nx x ny within {MAX_DIRECT_EXPONENTIALS})",
+        ),
+    ] = None,
+    ny: Annotated[
+        int | None,
+        Query(ge=2, le=MAX_POINTS, description="grid points along y; default as `nx`"),
+    ] = None,
     width: Annotated[
         int, Query(ge=MIN_WIDTH, le=MAX_WIDTH, description="PNG width, pixels")
     ] = DEFAULT_WIDTH,

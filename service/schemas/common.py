@@ -19,7 +19,7 @@ METHODS: tuple[str, ...] = tuple(SOLVER_METHODS)
 Method = Literal[METHODS]  # type: ignore[valid-type]
 
 #: Largest coordinate magnitude accepted, in the AP's unit.
-MAX_ABS_COORDINATE = 1e9
+MAX_ABS_COORDINATE = 1e7
 #: Lowest threshold accepted, dB (the API's power floor).
 MIN_THRESHOLD_DB = -300.0
 

@@ -10,6 +10,7 @@ answer afterwards (checked when the module's server stops).
 
 from __future__ import annotations
 
+import math
 import select
 import socket
 import time
@@ -430,3 +431,37 @@ def test_the_key_is_checked_before_the_body_is_validated(keyed_server):
     )
     assert_error(keyed, 422, "invalid_request")
     assert httpx.get(f"{keyed_server.url}/healthz", timeout=30).status_code == 200
+
+
+_CIRCLE = [
+    [100.0 * math.cos(2 * math.pi * i / 1000), 100.0 * math.sin(2 * math.pi * i / 1000)]
+    for i in range(1000)
+]
+_RECT = {"kind": "rectangle", "x": [40, 60], "y": [0, 20]}
+
+
+@pytest.mark.parametrize(
+    ("body", "key"),
+    [
+        ({"regions": [_RECT], "sampling_step": 5e-324}, "sampling_step"),
+        ({"regions": [{**_RECT, "x": [-1e308, 1e308]}]}, "regions.0.x"),
+        ({"regions": [{"kind": "box", "x": [40, 60], "y": [0, 20], "z": [-1e308, 1e308]}]},
+         "regions.0.z"),
+        ({"regions": [{"kind": "polygon", "points": [[0, 0], [1e200, 0], [0, 1e200]]}]},
+         "regions.0.points"),
+        ({"regions": [{**_RECT, "z": 1e308}]}, "regions.0.z"),
+        ({"regions": [{"kind": "rectangle", "x": [0, 7000], "y": [0, 7000]}]}, "sampling_step"),
+        ({"regions": [{"kind": "polygon", "points": _CIRCLE}], "sampling_step": 0.1},
+         "regions.0"),
+    ],
+    ids=["tiny-step", "huge-x", "huge-z", "huge-polygon", "far-height", "many-points",
+         "costly-polygon"],
+)  # fmt: skip
+def test_runtime_lers_too_large_or_overflowing_are_refused_at_once(api, body, key):
+    definition = {"access_point": "ap-small", "sampling_step": 1, "threshold_db": -40, **body}
+    start = time.perf_counter()
+    answer = api.put("/lers/hostile", json=definition)
+    elapsed = time.perf_counter() - start
+    error = assert_error(answer, 422, "invalid_request")["error"]
+    assert f"{key}" in error["message"]
+    assert elapsed < 1.0, f"refused after {elapsed:.2f} s"

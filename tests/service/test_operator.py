@@ -42,8 +42,8 @@ def _weights(precoder: dict) -> np.ndarray:
     return np.asarray(precoder["weights"]["re"]) + 1j * np.asarray(precoder["weights"]["im"])
 
 
-def _pattern_json(client: TestClient, query: str) -> dict:
-    response = client.get(f"/ler/box/pattern?{query}", headers=JSON_ACCEPT)
+def _pattern_json(client: TestClient, query: str, ler_id: str = "box") -> dict:
+    response = client.get(f"/ler/{ler_id}/pattern?{query}", headers=JSON_ACCEPT)
     assert response.status_code == 200, response.text
     assert response.headers["content-type"] == "application/json"
     return response.json()
@@ -269,3 +269,49 @@ def test_the_wheel_carries_the_page():
     assert {"static/index.html", "static/app.js", "static/style.css"} <= set(files)
     for name in files:
         assert any(fnmatch.fnmatch(name, pattern) for pattern in patterns), name
+
+
+UPA_CONFIG = """\
+access_points:
+  ap-panel:
+    unit: m
+    frequency_hz: 28.0e9
+    array: {kind: upa, rows: 16, columns: 16, spacing: 0.5, plane: yz, center: [0, 0, 2.5]}
+    band: {bandwidth_hz: 800.0e6}
+    propagation: spherical
+    tx_power_w: 0.5
+    element: {pattern: cosine, exponent: 1.0, normal: [1, 0, 0]}
+lers:
+  bed:
+    access_point: ap-panel
+    regions:
+      - {kind: box, x: [3.0, 4.0], y: [-0.5, 0.5], z: [0.5, 1.0]}
+    sampling_step: 0.1
+    limit_w_per_m2: 0.001
+"""
+
+
+def test_the_default_map_of_a_planar_array_fits_the_direct_limit(tmp_path):
+    from nearfield.decompose import build_basis
+    from precoder.config import load_config, resolve_lers
+    from precoder.store import open_store
+    from service.maps import DEFAULT_POINTS, MAX_DIRECT_EXPONENTIALS
+
+    config = tmp_path / "upa.yaml"
+    config.write_text(UPA_CONFIG, encoding="utf-8")
+    site = resolve_lers(load_config(config))["bed"]
+    store = open_store(str(tmp_path / "store"))
+    store.put("bed", build_basis(site.radio, site.points_wl))
+    with client_for(config, str(tmp_path / "store")) as client:
+        body = _pattern_json(client, "user=3.0,-2.0,1.2", "bed")
+        assert body["path"] == "direct"
+        nx, ny = len(body["x"]), len(body["y"])
+        assert site.n_elements * nx * ny <= MAX_DIRECT_EXPONENTIALS
+        assert nx == ny < DEFAULT_POINTS
+        png = client.get("/ler/bed/pattern", params={"user": "3.0,-2.0,1.2"})
+        assert png.status_code == 200, png.text
+        assert png.headers["content-type"] == "image/png"
+        # An asked side is kept; the other one shrinks to fit.
+        body = _pattern_json(client, "user=3.0,-2.0,1.2&nx=300", "bed")
+        assert len(body["x"]) == 300
+        assert site.n_elements * 300 * len(body["y"]) <= MAX_DIRECT_EXPONENTIALS

@@ -7,7 +7,7 @@
 const $ = (id) => document.getElementById(id);
 const KEY_STORE = "ler-precoder-api-key";
 const state = {
-  ler: null, window: null, box: null, extent: null, user: null, seq: 0, key: null,
+  ler: null, window: null, box: null, extent: null, user: null, seq: 0, key: null, radios: {},
 };
 
 function setStatus(text, isError = false) {
@@ -81,6 +81,7 @@ async function loadLers() {
     cell(row, ler.threshold_db);
     cell(row, ler.samples);
     cell(row, ler.rank);
+    state.radios[ler.ler_id] = ler.radio;
     if (first === null && ler.status === "ready") first = ler.ler_id;
   }
   return first;
@@ -164,6 +165,24 @@ function showFigures(user, answer) {
   $("fig-max-ler-power-db").textContent = answer.max_ler_power_db.toFixed(2);
   $("fig-threshold-db").textContent = String(answer.threshold_db);
   $("fig-compute-ms").textContent = answer.compute_ms.toFixed(2);
+  // Powers in the LER's own unit: relative to MRT, or absolute (W/m^2) with spherical spreading.
+  const radio = state.radios[state.ler] || {};
+  const absolute = radio.power_unit === "W/m^2";
+  for (const span of document.querySelectorAll(".db-unit")) {
+    span.textContent = absolute ? "dBW/m^2" : "dB";
+  }
+  $("fig-linear-unit").textContent = absolute ? "W/m^2" : "of MRT";
+  const hardware = radio.hardware;
+  let emitted = "ideal weights";
+  if (hardware && answer.codes) {
+    const gain = hardware.gain === "fixed" ? "phase-only" : `${hardware.gain.step_db} dB steps`;
+    emitted = `${hardware.phase_bits}-bit phases, ${gain}; scale ${answer.scale.toPrecision(4)}`;
+    if (answer.max_ler_power_hardware_db !== undefined) {
+      emitted += `; with calibration errors <= ${answer.max_ler_power_hardware_db.toFixed(2)}` +
+        ` (floor ${answer.calibration_floor_db.toFixed(2)})`;
+    }
+  }
+  $("fig-hardware").textContent = emitted;
   const list = $("fig-warnings");
   list.replaceChildren(...answer.warnings.map((text) => {
     const item = document.createElement("li");
