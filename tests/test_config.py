@@ -61,8 +61,16 @@ AP = ("access_points", "ap-wall")
             ["lers.room-a.access_point", "unknown access point 'ap-roof'", "ap-wall"],
         ),
         ((*LER, "regions"), [], ["lers.room-a.regions", "at least 1"]),
-        ((*LER, "sampling_step"), 0, ["lers.room-a.sampling_step", "greater than or equal to 0.000001"]),
-        ((*LER, "sampling_step"), -5, ["lers.room-a.sampling_step", "greater than or equal to 0.000001"]),
+        (
+            (*LER, "sampling_step"),
+            0,
+            ["lers.room-a.sampling_step", "greater than or equal to 0.000001"],
+        ),
+        (
+            (*LER, "sampling_step"),
+            -5,
+            ["lers.room-a.sampling_step", "greater than or equal to 0.000001"],
+        ),
         (
             (*LER, "regions"),
             [{"kind": "rectangle", "x": [2500, 2000], "y": [0, 500]}],
