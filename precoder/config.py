@@ -215,6 +215,7 @@ class BandSpec(_Strict):
                 f"{bandwidth_hz:g}e6 (MHz)?"
             )
         return bandwidth_hz
+
     frequencies: int | None = Field(
         None,
         ge=2,

@@ -216,7 +216,7 @@ def test_emission_on_the_paper_with_margin_meets_t_exactly(paper_basis, paper_A,
 def test_calibration_floor_of_the_paper(paper_basis):
     hw = Hardware(6, 0.5, 31.0, phase_rms_deg=1.0, gain_rms_db=0.2, confidence=0.999)
     floor_db = db(calibration_floor(paper_basis, hw))
-    # DESIGN.md's circular approximation gives -49 dB; the rigorous bound uses max(sd, sf)
+    # A circular-error approximation gives -49 dB; the rigorous bound uses max(sd, sf)
     # (the gain error, 0.023) instead of their rms, and adds the second-order rest.
     assert -49.5 < floor_db < -46.5
     assert calibration_floor(paper_basis, SIX_BITS) == 0.0

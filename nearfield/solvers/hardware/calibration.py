@@ -211,7 +211,7 @@ def calibration_bound(
         The weights sent to the radio (emitted weights), internal units.
     coherent : float
         An upper bound of ``max_m |w^H a_m|`` over the columns of ``S`` (every
-        node of the band): :attr:`nearfield.hardware.EmittedBound.node_amplitude`.
+        node of the band): :attr:`nearfield.solvers.hardware.EmittedBound.node_amplitude`.
     """
     w = np.asarray(w, dtype=np.complex128)
     magnitude = np.abs(w)

@@ -5,7 +5,7 @@ weights that, like DoSP's, are orthogonal to most of the basis: only a few
 rows of ``S`` are evaluated and its branch and bound reads a few blocks. An
 emitted ``w`` is not: its quantisation error has components on every row,
 the triangle-inequality bounds of the blocks are 20 dB loose, and the branch
-and bound reads all of ``S`` (3.2 ms on the paper's LER, against 0.07 ms).
+and bound reads all of ``S`` (tens of times the cost of an ideal answer's).
 Splitting the rows (bound some by Cauchy-Schwarz, evaluate the rest) fails
 too: at the maximum, the parts cancel each other.
 
@@ -471,8 +471,7 @@ def certified_emitted_power(basis: LerBasis, w: ArrayLike) -> float:
     """Return a rigorous upper bound of ``max_q |w^H a_q|^2`` over the LER (and band), linear.
 
     Equivalent in meaning to :func:`nearfield.solvers.base.certified_max_power`
-    with no orthogonal rows, and within about 0.03 dB of it, but about 14x
-    faster for weights that are not orthogonal to the basis (0.22 against 3.2 ms
-    on the paper's LER, caches warm).
+    with no orthogonal rows, and within about 0.03 dB of it, but an order of
+    magnitude faster for weights that are not orthogonal to the basis.
     """
     return emitted_bound(basis, w).power

@@ -149,7 +149,7 @@ def back_off(basis: LerBasis, hardware: Hardware, codes: Codes, t_linear: float)
     hardware : Hardware
         The radio.
     codes : Codes
-        The codes to emit (e.g. :func:`nearfield.hardware.quantise`'s).
+        The codes to emit (e.g. :func:`nearfield.solvers.hardware.quantise`'s).
     t_linear : float
         The threshold, internal linear.
     """
@@ -209,7 +209,7 @@ def emit(
 ) -> Emission:
     """Return the certified emission of the ideal weights ``w`` on ``hardware``.
 
-    :func:`nearfield.hardware.quantise`, then :func:`back_off`.
+    :func:`nearfield.solvers.hardware.quantise`, then :func:`back_off`.
 
     Parameters
     ----------
@@ -289,7 +289,7 @@ def emit_with_margin(
 
     Other parameters as :func:`emit`. On the paper's scenario the first margin
     (3 dB) suffices for 40 of 40 users served above -3 dB with 5 to 7-bit phases
-    and 0.5 dB steps (HARDWARE_NOTES.md); the ideal answer costs as much as usual.
+    and 0.5 dB steps (docs/hardware.md); the ideal answer costs as much as usual.
     """
     if not margins_db:
         raise ValueError("margins_db needs at least one margin")

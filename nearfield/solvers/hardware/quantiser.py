@@ -18,7 +18,7 @@ The taps ``h_n`` depend only on the basis (:func:`quantiser_taps`, computed
 once per basis and cached); the real-time part (:func:`quantise`) is one
 compiled pass, O(N L).
 
-Design choices, measured on the paper's scenario (HARDWARE_NOTES.md gives the
+Design choices, measured on the paper's scenario (docs/hardware.md gives the
 tables):
 
 - Sample weights ``omega_q`` = the sample's leverage ``sum_j |S[j, q]|^2 /
