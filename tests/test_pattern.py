@@ -136,7 +136,9 @@ def test_received_power_and_power_map_shapes():
     assert maps.shape == (2, 3, 5)
     assert power_map(w[0], elements, xs, ys).shape == (3, 5)
     # Row i is y = ys[i], column j is x = xs[j].
-    assert maps[1, 2, 4] == pytest.approx(direct_power(w[1], elements, [(9.0, 2.0)])[0], rel=1e-12)
+    # Powers of ||w|| <= 1 and unit-norm steering vectors are at most 1: rounding is absolute.
+    direct = direct_power(w[1], elements, [(9.0, 2.0)])[0]
+    assert maps[1, 2, 4] == pytest.approx(direct, abs=1e-12)
     # MRT towards a point gives exactly 1 there.
     a = steering_vector(elements, (7.0, 1.0))
     assert received_power(a, elements, [(7.0, 1.0)])[0] == pytest.approx(1.0, rel=1e-12)
