@@ -65,17 +65,25 @@ def solve_emitted(
     hardware = basis.radio.hardware
     if not isinstance(hardware, Hardware):
         raise ValueError("solve_emitted needs a radio with hardware")
-    ideals: dict[float, tuple[Solution, list[str]]] = {}
+    ideals: list[tuple[float, Solution, list[str]]] = []
 
     def ideal(t_design: float) -> NDArray[np.complex128]:
         solution = solver(basis, a_us, basis.node_threshold(t_design))
         w, notes, _ = _checked_weights(basis, solution.weights, solution.warnings, method)
-        ideals[t_design] = (solution, notes)
+        if not np.any(w):
+            # No power at all is no code word: MRT's codes, backed off to the limit, serve the
+            # user as much as the limit allows.
+            notes.append(
+                f"{method} answered zero weights; the radio emits the user's own direction "
+                f"(MRT) backed off to the limit instead"
+            )
+            w = np.asarray(a_us, dtype=np.complex128)
+        ideals.append((t_design, solution, notes))
         return w
 
     emission = emit_with_margin(basis, hardware, ideal, t_linear, a_us=a_us)
     designed = design_threshold(basis, hardware, t_linear) * 10.0 ** (-emission.margin_db / 10.0)
-    solution, notes = ideals[designed]
+    _, solution, notes = min(ideals, key=lambda entry: abs(entry[0] - designed))
     warnings = [*notes, *emission.warnings]
     user_power = float(emission.user_power if emission.user_power is not None else 0.0)
     if user_power <= t_linear:

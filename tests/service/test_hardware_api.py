@@ -235,3 +235,25 @@ def test_bad_hardware_is_refused_naming_the_key(block, key):
     with pytest.raises(ConfigError) as error:
         parse_config(yaml.safe_load(text))
     assert f"access_points.ap-small.hardware.{key}" in str(error.value)
+
+
+@pytest.mark.parametrize("bad", [0.0, np.nan], ids=["zero", "nan"])
+def test_a_method_without_weights_still_gets_emitted_codes_that_hold_the_limit(served, bad):
+    from nearfield.solvers.emitted import solve_emitted
+    from nearfield.solvers.results import Solution
+
+    site = _site(served, "codes")
+    basis = open_store(served["codes"][1]).get("box").basis
+    from nearfield.basis import with_hardware
+
+    basis = with_hardware(basis, site.radio.hardware)
+    a_us = basis.steering_vector(USER)
+
+    def nothing(b, a, t):
+        return Solution(weights=np.full(b.n_elements, bad, dtype=complex))
+
+    p = solve_emitted(nothing, basis, a_us, 1e-4, "test")
+    A = steering_matrix(site.array.positions_wl, site.points_wl)
+    assert np.max(np.abs(p.weights.conj() @ A) ** 2) <= 1e-4
+    assert p.user_power > 1e-4  # MRT's codes, backed off: the user still served
+    assert any("zero weights" in w for w in p.warnings)
