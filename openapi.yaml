@@ -1312,8 +1312,8 @@ paths:
             slice through it); default: a user beside the LER (see above)'
           examples:
           - 2200,-200
-          pattern: ^ *-?[0-9]{1,9}(\.[0-9]{1,12})? *, *-?[0-9]{1,9}(\.[0-9]{1,12})?
-            *(, *-?[0-9]{1,9}(\.[0-9]{1,12})? *)?$
+          pattern: ^ *-?[0-9]{1,7}(\.[0-9]{1,12})? *, *-?[0-9]{1,7}(\.[0-9]{1,12})?
+            *(, *-?[0-9]{1,7}(\.[0-9]{1,12})? *)?$
           title: User
         description: 'x,y or x,y,z in the LER''s unit (the map is the horizontal slice
           through it); default: a user beside the LER (see above)'
@@ -1358,8 +1358,8 @@ paths:
             and y_min < y_max; default: around the array, the LER and the user'
           examples:
           - -250,2750,-550,800
-          pattern: ^ *-?[0-9]{1,9}(\.[0-9]{1,12})? *, *-?[0-9]{1,9}(\.[0-9]{1,12})?
-            *, *-?[0-9]{1,9}(\.[0-9]{1,12})? *, *-?[0-9]{1,9}(\.[0-9]{1,12})? *$
+          pattern: ^ *-?[0-9]{1,7}(\.[0-9]{1,12})? *, *-?[0-9]{1,7}(\.[0-9]{1,12})?
+            *, *-?[0-9]{1,7}(\.[0-9]{1,12})? *, *-?[0-9]{1,7}(\.[0-9]{1,12})? *$
           title: Window
         description: 'x_min,x_max,y_min,y_max in the LER''s unit, x_min < x_max and
           y_min < y_max; default: around the array, the LER and the user'

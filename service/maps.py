@@ -73,7 +73,7 @@ DEFAULT_MARGIN = 0.1
 DEFAULT_WINDOW_STEP_GROWTH = 0.25
 
 #: A plain decimal number (no exponent) below MAX_ABS_COORDINATE in magnitude.
-_NUMBER = r" *-?[0-9]{1,9}(\.[0-9]{1,12})? *"
+_NUMBER = r" *-?[0-9]{1,7}(\.[0-9]{1,12})? *"
 USER_PATTERN = rf"^{_NUMBER},{_NUMBER}(,{_NUMBER})?$"
 WINDOW_PATTERN = rf"^{_NUMBER},{_NUMBER},{_NUMBER},{_NUMBER}$"
 
