@@ -10,8 +10,7 @@ unit, and runs the solver named by the request through ``nearfield.solvers``
 (the registry; each method's facts are its
 :class:`~nearfield.solvers.Method`): on the
 event loop itself for one user of ``PRECODER_INLINE_METHODS`` (DoSP: its
-~0.3 ms of compute is cheaper than the ~0.5 ms a thread-pool hop adds to a
-loopback round trip, measured by ``bench.http_latency``), in a thread of the
+compute is cheaper than the hop to a thread, docs/performance.md), in a thread of the
 server's pool for the other real-time methods and for batches, and in the
 heavy-solver process pool (:mod:`service.heavy`) for ``PRECODER_HEAVY_METHODS``.
 Multi-user methods run on the loop when named in ``PRECODER_INLINE_METHODS``, in
