@@ -11,6 +11,7 @@ from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import kernels
 from nearfield.solvers.base import certified_max_power
 from nearfield.steering import steering_matrix
+from tests.tolerance import assert_close
 
 
 def basis_with_samples(step: float):
@@ -35,14 +36,12 @@ def test_row_maxima_are_those_of_the_columns_of_each_block(step):
     assert fine <= FINE_BLOCK
     for g in range(n_blocks):
         columns = np.arange(g * width, min((g + 1) * width, points.shape[0]))
-        np.testing.assert_allclose(
-            basis.block_row_max[:, g], np.abs(S[:, columns]).max(axis=1), rtol=1e-15
-        )
+        assert_close(basis.block_row_max[:, g], np.abs(S[:, columns]).max(axis=1), rel=1e-15)
         for p in range(per):
             start = g * width + p * fine
             part = columns[(columns >= start) & (columns < start + fine)]
             expected = np.abs(S[:, part]).max(axis=1) if part.size else np.zeros(r)
-            np.testing.assert_allclose(basis.fine_row_max[:, g * per + p], expected, rtol=1e-15)
+            assert_close(basis.fine_row_max[:, g * per + p], expected, rel=1e-15)
 
 
 @pytest.mark.parametrize("step", STEPS)

@@ -1,6 +1,6 @@
 """Floating-point comparisons relative to the scale of the quantity compared.
 
-``numpy.testing.assert_allclose(..., rtol=1e-12)`` holds each value to its own size:
+``numpy.testing.assert_allclose`` with a tight ``rtol`` holds each value to its own size:
 a singular value 1e-9 of the largest is then compared to 1e-21, below what another
 BLAS path's rounding moves it. Values are compared here to ``rel`` times the scale of
 the whole quantity (its largest magnitude unless given: sigma_1, the largest power,
