@@ -166,8 +166,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -333,8 +334,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -500,8 +502,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -610,8 +613,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -809,8 +813,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -912,8 +917,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -1078,8 +1084,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -1214,8 +1221,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:
@@ -1476,8 +1484,9 @@ paths:
                 $ref: '#/components/schemas/ErrorResponse'
         '409':
           description: 'the LER''s basis is not built yet, being built, or stale (`basis_not_built`,
-            `basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is
-            defined by the configuration file and cannot be replaced or deleted'
+            `basis_stale`, with Retry-After), or its build failed (`basis_build_failed`,
+            saying why: a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER
+            is defined by the configuration file and cannot be replaced or deleted'
           content:
             application/json:
               schema:

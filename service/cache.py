@@ -100,6 +100,10 @@ class RuntimeSource(Protocol):
         """Return every runtime LER resolved (StoreUnavailable if the store is down)."""
         ...
 
+    def build_failure(self, ler_id: str) -> str | None:
+        """Return why the current definition's build failed, or None if it has not."""
+        ...
+
 
 class BasisCache:
     """The bases of every configured and runtime LER, kept current by a poll of the store.

@@ -48,6 +48,7 @@ from service import metrics
 from service.cache import BasisCache, ServedBasis
 from service.cost import CostModel
 from service.errors import (
+    BasisBuildFailed,
     BasisNotBuilt,
     BasisStale,
     BasisUnavailable,
@@ -231,6 +232,13 @@ class Engine:
             raise BasisStale(state.message, self._retry_after)
         if state.status == "unavailable":
             raise BasisUnavailable(state.message, self._retry_after)
+        runtime = self.cache.runtime
+        failure = None if runtime is None else runtime.build_failure(ler_id)
+        if failure is not None:
+            raise BasisBuildFailed(
+                f"the basis of LER {ler_id[:_ID_IN_MESSAGES]!r} could not be built: {failure}; "
+                f"a new PUT /lers/{ler_id[:_ID_IN_MESSAGES]} retries it"
+            )
         raise BasisNotBuilt(state.message, self._retry_after)
 
     @staticmethod

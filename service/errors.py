@@ -152,6 +152,13 @@ class BasisNotBuilt(ApiError):
     code = "basis_not_built"
 
 
+class BasisBuildFailed(ApiError):
+    """The build of a runtime LER's current definition failed (409, no retry until a new PUT)."""
+
+    status = 409
+    code = "basis_build_failed"
+
+
 class BasisStale(ApiError):
     """The stored basis was built for another configuration of the LER (409, Retry-After)."""
 
@@ -187,7 +194,8 @@ ERROR_DESCRIPTIONS: Mapping[int, str] = {
     "(only when PRECODER_API_KEYS is set)",
     404: "unknown LER",
     409: "the LER's basis is not built yet, being built, or stale (`basis_not_built`, "
-    "`basis_stale`, with Retry-After); PUT/DELETE /lers/{ler_id}: the LER is defined by the "
+    "`basis_stale`, with Retry-After), or its build failed (`basis_build_failed`, saying why: "
+    "a new PUT retries it); PUT/DELETE /lers/{ler_id}: the LER is defined by the "
     "configuration file and cannot be replaced or deleted",
     413: "request body larger than PRECODER_MAX_BODY_BYTES",
     422: "invalid request: malformed or non-JSON body, NaN/Infinity, wrong shapes or types, "

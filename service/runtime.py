@@ -346,6 +346,27 @@ class RuntimeLers:
                 return
         self.start_build(site)
 
+    def build_failure(self, ler_id: str) -> str | None:
+        """Return why the build of runtime LER ``ler_id``'s current definition failed, or None.
+
+        None too when it is not a runtime LER, its build has not failed (yet), or the
+        store cannot say (StoreError): the caller then answers as for a build under way.
+        """
+        if ler_id in self.config_sites or not self._valid(ler_id):
+            return None
+        if ler_id in self._problems:
+            return self._problems[ler_id]
+        try:
+            record = self.store.definitions().get(ler_id)
+            status = self.store.build_status(ler_id)
+        except StoreError:
+            return None
+        if record is None or status is None or status.fingerprint != record.fingerprint:
+            return None
+        if status.state != "failed":
+            return None
+        return status.reason or "the build failed"
+
     def view(self, ler_id: str, served_version: str | None, served_message: str) -> LerView:
         """Return what GET /lers/{ler_id} says (404 if no such LER)."""
         config_site = self.config_sites.get(ler_id)

@@ -476,13 +476,20 @@ def test_a_failed_build_says_why_and_a_later_good_put_builds(tiny_config, redis_
         failed = wait_status(client, "ward", "failed")
         assert "unknown access point 'ap-other'" in failed["reason"], failed
         assert failed["progress"] == 1.0
-        assert precoder(client).status_code == 409
+        refused = precoder(client)
+        assert refused.status_code == 409
+        # A failed build says so, and why, wherever it is asked about.
+        assert refused.json()["error"]["code"] == "basis_build_failed"
+        assert "unknown access point 'ap-other'" in refused.json()["error"]["message"]
 
         too_large = {**WARD, "sampling_step": 0.5}
         assert client.put("/lers/ward", json=too_large).status_code == 202
         failed = wait_status(client, "ward", "failed")
         assert "PRECODER_MAX_STEERING_BYTES" in failed["reason"], failed
         assert failed["definition"]["sampling_step"] == 0.5
+        refused = precoder(client).json()["error"]
+        assert refused["code"] == "basis_build_failed"
+        assert "PRECODER_MAX_STEERING_BYTES" in refused["message"]
 
         answer = client.put("/lers/ward", json=WARD)
         assert (answer.status_code, answer.json()["status"]) == (202, "building")
