@@ -361,37 +361,51 @@ def self_intersection(vertices: FloatArray) -> tuple[int, int] | None:
     """Return the first pair of non-adjacent edges of a polygon that touch, or None if simple.
 
     Edge ``i`` runs from vertex ``i`` to vertex ``i + 1`` (the last back to vertex 0);
-    two closed segments touch when they cross or one's end lies on the other.
-    Vectorised over all pairs of edges (``M^2`` orientations).
+    two closed segments touch when they cross or one's end lies on the other. The
+    first pair in the order ``(i, j)``, ``i < j``; compiled (``M^2 / 2`` pairs, a
+    1000-vertex outline in milliseconds).
     """
-    a = vertices
-    b = np.roll(vertices, -1, axis=0)
-    m = a.shape[0]
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    hit = _first_touching_edges(v[:, 0].copy(), v[:, 1].copy())
+    return None if hit[0] < 0 else (int(hit[0]), int(hit[1]))
 
-    def orient(p: FloatArray, q: FloatArray, r: FloatArray) -> FloatArray:
-        return (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (
-            r[..., 0] - p[..., 0]
-        )
 
-    def within(p: FloatArray, q: FloatArray, r: FloatArray) -> NDArray[np.bool_]:
-        lo, hi = np.minimum(p, q), np.maximum(p, q)
-        return np.all((r >= lo) & (r <= hi), axis=-1)
+@njit(cache=True, nogil=True)
+def _orient(px: float, py: float, qx: float, qy: float, rx: float, ry: float) -> float:
+    return (qx - px) * (ry - py) - (qy - py) * (rx - px)
 
-    p1, p2 = a[:, None, :], b[:, None, :]  # edge i
-    q1, q2 = a[None, :, :], b[None, :, :]  # edge j
-    d1, d2 = orient(q1, q2, p1), orient(q1, q2, p2)
-    d3, d4 = orient(p1, p2, q1), orient(p1, p2, q2)
-    proper = (d1 * d2 < 0) & (d3 * d4 < 0)
-    touching = (
-        ((d1 == 0) & within(q1, q2, p1))
-        | ((d2 == 0) & within(q1, q2, p2))
-        | ((d3 == 0) & within(p1, p2, q1))
-        | ((d4 == 0) & within(p1, p2, q2))
-    )
-    i, j = np.indices((m, m))
-    adjacent = (j == i) | (j == (i + 1) % m) | (i == (j + 1) % m)
-    hits = np.argwhere((proper | touching) & ~adjacent & (j > i))
-    return None if hits.size == 0 else (int(hits[0, 0]), int(hits[0, 1]))
+
+@njit(cache=True, nogil=True)
+def _within(px: float, py: float, qx: float, qy: float, rx: float, ry: float) -> bool:
+    return min(px, qx) <= rx <= max(px, qx) and min(py, qy) <= ry <= max(py, qy)
+
+
+@njit(cache=True, nogil=True)
+def _first_touching_edges(x: NDArray[np.float64], y: NDArray[np.float64]) -> tuple[int, int]:
+    """Return ``(i, j)`` of the first non-adjacent edges that touch, ``(-1, -1)`` if none."""
+    m = x.size
+    for i in range(m):
+        i1 = i + 1 if i + 1 < m else 0
+        ax, ay, bx, by = x[i], y[i], x[i1], y[i1]
+        for j in range(i + 1, m):
+            j1 = j + 1 if j + 1 < m else 0
+            if j == i1 or i == j1:
+                continue
+            cx, cy, dx, dy = x[j], y[j], x[j1], y[j1]
+            d1 = _orient(cx, cy, dx, dy, ax, ay)
+            d2 = _orient(cx, cy, dx, dy, bx, by)
+            d3 = _orient(ax, ay, bx, by, cx, cy)
+            d4 = _orient(ax, ay, bx, by, dx, dy)
+            if d1 * d2 < 0 and d3 * d4 < 0:
+                return i, j
+            if (
+                (d1 == 0 and _within(cx, cy, dx, dy, ax, ay))
+                or (d2 == 0 and _within(cx, cy, dx, dy, bx, by))
+                or (d3 == 0 and _within(ax, ay, bx, by, cx, cy))
+                or (d4 == 0 and _within(ax, ay, bx, by, dx, dy))
+            ):
+                return i, j
+    return -1, -1
 
 
 def _as_vertices(vertices: ArrayLike) -> FloatArray:

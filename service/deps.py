@@ -64,11 +64,19 @@ class JsonRoute(APIRoute):
     """An APIRoute whose bodies are parsed by orjson (strict JSON), undeclared query refused."""
 
     def get_route_handler(self) -> Callable[[Request], Awaitable[Response]]:
-        """Return the route's handler, fed with orjson-parsing requests."""
+        """Return the route's handler, fed with orjson-parsing requests, keys checked first."""
         handler = super().get_route_handler()
         known = _query_names(self.dependant)
+        calls = {dependency.dependency for dependency in self.dependencies}
+        # The key is checked before the body is read or parsed: without a valid key a
+        # request learns nothing, not even whether its body is valid JSON.
+        check = require_admin if require_admin in calls else None
+        if check is None and require_api_key in calls:
+            check = require_api_key
 
         async def orjson_handler(request: Request) -> Response:
+            if check is not None and request.app.state.api_keys:
+                await check(request, request.headers.get(api_key_header.model.name))
             if request.scope.get("query_string"):  # the real-time path has none: no cost
                 refuse_unknown_query(request, known)
             return await handler(_OrjsonRequest(request.scope, request.receive))

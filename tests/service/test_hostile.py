@@ -430,6 +430,11 @@ def test_the_key_is_checked_before_the_body_is_validated(keyed_server):
         url, json={"ler_id": "box", "user": [1, 2, 3, 4]}, headers={"X-API-Key": "key-one"}
     )
     assert_error(keyed, 422, "invalid_request")
+    # Before the body is even parsed: no key, no word on its JSON either.
+    for path, body in (("/precoder", b"{not json"), ("/lers/ward", b"\xff\xfe")):
+        method = "PUT" if path.startswith("/lers") else "POST"
+        raw = httpx.request(method, f"{keyed_server.url}{path}", content=body, headers=JSON)
+        assert_error(raw, 401, "missing_api_key")
     assert httpx.get(f"{keyed_server.url}/healthz", timeout=30).status_code == 200
 
 
