@@ -28,6 +28,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from nearfield.basis import LerBasis
+from nearfield.cause import on_ray, weak_user_cause
 from nearfield.pattern import band_power
 from nearfield.points import as_points
 from nearfield.solvers import (
@@ -366,6 +367,11 @@ class Engine:
             # The LER's configuration warnings are GET /lers' (and the precompute's), not
             # every answer's: an answer warns about what is true of this request.
             warnings = (*user_notes, *precoder.warnings)
+            if precoder.user_power <= plan.t_linear:
+                a_us = basis.steering_vector(user_wl)
+                cause = weak_user_note(site, basis, user_wl, _norm2(a_us), plan.t_linear)
+                if cause is not None:
+                    warnings = (*warnings, cause)
             results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings, band))
         return results
 
@@ -518,6 +524,10 @@ def _check_distinct(users_wl: np.ndarray) -> None:
             )
 
 
+def _norm2(vector: np.ndarray) -> float:
+    return float(np.vdot(vector, vector).real)
+
+
 def users_in_wavelengths(
     users: Sequence[Sequence[float]], wavelengths_per_unit: float
 ) -> np.ndarray:
@@ -540,10 +550,7 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
     near = np.flatnonzero(np.all((users_wl >= lo) & (users_wl <= hi), axis=1))
     if near.size:  # distances only for users within the array's bounding box
         nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)
-    behind = np.zeros(users_wl.shape[0], dtype=bool)
-    if not radio.pattern.isotropic:
-        centre = radio.elements_wl.mean(axis=0)
-        behind = (users_wl - centre) @ np.asarray(radio.pattern.normal) <= 0
+    behind = _behind(site, users_wl)
     out = []
     for is_inside, gap, is_behind in zip(inside, nearest, behind, strict=True):
         notes = []
@@ -564,6 +571,62 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
             )
         out.append(tuple(notes))
     return out
+
+
+def _behind(site: LerSite, users_wl: np.ndarray) -> np.ndarray:
+    """Return which users lie behind the elements' radiating half-space (cosine patterns)."""
+    radio = site.radio
+    if radio.pattern.isotropic:
+        return np.zeros(users_wl.shape[0], dtype=bool)
+    centre = radio.elements_wl.mean(axis=0)
+    return (users_wl - centre) @ np.asarray(radio.pattern.normal) <= 0
+
+
+def weak_user_note(
+    site: LerSite, basis: LerBasis, user_wl: np.ndarray, a_us_norm2: float, t_linear: float
+) -> str | None:
+    """Return why a user served at or below the threshold is (its position, not the method's).
+
+    ``a_us_norm2`` is ``||a_us||^2`` (what MRT would deliver) and ``t_linear`` the
+    threshold, both internal. None where :func:`position_warnings` says it already
+    (inside the LER, behind the array): each cause is said once.
+    """
+    user = user_wl.reshape(1, 3)
+    cause = weak_user_cause(
+        inside=bool(site.region.contains(user)[0]),
+        behind=bool(_behind(site, user)[0]),
+        shadow=on_ray(site.radio.elements_wl, basis.points_wl, user_wl, site.sampling_step_wl),
+        in_front=on_ray(
+            site.radio.elements_wl, basis.points_wl, user_wl, site.sampling_step_wl, beyond=True
+        ),
+        mrt_power=a_us_norm2,
+        threshold=t_linear,
+    )
+    ler = f"LER {site.ler_id!r}"
+    if cause in ("inside", "behind"):
+        return None
+    if cause == "too_far":
+        unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+        mrt_db = linear_to_db(a_us_norm2 * basis.power_scale)
+        limit_db = linear_to_db(t_linear * basis.power_scale)
+        return (
+            f"the user is too far for the limit: even MRT delivers only {mrt_db:.2f} {unit} "
+            f"there, not above the limit {limit_db:.2f} {unit}"
+        )
+    if cause == "shadow":
+        return (
+            f"the user is in {ler}'s shadow: the LER lies between the array and the user, so "
+            f"every beam towards the user crosses it"
+        )
+    if cause == "in_front":
+        return (
+            f"the user is in front of {ler} as the array sees it (the LER lies behind the user, "
+            f"in the same direction): at this limit its beam cannot be held off the LER"
+        )
+    return (
+        f"the user is close to {ler} as the array sees it: at this limit its beam cannot be "
+        f"separated from the LER's"
+    )
 
 
 #: Evaluations per cycle of the user power's variation over the band (at least 9 in all).

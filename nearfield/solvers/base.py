@@ -233,7 +233,7 @@ def weak_user_warning(
         return (
             f"{head}, and no precoder can exceed it here: every precoder meeting the threshold "
             f"reaches at most {db(best_possible)} (a bound from the total "
-            f"exposure the LER's samples allow); the user is inside the LER or in its shadow"
+            f"exposure the LER's samples allow)"
         )
     bound = (
         f"; a precoder meeting the threshold may reach up to {db(best_possible)} here "

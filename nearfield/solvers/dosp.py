@@ -605,7 +605,7 @@ METHOD = Method(
     inline=True,
     weak_user=method_limit(
         "DoSP's projection out of the LER's dominant subspace removes (almost) all of the "
-        "user's steering vector here (the user is inside the LER or in its shadow)"
+        "user's steering vector here"
     ),
 )
 
@@ -616,7 +616,6 @@ EXHAUSTIVE = Method(
     cost=Cost(_pass_units, paper_seconds=10e-3, floor_seconds=0.5e-3),
     weak_user=method_limit(
         "DoSP's projection out of the LER's dominant subspace removes (almost) all of the "
-        "user's steering vector here, for every number of basis vectors kept (the user is "
-        "inside the LER or in its shadow)"
+        "user's steering vector here, for every number of basis vectors kept"
     ),
 )

@@ -890,6 +890,5 @@ METHOD = Method(
     # The Schur complements of the interior-point method: r^2 M a step.
     cost=Cost(lambda n, r, m: r * r * m, paper_seconds=1.3, floor_seconds=30e-3),
     heavy=True,
-    weak_user=" with the exact optimum: no precoder serves this user (it is inside the LER "
-    "or in its shadow)",
+    weak_user=" with the exact optimum: no precoder serves this user here",
 )

@@ -373,8 +373,5 @@ METHOD = Method(
     "the most user power that meets the threshold",
     solve=solve,
     cost=Cost(lambda n, r, m: r * m, paper_seconds=3e-3, floor_seconds=0.5e-3),
-    weak_user=method_limit(
-        "no regularisation of zero-forcing does better here (the user is inside the LER or in "
-        "its shadow)"
-    ),
+    weak_user=method_limit("no regularisation of zero-forcing does better here"),
 )

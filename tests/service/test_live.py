@@ -181,3 +181,19 @@ def test_optimal_runs_aside_while_the_real_time_path_answers(
     assert max_ler_db <= -80.0 + 1e-9
     assert body["user_power"] == pytest.approx(user_power, rel=1e-9)
     assert user_power == pytest.approx(0.9930, abs=5e-4)  # the exact optimum, 99.30 % of MRT
+
+
+@pytest.mark.parametrize(
+    ("user", "cause"),
+    [
+        ([3000, 250], "shadow: the LER lies between the array and the user"),
+        ([1500, 250], "in front of LER 'room-a' as the array sees it"),
+    ],
+)
+def test_a_weak_user_is_told_the_actual_cause_once(api, user, cause):
+    body = api.post("/precoder", json={"ler_id": "room-a", "user": user}).json()
+    assert body["user_power_db"] <= body["threshold_db"]
+    causes = [w for w in body["warnings"] if w.startswith("the user is")]
+    assert len(causes) == 1, body["warnings"]
+    assert cause in causes[0]
+    assert not any("inside the LER or in its shadow" in w for w in body["warnings"])

@@ -1,0 +1,79 @@
+"""Why a user cannot be served above the limit: where it is, relative to the LER and the array.
+
+A precoder's user power at or below the threshold has a geometric cause more
+often than a method's: the user is inside the LER; in its *shadow* (the LER
+lies between the array and the user, so every beam towards the user crosses
+it); in front of it (between the array and the LER, in the LER's direction:
+the wedge the paper's Fig. 5 shows dark); behind the array's radiating
+half-space; or too far for the limit (with absolute powers, even MRT delivers
+less than the limit there). What remains is a user near the LER, whose beam
+the array cannot separate from it at this limit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import numpy as np
+
+from nearfield.points import FloatArray
+
+Cause = Literal["inside", "shadow", "behind", "too_far", "in_front", "near"]
+
+
+def on_ray(
+    elements_wl: FloatArray,
+    points_wl: FloatArray,
+    user_wl: FloatArray,
+    tolerance_wl: float,
+    beyond: bool = False,
+) -> bool:
+    """Return whether LER samples lie on the ray from the array's centre to the user.
+
+    ``beyond`` False: strictly between the centre and the user (the LER shadows
+    the user); True: past the user, on the same ray (the user stands in front of
+    the LER as the array sees it). A sample within ``tolerance_wl`` of the ray
+    counts (the LER's sampling step, so that a ray crossing the sampled region is
+    seen). Positions ``(N, 3)``, ``(Q, 3)`` and ``(3,)`` in wavelengths.
+    """
+    centre = elements_wl.mean(axis=0)
+    ray = np.asarray(user_wl, dtype=np.float64) - centre
+    length2 = float(ray @ ray)
+    if length2 == 0.0 or points_wl.shape[0] == 0:
+        return False
+    offsets = points_wl - centre
+    along = offsets @ ray / length2  # 0 at the array's centre, 1 at the user
+    chosen = along > 1.0 if beyond else (along > 0.0) & (along < 1.0)
+    if not chosen.any():
+        return False
+    nearest = offsets[chosen] - along[chosen, None] * ray
+    distance2 = np.einsum("ij,ij->i", nearest, nearest)
+    return bool(distance2.min() <= tolerance_wl * tolerance_wl)
+
+
+def weak_user_cause(
+    *,
+    inside: bool,
+    behind: bool,
+    shadow: bool,
+    in_front: bool,
+    mrt_power: float,
+    threshold: float,
+) -> Cause:
+    """Return the likeliest cause of a user power at or below the threshold (linear powers).
+
+    ``mrt_power`` is what MRT would deliver to the user (``||a_us||^2``), in the
+    threshold's unit: below it, no precoder can exceed the threshold there.
+    """
+    if inside:
+        return "inside"
+    if behind:
+        return "behind"
+    if mrt_power <= threshold or not math.isfinite(mrt_power):
+        return "too_far"
+    if shadow:
+        return "shadow"
+    if in_front:
+        return "in_front"
+    return "near"

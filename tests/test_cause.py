@@ -1,0 +1,43 @@
+"""Why a user is weak: the geometry of the ray from the array to the user and the LER."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nearfield.cause import on_ray, weak_user_cause
+from nearfield.geometry import ArrayGeometry, Rectangle
+
+ELEMENTS = ArrayGeometry.ula(16, 0.5, "y").positions_wl
+LER = Rectangle(40, 60, -10, 10).sample(1.0)  # straight ahead of the array, 40-60 out
+
+
+@pytest.mark.parametrize(
+    ("user", "shadow", "in_front"),
+    [
+        ((80.0, 0.0, 0.0), True, False),  # the LER between the array and the user
+        ((20.0, 2.0, 0.0), False, True),  # between the array and the LER, in its direction
+        ((20.0, 30.0, 0.0), False, False),  # off to the side: neither
+        ((-30.0, 0.0, 0.0), False, False),  # behind the array, away from the LER
+    ],
+)
+def test_the_ray_from_the_array_to_the_user_crosses_the_ler_or_not(user, shadow, in_front):
+    u = np.array(user)
+    assert on_ray(ELEMENTS, LER, u, 1.0) is shadow
+    assert on_ray(ELEMENTS, LER, u, 1.0, beyond=True) is in_front
+
+
+def test_causes_in_their_order():
+    base = {"inside": False, "behind": False, "shadow": False, "in_front": False}
+    assert weak_user_cause(**base, mrt_power=1.0, threshold=1e-8) == "near"
+    assert weak_user_cause(**{**base, "in_front": True}, mrt_power=1.0, threshold=1e-8) == (
+        "in_front"
+    )
+    shadowed = {**base, "shadow": True, "in_front": True}
+    assert weak_user_cause(**shadowed, mrt_power=1.0, threshold=1e-8) == "shadow"
+    # Too far for the limit whatever the LER: even MRT does not exceed it.
+    assert weak_user_cause(**shadowed, mrt_power=1e-9, threshold=1e-8) == "too_far"
+    assert weak_user_cause(**{**shadowed, "behind": True}, mrt_power=1.0, threshold=1e-8) == (
+        "behind"
+    )
+    assert weak_user_cause(**{**base, "inside": True}, mrt_power=1e-9, threshold=1e-8) == ("inside")
