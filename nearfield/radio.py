@@ -301,7 +301,7 @@ class Radio:
         return cls(elements_wl, pattern, propagation, band)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def element_amplitudes(
     distances: NDArray[np.float64],
     projections: NDArray[np.float64],
@@ -317,18 +317,32 @@ def element_amplitudes(
     ``max(0, projection / d)^exponent`` when ``projections`` (each pair's offset
     along the pattern's normal, point minus element, wavelengths) is not empty
     (0 where ``d = 0``). ``distances`` in wavelengths.
+
+    One branch-free loop per case (the cases are decided outside the loops, and a
+    zero distance is a select, not a checked division), so the loops vectorise.
     """
-    patterned = projections.size > 0
-    for i in range(distances.size):
+    n = distances.size
+    if projections.size == 0:
+        if spreading:
+            for i in range(n):
+                d = distances[i]
+                out[i] = scale / d if d > 0.0 else 0.0
+        else:
+            for i in range(n):
+                out[i] = scale
+        return
+    if exponent == 1.0:
+        for i in range(n):
+            d = distances[i]
+            value = (scale / d if d > 0.0 else 0.0) if spreading else scale
+            cosine = projections[i] / d if d > 0.0 else 0.0
+            out[i] = value * (cosine if cosine > 0.0 else 0.0)
+        return
+    for i in range(n):
         d = distances[i]
         value = (scale / d if d > 0.0 else 0.0) if spreading else scale
-        if patterned:
-            cosine = projections[i] / d if d > 0.0 else 0.0
-            cosine = cosine if cosine > 0.0 else 0.0
-            if exponent != 1.0:
-                cosine = cosine**exponent
-            value *= cosine
-        out[i] = value
+        cosine = projections[i] / d if d > 0.0 else 0.0
+        out[i] = value * (cosine if cosine > 0.0 else 0.0) ** exponent
 
 
 def pattern_offset(pattern: ElementPattern, positions_wl: FloatArray) -> FloatArray:
