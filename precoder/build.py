@@ -39,6 +39,7 @@ from precoder.store import (
     BasisNotFound,
     BasisStore,
     CorruptRecord,
+    StoredBasis,
     StoreError,
     StoreLocked,
     open_store,
@@ -169,16 +170,28 @@ class Outcome:
     warnings: tuple[str, ...] = ()
 
 
-def _stored_and_intact(store: BasisStore, task: BuildTask) -> tuple[int, str] | None:
-    """Return ``(rank, version)`` of the current version if it matches ``task`` and reads back."""
+def _stored_and_intact(store: BasisStore, task: BuildTask) -> StoredBasis | None:
+    """Return the current version if it matches ``task`` and reads back intact, else None."""
     try:
         info = store.current(task.ler_id)
         if info is None or info.fingerprint != task.fingerprint:
             return None
-        stored = store.get(task.ler_id, info.version)  # checks every byte: rebuild if damaged
+        return store.get(task.ler_id, info.version)  # checks every byte: rebuild if damaged
     except (CorruptRecord, BasisNotFound):
         return None
-    return stored.info.rank, stored.info.version
+
+
+def _calibration(task: BuildTask, basis: LerBasis) -> dict[str, Any]:
+    """Return the :class:`Outcome` fields of ``basis``'s calibration floor (none without one)."""
+    hardware = task.radio.hardware
+    if hardware is None or not hardware.calibrated:
+        return {}
+    floor_db, warning = floor_report(with_hardware(basis, hardware), task.threshold_db)
+    return {
+        "calibration_floor_db": floor_db,
+        "power_unit": "dBW/m^2" if task.radio.propagation.absolute else "dB",
+        "warnings": (warning,) if warning else (),
+    }
 
 
 def unchanged(store: BasisStore, task: BuildTask) -> Outcome | None:
@@ -197,10 +210,11 @@ def unchanged(store: BasisStore, task: BuildTask) -> Outcome | None:
         Status.UNCHANGED,
         task.n_elements,
         task.n_samples,
-        rank=kept[0],
-        version=kept[1],
+        rank=kept.info.rank,
+        version=kept.info.version,
         seconds=time.perf_counter() - start,
         message="fingerprint matches",
+        **_calibration(task, kept.basis),
     )
 
 
@@ -231,31 +245,23 @@ def build_one(
             **extra,
         )
 
-    def floor(basis: LerBasis) -> dict[str, Any]:
-        hardware = task.radio.hardware
-        if hardware is None or not hardware.calibrated:
-            return {}
-        floor_db, warning = floor_report(with_hardware(basis, hardware), task.threshold_db)
-        unit = "dBW/m^2" if task.radio.propagation.absolute else "dB"
-        return {
-            "calibration_floor_db": floor_db,
-            "power_unit": unit,
-            "warnings": (warning,) if warning else (),
-        }
-
-    def unchanged(message: str, rank: int, version: str) -> Outcome:
-        extra: dict[str, Any] = {}
-        if task.radio.hardware is not None and task.radio.hardware.calibrated:
-            extra = floor(store.get(task.ler_id, version).basis)
-        return finish(Status.UNCHANGED, message, rank=rank, version=version, **extra)
+    def kept_as_it_is(message: str, kept: StoredBasis) -> Outcome:
+        # The record was read whole to check it: its floor costs no second read.
+        return finish(
+            Status.UNCHANGED,
+            message,
+            rank=kept.info.rank,
+            version=kept.info.version,
+            **_calibration(task, kept.basis),
+        )
 
     try:
         if not force and (kept := _stored_and_intact(store, task)) is not None:
-            return unchanged("fingerprint matches", *kept)
+            return kept_as_it_is("fingerprint matches", kept)
         with store.write_lock(task.ler_id):
             # Another run may have written it while we waited for the lock.
             if not force and (kept := _stored_and_intact(store, task)) is not None:
-                return unchanged("written meanwhile", *kept)
+                return kept_as_it_is("written meanwhile", kept)
             stamps: list[tuple[str, float]] = []
 
             def stage(name: str) -> None:
@@ -293,7 +299,7 @@ def build_one(
                 rank=info.rank,
                 version=info.version,
                 stage_seconds=dict(_durations(stamps[:-1], stamps[-1][1])),
-                **floor(basis),
+                **_calibration(task, basis),
             )
     except StoreLocked as exc:
         return finish(Status.LOCKED, str(exc))
