@@ -368,8 +368,8 @@ class Engine:
             # every answer's: an answer warns about what is true of this request.
             warnings = (*user_notes, *precoder.warnings)
             if precoder.user_power <= plan.t_linear:
-                a_us = basis.steering_vector(user_wl)
-                cause = weak_user_note(site, basis, user_wl, _norm2(a_us), plan.t_linear)
+                mrt = _mrt_power(basis, user_wl)
+                cause = weak_user_note(site, basis, user_wl, mrt, plan.t_linear)
                 if cause is not None:
                     warnings = (*warnings, cause)
             results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings, band))
@@ -524,8 +524,16 @@ def _check_distinct(users_wl: np.ndarray) -> None:
             )
 
 
-def _norm2(vector: np.ndarray) -> float:
-    return float(np.vdot(vector, vector).real)
+def _mrt_power(basis: LerBasis, user_wl: np.ndarray) -> float:
+    """Return ``||a_us||^2``, what MRT delivers to the user (internal).
+
+    The paper's model's steering vectors have unit norm: no steering vector is made
+    again for it (the others' norms depend on the position).
+    """
+    if basis.radio.gain() is None:
+        return 1.0 / basis.power_scale
+    a_us = basis.steering_vector(user_wl)
+    return float(np.vdot(a_us, a_us).real)
 
 
 def users_in_wavelengths(
