@@ -103,6 +103,11 @@ class Propagation:
         """True when powers are absolute (W/m^2), False when relative to MRT."""
         return self.kind == "spherical"
 
+    @property
+    def db_unit(self) -> str:
+        """Return the unit of its powers in dB: ``dBW/m^2`` when absolute, else ``dB``."""
+        return "dBW/m^2" if self.absolute else "dB"
+
     def as_dict(self) -> dict[str, Any]:
         """Return the model as JSON-friendly values."""
         if not self.absolute:

@@ -189,7 +189,7 @@ def _calibration(task: BuildTask, basis: LerBasis) -> dict[str, Any]:
     floor_db, warning = floor_report(with_hardware(basis, hardware), task.threshold_db)
     return {
         "calibration_floor_db": floor_db,
-        "power_unit": "dBW/m^2" if task.radio.propagation.absolute else "dB",
+        "power_unit": task.radio.propagation.db_unit,
         "warnings": (warning,) if warning else (),
     }
 

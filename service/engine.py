@@ -614,7 +614,7 @@ def weak_user_note(
     if cause in ("inside", "behind"):
         return None
     if cause == "too_far":
-        unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+        unit = basis.radio.propagation.db_unit
         mrt_db = linear_to_db(a_us_norm2 * basis.power_scale)
         limit_db = linear_to_db(t_linear * basis.power_scale)
         return (

@@ -258,7 +258,7 @@ def draw_map(
     start = time.perf_counter()
     height = height if height is not None else fitted_height(width, extent)
     k = "" if precoder.k is None else f", k = {precoder.k}"
-    db = "dBW/m^2" if site.absolute else "dB"
+    db = site.radio.propagation.db_unit
     where = ", ".join(f"{v:g}" for v in user)
     title = (
         f"{site.ler_id}: {precoder.method} for the user at ({where}) {site.unit}\nuser "

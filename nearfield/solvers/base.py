@@ -181,7 +181,7 @@ def _precoder(
             f"the power on every LER sample stays below the threshold"
         )
     if user_power <= t_linear:
-        unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+        unit = basis.radio.propagation.db_unit
         warnings.append(
             weak_user_warning(
                 method, user_power, t_linear, best_possible, basis.power_scale, unit, weak_user

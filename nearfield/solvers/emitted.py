@@ -88,7 +88,7 @@ def solve_emitted(
     user_power = float(emission.user_power if emission.user_power is not None else 0.0)
     if user_power <= t_linear:
         best = power_upper_bound(basis, a_us, t_linear, solution.coefficients)
-        unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+        unit = basis.radio.propagation.db_unit
         warnings.append(
             weak_user_warning(
                 method, user_power, t_linear, best, basis.power_scale, unit, weak_user

@@ -302,5 +302,5 @@ def floor_report(basis: LerBasis, limit_db: float) -> tuple[float | None, str | 
     if hardware is None or not hardware.calibrated:
         return None, None
     floor_db = linear_to_db(calibration_floor(basis, hardware) * basis.power_scale)
-    unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+    unit = basis.radio.propagation.db_unit
     return floor_db, floor_warning(hardware, floor_db, limit_db, unit)

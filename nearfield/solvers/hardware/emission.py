@@ -84,7 +84,7 @@ class Emission:
 
 def _db(value: float, basis: LerBasis) -> str:
     """Return an internal power in the LER's unit, two decimals (as the solvers' warnings)."""
-    unit = "dBW/m^2" if basis.radio.propagation.absolute else "dB"
+    unit = basis.radio.propagation.db_unit
     return f"{round(linear_to_db(value * basis.power_scale), 2) + 0.0:.2f} {unit}"
 
 
