@@ -364,9 +364,8 @@ def with_hardware(basis: LerBasis, hardware: Hardware | None) -> LerBasis:
     """
     if basis.radio.hardware == hardware:
         return basis
-    twin = copy.copy(basis)
+    twin = copy.copy(basis)  # shallow: the arrays and the derived cache are shared
     object.__setattr__(twin, "radio", basis.radio.with_hardware(hardware))
-    object.__setattr__(twin, "_derived", basis._derived)
     return twin
 
 
