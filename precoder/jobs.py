@@ -381,20 +381,27 @@ class JobQueue:
         The store's URL (password redacted), for messages.
     """
 
-    def __init__(self, client: redis.Redis, prefix: str, url: str) -> None:
+    def __init__(
+        self,
+        client: redis.Redis,
+        prefix: str,
+        url: str,
+        heartbeat_timeout_ms: int = HEARTBEAT_TIMEOUT_MS,
+    ) -> None:
         import dramatiq
         from dramatiq.brokers.redis import RedisBroker
 
         self.url = url
         self.namespace = f"{prefix}:jobs"
         self._client = client
+        self.heartbeat_timeout_ms = int(heartbeat_timeout_ms)
         # No default middleware: no retries (a build's failure is its result, reported, not
         # retried blindly), no time limit (a wideband build may take many minutes).
         self._broker = RedisBroker(
             client=client,
             namespace=self.namespace,
             middleware=[],
-            heartbeat_timeout=HEARTBEAT_TIMEOUT_MS,
+            heartbeat_timeout=self.heartbeat_timeout_ms,
             maintenance_chance=MAINTENANCE_CHANCE,
         )
         self._actor = dramatiq.Actor(
@@ -416,8 +423,14 @@ class JobQueue:
         self._current_job = ""
 
     @classmethod
-    def for_store(cls, store: BasisStore) -> JobQueue:
+    def for_store(
+        cls, store: BasisStore, heartbeat_timeout_ms: int = HEARTBEAT_TIMEOUT_MS
+    ) -> JobQueue:
         """Return the job queue of ``store``.
+
+        ``heartbeat_timeout_ms``: a worker silent this long is taken for dead by this
+        queue's maintenance, which hands its build to another worker (what the
+        surviving workers are given decides; :data:`HEARTBEAT_TIMEOUT_MS` by default).
 
         Raises
         ------
@@ -433,7 +446,7 @@ class JobQueue:
             )
         # Messages name the URL a worker must be given: with its prefix, which selects the queue.
         url = store.url if store.prefix == DEFAULT_PREFIX else f"{store.url}?prefix={store.prefix}"
-        return cls(store.client, store.prefix, url)
+        return cls(store.client, store.prefix, url, heartbeat_timeout_ms)
 
     def __repr__(self) -> str:
         return f"JobQueue({self.url!r}, namespace={self.namespace!r})"
@@ -670,7 +683,7 @@ class JobQueue:
                     "the queue, another worker takes it about %g s after this one stops",
                     self._current_job,
                     shutdown_timeout_s,
-                    HEARTBEAT_TIMEOUT_MS / 1000,
+                    self.heartbeat_timeout_ms / 1000,
                 )
             beating.set()
             beat_thread.join()

@@ -43,7 +43,14 @@ from precoder.config import (
     resolve_runtime_ler,
 )
 from precoder.config import resolve_ler as resolve_config_ler
-from precoder.jobs import BuildRequest, JobQueue, JobReport, JobResult, NoLiveWorkers
+from precoder.jobs import (
+    HEARTBEAT_TIMEOUT_MS,
+    BuildRequest,
+    JobQueue,
+    JobReport,
+    JobResult,
+    NoLiveWorkers,
+)
 from precoder.store import BasisStore
 from precompute.progress import BarProgress, PlainProgress
 
@@ -171,6 +178,21 @@ class WorkerBuilder:
         )
 
 
+def takeover_seconds(text: str) -> float:
+    """Return ``text`` as a number of seconds >= 1 (an argparse type).
+
+    Dramatiq's consumers heartbeat every 50 ms or so (:data:`precoder.jobs.POLL_MS`); a
+    second leaves room for a loaded machine without taking builds from live workers.
+    """
+    try:
+        value = float(text)
+    except ValueError:
+        value = 0.0
+    if not 1.0 <= value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a number of seconds >= 1, got {text!r}")
+    return value
+
+
 def _worker_parser() -> argparse.ArgumentParser:
     from precompute.kit import add_config_and_store, positive_int, seconds
 
@@ -202,6 +224,15 @@ def _worker_parser() -> argparse.ArgumentParser:
         help="on SIGTERM, how long to wait for the current build before handing it back "
         "(default 600)",
     )
+    parser.add_argument(
+        "--takeover-after",
+        metavar="SECONDS",
+        type=takeover_seconds,
+        default=HEARTBEAT_TIMEOUT_MS / 1000,
+        help="a worker silent this long is taken for dead and its build handed to this one "
+        f"(default {HEARTBEAT_TIMEOUT_MS // 1000}; at least 1: shorter takes builds from "
+        "workers that are only stalled)",
+    )
     return parser
 
 
@@ -222,7 +253,7 @@ def worker_main(argv: Sequence[str], stderr: TextIO) -> int:
     except ConfigError as exc:
         return fail(stderr, EXIT_USAGE, str(exc))
     try:
-        queue = JobQueue.for_store(store)
+        queue = JobQueue.for_store(store, round(args.takeover_after * 1000))
         store.ping()
     except StoreUnavailable as exc:
         return fail(stderr, EXIT_STORE, str(exc))

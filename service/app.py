@@ -99,7 +99,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         config = load_config(settings.config)
         sites = resolve_lers(config)
         store = open_store(settings.store)
-        runtime = RuntimeLers(config, sites, str(settings.config), store, settings.store)
+        runtime = RuntimeLers(
+            config,
+            sites,
+            str(settings.config),
+            store,
+            settings.store,
+            max_lers=settings.max_runtime_lers,
+            max_columns=settings.max_runtime_columns,
+        )
         cache = BasisCache(sites, store, settings.poll_interval_s, runtime)
         heavy = HeavyPool(
             settings.heavy_concurrency,

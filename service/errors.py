@@ -113,6 +113,14 @@ class LerFromConfig(ApiError):
     code = "ler_from_config"
 
 
+class QuotaExceeded(ApiError):
+    """A PUT would take the runtime LERs past ``PRECODER_MAX_RUNTIME_LERS`` or
+    ``PRECODER_MAX_RUNTIME_COLUMNS`` (409: delete one, or raise the quota)."""
+
+    status = 409
+    code = "quota_exceeded"
+
+
 class UnknownLer(ApiError):
     """The LER id is not in the configuration (404)."""
 

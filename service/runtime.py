@@ -66,7 +66,7 @@ from precoder.jobs import BuildRequest, JobQueue, JobReport, NotAQueueStore
 from precoder.store import BasisStore, BuildStatus, RuntimeDefinition, StoreError, open_store
 from precoder.store.common import check_ler_id, process_alive
 from service import metrics
-from service.errors import InvalidRequest, LerFromConfig, UnknownLer
+from service.errors import InvalidRequest, LerFromConfig, QuotaExceeded, UnknownLer
 
 BUILD_NICENESS = 10
 """How much lower than the server's a local build process' CPU priority is (``os.nice``)."""
@@ -224,6 +224,10 @@ class RuntimeLers:
         The service's store.
     store_url : str
         Its URL, for build processes.
+    max_lers, max_columns : int
+        The quotas of runtime LERs per store: how many, and how many constraint
+        columns (samples times frequencies) all together (:meth:`put` refuses a
+        definition past either with 409 ``quota_exceeded``).
     """
 
     def __init__(
@@ -233,7 +237,11 @@ class RuntimeLers:
         config_path: str,
         store: BasisStore,
         store_url: str,
+        max_lers: int = 64,
+        max_columns: int = 2_000_000,
     ) -> None:
+        self.max_lers = max_lers
+        self.max_columns = max_columns
         self.config_path = config_path
         self.access_points = config.access_points
         self.config_sites = dict(config_sites)
@@ -440,7 +448,9 @@ class RuntimeLers:
         (a failed one is retried).
         """
         definition = canonical(site)
-        record = self.store.definitions().get(site.ler_id)
+        records = self.store.definitions()
+        self._check_quota(site, records)
+        record = records.get(site.ler_id)
         same = record is not None and record.definition == definition
         current = self.store.current(site.ler_id)
         if current is not None and current.fingerprint == site.fingerprint:
@@ -465,6 +475,31 @@ class RuntimeLers:
             self.store.put_definition(site.ler_id, definition, site.fingerprint)
         if not building:
             self.start_build(site)
+
+    def _check_quota(self, site: LerSite, records: Mapping[str, RuntimeDefinition]) -> None:
+        """Raise 409 ``quota_exceeded`` when ``site`` would take the runtime LERs past a quota.
+
+        Counted against the store's definitions at this PUT (a redefinition counts its new
+        columns instead of its old ones). Two PUTs of new LERs at the same instant on two
+        workers can both pass: the count can exceed the quota by the workers less one.
+        """
+        others = {i: r for i, r in records.items() if i != site.ler_id}
+        if site.ler_id not in records and len(others) + 1 > self.max_lers:
+            raise QuotaExceeded(
+                f"the store holds {len(others)} runtime LERs, its quota "
+                f"(PRECODER_MAX_RUNTIME_LERS) is {self.max_lers}: delete one, or raise the quota"
+            )
+        columns = site.n_columns
+        for record in others.values():
+            other = self._site(record)
+            columns += other.n_columns if other is not None else 0
+        if columns > self.max_columns:
+            raise QuotaExceeded(
+                f"LER {site.ler_id!r} has {site.n_columns} constraint columns (samples times "
+                f"frequencies); with the other runtime LERs' that makes {columns}, more than the "
+                f"quota (PRECODER_MAX_RUNTIME_COLUMNS) {self.max_columns}: use a larger "
+                f"sampling_step, delete an LER, or raise the quota"
+            )
 
     def delete(self, ler_id: str) -> None:
         """Delete runtime LER ``ler_id`` (404 if unknown, 409 for a configuration LER)."""

@@ -97,6 +97,19 @@ class Settings(BaseSettings):
     heavy_queue: int = Field(
         8, ge=0, description="heavy solves allowed to wait for a free process (429 beyond)"
     )
+    max_runtime_lers: int = Field(
+        64,
+        ge=0,
+        description="most LERs defined at runtime (PUT /lers/{ler_id}) per store; a PUT of a new "
+        "one past it answers 409 quota_exceeded",
+    )
+    max_runtime_columns: int = Field(
+        2_000_000,
+        ge=0,
+        description="most constraint columns (sample points times a band's frequencies) of all "
+        "runtime LERs of a store together: every worker holds 16 r bytes a column (rank r) of "
+        "each basis; a PUT past it answers 409 quota_exceeded",
+    )
     poll_interval_s: float = Field(
         1.0, gt=0, le=60, description="how often each worker polls the store for new versions, s"
     )

@@ -3,11 +3,12 @@
 Every test has a key prefix of its own on the shared Redis (db 13), under
 which the store's keys and the job queue's (Dramatiq's included: its
 namespace is ``<prefix>:jobs``) live; all are deleted afterwards. Workers are
-real processes started as an operator would; the store hook
-``PRECODER_STORE_TEST_PAUSE_S`` makes a write pause with its record written and
-the pointer not switched, so a test can catch a worker there. The LERs are
-small (N <= 40, Q = 441): a build takes milliseconds, the pauses and the
-engine's heartbeat timeout (15 s, for the kill) are what take time.
+real processes started as an operator would; the store URL's ``write_pause_s``
+(``tests.faults.paused``) makes a write pause with its record written and the
+pointer not switched, so a test can catch a worker there. The LERs are small
+(N <= 40, Q = 441): a build takes milliseconds, the pauses and the takeover
+time are what take time (the kill tests give the workers ``--takeover-after
+3``: the default 15 s is the same code path, five times longer).
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from tests.faults import paused, shared_redis_prefix, wait_for
 from tests.store_contract import assert_same_bits
 from tests.test_precompute import SMALL, run_main, write_config
 
-TAKEOVER_LIMIT_S = 60.0  # a killed worker's job must be running elsewhere within this
+TAKEOVER_AFTER = ("--takeover-after", "3")
+TAKEOVER_LIMIT_S = 20.0  # a killed worker's job must be running elsewhere within this
 
 
 @pytest.fixture
@@ -205,7 +207,7 @@ def test_a_worker_killed_mid_build_loses_no_job_and_leaves_no_partial_version(
         assert run_main("--config", str(config), "--store", url, "--ler", "room-a")[0] == 0
     before = store.get("room-a")
     queue = JobQueue.for_store(store)
-    with running_workers(config, paused(url, 2), tmp_path) as workers:
+    with running_workers(config, paused(url, 2), tmp_path, 2, {}, *TAKEOVER_AFTER) as workers:
         submitter = _precompute(
             "--config", str(config), "--store", url, "--distributed", "--force", "--ler", "room-a",
             stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -400,7 +402,9 @@ def test_sigterm_past_the_shutdown_timeout_hands_the_build_back(config, queue_ur
     store = open_store(url)
     queue = JobQueue.for_store(store)
     slow = paused(url, 2)
-    with running_workers(config, slow, tmp_path, 2, {}, "--shutdown-timeout", "0.5") as workers:
+    with running_workers(
+        config, slow, tmp_path, 2, {}, "--shutdown-timeout", "0.5", *TAKEOVER_AFTER
+    ) as workers:
         submitter = _precompute(
             "--config", str(config), "--store", url, "--distributed", "--ler", "room-a",
             stdout=subprocess.PIPE, stderr=subprocess.PIPE,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import select
+import shutil
 import socket
 import time
 from collections.abc import Iterator
@@ -470,3 +471,42 @@ def test_runtime_lers_too_large_or_overflowing_are_refused_at_once(api, body, ke
     error = assert_error(answer, 422, "invalid_request")["error"]
     assert f"{key}" in error["message"]
     assert elapsed < 1.0, f"refused after {elapsed:.2f} s"
+
+
+def test_runtime_lers_past_their_quotas_are_refused_naming_the_quota(
+    tiny_config, tiny_store, tmp_path
+):
+    # 21 x 21 grid points at step 1 on a 20 x 20 rectangle (edges included): 441 columns each.
+    url = str(tmp_path / "store")
+    shutil.copytree(tiny_store, url)
+    quotas = {"PRECODER_MAX_RUNTIME_LERS": "2", "PRECODER_MAX_RUNTIME_COLUMNS": "1000"}
+    ward = {"access_point": "ap-small", "sampling_step": 1, "threshold_db": -40,
+            "regions": [_RECT]}  # fmt: skip
+    wider = {**ward, "regions": [{**_RECT, "x": [40, 80]}]}  # 41 x 21 = 861 columns
+    with (
+        ServerProcess(tiny_config, url, env=quotas) as live,
+        httpx.Client(base_url=live.url, timeout=30) as api,
+    ):
+        assert api.put("/lers/ward-1", json=ward).status_code == 202
+        assert api.put("/lers/ward-2", json=ward).status_code == 202
+        start = time.perf_counter()
+        third = api.put("/lers/ward-3", json=ward)
+        elapsed = time.perf_counter() - start
+        message = assert_error(third, 409, "quota_exceeded")["error"]["message"]
+        assert "holds 2 runtime LERs" in message
+        assert "PRECODER_MAX_RUNTIME_LERS" in message
+        assert elapsed < 1.0, f"refused after {elapsed:.2f} s"
+        assert api.get("/lers/ward-3").status_code == 404  # nothing of it was stored
+        # A redefinition is no new LER; its columns replace its old ones: 441 + 861 > 1000.
+        assert api.put("/lers/ward-1", json={**ward, "threshold_db": -45}).status_code == 202
+        message = assert_error(api.put("/lers/ward-2", json=wider), 409, "quota_exceeded")["error"][
+            "message"
+        ]
+        assert "861 constraint columns" in message
+        assert "makes 1302" in message
+        assert "PRECODER_MAX_RUNTIME_COLUMNS" in message
+        assert api.get("/lers/ward-2").json()["definition"]["regions"] == [
+            {"kind": "rectangle", "x": [40.0, 60.0], "y": [0.0, 20.0], "z": 0.0}
+        ]  # the refused one changed nothing
+        assert api.delete("/lers/ward-2").status_code == 204
+        assert api.put("/lers/ward-3", json=ward).status_code == 202  # 441 + 441: fits
