@@ -104,6 +104,8 @@ def main(argv: list[str] | None = None) -> int:
             # httptools with a cap on the request head (uvicorn's own h11 setting for it).
             http="service.limits:HeaderLimitedHttpToolsProtocol",
             h11_max_incomplete_event_size=settings.max_header_bytes,
+            limit_concurrency=settings.limit_concurrency,
+            timeout_keep_alive=settings.keep_alive_s,
         )
     finally:
         if multiproc_dir is not None:

@@ -22,7 +22,7 @@ from threadpoolctl import threadpool_limits
 
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
-from service import metrics
+from service import limits, metrics
 from service.cache import BasisCache
 from service.engine import Engine
 from service.errors import install_error_handlers
@@ -145,6 +145,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_error_handlers(app)
     install_routes(app)
     # The last added middleware runs first: metrics see every answer, 413s included.
-    app.add_middleware(BodySizeLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.add_middleware(
+        BodySizeLimitMiddleware,
+        max_body_bytes=settings.max_body_bytes,
+        read_timeout_s=settings.read_timeout_s,
+    )
+    limits.configure(settings.read_timeout_s)  # the heads this worker's server reads
     app.add_middleware(metrics.MetricsMiddleware)
     return app

@@ -128,6 +128,20 @@ class UnknownLer(ApiError):
     code = "unknown_ler"
 
 
+class ServerOverloaded(ApiError):
+    """The worker holds ``PRECODER_LIMIT_CONCURRENCY`` connections or requests (503)."""
+
+    status = 503
+    code = "server_overloaded"
+
+
+class RequestTimeout(ApiError):
+    """A request's head or body did not arrive within ``PRECODER_READ_TIMEOUT_S`` (408)."""
+
+    status = 408
+    code = "request_timeout"
+
+
 class BodyTooLarge(ApiError):
     """The request body exceeds ``PRECODER_MAX_BODY_BYTES`` (413)."""
 

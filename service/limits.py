@@ -1,4 +1,4 @@
-"""Request size limits: the body (``PRECODER_MAX_BODY_BYTES``) and the head (``..._HEADER_BYTES``).
+"""Request limits: sizes (``PRECODER_MAX_BODY_BYTES``, ``..._HEADER_BYTES``) and read time.
 
 - :class:`BodySizeLimitMiddleware`, a pure ASGI middleware: a body is refused
   with 413 before the application sees it, at once when its ``Content-Length``
@@ -9,24 +9,52 @@
   setting, which its httptools protocol ignores: there, a 10 MB header was
   buffered and served). Past the cap the connection gets 431 in the API's
   error shape and is closed, before the application runs.
+- Read time: a head must arrive whole within ``PRECODER_READ_TIMEOUT_S`` of its
+  first byte (the first request's: of the connection), a body within it of the
+  end of its head; else 408 ``request_timeout`` and the connection closed.
+  uvicorn's keep-alive timeout ends as soon as a byte arrives, so without this
+  a client sending a header byte every few seconds held its connection (and a
+  descriptor) for ever. The head's clock is the protocol's (set for the worker
+  by :func:`configure`, from the app factory), the body's the middleware's.
 """
 
 from __future__ import annotations
 
+import asyncio
+import math
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from service.errors import BodyTooLarge, HeadersTooLarge, error_body, error_response
+from service.errors import (
+    BodyTooLarge,
+    HeadersTooLarge,
+    RequestTimeout,
+    ServerOverloaded,
+    error_body,
+    error_response,
+)
+
+#: The head's read timeout of this worker's connections, s (:func:`configure`).
+_read_timeout_s = 10.0
+
+
+def configure(read_timeout_s: float) -> None:
+    """Set the read timeout of the request heads this worker process reads, seconds."""
+    global _read_timeout_s
+    if not (math.isfinite(read_timeout_s) and read_timeout_s > 0):
+        raise ValueError(f"read_timeout_s must be finite and > 0, got {read_timeout_s!r}")
+    _read_timeout_s = float(read_timeout_s)
 
 
 class BodySizeLimitMiddleware:
     """Answer 413 (the API's error shape, docs/api.md) to request bodies over ``max_body_bytes``."""
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    def __init__(self, app: ASGIApp, max_body_bytes: int, read_timeout_s: float = 10.0) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.read_timeout_s = read_timeout_s
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: str) -> None:
         message = (
@@ -35,6 +63,16 @@ class BodySizeLimitMiddleware:
         )
         response = error_response(
             BodyTooLarge.status, BodyTooLarge.code, message, {"Connection": "close"}
+        )
+        await response(scope, receive, send)
+
+    async def _too_slow(self, scope: Scope, receive: Receive, send: Send, received: int) -> None:
+        message = (
+            f"the request body did not arrive within {self.read_timeout_s:g} s "
+            f"(PRECODER_READ_TIMEOUT_S; {received} bytes received)"
+        )
+        response = error_response(
+            RequestTimeout.status, RequestTimeout.code, message, {"Connection": "close"}
         )
         await response(scope, receive, send)
 
@@ -54,8 +92,14 @@ class BodySizeLimitMiddleware:
                     return
         chunks: list[bytes] = []
         received = 0
+        deadline = asyncio.get_running_loop().time() + self.read_timeout_s
         while True:
-            message = await receive()
+            try:
+                async with asyncio.timeout_at(deadline):
+                    message = await receive()
+            except TimeoutError:
+                await self._too_slow(scope, receive, send, received)
+                return
             if message["type"] != "http.request":
                 # Client went away before sending its body: let the app see the disconnect.
                 first: list[Message] = [message]
@@ -96,19 +140,76 @@ class HeaderLimitedHttpToolsProtocol(HttpToolsProtocol):
         self._in_head = True
         self._head_bytes = 0
         self._refused = False
+        self._read_timeout_s = _read_timeout_s
+        self._head_timer: asyncio.TimerHandle | None = None
+        self._began = False  # a request's first bytes are parsed, its head is not complete
+
+    def connection_made(self, transport: Any) -> None:  # type: ignore[override]
+        """Start the first request's head clock with the connection."""
+        super().connection_made(transport)
+        self._start_head_clock()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        """Stop the head clock."""
+        self._stop_head_clock()
+        super().connection_lost(exc)
+
+    def _start_head_clock(self) -> None:
+        self._stop_head_clock()
+        self._head_timer = self.loop.call_later(self._read_timeout_s, self._head_too_slow)
+
+    def _stop_head_clock(self) -> None:
+        if self._head_timer is not None:
+            self._head_timer.cancel()
+            self._head_timer = None
+
+    def _head_too_slow(self) -> None:
+        self._head_timer = None
+        if not self._in_head or self._refused or self.transport.is_closing():
+            return
+        if not self._began and not self._head_bytes:
+            # A connection that never sent a byte: nothing to answer (a request between two
+            # is uvicorn's keep-alive timeout's case).
+            self._refused = True
+            self.transport.close()
+            return
+        self._refuse(
+            RequestTimeout.status,
+            "Request Timeout",
+            RequestTimeout.code,
+            f"the request line and headers did not arrive within {self._read_timeout_s:g} s "
+            f"(PRECODER_READ_TIMEOUT_S)",
+        )
 
     def on_message_begin(self) -> None:
-        """Start counting the new request's head."""
+        """Start counting the new request's head (and its clock)."""
         super().on_message_begin()
         self._in_head = True
+        self._began = True
         self._head_bytes = 0
+        if self._head_timer is None:
+            self._start_head_clock()
 
     def on_headers_complete(self) -> None:
-        """Refuse the request if its head is over the limit, else run it."""
+        """Refuse the request if its head is over the limit or the worker is full, else run it."""
         self._in_head = False
+        self._began = False
+        self._stop_head_clock()
         size = len(self.url) + sum(len(name) + len(value) + 4 for name, value in self.headers)
         if size > self._max_head_bytes:
             self._refuse_head()
+            return
+        limit = self.limit_concurrency
+        if limit is not None and (len(self.connections) >= limit or len(self.tasks) >= limit):
+            # uvicorn's own answer here is a plain-text 503 without Retry-After.
+            self._refuse(
+                ServerOverloaded.status,
+                "Service Unavailable",
+                ServerOverloaded.code,
+                f"this worker holds its limit of {limit} connections or requests "
+                f"(PRECODER_LIMIT_CONCURRENCY): retry, or spread the load over more workers",
+                retry_after_s=1,
+            )
             return
         super().on_headers_complete()
 
@@ -133,22 +234,32 @@ class HeaderLimitedHttpToolsProtocol(HttpToolsProtocol):
             self._refuse_head()
 
     def _refuse_head(self) -> None:
+        self._refuse(
+            HeadersTooLarge.status,
+            "Request Header Fields Too Large",
+            HeadersTooLarge.code,
+            f"request line and headers exceed the limit of {self._max_head_bytes} bytes "
+            f"(PRECODER_MAX_HEADER_BYTES)",
+        )
+
+    def _refuse(
+        self, status: int, phrase: str, code: str, message: str, retry_after_s: int | None = None
+    ) -> None:
+        """Answer ``status`` in the API's error shape and close, before the app runs."""
         self._refused = True
+        self._stop_head_clock()
         if self.transport.is_closing():
             return
         if self.cycle is not None and not self.cycle.response_complete:
             # A pipelined answer is still being written: no room for ours, just hang up.
             self.transport.close()
             return
-        body = error_body(
-            HeadersTooLarge.code,
-            f"request line and headers exceed the limit of {self._max_head_bytes} bytes "
-            f"(PRECODER_MAX_HEADER_BYTES)",
-        )
+        body = error_body(code, message)
+        retry = "" if retry_after_s is None else f"retry-after: {retry_after_s}\r\n"
         head = (
-            f"HTTP/1.1 {HeadersTooLarge.status} Request Header Fields Too Large\r\n"
+            f"HTTP/1.1 {status} {phrase}\r\n"
             f"content-type: application/json\r\ncontent-length: {len(body)}\r\n"
-            f"connection: close\r\n\r\n"
+            f"{retry}connection: close\r\n\r\n"
         )
         self.transport.write(head.encode("ascii") + body)
         self.transport.close()

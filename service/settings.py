@@ -97,6 +97,24 @@ class Settings(BaseSettings):
     heavy_queue: int = Field(
         8, ge=0, description="heavy solves allowed to wait for a free process (429 beyond)"
     )
+    read_timeout_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a request's line and headers must arrive within this from its first byte "
+        "(or from the connection), its body within this from the end of its headers: else 408 "
+        "request_timeout and the connection closed (slow clients cannot hold connections)",
+    )
+    keep_alive_s: int = Field(
+        5, ge=1, le=300, description="an idle keep-alive connection is closed after this, s"
+    )
+    limit_concurrency: int = Field(
+        1000,
+        ge=1,
+        description="connections plus requests in progress per worker past which uvicorn "
+        "answers 503 at once and closes (load shedding: bounds a worker's descriptors and "
+        "memory; keep it below the process' open-file limit)",
+    )
     max_runtime_lers: int = Field(
         64,
         ge=0,

@@ -510,3 +510,74 @@ def test_runtime_lers_past_their_quotas_are_refused_naming_the_quota(
         ]  # the refused one changed nothing
         assert api.delete("/lers/ward-2").status_code == 204
         assert api.put("/lers/ward-3", json=ward).status_code == 202  # 441 + 441: fits
+
+
+@pytest.fixture(scope="module")
+def impatient_server(tiny_config: Path, tiny_store: str) -> Iterator[ServerProcess]:
+    """A live server that gives a request's head, and its body, 1 s each; 4 connections."""
+    env = {"PRECODER_READ_TIMEOUT_S": "1", "PRECODER_LIMIT_CONCURRENCY": "4"}
+    with ServerProcess(tiny_config, tiny_store, env=env) as live:
+        yield live
+
+
+def _trickle(chunk: bytes, every_s: float, count: int) -> Iterator[bytes]:
+    for _ in range(count):
+        time.sleep(every_s)
+        yield chunk
+
+
+def test_a_head_or_body_sent_too_slowly_gets_408_and_the_connection_closed(impatient_server):
+    port = impatient_server.port
+    # A header byte every 0.2 s: under every size limit, never finished (slowloris).
+    head = b"POST /precoder HTTP/1.1\r\nHost: x\r\nX-Slow: "
+    status, answer, sent, elapsed = raw_exchange(port, head, _trickle(b"y", 0.2, 50))
+    assert status == 408
+    error = error_of(answer)
+    assert error["code"] == "request_timeout"
+    assert "PRECODER_READ_TIMEOUT_S" in error["message"]
+    assert b"connection: close" in answer.lower()
+    assert 1.0 <= elapsed < 1.0 + QUICKLY_S
+    assert sent < 20
+    # A body that stops halfway.
+    body = orjson.dumps({"ler_id": "box", "user": USER})
+    head = (
+        f"POST /precoder HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(body)}\r\n\r\n"
+    ).encode()
+    status, answer, sent, elapsed = raw_exchange(port, head + body[:10], _trickle(b"", 3.0, 1))
+    assert status == 408
+    assert error_of(answer)["code"] == "request_timeout"
+    assert "body did not arrive" in error_of(answer)["message"]
+    assert 1.0 <= elapsed < 1.0 + QUICKLY_S
+    # A connection that sends nothing is closed, without an answer.
+    with socket.create_connection(("127.0.0.1", port), timeout=30) as idle:
+        start = time.perf_counter()
+        assert idle.recv(100) == b""
+        assert 1.0 <= time.perf_counter() - start < 1.0 + QUICKLY_S
+    # Requests sent at a normal pace, on one kept-alive connection, are served.
+    with httpx.Client(base_url=impatient_server.url, timeout=30) as client:
+        for _ in range(3):
+            assert client.post("/precoder", json={"ler_id": "box", "user": USER}).status_code == 200
+            time.sleep(0.6)
+
+
+def test_connections_past_the_limit_are_shed_with_503_until_the_idle_ones_are_closed(
+    impatient_server,
+):
+    port = impatient_server.port
+    idle = [socket.create_connection(("127.0.0.1", port), timeout=30) for _ in range(4)]
+    try:
+        status, answer, _, elapsed = raw_exchange(port, b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+        assert status == 503
+        assert error_of(answer)["code"] == "server_overloaded"
+        assert "PRECODER_LIMIT_CONCURRENCY" in error_of(answer)["message"]
+        assert b"retry-after: 1" in answer.lower()
+        assert elapsed < QUICKLY_S
+        # The idle connections are closed at the read timeout; the server is whole again.
+        for sock in idle:
+            assert sock.recv(100) == b""
+    finally:
+        for sock in idle:
+            sock.close()
+    time.sleep(0.2)
+    assert httpx.get(f"{impatient_server.url}/healthz", timeout=30).status_code == 200
