@@ -19,7 +19,11 @@ build:
   priority (``os.nice(BUILD_NICENESS)``) with one BLAS thread, as the heavy-solver
   pool's are, so that the real-time path keeps its cores; it runs
   :func:`precoder.build.build_when_free` and writes its progress to the build
-  status itself, rewriting it every :data:`HEARTBEAT_S` seconds.
+  status itself, rewriting it every :data:`HEARTBEAT_S` seconds. These builds
+  queue in the worker (FIFO, status ``queued: position i of n``) and start one at
+  a time; each process takes one of the host's build slots
+  (:class:`service.slots.BuildSlots`) before it builds, so a host runs at most
+  that many builds at once.
 
 Either way the build goes through the store's write lock (``build_one``): two
 workers that both start a build of the same definition build it once (the second
@@ -57,6 +61,8 @@ import multiprocessing
 import os
 import socket
 import threading
+import time
+from collections import OrderedDict
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import Any, Literal
@@ -67,6 +73,7 @@ from precoder.store import BasisStore, BuildStatus, RuntimeDefinition, StoreErro
 from precoder.store.common import check_ler_id, process_alive
 from service import metrics
 from service.errors import InvalidRequest, LerFromConfig, QuotaExceeded, UnknownLer
+from service.slots import BuildSlots
 
 BUILD_NICENESS = 10
 """How much lower than the server's a local build process' CPU priority is (``os.nice``)."""
@@ -78,6 +85,8 @@ LOCK_WAIT_S = 600.0
 """How long a build waits for the LER's write lock held by another writer, seconds."""
 MAX_BUILD_ATTEMPTS = 3
 """How many local build processes one definition gets when each dies without a result."""
+SLOT_POLL_S = 0.2
+"""How often a build process waiting for a build slot tries again, seconds."""
 
 Source = Literal["config", "runtime"]
 
@@ -122,11 +131,16 @@ def _build_process(
     fingerprint: str,
     blas_threads: int,
     attempt: int = 1,
+    slots: BuildSlots | None = None,
+    taken: Any = None,
 ) -> None:
     """Build runtime LER ``ler_id`` for ``fingerprint`` (a spawned process' entry point).
 
     ``attempt`` counts the build processes of this definition whose
     predecessors died without a result; it is kept in the status' owner.
+    With ``slots``, the process first takes a build slot of the host (waiting,
+    its status saying so, while its definition stays this one), sets the event
+    ``taken`` and holds the slot until it exits.
 
     Exit status: 0 built (or already current), 1 failed, 2 abandoned
     (redefined or deleted meanwhile).
@@ -158,7 +172,8 @@ def _build_process(
         failed = BuildStatus(ler_id, "failed", fingerprint, 1.0, str(exc), owner)
         store.put_build_status(failed, if_defined_as=fingerprint)
         os._exit(1)
-    last = BuildStatus(ler_id, "building", fingerprint, 0.0, "starting", owner)
+    waiting = f"waiting for a build slot ({slots.count} at once on this host)" if slots else ""
+    last = BuildStatus(ler_id, "building", fingerprint, 0.0, waiting or "starting", owner)
     lock = threading.Lock()
 
     def wanted() -> bool:
@@ -183,6 +198,17 @@ def _build_process(
 
     write(last)
     threading.Thread(target=heartbeat, daemon=True).start()
+    if slots is not None:
+        checked = time.monotonic()
+        while slots.try_acquire() is None:  # the descriptor stays open: held until exit
+            time.sleep(SLOT_POLL_S)
+            if time.monotonic() - checked > 1.0:
+                checked = time.monotonic()
+                if not wanted():
+                    os._exit(2)
+        if taken is not None:
+            taken.set()
+        write(dataclasses.replace(last, reason="starting"))
     outcome = build_when_free(
         store,
         BuildTask.from_site(site),
@@ -228,6 +254,11 @@ class RuntimeLers:
         The quotas of runtime LERs per store: how many, and how many constraint
         columns (samples times frequencies) all together (:meth:`put` refuses a
         definition past either with 409 ``quota_exceeded``).
+    slots : BuildSlots, optional
+        The host's build slots: local builds queue in this worker (FIFO, a
+        redefinition replacing its LER's place) and start one at a time, each
+        process waiting for a slot before it builds. None: every build starts
+        at once.
     """
 
     def __init__(
@@ -239,7 +270,13 @@ class RuntimeLers:
         store_url: str,
         max_lers: int = 64,
         max_columns: int = 2_000_000,
+        slots: BuildSlots | None = None,
     ) -> None:
+        self.slots = slots
+        self._queue: OrderedDict[str, tuple[LerSite, int]] = OrderedDict()
+        self._queue_changed = threading.Condition()
+        self._dispatcher: threading.Thread | None = None
+        self._slot_wait: tuple[multiprocessing.process.BaseProcess, Any] | None = None
         self.max_lers = max_lers
         self.max_columns = max_columns
         self.config_path = config_path
@@ -348,6 +385,10 @@ class RuntimeLers:
             if status.state == "building" and self._live(status):
                 return
             if status.state == "failed" and not retry_failed:
+                return
+            if status.state == "building" and status.owner.get("queued"):
+                attempt = status.owner.get("attempt", 1)  # queued by a worker now gone
+                self.start_build(site, attempt=attempt if isinstance(attempt, int) else 1)
                 return
             if status.state == "building" and "pid" in status.owner:
                 self._rebuild_dead(site, status)  # a local build process that died
@@ -511,6 +552,8 @@ class RuntimeLers:
         if not self._valid(ler_id) or ler_id not in self.store.definitions():
             raise UnknownLer(f"unknown runtime LER {ler_id[:64]!r}")
         self.store.delete_ler(ler_id)
+        with self._queue_changed:
+            self._queue.pop(ler_id, None)
         self._resolved.pop(ler_id, None)
         self._problems.pop(ler_id, None)
 
@@ -537,20 +580,90 @@ class RuntimeLers:
                     target=self._follow_job, args=(queue, job_id, site), daemon=True
                 ).start()
             return
+        if self.slots is None:
+            self._spawn(site, attempt)
+            return
+        with self._queue_changed:
+            self._queue[site.ler_id] = (site, attempt)  # a redefinition keeps its place
+            if self._dispatcher is None:
+                self._dispatcher = threading.Thread(
+                    target=self._dispatch, name="runtime-builds", daemon=True
+                )
+                self._dispatcher.start()
+            self._queue_changed.notify()
+        self._write_positions()
+
+    # -- the build queue ---------------------------------------------------------------------
+
+    def _waiting_for_slot(self) -> bool:
+        """Return whether this worker's last build process still waits for a slot."""
+        if self._slot_wait is None:
+            return False
+        process, taken = self._slot_wait
+        return process.is_alive() and not taken.is_set()
+
+    def _dispatch(self) -> None:
+        """Start the queued builds in turn: the next once the last one holds a slot."""
+        written = time.monotonic()
+        while True:
+            with self._queue_changed:
+                if not self._queue or self._waiting_for_slot():
+                    self._queue_changed.wait(SLOT_POLL_S if self._queue else HEARTBEAT_S)
+                item = None
+                if self._queue and not self._waiting_for_slot():
+                    item = self._queue.popitem(last=False)[1]
+            try:
+                if item is not None:
+                    site, attempt = item
+                    record = self.store.definitions().get(site.ler_id)
+                    if record is not None and record.fingerprint == site.fingerprint:
+                        self._spawn(site, attempt)
+                if item is not None or time.monotonic() - written > HEARTBEAT_S:
+                    self._write_positions()
+                    written = time.monotonic()
+            except StoreError as exc:
+                log.warning("runtime builds: the store failed: %s", exc)
+            except Exception:  # the dispatcher must outlive any one build's trouble
+                log.exception("runtime builds: could not start a queued build")
+
+    def _write_positions(self) -> None:
+        """Rewrite the status of every build queued here with its place (and keep them live)."""
+        with self._queue_changed:
+            queued = list(self._queue.values())
+        assert self.slots is not None
+        for position, (site, attempt) in enumerate(queued, start=1):
+            reason = (
+                f"queued: position {position} of {len(queued)} on {self._host} "
+                f"({self.slots.count} builds at once on this host)"
+            )
+            owner = {"host": self._host, "pid": os.getpid(), "queued": True, "attempt": attempt}
+            self.store.put_build_status(
+                BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, reason, owner),
+                if_defined_as=site.fingerprint,
+            )
+
+    def _spawn(self, site: LerSite, attempt: int) -> None:
+        """Start ``site``'s local build process now (it waits for a slot if there are slots)."""
         # An older definition's build still running abandons itself at its next check (or
         # finishes first): this one waits for the write lock meanwhile.
         with self._lock:
             context = multiprocessing.get_context("spawn")
+            taken = context.Event() if self.slots is not None else None
             process = context.Process(
                 target=_build_process,
-                args=(self.config_path, self.store_url, site.ler_id, site.fingerprint, 1, attempt),
+                args=(self.config_path, self.store_url, site.ler_id, site.fingerprint, 1, attempt,
+                      self.slots, taken),
                 name=f"build-{site.ler_id}",
                 daemon=True,
-            )
+            )  # fmt: skip
             process.start()
             self._processes[site.ler_id] = process
+            if taken is not None:
+                self._slot_wait = (process, taken)
         self.store.put_build_status(
-            BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, "starting",
+            BuildStatus(site.ler_id, "building", site.fingerprint, 0.0,
+                        "starting" if self.slots is None else
+                        f"waiting for a build slot ({self.slots.count} at once on this host)",
                         {"host": self._host, "pid": process.pid, "attempt": attempt})
         )  # fmt: skip
         log.info("runtime LER %s: building in process %d (attempt %d)", site.ler_id, process.pid,

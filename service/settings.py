@@ -115,6 +115,19 @@ class Settings(BaseSettings):
         "answers 503 at once and closes (load shedding: bounds a worker's descriptors and "
         "memory; keep it below the process' open-file limit)",
     )
+    build_slots: int | None = Field(
+        None,
+        ge=1,
+        le=1024,
+        description="most runtime-LER builds at once on this host, over every worker and "
+        "replica given the same build_slots_dir (the rest queue, FIFO; default: the usable "
+        "cores); builds on Dramatiq build workers are bounded by those workers instead",
+    )
+    build_slots_dir: Path | None = Field(
+        None,
+        description="the host directory of the build slots' lock files (default: "
+        "<temp dir>/precoder-build-slots)",
+    )
     max_runtime_lers: int = Field(
         64,
         ge=0,
@@ -159,6 +172,11 @@ class Settings(BaseSettings):
                 f"{', '.join(sorted(known))}"
             )
         return raw
+
+    @property
+    def build_slot_count(self) -> int:
+        """Return the builds at once on this host: ``build_slots``, or the usable cores."""
+        return self.build_slots if self.build_slots is not None else default_threads()
 
     @property
     def batch_thread_count(self) -> int:

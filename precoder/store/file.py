@@ -46,6 +46,7 @@ import fcntl
 import logging
 import os
 import socket
+import threading
 import time
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -93,6 +94,15 @@ _STALE_TMP_AGE_S = 24 * 3600.0
 _LOCK_POLL_S = 0.05
 
 log = logging.getLogger(__name__)
+
+
+def _tmp_name(name: str) -> str:
+    """Return the temporary name of a write of ``name``: ``.<name>.tmp-<host>-<pid>+<thread>``.
+
+    The thread makes it unique within the process too (two threads writing one status
+    file at once each rename their own); :meth:`FileStore._prune` reads the host and pid.
+    """
+    return f".{name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}+{threading.get_ident()}"
 
 
 def _fsync_directory(path: Path) -> None:
@@ -289,7 +299,7 @@ class FileStore(RecordStore):
         info = new_version_info(ler_id, basis, metadata, existing[-1] if existing else None)
         record = codec.encode_streamed(info, basis)
         final = ler_dir / f"{info.version}{RECORD_SUFFIX}"
-        tmp = ler_dir / f".{final.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
+        tmp = ler_dir / _tmp_name(final.name)
         try:
             _write_durably(
                 tmp, record.pieces(), pause_midway_s=self.write_pause_s, total=record.total_bytes
@@ -308,7 +318,7 @@ class FileStore(RecordStore):
 
     def _write_pointer(self, ler_dir: Path, info: VersionInfo) -> None:
         path = ler_dir / CURRENT_FILE
-        tmp = ler_dir / f".{CURRENT_FILE}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}"
+        tmp = ler_dir / _tmp_name(CURRENT_FILE)
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         _write_durably(tmp, [memoryview(codec.info_to_json(info))])
@@ -329,7 +339,7 @@ class FileStore(RecordStore):
         for name in os.listdir(ler_dir):
             if _TMP_MARK not in name:
                 continue
-            writer = name.rsplit(_TMP_MARK, 1)[1]
+            writer = name.rsplit(_TMP_MARK, 1)[1].split("+", 1)[0]
             writer_host, _, pid = writer.rpartition("-")
             path = ler_dir / name
             with contextlib.suppress(FileNotFoundError, ValueError):
@@ -344,7 +354,7 @@ class FileStore(RecordStore):
 
     def _replace_small_file(self, path: Path, data: bytes) -> None:
         """Write ``data`` to ``path`` atomically (temporary file, fsync, rename, fsync)."""
-        tmp = path.with_name(f".{path.name}{_TMP_MARK}{socket.gethostname()}-{os.getpid()}")
+        tmp = path.with_name(_tmp_name(path.name))
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             with contextlib.suppress(FileNotFoundError):

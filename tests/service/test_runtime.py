@@ -499,3 +499,67 @@ def test_a_failed_build_says_why_and_a_later_good_put_builds(tiny_config, redis_
         served = client.get("/lers/ward").json()["basis_version"]
         assert precoder(client).json()["basis_version"] == served
     open_store(url).close()
+
+
+def test_builds_queue_for_the_hosts_slots_and_a_redefinition_keeps_its_place(
+    tiny_config, store_url, tmp_path
+):
+    import psutil
+
+    settings = Settings(
+        config=tiny_config,
+        store=paused(store_url, 1.0),  # every build's write takes a second
+        build_slots=1,
+        build_slots_dir=tmp_path / "slots",
+    )
+    wards = {
+        name: {**WARD, "regions": [{"kind": "rectangle", "x": [40, 60], "y": [y, y + 20]}]}
+        for name, y in (("ward-a", -30), ("ward-b", -10), ("ward-c", 10), ("ward-d", 30))
+    }
+    me = psutil.Process()
+
+    def build_processes() -> int:
+        """Spawned children (multiprocessing's resource tracker aside): the build processes."""
+        count = 0
+        for child in me.children():
+            with contextlib.suppress(psutil.Error):
+                count += "spawn_main" in " ".join(child.cmdline())
+        return count
+
+    with TestClient(create_app(settings)) as client:
+        for name, body in wards.items():
+            assert client.put(f"/lers/{name}", json=body).status_code == 202
+        last = client.get("/lers/ward-d").json()
+        assert last["status"] == "building"
+        assert re.fullmatch(r"queued: position [23] of [23] on .*", last["reason"]), last
+        # Redefined while queued: the new definition takes the old one's place.
+        moved = {**wards["ward-d"], "regions": [{"kind": "rectangle", "x": [40, 60],
+                                                 "y": [50, 70]}]}  # fmt: skip
+        assert client.put("/lers/ward-d", json=moved).status_code == 202
+        again = client.get("/lers/ward-d").json()
+        assert again["reason"] == last["reason"]
+        most_children = most_building = 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            views = [client.get(f"/lers/{name}").json() for name in wards]
+            if all(v["status"] == "ready" for v in views):
+                break
+            assert not [v for v in views if v["status"] == "failed"], views
+            waiting = ("queued", "waiting for a build slot")
+            building = [
+                v for v in views
+                if v["status"] == "building" and not v["reason"].startswith(waiting)
+            ]  # fmt: skip
+            most_building = max(most_building, len(building))
+            most_children = max(most_children, build_processes())
+            time.sleep(0.05)
+        else:
+            pytest.fail(f"not all built within 60 s: {views}")
+    assert most_building == 1
+    # One building, one waiting for the slot: never a process per queued build.
+    assert 1 <= most_children <= 2
+    store = open_store(store_url)
+    assert len(store.versions("ward-d")) == 1  # the replaced definition was never built
+    assert store.current("ward-d").fingerprint == store.definitions()["ward-d"].fingerprint
+    made = [store.current(name).created_at for name in wards]
+    assert made == sorted(made)  # first in, first out
