@@ -536,7 +536,7 @@ def test_a_head_or_body_sent_too_slowly_gets_408_and_the_connection_closed(impat
     assert error["code"] == "request_timeout"
     assert "PRECODER_READ_TIMEOUT_S" in error["message"]
     assert b"connection: close" in answer.lower()
-    assert 1.0 <= elapsed < 1.0 + QUICKLY_S
+    assert 0.9 <= elapsed < 1.0 + QUICKLY_S
     assert sent < 20
     # A body that stops halfway.
     body = orjson.dumps({"ler_id": "box", "user": USER})
@@ -548,12 +548,12 @@ def test_a_head_or_body_sent_too_slowly_gets_408_and_the_connection_closed(impat
     assert status == 408
     assert error_of(answer)["code"] == "request_timeout"
     assert "body did not arrive" in error_of(answer)["message"]
-    assert 1.0 <= elapsed < 1.0 + QUICKLY_S
+    assert 0.9 <= elapsed < 1.0 + QUICKLY_S
     # A connection that sends nothing is closed, without an answer.
     with socket.create_connection(("127.0.0.1", port), timeout=30) as idle:
         start = time.perf_counter()
         assert idle.recv(100) == b""
-        assert 1.0 <= time.perf_counter() - start < 1.0 + QUICKLY_S
+        assert 0.9 <= time.perf_counter() - start < 1.0 + QUICKLY_S  # asyncio timers may fire 1 ms early
     # Requests sent at a normal pace, on one kept-alive connection, are served.
     with httpx.Client(base_url=impatient_server.url, timeout=30) as client:
         for _ in range(3):

@@ -102,7 +102,8 @@ def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
         wait_for(lambda: len(load.requests()) > 20, what="the load to start")
 
         # A precompute that pauses between writing its record and switching the pointer.
-        writer = precompute(paused(own_redis.url, 4), "--force")
+        # The pause outlasts any lag of the probe under load: the kill must land inside it.
+        writer = precompute(paused(own_redis.url, 8), "--force")
         wait_for(
             lambda: [k for k in probe.keys(b"precoder:ler:room-a:record:*") if first not in str(k)],
             timeout_s=300,
