@@ -553,7 +553,8 @@ def test_a_head_or_body_sent_too_slowly_gets_408_and_the_connection_closed(impat
     with socket.create_connection(("127.0.0.1", port), timeout=30) as idle:
         start = time.perf_counter()
         assert idle.recv(100) == b""
-        assert 0.9 <= time.perf_counter() - start < 1.0 + QUICKLY_S  # asyncio timers may fire 1 ms early
+        # asyncio fires a timer up to its clock resolution early: 0.9, not 1.0.
+        assert 0.9 <= time.perf_counter() - start < 1.0 + QUICKLY_S
     # Requests sent at a normal pace, on one kept-alive connection, are served.
     with httpx.Client(base_url=impatient_server.url, timeout=30) as client:
         for _ in range(3):
