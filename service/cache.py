@@ -28,8 +28,13 @@ What happens when things go wrong:
   socket timeout, minutes with retries) counts as unreachable once no poll
   has succeeded for ``stale_after_s`` (5 polls, at least 5 s);
 - no basis stored yet: ``not_built`` (requests answer 409 with Retry-After);
-  a basis that disappears from the store later (e.g. Redis restarted empty)
-  keeps being served, with a message;
+  a configuration LER's basis that disappears from the store later (e.g. Redis
+  restarted without persistence) keeps being served, and the worker writes the
+  served copy back to the store (a new version, the same arrays, its metadata's
+  ``restored_from`` naming the lost version) under the LER's write lock, so
+  that restarts and other replicas find it again; ``/readyz`` lists it among its
+  problems (still 200: what is served is certified) until the store holds a basis
+  again. A runtime LER's lost basis is built again by the runtime's own rule;
 - the stored basis' fingerprint differs from the configured LER's (the
   configuration changed and the precompute was not rerun, or was run with
   another configuration): ``stale``, and it is NOT served (409 ``basis_stale``)
@@ -61,6 +66,7 @@ from precoder.store.base import (
     BasisStore,
     CorruptRecord,
     StoreError,
+    StoreLocked,
     StoreUnavailable,
     VersionInfo,
 )
@@ -125,6 +131,8 @@ class BasisCache:
         self.runtime = runtime
         self.store = store
         self.poll_interval_s = poll_interval_s
+        #: Configuration LERs served from memory that the store lost: ler_id -> what happened.
+        self.lost: dict[str, str] = {}
         self._states: dict[str, LerState] = {
             ler_id: LerState("not_built", message="not loaded yet") for ler_id in self.sites
         }
@@ -267,6 +275,29 @@ class BasisCache:
             metrics.note_basis_swap(ler_id, old_version, new_version)
             log.info("LER %s: now serving %s (was %s)", ler_id, new_version, old_version)
 
+    def _restore(self, ler_id: str, served: ServedBasis) -> str:
+        """Write the served basis of ``ler_id`` back to a store that lost it; return what to say.
+
+        Under the LER's write lock, taken without waiting (another worker or a
+        precompute holding it is writing already) and only while the store
+        still has no current version. Store failures are logged and said.
+        """
+        try:
+            with self.store.write_lock(ler_id, timeout_s=0.0):
+                if self.store.current(ler_id) is not None:
+                    return ""
+                metadata = {**served.info.metadata, "restored_from": served.version}
+                basis = with_hardware(served.basis, None)  # as stored: without the hardware
+                info = self.store.put(ler_id, basis, metadata)
+        except StoreLocked:
+            return "; another writer is writing it"
+        except StoreError as exc:
+            log.warning("LER %s: could not write the served basis back: %s", ler_id, exc)
+            return f"; writing it back failed: {exc}"
+        log.warning("LER %s: the store had lost its basis; wrote the served %s back as %s",
+                    ler_id, served.version, info.version)  # fmt: skip
+        return f", written back to the store as version {info.version}"
+
     def _refresh_one(self, ler_id: str) -> None:
         """Bring one LER up to date; StoreUnavailable propagates (the store is down)."""
         site = self.sites[ler_id]
@@ -281,14 +312,16 @@ class BasisCache:
             elif state.served is not None:
                 message = (
                     f"the store holds no basis for {ler_id!r} any more; serving the loaded "
-                    f"version {state.served.version}"
+                    f"version {state.served.version}{self._restore(ler_id, state.served)}"
                 )
+                self.lost[ler_id] = message
                 self._set(ler_id, LerState("ready", state.served, message))
             elif ler_id in self.config_ids:
                 self._set(ler_id, LerState("not_built", message=_not_built_message(site)))
             else:
                 self._set(ler_id, LerState("not_built", message=_building_message(ler_id)))
             return
+        self.lost.pop(ler_id, None)
         if info.fingerprint != site.fingerprint:
             if ler_id in self.config_ids:
                 self._set(ler_id, LerState("stale", message=_stale_message(site, info)))

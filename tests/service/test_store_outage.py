@@ -40,6 +40,7 @@ from precompute.kit import EXIT_STORE
 from tests.conftest import PAPER_CONFIG, ROOT
 from tests.faults import Load, RedisServer, paused, summarize, wait_for
 from tests.launch import ServerProcess
+from tests.store_contract import assert_same_bits
 
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
 
@@ -133,11 +134,18 @@ def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
         own_redis.start()
         wait_for(lambda: readiness(server.url) == 200, what="/readyz 200 after the restart")
         marks["200"] = time.monotonic()
+        # Restarted empty: the loaded basis is kept, and written back to the store.
         (ler,) = httpx.get(f"{server.url}/lers", timeout=30).json()["lers"]
-        assert (ler["status"], ler["basis_version"]) == ("ready", first)
-        assert "holds no basis" in ler["message"]  # restarted empty: the loaded one is kept
+        assert ler["status"] == "ready"
+        assert ler["basis_version"] is not None
+        restored_store = open_store(own_redis.url)
+        wait_for(lambda: restored_store.current("room-a") is not None, what="the write-back")
+        restored = restored_store.get("room-a")
+        assert restored.info.metadata["restored_from"] == first
+        assert_same_bits(restored.basis, built.basis)
+        restored_store.close()
 
-        code, out, err = finished(precompute(own_redis.url))
+        code, out, err = finished(precompute(own_redis.url, "--force"))
         assert code == 0, err
         marks["written"] = time.monotonic()
         second = open_store(own_redis.url).current("room-a").version
@@ -168,7 +176,10 @@ def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
     failed = [r for r in requests if not r.ok]
     assert not failed, f"{len(failed)} real-time requests failed, first: {failed[0]}"
     assert len(windows["Redis down"]) > 50, "too little load during the outage to show anything"
-    assert {r.version for r in load.requests(end=marks["written"])} == {first}
+    assert {r.version for r in load.requests(end=marks["written"])} <= {
+        first,
+        restored.info.version,
+    }
     assert {r.version for r in load.requests(start=marks["served"] + 0.5)} == {second}
 
 
@@ -202,3 +213,37 @@ def test_a_hung_redis_turns_readiness_off_and_requests_go_on(own_redis, tiny_con
     )
     assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]
     assert len(load.requests(frozen, thawed)) > 20
+
+
+def test_a_basis_the_store_lost_is_served_reported_and_written_back(
+    tiny_config, tiny_store, tmp_path
+):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    from service.settings import Settings
+    from tests.service.test_app import USER
+
+    url = str(tmp_path / "store")
+    shutil.copytree(tiny_store, url)
+    original = open_store(tiny_store).get("box")
+    body = {"ler_id": "box", "user": USER}
+    # Polls by hand (a long interval): each step below is one poll.
+    app = create_app(Settings(config=tiny_config, store=url, poll_interval_s=60))
+    with TestClient(app) as client:
+        first = client.post("/precoder", json=body).json()["basis_version"]
+        shutil.rmtree(Path(url) / "box")  # the store loses the LER's every version
+        app.state.engine.cache.refresh()
+        ready = client.get("/readyz")
+        assert ready.status_code == 200  # what is served is still certified
+        (problem,) = ready.json()["problems"]
+        assert problem.startswith("box: the store holds no basis for 'box' any more")
+        assert f"serving the loaded version {first}, written back to the store" in problem
+        assert client.post("/precoder", json=body).json()["basis_version"] == first
+        restored = open_store(url).get("box")
+        assert restored.info.metadata["restored_from"] == first
+        assert_same_bits(restored.basis, original.basis)
+        app.state.engine.cache.refresh()
+        assert client.get("/readyz").json()["problems"] == []
+        again = client.post("/precoder", json=body).json()
+        assert again["basis_version"] == restored.info.version
