@@ -10,6 +10,7 @@ answer afterwards (checked when the module's server stops).
 
 from __future__ import annotations
 
+import contextlib
 import math
 import select
 import shutil
@@ -22,6 +23,7 @@ import httpx
 import orjson
 import pytest
 
+from precoder.store import open_store
 from tests.conftest import PAPER_CONFIG
 from tests.launch import ServerProcess
 from tests.service.test_app import USER, assert_error
@@ -582,3 +584,63 @@ def test_connections_past_the_limit_are_shed_with_503_until_the_idle_ones_are_cl
             sock.close()
     time.sleep(0.2)
     assert httpx.get(f"{impatient_server.url}/healthz", timeout=30).status_code == 200
+
+
+@pytest.mark.parametrize("kind", ["file", "redis"])
+def test_put_and_delete_interleaved_leave_no_status_behind(kind, tiny_config, tiny_store,
+                                                           tmp_path):  # fmt: skip
+    import random
+    import threading
+
+    from tests.faults import shared_redis_prefix
+
+    with contextlib.ExitStack() as stack:
+        if kind == "file":
+            url = str(tmp_path / "store")
+            shutil.copytree(tiny_store, url)
+        else:
+            url, _client = stack.enter_context(shared_redis_prefix("test-interleave"))
+            stored = open_store(tiny_store).get("box")
+            open_store(url).put("box", stored.basis, stored.info.metadata)
+        live = stack.enter_context(ServerProcess(tiny_config, url, workers=2))
+        ids = [f"ward-{i}" for i in range(4)]
+        answers: list[int] = []
+        lock = threading.Lock()
+
+        def churn(seed: int) -> None:
+            rng = random.Random(seed)
+            with httpx.Client(base_url=live.url, timeout=30) as api:
+                for step in range(25):
+                    ler_id = rng.choice(ids)
+                    if rng.random() < 0.5:
+                        y = rng.choice([0, 5, 10, 15])  # different bodies: new builds
+                        body = {"access_point": "ap-small", "sampling_step": 2,
+                                "threshold_db": -40,
+                                "regions": [{"kind": "rectangle", "x": [40, 60],
+                                             "y": [y, y + 20 + step % 3]}]}  # fmt: skip
+                        status = api.put(f"/lers/{ler_id}", json=body).status_code
+                    else:
+                        status = api.delete(f"/lers/{ler_id}").status_code
+                    with lock:
+                        answers.append(status)
+                    time.sleep(rng.uniform(0, 0.02))
+
+        threads = [threading.Thread(target=churn, args=(seed,)) for seed in range(6)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert set(answers) <= {202, 204, 404}, sorted(set(answers))
+        with httpx.Client(base_url=live.url, timeout=30) as api:
+            for ler_id in ids:
+                assert api.delete(f"/lers/{ler_id}").status_code in (204, 404)
+        store = open_store(url)
+        time.sleep(3.0)  # builds still running end, and find their LER deleted
+        assert store.definitions() == {}
+        for ler_id in ids:
+            assert store.build_status(ler_id) is None, store.build_status(ler_id)
+            assert store.current(ler_id) is None
+            assert store.versions(ler_id) == []
+        if kind == "file":
+            assert not list((Path(url) / ".runtime").glob("*.status.json"))
+        store.close()
