@@ -55,6 +55,7 @@ the configuration file: ``ready`` while this worker serves its basis, else
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import multiprocessing
@@ -277,6 +278,7 @@ class RuntimeLers:
         self._queue_changed = threading.Condition()
         self._dispatcher: threading.Thread | None = None
         self._slot_wait: tuple[multiprocessing.process.BaseProcess, Any] | None = None
+        self._starting: set[str] = set()  # popped from the queue, process not registered yet
         self.max_lers = max_lers
         self.max_columns = max_columns
         self.config_path = config_path
@@ -364,6 +366,14 @@ class RuntimeLers:
             return report is not None and not report.finished
         if owner.get("host") == self._host:
             pid = owner.get("pid")
+            if owner.get("queued") and pid == os.getpid():
+                # Queued by this worker: live while its queue or a process of it has the LER
+                # (two PUTs at once can leave the queue with the older definition, skipped).
+                with self._queue_changed:
+                    if status.ler_id in self._queue or status.ler_id in self._starting:
+                        return True
+                followed = self._processes.get(status.ler_id)
+                return followed is not None and followed.is_alive()
             followed = self._processes.get(status.ler_id)
             if followed is not None and followed.pid == pid:
                 return True  # this worker's own build: _follow_process sees its end
@@ -612,35 +622,53 @@ class RuntimeLers:
                 item = None
                 if self._queue and not self._waiting_for_slot():
                     item = self._queue.popitem(last=False)[1]
+                    self._starting.add(item[0].ler_id)  # until _spawn registers its process
             try:
                 if item is not None:
-                    site, attempt = item
-                    record = self.store.definitions().get(site.ler_id)
-                    if record is not None and record.fingerprint == site.fingerprint:
-                        self._spawn(site, attempt)
+                    try:
+                        site, attempt = item
+                        record = self.store.definitions().get(site.ler_id)
+                        if record is not None and record.fingerprint == site.fingerprint:
+                            self._spawn(site, attempt)
+                        # else: redefined or deleted meanwhile; a later definition queued
+                        # by two PUTs at once in the other order is started by the next poll
+                    finally:
+                        with self._queue_changed:
+                            self._starting.discard(item[0].ler_id)
                 if item is not None or time.monotonic() - written > HEARTBEAT_S:
                     self._write_positions()
                     written = time.monotonic()
             except StoreError as exc:
                 log.warning("runtime builds: the store failed: %s", exc)
-            except Exception:  # the dispatcher must outlive any one build's trouble
+            except Exception as exc:  # the dispatcher must outlive any one build's trouble
                 log.exception("runtime builds: could not start a queued build")
+                if item is not None:
+                    with contextlib.suppress(StoreError):
+                        self.store.put_build_status(
+                            BuildStatus(item[0].ler_id, "failed", item[0].fingerprint, 1.0,
+                                        f"could not start the build process: {exc}",
+                                        {"host": self._host, "pid": os.getpid()}),
+                            if_defined_as=item[0].fingerprint,
+                        )  # fmt: skip
 
     def _write_positions(self) -> None:
         """Rewrite the status of every build queued here with its place (and keep them live)."""
+        assert self.slots is not None
+        # Under the queue's lock: an entry the dispatcher pops gets no "queued" status after
+        # its process' own (the store's writes are small: milliseconds).
         with self._queue_changed:
             queued = list(self._queue.values())
-        assert self.slots is not None
-        for position, (site, attempt) in enumerate(queued, start=1):
-            reason = (
-                f"queued: position {position} of {len(queued)} on {self._host} "
-                f"({self.slots.count} builds at once on this host)"
-            )
-            owner = {"host": self._host, "pid": os.getpid(), "queued": True, "attempt": attempt}
-            self.store.put_build_status(
-                BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, reason, owner),
-                if_defined_as=site.fingerprint,
-            )
+            for position, (site, attempt) in enumerate(queued, start=1):
+                reason = (
+                    f"queued: position {position} of {len(queued)} on {self._host} "
+                    f"({self.slots.count} builds at once on this host)"
+                )
+                owner = {"host": self._host, "pid": os.getpid(), "queued": True,
+                         "attempt": attempt}  # fmt: skip
+                self.store.put_build_status(
+                    BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, reason, owner),
+                    if_defined_as=site.fingerprint,
+                )
 
     def _spawn(self, site: LerSite, attempt: int) -> None:
         """Start ``site``'s local build process now (it waits for a slot if there are slots)."""
