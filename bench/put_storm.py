@@ -30,27 +30,17 @@ import threading
 import time
 from collections import Counter
 from pathlib import Path
-from typing import Any
 
 import httpx
 import numpy as np
 import psutil
 
 from bench._common import PAPER_CONFIG, PAPER_USER_WL, measured_run
+from bench.runtime import definition
 from service.slots import BuildSlots
 from tests.launch import ServerProcess
 
 BODY = {"ler_id": "room-a", "user": list(PAPER_USER_WL)}
-
-
-def definition(shift_wl: float) -> dict[str, Any]:
-    """Return the paper's room moved by ``shift_wl`` wavelengths, as PUT takes it."""
-    return {
-        "access_point": "ap-wall",
-        "regions": [{"kind": "rectangle", "x": [2000 + shift_wl, 2500 + shift_wl], "y": [0, 500]}],
-        "sampling_step": 5,
-        "threshold_db": -80,
-    }
 
 
 class Controller(threading.Thread):
