@@ -19,7 +19,9 @@ the thread pool otherwise.
 
 from __future__ import annotations
 
+import asyncio
 import math
+import os
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -47,7 +49,7 @@ from nearfield.units import db_to_linear, linear_to_db
 from precoder.config import LerSite
 from service import metrics
 from service.cache import BasisCache, ServedBasis
-from service.cost import CostModel
+from service.cost import CostModel, Prediction
 from service.errors import (
     BasisBuildFailed,
     BasisNotBuilt,
@@ -58,14 +60,18 @@ from service.errors import (
     InvalidRequest,
     PositionNotComputable,
     RequestTooCostly,
+    SolverBusy,
     ThresholdTooLoose,
     TooManyUsers,
     UnknownLer,
 )
 from service.heavy import HeavyJob, HeavyPool
 from service.settings import Settings
+from service.slots import COMPUTE_SLOTS_DIRECTORY, BuildSlots
 
 DEFAULT_METHOD = "dosp"
+COMPUTE_SLOT_POLL_S = 0.02
+"""How often a request waiting for a compute slot tries again, seconds."""
 DEFAULT_MULTIUSER_METHOD = "dosp-zf"
 #: The method ``min_sir_db`` applies to.
 _SIR_METHOD = "dosp-rzf"
@@ -187,6 +193,8 @@ class _Plan:
     threshold_db: float
     t_linear: float
     users_wl: np.ndarray  # (U, 3)
+    predicted_s: float = 0.0  # the cost model's compute time
+    limit_s: float = 0.0  # the deadline it was checked against
 
 
 class Engine:
@@ -206,6 +214,9 @@ class Engine:
         self.batch_threads = settings.batch_thread_count  # resolved once, not per request
         self.costs = CostModel()
         self._retry_after = {"Retry-After": str(settings.retry_after_s)}
+        self.compute_slots = BuildSlots(
+            settings.compute_slots_dir or COMPUTE_SLOTS_DIRECTORY, settings.compute_slot_count
+        )
 
     @property
     def sites(self) -> Mapping[str, LerSite]:
@@ -317,12 +328,20 @@ class Engine:
         # The served basis' own LER: a redefined runtime LER's previous one while it rebuilds.
         site = served.site
         threshold_db, t_linear = self.threshold(site, threshold_db)
-        self.check_cost(method, served.basis, len(users))
+        prediction = self.check_cost(method, served.basis, len(users))
         users_wl = self.positions_wl(site, users)
         # Solvers work in the basis' internal power unit.
-        return _Plan(served, method, threshold_db, t_linear / served.basis.power_scale, users_wl)
+        return _Plan(
+            served,
+            method,
+            threshold_db,
+            t_linear / served.basis.power_scale,
+            users_wl,
+            prediction.seconds,
+            prediction.limit_seconds,
+        )
 
-    def check_cost(self, method: str, basis: LerBasis, users: int) -> None:
+    def check_cost(self, method: str, basis: LerBasis, users: int) -> Prediction:
         """Return if ``users`` users of ``method`` fit the deadline; raise RequestTooCostly (422).
 
         The deadline is PRECODER_HEAVY_TIMEOUT_S for a heavy method, else
@@ -332,7 +351,7 @@ class Engine:
         limit = self.settings.heavy_timeout_s if heavy else self.settings.compute_budget_s
         prediction = self.costs.predict(method, basis, users, limit)
         if prediction.fits:
-            return
+            return prediction
         setting = "PRECODER_HEAVY_TIMEOUT_S" if heavy else "PRECODER_COMPUTE_BUDGET_S"
         most = prediction.most_users
         advice = (
@@ -415,11 +434,45 @@ class Engine:
         return self._finish(plan, result.precoders, result.compute_ms / len(result.precoders))
 
     async def _run(self, plan: _Plan) -> list[Computed]:
+        if plan.predicted_s < self.settings.compute_slot_min_s:
+            return await self._compute(plan)
+        fd = await self._compute_slot(plan.predicted_s, plan.limit_s)
+        try:
+            return await self._compute(plan)
+        finally:
+            os.close(fd)  # frees the slot
+
+    async def _compute(self, plan: _Plan) -> list[Computed]:
         if plan.method in self.heavy_methods:
             return await self._solve_heavy(plan)
         if plan.method in self.inline_methods and plan.users_wl.shape[0] == 1:
             return self._solve_inline(plan)
         return await run_in_threadpool(self._solve_inline, plan)
+
+    async def _compute_slot(self, predicted_s: float, limit_s: float) -> int:
+        """Return a held compute slot of the host (a descriptor), waiting within the deadline.
+
+        Raises SolverBusy (429, Retry-After) at once when every slot is held by
+        computes expected to end too late for this one to finish within
+        ``limit_s``, and when the wait runs out (the holders ran past their estimate).
+        """
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + max(limit_s - predicted_s, 0.0)
+        while True:
+            fd = self.compute_slots.try_acquire(time.time() + predicted_s)
+            if fd is not None:
+                return fd
+            free_at = self.compute_slots.earliest_end()
+            wait_s = 0.0 if free_at is None else max(free_at - time.time(), 0.0)
+            if loop.time() + wait_s > deadline:
+                count = self.compute_slots.count
+                raise SolverBusy(
+                    f"the host's {count} compute slot(s) (PRECODER_COMPUTE_SLOTS) are busy for "
+                    f"about {wait_s:.3g} s more; this request's {predicted_s:.3g} s of compute "
+                    f"would end past its {limit_s:g} s limit: retry later",
+                    headers={"Retry-After": str(max(1, math.ceil(wait_s)))},
+                )
+            await asyncio.sleep(COMPUTE_SLOT_POLL_S)
 
     async def precoder(
         self,
@@ -477,10 +530,17 @@ class Engine:
             )
         _check_distinct(plan.users_wl)
         options = MultiuserOptions(min_sir_db=MIN_SIR_DB if min_sir_db is None else min_sir_db)
-        if method in self.inline_methods:
-            precoder, compute_ms = self._solve_multiuser(plan, options)
-        else:
-            precoder, compute_ms = await run_in_threadpool(self._solve_multiuser, plan, options)
+        slot = None
+        if plan.predicted_s >= self.settings.compute_slot_min_s:
+            slot = await self._compute_slot(plan.predicted_s, plan.limit_s)
+        try:
+            if method in self.inline_methods:
+                precoder, compute_ms = self._solve_multiuser(plan, options)
+            else:
+                precoder, compute_ms = await run_in_threadpool(self._solve_multiuser, plan, options)
+        finally:
+            if slot is not None:
+                os.close(slot)  # frees the slot
         figures = (*precoder.user_power.tolist(), precoder.max_ler_power, precoder.scale)
         if not all(math.isfinite(v) for v in figures):
             raise PositionNotComputable(

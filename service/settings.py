@@ -128,6 +128,26 @@ class Settings(BaseSettings):
         description="the host directory of the build slots' lock files (default: "
         "<temp dir>/precoder-build-slots)",
     )
+    compute_slots: int | None = Field(
+        None,
+        ge=1,
+        le=1024,
+        description="most costly computes (predicted over compute_slot_min_s: heavy methods, "
+        "big batches) at once on this host, over every worker and replica given the same "
+        "compute_slots_dir (default: the usable cores); one that would wait past its deadline "
+        "answers 429 solver_busy at once",
+    )
+    compute_slots_dir: Path | None = Field(
+        None,
+        description="the host directory of the compute slots' lock files (default: "
+        "<temp dir>/precoder-compute-slots)",
+    )
+    compute_slot_min_s: float = Field(
+        0.1,
+        ge=0,
+        description="requests predicted to compute longer than this hold a compute slot, s "
+        "(the real-time path, well under it, never waits for one)",
+    )
     max_runtime_lers: int = Field(
         64,
         ge=0,
@@ -177,6 +197,11 @@ class Settings(BaseSettings):
     def build_slot_count(self) -> int:
         """Return the builds at once on this host: ``build_slots``, or the usable cores."""
         return self.build_slots if self.build_slots is not None else default_threads()
+
+    @property
+    def compute_slot_count(self) -> int:
+        """Return the costly computes at once on this host: ``compute_slots``, or the cores."""
+        return self.compute_slots if self.compute_slots is not None else default_threads()
 
     @property
     def batch_thread_count(self) -> int:

@@ -64,3 +64,47 @@ def test_the_model_learns_a_slower_host(tiny_site):
     learnt = model.predict("rzf", basis, 10, 1.0)
     assert learnt.per_user_seconds > 50 * prior.per_user_seconds
     assert learnt.most_users == int(0.5 // learnt.per_user_seconds)
+
+
+def test_costly_requests_share_the_hosts_compute_slots_and_are_refused_at_once_past_them(
+    tiny_config: Path, tiny_store: str, tmp_path: Path
+):
+    import os
+    import threading
+    import time
+
+    from service.slots import BuildSlots
+
+    slots = BuildSlots(tmp_path / "compute", 1)
+    body = {"ler_id": "box", "user": USER}
+    # Every request counts as costly here (min 0): the host's one slot is what they share.
+    settings = {"compute_slots": 1, "compute_slots_dir": slots.directory,
+                "compute_slot_min_s": 0.0, "compute_budget_s": 2.0}  # fmt: skip
+    with client_for(tiny_config, tiny_store, **settings) as client:
+        assert client.post("/precoder", json=body).status_code == 200  # a free slot
+        # Another process of the host holds it for 100 s more: past the 2 s budget.
+        held = slots.try_acquire(time.time() + 100)
+        assert held is not None
+        start = time.perf_counter()
+        busy = client.post("/precoder", json=body)
+        elapsed = time.perf_counter() - start
+        message = assert_error(busy, 429, "solver_busy")["error"]["message"]
+        assert "PRECODER_COMPUTE_SLOTS" in message
+        assert int(busy.headers["Retry-After"]) >= 99
+        assert elapsed < 0.1, f"refused after {elapsed:.3f} s"
+        os.close(held)
+        # Held for 0.4 s more: within the budget, so the request waits for it.
+        held = slots.try_acquire(time.time() + 0.4)
+        assert held is not None
+        threading.Timer(0.4, os.close, args=(held,)).start()
+        start = time.perf_counter()
+        assert client.post("/precoder", json=body).status_code == 200
+        assert time.perf_counter() - start >= 0.35
+    # With the default threshold the real-time path never waits for a slot.
+    held = slots.try_acquire(time.time() + 100)
+    try:
+        defaults = {"compute_slots": 1, "compute_slots_dir": slots.directory}
+        with client_for(tiny_config, tiny_store, **defaults) as client:
+            assert client.post("/precoder", json=body).status_code == 200
+    finally:
+        os.close(held)
