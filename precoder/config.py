@@ -19,6 +19,7 @@ need more than ``max_steering_bytes`` (default 16 GiB, env
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -803,6 +804,24 @@ def resolve_spec(
         raise ConfigError(f"{at}regions: {exc}") from None
     step_wl = ler.sampling_step * scale
     _check_sampling_cost(shapes, step_wl, at)
+    # Refused before sampling where the geometry alone says so (a lone rectangle or box: its
+    # exact count; a union: at least its largest one's), with F >= 1 for the memory.
+    exact = len(shapes) == 1 and isinstance(shapes[0], (Rectangle, Box))
+    least = shapes[0].lattice_bound(step_wl) if exact else _least_samples(shapes, step_wl)
+    count = f"{least}" if exact else f"at least {least}"
+    if least > MAX_SAMPLES:
+        raise ConfigError(
+            f"{at}sampling_step: the LER has {count} sample points (more than "
+            f"{MAX_SAMPLES}); use a larger sampling_step or a smaller region"
+        )
+    if array.n_elements * least * _BUILD_BYTES_PER_ENTRY > limit and ap.band is None:
+        need = array.n_elements * least * _BUILD_BYTES_PER_ENTRY
+        raise ConfigError(
+            f"{here}building the basis of N={array.n_elements} elements x Q={count} samples "
+            f"x 1 frequencies could need {'' if exact else 'at least '}{_human_bytes(need)} "
+            f"(three N x M complex128 matrices), more than the limit of {_human_bytes(limit)} "
+            f"(PRECODER_MAX_STEERING_BYTES); use a larger sampling_step or a smaller region"
+        )
     region = RegionUnion(shapes)
     points = region.sample(step_wl)
     if points.shape[0] > MAX_SAMPLES:
@@ -884,6 +903,29 @@ def resolve_runtime_ler(
         return resolve_spec(access_points, ler_id, spec, max_steering_bytes, key="")
     except ConfigError as exc:
         raise ConfigError(f"{heading}\n  - {exc}") from None
+
+
+def _least_samples(shapes: tuple[Shape, ...], step_wl: float) -> int:
+    """Return a lower bound of the LER's sample count, from the geometry alone.
+
+    The union holds at least its largest rectangle's or box's points, and an
+    interval of length ``L`` holds at least ``floor(L / step)`` points of any grid
+    of that step: the bound holds whatever grid the union samples on (one point
+    less per axis, against rounding at the edges).
+    """
+    least = 0
+    for shape in shapes:
+        if isinstance(shape, Rectangle):
+            spans = (shape.x1 - shape.x0, shape.y1 - shape.y0)
+        elif isinstance(shape, Box):
+            spans = (shape.x1 - shape.x0, shape.y1 - shape.y0, shape.z1 - shape.z0)
+        else:
+            continue
+        count = 1
+        for span in spans:
+            count *= max(math.floor(span / step_wl) - 1, 0)
+        least = max(least, count)
+    return least
 
 
 def _check_sampling_cost(shapes: tuple[Shape, ...], step_wl: float, at: str) -> None:

@@ -167,3 +167,16 @@ def test_unparsable_files_are_refused(tmp_path, text, expected):
 def test_missing_file_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="does not exist"):
         load_config(tmp_path / "nope.yaml")
+
+
+def test_a_rectangle_over_the_sample_limit_is_refused_before_sampling():
+    import time
+
+    # 4401 x 4401 points: under the 20 M grid-point cap, over the 2 M sample limit. Sampled,
+    # this took 6 s and 2.5 GB; counted from the geometry, it is refused at once.
+    data = mutate((*LER, "regions"), [{"kind": "rectangle", "x": [0, 4400], "y": [0, 4400]}])
+    data["lers"]["room-a"]["sampling_step"] = 1.0
+    start = time.perf_counter()
+    with pytest.raises(ConfigError, match=r"has 19368801 sample points \(more than 2000000\)"):
+        resolve_lers(parse_config(data))
+    assert time.perf_counter() - start < 0.5
