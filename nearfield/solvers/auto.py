@@ -268,7 +268,7 @@ class _SubspaceProblem:
         self.inv_limit = np.float32(1.0 / limit)
         self.g = g
         self.m = g.size
-        self.in_working = np.zeros(basis.n_samples, dtype=bool)
+        self.in_working = np.zeros(basis.n_columns, dtype=bool)  # of S: F Q with a band
         self.A = np.zeros((self.m, 0), dtype=np.complex64)
         self.add_columns(working)
         #: (Newton steps so far, best objective, temperature) at the end of each stage.

@@ -87,7 +87,7 @@ def power_upper_bound(
     beta2 = max(mrt - float(c_power.sum()), 0.0)
     sigma2 = basis.singular_values[:r] ** 2
     limit = math.sqrt(t_linear) + basis.residual
-    energy = basis.n_samples * limit * limit
+    energy = basis.n_columns * limit * limit  # M = F Q: every frequency of a band counts
     grid = np.concatenate([[0.0], _GRID / float(sigma2[0])])
     bounds = _amplitude_bounds(c_power, sigma2, beta2, energy, grid)
     best = int(np.argmin(bounds))

@@ -84,6 +84,7 @@ from nearfield.solvers.dosp import _projection
 from nearfield.solvers.method import Cost, Method, method_limit
 
 #: Strongest samples of each full pass kept as candidates of the exact search.
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
 _CANDIDATES = 256
 #: Accept when the max candidate power is within this relative amount below the target.
 _POWER_TOLERANCE = 1e-4
@@ -163,7 +164,10 @@ class _RzfProblem:
         f = self._f(s)
         amp = np.dot((self.c_conj * f).astype(np.complex64), self.S64)
         power = amp.real**2 + amp.imag**2
-        power *= np.float32(1.0 / (self._norm2(f) * self.t))
+        # A tiny ||w||^2 t (a user almost in the LER's subspace, f -> 0) would overflow float32:
+        # the ratio is then only compared, so its largest value serves as well as inf.
+        scale = 1.0 / (self._norm2(f) * self.t)
+        power *= np.float32(min(scale, _FLOAT32_MAX))
         return power
 
     def add_candidates(self, power: NDArray[np.float32], above: float | None = None) -> int:
