@@ -37,7 +37,10 @@ What it does, in order:
 
 ``details``: ``chosen`` (``"dosp"``, ``"rzf"`` or ``"refined"``), the user
 power of each candidate computed (``dosp_power_db``, ``rzf_power_db``,
-``refined_power_db``), ``upper_bound_db`` and ``gap_db_bound`` (how far
+``refined_power_db``: in the answer's unit, dB relative to MRT or to 1 W/m^2,
+at the carrier, before the certificate; with a band, the certificate over the
+whole band can still scale the chosen one down), ``upper_bound_db`` (same
+unit) and ``gap_db_bound`` (how far
 below the best possible user power the answer can be: from the bound of
 step 2, or MRT's power on the fast path), ``stopped`` (``"near_mrt"``,
 ``"near_bound"``, ``"converged"``, ``"deadline"``, ``"iteration_limit"``),
@@ -563,6 +566,11 @@ def solve(
         DoSP's when DoSP is chosen) and ``details`` as in the module notes.
     """
     clock = _Clock(budget_s)
+
+    def in_unit_db(power: float) -> float:
+        """Return an internal power in dB of the answer's unit (times the power scale)."""
+        return linear_to_db(power * basis.power_scale)
+
     first = dosp.solve(basis, a_us, t_linear)
     mrt = float(np.vdot(a_us, a_us).real)
     dosp_power = float(abs(np.vdot(first.weights, a_us)) ** 2)
@@ -571,8 +579,8 @@ def solve(
         details.update(
             chosen="dosp",
             stopped="near_mrt",
-            dosp_power_db=linear_to_db(dosp_power),
-            upper_bound_db=linear_to_db(mrt),
+            dosp_power_db=in_unit_db(dosp_power),
+            upper_bound_db=in_unit_db(mrt),
             gap_db_bound=_gap_db(mrt, dosp_power),
             newton_steps=0,
             subspace_dimension=0,
@@ -611,11 +619,11 @@ def solve(
             candidates.append(_candidate(basis, a_us, "refined", refined.weights))
     best = max(candidates, key=lambda cand: cand.power)
     for cand in candidates:
-        details[f"{cand.name}_power_db"] = linear_to_db(cand.power)
+        details[f"{cand.name}_power_db"] = in_unit_db(cand.power)
     details.update(
         chosen=best.name,
         stopped=stopped,
-        upper_bound_db=linear_to_db(upper),
+        upper_bound_db=in_unit_db(upper),
         gap_db_bound=_gap_db(upper, best.power),
         newton_steps=newton_steps,
         subspace_dimension=dimension,

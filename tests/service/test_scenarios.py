@@ -238,3 +238,24 @@ def test_the_scenarios_cover_every_combination():
     kinds = {(a, b, p) for a, b, p, _ in SCENARIOS.values()}
     assert len(kinds) == 8
     assert sum(hw for *_, hw in SCENARIOS.values()) == 2
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_autos_figures_are_in_the_answers_unit_and_its_bound_is_above_it(world, name):
+    client, _sites = world
+    for user in USERS[SCENARIOS[name][0]]:
+        body = client.post("/precoder", json={"ler_id": name, "user": user, "method": "auto"})
+        assert body.status_code == 200, body.text
+        answer = body.json()
+        details = answer["details"]
+        chosen = details[f"{details['chosen']}_power_db"]
+        _array, band, _propagation, hardware = SCENARIOS[name]
+        if not hardware:  # with hardware the answer is the candidate's emitted codes
+            # The certificate may only scale the chosen candidate down (a band's, on the band).
+            assert answer["user_power_db"] <= chosen + 1e-6
+            if not band:
+                assert answer["user_power_db"] == pytest.approx(chosen, abs=0.01)
+        assert details["upper_bound_db"] >= chosen - 1e-6
+        assert details["gap_db_bound"] == pytest.approx(
+            max(details["upper_bound_db"] - chosen, 0.0), abs=1e-6
+        )
