@@ -425,10 +425,11 @@ def test_a_build_worker_job_that_ends_after_its_delete_leaves_nothing(
     store = open_store(url)
     queue = JobQueue.for_store(store)
     app = create_app(Settings(config=tiny_config, store=url))
-    with running_workers(tiny_config, url, tmp_path, count=1), TestClient(app) as client:
+    # The worker's writes pause 2 s: a build this small can otherwise end between two polls.
+    with running_workers(tiny_config, paused(url, 2), tmp_path, count=1), TestClient(app) as client:
         # Deleted while the worker builds: its write comes after the DELETE.
         assert client.put("/lers/ward", json=SLOW_WARD).status_code == 202
-        wait_stage(client, "ward", ("steering", "decompose"))
+        wait_stage(client, "ward", ("steering", "decompose", "residual", "write"))
         job = queue.latest("ward")
         assert client.delete("/lers/ward").status_code == 204
         wait_for(lambda: queue.report(job.job_id).finished, 60, "the job to end")
