@@ -81,11 +81,13 @@ class Settings(BaseSettings):
         "loopback); other methods and batches run in the thread pool; a multi-user method "
         "named here (e.g. dosp-zf) runs POST /precoder/multiuser on the event loop too",
     )
+    # 10 s: the default timeout of common HTTP clients; a request that cannot end by then is
+    # refused at once (the cost model) rather than answered to a client that has gone.
     heavy_timeout_s: float = Field(
-        60.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"
+        10.0, gt=0, description="deadline of one heavy solve, queueing included, seconds (504)"
     )
     compute_budget_s: float = Field(
-        30.0,
+        10.0,
         gt=0,
         description="longest predicted compute of a request run in the server's threads "
         "(everything but the heavy methods), seconds; longer ones are refused at once (422 "
