@@ -77,3 +77,37 @@ def weak_user_cause(
     if in_front:
         return "in_front"
     return "near"
+
+
+#: Past this many metres from the array a position is suspect (a unit mix-up, a typo).
+FAR_M = 100.0
+#: Without a metre scale: this many wavelengths past the array's Fraunhofer distance.
+FAR_PAST_FRAUNHOFER_WL = 1000.0
+
+
+def distance_note(
+    what: str, elements_wl: FloatArray, distance_wl: float, wavelength_m: float | None
+) -> str | None:
+    """Return a warning when ``what`` lies suspiciously far from the array, else None.
+
+    Far: over :data:`FAR_M` metres when the wavelength is known, else over
+    :data:`FAR_PAST_FRAUNHOFER_WL` wavelengths past the array's Fraunhofer
+    distance ``2 D^2`` (``D`` the aperture in wavelengths), where the array no
+    longer focuses in range and the near-field premise is gone. The message
+    names both units, since a coordinate in the wrong unit is the usual cause.
+    """
+    lo, hi = elements_wl.min(axis=0), elements_wl.max(axis=0)
+    fraunhofer_wl = 2.0 * float(np.sum((hi - lo) ** 2))
+    if wavelength_m is not None:
+        metres = distance_wl * wavelength_m
+        if metres <= FAR_M:
+            return None
+        where = f"{metres:.4g} m ({distance_wl:.4g} wavelengths)"
+    else:
+        if distance_wl <= fraunhofer_wl + FAR_PAST_FRAUNHOFER_WL:
+            return None
+        where = f"{distance_wl:.4g} wavelengths"
+    return (
+        f"{what} is {where} from the array's centre (its Fraunhofer distance 2 D^2 / lambda "
+        f"is {fraunhofer_wl:.4g} wavelengths): check the coordinates' unit"
+    )

@@ -39,6 +39,7 @@ from pydantic import (
 
 from nearfield.band import MAX_BAND_NODES, Band, choose_band_nodes
 from nearfield.basis import SIGMA_REL_THRESHOLD, basis_fingerprint, sample_statistics
+from nearfield.cause import distance_note
 from nearfield.geometry import (
     ArrayGeometry,
     Box,
@@ -1000,6 +1001,12 @@ def _site_warnings(
                 f"access_points.{ler.access_point}.array.spacing: {spacing:g} wavelengths is "
                 f"below 0.1 wavelength{hint}"
             )
+    centre = array.positions_wl.mean(axis=0)
+    nearest_wl = float(np.sqrt(((points - centre) ** 2).sum(axis=1)).min())
+    wavelength_m = SPEED_OF_LIGHT_M_PER_S / ap.frequency_hz if ap.frequency_hz else None
+    far = distance_note("the LER's nearest sample", array.positions_wl, nearest_wl, wavelength_m)
+    if far is not None:
+        notes.append(f"{here}{far} ({unit} here)")
     if not radio.pattern.isotropic:
         normal = np.asarray(radio.pattern.normal)
         facing = (points - array.positions_wl.mean(axis=0)) @ normal

@@ -30,7 +30,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from nearfield.basis import LerBasis
-from nearfield.cause import on_ray, weak_user_cause
+from nearfield.cause import distance_note, on_ray, weak_user_cause
 from nearfield.pattern import band_power
 from nearfield.points import as_points
 from nearfield.solvers import (
@@ -45,7 +45,7 @@ from nearfield.solvers import (
     solve_multiuser,
 )
 from nearfield.steering import distances_wl
-from nearfield.units import db_to_linear, linear_to_db
+from nearfield.units import SPEED_OF_LIGHT_M_PER_S, db_to_linear, linear_to_db
 from precoder.config import LerSite
 from service import metrics
 from service.cache import BasisCache, ServedBasis
@@ -619,9 +619,15 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
     if near.size:  # distances only for users within the array's bounding box
         nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)
     behind = _behind(site, users_wl)
+    centre = radio.elements_wl.mean(axis=0)
+    away = np.sqrt(((users_wl - centre) ** 2).sum(axis=1))
+    wavelength_m = SPEED_OF_LIGHT_M_PER_S / site.frequency_hz if site.frequency_hz else None
     out = []
-    for is_inside, gap, is_behind in zip(inside, nearest, behind, strict=True):
+    for is_inside, gap, is_behind, far in zip(inside, nearest, behind, away, strict=True):
         notes = []
+        note = distance_note("the user", radio.elements_wl, float(far), wavelength_m)
+        if note is not None:
+            notes.append(note)
         if is_inside:
             notes.append(
                 f"the user is inside LER {site.ler_id!r}: the power it can receive is limited by "

@@ -259,3 +259,30 @@ def test_autos_figures_are_in_the_answers_unit_and_its_bound_is_above_it(world, 
         assert details["gap_db_bound"] == pytest.approx(
             max(details["upper_bound_db"] - chosen, 0.0), abs=1e-6
         )
+
+
+def test_a_user_hundreds_of_metres_away_is_warned_about_naming_the_units(world):
+    client, _sites = world
+    far = client.post("/precoder", json={"ler_id": "ula-carrier-phase", "user": [350.0, 0.0]})
+    assert far.status_code == 200, far.text
+    notes = [w for w in far.json()["warnings"] if "from the array's centre" in w]
+    assert len(notes) == 1, far.json()["warnings"]
+    # 350 m, about 32,700 wavelengths at 28 GHz
+    assert notes[0].startswith("the user is 350 m (3.269e+04 wavelengths)")
+    near = client.post("/precoder", json={"ler_id": "ula-carrier-phase", "user": [0.3, -0.1]})
+    assert not [w for w in near.json()["warnings"] if "from the array's centre" in w]
+
+
+def test_an_ler_given_in_millimetres_in_a_metre_configuration_is_warned_about():
+    config = _config()
+    ap = config["access_points"]["ap-ula-carrier-phase"]
+    from precoder.config import parse_config, resolve_runtime_ler
+
+    access_points = parse_config(config).access_points
+    body = {"access_point": "ap-ula-carrier-phase", "sampling_step": 20, "threshold_db": -30,
+            "regions": [{"kind": "rectangle", "x": [250, 350], "y": [0, 100]}]}  # fmt: skip
+    site = resolve_runtime_ler(access_points, "in-mm", body)
+    (note,) = [w for w in site.warnings if "from the array's centre" in w]
+    assert note.startswith("the LER's nearest sample is 250 m")
+    assert note.endswith("check the coordinates' unit (m here)")
+    assert ap["unit"] == "m"
