@@ -313,3 +313,42 @@ EIGHT_USERS = [
     (2200.0, -200.0), (1500.0, 800.0), (1000.0, -400.0), (1800.0, -700.0),
     (2800.0, -500.0), (3000.0, 1000.0), (2300.0, 900.0), (800.0, 600.0),
 ]  # fmt: skip
+
+
+def test_users_that_single_user_dosp_serves_are_not_dropped_on_a_banded_panel():
+    """A 16 x 16 panel at 28 GHz over an 800 MHz band, 0.5 W, a bed held at 1 mW/m^2.
+
+    The user at [2, 0, 1.5] m, beside the bed, has almost nothing outside the LER's whole
+    dominant subspace (-78 dB), yet single-user DoSP serves it at -1 dBW/m^2 (k = 22 of
+    124): it was dropped for that, and another user for a gain measured the same way.
+    """
+    from nearfield.solvers import dosp
+    from precoder.config import parse_config, resolve_lers
+
+    config = {
+        "access_points": {"ap": {
+            "unit": "m", "frequency_hz": 28e9, "band": {"bandwidth_hz": 800e6},
+            "propagation": "spherical", "tx_power_w": 0.5,
+            "element": {"pattern": "cosine", "exponent": 1.0, "normal": [1, 0, 0]},
+            "array": {"kind": "upa", "rows": 16, "columns": 16, "spacing": 0.5,
+                      "plane": "yz", "center": [0, 0, 2.5]},
+        }},
+        "lers": {"bed": {
+            "access_point": "ap", "sampling_step": 0.1, "limit_w_per_m2": 0.001,
+            "regions": [{"kind": "box", "x": [2.5, 4.5], "y": [0.6, 1.5], "z": [0.5, 1.1]}],
+        }},
+    }  # fmt: skip
+    site = resolve_lers(parse_config(config))["bed"]
+    basis = build_basis(site.radio, site.points_wl)
+    users = np.array([[3.0, -2.0, 1.2], [2.0, 0.0, 1.5], [3.5, -1.0, 1.0]]) * 28e9 / 299792458
+    t = site.threshold_linear / basis.power_scale
+    A = basis.steering_matrix(users, threads=1, order="F")
+    alone = [dosp.solve(basis, A[:, u].copy(), t) for u in range(3)]
+    alone_power = [abs(np.vdot(s.weights, A[:, u])) ** 2 for u, s in enumerate(alone)]
+    assert min(alone_power) > 0.1 * min(np.real(np.sum(np.conj(A) * A, axis=0)))
+    for method in ("dosp-zf", "dosp-rzf"):
+        p = solve_multiuser(method, basis, A, t)
+        assert p.served == (True, True, True), p.warnings
+        assert p.max_ler_power <= t * (1 + 1e-9)
+        # Three streams share the power: each user gets at most about its third of alone.
+        assert np.all(p.user_power > 0.01 * np.array(alone_power))

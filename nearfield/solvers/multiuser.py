@@ -47,12 +47,15 @@ others; ``alpha`` is found by bisection, for every ``k`` at once.
 
 Users that cannot be served
 ---------------------------
-:func:`served_users` drops, one at a time, the last user (in request order) whose
-zero-forcing gain with the LER's whole dominant subspace nulled is below
-``min_zf_gain`` (default 1e-2 of its MRT power ``||a_k||^2``): users inside the
-LER or in its shadow, and users the array cannot tell apart from another.
-They get a zero stream and a warning; the others are served as if they were
-not there. Earlier users take precedence: of two users at the same spot the
+:func:`servable_users` (the DoSP family) drops a user that single-user DoSP
+itself reaches with less than ``min_zf_gain`` (default 1e-2) of its MRT power
+``||a_k||^2`` at the threshold (inside the LER or in its shadow), then, one at a
+time, the last user (in request order) whose zero-forcing gain among the users
+still served, with nothing nulled, is below ``min_zf_gain`` (users the array
+cannot tell apart). :func:`served_users`, the exact solver's, judges the gain
+with the LER's whole dominant subspace nulled (that solver works outside it).
+Dropped users get a zero stream and a warning; the others are served as if they
+were not there. Earlier users take precedence: of two users at the same spot the
 first is served.
 """
 
@@ -183,6 +186,63 @@ def served_users(
         served[drop] = False
         gain = float(gains[low[-1]])
         warnings.append(_drop_reason(gram_perp, power_mrt, idx, drop, gain, min_zf_gain))
+    if n_users and not served.any():
+        warnings.append("no user can be served: every stream is zero")
+    return served, warnings
+
+
+def servable_users(
+    basis: LerBasis, users: _Users, t_linear: float, min_zf_gain: float
+) -> tuple[NDArray[np.bool_], list[str]]:
+    """Return ``(served, warnings)`` for the DoSP family: users that a common ``k`` can serve.
+
+    A user is dropped when single-user DoSP itself (its own decreasing search
+    over ``k``) reaches less than ``min_zf_gain`` of its MRT power at this
+    threshold (the LER's subspace holds nearly all of its steering vector), or
+    when, among the users still served, its zero-forcing gain with nothing
+    nulled is below ``min_zf_gain`` (the array cannot tell it from another);
+    the last such user in request order first, the gains then recomputed.
+    Judged with the whole dominant subspace nulled instead, a user beside the
+    LER that DoSP serves at -1 dB (k = 22 of 124) was dropped for a gain of
+    -78 dB that no common ``k`` below ``r`` has.
+    """
+    from nearfield.solvers import dosp  # at call time: the package imports this module
+
+    n_users = users.power_mrt.size
+    served = users.power_mrt > 0
+    warnings = [
+        f"user {u} is not served: its steering vector is zero (no power reaches it)"
+        for u in np.flatnonzero(~served).tolist()
+    ]
+    for u in np.flatnonzero(served).tolist():
+        alone = dosp.solve(basis, users.H[:, u], t_linear).weights
+        gain = float(abs(np.vdot(alone, users.H[:, u])) ** 2) / users.power_mrt[u]
+        if gain < min_zf_gain:
+            served[u] = False
+            warnings.append(
+                f"user {u} is not served (zero stream): DoSP alone reaches only "
+                f"{linear_to_db(gain):.1f} dB of its MRT power at this limit: the LER's dominant "
+                f"subspace holds nearly all of its steering vector (inside the LER, in its "
+                f"shadow or against it)"
+            )
+    while served.any():
+        idx = np.flatnonzero(served)
+        gains = zero_forcing_gains(users.gram[np.ix_(idx, idx)]) / users.power_mrt[idx]
+        low = np.flatnonzero(gains < min_zf_gain)
+        if not low.size:
+            break
+        drop = int(idx[low[-1]])
+        served[drop] = False
+        gain = float(gains[low[-1]])
+        others = idx[idx != drop]
+        diag = np.maximum(np.real(np.diag(users.gram)), 1e-300)
+        correlation = np.abs(users.gram[drop, others]) / np.sqrt(diag[drop] * diag[others])
+        closest = int(others[int(np.argmax(correlation))])
+        warnings.append(
+            f"user {drop} is not served (zero stream): its zero-forcing gain among the users "
+            f"is {linear_to_db(gain):.1f} dB: the array cannot separate it from the other users "
+            f"(most of all user {closest}, correlation {float(np.max(correlation)):.6f})"
+        )
     if n_users and not served.any():
         warnings.append("no user can be served: every stream is zero")
     return served, warnings
@@ -543,7 +603,7 @@ def _solve_dosp_family(
     r = basis.rank
     n_users = users.H.shape[1]
     gram_perp = _gram_outside(basis, users)
-    served, warnings = served_users(gram_perp, users.power_mrt, options.min_zf_gain)
+    served, warnings = servable_users(basis, users, t_linear, options.min_zf_gain)
     idx = np.flatnonzero(served)
     weights = np.zeros((n_users, basis.n_elements), dtype=np.complex128)
     details: dict[str, float | int | str] = {"k_init": r, "served_users": int(idx.size)}
