@@ -62,7 +62,7 @@ first is served.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from types import MappingProxyType
 
@@ -176,15 +176,7 @@ def served_users(
         f"user {u} is not served: its steering vector is zero (no power reaches it)"
         for u in np.flatnonzero(~served).tolist()
     ]
-    while served.any():
-        idx = np.flatnonzero(served)
-        gains = zero_forcing_gains(gram_perp[np.ix_(idx, idx)]) / power_mrt[idx]
-        low = np.flatnonzero(gains < min_zf_gain)
-        if not low.size:
-            break
-        drop = int(idx[low[-1]])
-        served[drop] = False
-        gain = float(gains[low[-1]])
+    for idx, drop, gain in _drop_low_gains(gram_perp, power_mrt, served, min_zf_gain):
         warnings.append(_drop_reason(gram_perp, power_mrt, idx, drop, gain, min_zf_gain))
     if n_users and not served.any():
         warnings.append("no user can be served: every stream is zero")
@@ -225,23 +217,12 @@ def servable_users(
                 f"subspace holds nearly all of its steering vector (inside the LER, in its "
                 f"shadow or against it)"
             )
-    while served.any():
-        idx = np.flatnonzero(served)
-        gains = zero_forcing_gains(users.gram[np.ix_(idx, idx)]) / users.power_mrt[idx]
-        low = np.flatnonzero(gains < min_zf_gain)
-        if not low.size:
-            break
-        drop = int(idx[low[-1]])
-        served[drop] = False
-        gain = float(gains[low[-1]])
-        others = idx[idx != drop]
-        diag = np.maximum(np.real(np.diag(users.gram)), 1e-300)
-        correlation = np.abs(users.gram[drop, others]) / np.sqrt(diag[drop] * diag[others])
-        closest = int(others[int(np.argmax(correlation))])
+    for idx, drop, gain in _drop_low_gains(users.gram, users.power_mrt, served, min_zf_gain):
+        closest, correlation = _closest_user(users.gram, idx, drop)
         warnings.append(
             f"user {drop} is not served (zero stream): its zero-forcing gain among the users "
             f"is {linear_to_db(gain):.1f} dB: the array cannot separate it from the other users "
-            f"(most of all user {closest}, correlation {float(np.max(correlation)):.6f})"
+            f"(most of all user {closest}, correlation {correlation:.6f})"
         )
     if n_users and not served.any():
         warnings.append("no user can be served: every stream is zero")
@@ -265,14 +246,44 @@ def _drop_reason(
             f"MRT power lies outside the LER's dominant subspace (the user is inside the LER "
             f"or in its shadow)"
         )
-    others = candidates[candidates != user]
-    diag = np.maximum(np.real(np.diag(gram_perp)), 1e-300)
-    correlation = np.abs(gram_perp[user, others]) / np.sqrt(diag[user] * diag[others])
-    closest = int(others[int(np.argmax(correlation))])
+    closest, correlation = _closest_user(gram_perp, candidates, user)
     return (
         f"{head}{linear_to_db(gain):.1f} dB: the array cannot separate it from the other "
-        f"users (most of all user {closest}, correlation {float(np.max(correlation)):.6f})"
+        f"users (most of all user {closest}, correlation {correlation:.6f})"
     )
+
+
+def _drop_low_gains(
+    gram: NDArray[np.complex128],
+    power_mrt: NDArray[np.float64],
+    served: NDArray[np.bool_],
+    min_zf_gain: float,
+) -> Iterator[tuple[NDArray[np.intp], int, float]]:
+    """Drop (in ``served``, in place) users whose zero-forcing gain in ``gram`` is too low.
+
+    One at a time, the last in request order first, the gains recomputed among those
+    left; yields ``(users served before, the one dropped, its gain)`` for each.
+    """
+    while served.any():
+        idx = np.flatnonzero(served)
+        gains = zero_forcing_gains(gram[np.ix_(idx, idx)]) / power_mrt[idx]
+        low = np.flatnonzero(gains < min_zf_gain)
+        if not low.size:
+            return
+        drop = int(idx[low[-1]])
+        served[drop] = False
+        yield idx, drop, float(gains[low[-1]])
+
+
+def _closest_user(
+    gram: NDArray[np.complex128], candidates: NDArray[np.intp], user: int
+) -> tuple[int, float]:
+    """Return the user of ``candidates`` most correlated with ``user`` in ``gram``, and how much."""
+    others = candidates[candidates != user]
+    diag = np.maximum(np.real(np.diag(gram)), 1e-300)
+    correlation = np.abs(gram[user, others]) / np.sqrt(diag[user] * diag[others])
+    best = int(np.argmax(correlation))
+    return int(others[best]), float(correlation[best])
 
 
 class _Family:
