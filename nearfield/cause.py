@@ -85,27 +85,31 @@ FAR_M = 100.0
 FAR_PAST_FRAUNHOFER_WL = 1000.0
 
 
-def distance_note(
-    what: str, elements_wl: FloatArray, distance_wl: float, wavelength_m: float | None
-) -> str | None:
-    """Return a warning when ``what`` lies suspiciously far from the array, else None.
+def far_distance_wl(element_box: FloatArray, wavelength_m: float | None) -> tuple[float, float]:
+    """Return ``(far, fraunhofer)``: past ``far`` wavelengths a position is suspect.
 
-    Far: over :data:`FAR_M` metres when the wavelength is known, else over
+    ``far`` is :data:`FAR_M` metres when the wavelength is known, else
     :data:`FAR_PAST_FRAUNHOFER_WL` wavelengths past the array's Fraunhofer
-    distance ``2 D^2`` (``D`` the aperture in wavelengths), where the array no
-    longer focuses in range and the near-field premise is gone. The message
-    names both units, since a coordinate in the wrong unit is the usual cause.
+    distance ``fraunhofer = 2 D^2`` (``D`` the aperture in wavelengths, from the
+    elements' bounding box ``(2, 3)``), where the array no longer focuses in range.
+    O(1): computed once per request, not per user.
     """
-    lo, hi = elements_wl.min(axis=0), elements_wl.max(axis=0)
-    fraunhofer_wl = 2.0 * float(np.sum((hi - lo) ** 2))
+    fraunhofer_wl = 2.0 * float(np.sum((element_box[1] - element_box[0]) ** 2))
     if wavelength_m is not None:
-        metres = distance_wl * wavelength_m
-        if metres <= FAR_M:
-            return None
-        where = f"{metres:.4g} m ({distance_wl:.4g} wavelengths)"
+        return FAR_M / wavelength_m, fraunhofer_wl
+    return fraunhofer_wl + FAR_PAST_FRAUNHOFER_WL, fraunhofer_wl
+
+
+def distance_note(
+    what: str, distance_wl: float, fraunhofer_wl: float, wavelength_m: float | None
+) -> str:
+    """Return the warning of ``what``, ``distance_wl`` from the array (past ``far``).
+
+    It names both units, since a coordinate in the wrong unit is the usual cause.
+    """
+    if wavelength_m is not None:
+        where = f"{distance_wl * wavelength_m:.4g} m ({distance_wl:.4g} wavelengths)"
     else:
-        if distance_wl <= fraunhofer_wl + FAR_PAST_FRAUNHOFER_WL:
-            return None
         where = f"{distance_wl:.4g} wavelengths"
     return (
         f"{what} is {where} from the array's centre (its Fraunhofer distance 2 D^2 / lambda "

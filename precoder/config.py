@@ -39,7 +39,7 @@ from pydantic import (
 
 from nearfield.band import MAX_BAND_NODES, Band, choose_band_nodes
 from nearfield.basis import SIGMA_REL_THRESHOLD, basis_fingerprint, sample_statistics
-from nearfield.cause import distance_note
+from nearfield.cause import distance_note, far_distance_wl
 from nearfield.geometry import (
     ArrayGeometry,
     Box,
@@ -1004,8 +1004,9 @@ def _site_warnings(
     centre = array.positions_wl.mean(axis=0)
     nearest_wl = float(np.sqrt(((points - centre) ** 2).sum(axis=1)).min())
     wavelength_m = SPEED_OF_LIGHT_M_PER_S / ap.frequency_hz if ap.frequency_hz else None
-    far = distance_note("the LER's nearest sample", array.positions_wl, nearest_wl, wavelength_m)
-    if far is not None:
+    far_wl, fraunhofer_wl = far_distance_wl(radio.element_box, wavelength_m)
+    if nearest_wl > far_wl:
+        far = distance_note("the LER's nearest sample", nearest_wl, fraunhofer_wl, wavelength_m)
         notes.append(f"{here}{far} ({unit} here)")
     if not radio.pattern.isotropic:
         normal = np.asarray(radio.pattern.normal)

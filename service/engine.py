@@ -30,7 +30,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from nearfield.basis import LerBasis
-from nearfield.cause import distance_note, on_ray, weak_user_cause
+from nearfield.cause import distance_note, far_distance_wl, on_ray, weak_user_cause
 from nearfield.pattern import band_power
 from nearfield.points import as_points
 from nearfield.solvers import (
@@ -619,15 +619,15 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
     if near.size:  # distances only for users within the array's bounding box
         nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)
     behind = _behind(site, users_wl)
-    centre = radio.elements_wl.mean(axis=0)
+    centre = radio.element_box.mean(axis=0)  # the array's centre, near enough for "hundreds of m"
     away = np.sqrt(((users_wl - centre) ** 2).sum(axis=1))
     wavelength_m = SPEED_OF_LIGHT_M_PER_S / site.frequency_hz if site.frequency_hz else None
+    far_wl, fraunhofer_wl = far_distance_wl(radio.element_box, wavelength_m)
     out = []
     for is_inside, gap, is_behind, far in zip(inside, nearest, behind, away, strict=True):
         notes = []
-        note = distance_note("the user", radio.elements_wl, float(far), wavelength_m)
-        if note is not None:
-            notes.append(note)
+        if far > far_wl:
+            notes.append(distance_note("the user", float(far), fraunhofer_wl, wavelength_m))
         if is_inside:
             notes.append(
                 f"the user is inside LER {site.ler_id!r}: the power it can receive is limited by "
