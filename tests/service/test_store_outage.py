@@ -176,10 +176,9 @@ def test_redis_killed_and_restarted_under_load(own_redis, paper_file_store):
     failed = [r for r in requests if not r.ok]
     assert not failed, f"{len(failed)} real-time requests failed, first: {failed[0]}"
     assert len(windows["Redis down"]) > 50, "too little load during the outage to show anything"
-    assert {r.version for r in load.requests(end=marks["written"])} <= {
-        first,
-        restored.info.version,
-    }
+    # The rerun's version can be served between its pointer switch and its process' exit.
+    before_rerun = {r.version for r in load.requests(end=marks["written"])}
+    assert before_rerun <= {first, restored.info.version, second}
     assert {r.version for r in load.requests(start=marks["served"] + 0.5)} == {second}
 
 
