@@ -37,7 +37,7 @@ import psutil
 
 from bench._common import PAPER_CONFIG, PAPER_USER_WL, measured_run
 from bench.runtime import definition
-from service.slots import BuildSlots
+from service.slots import HostSlots
 from tests.launch import ServerProcess
 
 BODY = {"ler_id": "room-a", "user": list(PAPER_USER_WL)}
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> None:
             base_start = time.perf_counter()
             time.sleep(5.0)
             base_end = time.perf_counter()
-            heavy_before = {p.pid for p in tree(server.process.pid)}
+            existing = {p.pid for p in tree(server.process.pid)}
 
             answers: list[tuple[int, float]] = []
             lock = threading.Lock()
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> None:
             storm_start = time.perf_counter()
             for thread in threads:
                 thread.start()
-            slots = BuildSlots(slots_dir, args.slots)
+            slots = HostSlots(slots_dir, args.slots)
             most_slots = most_processes = 0
             most_rss = 0.0
             ids = [f"storm-{i}" for i in range(min(args.lers, args.puts))]
@@ -129,11 +129,11 @@ def main(argv: list[str] | None = None) -> None:
                     most_slots = max(most_slots, slots.busy())
                     builds = 0  # new spawned children: build processes (not resource trackers)
                     for proc in tree(server.process.pid):
-                        if proc.pid not in heavy_before:
+                        if proc.pid not in existing:
                             with contextlib.suppress(psutil.Error):
                                 builds += "spawn_main" in " ".join(proc.cmdline())
                     most_processes = max(most_processes, builds)
-                    workers = [p for p in tree(server.process.pid) if p.pid in heavy_before]
+                    workers = [p for p in tree(server.process.pid) if p.pid in existing]
                     for worker in workers:
                         with contextlib.suppress(psutil.Error):
                             most_rss = max(most_rss, worker.memory_info().rss / 2**20)

@@ -23,7 +23,6 @@ from threadpoolctl import threadpool_limits
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
 from service import limits, metrics
-from service import slots as slots_module
 from service.cache import BasisCache
 from service.engine import Engine
 from service.errors import install_error_handlers
@@ -32,7 +31,6 @@ from service.limits import BodySizeLimitMiddleware
 from service.routes import install_routes
 from service.runtime import RuntimeLers
 from service.settings import Settings
-from service.slots import BuildSlots
 
 log = logging.getLogger("service")
 
@@ -107,12 +105,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             str(settings.config),
             store,
             settings.store,
+            settings.build_host_slots,
             max_lers=settings.max_runtime_lers,
             max_columns=settings.max_runtime_columns,
-            slots=BuildSlots(
-                settings.build_slots_dir or slots_module.DEFAULT_DIRECTORY,
-                settings.build_slot_count,
-            ),
         )
         cache = BasisCache(sites, store, settings.poll_interval_s, runtime)
         heavy = HeavyPool(

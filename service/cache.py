@@ -97,6 +97,8 @@ class LerState:
     status: LerStatus
     served: ServedBasis | None = None
     message: str = ""
+    #: Served from memory although the store lost its basis (``/readyz`` reports it).
+    store_lost: bool = False
 
 
 class RuntimeSource(Protocol):
@@ -131,8 +133,6 @@ class BasisCache:
         self.runtime = runtime
         self.store = store
         self.poll_interval_s = poll_interval_s
-        #: Configuration LERs served from memory that the store lost: ler_id -> what happened.
-        self.lost: dict[str, str] = {}
         self._states: dict[str, LerState] = {
             ler_id: LerState("not_built", message="not loaded yet") for ler_id in self.sites
         }
@@ -314,14 +314,12 @@ class BasisCache:
                     f"the store holds no basis for {ler_id!r} any more; serving the loaded "
                     f"version {state.served.version}{self._restore(ler_id, state.served)}"
                 )
-                self.lost[ler_id] = message
-                self._set(ler_id, LerState("ready", state.served, message))
+                self._set(ler_id, LerState("ready", state.served, message, store_lost=True))
             elif ler_id in self.config_ids:
                 self._set(ler_id, LerState("not_built", message=_not_built_message(site)))
             else:
                 self._set(ler_id, LerState("not_built", message=_building_message(ler_id)))
             return
-        self.lost.pop(ler_id, None)
         if info.fingerprint != site.fingerprint:
             if ler_id in self.config_ids:
                 self._set(ler_id, LerState("stale", message=_stale_message(site, info)))

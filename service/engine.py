@@ -20,10 +20,11 @@ the thread pool otherwise.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 import os
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,7 +68,6 @@ from service.errors import (
 )
 from service.heavy import HeavyJob, HeavyPool
 from service.settings import Settings
-from service.slots import COMPUTE_SLOTS_DIRECTORY, BuildSlots
 
 DEFAULT_METHOD = "dosp"
 COMPUTE_SLOT_POLL_S = 0.02
@@ -214,9 +214,7 @@ class Engine:
         self.batch_threads = settings.batch_thread_count  # resolved once, not per request
         self.costs = CostModel()
         self._retry_after = {"Retry-After": str(settings.retry_after_s)}
-        self.compute_slots = BuildSlots(
-            settings.compute_slots_dir or COMPUTE_SLOTS_DIRECTORY, settings.compute_slot_count
-        )
+        self.compute_slots = settings.compute_host_slots
 
     @property
     def sites(self) -> Mapping[str, LerSite]:
@@ -434,11 +432,18 @@ class Engine:
         return self._finish(plan, result.precoders, result.compute_ms / len(result.precoders))
 
     async def _run(self, plan: _Plan) -> list[Computed]:
-        if plan.predicted_s < self.settings.compute_slot_min_s:
+        async with self._costly(plan):
             return await self._compute(plan)
+
+    @contextlib.asynccontextmanager
+    async def _costly(self, plan: _Plan) -> AsyncIterator[None]:
+        """Hold one of the host's compute slots while ``plan`` computes, if it is costly."""
+        if plan.predicted_s < self.settings.compute_slot_min_s:
+            yield  # the real-time path: no slot, no file
+            return
         fd = await self._compute_slot(plan.predicted_s, plan.limit_s)
         try:
-            return await self._compute(plan)
+            yield
         finally:
             os.close(fd)  # frees the slot
 
@@ -530,17 +535,11 @@ class Engine:
             )
         _check_distinct(plan.users_wl)
         options = MultiuserOptions(min_sir_db=MIN_SIR_DB if min_sir_db is None else min_sir_db)
-        slot = None
-        if plan.predicted_s >= self.settings.compute_slot_min_s:
-            slot = await self._compute_slot(plan.predicted_s, plan.limit_s)
-        try:
+        async with self._costly(plan):
             if method in self.inline_methods:
                 precoder, compute_ms = self._solve_multiuser(plan, options)
             else:
                 precoder, compute_ms = await run_in_threadpool(self._solve_multiuser, plan, options)
-        finally:
-            if slot is not None:
-                os.close(slot)  # frees the slot
         figures = (*precoder.user_power.tolist(), precoder.max_ler_power, precoder.scale)
         if not all(math.isfinite(v) for v in figures):
             raise PositionNotComputable(

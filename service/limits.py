@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import asyncio
 import math
+from http import HTTPStatus
 from typing import Any
 
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
 from service.errors import (
+    ApiError,
     BodyTooLarge,
     HeadersTooLarge,
     RequestTimeout,
@@ -48,6 +50,14 @@ def configure(read_timeout_s: float) -> None:
     _read_timeout_s = float(read_timeout_s)
 
 
+async def _answer_and_close(
+    scope: Scope, receive: Receive, send: Send, error: type[ApiError], message: str
+) -> None:
+    """Send ``error``'s status and code with ``message`` (the API's shape); close after."""
+    response = error_response(error.status, error.code, message, {"Connection": "close"})
+    await response(scope, receive, send)
+
+
 class BodySizeLimitMiddleware:
     """Answer 413 (the API's error shape, docs/api.md) to request bodies over ``max_body_bytes``."""
 
@@ -61,20 +71,14 @@ class BodySizeLimitMiddleware:
             f"request body of {size} bytes exceeds the limit of {self.max_body_bytes} bytes "
             f"(PRECODER_MAX_BODY_BYTES); send fewer users per batch"
         )
-        response = error_response(
-            BodyTooLarge.status, BodyTooLarge.code, message, {"Connection": "close"}
-        )
-        await response(scope, receive, send)
+        await _answer_and_close(scope, receive, send, BodyTooLarge, message)
 
     async def _too_slow(self, scope: Scope, receive: Receive, send: Send, received: int) -> None:
         message = (
             f"the request body did not arrive within {self.read_timeout_s:g} s "
             f"(PRECODER_READ_TIMEOUT_S; {received} bytes received)"
         )
-        response = error_response(
-            RequestTimeout.status, RequestTimeout.code, message, {"Connection": "close"}
-        )
-        await response(scope, receive, send)
+        await _answer_and_close(scope, receive, send, RequestTimeout, message)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         """Buffer the body up to the limit, then run the application on it."""
@@ -174,9 +178,7 @@ class HeaderLimitedHttpToolsProtocol(HttpToolsProtocol):
             self.transport.close()
             return
         self._refuse(
-            RequestTimeout.status,
-            "Request Timeout",
-            RequestTimeout.code,
+            RequestTimeout,
             f"the request line and headers did not arrive within {self._read_timeout_s:g} s "
             f"(PRECODER_READ_TIMEOUT_S)",
         )
@@ -203,9 +205,7 @@ class HeaderLimitedHttpToolsProtocol(HttpToolsProtocol):
         if limit is not None and (len(self.connections) >= limit or len(self.tasks) >= limit):
             # uvicorn's own answer here is a plain-text 503 without Retry-After.
             self._refuse(
-                ServerOverloaded.status,
-                "Service Unavailable",
-                ServerOverloaded.code,
+                ServerOverloaded,
                 f"this worker holds its limit of {limit} connections or requests "
                 f"(PRECODER_LIMIT_CONCURRENCY): retry, or spread the load over more workers",
                 retry_after_s=1,
@@ -235,17 +235,15 @@ class HeaderLimitedHttpToolsProtocol(HttpToolsProtocol):
 
     def _refuse_head(self) -> None:
         self._refuse(
-            HeadersTooLarge.status,
-            "Request Header Fields Too Large",
-            HeadersTooLarge.code,
+            HeadersTooLarge,
             f"request line and headers exceed the limit of {self._max_head_bytes} bytes "
             f"(PRECODER_MAX_HEADER_BYTES)",
         )
 
     def _refuse(
-        self, status: int, phrase: str, code: str, message: str, retry_after_s: int | None = None
+        self, error: type[ApiError], message: str, retry_after_s: int | None = None
     ) -> None:
-        """Answer ``status`` in the API's error shape and close, before the app runs."""
+        """Answer ``error`` in the API's error shape and close, before the app runs."""
         self._refused = True
         self._stop_head_clock()
         if self.transport.is_closing():
@@ -254,10 +252,10 @@ class HeaderLimitedHttpToolsProtocol(HttpToolsProtocol):
             # A pipelined answer is still being written: no room for ours, just hang up.
             self.transport.close()
             return
-        body = error_body(code, message)
+        body = error_body(error.code, message)
         retry = "" if retry_after_s is None else f"retry-after: {retry_after_s}\r\n"
         head = (
-            f"HTTP/1.1 {status} {phrase}\r\n"
+            f"HTTP/1.1 {error.status} {HTTPStatus(error.status).phrase}\r\n"
             f"content-type: application/json\r\ncontent-length: {len(body)}\r\n"
             f"{retry}connection: close\r\n\r\n"
         )

@@ -22,7 +22,7 @@ build:
   status itself, rewriting it every :data:`HEARTBEAT_S` seconds. These builds
   queue in the worker (FIFO, status ``queued: position i of n``) and start one at
   a time; each process takes one of the host's build slots
-  (:class:`service.slots.BuildSlots`) before it builds, so a host runs at most
+  (:class:`service.slots.HostSlots`) before it builds, so a host runs at most
   that many builds at once.
 
 Either way the build goes through the store's write lock (``build_one``): two
@@ -74,7 +74,7 @@ from precoder.store import BasisStore, BuildStatus, RuntimeDefinition, StoreErro
 from precoder.store.common import check_ler_id, process_alive
 from service import metrics
 from service.errors import InvalidRequest, LerFromConfig, QuotaExceeded, UnknownLer
-from service.slots import BuildSlots
+from service.slots import HostSlots
 
 BUILD_NICENESS = 10
 """How much lower than the server's a local build process' CPU priority is (``os.nice``)."""
@@ -131,16 +131,16 @@ def _build_process(
     ler_id: str,
     fingerprint: str,
     blas_threads: int,
-    attempt: int = 1,
-    slots: BuildSlots | None = None,
-    taken: Any = None,
+    attempt: int,
+    slots: HostSlots,
+    taken: Any,
 ) -> None:
     """Build runtime LER ``ler_id`` for ``fingerprint`` (a spawned process' entry point).
 
     ``attempt`` counts the build processes of this definition whose
     predecessors died without a result; it is kept in the status' owner.
-    With ``slots``, the process first takes a build slot of the host (waiting,
-    its status saying so, while its definition stays this one), sets the event
+    The process first takes one of the host's build ``slots`` (waiting, its
+    status saying so, while its definition stays this one), sets the event
     ``taken`` and holds the slot until it exits.
 
     Exit status: 0 built (or already current), 1 failed, 2 abandoned
@@ -173,8 +173,7 @@ def _build_process(
         failed = BuildStatus(ler_id, "failed", fingerprint, 1.0, str(exc), owner)
         store.put_build_status(failed, if_defined_as=fingerprint)
         os._exit(1)
-    waiting = f"waiting for a build slot ({slots.count} at once on this host)" if slots else ""
-    last = BuildStatus(ler_id, "building", fingerprint, 0.0, waiting or "starting", owner)
+    last = BuildStatus(ler_id, "building", fingerprint, 0.0, slots.waiting_reason, owner)
     lock = threading.Lock()
 
     def wanted() -> bool:
@@ -199,17 +198,15 @@ def _build_process(
 
     write(last)
     threading.Thread(target=heartbeat, daemon=True).start()
-    if slots is not None:
-        checked = time.monotonic()
-        while slots.try_acquire() is None:  # the descriptor stays open: held until exit
-            time.sleep(SLOT_POLL_S)
-            if time.monotonic() - checked > 1.0:
-                checked = time.monotonic()
-                if not wanted():
-                    os._exit(2)
-        if taken is not None:
-            taken.set()
-        write(dataclasses.replace(last, reason="starting"))
+    checked = time.monotonic()
+    while slots.try_acquire() is None:  # the descriptor stays open: held until exit
+        time.sleep(SLOT_POLL_S)
+        if time.monotonic() - checked > 1.0:
+            checked = time.monotonic()
+            if not wanted():
+                os._exit(2)
+    taken.set()
+    write(dataclasses.replace(last, reason="starting"))
     outcome = build_when_free(
         store,
         BuildTask.from_site(site),
@@ -255,11 +252,10 @@ class RuntimeLers:
         The quotas of runtime LERs per store: how many, and how many constraint
         columns (samples times frequencies) all together (:meth:`put` refuses a
         definition past either with 409 ``quota_exceeded``).
-    slots : BuildSlots, optional
+    slots : HostSlots
         The host's build slots: local builds queue in this worker (FIFO, a
         redefinition replacing its LER's place) and start one at a time, each
-        process waiting for a slot before it builds. None: every build starts
-        at once.
+        process waiting for a slot before it builds.
     """
 
     def __init__(
@@ -269,9 +265,9 @@ class RuntimeLers:
         config_path: str,
         store: BasisStore,
         store_url: str,
+        slots: HostSlots,
         max_lers: int = 64,
         max_columns: int = 2_000_000,
-        slots: BuildSlots | None = None,
     ) -> None:
         self.slots = slots
         self._queue: OrderedDict[str, tuple[LerSite, int]] = OrderedDict()
@@ -590,9 +586,6 @@ class RuntimeLers:
                     target=self._follow_job, args=(queue, job_id, site), daemon=True
                 ).start()
             return
-        if self.slots is None:
-            self._spawn(site, attempt)
-            return
         with self._queue_changed:
             self._queue[site.ler_id] = (site, attempt)  # a redefinition keeps its place
             if self._dispatcher is None:
@@ -653,7 +646,6 @@ class RuntimeLers:
 
     def _write_positions(self) -> None:
         """Rewrite the status of every build queued here with its place (and keep them live)."""
-        assert self.slots is not None
         # Under the queue's lock: an entry the dispatcher pops gets no "queued" status after
         # its process' own (the store's writes are small: milliseconds).
         with self._queue_changed:
@@ -671,12 +663,12 @@ class RuntimeLers:
                 )
 
     def _spawn(self, site: LerSite, attempt: int) -> None:
-        """Start ``site``'s local build process now (it waits for a slot if there are slots)."""
+        """Start ``site``'s local build process now (it waits for a build slot first)."""
         # An older definition's build still running abandons itself at its next check (or
         # finishes first): this one waits for the write lock meanwhile.
         with self._lock:
             context = multiprocessing.get_context("spawn")
-            taken = context.Event() if self.slots is not None else None
+            taken = context.Event()
             process = context.Process(
                 target=_build_process,
                 args=(self.config_path, self.store_url, site.ler_id, site.fingerprint, 1, attempt,
@@ -686,12 +678,9 @@ class RuntimeLers:
             )  # fmt: skip
             process.start()
             self._processes[site.ler_id] = process
-            if taken is not None:
-                self._slot_wait = (process, taken)
+            self._slot_wait = (process, taken)
         self.store.put_build_status(
-            BuildStatus(site.ler_id, "building", site.fingerprint, 0.0,
-                        "starting" if self.slots is None else
-                        f"waiting for a build slot ({self.slots.count} at once on this host)",
+            BuildStatus(site.ler_id, "building", site.fingerprint, 0.0, self.slots.waiting_reason,
                         {"host": self._host, "pid": process.pid, "attempt": attempt})
         )  # fmt: skip
         log.info("runtime LER %s: building in process %d (attempt %d)", site.ler_id, process.pid,

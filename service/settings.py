@@ -25,6 +25,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 from nearfield.parallel import default_threads
 from nearfield.solvers import METHODS, MULTIUSER_METHODS
 from precoder.store import DEFAULT_STORE_URL
+from service.slots import BUILD_SLOTS_DIRECTORY, COMPUTE_SLOTS_DIRECTORY, HostSlots
 
 ADMIN_SUFFIX = ":admin"
 """Written after a key in PRECODER_API_KEYS, gives it the admin role."""
@@ -196,14 +197,19 @@ class Settings(BaseSettings):
         return raw
 
     @property
-    def build_slot_count(self) -> int:
-        """Return the builds at once on this host: ``build_slots``, or the usable cores."""
-        return self.build_slots if self.build_slots is not None else default_threads()
+    def build_host_slots(self) -> HostSlots:
+        """Return the host's build slots: ``build_slots`` (or the cores) in ``build_slots_dir``."""
+        return HostSlots(
+            self.build_slots_dir or BUILD_SLOTS_DIRECTORY, self.build_slots or default_threads()
+        )
 
     @property
-    def compute_slot_count(self) -> int:
-        """Return the costly computes at once on this host: ``compute_slots``, or the cores."""
-        return self.compute_slots if self.compute_slots is not None else default_threads()
+    def compute_host_slots(self) -> HostSlots:
+        """Return the host's compute slots: ``compute_slots`` (or the cores) in their dir."""
+        return HostSlots(
+            self.compute_slots_dir or COMPUTE_SLOTS_DIRECTORY,
+            self.compute_slots or default_threads(),
+        )
 
     @property
     def batch_thread_count(self) -> int:

@@ -8,7 +8,7 @@ included) and a service worker killed meanwhile cannot free it early. Compute
 slots (``PRECODER_COMPUTE_SLOTS``): a request predicted to compute for long holds
 one while it computes, and writes into the slot's file when it expects to end, so
 that a request finding every slot taken can tell whether it would wait past its
-deadline (:meth:`BuildSlots.earliest_end`). Every service worker, replica and
+deadline (:meth:`HostSlots.earliest_end`). Every service worker, replica and
 restart on the host that is given the same directory shares the same slots.
 """
 
@@ -21,22 +21,27 @@ import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
-DEFAULT_DIRECTORY = Path(tempfile.gettempdir()) / "precoder-build-slots"
+BUILD_SLOTS_DIRECTORY = Path(tempfile.gettempdir()) / "precoder-build-slots"
 """Where the build slots' files are when ``PRECODER_BUILD_SLOTS_DIR`` is not set."""
 COMPUTE_SLOTS_DIRECTORY = Path(tempfile.gettempdir()) / "precoder-compute-slots"
 """Where the compute slots' files are when ``PRECODER_COMPUTE_SLOTS_DIR`` is not set."""
 
 
 @dataclass(frozen=True)
-class BuildSlots:
-    """``count`` build slots, files ``slot-0.lock`` ... in ``directory``."""
+class HostSlots:
+    """``count`` slots of the host, files ``slot-0.lock`` ... in ``directory``."""
 
     directory: Path
     count: int
 
     def __post_init__(self) -> None:
         if self.count < 1:
-            raise ValueError(f"build slots must be at least 1, got {self.count}")
+            raise ValueError(f"host slots must be at least 1, got {self.count}")
+
+    @property
+    def waiting_reason(self) -> str:
+        """What a build status says while its process waits for a slot."""
+        return f"waiting for a build slot ({self.count} at once on this host)"
 
     def _paths(self) -> list[Path]:
         return [self.directory / f"slot-{i}.lock" for i in range(self.count)]
@@ -61,6 +66,20 @@ class BuildSlots:
             return fd
         return None
 
+    @staticmethod
+    def _probe(path: Path) -> bytes | None:
+        """Return what the holder of ``path``'s slot wrote (b"" if nothing), or None if free."""
+        if not path.exists():
+            return None  # never taken
+        fd = os.open(path, os.O_RDWR)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return os.pread(fd, 32, 0)
+        finally:
+            os.close(fd)  # also releases the probe's own lock when the slot was free
+        return None
+
     def earliest_end(self) -> float | None:
         """Return when the first held slot expects to be free (Unix time, s), or None.
 
@@ -68,37 +87,13 @@ class BuildSlots:
         """
         ends = []
         for path in self._paths():
-            if not path.exists():
+            written = self._probe(path)
+            if written is None:
                 return None
-            fd = os.open(path, os.O_RDWR)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                with contextlib.suppress(ValueError):
-                    ends.append(float(os.pread(fd, 32, 0) or b"nan"))
-            else:
-                fcntl.flock(fd, fcntl.LOCK_UN)
-                return None
-            finally:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        known = [end for end in ends if end == end]
-        return min(known) if known else None
+            with contextlib.suppress(ValueError):
+                ends.append(float(written))
+        return min(ends) if ends else None
 
     def busy(self) -> int:
         """Return how many slots are held now (by any process of the host)."""
-        held = 0
-        for path in self._paths():
-            if not path.exists():
-                continue
-            fd = os.open(path, os.O_RDWR)
-            try:
-                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                held += 1
-            else:
-                fcntl.flock(fd, fcntl.LOCK_UN)
-            finally:
-                with contextlib.suppress(OSError):
-                    os.close(fd)
-        return held
+        return sum(self._probe(path) is not None for path in self._paths())

@@ -68,7 +68,7 @@ async def get_readyz(engine: EngineDep) -> Response:
     cache = engine.cache
     states = cache.states()
     problems = [f"{ler_id}: {s.message}" for ler_id, s in states.items() if s.status != "ready"]
-    problems += [f"{ler_id}: {message}" for ler_id, message in dict(cache.lost).items()]
+    problems += [f"{ler_id}: {s.message}" for ler_id, s in states.items() if s.store_lost]
     if not cache.store_ok:
         problems.insert(0, cache.store_message)
     body = {

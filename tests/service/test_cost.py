@@ -73,9 +73,9 @@ def test_costly_requests_share_the_hosts_compute_slots_and_are_refused_at_once_p
     import threading
     import time
 
-    from service.slots import BuildSlots
+    from service.slots import HostSlots
 
-    slots = BuildSlots(tmp_path / "compute", 1)
+    slots = HostSlots(tmp_path / "compute", 1)
     body = {"ler_id": "box", "user": USER}
     # Every request counts as costly here (min 0): the host's one slot is what they share.
     settings = {"compute_slots": 1, "compute_slots_dir": slots.directory,
