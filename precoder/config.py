@@ -23,7 +23,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, NamedTuple
 
 import numpy as np
 import yaml
@@ -776,20 +776,31 @@ def resolve_ler(
     return resolve_spec(config.access_points, ler_id, config.lers[ler_id], max_steering_bytes)
 
 
-def resolve_spec(
-    access_points: dict[str, AccessPointSpec],
-    ler_id: str,
-    ler: LerSpec,
-    max_steering_bytes: int | None = None,
-    key: str | None = None,
-) -> LerSite:
-    """Return the LER ``ler`` (named ``ler_id``) of the given access points, resolved.
+class _Plan(NamedTuple):
+    """An LER checked but not yet sampled (see :func:`_plan`)."""
 
-    Used for the config file's LERs and for LERs defined at runtime alike;
-    messages name keys under ``key`` (default ``lers.<ler_id>``; ``""`` for a
-    runtime LER's body).
+    at: str
+    here: str
+    limit: int
+    ap: AccessPointSpec
+    scale: float
+    array: ArrayGeometry
+    shapes: tuple[Shape, ...]
+    step_wl: float
+
+
+def _plan(
+    access_points: dict[str, AccessPointSpec],
+    ler: LerSpec,
+    max_steering_bytes: int | None,
+    key: str,
+) -> _Plan:
+    """Return what sampling ``ler`` needs, after every check that needs no sampling.
+
+    Raises ConfigError where the geometry alone says the LER cannot be built here:
+    its sample count, its point-in-polygon work or its build's memory, predicted
+    from the shapes (see :func:`check_runtime_ler`).
     """
-    key = f"lers.{ler_id}" if key is None else key
     at, here = _key_prefixes(key)
     problem = check_ler_against(ler, access_points, key)
     if problem:
@@ -823,6 +834,26 @@ def resolve_spec(
             f"(three N x M complex128 matrices), more than the limit of {_human_bytes(limit)} "
             f"(PRECODER_MAX_STEERING_BYTES); use a larger sampling_step or a smaller region"
         )
+    return _Plan(at, here, limit, ap, scale, array, shapes, step_wl)
+
+
+def resolve_spec(
+    access_points: dict[str, AccessPointSpec],
+    ler_id: str,
+    ler: LerSpec,
+    max_steering_bytes: int | None = None,
+    key: str | None = None,
+) -> LerSite:
+    """Return the LER ``ler`` (named ``ler_id``) of the given access points, resolved.
+
+    Used for the config file's LERs and for LERs defined at runtime alike;
+    messages name keys under ``key`` (default ``lers.<ler_id>``; ``""`` for a
+    runtime LER's body).
+    """
+    key = f"lers.{ler_id}" if key is None else key
+    at, here, limit, ap, scale, array, shapes, step_wl = _plan(
+        access_points, ler, max_steering_bytes, key
+    )
     region = RegionUnion(shapes)
     points = region.sample(step_wl)
     if points.shape[0] > MAX_SAMPLES:
@@ -893,17 +924,43 @@ def resolve_runtime_ler(
         Naming each bad key relative to the definition (``regions.0.x: ...``),
         one ``key: reason`` per line after the first.
     """
-    heading = f"invalid definition of LER {ler_id!r}:"
-    if not isinstance(definition, dict):
-        raise ConfigError(f"{heading}\n  - (top level): expected an object (one LER as in lers)")
-    try:
-        spec = LerSpec.model_validate(definition)
-    except ValidationError as exc:
-        raise ConfigError(format_validation_errors(exc, heading)) from None
+    spec, heading = _runtime_spec(ler_id, definition)
     try:
         return resolve_spec(access_points, ler_id, spec, max_steering_bytes, key="")
     except ConfigError as exc:
         raise ConfigError(f"{heading}\n  - {exc}") from None
+
+
+def check_runtime_ler(
+    access_points: dict[str, AccessPointSpec],
+    ler_id: str,
+    definition: Any,
+    max_steering_bytes: int | None = None,
+) -> None:
+    """Raise ConfigError as :func:`resolve_runtime_ler` would, without sampling the LER.
+
+    Every check whose answer the geometry gives (the models' ranges, the sample
+    count, a polygon's point-in-polygon work, the build's memory) runs here in
+    microseconds to milliseconds, so that a server can refuse a definition before
+    it pays for sampling it; the checks that need the samples (a union's exact
+    count, an empty region, a band's memory) are left to the resolution.
+    """
+    spec, heading = _runtime_spec(ler_id, definition)
+    try:
+        _plan(access_points, spec, max_steering_bytes, key="")
+    except ConfigError as exc:
+        raise ConfigError(f"{heading}\n  - {exc}") from None
+
+
+def _runtime_spec(ler_id: str, definition: Any) -> tuple[LerSpec, str]:
+    """Return a runtime LER's definition validated, and the heading of its errors."""
+    heading = f"invalid definition of LER {ler_id!r}:"
+    if not isinstance(definition, dict):
+        raise ConfigError(f"{heading}\n  - (top level): expected an object (one LER as in lers)")
+    try:
+        return LerSpec.model_validate(definition), heading
+    except ValidationError as exc:
+        raise ConfigError(format_validation_errors(exc, heading)) from None
 
 
 def _least_samples(shapes: tuple[Shape, ...], step_wl: float) -> int:

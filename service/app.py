@@ -2,9 +2,10 @@
 
 At startup the lifespan loads the configuration, opens the store, loads the
 current basis of every configured and runtime LER (:mod:`service.runtime`; the
-first poll starts the builds a runtime LER needs) (an LER without one answers 503 until
-the precompute writes it), starts the reloader thread and prepares the
-heavy-solver pool; at shutdown it stops and closes them. The OpenAPI
+first poll starts the builds a runtime LER needs; an LER without one answers 409
+``basis_not_built`` until it is written), starts the reloader thread and prepares the
+heavy-solver pool and the sampler of runtime definitions (:mod:`service.sampler`); at
+shutdown it stops and closes them. The OpenAPI
 document does not depend on the settings, so ``openapi.yaml`` is the same
 for every deployment.
 """
@@ -30,6 +31,7 @@ from service.heavy import HeavyPool
 from service.limits import BodySizeLimitMiddleware
 from service.routes import install_routes
 from service.runtime import RuntimeLers
+from service.sampler import Sampler
 from service.settings import Settings
 
 log = logging.getLogger("service")
@@ -99,6 +101,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         config = load_config(settings.config)
         sites = resolve_lers(config)
         store = open_store(settings.store)
+        sampler = Sampler(retry_after_s=settings.retry_after_s)
         runtime = RuntimeLers(
             config,
             sites,
@@ -106,6 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             store,
             settings.store,
             settings.build_host_slots,
+            sampler,
             max_lers=settings.max_runtime_lers,
             max_columns=settings.max_runtime_columns,
         )
@@ -127,6 +131,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             cache.stop()
             await run_in_threadpool(heavy.close)
+            await run_in_threadpool(sampler.close)
             store.close()
             metrics.mark_worker_dead()
             blas_limits.restore_original_limits()

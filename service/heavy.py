@@ -41,6 +41,7 @@ import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -77,9 +78,13 @@ class HeavyJob:
     basis: LerBasis | None = None
     hardware: Hardware | None = None
 
+    def run(self) -> HeavyResult:
+        """Return the job's certified precoders (in a worker process: :func:`run_job`)."""
+        return run_job(self)
 
-class _ProcessDied(Exception):
-    """The solver process exited before answering a job."""
+
+class ProcessDied(Exception):
+    """The worker process exited before answering a job."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -96,19 +101,20 @@ _worker_store: BasisStore | None = None
 _worker_bases: OrderedDict[tuple[str, str, str], LerBasis] = OrderedDict()
 
 
-def _serve(conn: multiprocessing.connection.Connection, blas_threads: int) -> None:
-    """Run the jobs received on ``conn`` until it closes (the server process went away)."""
+def _serve(conn: multiprocessing.connection.Connection, blas_threads: int, niceness: int) -> None:
+    """Run the jobs received on ``conn`` (``job.run()``) until it closes (the server went)."""
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(blas_threads)
-    os.nice(HEAVY_NICENESS)
+    if niceness:
+        os.nice(niceness)
     while True:
         try:
             job = conn.recv()
         except (EOFError, OSError):
             return
         try:
-            reply: tuple[HeavyResult | None, BaseException | None] = (run_job(job), None)
+            reply: tuple[object, BaseException | None] = (job.run(), None)
         except Exception as exc:  # the server turns it into the request's error
             reply = (None, exc)
         try:
@@ -164,11 +170,17 @@ def run_job(job: HeavyJob) -> HeavyResult:
 # --- in the server process ----------------------------------------------------------------
 
 
-class _Slot:
-    """One solver process and the pipe to it: started on first use, killed on timeout."""
+class ProcessSlot:
+    """One worker process and the pipe to it: started on first use, killed on timeout.
 
-    def __init__(self, blas_threads: int) -> None:
+    A job is any picklable object with a ``run()`` method (a :class:`HeavyJob`,
+    :class:`service.sampler.SampleJob`); the process runs at niceness
+    ``niceness`` (default :data:`HEAVY_NICENESS`) with ``blas_threads`` BLAS threads.
+    """
+
+    def __init__(self, blas_threads: int, niceness: int = HEAVY_NICENESS) -> None:
         self._blas_threads = blas_threads
+        self._niceness = niceness
         self._process: multiprocessing.process.BaseProcess | None = None
         self._conn: multiprocessing.connection.Connection | None = None
         self._lock = threading.Lock()
@@ -183,7 +195,7 @@ class _Slot:
                 context = multiprocessing.get_context("spawn")
                 ours, theirs = context.Pipe()
                 process = context.Process(
-                    target=_serve, args=(theirs, self._blas_threads), daemon=True
+                    target=_serve, args=(theirs, self._blas_threads, self._niceness), daemon=True
                 )
                 process.start()
                 theirs.close()
@@ -191,19 +203,24 @@ class _Slot:
             assert self._conn is not None
             return self._process, self._conn
 
-    def solve(self, job: HeavyJob) -> HeavyResult:
-        """Return the result of ``job`` from the slot's process (blocking; call it in a thread).
+    def run(self, job: Any, timeout_s: float | None = None) -> Any:
+        """Return ``job.run()`` from the slot's process (blocking; call it in a thread).
 
-        Raises the job's own error, or _ProcessDied if the process exits first.
+        Raises the job's own error, ProcessDied if the process exits first, or
+        TimeoutError past ``timeout_s`` seconds (the process killed: it stops at once).
         """
         process, conn = self._started()
         try:
             conn.send(job)
-            multiprocessing.connection.wait([conn, process.sentinel])
-            result, error = conn.recv()  # an answer, or EOF if the process died
+            answered = multiprocessing.connection.wait([conn, process.sentinel], timeout_s)
+            if answered:
+                result, error = conn.recv()  # an answer, or EOF if the process died
         except (EOFError, OSError):
             process.join(_KILL_GRACE_S)
-            raise _ProcessDied(f"exit status {process.exitcode}") from None
+            raise ProcessDied(f"exit status {process.exitcode}") from None
+        if not answered:
+            self.kill()
+            raise TimeoutError(f"no answer within {timeout_s:g} s")
         if error is not None:
             raise error
         assert result is not None
@@ -219,6 +236,12 @@ class _Slot:
         if conn is not None:
             conn.close()
 
+    @property
+    def pid(self) -> int | None:
+        """The live process' id, or None before its first job and after a kill."""
+        process = self._process
+        return process.pid if process is not None and process.is_alive() else None
+
     def kill(self) -> None:
         """Kill the process (a solve waiting on it returns at once); the next use spawns anew."""
         with self._lock:
@@ -233,7 +256,7 @@ class HeavyPool:
     ) -> None:
         self.timeout_s = timeout_s
         self.queue_limit = queue_limit
-        self._all = [_Slot(blas_threads) for _ in range(concurrency)]
+        self._all = [ProcessSlot(blas_threads) for _ in range(concurrency)]
         self._free = list(self._all)
         self._slots: asyncio.Semaphore | None = None
         self._waiting = 0
@@ -250,11 +273,11 @@ class HeavyPool:
         """True while every heavy-solver process is taken."""
         return self._semaphore().locked()
 
-    def _release(self, slot: _Slot) -> None:
+    def _release(self, slot: ProcessSlot) -> None:
         self._free.append(slot)
         self._semaphore().release()
 
-    def _kill_and_release(self, slot: _Slot) -> None:
+    def _kill_and_release(self, slot: ProcessSlot) -> None:
         slot.kill()
         self._release(slot)
 
@@ -290,20 +313,20 @@ class HeavyPool:
             metrics.HEAVY_INFLIGHT.set(self._inflight)
 
     async def _run_in(
-        self, slot: _Slot, job: HeavyJob, deadline: float, basis: LerBasis | None
+        self, slot: ProcessSlot, job: HeavyJob, deadline: float, basis: LerBasis | None
     ) -> HeavyResult:
         """Run ``job`` in ``slot``'s process; the slot is released whatever happens."""
         try:
             async with asyncio.timeout_at(deadline):
                 try:
-                    result = await asyncio.to_thread(slot.solve, job)
+                    result = await asyncio.to_thread(slot.run, job)
                 except StoreError:
                     if basis is None:
                         raise
                     # The store cannot give the version the server serves: send ours.
                     job = dataclasses.replace(job, basis=basis)
-                    result = await asyncio.to_thread(slot.solve, job)
-        except _ProcessDied as exc:
+                    result = await asyncio.to_thread(slot.run, job)
+        except ProcessDied as exc:
             await asyncio.to_thread(self._kill_and_release, slot)
             raise SolverFailed(
                 f"the {job.method} solver process died while solving for LER {job.ler_id!r} "

@@ -68,12 +68,25 @@ from collections.abc import Mapping
 from datetime import UTC, datetime
 from typing import Any, Literal
 
-from precoder.config import ConfigError, LerSite, PrecoderConfig, resolve_runtime_ler
+from precoder.config import (
+    ConfigError,
+    LerSite,
+    PrecoderConfig,
+    check_runtime_ler,
+    resolve_runtime_ler,
+)
 from precoder.jobs import BuildRequest, JobQueue, JobReport, NotAQueueStore
 from precoder.store import BasisStore, BuildStatus, RuntimeDefinition, StoreError, open_store
 from precoder.store.common import check_ler_id, process_alive
 from service import metrics
-from service.errors import InvalidRequest, LerFromConfig, QuotaExceeded, UnknownLer
+from service.errors import (
+    InvalidRequest,
+    LerFromConfig,
+    QuotaExceeded,
+    ServerOverloaded,
+    UnknownLer,
+)
+from service.sampler import Sampler
 from service.slots import HostSlots
 
 BUILD_NICENESS = 10
@@ -256,6 +269,8 @@ class RuntimeLers:
         The host's build slots: local builds queue in this worker (FIFO, a
         redefinition replacing its LER's place) and start one at a time, each
         process waiting for a slot before it builds.
+    sampler : Sampler
+        Where definitions are resolved (sampled): outside this process.
     """
 
     def __init__(
@@ -266,10 +281,12 @@ class RuntimeLers:
         store: BasisStore,
         store_url: str,
         slots: HostSlots,
+        sampler: Sampler,
         max_lers: int = 64,
         max_columns: int = 2_000_000,
     ) -> None:
         self.slots = slots
+        self.sampler = sampler
         self._queue: OrderedDict[str, tuple[LerSite, int]] = OrderedDict()
         self._queue_changed = threading.Condition()
         self._dispatcher: threading.Thread | None = None
@@ -303,7 +320,10 @@ class RuntimeLers:
                 f"deleted at runtime (edit the file and run python -m precompute)"
             )
         try:
-            return resolve_runtime_ler(self.access_points, ler_id, body)
+            # Refused here, from the geometry alone, before anything is sampled; the
+            # sampling itself runs in the sampler's process (service/sampler.py).
+            check_runtime_ler(self.access_points, ler_id, body)
+            return self.sampler.resolve(self.access_points, ler_id, body)
         except ConfigError as exc:
             lines = str(exc).splitlines()
             raise InvalidRequest(
@@ -316,7 +336,10 @@ class RuntimeLers:
         if cached is not None and cached[0] == record.definition:
             return cached[1]
         try:
-            site = resolve_runtime_ler(self.access_points, record.ler_id, dict(record.definition))
+            site = self.sampler.resolve(self.access_points, record.ler_id, dict(record.definition))
+        except ServerOverloaded as exc:  # not the definition's fault: tried again next poll
+            log.warning("runtime LER %s not resolved this poll: %s", record.ler_id, exc)
+            return None
         except ConfigError as exc:
             if self._problems.get(record.ler_id) != str(exc):
                 log.error("runtime LER %s cannot be served here: %s", record.ler_id, exc)
@@ -497,6 +520,8 @@ class RuntimeLers:
         definition = canonical(site)
         records = self.store.definitions()
         self._check_quota(site, records)
+        # Resolved already (sampled once by the sampler): the next poll does not sample it again.
+        self._resolved[site.ler_id] = (definition, site)
         record = records.get(site.ler_id)
         same = record is not None and record.definition == definition
         current = self.store.current(site.ler_id)

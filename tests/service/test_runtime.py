@@ -520,11 +520,12 @@ def test_builds_queue_for_the_hosts_slots_and_a_redefinition_keeps_its_place(
     me = psutil.Process()
 
     def build_processes() -> int:
-        """Spawned children (multiprocessing's resource tracker aside): the build processes."""
+        """Spawned children but the sampler (and the resource tracker): the build processes."""
         count = 0
+        sampler = client.app.state.runtime.sampler.pid
         for child in me.children():
             with contextlib.suppress(psutil.Error):
-                count += "spawn_main" in " ".join(child.cmdline())
+                count += child.pid != sampler and "spawn_main" in " ".join(child.cmdline())
         return count
 
     with TestClient(create_app(settings)) as client:
