@@ -7,9 +7,9 @@ of its own, build slots in a directory of its own), then:
 
 1. the baseline: ``POST /precoder`` (the paper's user, ``room-a``) back to back from one
    client for 5 s: p50 and p99;
-2. the hostile definitions (:data:`HOSTILE`: the issue's, and one refused only once
-   sampled), one PUT each, the list twice: status and time of each (the first sampling
-   of a worker spawns its sampler, service/sampler.py);
+2. the hostile requests (the definitions of :data:`HOSTILE`: the issue's, and one refused
+   only once sampled; :data:`COSTLY_BATCH`), one each, the list twice: status and time of
+   each (the first sampling of a worker spawns its sampler, service/sampler.py);
 3. the storm: ``--puts`` PUTs at once (one thread each), spread over ``--lers`` LER ids,
    every body a different definition (a paper-sized room moved by a few wavelengths, so
    every PUT asks for a build), while the same client goes on posting. Printed: the PUTs'
@@ -19,7 +19,7 @@ of its own, build slots in a directory of its own), then:
    until every LER is ``ready``.
 
 Targets (issue "nothing one request can take a server down"): no 5xx and no dropped
-connection; each hostile definition refused (422) within 100 ms; ``POST /precoder`` p99
+connection; each hostile request refused within 100 ms; ``POST /precoder`` p99
 <= 25 ms during the storm; build processes never more
 than the slots (plus one waiting per worker); worker RSS under 1 GB.
 """
@@ -120,14 +120,27 @@ HOSTILE: dict[str, dict[str, Any]] = {
 }
 
 
+#: A batch the issue saw run 35 s past its budget: refused from its predicted cost.
+COSTLY_BATCH = {
+    "ler_id": "room-a",
+    "method": "dosp-exhaustive",
+    "users": [[2000.0 - 1.0 * i, 250.0 + 0.5 * i] for i in range(1000)],
+}
+
+
 def refusals(url: str) -> list[tuple[str, int, float]]:
-    """Return (name, status, seconds) of each :data:`HOSTILE` PUT, one after the other."""
+    """Return (name, status, seconds) of each :data:`HOSTILE` PUT and the costly batch."""
     answers = []
     with httpx.Client(base_url=url, timeout=120) as client:
-        for index, (name, body) in enumerate(HOSTILE.items()):
+        sends = [
+            (name, "PUT", f"/lers/hostile-{index}", body)
+            for index, (name, body) in enumerate(HOSTILE.items())
+        ]
+        sends.append(("1000-user dosp-exhaustive batch", "POST", "/precoder/batch", COSTLY_BATCH))
+        for name, method, path, body in sends:
             start = time.perf_counter()
             try:
-                status = client.put(f"/lers/hostile-{index}", json=body).status_code
+                status = client.request(method, path, json=body).status_code
             except httpx.HTTPError:
                 status = 0
             answers.append((name, status, time.perf_counter() - start))
@@ -237,7 +250,7 @@ def main(argv: list[str] | None = None) -> None:
     statuses = Counter(s for s, _ in answers)
     put_ms = np.array([d * 1e3 for _, d in answers])
     failed = sum(1 for _, _, s in controller.samples if s != 200)
-    print("hostile definitions, one PUT each, twice (target: 422 within 100 ms):")
+    print("hostile requests, one each, twice (target: refused within 100 ms):")
     for (name, status, seconds), (_, again, later) in refused:
         print(f"  {name}: {status} in {seconds * 1e3:.1f} ms, then {again} in "
               f"{later * 1e3:.1f} ms")  # fmt: skip
