@@ -2639,6 +2639,18 @@ components:
           type: number
           title: Threshold Db
           description: the threshold the precoder was computed for, dB
+        z:
+          type: number
+          title: Z
+          description: height of the slice drawn, in `unit` (the user's z, else 0)
+        frequency_hz:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Frequency Hz
+          description: 'the frequency the map is evaluated at, Hz: the carrier (with
+            a band the limit is held over the whole band; the map shows the carrier);
+            null for an access point without a frequency'
         path:
           type: string
           title: Path
@@ -2668,6 +2680,8 @@ components:
       - y
       - power_db
       - threshold_db
+      - z
+      - frequency_hz
       - path
       - map_ms
       - precoder

@@ -212,6 +212,30 @@ def _csv(values: Any) -> str:
     return ",".join(repr(float(v)) for v in values)
 
 
+def _map_line(site: LerSite, user: tuple[float, ...]) -> str:
+    """Return what the map is a slice of, where that is not obvious ("" for a 2-D carrier).
+
+    The height of the slice (and the LER's heights, when it has several), and with a band
+    the map's frequency: the carrier, while the limit is held over the whole band.
+    """
+    parts = []
+    heights = site.points_wl[:, 2] / site.wavelengths_per_unit
+    low, high = float(heights.min()), float(heights.max())
+    if len(user) == 3 or high > low:
+        z = user[2] if len(user) == 3 else 0.0
+        spans = f"z = {low:.3g}" if high == low else f"z from {low:.3g} to {high:.3g}"
+        parts.append(f"slice z = {z:.3g} {site.unit} (the LER: {spans} {site.unit})")
+    band = site.radio.band
+    if band is not None and site.frequency_hz is not None:
+        fc = site.frequency_hz / 1e9
+        half = band.relative_bandwidth * fc / 2
+        parts.append(
+            f"at the carrier {fc:.4g} GHz (the limit holds over {fc - half:.4g}-"
+            f"{fc + half:.4g} GHz)"
+        )
+    return "; ".join(parts)
+
+
 def draw_map(
     result: Computed,
     plan: MapPlan,
@@ -249,6 +273,8 @@ def draw_map(
                 "y": ys,
                 "power_db": power_db,
                 "threshold_db": result.threshold_db,
+                "z": float(user[2]) if len(user) == 3 else 0.0,
+                "frequency_hz": site.frequency_hz,
                 "path": plan.path,
                 "map_ms": map_ms,
                 "precoder": precoder_json(result),
@@ -275,6 +301,9 @@ def draw_map(
                 f"; with calibration errors <= {result.max_ler_power_hardware_db:.2f} {db} "
                 f"(floor {result.calibration_floor_db:.2f} {db})"
             )
+    where_map = _map_line(site, user)
+    if where_map:
+        title += f"\n{where_map}"
     rendered = render_power_map(
         power_db,
         extent,
@@ -287,6 +316,7 @@ def draw_map(
         title=title,
         unit=site.unit,
         colorbar_label="power density, dBW/m^2" if site.absolute else "P(r), dB relative to MRT",
+        db_unit=db,
     )
     render_ms = (time.perf_counter() - start) * 1e3
     box = rendered.axes

@@ -33,8 +33,8 @@ from numpy.typing import NDArray
 #: Dots per inch of the figure: sizes are asked in pixels, fonts are 10 pt.
 _DPI = 100
 #: Margins around the map, pixels: left (y labels), right (colour bar), top (a title of up
-#: to three lines), bottom.
-_LEFT, _RIGHT, _TOP, _BOTTOM = 70, 100, 58, 46
+#: to four lines), bottom.
+_LEFT, _RIGHT, _TOP, _BOTTOM = 70, 100, 72, 46
 #: Colour bar width and its gap to the map, pixels.
 _BAR_WIDTH, _BAR_GAP = 14, 12
 #: Colour range below the threshold shown, dB.
@@ -113,6 +113,7 @@ def render_power_map(
     title: str,
     unit: str,
     colorbar_label: str = "P(r), dB relative to MRT",
+    db_unit: str = "dB",
 ) -> RenderedMap:
     """Return the PNG of a power map with the LER outlined, the array and the user drawn.
 
@@ -132,13 +133,16 @@ def render_power_map(
     user : (x, y)
         The user's position, in ``unit``.
     threshold_db : float
-        The threshold, dB: marked on the colour bar.
+        The threshold, in ``db_unit``: marked on the colour bar, and its contour (where
+        the map crosses it) drawn in red on the map.
     title : str
-        One to three lines above the map.
+        One to four lines above the map.
     unit : str
         Axis unit, for the labels.
     colorbar_label : str
         Label of the colour bar.
+    db_unit : str
+        The powers' dB unit (``dB`` relative to MRT, or ``dBW/m^2``).
     """
     box = _axes_box(width, height, extent)
     vmin = threshold_db - _RANGE_BELOW_THRESHOLD_DB
@@ -163,6 +167,16 @@ def render_power_map(
             aspect="auto",  # the box already has the data's aspect
             interpolation="nearest",
         )
+        if np.nanmin(power_db) < threshold_db < np.nanmax(power_db):
+            ny, nx = power_db.shape
+            half_x = (extent[1] - extent[0]) / (2 * nx)
+            half_y = (extent[3] - extent[2]) / (2 * ny)
+            xs = np.linspace(extent[0] + half_x, extent[1] - half_x, nx)
+            ys = np.linspace(extent[2] + half_y, extent[3] - half_y, ny)
+            ax.contour(
+                xs, ys, power_db, levels=[threshold_db], colors="red", linewidths=0.9,
+                linestyles="solid", zorder=2,
+            )  # fmt: skip
         for outline in outlines:
             ax.add_patch(
                 PolygonPatch(outline, closed=True, fill=False, edgecolor="white", lw=1.6, zorder=3)
@@ -195,7 +209,7 @@ def render_power_map(
             )
         )
         bar = fig.colorbar(image, cax=cax, extend="min")
-        bar.set_label(f"{colorbar_label}; red: t = {threshold_db:g} dB", fontsize=8)
+        bar.set_label(f"{colorbar_label}; red: t = {threshold_db:g} {db_unit}", fontsize=8)
         cax.axhline(threshold_db, color="red", lw=2.5)
         buffer = io.BytesIO()
         # Level 1: a third of the encoding time of the default level, 10-30 % larger files.

@@ -42,6 +42,12 @@ class PatternResponse(BaseModel):
         "propagation (>= -300)"
     )
     threshold_db: float = Field(description="the threshold the precoder was computed for, dB")
+    z: float = Field(description="height of the slice drawn, in `unit` (the user's z, else 0)")
+    frequency_hz: float | None = Field(
+        description="the frequency the map is evaluated at, Hz: the carrier (with a band the "
+        "limit is held over the whole band; the map shows the carrier); null for an access "
+        "point without a frequency"
+    )
     path: str = Field(description="how the map was evaluated: `fft` (exact FFT rows) or `direct`")
     map_ms: float = Field(description="time to evaluate the map, ms")
     precoder: PrecoderResponse = Field(description="the precoder drawn, as POST /precoder")

@@ -17,8 +17,12 @@ from pathlib import Path
 
 import pytest
 import requests
+import yaml
 from PIL import Image
 
+from precoder.build import BuildTask, build_one
+from precoder.config import load_config, resolve_lers
+from precoder.store import open_store
 from tests.launch import ServerProcess
 from tests.service.browser import RequestLog, chromium, chromium_available
 
@@ -171,3 +175,104 @@ def test_swagger_ui_renders_offline(server: ServerProcess):
         page.get_by_text("/ler/{ler_id}/pattern", exact=True).wait_for()
         assert log.outside(server.url) == []
         assert any(u.endswith("/openapi.json") for u in log.urls)
+
+
+#: The scenario of the issue that found the page blank: a 28 GHz 16 x 16 panel on a wall at
+#: 2.5 m, an 800 MHz band, spherical propagation at 0.5 W with cosine elements, a hospital
+#: bed's volume held at 1 mW/m^2.
+PANEL_CONFIG = {
+    "access_points": {
+        "ap-panel": {
+            "unit": "m",
+            "frequency_hz": 28.0e9,
+            "band": {"bandwidth_hz": 0.8e9},
+            "propagation": "spherical",
+            "tx_power_w": 0.5,
+            "element": {"pattern": "cosine", "exponent": 1.0, "normal": [1, 0, 0]},
+            "array": {"kind": "upa", "rows": 16, "columns": 16, "spacing": 0.5, "plane": "yz",
+                      "center": [0.0, 0.0, 2.5]},
+        }
+    },
+    "lers": {
+        "bed": {
+            "access_point": "ap-panel",
+            "regions": [{"kind": "box", "x": [2.5, 4.5], "y": [0.6, 1.5], "z": [0.5, 1.1]}],
+            "sampling_step": 0.05,
+            "limit_w_per_m2": 0.001,
+        }
+    },
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def panel_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    directory = tmp_path_factory.mktemp("panel")
+    config = directory / "panel.yaml"
+    config.write_text(yaml.safe_dump(PANEL_CONFIG), encoding="utf-8")
+    store_url = str(directory / "store")
+    store = open_store(store_url)
+    build_one(store, BuildTask.from_site(resolve_lers(load_config(config))["bed"]))
+    store.close()
+    with ServerProcess(config, store_url) as live:
+        yield live
+
+
+def test_the_page_maps_a_banded_planar_ler_in_w_per_m2_and_places_a_clicked_user(
+    panel_server: ServerProcess,
+):
+    url = panel_server.url
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        log = RequestLog(page)
+        page.goto(f"{url}/")
+        _wait_answers(page, 1)
+        page.select_option("#method", "dosp")
+        _wait_answers(page, 2)
+        # A map, not a broken image: the PNG decoded, and the page's status is no error.
+        assert page.evaluate("document.getElementById('map').naturalWidth") > 0
+        assert "error" not in (page.get_attribute("#status", "class") or "")
+        # Absolute units where the LER has them.
+        assert set(page.locator(".db-unit").all_inner_texts()) == {"dBW/m^2"}
+        assert page.inner_text("#fig-linear-unit") == "W/m^2"
+        assert float(page.inner_text("#fig-threshold-db")) == -30.0  # 1 mW/m^2
+
+        pattern_urls = [u for u in log.urls if "/pattern?" in u]
+        drawn = requests.get(pattern_urls[-1], timeout=60)
+        left, top, width, height = map(float, drawn.headers["X-Pattern-Axes"].split(","))
+        x0, x1, y0, y1 = map(float, drawn.headers["X-Pattern-Extent"].split(","))
+        default_user = [float(v) for v in drawn.headers["X-Pattern-User"].split(",")]
+        assert len(default_user) == 3  # a 3-D LER: the slice through its mid-height
+        # Click where one of the issue's users stood, (2, 0), inside the default window.
+        target = (2.0, 0.0)
+        assert x0 < target[0] < x1
+        assert y0 < target[1] < y1
+        img = page.locator("#map")
+        rect = img.bounding_box()
+        natural_w, natural_h = page.evaluate(
+            "[document.getElementById('map').naturalWidth, "
+            "document.getElementById('map').naturalHeight]"
+        )
+        px = left + (target[0] - x0) / (x1 - x0) * width
+        py = top + (y1 - target[1]) / (y1 - y0) * height
+        css_x = rect["x"] + px * rect["width"] / natural_w
+        css_y = rect["y"] + py * rect["height"] / natural_h
+        page.mouse.click(css_x, css_y)
+        _wait_answers(page, 3)
+        clicked = _shown(page)
+        pixel = (x1 - x0) / width * natural_w / rect["width"]
+        assert abs(clicked["user"][0] - target[0]) <= pixel
+        assert abs(clicked["user"][1] - target[1]) <= pixel
+        user = [*clicked["user"], default_user[2]]  # a click stays on the slice
+        answer = requests.post(
+            f"{url}/precoder", json={"ler_id": "bed", "user": user, "method": "dosp"}, timeout=60
+        ).json()
+        _assert_figures_are(clicked, answer)
+        assert answer["max_ler_power_db"] <= -30.0 + 1e-9
+        assert answer["user_power_db"] > -30.0  # served, in dBW/m^2
+        # The new map shows the user's red mark under the pointer.
+        shot = Image.open(io.BytesIO(img.screenshot())).convert("RGB")
+        red, green, blue = shot.getpixel((int(css_x - rect["x"]), int(css_y - rect["y"])))
+        assert red > 200
+        assert green < 80
+        assert blue < 80
+        assert log.outside(url) == []

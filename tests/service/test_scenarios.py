@@ -222,6 +222,18 @@ def test_the_pattern_map_and_the_basis_answer_on_every_scenario(world, name):
     assert png.content.startswith(b"\x89PNG")
     as_json = client.get(f"/ler/{name}/pattern", headers={"Accept": "application/json"})
     assert as_json.status_code == 200, as_json.text
+    drawn = as_json.json()
+    # The map is the carrier's, on the slice through the user: recomputed by the formula.
+    assert drawn["frequency_hz"] == FC
+    assert drawn["z"] == (drawn["user"][2] if len(drawn["user"]) == 3 else 0.0)
+    xs, ys = np.asarray(drawn["x"]), np.asarray(drawn["y"])
+    rows = np.linspace(0, ys.size - 1, 7).astype(int)
+    cols = np.linspace(0, xs.size - 1, 7).astype(int)
+    gy, gx = np.meshgrid(ys[rows], xs[cols], indexing="ij")
+    points = np.column_stack([gx.ravel(), gy.ravel(), np.full(gx.size, drawn["z"])])
+    expected = exposure(site, weights_of(drawn["precoder"]), points, 1.0).reshape(gx.shape)
+    got = 10 ** (np.asarray(drawn["power_db"])[np.ix_(rows, cols)] / 10)
+    assert np.abs(got - expected).max() <= 1e-9 * expected.max()
     basis = client.get(f"/ler/{name}/basis")
     assert basis.status_code == 200, basis.text
     described = basis.json()
