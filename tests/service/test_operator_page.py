@@ -78,6 +78,22 @@ def _wait_answers(page, count: int) -> None:
     page.wait_for_function(f"document.body.dataset.answers === '{count}'", timeout=30_000)
 
 
+def _where_drawn(page, axes: tuple[float, ...], extent: tuple[float, ...], at) -> tuple:
+    """Return the page's (css_x, css_y) of position ``at``, the map's box, natural size."""
+    left, top, width, height = axes
+    x0, x1, y0, y1 = extent
+    rect = page.locator("#map").bounding_box()
+    natural_w, natural_h = page.evaluate(
+        "[document.getElementById('map').naturalWidth, "
+        "document.getElementById('map').naturalHeight]"
+    )
+    px = left + (at[0] - x0) / (x1 - x0) * width
+    py = top + (y1 - at[1]) / (y1 - y0) * height
+    css_x = rect["x"] + px * rect["width"] / natural_w
+    css_y = rect["y"] + py * rect["height"] / natural_h
+    return css_x, css_y, rect, natural_w, natural_h
+
+
 def test_the_page_maps_a_click_to_the_precoder_of_that_position(server: ServerProcess):
     with chromium() as browser:
         page = browser.new_page(viewport={"width": 1280, "height": 1000})
@@ -111,15 +127,9 @@ def test_the_page_maps_a_click_to_the_precoder_of_that_position(server: ServerPr
 
         # Click where CLICK_AT is drawn.
         img = page.locator("#map")
-        rect = img.bounding_box()
-        natural_w, natural_h = page.evaluate(
-            "[document.getElementById('map').naturalWidth, "
-            "document.getElementById('map').naturalHeight]"
+        css_x, css_y, rect, natural_w, natural_h = _where_drawn(
+            page, (left, top, width, height), (x0, x1, y0, y1), CLICK_AT
         )
-        px = left + (CLICK_AT[0] - x0) / (x1 - x0) * width
-        py = top + (y1 - CLICK_AT[1]) / (y1 - y0) * height
-        css_x = rect["x"] + px * rect["width"] / natural_w
-        css_y = rect["y"] + py * rect["height"] / natural_h
         page.evaluate(
             "document.addEventListener('click', (e) => { window.lastClick = [e.clientX, "
             "e.clientY]; }, true)"
@@ -247,15 +257,9 @@ def test_the_page_maps_a_banded_planar_ler_in_w_per_m2_and_places_a_clicked_user
         assert x0 < target[0] < x1
         assert y0 < target[1] < y1
         img = page.locator("#map")
-        rect = img.bounding_box()
-        natural_w, natural_h = page.evaluate(
-            "[document.getElementById('map').naturalWidth, "
-            "document.getElementById('map').naturalHeight]"
+        css_x, css_y, rect, natural_w, _natural_h = _where_drawn(
+            page, (left, top, width, height), (x0, x1, y0, y1), target
         )
-        px = left + (target[0] - x0) / (x1 - x0) * width
-        py = top + (y1 - target[1]) / (y1 - y0) * height
-        css_x = rect["x"] + px * rect["width"] / natural_w
-        css_y = rect["y"] + py * rect["height"] / natural_h
         page.mouse.click(css_x, css_y)
         _wait_answers(page, 3)
         clicked = _shown(page)
