@@ -389,6 +389,7 @@ class Engine:
                 cause = weak_user_note(site, basis, user_wl, mrt, plan.t_linear)
                 if cause is not None:
                     warnings = (*warnings, cause)
+            warnings = tuple(dict.fromkeys(warnings))  # each once, in order
             results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings, band))
         return results
 
@@ -552,7 +553,7 @@ class Engine:
         numbered = [
             f"user {u}: {note}" for u, user_notes in enumerate(notes) for note in user_notes
         ]
-        warnings = (*numbered, *precoder.warnings)
+        warnings = tuple(dict.fromkeys((*numbered, *precoder.warnings)))  # each once, in order
         return MultiuserComputed(precoder, plan.served, plan.threshold_db, compute_ms, warnings)
 
     def _solve_multiuser(

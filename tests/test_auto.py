@@ -171,7 +171,7 @@ def test_the_deadline_stops_the_refinement(shadow_scene, monkeypatch):
     # inside the refinement.
     ticks = iter(range(10**6))
     monkeypatch.setattr(auto, "_now", lambda: next(ticks) * 1e-3)
-    short = auto.solve(basis, a_us, 1e-4, budget_s=6e-3)
+    short = auto.solve(basis, a_us, 1e-4, budget_s=7e-3)
     assert short.details["stopped"] == "deadline"
     assert 0 < short.details["newton_steps"] < full.details["newton_steps"]
     p = finalize(basis, a_us, short, 1e-4, "auto")

@@ -55,6 +55,8 @@ BATCH_SOLVERS: MappingProxyType[str, BatchSolverFunction] = MappingProxyType(
 #: Fewest users per thread worth a thread of their own in :func:`solve_many`: smaller parts
 #: lose more to contention for the GIL than they gain (docs/performance.md, batches).
 _MIN_USERS_PER_THREAD = 150
+#: Fewest users solved together (matrix products over users); fewer are solved one by one.
+MIN_BATCH_USERS = 8
 
 
 def prepare(basis: LerBasis) -> None:
@@ -135,12 +137,17 @@ def solve_many(
 
     Other parameters as :func:`solve`. Each result equals ``solve(method, basis,
     a_users[:, u], t_linear)``: methods in :data:`BATCH_SOLVERS` (DoSP) solve
-    all users at once with the same ``k`` and ``w`` to rounding, and the
-    certificate runs vectorised over users
+    all users at once (from :data:`MIN_BATCH_USERS`) with the same ``k`` and ``w``
+    to rounding, and the certificate runs over users
     (:func:`nearfield.solvers.base.finalize_batch`, same semantics).
     """
     info = _method(method)
-    if basis.radio.hardware is not None:  # each user's codes designed on their own
+    if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
+        raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
+    # Hardware: each user's codes are designed on their own. A few users: the products over
+    # users do not pay for their set-up (1.0-1.2x one by one for 5 users on the test
+    # scenarios' small LERs, 0.4-0.9x from 40; bench.batch_scenarios).
+    if basis.radio.hardware is not None or a_users.shape[1] < MIN_BATCH_USERS:
         return [solve(method, basis, a_users[:, u], t_linear) for u in range(a_users.shape[1])]
     solver, batch = info.solve, info.solve_rows
     t_nodes = basis.node_threshold(t_linear)
@@ -153,8 +160,6 @@ def solve_many(
         workers = max(min(int(threads), len(users)), 1)
         solutions = list(executor(workers).map(one, users) if workers > 1 else map(one, users))
         return finalize_many(basis, a_users, solutions, t_linear, method, info.weak_user)
-    if a_users.ndim != 2 or a_users.shape[0] != basis.n_elements:
-        raise ValueError(f"a_users must have shape (N={basis.n_elements}, U), got {a_users.shape}")
     rows = np.ascontiguousarray(np.asarray(a_users, dtype=np.complex128).T)
 
     def run(part: NDArray[np.complex128]) -> list[Precoder]:

@@ -82,6 +82,10 @@ from nearfield.units import linear_to_db
 #: Default time budget of one solve, seconds: with the steering vector and the exposure
 #: certificate on top it keeps the answer within the real-time budget docs/auto.md states.
 DEFAULT_BUDGET_S = 0.014
+#: Where the floor (DoSP, and RZF unless DoSP is near MRT) alone takes longer than the
+#: budget (a large LER: 15 frequencies of a 3-D volume take DoSP 4-23 ms), the budget is
+#: raised to this many times the floor's time, so that the budget is always honoured.
+FLOOR_HEADROOM = 1.5
 #: A candidate within this factor of an upper bound (0.1 dB) is returned at once.
 NEAR_BOUND = 10.0 ** (-0.1 / 10.0)
 #: Samples whose columns seed the subspace: the strongest under RZF's beam.
@@ -211,6 +215,13 @@ class _Clock:
 
     def elapsed_ms(self) -> float:
         return (_now() - self.start) * 1e3
+
+    def cover_floor(self) -> float:
+        """Raise the budget to :data:`FLOOR_HEADROOM` times the time spent so far (the floor's)
+        if it is below; return the budget, seconds."""
+        spent = _now() - self.start
+        self.deadline = max(self.deadline, self.start + FLOOR_HEADROOM * spent)
+        return self.deadline - self.start
 
 
 @dataclass
@@ -550,7 +561,9 @@ def solve(
         Time budget of the solve, seconds (the certificate of
         :func:`nearfield.solvers.base.finalize` comes on top, ~0.2 ms).
         DoSP and (unless DoSP is within 0.1 dB of MRT) RZF are always
-        computed, whatever the budget: they are the floor. The refinement
+        computed: they are the floor; where they alone take longer than
+        ``budget_s``, the budget is raised to :data:`FLOOR_HEADROOM` times
+        their time (``details.budget_ms`` is the budget applied). The refinement
         starts only if time is left and stops at the deadline with its best
         checked iterate. It starts only with twice RZF's duration left, and
         stops stepping with time left for a step and the closing check, but
@@ -574,9 +587,10 @@ def solve(
     first = dosp.solve(basis, a_us, t_linear)
     mrt = float(np.vdot(a_us, a_us).real)
     dosp_power = float(abs(np.vdot(first.weights, a_us)) ** 2)
-    details: dict[str, float | int | str] = {"budget_ms": 1e3 * float(budget_s)}
+    details: dict[str, float | int | str] = {}
     if not (mrt > 0.0 and math.isfinite(mrt)) or dosp_power >= NEAR_BOUND * mrt:
         details.update(
+            budget_ms=1e3 * clock.cover_floor(),
             chosen="dosp",
             stopped="near_mrt",
             dosp_power_db=in_unit_db(dosp_power),
@@ -596,6 +610,7 @@ def solve(
     rzf_start = _now()
     second, powers = rzf.search(basis, a_us, t_linear)
     rzf_s = _now() - rzf_start
+    details["budget_ms"] = 1e3 * clock.cover_floor()
     candidates = [
         _candidate(basis, a_us, "dosp", first.weights, first.k, first.orthogonal_rows),
         _candidate(basis, a_us, "rzf", second.weights, powers=powers),

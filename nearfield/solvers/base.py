@@ -43,7 +43,6 @@ from nearfield.basis import LerBasis
 from nearfield.points import row_norms_squared, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
-from nearfield.solvers.kernels import BOUND_SLACK
 from nearfield.solvers.method import DEFAULT_WEAK_USER
 from nearfield.solvers.results import BatchSolution, Precoder, Solution
 from nearfield.units import linear_to_db
@@ -244,20 +243,6 @@ def weak_user_warning(
     return head + template.format(method=method, bound=bound)
 
 
-def sorted_groups(keys: NDArray[np.intp], size: int) -> list[NDArray[np.intp]]:
-    """Return the indices of ``keys`` sorted by key, cut into groups of ``size``.
-
-    Batched code evaluates users with similar row ranges in one BLAS call:
-    grouping them by their first row keeps the zero-padded rows few.
-    """
-    order = np.argsort(keys, kind="stable")
-    return [order[start : start + size] for start in range(0, order.size, size)]
-
-
-#: Users whose certificate blocks share one BLAS call.
-_CERTIFICATE_GROUP = 32
-
-
 def certified_max_power_many(
     basis: LerBasis,
     weights: NDArray[np.complex128],
@@ -279,39 +264,25 @@ def certified_max_power_many(
 
     Notes
     -----
-    The same bound, computed with matrix products over users: ``x = B^H w``
-    for all rows at once (as ``conj(W conj(B))``: no copy of ``W``), then the
-    same branch and bound over blocks in lock-step rounds (round ``i``
-    evaluates each user's ``i``-th strongest block if its bound still exceeds
-    the maximum found). Equal to the one-by-one value to rounding (~1e-15
-    relative).
+    The same bound: ``x = B^H w`` for all rows at once (as ``conj(W conj(B))``: no
+    copy of ``W``), then the same compiled branch and bound over blocks
+    (:func:`~nearfield.solvers.kernels.tail_max`) user by user, which measured
+    faster than a lock-step one over users with matrix products on every LER
+    tried (0.022 against 0.023 ms/user for 400 users on the paper's LER; 1.8
+    against 7.8 ms/user for 5 users of a 15-frequency band). Equal to the
+    one-by-one value to rounding (~1e-15 relative).
     """
     r = basis.rank
     h = np.clip(np.asarray(orthogonal_rows, dtype=np.intp), 0, r)
     x_conj = np.conj(weights @ basis.B_conj)  # (U, r): row u is (B^H w_u)^*
     in_tail = np.arange(r)[None, :] >= h[:, None]
-    tail = np.where(in_tail, x_conj, 0.0)
     head = np.sqrt(np.sum(np.where(in_tail, 0.0, x_conj.real**2 + x_conj.imag**2), axis=1))
     n_users = weights.shape[0]
     tail_max = np.zeros(n_users)
     if r:
-        upper = (np.abs(tail) @ basis.block_row_max) * BOUND_SLACK  # (U, G)
-        order = np.argsort(-upper, axis=1)
-        active = np.arange(n_users)
-        for position in range(upper.shape[1]):
-            block = order[active, position]
-            go = upper[active, block] > tail_max[active]
-            active, block = active[go], block[go]
-            if not active.size:
-                break
-            for g in np.unique(block):
-                users = active[block == g]
-                for group in sorted_groups(h[users], _CERTIFICATE_GROUP):
-                    members = users[group]
-                    j0 = int(h[members].min())
-                    amp = tail[members, j0:] @ basis.S_blocks[g, j0:]
-                    peak = np.abs(amp).max(axis=1)
-                    tail_max[members] = np.maximum(tail_max[members], peak)
+        for u in range(n_users):
+            tail_max[u] = kernels.tail_max(x_conj[u], int(h[u]), basis.S_blocks,
+                                           basis.fine_row_max)  # fmt: skip
     if norms is None:
         norms = _row_norms(weights)
     bound = tail_max + head + norms * basis.residual

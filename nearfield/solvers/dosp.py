@@ -23,9 +23,9 @@ O(blocks) work; a fine block whose bound is not is brought up to date exactly
 (rows ``k..k_b`` only) and checked. A step is declared infeasible only from
 an exact evaluation, so ``k_opt`` is the step-by-step search's. On the
 paper's scenario the bounds prove ``k >= 134`` feasible outright and a few
-blocks at ``k = 133`` show the violation. The batched search
-(:func:`decreasing_search_batch`) runs the same algorithm over 512-sample
-blocks with matrix products over users.
+blocks at ``k = 133`` show the violation. A batch (:func:`solve_rows`) does
+its projections and weights as matrix products over users and runs this same
+search user by user.
 
 Vector-matrix products here (and in the certificate and RZF) are written
 ``np.dot``, not ``@``: both call the same BLAS routine (the same bits), but
@@ -60,9 +60,7 @@ from nearfield.solvers.base import (
     BatchSolution,
     Solution,
     row_norms_squared,
-    sorted_groups,
 )
-from nearfield.solvers.kernels import BOUND_SLACK
 from nearfield.solvers.method import Cost, Method, method_limit
 
 _EXHAUSTIVE_BLOCK = 16
@@ -323,56 +321,8 @@ def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: fl
 
 # --- Batched DoSP: many users at once, the same k and w as solve() one by one. ---
 
-#: Users solved together; the search's bounds are (rows, users, blocks) float arrays.
+#: Users projected together (their ``B^H a`` and weights: one matrix product each).
 BATCH_USERS = 512
-#: ... of at most this many entries (32 MB): fewer users at a time on bases of many blocks.
-_BOUND_ENTRIES = 1 << 22
-
-
-def batch_users(basis: LerBasis) -> int:
-    """Return how many users :func:`solve_rows` solves together on ``basis``.
-
-    :data:`BATCH_USERS`, or fewer when the bounds of that many would exceed
-    :data:`_BOUND_ENTRIES` (a band or a large volume has hundreds of blocks): at least 8.
-    """
-    per_user = (basis.rank + 1) * max(basis.S_blocks.shape[0], 1)
-    return max(8, min(BATCH_USERS, _BOUND_ENTRIES // per_user))
-
-
-#: Users whose exact block updates share one BLAS call when their row ranges differ a lot.
-_GEMM_GROUP = 32
-#: Steps scanned per window when looking for the next step the bounds cannot decide.
-_SCAN_WINDOW = 16
-
-
-class _TailBounds:
-    """``tail[k, u, g] = sum_{j >= k} |c_ju| max_{q in g} |S[j, q]|``, filled from ``k = r`` down.
-
-    The search only looks a few steps below where it stands (on the paper's
-    LER, 15-20 of 152), so rows are computed when first needed, for all users
-    of the batch at once and at least :data:`_SCAN_WINDOW` rows at a time.
-    """
-
-    def __init__(self, basis: LerBasis, c_abs: NDArray[np.float64]) -> None:
-        r, n_users = c_abs.shape
-        self._row_max = basis.block_row_max * BOUND_SLACK  # (r, G)
-        self._c_abs = c_abs  # (r, U)
-        self.array = np.empty((r + 1, n_users, self._row_max.shape[1]))
-        self.array[r] = 0.0
-        self._filled = r  # rows >= _filled are valid
-
-    def ensure(self, lowest: int) -> NDArray[np.float64]:
-        """Make rows ``>= lowest`` valid; return the whole array."""
-        top = self._filled
-        if lowest >= top:
-            return self.array
-        lo = max(min(lowest, top - _SCAN_WINDOW), 0)
-        tail = self.array
-        terms = np.einsum("ju,jg->jug", self._c_abs[lo:top], self._row_max[lo:top])
-        for j in range(top - 1, lo - 1, -1):
-            np.add(tail[j + 1], terms[j - lo], out=tail[j])
-        self._filled = lo
-        return tail
 
 
 def _projection_batch(
@@ -398,120 +348,6 @@ def _projection_batch(
     return np.conj(c.T), p_perp < _CANCELLATION_FLOOR * norms, user_power_by_k
 
 
-def _masked_rows(
-    coefficients: NDArray[np.complex128], j0: int, lo: NDArray[np.intp]
-) -> NDArray[np.complex128]:
-    """Return ``coefficients`` (rows ``j0..``, one column per user) zeroed above row ``lo``."""
-    rows = np.arange(j0, j0 + coefficients.shape[0])[:, None]
-    return np.where(rows >= lo[None, :], coefficients, 0.0)
-
-
-def _row_groups(lo: NDArray[np.intp], hi: int) -> list[NDArray[np.intp]]:
-    """Return groups of users whose rows ``[lo, hi)`` are evaluated by one BLAS call each.
-
-    One call for all when padding every user to the common row range at most
-    doubles the rows multiplied (the usual case: the users' searches stand a
-    few steps apart); otherwise groups of :data:`_GEMM_GROUP` users sorted by ``lo``.
-    """
-    if (hi - int(lo.min())) * lo.size <= 2 * int(np.sum(hi - lo)):
-        return [np.arange(lo.size)]
-    return sorted_groups(lo, _GEMM_GROUP)
-
-
-def _highest_undecided(
-    bounds: _TailBounds,
-    limit: NDArray[np.float64],
-    offset: NDArray[np.float64],
-    users: NDArray[np.intp],
-    k_now: NDArray[np.intp],
-) -> NDArray[np.intp]:
-    """Return, per user, the highest step ``< k_now`` whose bound exceeds the limit (-1: none).
-
-    The bound of block ``g`` at step ``k'`` is ``tail[k', u, g] + offset[g]``
-    (see :func:`decreasing_search`). Steps are scanned downwards in windows of
-    :data:`_SCAN_WINDOW` rows, since the answer is usually a few steps below.
-    """
-    step = np.full(users.size, -1, dtype=np.intp)
-    top = k_now.copy()
-    pending = np.flatnonzero(top > 0)
-    below = np.arange(_SCAN_WINDOW)[:, None]
-    while pending.size:
-        rows = top[pending][None, :] - 1 - below  # (W, P), decreasing
-        rows_clipped = np.maximum(rows, 0)
-        cols = users[pending]
-        tail = bounds.ensure(int(rows_clipped.min()))
-        bound = tail[rows_clipped, cols] + offset[:, pending].T[None]  # (W, P, G)
-        over = (bound > limit[rows_clipped, cols][..., None]).any(axis=2) & (rows >= 0)
-        hit = over.any(axis=0)
-        step[pending[hit]] = rows[np.argmax(over[:, hit], axis=0), np.flatnonzero(hit)]
-        top[pending] -= _SCAN_WINDOW
-        pending = pending[~hit & (top[pending] > 0)]
-    return step
-
-
-def decreasing_search_batch(
-    basis: LerBasis,
-    c_conj: NDArray[np.complex128],
-    user_power_by_k: NDArray[np.float64],
-    t_linear: float,
-) -> NDArray[np.intp]:
-    """Return ``k_opt`` of :func:`decreasing_search` for every user (column) at once.
-
-    The same algorithm, run for all users in lock-step rounds: each round
-    finds every user's highest step its bounds cannot prove feasible,
-    evaluates the flagged blocks there exactly with one BLAS call per block
-    (or per group of users with similar rows), and settles the users whose
-    exact maximum exceeds the limit. A step is declared infeasible only from an exact
-    evaluation, so each user's ``k_opt`` is the one-by-one search's.
-
-    Parameters
-    ----------
-    c_conj : ndarray, shape (r, U)
-        ``conj(B^H a_u)`` for each user.
-    user_power_by_k : ndarray, shape (r + 1, U)
-        ``P_us(k)`` for each user, linear.
-
-    Other parameters as :func:`decreasing_search`.
-    """
-    r, n_users = c_conj.shape
-    n_blocks = basis.S_blocks.shape[0]
-    limit = np.sqrt(t_linear * user_power_by_k)  # (r + 1, U)
-    bounds = _TailBounds(basis, np.abs(c_conj))
-    evaluated_at = np.full((n_blocks, n_users), r, dtype=np.intp)
-    exact_max = np.zeros((n_blocks, n_users))
-    k_now = np.full(n_users, r, dtype=np.intp)
-    k_opt = np.zeros(n_users, dtype=np.intp)
-    active = np.flatnonzero(k_now > 0)
-    block_index = np.arange(n_blocks)[:, None]
-    while active.size:
-        tail = bounds.array  # rows at and above every evaluated_at are filled
-        offset = exact_max[:, active] - tail[evaluated_at[:, active], active, block_index]
-        step = _highest_undecided(bounds, limit, offset, active, k_now[active])
-        # No step left to decide: every k >= 0 is feasible (k_opt = 0, already set).
-        keep = step >= 0
-        active, step, offset = active[keep], step[keep], offset[:, keep]
-        if not active.size:
-            break
-        flagged = tail[step, active].T + offset > limit[step, active]  # (G, A)
-        for g in np.flatnonzero(flagged.any(axis=1)):
-            members = np.flatnonzero(flagged[g])
-            users, lo = active[members], step[members]
-            # amp_k of block g from scratch (rows k..r): a block evaluated again for a user
-            # (rare) costs a few more rows instead of keeping every block's amplitudes.
-            for group in _row_groups(lo, r):
-                j0 = int(lo[group].min())
-                who = users[group]
-                coef = _masked_rows(c_conj[j0:, who], j0, lo[group])
-                amp = coef.T @ basis.S_blocks[g, j0:]
-                exact_max[g, who] = np.abs(amp).max(axis=1)
-            evaluated_at[g, users] = lo
-        violated = (flagged & (exact_max[:, active] > limit[step, active])).any(axis=0)
-        k_opt[active[violated]] = step[violated] + 1
-        k_now[active] = step
-        active = active[~violated & (step > 0)]
-    return k_opt
-
-
 def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -> BatchSolution:
     """Return DoSP's raw precoders for many users at once (vectorised over users).
 
@@ -529,11 +365,12 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     -------
     BatchSolution
         Row ``u`` of its weights has the ``k`` of ``solve(basis, rows[u],
-        t_linear)`` and its ``w`` to rounding (~1e-15): the projections, the
-        search and the weights are the same computations, done as matrix
-        products over users (:func:`batch_users` at a time) instead of vector
-        products. The users whose projection cancels (inside the LER or in its
-        shadow) are solved one by one, by the very code of :func:`solve`.
+        t_linear)`` and its ``w`` to rounding (~1e-15): the projections and
+        the weights are the same computations, done as matrix products over
+        users (:data:`BATCH_USERS` at a time) instead of vector products, and
+        the search is the same compiled search, user by user. The users whose
+        projection cancels (inside the LER or in its shadow) are solved one by
+        one, by the very code of :func:`solve`.
     """
     rows = np.asarray(rows, dtype=np.complex128)
     if rows.ndim != 2 or rows.shape[1] != basis.n_elements:
@@ -542,17 +379,18 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     n_users = rows.shape[0]
     weights = np.empty((n_users, basis.n_elements), dtype=np.complex128)
     k = np.zeros(n_users, dtype=np.intp)
-    chunk = batch_users(basis)
+    chunk = BATCH_USERS
     for start in range(0, n_users, chunk):
         stop = min(start + chunk, n_users)
         part, out = rows[start:stop], weights[start:stop]
         c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
         k_part = np.zeros(stop - start, dtype=np.intp)
-        plain = np.flatnonzero(~cancelled)
-        if plain.size:
-            k_part[plain] = decreasing_search_batch(
-                basis, c_conj[:, plain], user_power_by_k[:, plain], t_linear
-            )
+        # The compiled search, user by user: on every LER measured it is as fast as a
+        # lock-step search over users with matrix products, or faster (0.004 against 0.014
+        # ms/user on the paper's LER; 7.7 against 23 ms/user for 5 users of a 15-frequency
+        # band), and it releases the GIL for a batch shared among threads.
+        for u in np.flatnonzero(~cancelled):
+            k_part[u] = decreasing_search(basis, c_conj[:, u], user_power_by_k[:, u], t_linear)
         # w = (a - B c_kept) / ||.||, written straight into the output rows.
         kept = np.arange(basis.rank)[None, :] < k_part[:, None]
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
