@@ -256,8 +256,18 @@ def _validation_message(exc: RequestValidationError) -> str:
             reason = (item.get("ctx") or {}).get("error", "")
             messages.append(f"body is not valid JSON: {reason}".rstrip(": "))
             continue
-        messages.append(f"{_location(item.get('loc', ()))}: {item.get('msg', 'invalid')}")
+        message = f"{_location(item.get('loc', ()))}: {item.get('msg', 'invalid')}"
+        if _is_position_bound(item):
+            message += " (positions are in the LER's unit, wavelengths or m: see GET /lers)"
+        messages.append(message)
     return "; ".join(messages[:10]) or "invalid request"
+
+
+def _is_position_bound(item: Mapping[str, object]) -> bool:
+    """Return whether a validation error is a user position's coordinate out of range."""
+    loc = item.get("loc", ())
+    bound = item.get("type") in ("less_than_equal", "greater_than_equal")
+    return bound and isinstance(loc, tuple) and any(p in ("user", "users") for p in loc)
 
 
 _STATUS_CODES: Mapping[int, str] = {

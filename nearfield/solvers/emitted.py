@@ -70,7 +70,7 @@ def solve_emitted(
     def ideal(t_design: float) -> NDArray[np.complex128]:
         solution = solver(basis, a_us, basis.node_threshold(t_design))
         w, notes, _ = _checked_weights(basis, solution.weights, solution.warnings, method)
-        if not np.any(w):
+        if not np.any(w) and np.any(a_us):
             # No power at all is no code word: MRT's codes, backed off to the limit, serve the
             # user as much as the limit allows.
             notes.append(
@@ -78,6 +78,12 @@ def solve_emitted(
                 f"(MRT) backed off to the limit instead"
             )
             w = np.asarray(a_us, dtype=np.complex128)
+        elif not np.any(w):  # nothing reaches the user (behind every element): any code word
+            notes.append(
+                f"{method} answered zero weights and no weights reach this user; the radio "
+                f"emits uniform codes backed off to the limit instead"
+            )
+            w = np.ones(basis.n_elements, dtype=np.complex128)
         ideals.append((t_design, solution, notes))
         return w
 

@@ -166,7 +166,8 @@ class _RzfProblem:
         power = amp.real**2 + amp.imag**2
         # A tiny ||w||^2 t (a user almost in the LER's subspace, f -> 0) would overflow float32:
         # the ratio is then only compared, so its largest value serves as well as inf.
-        scale = 1.0 / (self._norm2(f) * self.t)
+        denominator = self._norm2(f) * self.t
+        scale = 1.0 / denominator if denominator > 0.0 else _FLOAT32_MAX
         power *= np.float32(min(scale, _FLOAT32_MAX))
         return power
 
@@ -316,6 +317,9 @@ def search(
         search's target, a little below ``t``), from the final complex64
         pass; None when there was none (regime ``zf-infeasible``, no basis).
     """
+    if not np.any(a_us):  # behind every element (a pattern's null): nothing reaches the user
+        zero = np.zeros(basis.n_elements, dtype=np.complex128)
+        return Solution(weights=zero, details={"regime": "mrt", "mu": 0.0}), None
     problem = _RzfProblem(basis, a_us, t_linear)
     sigma2 = problem.sigma2
     if sigma2.size == 0 or sigma2[0] <= 0:

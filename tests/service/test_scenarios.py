@@ -148,6 +148,7 @@ def assert_certified(site: LerSite, answer: dict, user: list[float]) -> None:
     """The answer's ``w`` holds the limit (formula), its bound covers it, its user power is it."""
     w = weights_of(answer)
     assert np.linalg.norm(w) <= 1 + 1e-9
+    assert len(set(answer["warnings"])) == len(answer["warnings"]), answer["warnings"]
     truth = worst(site, w)
     assert truth <= limit_of(site) * (1 + 1e-6), (truth, limit_of(site))
     assert truth <= 10 ** (answer["max_ler_power_db"] / 10) * (1 + 1e-6)
@@ -158,7 +159,8 @@ def assert_certified(site: LerSite, answer: dict, user: list[float]) -> None:
         assert answer.get("user_power_band_db") is None
     else:
         low, high = answer["user_power_band_db"]
-        assert low <= 10 * math.log10(max(at_user, 1e-300)) + 1e-6 <= high + 2e-6
+        at_user_db = max(10 * math.log10(max(at_user, 1e-300)), -300.0)  # the API's floor
+        assert low <= at_user_db + 1e-6 <= high + 2e-6
 
 
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
@@ -271,6 +273,31 @@ def test_autos_figures_are_in_the_answers_unit_and_its_bound_is_above_it(world, 
         assert details["gap_db_bound"] == pytest.approx(
             max(details["upper_bound_db"] - chosen, 0.0), abs=1e-6
         )
+
+
+@pytest.mark.parametrize("name", sorted(n for n, s in SCENARIOS.items() if s[2] == "spherical"))
+@pytest.mark.parametrize("method", ["dosp", "rzf", "auto", "optimal"])
+def test_a_user_behind_cosine_elements_gets_nothing_and_is_told_why(world, name, method):
+    client, sites = world
+    user = [-0.3, 0.05] if SCENARIOS[name][0] == "ula" else [-0.3, 0.05, 0.0]
+    answer = client.post(f"/precoder/{method}" if method == "optimal" else "/precoder",
+                         json={"ler_id": name, "user": user} | (
+                             {} if method == "optimal" else {"method": method}))  # fmt: skip
+    assert answer.status_code == 200, answer.text
+    body = answer.json()
+    assert_certified(sites[name], body, user)
+    assert body["user_power"] == 0.0  # the formula's g_n = max(0, cos) is 0 for every element
+    (note,) = [w for w in body["warnings"] if "behind the array" in w]
+    assert "the elements send it nothing" in note
+
+
+def test_a_position_out_of_range_is_refused_naming_the_unit(world):
+    client, _sites = world
+    answer = client.post("/precoder", json={"ler_id": "ula-carrier-phase", "user": [1e9, 0.0]})
+    assert answer.status_code == 422
+    message = answer.json()["error"]["message"]
+    assert message.startswith("user.0: Input should be less than or equal to 10000000")
+    assert "the LER's unit, wavelengths or m" in message
 
 
 def test_a_user_hundreds_of_metres_away_is_warned_about_naming_the_units(world):
