@@ -280,3 +280,55 @@ def test_the_page_maps_a_banded_planar_ler_in_w_per_m2_and_places_a_clicked_user
         assert green < 80
         assert blue < 80
         assert log.outside(url) == []
+
+
+@pytest.fixture(scope="module")
+def matrix_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """The test matrix's ten scenarios (tests/service/test_scenarios.py), served live."""
+    from tests.service.test_scenarios import _config
+
+    directory = tmp_path_factory.mktemp("matrix")
+    config = directory / "matrix.yaml"
+    config.write_text(yaml.safe_dump(_config()), encoding="utf-8")
+    store_url = str(directory / "store")
+    store = open_store(store_url)
+    for site in resolve_lers(load_config(config)).values():
+        build_one(store, BuildTask.from_site(site))
+    store.close()
+    with ServerProcess(config, store_url) as live:
+        yield live
+
+
+def test_the_page_maps_every_scenario_of_the_matrix(matrix_server: ServerProcess):
+    from tests.service.test_scenarios import SCENARIOS
+
+    url = matrix_server.url
+    with chromium() as browser:
+        page = browser.new_page(viewport={"width": 1280, "height": 1000})
+        log = RequestLog(page)
+        page.goto(f"{url}/")
+        _wait_answers(page, 1)
+        page.select_option("#method", "dosp")
+        answers = 2
+        _wait_answers(page, answers)
+        assert page.locator("#lers tbody tr").count() == len(SCENARIOS)
+        for name, (_array, _band, propagation, hardware) in sorted(SCENARIOS.items()):
+            if page.evaluate("state.ler") != name:
+                page.check(f'input[name="ler"][value="{name}"]')
+                answers += 1
+                _wait_answers(page, answers)
+            assert page.evaluate("state.ler") == name
+            assert page.evaluate("document.getElementById('map').naturalWidth") > 0, name
+            assert "error" not in (page.get_attribute("#status", "class") or ""), name
+            unit = "dBW/m^2" if propagation == "spherical" else "dB"
+            assert set(page.locator(".db-unit").all_inner_texts()) == {unit}, name
+            emitted = page.inner_text("#fig-hardware")
+            assert emitted.startswith("6-bit phases") == hardware, (name, emitted)
+            shown = _shown(page)
+            answer = requests.post(
+                f"{url}/precoder",
+                json={"ler_id": name, "user": page.evaluate("state.user"), "method": "dosp"},
+                timeout=60,
+            ).json()
+            _assert_figures_are(shown, answer)
+        assert log.outside(url) == []
