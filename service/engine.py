@@ -24,6 +24,7 @@ import contextlib
 import math
 import os
 import time
+from collections import OrderedDict
 from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -608,21 +609,66 @@ def users_in_wavelengths(
 _ON_ARRAY_WL = 0.5
 
 
+@dataclass(frozen=True)
+class _Surroundings:
+    """What :func:`position_warnings` needs of an LER, computed once per site."""
+
+    region_box: np.ndarray  # (2, 3): the LER's shapes' bounding box, wavelengths
+    array_box: np.ndarray  # (2, 3): the elements' bounding box grown by _ON_ARRAY_WL
+    centre: np.ndarray  # the array's centre, near enough for "hundreds of metres"
+    wavelength_m: float | None
+    far_wl: float
+    fraunhofer_wl: float
+
+
+#: Per served site (by identity; a reload makes new sites): its :class:`_Surroundings`.
+_SURROUNDINGS: OrderedDict[int, tuple[LerSite, _Surroundings]] = OrderedDict()
+_SURROUNDINGS_KEPT = 256
+
+
+def _surroundings(site: LerSite) -> _Surroundings:
+    cached = _SURROUNDINGS.get(id(site))
+    if cached is not None and cached[0] is site:
+        return cached[1]
+    radio = site.radio
+    wavelength_m = SPEED_OF_LIGHT_M_PER_S / site.frequency_hz if site.frequency_hz else None
+    far_wl, fraunhofer_wl = far_distance_wl(radio.element_box, wavelength_m)
+    bounds = np.asarray(site.region.bounds, dtype=np.float64)  # (3, 2)
+    found = _Surroundings(
+        region_box=bounds.T.copy(),
+        array_box=radio.element_box + np.array([[-_ON_ARRAY_WL], [_ON_ARRAY_WL]]),
+        centre=radio.element_box.mean(axis=0),
+        wavelength_m=wavelength_m,
+        far_wl=far_wl,
+        fraunhofer_wl=fraunhofer_wl,
+    )
+    _SURROUNDINGS[id(site)] = (site, found)
+    while len(_SURROUNDINGS) > _SURROUNDINGS_KEPT:
+        _SURROUNDINGS.popitem(last=False)
+    return found
+
+
+def _within(users_wl: np.ndarray, box: np.ndarray) -> np.ndarray:
+    """Return the indices of the users inside the axis-aligned ``box`` (2, 3)."""
+    return np.flatnonzero(np.all((users_wl >= box[0]) & (users_wl <= box[1]), axis=1))
+
+
 def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ...]]:
     """Return, per user, the warnings its position deserves (inside the LER, on the array, ...)."""
-    inside = site.region.contains(users_wl)
+    where = _surroundings(site)
     radio = site.radio
+    # The exact tests only for the users inside the boxes they need (usually none).
+    inside = np.zeros(users_wl.shape[0], dtype=bool)
+    candidates = _within(users_wl, where.region_box)
+    if candidates.size:
+        inside[candidates] = site.region.contains(users_wl[candidates])
     nearest = np.full(users_wl.shape[0], np.inf)
-    lo = radio.element_box[0] - _ON_ARRAY_WL
-    hi = radio.element_box[1] + _ON_ARRAY_WL
-    near = np.flatnonzero(np.all((users_wl >= lo) & (users_wl <= hi), axis=1))
+    near = _within(users_wl, where.array_box)
     if near.size:  # distances only for users within the array's bounding box
         nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)
     behind = _behind(site, users_wl)
-    centre = radio.element_box.mean(axis=0)  # the array's centre, near enough for "hundreds of m"
-    away = np.sqrt(((users_wl - centre) ** 2).sum(axis=1))
-    wavelength_m = SPEED_OF_LIGHT_M_PER_S / site.frequency_hz if site.frequency_hz else None
-    far_wl, fraunhofer_wl = far_distance_wl(radio.element_box, wavelength_m)
+    away = np.sqrt(((users_wl - where.centre) ** 2).sum(axis=1))
+    wavelength_m, far_wl, fraunhofer_wl = where.wavelength_m, where.far_wl, where.fraunhofer_wl
     out = []
     for is_inside, gap, is_behind, far in zip(inside, nearest, behind, away, strict=True):
         notes = []
