@@ -1,11 +1,14 @@
 """``auto`` against the exact optimum: gap in dB and compute time over a grid of user positions.
 
-Run: ``python -m bench.auto_gap [--quick] [--side 11] [--repeats 4] [--cache DIR]``
+Run: ``python -m bench.auto_gap [--quick] [--side 11] [--repeats 4] [--cache DIR] [--case TEXT]``
 
 Cases (each a grid of ``side x side`` user positions, those inside the LER left out):
 
 - the paper's LER (config/paper.yaml) at t = -40 dB and t = -80 dB, users over
   Fig. 5's window (x 10..3500, y -1500..2000 wavelengths);
+- the paper's LER at t = -40 dB, users in DoSP's shadow: the wedge between the array
+  and the LER (x 10..2000 wavelengths, y across the LER's width, 0..500) and behind
+  the LER (x 2500..3500, same y);
 - a 28 GHz corridor (config/corridor-28ghz.yaml: a 256-element ULA, a 6 m x
   1.2 m corridor 3-9 m in front of it, t = -40 dB), users over x 0.3..10 m,
   y -2.5..3.5 m, in metres as a client sends them.
@@ -84,13 +87,22 @@ class Result:
 
 
 def cases() -> list[Case]:
-    """Return the three cases of the module notes."""
+    """Return the cases of the module notes."""
     paper = resolve_lers(load_config(PAPER_CONFIG))["room-a"]
     corridor = resolve_lers(load_config(CORRIDOR_CONFIG))["corridor"]
     window = ((10.0, 3500.0), (-1500.0, 2000.0))
     return [
         Case("paper LER, t = -40 dB", paper, -40.0, *window),
         Case("paper LER, t = -80 dB", paper, -80.0, *window),
+        # DoSP's cliff: between the array and the LER's near edge, across the LER's width,
+        # and behind the LER (the grid leaves out the positions inside it).
+        Case(
+            "paper LER, t = -40 dB, shadow wedge and behind",
+            paper,
+            -40.0,
+            (10.0, 3500.0),
+            (0.0, 500.0),
+        ),
         Case("28 GHz corridor (m), t = -40 dB", corridor, -40.0, (0.3, 10.0), (-2.5, 3.5)),
     ]
 
@@ -262,6 +274,7 @@ def main(argv: list[str] | None = None) -> None:
         help=f"auto's time budget (default {1e3 * auto.DEFAULT_BUDGET_S:g} ms, the registry's); "
         "a large one shows what the refinement gives unhurried",
     )
+    parser.add_argument("--case", default="", help="only the cases whose name contains this")
     args = parser.parse_args(argv)
     side, repeats = (6, 2) if args.quick else (args.side, args.repeats)
     cache_dir = None if args.no_cache else args.cache
@@ -277,7 +290,7 @@ def main(argv: list[str] | None = None) -> None:
         "",
     ]
     with threadpool_limits(1):
-        for case in cases():
+        for case in (c for c in cases() if args.case in c.name):
             lines += [*report(measure(case, side, repeats, cache_dir, budget_s)), ""]
     lines.append(f"load average {os.getloadavg()[0]:.1f} at the end")
     print("\n".join(lines))

@@ -337,9 +337,6 @@ class RuntimeLers:
             return cached[1]
         try:
             site = self.sampler.resolve(self.access_points, record.ler_id, dict(record.definition))
-        except ServerOverloaded as exc:  # not the definition's fault: tried again next poll
-            log.warning("runtime LER %s not resolved this poll: %s", record.ler_id, exc)
-            return None
         except ConfigError as exc:
             if self._problems.get(record.ler_id) != str(exc):
                 log.error("runtime LER %s cannot be served here: %s", record.ler_id, exc)
@@ -357,10 +354,18 @@ class RuntimeLers:
         """
         records = self.store.definitions()
         sites: dict[str, LerSite] = {}
+        kept: dict[str, LerSite] = {}  # not resolved this poll: served as they were
         for ler_id, record in records.items():
             if ler_id in self.config_sites:
                 continue  # the configuration file's LER wins
-            site = self._site(record)
+            try:
+                site = self._site(record)
+            except ServerOverloaded as exc:  # not the definition's fault: tried next poll
+                log.warning("runtime LER %s not resolved this poll: %s", ler_id, exc)
+                previous = self._resolved.get(ler_id)
+                if previous is not None:
+                    kept[ler_id] = previous[1]
+                continue
             if site is not None:
                 sites[ler_id] = site
         for gone in set(self._resolved) - set(records):
@@ -373,7 +378,7 @@ class RuntimeLers:
                 self._ensure_build(site, retry_failed=retry_failed)
             except StoreError as exc:
                 log.warning("runtime LER %s: could not check its build: %s", ler_id, exc)
-        return sites
+        return sites | kept
 
     # -- status ------------------------------------------------------------------------------
 

@@ -20,7 +20,9 @@ Only the peak (the lattice, the masks) stays out of the worker; the points
 themselves are what the worker serves the LER with. A sampling that does not end
 within :data:`SAMPLE_TIMEOUT_S` (the work is bounded, so only an overloaded host
 gets there) kills the process (a fresh one serves the next job) and the PUT gets
-503 ``server_overloaded`` with Retry-After; so does one whose process died.
+503 ``server_overloaded`` with Retry-After; so does one whose process died. A poll
+whose sampling fails so keeps serving what it served for that LER and tries again
+at the next poll.
 """
 
 from __future__ import annotations

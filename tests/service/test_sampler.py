@@ -7,6 +7,7 @@ mid-job, past its deadline) are provoked for real.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
@@ -149,3 +150,42 @@ def _alive(pid: int) -> bool:
     # A zombie not yet reaped is dead too.
     stat = Path(f"/proc/{pid}/stat").read_text()
     return stat.split(")")[-1].split()[0] != "Z"
+
+
+def test_a_poll_whose_sampler_fails_keeps_serving_the_previous_definition(
+    tiny_config, tiny_store, tmp_path
+):
+    from tests.service.test_runtime import wait_ready
+
+    store_url = str(tmp_path / "store")
+    settings = Settings(config=tiny_config, store=store_url, poll_interval_s=60)
+    with TestClient(create_app(settings)) as client:
+        assert client.put("/lers/ward", json=SMALL).status_code == 202
+        version = wait_ready(client, "ward")["basis_version"]
+        runtime = client.app.state.runtime
+        # Another worker redefines it while this worker's sampler hangs.
+        moved = {**SMALL, "regions": [{"kind": "rectangle", "x": [40, 60], "y": [10, 30]}]}
+        other = resolve_runtime_ler(load_config(tiny_config).access_points, "ward", moved)
+        runtime.store.put_definition("ward", other.spec.model_dump(mode="json",
+                                     exclude_none=True), other.fingerprint)  # fmt: skip
+        runtime.sampler.timeout_s = 0.5
+        pid = runtime.sampler.pid
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            client.app.state.engine.cache.refresh()
+        finally:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGCONT)
+        # Still served, from the version it had; the sampler was replaced.
+        answer = client.post("/precoder", json={"ler_id": "ward", "user": [80.0, 5.0]})
+        assert answer.status_code == 200, answer.text
+        assert answer.json()["basis_version"] == version
+        assert runtime.sampler.pid is None
+        # The next poll resolves the new definition (a fresh sampler) and builds it.
+        runtime.sampler.timeout_s = 60.0
+        client.app.state.engine.cache.refresh()
+        deadline = time.monotonic() + 60
+        while client.get("/lers/ward").json()["fingerprint"] != other.fingerprint:
+            assert time.monotonic() < deadline
+            time.sleep(0.2)
+        assert wait_ready(client, "ward")["basis_version"] != version
