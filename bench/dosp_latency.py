@@ -10,8 +10,10 @@ step-by-step search (one O(Q) row update and one max per step, no bound).
 
 The exposure certificate's share of the real-time path is measured too: the
 same DoSP without ``finalize`` (the raw solver, whose ``w`` is never returned
-by the service), ``finalize`` alone on those raw solutions, and a brute-force
-check of ``max_q |w^H a_q|^2`` over the full steering matrix for comparison.
+by the service), ``finalize`` alone on those raw solutions, a brute-force
+check of ``max_q |w^H a_q|^2`` over the full steering matrix for comparison, and
+the products no DoSP can avoid (the steering vector, ``c = B^H a``, ``w = a -
+B_k c_k`` with DoSP's ``k``) as the floor DoSP's compute is compared with.
 """
 
 from __future__ import annotations
@@ -101,11 +103,27 @@ def certificate_cost(basis: LerBasis, site: LerSite, users: np.ndarray, t: float
         lambda u: np.max(np.abs(raw[tuple(u)].weights.conj() @ A) ** 2), users[:200], warmup=5
     )
     with_it = time_each(lambda u: solve("dosp", basis, steering_vector(elements, u), t), users)
+    # The products no DoSP can avoid: the steering vector, c = B^H a, w = a - B_k c_k.
+    kept = {key: solution.k for key, solution in raw.items()}
+
+    def products(u: np.ndarray) -> np.ndarray:
+        a_us = steering_vector(elements, u)
+        c = np.dot(a_us, basis.B_conj)
+        k = kept[tuple(u)]
+        return a_us - np.dot(basis.B[:, :k], c[:k])
+
+    floor = time_each(products, users)
     share = 100 * alone.median_ms / with_it.median_ms
     print(f"DoSP without the certificate (raw solver):                 {without}")
     print(f"DoSP with it (what POST /precoder runs):                   {with_it}")
     print(f"the certificate alone (finalize on the raw solutions):     {alone}")
     print(f"brute-force max over all Q samples (w^H A), for scale:     {brute}")
+    print(f"the unavoidable products (steering, B^H a, B_k c_k):       {floor}")
+    print(
+        f"DoSP with its certificate / the unavoidable products (median): "
+        f"{with_it.median_ms / floor.median_ms:.2f}x; without it: "
+        f"{without.median_ms / floor.median_ms:.2f}x (the steering vector on top)"
+    )
     print(
         f"certificate cost: {alone.median_ms:.3f} ms median, {share:.0f} % of DoSP's "
         f"{with_it.median_ms:.3f} ms; {brute.median_ms / alone.median_ms:.0f}x cheaper than "
