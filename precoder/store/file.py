@@ -505,17 +505,39 @@ class FileStore(RecordStore):
         except BlockingIOError:
             raise StoreLocked(
                 f"LER {ler_id!r} is being written by another precompute "
-                f"({describe_lock_holder(_read_quietly(path))}); wait for it to finish, or run "
-                f"again later"
+                f"({_lock_holder_of(path)}); wait for it to finish, or run again later"
             ) from None
         except OSError as exc:
             raise StoreUnavailable(f"cannot lock {path}: {exc}") from None
         try:
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, lock_holder_value(), 0)
+            # Written, then cut to its length: a contender reads this holder's name, or none
+            # (and waits for it); the name is cleared at release.
+            value = lock_holder_value()
+            os.pwrite(fd, value, 0)
+            os.ftruncate(fd, len(value))
             yield
         finally:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, 0)  # no name left behind for the next contender to read
             os.close(fd)  # releases the flock
+
+
+#: How long a writer that found the lock taken waits for its holder to write its name.
+_HOLDER_WAIT_S = 0.5
+
+
+def _lock_holder_of(path: Path) -> str:
+    """Return who holds the write lock at ``path``, for messages.
+
+    A holder writes its name just after taking the lock: one found in between (no
+    name yet, or half of one) is read again for up to :data:`_HOLDER_WAIT_S`.
+    """
+    deadline = time.monotonic() + _HOLDER_WAIT_S
+    while True:
+        described = describe_lock_holder(_read_quietly(path))
+        if described != "holder unknown" or time.monotonic() >= deadline:
+            return described
+        time.sleep(0.01)
 
 
 @contextlib.contextmanager
