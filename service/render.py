@@ -37,6 +37,8 @@ _DPI = 100
 _LEFT, _RIGHT, _TOP, _BOTTOM = 70, 100, 72, 46
 #: Colour bar width and its gap to the map, pixels.
 _BAR_WIDTH, _BAR_GAP = 14, 12
+#: The limit's contour is drawn within this many times the LER's larger side around it.
+_CONTOUR_MARGIN = 0.5
 #: Colour range below the threshold shown, dB.
 _RANGE_BELOW_THRESHOLD_DB = 30.0
 #: Largest ratio of the map box's sides: beyond it the scales of x and y differ.
@@ -134,7 +136,7 @@ def render_power_map(
         The user's position, in ``unit``.
     threshold_db : float
         The threshold, in ``db_unit``: marked on the colour bar, and its contour (where
-        the map crosses it) drawn in red on the map.
+        the map crosses it) drawn in red around the LER (within half its larger side).
     title : str
         One to four lines above the map.
     unit : str
@@ -167,14 +169,24 @@ def render_power_map(
             aspect="auto",  # the box already has the data's aspect
             interpolation="nearest",
         )
-        if np.nanmin(power_db) < threshold_db < np.nanmax(power_db):
-            ny, nx = power_db.shape
-            half_x = (extent[1] - extent[0]) / (2 * nx)
-            half_y = (extent[3] - extent[2]) / (2 * ny)
-            xs = np.linspace(extent[0] + half_x, extent[1] - half_x, nx)
-            ys = np.linspace(extent[2] + half_y, extent[3] - half_y, ny)
+        ny, nx = power_db.shape
+        half_x = (extent[1] - extent[0]) / (2 * nx)
+        half_y = (extent[3] - extent[2]) / (2 * ny)
+        xs = np.linspace(extent[0] + half_x, extent[1] - half_x, nx)
+        ys = np.linspace(extent[2] + half_y, extent[3] - half_y, ny)
+        near = power_db
+        if outlines:
+            # Around the LER only: far sidelobes cross the limit in specks that hide nothing.
+            corners = np.concatenate(outlines)
+            low, high = corners.min(axis=0), corners.max(axis=0)
+            grow = _CONTOUR_MARGIN * float(np.max(high - low))
+            inside_x = (xs >= low[0] - grow) & (xs <= high[0] + grow)
+            inside_y = (ys >= low[1] - grow) & (ys <= high[1] + grow)
+            near = np.ma.masked_where(~(inside_y[:, None] & inside_x[None, :]), power_db)
+        values = near.compressed() if np.ma.isMaskedArray(near) else near.ravel()
+        if values.size and values.min() < threshold_db < values.max():
             ax.contour(
-                xs, ys, power_db, levels=[threshold_db], colors="red", linewidths=0.9,
+                xs, ys, near, levels=[threshold_db], colors="red", linewidths=0.9,
                 linestyles="solid", zorder=2,
             )  # fmt: skip
         for outline in outlines:
