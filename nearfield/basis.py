@@ -175,8 +175,8 @@ class LerBasis:
         block at a time, and a contiguous block is 5-25x faster to multiply
         than the same columns strided in ``S``.
     block_row_max : ndarray, shape (r, G)
-        ``max_{m in g} |S[j, m]|``: the per-block bound of the batched search
-        and certificate.
+        ``max_{m in g} |S[j, m]|``: the per-block bound of the multi-user
+        solvers.
     fine_row_max : ndarray, shape (r, G P)
         The same maximum over each fine block of ``ceil(512 / P)`` columns (``P =
         ceil(512 / FINE_BLOCK)`` per block; fine block ``b`` is part ``b % P`` of
