@@ -5,9 +5,9 @@ Run: ``python -m bench.batch_latency [--users 400] [--repeats 7] [--threads 1 2]
 For a batch of random users around the LER (bench._common.user_positions),
 times the users' steering vectors plus ``nearfield.solvers.solve_many("dosp",
 ...)`` (batched projections and weights, the search and certificate user by user:
-what ``POST /precoder/batch`` computes, HTTP excluded) with the batch shared among ``--threads`` threads
-(``PRECODER_BATCH_THREADS``; one BLAS thread each), and the same users one by
-one with ``solve`` in the same process. Reports medians over repeats and
+what ``POST /precoder/batch`` computes, HTTP excluded) with the batch shared
+among ``--threads`` threads (``PRECODER_BATCH_THREADS``; one BLAS thread each),
+and the same users one by one with ``solve`` in the same process. Reports medians over repeats and
 checks that both give the same ``k``.
 """
 
