@@ -4,8 +4,10 @@ A runtime LER lives in the store (:meth:`~precoder.store.base.BasisStore.put_def
 so every replica and every restart of the service serves it. Each worker resolves
 the stored definitions against its configured access points with
 :func:`precoder.config.resolve_runtime_ler` (the build workers' function too) at
-every cache poll; :class:`service.cache.BasisCache` serves a runtime LER once the
-store's current version has its definition's fingerprint.
+every cache poll, once per definition, in its sampler's process
+(:mod:`service.sampler`: the sampling never runs in the server process);
+:class:`service.cache.BasisCache` serves a runtime LER once the store's current
+version has its definition's fingerprint.
 
 Builds. The worker that gets the PUT writes the build status first (``building``,
 so the other workers do not start one), then the definition, then starts the
