@@ -5,10 +5,18 @@ from __future__ import annotations
 import copy
 import math
 
+import numpy as np
 import pytest
 import yaml
 
-from precoder.config import ConfigError, load_config, parse_config, resolve_lers
+from precoder.config import (
+    ConfigError,
+    check_runtime_ler,
+    load_config,
+    parse_config,
+    resolve_lers,
+    resolve_runtime_ler,
+)
 from tests.conftest import PAPER_CONFIG
 
 PAPER = yaml.safe_load(PAPER_CONFIG.read_text())
@@ -180,3 +188,38 @@ def test_a_rectangle_over_the_sample_limit_is_refused_before_sampling():
     with pytest.raises(ConfigError, match=r"has 19368801 sample points \(more than 2000000\)"):
         resolve_lers(parse_config(data))
     assert time.perf_counter() - start < 0.5
+
+
+_ROOM = {"access_point": "ap-wall", "sampling_step": 5, "threshold_db": -80,
+         "regions": [{"kind": "rectangle", "x": [2000, 2500], "y": [0, 500]}]}  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [
+        {"sampling_step": 5e-324},
+        {"regions": [{"kind": "rectangle", "x": [2000, 2706.3], "y": [0, 706.3]}],
+         "sampling_step": 0.1},
+        {"regions": [{"kind": "polygon", "points": [[2000 + 250 * np.cos(a), 250 * np.sin(a)]
+                                                    for a in np.linspace(0, 6.28, 1000)]}],
+         "sampling_step": 0.5},
+        {"regions": [{"kind": "rectangle", "x": [2000, 2300], "y": [0, 300]}],
+         "sampling_step": 0.5},
+        {"access_point": "ap-moon"},
+    ],
+    ids=["tiny-step", "49.9M-points", "costly-polygon", "over-memory", "unknown-ap"],
+)  # fmt: skip
+def test_checking_a_runtime_ler_refuses_what_resolving_it_refuses_with_the_same_words(changes):
+    access_points = load_config(PAPER_CONFIG).access_points
+    body = {**_ROOM, **changes}
+    with pytest.raises(ConfigError) as resolved:
+        resolve_runtime_ler(access_points, "x", body)
+    with pytest.raises(ConfigError) as checked:
+        check_runtime_ler(access_points, "x", body)
+    assert str(checked.value) == str(resolved.value)
+
+
+def test_checking_a_runtime_ler_passes_what_resolves():
+    access_points = load_config(PAPER_CONFIG).access_points
+    assert check_runtime_ler(access_points, "x", _ROOM) is None
+    assert resolve_runtime_ler(access_points, "x", _ROOM).n_samples == 10201
