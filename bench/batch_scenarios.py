@@ -23,14 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 from threadpoolctl import threadpool_limits
 
 from nearfield.basis import LerBasis
 from nearfield.solvers import solve, solve_many
-from precoder.build import BuildTask, build_one
-from precoder.config import LerSite, load_config, resolve_lers
+from precoder.config import LerSite
 from precoder.store import open_store
+from tests.launch import build_config
 from tests.service.test_operator_page import PANEL_CONFIG
 from tests.service.test_scenarios import _config
 
@@ -42,16 +41,12 @@ def built(directory: Path) -> dict[str, tuple[LerSite, LerBasis]]:
     config = _config()
     config["access_points"] |= PANEL_CONFIG["access_points"]
     config["lers"] |= PANEL_CONFIG["lers"]
-    path = directory / "scenarios.yaml"
-    path.write_text(yaml.safe_dump(config), encoding="utf-8")
-    sites = resolve_lers(load_config(path))
-    store = open_store(str(directory / "store"))
-    out = {}
-    for name, site in sites.items():
-        build_one(store, BuildTask.from_site(site))
-        out[name] = (site, store.get(name, store.current(name).version).basis)
-    store.close()
-    return out
+    _path, store_url, sites = build_config(directory, config)
+    store = open_store(store_url)
+    try:
+        return {name: (site, store.get(name).basis) for name, site in sites.items()}
+    finally:
+        store.close()
 
 
 def users_around(site: LerSite, count: int, seed: int) -> np.ndarray:

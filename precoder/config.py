@@ -19,8 +19,10 @@ need more than ``max_steering_bytes`` (default 16 GiB, env
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, NamedTuple
@@ -925,10 +927,8 @@ def resolve_runtime_ler(
         one ``key: reason`` per line after the first.
     """
     spec, heading = _runtime_spec(ler_id, definition)
-    try:
+    with _under(heading):
         return resolve_spec(access_points, ler_id, spec, max_steering_bytes, key="")
-    except ConfigError as exc:
-        raise ConfigError(f"{heading}\n  - {exc}") from None
 
 
 def check_runtime_ler(
@@ -946,8 +946,15 @@ def check_runtime_ler(
     count, an empty region, a band's memory) are left to the resolution.
     """
     spec, heading = _runtime_spec(ler_id, definition)
-    try:
+    with _under(heading):
         _plan(access_points, spec, max_steering_bytes, key="")
+
+
+@contextlib.contextmanager
+def _under(heading: str) -> Iterator[None]:
+    """Re-raise a ConfigError of the block as one line under a runtime LER's ``heading``."""
+    try:
+        yield
     except ConfigError as exc:
         raise ConfigError(f"{heading}\n  - {exc}") from None
 

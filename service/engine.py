@@ -24,7 +24,7 @@ import contextlib
 import math
 import os
 import time
-from collections import OrderedDict
+import weakref
 from collections.abc import AsyncIterator, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -621,15 +621,14 @@ class _Surroundings:
     fraunhofer_wl: float
 
 
-#: Per served site (by identity; a reload makes new sites): its :class:`_Surroundings`.
-_SURROUNDINGS: OrderedDict[int, tuple[LerSite, _Surroundings]] = OrderedDict()
-_SURROUNDINGS_KEPT = 256
+#: Per served site (a reload makes new sites; the old ones' entries go with them).
+_SURROUNDINGS: weakref.WeakKeyDictionary[LerSite, _Surroundings] = weakref.WeakKeyDictionary()
 
 
 def _surroundings(site: LerSite) -> _Surroundings:
-    cached = _SURROUNDINGS.get(id(site))
-    if cached is not None and cached[0] is site:
-        return cached[1]
+    cached = _SURROUNDINGS.get(site)
+    if cached is not None:
+        return cached
     radio = site.radio
     wavelength_m = SPEED_OF_LIGHT_M_PER_S / site.frequency_hz if site.frequency_hz else None
     far_wl, fraunhofer_wl = far_distance_wl(radio.element_box, wavelength_m)
@@ -642,9 +641,7 @@ def _surroundings(site: LerSite) -> _Surroundings:
         far_wl=far_wl,
         fraunhofer_wl=fraunhofer_wl,
     )
-    _SURROUNDINGS[id(site)] = (site, found)
-    while len(_SURROUNDINGS) > _SURROUNDINGS_KEPT:
-        _SURROUNDINGS.popitem(last=False)
+    _SURROUNDINGS[site] = found
     return found
 
 

@@ -1,5 +1,8 @@
 """Start and stop a real ``python -m service`` server in a subprocess (benchmarks and tests).
 
+:func:`build_config` writes a configuration and builds every LER's basis into a file
+store beside it (in-process, as ``python -m precompute`` does), for a server to serve.
+
 :class:`ServerProcess` runs the server on a free loopback port, waits until it
 answers (``/readyz`` 200, or just ``/healthz`` when asked), and stops it with
 SIGTERM (SIGKILL after a grace period). Its output goes to a log file whose
@@ -21,9 +24,39 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Any
 from urllib.parse import urlsplit
 
+import yaml
+
+from precoder.build import BuildTask, Status, run
+from precoder.config import LerSite, load_config, resolve_lers
+from precoder.store import open_store
+
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def build_config(
+    directory: Path, config: Mapping[str, Any]
+) -> tuple[Path, str, dict[str, LerSite]]:
+    """Write ``config`` to ``directory`` and build all its LERs into a file store there.
+
+    Returns the configuration's path, the store's URL and the resolved LERs.
+    """
+    path = directory / "config.yaml"
+    path.write_text(yaml.safe_dump(dict(config)), encoding="utf-8")
+    sites = resolve_lers(load_config(path))
+    store_url = str(directory / "store")
+    store = open_store(store_url)
+    try:
+        outcomes = run(store, store_url, [BuildTask.from_site(site) for site in sites.values()])
+    finally:
+        store.close()
+    failed = [f"{o.ler_id}: {o.message}" for o in outcomes
+              if o.status not in (Status.BUILT, Status.UNCHANGED)]  # fmt: skip
+    if failed:
+        raise RuntimeError(f"building the bases failed: {failed}")
+    return path, store_url, sites
 
 
 def free_port() -> int:

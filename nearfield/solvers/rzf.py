@@ -166,8 +166,7 @@ class _RzfProblem:
         power = amp.real**2 + amp.imag**2
         # A tiny ||w||^2 t (a user almost in the LER's subspace, f -> 0) would overflow float32:
         # the ratio is then only compared, so its largest value serves as well as inf.
-        denominator = self._norm2(f) * self.t
-        scale = 1.0 / denominator if denominator > 0.0 else _FLOAT32_MAX
+        scale = 1.0 / (self._norm2(f) * self.t)
         power *= np.float32(min(scale, _FLOAT32_MAX))
         return power
 

@@ -17,13 +17,9 @@ from pathlib import Path
 
 import pytest
 import requests
-import yaml
 from PIL import Image
 
-from precoder.build import BuildTask, build_one
-from precoder.config import load_config, resolve_lers
-from precoder.store import open_store
-from tests.launch import ServerProcess
+from tests.launch import ServerProcess, build_config
 from tests.service.browser import RequestLog, chromium, chromium_available
 
 KEY = "operator-key"
@@ -216,13 +212,7 @@ PANEL_CONFIG = {
 
 @pytest.fixture(scope="module")
 def panel_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
-    directory = tmp_path_factory.mktemp("panel")
-    config = directory / "panel.yaml"
-    config.write_text(yaml.safe_dump(PANEL_CONFIG), encoding="utf-8")
-    store_url = str(directory / "store")
-    store = open_store(store_url)
-    build_one(store, BuildTask.from_site(resolve_lers(load_config(config))["bed"]))
-    store.close()
+    config, store_url, _sites = build_config(tmp_path_factory.mktemp("panel"), PANEL_CONFIG)
     with ServerProcess(config, store_url) as live:
         yield live
 
@@ -287,14 +277,7 @@ def matrix_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerPr
     """The test matrix's ten scenarios (tests/service/test_scenarios.py), served live."""
     from tests.service.test_scenarios import _config
 
-    directory = tmp_path_factory.mktemp("matrix")
-    config = directory / "matrix.yaml"
-    config.write_text(yaml.safe_dump(_config()), encoding="utf-8")
-    store_url = str(directory / "store")
-    store = open_store(store_url)
-    for site in resolve_lers(load_config(config)).values():
-        build_one(store, BuildTask.from_site(site))
-    store.close()
+    config, store_url, _sites = build_config(tmp_path_factory.mktemp("matrix"), _config())
     with ServerProcess(config, store_url) as live:
         yield live
 

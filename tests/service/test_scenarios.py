@@ -21,14 +21,12 @@ from collections.abc import Iterator
 
 import numpy as np
 import pytest
-import yaml
 from fastapi.testclient import TestClient
 
-from precoder.build import BuildTask, build_one
-from precoder.config import LerSite, load_config, resolve_lers
-from precoder.store import open_store
+from precoder.config import LerSite
 from service.app import create_app
 from service.settings import Settings
+from tests.launch import build_config
 
 FC = 28e9
 LAMBDA_M = 299792458.0 / FC
@@ -86,15 +84,7 @@ def _config() -> dict:
 
 @pytest.fixture(scope="module")
 def world(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[TestClient, dict]]:
-    directory = tmp_path_factory.mktemp("scenarios")
-    config = directory / "scenarios.yaml"
-    config.write_text(yaml.safe_dump(_config()), encoding="utf-8")
-    store_url = str(directory / "store")
-    sites = resolve_lers(load_config(config))
-    store = open_store(store_url)
-    for site in sites.values():
-        build_one(store, BuildTask.from_site(site))
-    store.close()
+    config, store_url, sites = build_config(tmp_path_factory.mktemp("scenarios"), _config())
     app = create_app(Settings(config=config, store=store_url))
     with TestClient(app) as client:
         yield client, sites
