@@ -15,11 +15,12 @@ On the paper's LER (t = -80 dB), with the basis prebuilt:
    measured rate at which some LER sample exceeds the limit the bound was
    backed off to, against ``1 - confidence``, and the bound against the
    measured 99.9th percentile of the maximum;
-3. the real-time cost of DoSP with hardware (steering vector, DoSP, quantiser,
-   certificate of the emitted weights, calibration bound) against DoSP
-   without (``solve("dosp", ...)``, its own certificate included), one BLAS
-   thread, the same users, interleaved call by call in one process: medians
-   and their ratio.
+3. the real-time cost of DoSP with hardware (``solve("dosp", ...)`` on the
+   basis with the radio's hardware: steering vector, DoSP, quantiser,
+   certificate of the emitted codes, calibration bound, margins) against DoSP
+   without (the same call on the basis as built, its own certificate
+   included), one BLAS thread, the same users, interleaved call by call in one
+   process: medians and their ratio; then the hardware path's stages.
 """
 
 from __future__ import annotations
@@ -31,18 +32,19 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_USER_WL, ROOT, paper_basis, user_positions
-from nearfield.basis import LerBasis
+from nearfield.basis import LerBasis, with_hardware
 from nearfield.solvers import dosp, solve
 from nearfield.solvers.hardware import (
     Emission,
     Hardware,
     calibration_bound,
-    emit,
+    codes_bound,
     emit_with_margin,
     emitted_bound,
     emitted_weights,
     nearest_codes,
     prepare,
+    quantise,
 )
 from nearfield.steering import steering_matrix
 from nearfield.units import linear_to_db
@@ -180,26 +182,32 @@ def calibration_monte_carlo(basis: LerBasis, a_us: np.ndarray, t: float, draws: 
 def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
     """Print DoSP's real-time cost with and without hardware, interleaved call by call.
 
-    Each user is solved without then with hardware, in turn, ``repeats`` times over:
-    both see the same load (the machine is shared), and the ratio is of the medians.
+    Both are the service's own call, ``solve("dosp", basis, a_us, t)`` with the
+    steering vector: on the basis as built, and on the same basis with the radio's
+    hardware attached (``nearfield.basis.with_hardware``), which quantises,
+    certifies the codes, bounds the calibration and grows the margin where it
+    must. Each user is solved without then with hardware, in turn, ``repeats``
+    times over: both see the same load (the machine is shared), and the ratio is
+    of the medians. Then the hardware path's stages for the same users (medians).
     """
     print(f"\n3. real-time cost, one BLAS thread, {len(users)} users x {repeats} rounds")
     calibrated = Hardware.from_dict({"phase_bits": 6, "gain": GAIN, "calibration": CALIBRATION})
     for name, hw in [*radios()[1:2], ("6-bit + 0.5 dB + calibration", calibrated)]:
+        radio_basis = with_hardware(basis, hw)
+        prepare(radio_basis)
 
         def plain(u: np.ndarray) -> None:
             solve("dosp", basis, basis.steering_vector(u), t)
 
-        def with_hardware(u: np.ndarray, hw: Hardware = hw) -> None:
-            a_us = basis.steering_vector(u)
-            emit(basis, hw, dosp.solve(basis, a_us, t * MARGIN).weights, t, a_us=a_us)
+        def with_hardware_(u: np.ndarray, radio_basis: LerBasis = radio_basis) -> None:
+            solve("dosp", radio_basis, radio_basis.steering_vector(u), t)
 
         for u in users[:10]:
             plain(u)
-            with_hardware(u)
+            with_hardware_(u)
         times = np.empty((2, repeats * len(users)))
         for i, u in enumerate(np.tile(users, (repeats, 1))):
-            for row, func in enumerate((plain, with_hardware)):
+            for row, func in enumerate((plain, with_hardware_)):
                 start = time.perf_counter()
                 func(u)
                 times[row, i] = time.perf_counter() - start
@@ -207,6 +215,30 @@ def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
         p99 = np.percentile(times, 99, axis=1) * 1e3
         print(f"   {name}: DoSP median {p:.3f} ms (p99 {p99[0]:.3f}), with hardware median "
               f"{h:.3f} ms (p99 {p99[1]:.3f}): ratio {h / p:.2f}x")  # fmt: skip
+    stages(with_hardware(basis, radios()[1][1]), users, t)
+
+
+def stages(basis: LerBasis, users: np.ndarray, t: float) -> None:
+    """Print the medians of the hardware path's stages, run one after another as a request does."""
+    hw = basis.radio.hardware
+    assert hw is not None
+    names = ("steering vector", "DoSP at t - 3 dB", "quantiser", "certificate of the codes")
+    spent = np.empty((len(names), len(users)))
+    for i, u in enumerate(users):
+        marks = [time.perf_counter()]
+        a_us = basis.steering_vector(u)
+        marks.append(time.perf_counter())
+        w = dosp.solve(basis, a_us, t * MARGIN).weights
+        marks.append(time.perf_counter())
+        codes = quantise(basis, hw, w)
+        marks.append(time.perf_counter())
+        codes_bound(basis, hw, codes)
+        marks.append(time.perf_counter())
+        spent[:, i] = np.diff(marks)
+    medians = np.median(spent, axis=1) * 1e3
+    print("   stages (6-bit + 0.5 dB): " + ", ".join(
+        f"{name} {value:.3f} ms" for name, value in zip(names, medians, strict=True)
+    ))  # fmt: skip
 
 
 FIGURE = ROOT / "docs" / "figures" / "hardware_pattern.png"

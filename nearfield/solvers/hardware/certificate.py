@@ -19,10 +19,10 @@ What is done instead: every sample is evaluated, from a compressed ``S``.
   160 columns on the paper's LER (its SVD truncated at 1e-6 of the largest
   column norm).
 - The amplitudes are ``x^T S_q`` with ``x = conj(B^H w)``; per tile, ``zeta_b =
-  U_b^T x`` (one complex64 matrix-vector product over all tiles, ``sum p_b x
-  r``) and ``amp_q = zeta_b^T T_b[:, q]`` (a compiled loop, ``sum p_b n_b``):
-  about 0.44 M complex multiply-adds instead of ``r M`` = 1.55 M, stored in
-  complex64 (3.5 MB).
+  U_b^T x`` (one float32 matrix-vector product over all tiles, ``sum p_b x
+  r``) and ``amp_q = zeta_b^T T_b[:, q]`` (``sum p_b n_b``), both in one
+  compiled pass: about 0.44 M complex multiply-adds instead of ``r M`` = 1.55
+  M, stored in float32 (3.5 MB).
 
 The bound is rigorous (it is the certificate the service returns):
 
@@ -83,8 +83,8 @@ class EmissionTiles:
         Where each tile's columns start.
     row_start : ndarray of int, shape (G + 1,)
         Where each tile's rows start in ``projection`` and the ``T`` arrays.
-    projection : ndarray, shape (P, r), complex64
-        The stacked ``U_b^T``: ``zeta = projection @ x``.
+    projection_re, projection_im : ndarray, shape (P, r), float32
+        The stacked ``U_b^T`` (real and imaginary parts): ``zeta = projection @ x``.
     t_real, t_imag : ndarray, shape (P, W), float32
         The stacked ``T_b`` (real and imaginary parts, zero-padded to the
         widest tile): row ``row_start[b] + i`` is row ``i`` of ``T_b``.
@@ -106,7 +106,8 @@ class EmissionTiles:
     columns: NDArray[np.intp]
     column_start: NDArray[np.intp]
     row_start: NDArray[np.intp]
-    projection: NDArray[np.complex64]
+    projection_re: NDArray[np.float32]
+    projection_im: NDArray[np.float32]
     t_real: NDArray[np.float32]
     t_imag: NDArray[np.float32]
     residual: NDArray[np.float64]
@@ -127,7 +128,7 @@ class EmissionTiles:
         """Complex multiply-adds of one evaluation (both products)."""
         widths = np.diff(self.column_start)
         ranks = np.diff(self.row_start)
-        return int(self.projection.size + np.dot(widths, ranks))
+        return int(self.projection_re.size + np.dot(widths, ranks))
 
 
 _TILES: weakref.WeakKeyDictionary[LerBasis, dict[tuple[int, float], EmissionTiles]] = (
@@ -237,7 +238,7 @@ def emission_tiles(
     widths = np.array([c.size for c in columns], dtype=np.intp)
     row_start = np.concatenate([[0], np.cumsum(ranks)]).astype(np.intp)
     column_start = np.concatenate([[0], np.cumsum(widths)]).astype(np.intp)
-    projection = np.ascontiguousarray(np.concatenate([u.T for u in factors_u]))
+    projection = np.concatenate([u.T for u in factors_u])
     width = int(widths.max())
     t_real = np.zeros((int(row_start[-1]), width), dtype=np.float32)
     t_imag = np.zeros_like(t_real)
@@ -250,7 +251,8 @@ def emission_tiles(
         columns=np.concatenate(columns),
         column_start=column_start,
         row_start=row_start,
-        projection=projection,
+        projection_re=np.ascontiguousarray(projection.real),
+        projection_im=np.ascontiguousarray(projection.imag),
         t_real=t_real,
         t_imag=t_imag,
         residual=residual,
@@ -265,21 +267,56 @@ def emission_tiles(
     return tiles
 
 
-@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
-def _tile_maximum(
-    zeta: NDArray[np.complex64],
+#: Reassociation and contraction only change the order and rounding of the sums, which the
+#: rounding bound allows (Higham's bounds hold in any summation order).
+_FAST = {"reassoc", "contract", "nsz"}
+
+
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _tile_peak(
+    x_re: NDArray[np.float64],
+    x_im: NDArray[np.float64],
+    projection_re: NDArray[np.float32],
+    projection_im: NDArray[np.float32],
     t_real: NDArray[np.float32],
     t_imag: NDArray[np.float32],
     row_start: NDArray[np.intp],
     column_start: NDArray[np.intp],
-    extra: NDArray[np.float64],
-) -> tuple[float, int]:
-    """Return ``(max_b (max_{q in b} |amp'_q| + extra[b]), position of its sample)``.
+    residual: NDArray[np.float64],
+    rounding: NDArray[np.float64],
+) -> tuple[float, int, float, float]:
+    """Return ``(peak, position, ||x||, sum_j |x_j| K_j)`` for ``x = x_re + j x_im``.
 
-    ``amp'_q = sum_i zeta_i T[i, q]`` in float32, tile by tile; the position is
-    the index into the tiles' column order. Reassociation only changes the
-    order of the sums, which the rounding bound allows.
+    ``x`` is rounded to float32, ``zeta = U^T x`` and ``amp'_q = sum_i zeta_i
+    T[i, q]`` are summed in float32, tile by tile; ``peak = max_b (max_{q in b}
+    |amp'_q| + ||x|| res_b)`` and ``position`` is its sample's index into the
+    tiles' column order. One pass, no allocation but the small vectors.
     """
+    r = x_re.size
+    x_power = 0.0
+    chain = 0.0
+    x32_re = np.empty(r, dtype=np.float32)
+    x32_im = np.empty(r, dtype=np.float32)
+    for j in range(r):
+        power = x_re[j] * x_re[j] + x_im[j] * x_im[j]
+        x_power += power
+        chain += math.sqrt(power) * rounding[j]
+        x32_re[j] = np.float32(x_re[j])
+        x32_im[j] = np.float32(x_im[j])
+    x_norm = math.sqrt(x_power)
+    rows = projection_re.shape[0]
+    zeta_re = np.empty(rows, dtype=np.float32)
+    zeta_im = np.empty(rows, dtype=np.float32)
+    for i in range(rows):
+        acc_re = np.float32(0.0)
+        acc_im = np.float32(0.0)
+        row_re = projection_re[i]
+        row_im = projection_im[i]
+        for j in range(r):
+            acc_re += row_re[j] * x32_re[j] - row_im[j] * x32_im[j]
+            acc_im += row_re[j] * x32_im[j] + row_im[j] * x32_re[j]
+        zeta_re[i] = acc_re
+        zeta_im[i] = acc_im
     width = t_real.shape[1]
     amp_re = np.empty(width, dtype=np.float32)
     amp_im = np.empty(width, dtype=np.float32)
@@ -291,8 +328,8 @@ def _tile_maximum(
             amp_re[k] = 0.0
             amp_im[k] = 0.0
         for i in range(row_start[b], row_start[b + 1]):
-            zr = zeta[i].real
-            zi = zeta[i].imag
+            zr = zeta_re[i]
+            zi = zeta_im[i]
             tr = t_real[i]
             ti = t_imag[i]
             for k in range(n):
@@ -305,11 +342,11 @@ def _tile_maximum(
             if power > peak:
                 peak = power
                 at = k
-        value = math.sqrt(float(peak)) + extra[b]
+        value = math.sqrt(float(peak)) + residual[b] * x_norm
         if value > best:
             best = value
             where = column_start[b] + at
-    return best, where
+    return best, where, x_norm, chain
 
 
 @dataclass(frozen=True)
@@ -343,28 +380,23 @@ class EmittedBound:
 def _bound(
     basis: LerBasis,
     tiles: EmissionTiles,
-    x_conj: NDArray[np.complex128],
+    evaluated: tuple[float, int, float, float],
     w_norm: float,
     projection_error: float,
 ) -> EmittedBound:
-    """Return the bound from ``x_conj = conj(B^H w)``, off by at most ``projection_error``.
+    """Return the bound from :func:`_tile_peak`'s figures of ``x``, off by ``projection_error``.
 
     ``projection_error`` bounds ``max_q |(x_conj - conj(B^H w))^T S_q|``: how far the
     computed ``x`` may move an amplitude.
     """  # fmt: skip
-    x_norm = math.sqrt(float(np.vdot(x_conj, x_conj).real))
+    peak, position, x_norm, chain = evaluated
     if not (math.isfinite(w_norm) and math.isfinite(x_norm)):
         return EmittedBound(math.inf, math.inf, w_norm, 0)
-    zeta = np.dot(tiles.projection, x_conj.astype(np.complex64))
-    peak, position = _tile_maximum(
-        zeta, tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start,
-        tiles.residual * x_norm,
-    )  # fmt: skip
     peak = max(peak, 0.0)
-    rounding = tiles.gamma * float(np.dot(np.abs(x_conj), tiles.rounding))
+    rounding = tiles.gamma * chain
     node = peak * (1.0 + 4.0 * _U32) + rounding + projection_error + w_norm * basis.residual
     # float32 underflow (flushed or gradual) loses at most 2^-126 an operation.
-    node += _UNDERFLOW * (tiles.projection.shape[1] + tiles.t_real.shape[0])
+    node += _UNDERFLOW * (tiles.projection_re.shape[1] + tiles.t_real.shape[0])
     amplitude = basis.band_amplitude(node, w_norm)
     return EmittedBound(node, amplitude, w_norm, int(tiles.columns[position]))
 
@@ -400,31 +432,51 @@ def emitted_bound(
         tiles = emission_tiles(basis)
     x_conj = np.dot(np.conj(w), basis.B)  # conj(B^H w): amplitudes are x_conj^T S
     w_norm = math.sqrt(float(np.vdot(w, w).real))
-    return _bound(basis, tiles, x_conj, w_norm, _accumulation_error(basis, tiles, w_norm))
+    evaluated = _tile_peak(
+        np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
+        tiles.projection_re, tiles.projection_im, tiles.t_real, tiles.t_imag,
+        tiles.row_start, tiles.column_start, tiles.residual, tiles.rounding,
+    )  # fmt: skip
+    return _bound(basis, tiles, evaluated, w_norm, _accumulation_error(basis, tiles, w_norm))
 
 
-@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
-def _code_projection(
+@njit(cache=True, nogil=True, fastmath=_FAST)
+def _codes_peak(
     phase: NDArray[np.int64],
     gain: NDArray[np.int64],
+    scale: float,
     levels: NDArray[np.float64],
     cos: NDArray[np.float64],
     sin: NDArray[np.float64],
     basis_re: NDArray[np.float32],
     basis_im: NDArray[np.float32],
-) -> tuple[NDArray[np.complex128], float]:
-    """Return ``(conj(B32^H q), ||q||)`` for ``q_n = levels[gain_n] exp(j 2 pi phase_n / P)``.
+    projection_re: NDArray[np.float32],
+    projection_im: NDArray[np.float32],
+    t_real: NDArray[np.float32],
+    t_imag: NDArray[np.float32],
+    row_start: NDArray[np.intp],
+    column_start: NDArray[np.intp],
+    residual: NDArray[np.float64],
+    rounding: NDArray[np.float64],
+) -> tuple[bool, float, tuple[float, int, float, float]]:
+    """Return ``(in range, ||q||, _tile_peak(scale conj(B32^H q)))`` for the codes' ``q``.
 
-    Float32 basis rows, float64 sums (in any order: the bound allows it).
+    ``q_n = levels[gain_n] exp(j 2 pi phase_n / P)``; float32 basis rows, float64
+    sums (in any order: the bound allows it). A code out of range stops it: the
+    first figure is then False and the others meaningless.
     """
     n, r = basis_re.shape
     x_re = np.zeros(r)
     x_im = np.zeros(r)
     power = 0.0
     for i in range(n):
-        g = levels[gain[i]]
-        q_re = g * cos[phase[i]]
-        q_im = g * sin[phase[i]]
+        p = phase[i]
+        a = gain[i]
+        if p < 0 or p >= cos.size or a < 0 or a >= levels.size:
+            return False, 0.0, (0.0, 0, 0.0, 0.0)
+        g = levels[a]
+        q_re = g * cos[p]
+        q_im = g * sin[p]
         power += g * g
         row_re = basis_re[i]
         row_im = basis_im[i]
@@ -432,10 +484,14 @@ def _code_projection(
             # conj(q) B = (q_re - j q_im)(b_re + j b_im)
             x_re[j] += q_re * row_re[j] + q_im * row_im[j]
             x_im[j] += q_re * row_im[j] - q_im * row_re[j]
-    out = np.empty(r, dtype=np.complex128)
     for j in range(r):
-        out[j] = complex(x_re[j], x_im[j])
-    return out, math.sqrt(power)
+        x_re[j] *= scale
+        x_im[j] *= scale
+    evaluated = _tile_peak(
+        x_re, x_im, projection_re, projection_im, t_real, t_imag, row_start, column_start,
+        residual, rounding,
+    )  # fmt: skip
+    return True, math.sqrt(power), evaluated
 
 
 def codes_bound(
@@ -447,24 +503,32 @@ def codes_bound(
     the memory read): its rounding moves an amplitude by at most ``||B -
     B32||_2 ||w|| max_q ||S_q||`` (about 1e-7 of ``||w||`` here), which is added,
     as is the rounding of the tables ``g_a`` and ``exp(j 2 pi p / P)`` (a few
-    ulps of each weight).
+    ulps of each weight). One compiled pass from the codes to the peak.
+
+    Raises
+    ------
+    ValueError
+        If the codes are for another array, or a code is out of ``hardware``'s range.
     """
     if tiles is None:
         tiles = emission_tiles(basis)
-    check_codes(hardware, codes)
     if codes.phase.shape != (basis.n_elements,):
         raise ValueError(f"codes must be for {basis.n_elements} elements, got {codes.phase.shape}")
     cos, sin = hardware.phase_tables()
-    x_conj, q_norm = _code_projection(
-        codes.phase, codes.gain, hardware.gain_levels(), cos, sin, tiles.basis_re, tiles.basis_im
-    )
-    x_conj *= codes.scale
+    in_range, q_norm, evaluated = _codes_peak(
+        codes.phase, codes.gain, codes.scale, hardware.gain_levels(), cos, sin,
+        tiles.basis_re, tiles.basis_im, tiles.projection_re, tiles.projection_im,
+        tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start, tiles.residual,
+        tiles.rounding,
+    )  # fmt: skip
+    if not in_range:
+        check_codes(hardware, codes)  # raises, naming the range
     w_norm = q_norm * codes.scale
     error = _accumulation_error(basis, tiles, w_norm)
     error += tiles.basis_error * w_norm * tiles.largest_column
     # The tables' values are the formula's to a few ulps: |dw_n| <= 8 u |w_n|.
     error += 8.0 * _U64 * w_norm * (tiles.largest_column + basis.residual)
-    return _bound(basis, tiles, x_conj, w_norm, error)
+    return _bound(basis, tiles, evaluated, w_norm, error)
 
 
 def certified_emitted_power(basis: LerBasis, w: ArrayLike) -> float:

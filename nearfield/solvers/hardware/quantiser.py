@@ -203,19 +203,19 @@ def quantiser_taps(
 
 @njit(cache=True, nogil=True)
 def _angle(re: float, im: float) -> float:
-    """Return ``atan2(im, re)`` to about 1e-5 rad (a polynomial: 4x cheaper than libm's)."""
+    """Return ``atan2(im, re)`` to about 1e-5 rad (a polynomial: 4x cheaper than libm's).
+
+    Written with selects, not branches: the quadrant of a target is random
+    element to element, and a mispredicted branch costs more than the sum.
+    """
     ax = abs(re)
     ay = abs(im)
-    if ax == 0.0 and ay == 0.0:
-        return 0.0
-    swap = ay > ax
-    t = ax / ay if swap else ay / ax
+    large = max(ax, ay)
+    t = min(ax, ay) / large if large > 0.0 else 0.0
     s = t * t
     a = t * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
-    if swap:
-        a = 0.5 * math.pi - a
-    if re < 0.0:
-        a = math.pi - a
+    a = 0.5 * math.pi - a if ay > ax else a
+    a = math.pi - a if re < 0.0 else a
     return -a if im < 0.0 else a
 
 
@@ -230,14 +230,15 @@ def _nearest_phase(re: float, im: float, cos: NDArray[np.float64], sin: NDArray[
 
     The rounded approximate angle, except near a decision boundary, where the
     two codes around it are compared exactly: the answer is always the nearest.
+    The number of codes is a power of two: the wrap is a mask.
     """
-    n_phase = cos.size
-    position = _angle(re, im) * (n_phase / (2.0 * math.pi))
-    p = math.floor(position + 0.5)
-    offset = position + 0.5 - p
-    p %= n_phase
+    mask = cos.size - 1
+    position = _angle(re, im) * (cos.size / (2.0 * math.pi)) + 0.5
+    floor = math.floor(position)
+    offset = position - floor
+    p = int(floor) & mask
     if offset < _BOUNDARY or offset > 1.0 - _BOUNDARY:
-        other = (p - 1) % n_phase if offset < 0.5 else (p + 1) % n_phase
+        other = (p - 1) & mask if offset < 0.5 else (p + 1) & mask
         if re * cos[other] + im * sin[other] > re * cos[p] + im * sin[p]:
             p = other
     return p
@@ -246,6 +247,7 @@ def _nearest_phase(re: float, im: float, cos: NDArray[np.float64], sin: NDArray[
 @njit(cache=True, nogil=True)
 def _shape_with_gain(
     target: NDArray[np.complex128],
+    inverse_reference: float,
     taps_re: NDArray[np.float64],
     taps_im: NDArray[np.float64],
     cos: NDArray[np.float64],
@@ -255,7 +257,7 @@ def _shape_with_gain(
     phase_out: NDArray[np.int64],
     gain_out: NDArray[np.int64],
 ) -> None:
-    """Quantise ``target`` (amplitudes relative to code 0) with complex error feedback.
+    """Quantise ``target * inverse_reference`` (relative to code 0) with complex error feedback.
 
     ``|g unit - z|^2 = g^2 - 2 g along + |z|^2`` is least for the level nearest to
     ``along = Re(z conj(unit))``: found by walking the (decreasing) levels'
@@ -265,8 +267,8 @@ def _shape_with_gain(
     n = target.size
     length = taps_re.shape[1]
     top = levels.size - 1
-    u_re = target.real.copy()
-    u_im = target.imag.copy()
+    u_re = target.real * inverse_reference
+    u_im = target.imag * inverse_reference
     a = 0
     for i in range(n):
         re = u_re[i]
@@ -291,23 +293,26 @@ def _shape_with_gain(
 @njit(cache=True, nogil=True)
 def _shape_phase_only(
     target: NDArray[np.complex128],
+    inverse_reference: float,
     gram: NDArray[np.complex128],
     cross: NDArray[np.complex128],
     length: int,
-    ridge: NDArray[np.float64],
+    ridge_factor: float,
+    column_power: NDArray[np.float64],
     cos: NDArray[np.float64],
     sin: NDArray[np.float64],
     phase_out: NDArray[np.int64],
 ) -> None:
-    """Quantise ``target`` (amplitudes relative to 1) to unit phasors, feedback tangential.
+    """Quantise ``target * inverse_reference`` (relative to 1) to unit phasors, feedback tangential.
 
     The next elements can only turn: ``u_k -> u_k exp(j t_k)``, ``t`` real. To
     first order that adds ``j u_k t_k``; ``t`` minimises ``||m_n e + M_L (j u t)||^2
-    + ridge_n ||t||^2`` (on top of the taps' own regulariser), a real ``l x l``
+    + ridge_n ||t||^2`` (``ridge_n = ridge_factor ||m_n||^2``, on top of the taps' own
+    regulariser), a real ``l x l``
     system, and the turns are applied exactly (moduli stay 1).
     """
     n = target.size
-    u = target.copy()
+    u = target * inverse_reference
     system = np.empty((length, length))
     rhs = np.empty(length)
     turn = np.empty(length, dtype=np.complex128)
@@ -325,7 +330,7 @@ def _shape_phase_only(
             rhs[k] = -(np.conj(error) * np.conj(cross[i, k]) * turn[k]).real
             for c in range(m):
                 system[k, c] = (np.conj(turn[k]) * gram[i, k, c] * turn[c]).real
-            system[k, k] += ridge[i]
+            system[k, k] += ridge_factor * column_power[i]
         # Cholesky solve of the (symmetric positive definite) m x m system.
         for k in range(m):
             for c in range(k):
@@ -416,8 +421,29 @@ def _refine_end(
 
 
 @njit(cache=True, nogil=True)
-def _power_range(target: NDArray[np.complex128]) -> tuple[float, float, float]:
-    """Return ``(max |z|^2, min of the non-zero |z|^2, sum |z|^2)`` (inf or nan if not finite)."""
+def _quantise_codes(
+    target: NDArray[np.complex128],
+    phase_only: bool,
+    range_db: float,
+    taps_re: NDArray[np.float64],
+    taps_im: NDArray[np.float64],
+    gram: NDArray[np.complex128],
+    cross: NDArray[np.complex128],
+    column_power: NDArray[np.float64],
+    cos: NDArray[np.float64],
+    sin: NDArray[np.float64],
+    levels: NDArray[np.float64],
+    midpoints: NDArray[np.float64],
+    end_gram: NDArray[np.complex128],
+    phase_out: NDArray[np.int64],
+    gain_out: NDArray[np.int64],
+) -> float:
+    """Quantise ``target`` into ``phase_out``, ``gain_out``; return ``sum_n g_n^2`` of the codes.
+
+    The whole of :func:`quantise` in one compiled call: the reference
+    amplitude, the shaping pass and the end refinement. NaN if the target is
+    all zero or not finite (nothing is written then).
+    """
     peak = 0.0
     smallest = math.inf
     total = 0.0
@@ -427,18 +453,32 @@ def _power_range(target: NDArray[np.complex128]) -> tuple[float, float, float]:
         peak = max(peak, power)
         if power > 0.0:
             smallest = min(smallest, power)
-    return peak, smallest, total
-
-
-def _headroom_db(hardware: Hardware, peak_power: float, smallest_power: float) -> float:
-    """Return how far below code 0 the largest target goes: :data:`HEADROOM_DB` if the range allows.
-
-    Less when the targets' own spread (dB, down to their smallest non-zero
-    amplitude) would otherwise fall off the range's bottom.
-    """
-    spread_db = 10.0 * math.log10(peak_power / smallest_power)
-    room = float(hardware.gain_range_db or 0.0) - spread_db
-    return min(HEADROOM_DB, max(room, 0.0))
+    if not (math.isfinite(total) and peak > 0.0):
+        return math.nan
+    n = target.size
+    if phase_only:
+        _shape_phase_only(
+            target, 1.0 / math.sqrt(total / n), gram, cross,
+            min(PHASE_ONLY_FEEDBACK_LENGTH, taps_re.shape[1]), PHASE_ONLY_REGULARISATION,
+            column_power, cos, sin, phase_out,
+        )  # fmt: skip
+        gain_out[:] = 0
+        _refine_end(phase_out, gain_out, _UNIT_LEVEL, cos, sin, end_gram, _END_SWEEPS)
+        return float(n)
+    # Less headroom than HEADROOM_DB where the targets' own spread (dB, down to their
+    # smallest non-zero amplitude) would otherwise fall off the range's bottom.
+    room = range_db - 10.0 * math.log10(peak / smallest)
+    headroom_db = min(HEADROOM_DB, max(room, 0.0))
+    inverse_reference = 1.0 / (math.sqrt(peak) * 10.0 ** (headroom_db / 20.0))
+    _shape_with_gain(
+        target, inverse_reference, taps_re, taps_im, cos, sin, levels, midpoints, phase_out,
+        gain_out,
+    )  # fmt: skip
+    _refine_end(phase_out, gain_out, levels, cos, sin, end_gram, _END_SWEEPS)
+    power = 0.0
+    for a in gain_out:
+        power += levels[a] * levels[a]
+    return power
 
 
 def quantise(
@@ -470,28 +510,16 @@ def quantise(
     target = np.ascontiguousarray(w, dtype=np.complex128)
     if target.shape != (basis.n_elements,):
         raise ValueError(f"w must have shape ({basis.n_elements},), got {target.shape}")
-    peak_power, smallest_power, total_power = _power_range(target)
-    if not (math.isfinite(total_power) and peak_power > 0):
-        raise ValueError("cannot quantise weights that are all zero or not finite")
     if taps is None:
         taps = quantiser_taps(basis)
     cos, sin = hardware.phase_tables()
     phase = np.empty(target.size, dtype=np.int64)
-    gain = np.zeros(target.size, dtype=np.int64)
-    if hardware.phase_only:
-        reference = math.sqrt(total_power / target.size)
-        length = min(PHASE_ONLY_FEEDBACK_LENGTH, taps.feedback_length)
-        ridge = PHASE_ONLY_REGULARISATION * taps.column_power
-        _shape_phase_only(target / reference, taps.gram, taps.cross, length, ridge, cos, sin, phase)
-        _refine_end(phase, gain, _UNIT_LEVEL, cos, sin, taps.end_gram, _END_SWEEPS)
-        return Codes(phase, gain, 1.0 / math.sqrt(target.size))
-    levels = hardware.gain_levels()
-    headroom_db = _headroom_db(hardware, peak_power, smallest_power)
-    reference = math.sqrt(peak_power) * 10.0 ** (headroom_db / 20.0)
-    midpoints = hardware.level_midpoints()
-    _shape_with_gain(
-        target / reference, taps.taps_re, taps.taps_im, cos, sin, levels, midpoints, phase, gain
-    )
-    _refine_end(phase, gain, levels, cos, sin, taps.end_gram, _END_SWEEPS)
-    amplitude = levels[gain]
-    return Codes(phase, gain, 1.0 / math.sqrt(float(np.dot(amplitude, amplitude))))
+    gain = np.empty(target.size, dtype=np.int64)
+    power = _quantise_codes(
+        target, hardware.phase_only, float(hardware.gain_range_db or 0.0), taps.taps_re,
+        taps.taps_im, taps.gram, taps.cross, taps.column_power, cos, sin,
+        hardware.gain_levels(), hardware.level_midpoints(), taps.end_gram, phase, gain,
+    )  # fmt: skip
+    if not power > 0.0:
+        raise ValueError("cannot quantise weights that are all zero or not finite")
+    return Codes(phase, gain, 1.0 / math.sqrt(power))
