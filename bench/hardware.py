@@ -228,7 +228,7 @@ def stages(basis: LerBasis, users: np.ndarray, t: float) -> None:
         marks = [time.perf_counter()]
         a_us = basis.steering_vector(u)
         marks.append(time.perf_counter())
-        w = dosp.solve(basis, a_us, t * MARGIN).weights
+        w = dosp.design(basis, a_us, t * MARGIN).weights
         marks.append(time.perf_counter())
         codes = quantise(basis, hw, w)
         marks.append(time.perf_counter())

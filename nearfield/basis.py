@@ -27,7 +27,7 @@ import copy
 import hashlib
 import math
 from dataclasses import InitVar, dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -200,7 +200,7 @@ class LerBasis:
     fine_row_max: NDArray[np.float64] = field(init=False, repr=False)
     B_conj: NDArray[np.complex128] = field(init=False, repr=False)
     band_bound: BandBound | None = field(init=False, repr=False)
-    _derived: dict[str, NDArray[np.complex128]] = field(init=False, repr=False)
+    _derived: dict[str, Any] = field(init=False, repr=False)
 
     def __post_init__(self, S: NDArray[np.complex128]) -> None:
         if not isinstance(self.radio, Radio):
@@ -241,7 +241,7 @@ class LerBasis:
                 part_max = np.max(magnitude[:, p * fine : (p + 1) * fine], axis=1)
                 fine_row_max[:, g * per + p] = part_max
         block_row_max = np.ascontiguousarray(fine_row_max.reshape(r, n_blocks, per).max(axis=2))
-        derived: dict[str, NDArray[np.complex128]] = {}
+        derived: dict[str, Any] = {}
         small = columns <= _KEEP_S_COLUMNS
         if small and isinstance(S, np.ndarray) and S.dtype == np.complex128 and S.flags.owndata:
             derived["S"] = frozen(np.ascontiguousarray(S))  # small and ours: kept as it is
@@ -275,6 +275,23 @@ class LerBasis:
                 full[:, index * width : (index + 1) * width] = self.S_blocks[index]
             cached = frozen(np.ascontiguousarray(full[:, : self.n_columns]))
             self._derived["S"] = cached
+        return cached
+
+    def float32_rows(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+        """Return ``B`` rounded to float32: its real and imaginary parts, ``(N, r)`` C-ordered.
+
+        One element's row is contiguous: what compiled passes element by element
+        read (a radio with hardware: the quantiser's target and the certificate of
+        its codes). Made on first use and kept (``8 N r`` bytes, 1.2 MB on the
+        paper's basis), shared by every copy of the basis.
+        """
+        cached = self._derived.get("float32_rows")
+        if cached is None:
+            cached = (
+                frozen(np.ascontiguousarray(self.B.real, dtype=np.float32)),
+                frozen(np.ascontiguousarray(self.B.imag, dtype=np.float32)),
+            )
+            self._derived["float32_rows"] = cached
         return cached
 
     @property

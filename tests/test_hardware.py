@@ -14,6 +14,7 @@ import pytest
 
 from nearfield.basis import LerBasis
 from nearfield.decompose import build_basis
+from nearfield.solvers import dosp
 from nearfield.solvers.base import certified_max_power
 from nearfield.solvers.hardware import (
     Codes,
@@ -23,6 +24,7 @@ from nearfield.solvers.hardware import (
     calibration_floor,
     certified_emitted_power,
     codes_bound,
+    codes_certificate,
     emit,
     emit_with_margin,
     emitted_bound,
@@ -425,6 +427,36 @@ def test_the_bound_from_the_codes_is_the_bound_of_their_weights(paper_basis, pap
         # The complex64 copy of B adds ||B - B32||_2 ||w|| (4e-8) to the amplitude bound.
         assert 0.0 <= db(from_codes.power) - db(from_weights.power) < 0.02
         assert from_codes.w_norm == pytest.approx(1.0, rel=1e-9)
+
+
+def test_the_norms_from_the_codes_are_those_of_their_weights(paper_basis, paper_target):
+    _, w = paper_target
+    for hw in (SIX_BITS, Hardware(4, 1.0, 20.0), Hardware(6)):
+        codes = quantise(paper_basis, hw, w).scaled(0.3)
+        weights = emitted_weights(hw, codes)
+        magnitude = np.abs(weights)
+        _, norms = codes_certificate(paper_basis, hw, codes)
+        # |w_n| = scale g_n exactly in theory: the direct sums agree to rounding.
+        assert norms.l1 == pytest.approx(float(magnitude.sum()), rel=1e-12)
+        assert norms.l2 == pytest.approx(float(np.linalg.norm(weights)), rel=1e-12)
+        assert norms.l4_squared == pytest.approx(math.sqrt(float(np.sum(magnitude**4))), rel=1e-12)
+        assert norms.linf == pytest.approx(float(magnitude.max()), rel=1e-12)
+
+
+def test_dosp_design_precision_is_dosp_to_float32(paper_site, paper_basis):
+    """The quantiser's target from float32 products: DoSP's k, its weights to 1e-6 (1e-8 seen)."""
+    rng = np.random.default_rng(5)
+    served = 0
+    for x, y in zip(rng.uniform(500, 4000, 40), rng.uniform(-3000, 3000, 40), strict=True):
+        a_us = paper_basis.steering_vector((x, y))
+        exact = dosp.solve(paper_basis, a_us, PAPER_T)
+        designed = dosp.design(paper_basis, a_us, PAPER_T)
+        assert designed.k == exact.k or abs(designed.k - exact.k) <= 1
+        if designed.k == exact.k:
+            served += 1
+            error = np.linalg.norm(designed.weights - exact.weights)
+            assert error <= 1e-6 * np.linalg.norm(exact.weights)
+    assert served >= 38  # 40 of 40 seen: a k at a feasibility boundary may move by one
 
 
 def test_back_off_of_given_codes(paper_basis, paper_target):

@@ -101,7 +101,8 @@ def solve(method: str, basis: LerBasis, a_us: NDArray[np.complex128], t_linear: 
     """
     info = _method(method)
     if basis.radio.hardware is not None:
-        return solve_emitted(info.solve, basis, a_us, t_linear, method, info.weak_user)
+        design = info.design or info.solve
+        return solve_emitted(design, basis, a_us, t_linear, method, info.weak_user)
     solution = info.solve(basis, a_us, basis.node_threshold(t_linear))
     return finalize(basis, a_us, solution, t_linear, method, info.weak_user)
 

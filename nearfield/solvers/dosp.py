@@ -51,6 +51,7 @@ import math
 import weakref
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
@@ -267,6 +268,93 @@ def _solve_one(
     return _weights(basis, a_us, c_conj, a_perp, k), k, c_conj
 
 
+# --- Design precision, for a radio with hardware: the weights are the quantiser's target. ---
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
+def _float32_coefficients(
+    a_us: NDArray[np.complex128], b_re: NDArray[np.float32], b_im: NDArray[np.float32]
+) -> NDArray[np.complex128]:
+    """Return ``conj(B32^H a_us)`` (float32 rows of ``B``, float64 sums), shape (r,)."""
+    n, r = b_re.shape
+    c_re = np.zeros(r)
+    c_im = np.zeros(r)
+    for i in range(n):
+        a_re = a_us[i].real
+        a_im = a_us[i].imag
+        row_re = b_re[i]
+        row_im = b_im[i]
+        for j in range(r):
+            # conj(a) b = (a_re - j a_im)(b_re + j b_im)
+            c_re[j] += a_re * row_re[j] + a_im * row_im[j]
+            c_im[j] += a_re * row_im[j] - a_im * row_re[j]
+    out = np.empty(r, dtype=np.complex128)
+    for j in range(r):
+        out[j] = complex(c_re[j], c_im[j])
+    return out
+
+
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
+def _float32_weights(
+    a_us: NDArray[np.complex128],
+    b_re: NDArray[np.float32],
+    b_im: NDArray[np.float32],
+    c_conj: NDArray[np.complex128],
+    k: int,
+) -> NDArray[np.complex128]:
+    """Return ``(a_us - B32[:, :k] c[:k]) / ||.||`` (zero if that is zero), shape (N,)."""
+    n = b_re.shape[0]
+    c_re = np.empty(k)
+    c_im = np.empty(k)
+    for j in range(k):
+        c_re[j] = c_conj[j].real
+        c_im[j] = -c_conj[j].imag
+    w = np.empty(n, dtype=np.complex128)
+    power = 0.0
+    for i in range(n):
+        row_re = b_re[i]
+        row_im = b_im[i]
+        acc_re = 0.0
+        acc_im = 0.0
+        for j in range(k):
+            acc_re += row_re[j] * c_re[j] - row_im[j] * c_im[j]
+            acc_im += row_re[j] * c_im[j] + row_im[j] * c_re[j]
+        value = a_us[i] - complex(acc_re, acc_im)
+        w[i] = value
+        power += value.real * value.real + value.imag * value.imag
+    if power > 0.0:
+        w /= math.sqrt(power)
+    return w
+
+
+def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Solution:
+    """Return DoSP's weights for a radio with hardware: :func:`solve` at design precision.
+
+    On such a radio the weights are only the quantiser's target: what is
+    certified is the emitted codes, from scratch
+    (:mod:`nearfield.solvers.hardware.certificate`). So ``B^H a_us`` and the
+    projection are summed from ``B`` rounded to float32
+    (:meth:`nearfield.basis.LerBasis.float32_rows`: half the bytes of ``B`` read,
+    twice), whose error (about 1e-7 of ``||a_us||`` in ``c``) moves the target's
+    LER power far below the quantisation error's. The search is DoSP's own, on
+    those coefficients. Users whose projection cancels (``p_perp`` under the
+    cancellation floor: inside the LER or in its shadow) get :func:`solve`
+    itself, whose exact ``p_perp`` they need. ``coefficients`` is not set: the
+    weak-user bound computes its own exact ones.
+    """
+    b_re, b_im = basis.float32_rows()
+    c_conj = _float32_coefficients(np.ascontiguousarray(a_us, dtype=np.complex128), b_re, b_im)
+    c_power = c_conj.real**2 + c_conj.imag**2
+    tail = np.cumsum(c_power[::-1])[::-1]
+    norm2 = float(np.vdot(a_us, a_us).real)
+    p_perp = norm2 - float(tail[0]) if tail.size else norm2
+    if p_perp < _CANCELLATION_FLOOR * norm2:
+        return solve(basis, a_us, t_linear)
+    k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
+    weights = _float32_weights(np.ascontiguousarray(a_us), b_re, b_im, c_conj, k)
+    return Solution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
+
+
 #: :func:`projection_uncertainty` per unit ``||a||^2`` of each basis (computed once).
 _UNCERTAINTY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
 _UNIT_ROUNDOFF = 2.0**-53
@@ -439,6 +527,7 @@ METHOD = Method(
     "k dominant basis vectors, k by the decreasing search",
     solve=solve,
     solve_rows=solve_rows,
+    design=design,
     cost=Cost(_dosp_units, paper_seconds=0.3e-3, floor_seconds=50e-6),
     inline=True,
     weak_user=method_limit(

@@ -44,7 +44,7 @@ def solve_emitted(
     Parameters
     ----------
     solver : callable
-        The method's ideal solver (``Method.solve``).
+        The method's ideal solver (``Method.design``, else ``Method.solve``).
     basis : LerBasis
         The LER's basis; ``basis.radio.hardware`` must be set.
     a_us : ndarray, shape (N,), complex128
@@ -70,7 +70,7 @@ def solve_emitted(
     def ideal(t_design: float) -> NDArray[np.complex128]:
         solution = solver(basis, a_us, basis.node_threshold(t_design))
         w, notes, _ = _checked_weights(basis, solution.weights, solution.warnings, method)
-        if not np.any(w) and np.any(a_us):
+        if not w.any() and a_us.any():
             # No power at all is no code word: MRT's codes, backed off to the limit, serve the
             # user as much as the limit allows.
             notes.append(
@@ -78,7 +78,7 @@ def solve_emitted(
                 f"(MRT) backed off to the limit instead"
             )
             w = np.asarray(a_us, dtype=np.complex128)
-        elif not np.any(w):  # nothing reaches the user (behind every element): any code word
+        elif not w.any():  # nothing reaches the user (behind every element): any code word
             notes.append(
                 f"{method} answered zero weights and no weights reach this user; the radio "
                 f"emits uniform codes backed off to the limit instead"

@@ -89,6 +89,11 @@ class Method:
         shorter than a hop to the thread pool).
     multiuser : bool
         Serves K users at once (``POST /precoder/multiuser``).
+    design : callable, optional
+        ``design(basis, a_us, t_linear) -> Solution`` for a radio with
+        hardware, where the weights are only the quantiser's target (the codes
+        are what is certified): cheaper arithmetic than ``solve`` serves. None:
+        ``solve`` itself.
     weak_user : str
         How the warning of a user served at or below the threshold goes on
         after "user power X does not exceed the threshold Y": a template with
@@ -104,4 +109,5 @@ class Method:
     heavy: bool = False
     inline: bool = False
     multiuser: bool = False
+    design: Callable[..., Any] | None = None
     weak_user: str = DEFAULT_WEAK_USER

@@ -14,7 +14,7 @@ and certifies what is emitted:
 - :mod:`~nearfield.solvers.hardware.certificate`: a rigorous certificate of any
   weights' LER power, fast for weights that are not orthogonal to the basis
   (:func:`certified_emitted_power`, :func:`emitted_bound`, and
-  :func:`codes_bound` straight from the codes);
+  :func:`codes_bound` / :func:`codes_certificate` straight from the codes);
 - :mod:`~nearfield.solvers.hardware.calibration`: the bound on the realised power
   under calibration errors that holds with the hardware's confidence
   (:func:`calibration_bound`), and the LER's calibration floor;
@@ -37,8 +37,10 @@ from nearfield.hardware import (
 from nearfield.solvers.hardware.calibration import (
     AmplitudeLimits,
     CalibrationBound,
+    WeightNorms,
     amplitude_limits,
     calibration_bound,
+    calibration_bound_of_norms,
     calibration_floor,
     floor_report,
     floor_warning,
@@ -49,6 +51,7 @@ from nearfield.solvers.hardware.certificate import (
     EmittedBound,
     certified_emitted_power,
     codes_bound,
+    codes_certificate,
     emission_tiles,
     emitted_bound,
 )
@@ -76,13 +79,16 @@ __all__ = [
     "EmittedBound",
     "Hardware",
     "QuantiserTaps",
+    "WeightNorms",
     "amplitude_limits",
     "back_off",
     "calibration_bound",
+    "calibration_bound_of_norms",
     "calibration_floor",
     "certified_emitted_power",
     "check_codes",
     "codes_bound",
+    "codes_certificate",
     "emission_tiles",
     "emit",
     "emit_with_margin",

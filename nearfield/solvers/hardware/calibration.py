@@ -154,17 +154,39 @@ def _chi_square_sum_bound(total: float, l2: float, linf: float, delta: float) ->
 
 
 @dataclass(frozen=True)
-class _Norms:
-    """The norms of ``|w|`` the bound needs: ``sum |w|``, ``||w||``, ``sqrt(sum |w|^4)``, max."""
+class WeightNorms:
+    """The norms of ``|w|`` the calibration bound needs (internal amplitude units).
+
+    Attributes
+    ----------
+    l1, l2 : float
+        ``sum_n |w_n|`` and ``||w||``.
+    l4_squared : float
+        ``sqrt(sum_n |w_n|^4)``.
+    linf : float
+        ``max_n |w_n|`` (0 for no elements).
+    """
 
     l1: float
     l2: float
     l4_squared: float
     linf: float
 
+    @classmethod
+    def of(cls, w: ArrayLike) -> WeightNorms:
+        """Return the norms of the weights ``w``."""
+        magnitude = np.abs(np.asarray(w, dtype=np.complex128))
+        power = magnitude * magnitude
+        return cls(
+            l1=float(magnitude.sum()),
+            l2=math.sqrt(float(power.sum())),
+            l4_squared=math.sqrt(float(np.dot(power, power))),
+            linf=float(magnitude.max()) if magnitude.size else 0.0,
+        )
+
 
 def _parts(
-    basis: LerBasis, hardware: Hardware, norms: _Norms, shares: _Shares
+    basis: LerBasis, hardware: Hardware, norms: WeightNorms, shares: _Shares
 ) -> tuple[float, float]:
     """Return the Gaussian part's and the rest's amplitude bounds at every column at once."""
     limits = amplitude_limits(basis)
@@ -213,15 +235,13 @@ def calibration_bound(
         An upper bound of ``max_m |w^H a_m|`` over the columns of ``S`` (every
         node of the band): :attr:`nearfield.solvers.hardware.EmittedBound.node_amplitude`.
     """
-    w = np.asarray(w, dtype=np.complex128)
-    magnitude = np.abs(w)
-    power = magnitude * magnitude
-    norms = _Norms(
-        l1=float(magnitude.sum()),
-        l2=math.sqrt(float(power.sum())),
-        l4_squared=math.sqrt(float(np.dot(power, power))),
-        linf=float(magnitude.max()) if magnitude.size else 0.0,
-    )
+    return calibration_bound_of_norms(basis, hardware, WeightNorms.of(w), coherent)
+
+
+def calibration_bound_of_norms(
+    basis: LerBasis, hardware: Hardware, norms: WeightNorms, coherent: float
+) -> CalibrationBound:
+    """Return :func:`calibration_bound` from the weights' norms (all of them it reads)."""
     if not hardware.calibrated:
         amplitude = basis.band_amplitude(coherent, norms.l2)
         return CalibrationBound(amplitude * amplitude, coherent, 0.0, 0.0)
@@ -257,7 +277,7 @@ def calibration_floor(basis: LerBasis, hardware: Hardware) -> float:
     cached = _FLOORS.setdefault(basis, {})
     if hardware not in cached:
         n = basis.n_elements
-        norms = _Norms(l1=1.0, l2=1.0, l4_squared=1.0 / math.sqrt(n), linf=1.0 / math.sqrt(n))
+        norms = WeightNorms(l1=1.0, l2=1.0, l4_squared=1.0 / math.sqrt(n), linf=1.0 / math.sqrt(n))
         gaussian, rest = _parts(basis, hardware, norms, _failure_shares(basis, hardware))
         cached[hardware] = (gaussian + rest) ** 2
     return cached[hardware]

@@ -53,6 +53,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.hardware import Codes, Hardware, check_codes
+from nearfield.solvers.hardware.calibration import WeightNorms
 
 #: Columns per tile, at most (all frequencies of a tile's samples count). On the paper's LER
 #: 256 (tiles of 160 samples, 22 rows each) reads 3.5 MB an evaluation, 128 read 4.6 MB.
@@ -97,8 +98,8 @@ class EmissionTiles:
     largest_column : float
         ``max_q ||S_q||``.
     basis_re, basis_im : ndarray, shape (N, r), float32
-        ``B`` rounded to complex64, split (C-ordered rows: one element's row is
-        contiguous), for :func:`codes_bound`.
+        :meth:`nearfield.basis.LerBasis.float32_rows` (``B`` rounded to float32,
+        C-ordered rows), for :func:`codes_bound`.
     basis_error : float
         ``||B - B32||_2``, the spectral norm of that rounding (float64).
     """
@@ -259,8 +260,8 @@ def emission_tiles(
         rounding=rounding,
         gamma=gamma,
         largest_column=largest,
-        basis_re=np.ascontiguousarray(basis.B.real, dtype=np.float32),
-        basis_im=np.ascontiguousarray(basis.B.imag, dtype=np.float32),
+        basis_re=basis.float32_rows()[0],
+        basis_im=basis.float32_rows()[1],
         basis_error=_rounding_norm(basis.B),
     )
     cached[key] = tiles
@@ -458,26 +459,33 @@ def _codes_peak(
     column_start: NDArray[np.intp],
     residual: NDArray[np.float64],
     rounding: NDArray[np.float64],
-) -> tuple[bool, float, tuple[float, int, float, float]]:
-    """Return ``(in range, ||q||, _tile_peak(scale conj(B32^H q)))`` for the codes' ``q``.
+) -> tuple[bool, tuple[float, float, float, float], tuple[float, int, float, float]]:
+    """Return ``(in range, norms, _tile_peak(scale conj(B32^H q)))`` for the codes' ``q``.
 
     ``q_n = levels[gain_n] exp(j 2 pi phase_n / P)``; float32 basis rows, float64
-    sums (in any order: the bound allows it). A code out of range stops it: the
-    first figure is then False and the others meaningless.
+    sums (in any order: the bound allows it). ``norms`` are ``sum g_n``, ``||q||``,
+    ``sqrt(sum g_n^4)`` and ``max g_n`` (``|q_n| = g_n``). A code out of range
+    stops it: the first figure is then False and the others meaningless.
     """
     n, r = basis_re.shape
     x_re = np.zeros(r)
     x_im = np.zeros(r)
+    total = 0.0
     power = 0.0
+    fourth = 0.0
+    largest = 0.0
     for i in range(n):
         p = phase[i]
         a = gain[i]
         if p < 0 or p >= cos.size or a < 0 or a >= levels.size:
-            return False, 0.0, (0.0, 0, 0.0, 0.0)
+            return False, (0.0, 0.0, 0.0, 0.0), (0.0, 0, 0.0, 0.0)
         g = levels[a]
         q_re = g * cos[p]
         q_im = g * sin[p]
+        total += g
         power += g * g
+        fourth += g * g * g * g
+        largest = max(largest, g)
         row_re = basis_re[i]
         row_im = basis_im[i]
         for j in range(r):
@@ -491,13 +499,23 @@ def _codes_peak(
         x_re, x_im, projection_re, projection_im, t_real, t_imag, row_start, column_start,
         residual, rounding,
     )  # fmt: skip
-    return True, math.sqrt(power), evaluated
+    return True, (total, math.sqrt(power), math.sqrt(fourth), largest), evaluated
 
 
 def codes_bound(
     basis: LerBasis, hardware: Hardware, codes: Codes, tiles: EmissionTiles | None = None
 ) -> EmittedBound:
     """Return :func:`emitted_bound` of the weights ``codes`` emit, from the codes themselves.
+
+    :func:`codes_certificate`'s bound.
+    """
+    return codes_certificate(basis, hardware, codes, tiles)[0]
+
+
+def codes_certificate(
+    basis: LerBasis, hardware: Hardware, codes: Codes, tiles: EmissionTiles | None = None
+) -> tuple[EmittedBound, WeightNorms]:
+    """Return :func:`emitted_bound` of the weights ``codes`` emit, and their norms.
 
     The same bound, with ``B^H w`` summed from a complex64 copy of ``B`` (half
     the memory read): its rounding moves an amplitude by at most ``||B -
@@ -515,7 +533,7 @@ def codes_bound(
     if codes.phase.shape != (basis.n_elements,):
         raise ValueError(f"codes must be for {basis.n_elements} elements, got {codes.phase.shape}")
     cos, sin = hardware.phase_tables()
-    in_range, q_norm, evaluated = _codes_peak(
+    in_range, sums, evaluated = _codes_peak(
         codes.phase, codes.gain, codes.scale, hardware.gain_levels(), cos, sin,
         tiles.basis_re, tiles.basis_im, tiles.projection_re, tiles.projection_im,
         tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start, tiles.residual,
@@ -523,12 +541,14 @@ def codes_bound(
     )  # fmt: skip
     if not in_range:
         check_codes(hardware, codes)  # raises, naming the range
-    w_norm = q_norm * codes.scale
+    scale = codes.scale
+    norms = WeightNorms(sums[0] * scale, sums[1] * scale, sums[2] * scale * scale, sums[3] * scale)
+    w_norm = norms.l2
     error = _accumulation_error(basis, tiles, w_norm)
     error += tiles.basis_error * w_norm * tiles.largest_column
     # The tables' values are the formula's to a few ulps: |dw_n| <= 8 u |w_n|.
     error += 8.0 * _U64 * w_norm * (tiles.largest_column + basis.residual)
-    return _bound(basis, tiles, evaluated, w_norm, error)
+    return _bound(basis, tiles, evaluated, w_norm, error), norms
 
 
 def certified_emitted_power(basis: LerBasis, w: ArrayLike) -> float:

@@ -22,8 +22,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from nearfield.basis import LerBasis
 from nearfield.hardware import Codes, Hardware, unchecked_weights
-from nearfield.solvers.hardware.calibration import calibration_bound, calibration_floor
-from nearfield.solvers.hardware.certificate import codes_bound
+from nearfield.solvers.hardware.calibration import calibration_bound_of_norms, calibration_floor
+from nearfield.solvers.hardware.certificate import codes_certificate
 from nearfield.solvers.hardware.quantiser import QuantiserTaps, quantise
 from nearfield.units import linear_to_db
 
@@ -155,12 +155,12 @@ def back_off(basis: LerBasis, hardware: Hardware, codes: Codes, t_linear: float)
     """
     if not (math.isfinite(t_linear) and t_linear > 0):
         raise ValueError(f"t_linear must be finite and > 0, got {t_linear!r}")
-    certified = codes_bound(basis, hardware, codes)
+    certified, norms = codes_certificate(basis, hardware, codes)
     power = certified.power
     hardware_bound = None
     if hardware.calibrated:
-        weights = unchecked_weights(hardware, codes)
-        hardware_bound = calibration_bound(basis, hardware, weights, certified.node_amplitude).power
+        coherent = certified.node_amplitude
+        hardware_bound = calibration_bound_of_norms(basis, hardware, norms, coherent).power
     governing = power if hardware_bound is None else hardware_bound
     floor = calibration_floor(basis, hardware)
     if governing <= t_linear:
