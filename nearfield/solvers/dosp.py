@@ -272,29 +272,6 @@ def _solve_one(
 
 
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
-def _float32_coefficients(
-    a_us: NDArray[np.complex128], b_re: NDArray[np.float32], b_im: NDArray[np.float32]
-) -> NDArray[np.complex128]:
-    """Return ``conj(B32^H a_us)`` (float32 rows of ``B``, float64 sums), shape (r,)."""
-    n, r = b_re.shape
-    c_re = np.zeros(r)
-    c_im = np.zeros(r)
-    for i in range(n):
-        a_re = a_us[i].real
-        a_im = a_us[i].imag
-        row_re = b_re[i]
-        row_im = b_im[i]
-        for j in range(r):
-            # conj(a) b = (a_re - j a_im)(b_re + j b_im)
-            c_re[j] += a_re * row_re[j] + a_im * row_im[j]
-            c_im[j] += a_re * row_im[j] - a_im * row_re[j]
-    out = np.empty(r, dtype=np.complex128)
-    for j in range(r):
-        out[j] = complex(c_re[j], c_im[j])
-    return out
-
-
-@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
 def _float32_weights(
     a_us: NDArray[np.complex128],
     b_re: NDArray[np.float32],
@@ -343,7 +320,8 @@ def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> So
     weak-user bound computes its own exact ones.
     """
     b_re, b_im = basis.float32_rows()
-    c_conj = _float32_coefficients(np.ascontiguousarray(a_us, dtype=np.complex128), b_re, b_im)
+    a_us = np.ascontiguousarray(a_us, dtype=np.complex128)
+    c_conj = kernels.float32_rows_product(a_us, b_re, b_im)
     c_power = c_conj.real**2 + c_conj.imag**2
     tail = np.cumsum(c_power[::-1])[::-1]
     norm2 = float(np.vdot(a_us, a_us).real)
@@ -351,7 +329,7 @@ def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> So
     if p_perp < _CANCELLATION_FLOOR * norm2:
         return solve(basis, a_us, t_linear)
     k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
-    weights = _float32_weights(np.ascontiguousarray(a_us), b_re, b_im, c_conj, k)
+    weights = _float32_weights(a_us, b_re, b_im, c_conj, k)
     return Solution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 
 

@@ -244,6 +244,34 @@ def tail_max(
     return best
 
 
+@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
+def float32_rows_product(
+    v: NDArray[np.complex128], b_re: NDArray[np.float32], b_im: NDArray[np.float32]
+) -> NDArray[np.complex128]:
+    """Return ``conj(B32^H v) = v^H B32``, shape (r,), from float32 rows of ``B``, float64 sums.
+
+    ``b_re``, ``b_im`` are :meth:`nearfield.basis.LerBasis.float32_rows`: one
+    element's row contiguous, so the pass reads ``B`` once, element by element
+    (the sums in any order: reassociation lets them vectorise).
+    """
+    n, r = b_re.shape
+    x_re = np.zeros(r)
+    x_im = np.zeros(r)
+    for i in range(n):
+        v_re = v[i].real
+        v_im = v[i].imag
+        row_re = b_re[i]
+        row_im = b_im[i]
+        for j in range(r):
+            # conj(v) b = (v_re - j v_im)(b_re + j b_im)
+            x_re[j] += v_re * row_re[j] + v_im * row_im[j]
+            x_im[j] += v_re * row_im[j] - v_im * row_re[j]
+    out = np.empty(r, dtype=np.complex128)
+    for j in range(r):
+        out[j] = complex(x_re[j], x_im[j])
+    return out
+
+
 def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -> None:
     """Compile (or load from the disk cache) both kernels for these arrays' types."""
     r = blocks.shape[1]

@@ -54,6 +54,7 @@ from numpy.typing import ArrayLike, NDArray
 from nearfield.basis import LerBasis
 from nearfield.hardware import Codes, Hardware, check_codes
 from nearfield.solvers.hardware.calibration import WeightNorms
+from nearfield.solvers.kernels import float32_rows_product
 
 #: Columns per tile, at most (all frequencies of a tile's samples count). On the paper's LER
 #: 256 (tiles of 160 samples, 22 rows each) reads 3.5 MB an evaluation, 128 read 4.6 MB.
@@ -467,9 +468,8 @@ def _codes_peak(
     ``sqrt(sum g_n^4)`` and ``max g_n`` (``|q_n| = g_n``). A code out of range
     stops it: the first figure is then False and the others meaningless.
     """
-    n, r = basis_re.shape
-    x_re = np.zeros(r)
-    x_im = np.zeros(r)
+    n = basis_re.shape[0]
+    q = np.empty(n, dtype=np.complex128)
     total = 0.0
     power = 0.0
     fourth = 0.0
@@ -480,21 +480,14 @@ def _codes_peak(
         if p < 0 or p >= cos.size or a < 0 or a >= levels.size:
             return False, (0.0, 0.0, 0.0, 0.0), (0.0, 0, 0.0, 0.0)
         g = levels[a]
-        q_re = g * cos[p]
-        q_im = g * sin[p]
+        q[i] = complex(g * cos[p], g * sin[p])
         total += g
         power += g * g
         fourth += g * g * g * g
         largest = max(largest, g)
-        row_re = basis_re[i]
-        row_im = basis_im[i]
-        for j in range(r):
-            # conj(q) B = (q_re - j q_im)(b_re + j b_im)
-            x_re[j] += q_re * row_re[j] + q_im * row_im[j]
-            x_im[j] += q_re * row_im[j] - q_im * row_re[j]
-    for j in range(r):
-        x_re[j] *= scale
-        x_im[j] *= scale
+    x = float32_rows_product(q, basis_re, basis_im)
+    x_re = x.real * scale
+    x_im = x.imag * scale
     evaluated = _tile_peak(
         x_re, x_im, projection_re, projection_im, t_real, t_imag, row_start, column_start,
         residual, rounding,

@@ -285,7 +285,10 @@ def emit_with_margin(
         Margins tried in turn (dB below ``t``); the first whose emitted
         weights' certificate meets ``t`` without a back-off is returned (the
         calibration floor's back-off does not count: no margin removes it).
-        If none does, the emission that needed the smallest back-off.
+        If none does, the emission that needed the smallest back-off; the
+        margins stop early for a user (``a_us`` given) whose emitted power does
+        not exceed ``t`` even before the back-off (in the LER's shadow: a
+        deeper margin serves it less still).
 
     Other parameters as :func:`emit`. On the paper's scenario the first margin
     (3 dB) suffices for 40 of 40 users served above -3 dB with 5 to 7-bit phases
@@ -305,5 +308,10 @@ def emit_with_margin(
             return emission
         if best is None or emission.backoff > best.backoff:
             best = emission
+        user = emission.user_power
+        if user is not None and user <= t_linear * emission.backoff:
+            # Not served above t even before the back-off: a deeper margin keeps more of
+            # the LER's subspace out and serves the user less still.
+            break
     assert best is not None
     return best
