@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -27,7 +29,9 @@ def assert_same_precoders(many, one_by_one):
         assert m.rank == r.rank
         np.testing.assert_allclose(m.weights, r.weights, rtol=0, atol=1e-12)
         assert m.user_power == pytest.approx(r.user_power, rel=1e-9, abs=1e-18)
-        assert m.max_ler_power == pytest.approx(r.max_ler_power, rel=1e-9, abs=1e-24)
+        # Amplitudes, internal units (||w|| <= 1, LER columns of norm about 1): one-by-one DoSP
+        # certifies from its coordinates, with their rounding bound (1e-11 to 1e-10) added.
+        assert abs(math.sqrt(m.max_ler_power) - math.sqrt(r.max_ler_power)) <= 1e-9
         assert m.scale == pytest.approx(r.scale, rel=1e-12)
         assert m.warnings == r.warnings
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -11,8 +13,9 @@ from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, solve
 from nearfield.solvers import dosp as dosp_module
+from nearfield.solvers.base import certified_max_power
 from nearfield.steering import steering_matrix, steering_vector
-from tests.conftest import random_array
+from tests.conftest import PAPER_T, random_array
 
 TIE_MARGIN = 1e-6
 
@@ -248,3 +251,28 @@ def test_search_with_uncertain_powers_decides_against_the_pessimistic_limits(see
             expected -= 1
         assert k == expected
         assert certain == (k == 0 or bool(amplitude[k - 1] > high[k - 1]))
+
+
+def test_the_certificate_from_dosp_coordinates_bounds_the_true_power(paper_basis, paper_A):
+    """DoSP's coordinates are B^H w to their stated error, and the bound from them holds."""
+    rng = np.random.default_rng(21)
+    checked = 0
+    for x, y in zip(rng.uniform(500, 4000, 30), rng.uniform(-3000, 3000, 30), strict=True):
+        a_us = paper_basis.steering_vector((x, y))
+        solution = dosp_module.solve(paper_basis, a_us, PAPER_T)
+        coordinates = solution.coordinates
+        if coordinates is None:  # in the LER's shadow: the product is computed instead
+            continue
+        checked += 1
+        w = solution.weights
+        product = np.conj(w) @ paper_basis.B
+        distance = float(np.linalg.norm(coordinates.x_conj - product))
+        assert distance <= coordinates.error <= 1e-9
+        assert np.all(coordinates.x_conj[: solution.k] == 0)
+        from_coordinates = certified_max_power(paper_basis, w, solution.k, coordinates)
+        from_product = certified_max_power(paper_basis, w, solution.k)
+        true = float(np.max(np.abs(np.conj(w) @ paper_A) ** 2))
+        assert true <= from_coordinates
+        # The same bound to its slack: amplitudes within 1e-9 (units of ||w|| max ||a_q|| = 1).
+        assert abs(math.sqrt(from_coordinates) - math.sqrt(from_product)) <= 1e-9
+    assert checked >= 20

@@ -34,6 +34,7 @@ checks ``t`` itself.
 from __future__ import annotations
 
 import math
+import weakref
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
@@ -44,7 +45,7 @@ from nearfield.points import row_norms_squared, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.method import DEFAULT_WEAK_USER
-from nearfield.solvers.results import BatchSolution, Precoder, Solution
+from nearfield.solvers.results import BatchSolution, Coordinates, Precoder, Solution
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding.
@@ -63,8 +64,33 @@ SolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], Solution]
 BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], BatchSolution]
 
 
+_COLUMN_NORMS: weakref.WeakKeyDictionary[LerBasis, NDArray[np.float64]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def head_column_norms(basis: LerBasis) -> NDArray[np.float64]:
+    """Return ``max_q ||S[:h, q]||`` for every ``h = 0..r`` (cached per basis).
+
+    The certificate bounds the rows a solver declares nil by construction with
+    it; for unit-norm LER steering vectors it is at most 1.
+    """
+    cached = _COLUMN_NORMS.get(basis)
+    if cached is None:
+        peak = np.zeros(basis.rank)
+        for block in basis.S_blocks:  # block by block: no (r, M) copy of S
+            np.maximum(peak, np.cumsum(block.real**2 + block.imag**2, axis=0).max(axis=1), out=peak)
+        cached = np.concatenate([[0.0], np.sqrt(peak)])
+        cached.setflags(write=False)
+        _COLUMN_NORMS[basis] = cached
+    return cached
+
+
 def certified_max_power(
-    basis: LerBasis, w: NDArray[np.complex128], orthogonal_rows: int = 0
+    basis: LerBasis,
+    w: NDArray[np.complex128],
+    orthogonal_rows: int = 0,
+    coordinates: Coordinates | None = None,
 ) -> float:
     """Return an upper bound of ``max_q |w^H a_q|^2`` over the LER samples (and band), linear.
 
@@ -76,13 +102,22 @@ def certified_max_power(
         Weights.
     orthogonal_rows : int
         ``h``: rows ``< h`` are bounded by ``||x[:h]||`` instead of evaluated.
+    coordinates : Coordinates, optional
+        ``conj(B^H w)`` as the solver knows it, with a bound of its distance
+        to the product itself: used instead of the product (an ``N x r`` pass
+        over ``B``), the distance times ``max_q ||S_q||`` added to the bound.
     """
     h = min(max(int(orthogonal_rows), 0), basis.rank)
-    x_conj = np.dot(np.conj(w), basis.B)  # (B^H w)^*, without copying B
+    if coordinates is None:
+        x_conj = np.dot(np.conj(w), basis.B)  # (B^H w)^*, without copying B
+        slack = 0.0
+    else:
+        x_conj = coordinates.x_conj
+        slack = coordinates.error * float(head_column_norms(basis)[-1])
     tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
     head = vector_norm(x_conj[:h]) if h else 0.0
     w_norm = vector_norm(w)
-    bound = basis.band_amplitude(tail_max + head + w_norm * basis.residual, w_norm)
+    bound = basis.band_amplitude(tail_max + head + slack + w_norm * basis.residual, w_norm)
     return bound * bound
 
 
@@ -109,7 +144,12 @@ def finalize(
       sample, whatever the solver did.
     """
     w, warnings, scale = _checked_weights(basis, solution.weights, solution.warnings, method)
-    bound = certified_max_power(basis, w, solution.orthogonal_rows)
+    coordinates = solution.coordinates
+    if coordinates is not None and w is not solution.weights:
+        # Normalised (||w|| was above 1 by rounding): the same coordinates, scaled; replaced
+        # (invalid weights): none.
+        coordinates = coordinates.scaled(scale, vector_norm(w)) if scale != 1.0 else None
+    bound = certified_max_power(basis, w, solution.orthogonal_rows, coordinates)
     factor = _threshold_factor(bound, t_linear)
     if factor != 1.0:
         w = w * factor

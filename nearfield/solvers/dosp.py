@@ -57,12 +57,9 @@ from numpy.typing import NDArray
 from nearfield.basis import LerBasis
 from nearfield.points import vector_norm
 from nearfield.solvers import kernels
-from nearfield.solvers.base import (
-    BatchSolution,
-    Solution,
-    row_norms_squared,
-)
+from nearfield.solvers.base import head_column_norms, row_norms_squared
 from nearfield.solvers.method import Cost, Method, method_limit
+from nearfield.solvers.results import BatchSolution, Coordinates, Solution
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
@@ -122,16 +119,19 @@ def _weights(
     a_perp: NDArray[np.complex128] | None,
     k: int,
 ) -> NDArray[np.complex128]:
-    """Return ``w = a_proj / ||a_proj||`` keeping ``k`` basis vectors (zero if ``a_proj = 0``)."""
+    """Return ``(w, ||a_proj||)``: ``w = a_proj / ||a_proj||`` keeping ``k`` basis vectors.
+
+    ``w`` is zero if ``a_proj`` is.
+    """
     if a_perp is None:
         a_proj = a_us - np.dot(basis.B[:, :k], np.conj(c_conj[:k]))
     else:
         a_proj = a_perp + np.dot(basis.B[:, k:], np.conj(c_conj[k:]))
     norm = vector_norm(a_proj)
     if norm == 0.0:
-        return np.zeros_like(a_proj)
+        return np.zeros_like(a_proj), 0.0
     a_proj /= norm
-    return a_proj
+    return a_proj, norm
 
 
 def decreasing_search(
@@ -225,20 +225,21 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
     t_linear : float
         Threshold ``t`` on ``|w^H a_q|^2``, linear (``10**(threshold_db/10)``).
     """
-    weights, k, c_conj = _solve_one(basis, a_us, t_linear)
+    weights, k, c_conj, coordinates = _solve_one(basis, a_us, t_linear)
     return Solution(
         weights=weights,
         k=k,
         orthogonal_rows=k,
         details={"k_init": basis.rank},
         coefficients=c_conj,
+        coordinates=coordinates,
     )
 
 
 def _solve_one(
     basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float
-) -> tuple[NDArray[np.complex128], int, NDArray[np.complex128]]:
-    """Return ``(w, k, conj(c))`` of DoSP for one user (see the module notes on ``p_perp``).
+) -> tuple[NDArray[np.complex128], int, NDArray[np.complex128], Coordinates | None]:
+    """Return ``(w, k, conj(c), coordinates)`` of DoSP for one user (see the module notes).
 
     ``p_perp = ||a_us||^2 - ||c||^2`` is used as it is when it is above the
     cancellation floor. Below it (users in the LER's shadow) the search is run
@@ -251,21 +252,69 @@ def _solve_one(
     there). ``w`` is ``a_perp + B[:, k:] c[k:]`` when ``a_perp`` is known,
     ``a_us - B[:, :k] c[:k]`` otherwise: both have rounding errors of the order
     of ``u ||a_us||``, whatever ``||a_proj||`` (the certificate bounds their
-    leak into the LER exactly, through ``B^H w``).
+    leak into the LER exactly, through ``B^H w``). Off the shadow,
+    ``coordinates`` is ``conj(B^H w)`` without the product (:func:`_coordinates`);
+    in it, None (``||a_proj||`` too small for them to be of use).
     """
     c_conj, tail, norm2, p_perp = _coefficients(basis, a_us)
     user_power_by_k = _powers_by_k(tail, p_perp)
     floor = _CANCELLATION_FLOOR * norm2
     if p_perp >= floor:
         k = decreasing_search(basis, c_conj, user_power_by_k, t_linear)
-        return _weights(basis, a_us, c_conj, None, k), k, c_conj
+        w, projected_norm = _weights(basis, a_us, c_conj, None, k)
+        coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w))
+        return w, k, c_conj, coordinates
     uncertainty = projection_uncertainty(basis, norm2)
     k, certain = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
     a_perp = None
     if not certain:
         a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
         k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
-    return _weights(basis, a_us, c_conj, a_perp, k), k, c_conj
+    return _weights(basis, a_us, c_conj, a_perp, k)[0], k, c_conj, None
+
+
+def _gamma(n: int) -> float:
+    """Return Higham's ``gamma_n = n u / (1 - n u)`` in float64 (``u = 2^-53``)."""
+    return n * _UNIT_ROUNDOFF / (1.0 - n * _UNIT_ROUNDOFF)
+
+
+def _coordinates(
+    basis: LerBasis,
+    c_conj: NDArray[np.complex128],
+    k: int,
+    norm2: float,
+    projected_norm: float,
+    w_norm: float,
+) -> Coordinates | None:
+    """Return ``conj(B^H w)`` of ``w = fl(a_us - B_k c_k) / n`` (``n = projected_norm``), bounded.
+
+    In exact arithmetic it is ``conj(c)`` with its first ``k`` entries 0, over
+    ``n``: ``B^H B = I``. As computed, ``B^H w`` differs from that by the
+    rounding of ``c`` (``gamma_N ||a||`` an entry), of ``B_k c_k`` and the
+    subtraction (``gamma_(k+1) sqrt(k) ||c_k|| + u (||a|| + ||c_k||)`` in norm), ``B``'s
+    orthonormality ``eta ||c_k||`` (:func:`orthonormality_error`), all over
+    ``n``, then the division's ``u ||w||`` and the quotient's own ``u ||x||``;
+    times 4 for complex arithmetic and ``1 + eta`` for ``||B||``. On the paper's
+    basis 1.4e-11 of ``||a||`` (4e-16 seen): 4e-7 of the amplitude at -88 dB.
+    None when ``n`` is 0.
+    """
+    if not projected_norm > 0.0:
+        return None
+    r = basis.rank
+    x_conj = np.zeros(r, dtype=np.complex128)
+    x_conj[k:] = c_conj[k:] / projected_norm
+    a_norm = math.sqrt(norm2)
+    head = vector_norm(c_conj[:k])
+    eta = orthonormality_error(basis)
+    rounding = (
+        math.sqrt(r) * _gamma(basis.n_elements) * a_norm
+        + eta * head
+        + (math.sqrt(k) * _gamma(k + 1) + _UNIT_ROUNDOFF) * head
+        + _UNIT_ROUNDOFF * a_norm
+    )
+    error = 4.0 * (1.0 + eta) * rounding / projected_norm
+    error += 4.0 * _UNIT_ROUNDOFF * (w_norm + vector_norm(x_conj))
+    return Coordinates(x_conj, error)
 
 
 # --- Design precision, for a radio with hardware: the weights are the quantiser's target. ---
@@ -333,8 +382,8 @@ def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> So
     return Solution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 
 
-#: :func:`projection_uncertainty` per unit ``||a||^2`` of each basis (computed once).
-_UNCERTAINTY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
+#: :func:`orthonormality_error` of each basis (computed once).
+_ORTHONORMALITY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
 _UNIT_ROUNDOFF = 2.0**-53
 
 
@@ -350,22 +399,31 @@ def projection_uncertainty(basis: LerBasis, norm2: float) -> float:
     arithmetic, is about ``2e-11 norm2`` on a 1024-element basis: 1e4 times the
     errors seen, and 2e-7 of the least ``p_perp`` the floor takes as it is.
     """
-    relative = _UNCERTAINTY.get(basis)
-    if relative is None:
+    n, r = basis.B.shape
+    eta = orthonormality_error(basis)
+    return 4.0 * (2.0 * math.sqrt(r) * _gamma(n) + _gamma(n + r) + eta) * norm2
+
+
+def orthonormality_error(basis: LerBasis) -> float:
+    """Return ``eta = ||B^H B - I||_F`` of ``basis`` (one ``r x r`` Gram matrix, computed once).
+
+    Its own float64 evaluation, off by at most ``gamma_N`` an entry, is added (``r gamma_N``).
+    """
+    eta = _ORTHONORMALITY.get(basis)
+    if eta is None:
         gram = np.dot(basis.B_conj.T, basis.B)
         gram[np.diag_indices_from(gram)] -= 1.0
-        eta = float(np.linalg.norm(gram))
         n, r = basis.B.shape
-        gamma_n, gamma_nr = (m * _UNIT_ROUNDOFF / (1.0 - m * _UNIT_ROUNDOFF) for m in (n, n + r))
-        relative = 4.0 * (2.0 * math.sqrt(r) * gamma_n + gamma_nr + eta)
-        _UNCERTAINTY[basis] = relative
-    return relative * norm2
+        eta = float(np.linalg.norm(gram)) + r * _gamma(n)
+        _ORTHONORMALITY[basis] = eta
+    return eta
 
 
 def prepare(basis: LerBasis) -> None:
-    """Compile the search's kernel and measure ``B``'s orthonormality for ``basis`` now."""
+    """Compile the search's kernel, measure ``B``'s orthonormality and ``S``'s columns now."""
     kernels.warm_up(basis.S_blocks, basis.fine_row_max)
-    projection_uncertainty(basis, 1.0)
+    orthonormality_error(basis)
+    head_column_norms(basis)
 
 
 def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Solution:
@@ -378,7 +436,7 @@ def solve_exhaustive(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: fl
     feasible = max_amplitude_by_k(basis, c_conj) ** 2 <= t_linear * user_power_by_k
     k = int(np.argmax(feasible))  # k = r is always feasible, so some entry is True
     return Solution(
-        weights=_weights(basis, a_us, c_conj, a_perp, k),
+        weights=_weights(basis, a_us, c_conj, a_perp, k)[0],
         k=k,
         orthogonal_rows=k,
         details={"k_init": basis.rank},
@@ -464,7 +522,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         norms = np.sqrt(row_norms_squared(out))
         out /= np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
         for u in np.flatnonzero(cancelled):
-            out[u], k_part[u], _ = _solve_one(basis, part[u], t_linear)
+            out[u], k_part[u], _, _ = _solve_one(basis, part[u], t_linear)
         k[start:stop] = k_part
     return BatchSolution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 

@@ -27,7 +27,6 @@ carried to the whole band as for one user (docs/wideband.md), with
 from __future__ import annotations
 
 import math
-import weakref
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -35,7 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers.base import max_abs, row_norms_squared
+from nearfield.solvers.base import head_column_norms, max_abs, row_norms_squared
 from nearfield.solvers.kernels import BOUND_SLACK
 from nearfield.units import linear_to_db
 
@@ -184,27 +183,6 @@ class MultiPrecoder:
 MultiSolverFunction = Callable[
     [LerBasis, NDArray[np.complex128], float, MultiuserOptions], MultiSolution
 ]
-
-_COLUMN_NORMS: weakref.WeakKeyDictionary[LerBasis, NDArray[np.float64]] = (
-    weakref.WeakKeyDictionary()
-)
-
-
-def head_column_norms(basis: LerBasis) -> NDArray[np.float64]:
-    """Return ``max_q ||S[:h, q]||`` for every ``h = 0..r`` (cached per basis).
-
-    The certificate bounds the rows a solver declares nil by construction with
-    it; for unit-norm LER steering vectors it is at most 1.
-    """
-    cached = _COLUMN_NORMS.get(basis)
-    if cached is None:
-        peak = np.zeros(basis.rank)
-        for block in basis.S_blocks:  # block by block: no (r, M) copy of S
-            np.maximum(peak, np.cumsum(block.real**2 + block.imag**2, axis=0).max(axis=1), out=peak)
-        cached = np.concatenate([[0.0], np.sqrt(peak)])
-        cached.setflags(write=False)
-        _COLUMN_NORMS[basis] = cached
-    return cached
 
 
 def certified_max_power_sum(

@@ -24,6 +24,32 @@ Details = Mapping[str, Any]
 
 
 @dataclass(frozen=True, eq=False)
+class Coordinates:
+    """``conj(B^H w)`` of a solution's weights as its solver knows them, without the product.
+
+    Attributes
+    ----------
+    x_conj : ndarray, shape (r,), complex128
+        The coordinates (DoSP: ``conj(c)`` with its first ``k`` entries 0, over
+        ``||a_proj||``).
+    error : float
+        An upper bound of ``||x_conj - conj(B^H w)||_2`` for the weights ``w``
+        returned (their rounding included), internal amplitude units.
+    """
+
+    x_conj: NDArray[np.complex128]
+    error: float
+
+    def scaled(self, factor: float, w_norm: float) -> Coordinates:
+        """Return the coordinates of the weights times ``factor`` (rounded: their norm ``w_norm``).
+
+        The product's rounding (``u`` of each weight) moves ``B^H w`` by at most
+        ``u ||w||`` (orthonormal columns, to a factor 2 to spare).
+        """
+        return Coordinates(self.x_conj * factor, self.error * factor + 2.0 * 2.0**-53 * w_norm)
+
+
+@dataclass(frozen=True, eq=False)
 class Solution:
     """A solver's raw answer, before the exposure certificate.
 
@@ -42,8 +68,10 @@ class Solution:
         Solver-specific warnings.
     coefficients : ndarray, shape (r,), complex128, or None
         ``conj(B^H a_us)`` if the solver computed it: the weak-user bound of
-        :func:`nearfield.solvers.base.finalize` reuses it (the certificate
-        never does: it works from ``weights`` alone).
+        :func:`nearfield.solvers.base.finalize` reuses it.
+    coordinates : Coordinates or None
+        ``conj(B^H w)`` if the solver knows it without a product with ``B``
+        (DoSP), with its error bound: the certificate then starts from it.
     """
 
     weights: NDArray[np.complex128]
@@ -52,6 +80,7 @@ class Solution:
     details: Details = field(default_factory=dict)
     warnings: tuple[str, ...] = ()
     coefficients: NDArray[np.complex128] | None = None
+    coordinates: Coordinates | None = None
 
 
 @dataclass(frozen=True, eq=False)
