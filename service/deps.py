@@ -12,6 +12,11 @@
   RecursionError. It also refuses query parameters the route does not declare
   (422): ``POST /precoder?threshold_db=-100`` must not be served silently with
   the LER's looser default threshold, as a misspelt body field is not either.
+- :func:`direct_call`: marks an endpoint ``(body, engine, request)`` whose valid
+  JSON bodies :class:`JsonRoute` validates and passes to it itself, without
+  FastAPI's dependency resolution (four nested dependency calls on every
+  request, the largest share of the framework's time on ``POST /precoder``);
+  any other body goes through FastAPI's own handler, so errors are its own.
 
 Dependencies are ``async`` on purpose: FastAPI runs synchronous ones in a
 thread, which would cost the real-time path tens of microseconds each.
@@ -21,13 +26,14 @@ from __future__ import annotations
 
 import hmac
 from collections.abc import Awaitable, Callable
-from typing import Annotated, Any
+from typing import Annotated, Any, get_type_hints
 
 import orjson
 from fastapi import Depends, Request, Security
 from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from fastapi.security import APIKeyHeader
+from pydantic import BaseModel
 from starlette.responses import Response
 
 from service.engine import Engine
@@ -60,6 +66,27 @@ def refuse_unknown_query(request: Request, known: frozenset[str]) -> None:
         )
 
 
+Endpoint = Callable[..., Awaitable[Response]]
+
+
+def direct_call(endpoint: Endpoint) -> Endpoint:
+    """Mark ``endpoint(body, engine, request)`` to be called by :class:`JsonRoute` directly.
+
+    Its ``body`` annotation is the body model. The endpoint must need nothing else
+    from FastAPI: its other dependencies (the API key) are the route's, which
+    :class:`JsonRoute` checks itself before the body is read.
+    """
+    endpoint.__direct_call__ = True  # type: ignore[attr-defined]
+    return endpoint
+
+
+def _is_json(content_type: str | None) -> bool:
+    """Return whether a ``Content-Type`` header value is ``application/json``."""
+    return content_type is not None and (
+        content_type.partition(";")[0].strip().lower() == "application/json"
+    )
+
+
 class JsonRoute(APIRoute):
     """An APIRoute whose bodies are parsed by orjson (strict JSON), undeclared query refused."""
 
@@ -73,13 +100,27 @@ class JsonRoute(APIRoute):
         check = require_admin if require_admin in calls else None
         if check is None and require_api_key in calls:
             check = require_api_key
+        endpoint = self.endpoint
+        body_model: type[BaseModel] | None = None
+        if getattr(endpoint, "__direct_call__", False):
+            body_model = get_type_hints(endpoint)["body"]
 
         async def orjson_handler(request: Request) -> Response:
             if check is not None and request.app.state.api_keys:
                 await check(request, request.headers.get(api_key_header.model.name))
             if request.scope.get("query_string"):  # the real-time path has none: no cost
                 refuse_unknown_query(request, known)
-            return await handler(_OrjsonRequest(request.scope, request.receive))
+            parsing = _OrjsonRequest(request.scope, request.receive)
+            if body_model is not None and _is_json(request.headers.get("content-type")):
+                try:
+                    body = body_model.model_validate(await parsing.json())
+                except ValueError:  # invalid JSON or body: FastAPI's handler says why
+                    pass
+                else:
+                    return await endpoint(
+                        body=body, engine=request.app.state.engine, request=parsing
+                    )
+            return await handler(parsing)  # the body, read once, is kept by ``parsing``
 
         return orjson_handler
 

@@ -16,7 +16,7 @@ from fastapi import Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.deps import EngineDep
+from service.deps import EngineDep, direct_call
 from service.encoding import (
     BATCH_BINARY_DESCRIPTION,
     BINARY_HEADERS,
@@ -74,6 +74,7 @@ def _precoder_response(result: Computed, request: Request) -> Response:
     operation_id="post_precoder",
     tags=["precoder"],
 )
+@direct_call
 async def post_precoder(body: PrecoderRequest, engine: EngineDep, request: Request) -> Response:
     """Return the certified precoder of one user of an LER.
 
@@ -92,6 +93,7 @@ async def post_precoder(body: PrecoderRequest, engine: EngineDep, request: Reque
 def _implied_method_endpoint(method: str) -> Callable[..., Awaitable[Response]]:
     body_model = implied_method_request(method)
 
+    @direct_call
     async def endpoint(body: PrecoderRequest, engine: EngineDep, request: Request) -> Response:
         result = await engine.precoder(
             body.ler_id, body.user, body.threshold_db, body.method, implied_method=method
@@ -140,6 +142,7 @@ for _method, _path in IMPLIED_METHOD_PATHS.items():
     operation_id="post_precoder_batch",
     tags=["precoder"],
 )
+@direct_call
 async def post_precoder_batch(body: BatchRequest, engine: EngineDep, request: Request) -> Response:
     """Return one certified precoder per user, in order, all from one basis version.
 
