@@ -5,9 +5,10 @@ Run: ``python -m bench.throughput [--workers 2] [--connections 16] [--seconds 5]
 Starts ``python -m service`` on ``config/paper.yaml`` (the paper's basis prebuilt in a store
 of its own), then drives it with ``--connections`` keep-alive connections, each sending its
 next request as soon as its answer is read (a closed loop, as wrk does), for ``--seconds``
-per measure: ``/healthz`` (the framework's floor), ``POST /precoder`` for the paper's user
-(JSON), and the same with ``Accept: application/octet-stream``. Prints requests per second,
-p50 and p99, and each one's ratio to ``/healthz``.
+per measure, the measures taking turns in 1-second slices (a shared machine's slow moments
+then weigh on all of them alike): ``/healthz`` (the framework's floor), ``POST /precoder``
+for the paper's user (JSON), and the same with ``Accept: application/octet-stream``. Prints
+requests per second, p50 and p99, and each one's ratio to ``/healthz``.
 
 The client is a small asyncio one over raw sockets (``asyncio.open_connection``, HTTP/1.1,
 answers framed by Content-Length), not locust or httpx: on 2 cores the client shares the
@@ -63,22 +64,46 @@ async def connection(port: int, payload: bytes, until: float, latencies: list[fl
     return bad
 
 
-async def measure(port: int, payload: bytes, connections: int, seconds: float) -> dict:
-    """Return requests per second, p50 and p99 (ms) and the non-200 count of one closed loop."""
-    latencies: list[float] = []
+async def closed_loop(
+    port: int, payload: bytes, connections: int, seconds: float, latencies: list[float]
+) -> tuple[float, int]:
+    """Run one closed loop for ``seconds``, latencies appended; return (elapsed s, non-200s)."""
     until = time.perf_counter() + seconds
     start = time.perf_counter()
     bad = await asyncio.gather(
         *(connection(port, payload, until, latencies) for _ in range(connections))
     )
-    elapsed = time.perf_counter() - start
-    ms = np.array(latencies) * 1e3
-    return {
-        "rate": len(latencies) / elapsed,
-        "p50": float(np.median(ms)),
-        "p99": float(np.percentile(ms, 99)),
-        "bad": sum(bad),
-    }
+    return time.perf_counter() - start, sum(bad)
+
+
+def measure(
+    port: int, payloads: dict[str, bytes], connections: int, seconds: float, slice_s: float = 1.0
+) -> dict[str, dict]:
+    """Return each payload's requests per second, p50 and p99 (ms) and non-200 count.
+
+    The payloads take turns in slices of ``slice_s`` until each had ``seconds``: a
+    shared machine's slow moments weigh on every measure alike, not on one.
+    """
+    latencies: dict[str, list[float]] = {name: [] for name in payloads}
+    elapsed = dict.fromkeys(payloads, 0.0)
+    bad = dict.fromkeys(payloads, 0)
+    for _ in range(max(1, round(seconds / slice_s))):
+        for name, payload in payloads.items():
+            spent, failed = asyncio.run(
+                closed_loop(port, payload, connections, slice_s, latencies[name])
+            )
+            elapsed[name] += spent
+            bad[name] += failed
+    out = {}
+    for name, times in latencies.items():
+        ms = np.array(times) * 1e3
+        out[name] = {
+            "rate": len(times) / elapsed[name],
+            "p50": float(np.median(ms)),
+            "p99": float(np.percentile(ms, 99)),
+            "bad": bad[name],
+        }
+    return out
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -98,15 +123,11 @@ def main(argv: list[str] | None = None) -> None:
         measured_run([sys.executable, "-m", "precompute", "--config", str(PAPER_CONFIG),
                       "--store", store])  # fmt: skip
         with ServerProcess(PAPER_CONFIG, store, workers=args.workers) as server:
-            for payload in payloads.values():  # warm up every worker's path
-                asyncio.run(measure(server.port, payload, args.connections, 1.0))
-            figures = {
-                name: asyncio.run(measure(server.port, payload, args.connections, args.seconds))
-                for name, payload in payloads.items()
-            }
+            measure(server.port, payloads, args.connections, 1.0)  # warm every worker's path
+            figures = measure(server.port, payloads, args.connections, args.seconds)
     floor = figures["GET /healthz"]["rate"]
     print(f"--workers {args.workers}, {args.connections} keep-alive connections, closed loop, "
-          f"{args.seconds:g} s each")  # fmt: skip
+          f"{args.seconds:g} s each in turns of 1 s")  # fmt: skip
     for name, f in figures.items():
         print(f"  {name}: {f['rate']:,.0f} req/s ({f['rate'] / floor:.2f}x /healthz), "
               f"p50 {f['p50']:.2f} ms, p99 {f['p99']:.2f} ms, not 200: {f['bad']}")  # fmt: skip
