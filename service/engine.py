@@ -32,7 +32,7 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from nearfield.basis import LerBasis
-from nearfield.cause import distance_note, far_distance_wl, on_ray, weak_user_cause
+from nearfield.cause import distance_note, far_distance_wl, ray_samples, weak_user_cause
 from nearfield.pattern import band_power
 from nearfield.points import as_points
 from nearfield.solvers import (
@@ -709,13 +709,14 @@ def weak_user_note(
     (inside the LER, behind the array): each cause is said once.
     """
     user = user_wl.reshape(1, 3)
+    shadow, in_front = ray_samples(
+        site.radio.elements_wl, basis.points_wl, user_wl, site.sampling_step_wl
+    )
     cause = weak_user_cause(
         inside=bool(site.region.contains(user)[0]),
         behind=bool(_behind(site, user)[0]),
-        shadow=on_ray(site.radio.elements_wl, basis.points_wl, user_wl, site.sampling_step_wl),
-        in_front=on_ray(
-            site.radio.elements_wl, basis.points_wl, user_wl, site.sampling_step_wl, beyond=True
-        ),
+        shadow=shadow,
+        in_front=in_front,
         mrt_power=a_us_norm2,
         threshold=t_linear,
     )

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nearfield.cause import on_ray, weak_user_cause
+from nearfield.cause import on_ray, ray_samples, weak_user_cause
 from nearfield.geometry import ArrayGeometry, Rectangle
 
 ELEMENTS = ArrayGeometry.ula(16, 0.5, "y").positions_wl
@@ -25,6 +25,26 @@ def test_the_ray_from_the_array_to_the_user_crosses_the_ler_or_not(user, shadow,
     u = np.array(user)
     assert on_ray(ELEMENTS, LER, u, 1.0) is shadow
     assert on_ray(ELEMENTS, LER, u, 1.0, beyond=True) is in_front
+
+
+def test_ray_samples_agrees_with_a_direct_evaluation():
+    """The compiled pass against the distance of every sample to the segment, in numpy."""
+    rng = np.random.default_rng(4)
+    box = rng.uniform([30, -20, -5], [70, 20, 5], size=(3000, 3))
+    centre = ELEMENTS.mean(axis=0)
+    seen = set()
+    for user in rng.uniform([-40, -60, -10], [120, 60, 10], size=(200, 3)):
+        ray = user - centre
+        along = (box - centre) @ ray / (ray @ ray)
+        distance = np.linalg.norm(box - centre - along[:, None] * ray, axis=1)
+        close = distance <= 1.5
+        expected = (
+            bool(np.any(close & (along > 0) & (along < 1))),
+            bool(np.any(close & (along > 1))),
+        )
+        assert ray_samples(ELEMENTS, box, user, 1.5) == expected
+        seen.add(expected)
+    assert len(seen) >= 3  # shadowed, in front, neither (and both) all met
 
 
 def test_causes_in_their_order():
