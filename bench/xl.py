@@ -18,11 +18,13 @@ each in a process of its own (wall time and peak resident memory):
    thread, for 400 users around the box, three passes over them: median and p99, and
    beside it one read of the basis ``B`` (``conj(a)^T B``), the memory floor;
 4. ``POST /precoder`` round trips on a started ``python -m service`` (one worker, one
-   keep-alive connection): p50 and p99.
+   keep-alive connection), taking turns with the same on a server of the paper's LER
+   started beside it: p50 and p99 of both, and the ratio of the p50s.
 
 Targets for C = 32: precompute <= 0.6x the plain script, peak <= 6 GiB, DoSP median
-<= 1 ms, POST /precoder p50 <= 3 ms. ``--also 64`` then builds the 64 x 64 array's basis
-(N = 4096) and reports its time, memory, rank and DoSP latency.
+<= 1 ms, POST /precoder p50 <= 3 ms and <= 1.3x the paper's LER's. ``--also 64`` then
+builds the 64 x 64 array's basis (N = 4096) and reports its time, memory, rank and DoSP
+latency.
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import numpy as np
 import orjson
 from threadpoolctl import threadpool_limits
 
-from bench._common import MeasuredRun, measured_run, time_each
+from bench._common import PAPER_CONFIG, PAPER_USER_WL, MeasuredRun, measured_run, time_each
 from nearfield.solvers import prepare, solve
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
@@ -178,28 +180,42 @@ def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
     print(f"DoSP compute with two BLAS threads (one pass): {two}")
 
 
-def http_latency(config: Path, store: str, requests: int = 1000) -> None:
-    """Print POST /precoder round trips on a started one-worker server."""
-    bodies = [
+def http_latency(config: Path, store: str, paper_store: str, requests: int = 1000) -> None:
+    """Print POST /precoder round trips on the XL server and on the paper's, taking turns.
+
+    Two one-worker servers started side by side, one keep-alive connection each; the
+    requests alternate between them, so both see the same load: p50, p99 and the ratio
+    of the p50s.
+    """
+    xl_bodies = [
         orjson.dumps({"ler_id": "box", "user": u.tolist()}) for u in users_around(requests, 1)
     ]
-    with ServerProcess(config, store) as server:
-        conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=60)
-        times = []
-        for i, body in enumerate(bodies + bodies[:100]):
-            start = time.perf_counter()
-            conn.request(
-                "POST", "/precoder", body=body, headers={"Content-Type": "application/json"}
-            )
-            response = conn.getresponse()
-            response.read()
-            if response.status != 200:
-                raise RuntimeError(f"POST /precoder answered {response.status}")
-            if i >= 100:  # warm-up first
-                times.append(time.perf_counter() - start)
-    ms = np.asarray(times) * 1e3
-    p50, p99 = np.median(ms), np.percentile(ms, 99)
-    print(f"POST /precoder: p50 {p50:.2f} ms, p99 {p99:.2f} ms (n={ms.size})")
+    paper_body = orjson.dumps({"ler_id": "room-a", "user": list(PAPER_USER_WL)})
+    with ServerProcess(config, store) as xl, ServerProcess(PAPER_CONFIG, paper_store) as paper:
+        connections = [
+            http.client.HTTPConnection("127.0.0.1", server.port, timeout=60)
+            for server in (xl, paper)
+        ]
+        times: list[list[float]] = [[], []]
+        for i, body in enumerate(xl_bodies + xl_bodies[:100]):
+            for side, payload in enumerate((body, paper_body)):
+                conn = connections[side]
+                start = time.perf_counter()
+                conn.request(
+                    "POST", "/precoder", body=payload, headers={"Content-Type": "application/json"}
+                )
+                response = conn.getresponse()
+                response.read()
+                if response.status != 200:
+                    raise RuntimeError(f"POST /precoder answered {response.status}")
+                if i >= 100:  # warm-up first
+                    times[side].append(time.perf_counter() - start)
+    (xl_p50, xl_p99), (paper_p50, paper_p99) = (
+        (float(np.median(t) * 1e3), float(np.percentile(t, 99) * 1e3)) for t in times
+    )
+    print(f"POST /precoder: p50 {xl_p50:.2f} ms, p99 {xl_p99:.2f} ms (n={len(times[0])}); the "
+          f"paper's LER in turns, same run: p50 {paper_p50:.2f} ms, p99 {paper_p99:.2f} ms; "
+          f"p50 ratio {xl_p50 / paper_p50:.2f}x")  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -225,7 +241,10 @@ def main(argv: list[str] | None = None) -> None:
                 side_by_side(config, store, args.rounds)
             dosp_latency(config, store)
             if not args.skip_http and columns == args.columns:
-                http_latency(config, store)
+                paper_store = str(Path(tmp) / "store-paper")
+                measured_run([sys.executable, "-m", "precompute", "--config", str(PAPER_CONFIG),
+                              "--store", paper_store])  # fmt: skip
+                http_latency(config, store, paper_store)
     print(f"load average {os.getloadavg()[0]:.2f} at end")
 
 
