@@ -4,7 +4,7 @@ A solver is a function ``solve(basis, a_us, t_linear) -> Solution`` (the
 result types live in :mod:`nearfield.solvers.results`). The
 registry (:mod:`nearfield.solvers`) never hands a raw :class:`Solution` out:
 :func:`finalize` turns it into a :class:`Precoder` only after checking, from
-``w`` itself, that the power on every LER sample stays below ``t``.
+``w``'s coordinates ``B^H w``, that the power on every LER sample stays below ``t``.
 
 The certificate (:func:`certified_max_power`) is an upper bound of
 ``max_q |w^H a_q|^2`` over the LER samples, from the basis:
@@ -15,7 +15,11 @@ with ``x = B^H w``, ``rho = max_q ||a_q - B S[:, q]||`` (the stored tail
 residual) and ``||S[:h, q]|| <= ||a_q|| = 1``. A solver whose ``w`` is
 orthogonal to the first ``h`` basis vectors by construction (DoSP, with
 ``h = k``) declares ``h`` so that only rows ``h..r`` are evaluated; ``x[:h]``
-is then rounding noise and the bound is tight to ~1e-15.
+is then rounding noise and the bound is tight to ~1e-15. ``x`` is the product
+``B^H w``, or, for a solver that knows it without one (DoSP: ``c`` with its
+first ``k`` entries 0, over ``||a_proj||``), its
+:class:`~nearfield.solvers.results.Coordinates`, whose error bound times ``max_q
+||S_q||`` is added (about 1e-11 on the paper's basis).
 
 The maximum over ``q`` of the evaluated part is exact, found by branch and
 bound over the basis' fine blocks of 128 samples

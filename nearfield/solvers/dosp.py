@@ -118,7 +118,7 @@ def _weights(
     c_conj: NDArray[np.complex128],
     a_perp: NDArray[np.complex128] | None,
     k: int,
-) -> NDArray[np.complex128]:
+) -> tuple[NDArray[np.complex128], float]:
     """Return ``(w, ||a_proj||)``: ``w = a_proj / ||a_proj||`` keeping ``k`` basis vectors.
 
     ``w`` is zero if ``a_proj`` is.
