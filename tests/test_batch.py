@@ -138,6 +138,24 @@ def test_batched_certificate_bounds_match_direct_evaluation(scene):
         )
 
 
+def test_batch_coordinates_are_the_products_to_their_error_and_certify(scene):
+    """Each row's coordinates are B^H w to its stated error; the bound from them holds."""
+    elements, region, basis = scene
+    A = steering_matrix(elements, region.sample(0.8))
+    rows = steering_matrix(elements, grid_users(region, 60, seed=9)).T
+    batch = dosp.solve_rows(basis, rows, 1e-7)
+    product = np.conj(batch.weights @ basis.B_conj)
+    known = np.isfinite(batch.coordinate_errors)
+    assert 20 <= known.sum() < rows.shape[0]  # users inside the LER and in its shadow: none
+    distance = np.linalg.norm(batch.coordinates - product, axis=1)
+    assert np.all(distance[known] <= batch.coordinate_errors[known])
+    assert np.all(batch.coordinate_errors[known] <= 1e-9)
+    precoders = finalize_batch(basis, rows, batch, 1e-7, "dosp")
+    for u, p in enumerate(precoders):
+        direct = float(np.max(np.abs(p.weights.conj() @ A) ** 2))
+        assert direct <= p.max_ler_power * (1 + 1e-9) + 1e-24, u
+
+
 def test_solve_batch_rejects_a_wrong_shape(scene):
     _, _, basis = scene
     with pytest.raises(ValueError, match="shape"):

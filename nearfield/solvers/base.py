@@ -292,6 +292,8 @@ def certified_max_power_many(
     weights: NDArray[np.complex128],
     orthogonal_rows: NDArray[np.intp],
     norms: NDArray[np.float64] | None = None,
+    coordinates: NDArray[np.complex128] | None = None,
+    coordinate_errors: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Return :func:`certified_max_power` of every row of ``weights``, vectorised, linear.
 
@@ -305,6 +307,9 @@ def certified_max_power_many(
         ``h`` of each ``w``.
     norms : ndarray, shape (U,), optional
         ``||w||`` of each row, if already known (computed otherwise).
+    coordinates, coordinate_errors : ndarray, shape (U, r) and (U,), optional
+        The rows' :class:`~nearfield.solvers.results.Coordinates` (errors NaN
+        where not known: those rows' products are computed).
 
     Notes
     -----
@@ -318,7 +323,16 @@ def certified_max_power_many(
     """
     r = basis.rank
     h = np.clip(np.asarray(orthogonal_rows, dtype=np.intp), 0, r)
-    x_conj = np.conj(weights @ basis.B_conj)  # (U, r): row u is (B^H w_u)^*
+    slack = np.zeros(weights.shape[0])
+    if coordinates is None or coordinate_errors is None:
+        x_conj = np.conj(weights @ basis.B_conj)  # (U, r): row u is (B^H w_u)^*
+    else:
+        known = np.isfinite(coordinate_errors)
+        x_conj = np.array(coordinates, dtype=np.complex128)
+        unknown = np.flatnonzero(~known)
+        if unknown.size:
+            x_conj[unknown] = np.conj(weights[unknown] @ basis.B_conj)
+        slack[known] = coordinate_errors[known] * float(head_column_norms(basis)[-1])
     in_tail = np.arange(r)[None, :] >= h[:, None]
     head = np.sqrt(np.sum(np.where(in_tail, 0.0, x_conj.real**2 + x_conj.imag**2), axis=1))
     n_users = weights.shape[0]
@@ -329,7 +343,7 @@ def certified_max_power_many(
                                            basis.fine_row_max)  # fmt: skip
     if norms is None:
         norms = _row_norms(weights)
-    bound = tail_max + head + norms * basis.residual
+    bound = tail_max + head + slack + norms * basis.residual
     if basis.band_bound is not None:
         bound = basis.band_bound.amplitudes(bound, norms)
     return bound * bound
@@ -421,6 +435,8 @@ def finalize_batch(
         method,
         overwrite,
         weak_user,
+        batch.coordinates,
+        batch.coordinate_errors,
     )
 
 
@@ -436,8 +452,14 @@ def _finalize_rows(
     method: str,
     overwrite: bool,
     weak_user: str = DEFAULT_WEAK_USER,
+    coordinates: NDArray[np.complex128] | None = None,
+    coordinate_errors: NDArray[np.float64] | None = None,
 ) -> list[Precoder]:
-    """Return :func:`finalize_batch` of raw weights rows, with each row's notes, k and details."""
+    """Return :func:`finalize_batch` of raw weights rows, with each row's notes, k and details.
+
+    ``coordinates`` and ``coordinate_errors`` as :func:`certified_max_power_many` takes
+    them, for the raw rows: normalised rows get them scaled, replaced rows none.
+    """
     weights = raw
     n_users = weights.shape[0]
     warnings = [list(n) for n in notes]
@@ -455,7 +477,18 @@ def _finalize_rows(
         weights[u], warnings[u], scales[u] = _checked_weights(basis, weights[u], notes[u], method)
     changed = np.concatenate([big, bad])
     norms[changed] = _row_norms(weights[changed])
-    bounds = certified_max_power_many(basis, weights, orthogonal_rows, norms)
+    if coordinates is not None and coordinate_errors is not None and changed.size:
+        # As finalize does with a Solution's coordinates (Coordinates.scaled).
+        coordinates = coordinates.copy()
+        coordinate_errors = coordinate_errors.copy()
+        coordinates[big] *= scales[big, None]
+        coordinate_errors[big] = Coordinates.scaled_error(
+            coordinate_errors[big], scales[big], norms[big]
+        )
+        coordinate_errors[bad] = np.nan
+    bounds = certified_max_power_many(
+        basis, weights, orthogonal_rows, norms, coordinates, coordinate_errors
+    )
     factors = np.ones(n_users)
     over = np.flatnonzero(bounds > t_linear)
     if over.size:

@@ -273,7 +273,11 @@ def _solve_one(
     return _weights(basis, a_us, c_conj, a_perp, k)[0], k, c_conj, None
 
 
-def _gamma(n: int) -> float:
+FloatLike = float | NDArray[np.float64]
+IntLike = int | NDArray[np.intp]
+
+
+def _gamma(n: IntLike) -> FloatLike:
     """Return Higham's ``gamma_n = n u / (1 - n u)`` in float64 (``u = 2^-53``)."""
     return n * _UNIT_ROUNDOFF / (1.0 - n * _UNIT_ROUNDOFF)
 
@@ -300,21 +304,39 @@ def _coordinates(
     """
     if not projected_norm > 0.0:
         return None
-    r = basis.rank
-    x_conj = np.zeros(r, dtype=np.complex128)
+    x_conj = np.zeros(basis.rank, dtype=np.complex128)
     x_conj[k:] = c_conj[k:] / projected_norm
-    a_norm = math.sqrt(norm2)
     head = vector_norm(c_conj[:k])
+    error = _coordinate_error(
+        basis, math.sqrt(norm2), head, k, projected_norm, w_norm, vector_norm(x_conj)
+    )
+    return Coordinates(x_conj, float(error))
+
+
+def _coordinate_error(
+    basis: LerBasis,
+    a_norm: FloatLike,
+    head: FloatLike,
+    k: IntLike,
+    projected_norm: FloatLike,
+    w_norm: FloatLike,
+    x_norm: FloatLike,
+) -> FloatLike:
+    """Return :func:`_coordinates`' error bound, for one user or (arrays) many at once.
+
+    ``head = ||c_k||``; the other figures as there (``x_norm`` that of the coordinates).
+    The products of a batch are sums of the same terms (in another order), so the
+    same bound holds for them.
+    """
     eta = orthonormality_error(basis)
     rounding = (
-        math.sqrt(r) * _gamma(basis.n_elements) * a_norm
+        math.sqrt(basis.rank) * _gamma(basis.n_elements) * a_norm
         + eta * head
-        + (math.sqrt(k) * _gamma(k + 1) + _UNIT_ROUNDOFF) * head
+        + (np.sqrt(k) * _gamma(k + 1) + _UNIT_ROUNDOFF) * head
         + _UNIT_ROUNDOFF * a_norm
     )
     error = 4.0 * (1.0 + eta) * rounding / projected_norm
-    error += 4.0 * _UNIT_ROUNDOFF * (w_norm + vector_norm(x_conj))
-    return Coordinates(x_conj, error)
+    return error + 4.0 * _UNIT_ROUNDOFF * (w_norm + x_norm)
 
 
 # --- Design precision, for a radio with hardware: the weights are the quantiser's target. ---
@@ -503,6 +525,8 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     n_users = rows.shape[0]
     weights = np.empty((n_users, basis.n_elements), dtype=np.complex128)
     k = np.zeros(n_users, dtype=np.intp)
+    coordinates = np.empty((n_users, basis.rank), dtype=np.complex128)
+    errors = np.empty(n_users)
     chunk = BATCH_USERS
     for start in range(0, n_users, chunk):
         stop = min(start + chunk, n_users)
@@ -521,10 +545,22 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         out += part
         norms = np.sqrt(row_norms_squared(out))
         out /= np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
+        # The coordinates of B^H w, as _coordinates makes them one user at a time.
+        x_part = np.where(kept, 0.0, c_conj.T) / np.where(norms > 0, norms, 1.0)[:, None]
+        heads = np.sqrt(np.sum(np.where(kept, np.abs(c_conj.T) ** 2, 0.0), axis=1))
+        errors[start:stop] = _coordinate_error(
+            basis, np.sqrt(row_norms_squared(part)), heads, k_part, norms,
+            np.sqrt(row_norms_squared(out)), np.sqrt(row_norms_squared(x_part)),
+        )  # fmt: skip
+        errors[start:stop][(norms == 0) | cancelled] = np.nan
+        coordinates[start:stop] = x_part
         for u in np.flatnonzero(cancelled):
             out[u], k_part[u], _, _ = _solve_one(basis, part[u], t_linear)
         k[start:stop] = k_part
-    return BatchSolution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
+    return BatchSolution(
+        weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank},
+        coordinates=coordinates, coordinate_errors=errors,
+    )  # fmt: skip
 
 
 def solve_batch(

@@ -10,6 +10,7 @@ relative to MRT).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,12 +42,17 @@ class Coordinates:
     error: float
 
     def scaled(self, factor: float, w_norm: float) -> Coordinates:
-        """Return the coordinates of the weights times ``factor`` (rounded: their norm ``w_norm``).
+        """Return the coordinates of the weights times ``factor`` (their norm then ``w_norm``)."""
+        return Coordinates(self.x_conj * factor, self.scaled_error(self.error, factor, w_norm))
+
+    @staticmethod
+    def scaled_error(error: Any, factor: Any, w_norm: Any) -> Any:
+        """Return the error bound of scaled coordinates (floats, or arrays of them).
 
         The product's rounding (``u`` of each weight) moves ``B^H w`` by at most
         ``u ||w||`` (orthonormal columns, to a factor 2 to spare).
         """
-        return Coordinates(self.x_conj * factor, self.error * factor + 2.0 * 2.0**-53 * w_norm)
+        return error * factor + 2.0 * 2.0**-53 * w_norm
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,6 +105,10 @@ class BatchSolution:
         Solver-specific figures, the same for every user.
     warnings : sequence of tuple of str, optional
         Each user's warnings (None: no warnings).
+    coordinates : ndarray, shape (U, r), complex128, optional
+        Row ``u`` is :attr:`Coordinates.x_conj` of user ``u`` (see :class:`Solution`).
+    coordinate_errors : ndarray, shape (U,), optional
+        Their :attr:`Coordinates.error`; NaN for a user whose coordinates are not known.
     """
 
     weights: NDArray[np.complex128]
@@ -106,6 +116,8 @@ class BatchSolution:
     orthogonal_rows: NDArray[np.intp]
     details: Details = field(default_factory=dict)
     warnings: Sequence[tuple[str, ...]] | None = None
+    coordinates: NDArray[np.complex128] | None = None
+    coordinate_errors: NDArray[np.float64] | None = None
 
     def solutions(self) -> list[Solution]:
         """Return one :class:`Solution` per user (its weights a view of the row)."""
@@ -113,9 +125,14 @@ class BatchSolution:
         notes = self.warnings if self.warnings is not None else [()] * n_users
         ks = [None] * n_users if self.k is None else self.k.tolist()
         rows = self.orthogonal_rows.tolist()
+        coordinates: list[Coordinates | None] = [None] * n_users
+        if self.coordinates is not None and self.coordinate_errors is not None:
+            for u, error in enumerate(self.coordinate_errors.tolist()):
+                if math.isfinite(error):
+                    coordinates[u] = Coordinates(self.coordinates[u], error)
         return [
-            Solution(weights=w, k=k, orthogonal_rows=h, details=self.details, warnings=n)
-            for w, k, h, n in zip(self.weights, ks, rows, notes, strict=True)
+            Solution(w, k, h, self.details, n, coordinates=x)
+            for w, k, h, n, x in zip(self.weights, ks, rows, notes, coordinates, strict=True)
         ]
 
 
