@@ -114,8 +114,8 @@ class JsonRoute(APIRoute):
             if body_model is not None and _is_json(request.headers.get("content-type")):
                 try:
                     body = body_model.model_validate(await parsing.json())
-                except ValueError:  # invalid JSON or body: FastAPI's handler says why
-                    pass
+                except Exception:  # invalid JSON or body, a failed read: FastAPI's handler
+                    pass  # answers it as it always has (422, 400), from the body it kept
                 else:
                     return await endpoint(
                         body=body, engine=request.app.state.engine, request=parsing

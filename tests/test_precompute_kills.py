@@ -39,7 +39,7 @@ from precoder.store import BasisStore, StoredBasis, codec, open_store
 from precoder.store.file import RECORD_SUFFIX, FileStore
 from precoder.store.redis import RedisStore
 from tests.conftest import ROOT
-from tests.faults import shared_redis_prefix
+from tests.faults import paused, shared_redis_prefix
 from tests.store_contract import assert_same_bits
 
 KILLS_PER_STORE = 8
@@ -193,12 +193,18 @@ def test_precompute_killed_at_random_points_leaves_a_valid_version(kill_store, t
     floor = good.info.version
     cut_in_write = 0  # kills inside the write stage that left the previous version current
     for round_ in range(KILLS_PER_STORE):
-        victim = _precompute(config, url)
+        # The first round's writer pauses 1 s midway through its record, so that at least one
+        # kill cuts a write before its switch whatever the machine's load (a loaded CI host
+        # delivered all six random write-stage kills after the switch once); the others'
+        # writes run at full speed.
+        victim = _precompute(config, paused(url, 1.0) if round_ == 0 else url)
         progress = ""
         try:
             if round_ % ANYWHERE_EVERY == ANYWHERE_EVERY - 1:
                 time.sleep(rng.uniform(0.0, 1.5))  # startup, lock, build or write
                 victim.send_signal(signal.SIGKILL)
+            elif round_ == 0:
+                progress = _kill_during_write(victim, rng.uniform(0.1, 0.5))
             else:
                 progress = _kill_during_write(victim, rng.uniform(0.0, 1.5 * write_s))
         finally:

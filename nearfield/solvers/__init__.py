@@ -64,15 +64,19 @@ def prepare(basis: LerBasis) -> None:
 
     The compiled kernels of the steering vector, DoSP and the certificate
     (compiled once per process, or loaded from numba's disk cache: one steering
-    vector is computed) and ``B``'s orthonormality error (one
+    vector is computed; with hardware, one emitted answer) and ``B``'s orthonormality error (one
     ``r x r`` Gram matrix), RZF's complex64 copy of ``S``, auto's sample-major
     one (about 20 ms and 12.5 MB each on the paper's LER) and the multi-user
     certificate's column norms of ``S`` (r + 1 floats): a server calls this
     when it loads a basis, so that no request pays for it.
     """
-    basis.steering_vector(np.ones(3))
+    a_us = basis.steering_vector(np.ones(3))
     if basis.radio.hardware is not None:
         hardware.prepare(basis)
+        # The hardware path's compiled kernels (DoSP's design, the quantiser, the codes'
+        # certificate), compiled or loaded from numba's cache now: a request's compute time
+        # (which the cost model learns from) must not include it.
+        solve_emitted(dosp.design, basis, a_us, 1e-8, "dosp")
     dosp.prepare(basis)
     rzf.prepare(basis)
     auto.prepare(basis)
