@@ -70,12 +70,14 @@ def prepare(basis: LerBasis) -> None:
     certificate's column norms of ``S`` (r + 1 floats): a server calls this
     when it loads a basis, so that no request pays for it.
     """
-    a_us = basis.steering_vector(np.ones(3))
+    basis.steering_vector(np.ones(3))
     if basis.radio.hardware is not None:
         hardware.prepare(basis)
         # The hardware path's compiled kernels (DoSP's design, the quantiser, the codes'
         # certificate), compiled or loaded from numba's cache now: a request's compute time
-        # (which the cost model learns from) must not include it.
+        # (which the cost model learns from) must not include it. The user is the LER's
+        # first sample, whose steering vector the basis was built from (finite).
+        a_us = basis.steering_vector(basis.points_wl[0])
         solve_emitted(dosp.design, basis, a_us, 1e-8, "dosp")
     dosp.prepare(basis)
     rzf.prepare(basis)
