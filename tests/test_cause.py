@@ -2,11 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
 from nearfield.cause import on_ray, ray_samples, weak_user_cause
 from nearfield.geometry import ArrayGeometry, Rectangle
+from tests.conftest import ROOT
 
 ELEMENTS = ArrayGeometry.ula(16, 0.5, "y").positions_wl
 LER = Rectangle(40, 60, -10, 10).sample(1.0)  # straight ahead of the array, 40-60 out
@@ -61,3 +66,29 @@ def test_causes_in_their_order():
         "behind"
     )
     assert weak_user_cause(**{**base, "inside": True}, mrt_power=1e-9, threshold=1e-8) == ("inside")
+
+
+def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
+    """A server's prepare() leaves the weak-user cause's kernel ready: no compile in a request.
+
+    In a fresh process (nothing compiled yet in it), prepare() alone must leave the
+    kernel with a signature.
+    """
+    script = (
+        "from nearfield.cause import _ray_samples\n"
+        "from nearfield.decompose import build_basis\n"
+        "from nearfield.geometry import ArrayGeometry, Rectangle\n"
+        "from nearfield.solvers import prepare\n"
+        "elements = ArrayGeometry.ula(16, 0.5, 'y').positions_wl\n"
+        "basis = build_basis(elements, Rectangle(40, 60, -10, 10).sample(1.0))\n"
+        "assert not _ray_samples.signatures\n"
+        "prepare(basis)\n"
+        "print(len(_ray_samples.signatures))\n"
+    )
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    done = subprocess.run(
+        [sys.executable, "-c", script], cwd=ROOT, env=env, capture_output=True, text=True,
+        timeout=300, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert int(done.stdout.strip()) >= 1

@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.cause import ray_samples
 from nearfield.parallel import executor
 from nearfield.solvers import auto, dosp, hardware, multiuser_base, optimal, rzf
 from nearfield.solvers.base import (
@@ -67,10 +68,13 @@ def prepare(basis: LerBasis) -> None:
     vector is computed; with hardware, one emitted answer) and ``B``'s orthonormality error (one
     ``r x r`` Gram matrix), RZF's complex64 copy of ``S``, auto's sample-major
     one (about 20 ms and 12.5 MB each on the paper's LER) and the multi-user
-    certificate's column norms of ``S`` (r + 1 floats): a server calls this
-    when it loads a basis, so that no request pays for it.
+    certificate's column norms of ``S`` (r + 1 floats), and the answers'
+    compiled ray test of a weak user's cause: a server calls this when it loads
+    a basis, so that no request pays for it.
     """
     basis.steering_vector(np.ones(3))
+    # The answers' weak-user cause (nearfield.cause): its compiled ray test, once.
+    ray_samples(basis.elements_wl, basis.points_wl[:1], basis.points_wl[0] + 1.0, 1.0)
     if basis.radio.hardware is not None:
         hardware.prepare(basis)
         # The hardware path's compiled kernels (DoSP's design, the quantiser, the codes'
