@@ -72,17 +72,6 @@ def ray_samples(
     return _ray_samples(points, centre, ray, float(tolerance_wl))
 
 
-def on_ray(
-    elements_wl: FloatArray,
-    points_wl: FloatArray,
-    user_wl: FloatArray,
-    tolerance_wl: float,
-    beyond: bool = False,
-) -> bool:
-    """Return one of :func:`ray_samples`' answers: ``beyond`` False the first, True the second."""
-    return ray_samples(elements_wl, points_wl, user_wl, tolerance_wl)[int(beyond)]
-
-
 def weak_user_cause(
     *,
     inside: bool,

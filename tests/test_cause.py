@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from nearfield.cause import on_ray, ray_samples, weak_user_cause
+from nearfield.cause import ray_samples, weak_user_cause
 from nearfield.geometry import ArrayGeometry, Rectangle
 from tests.conftest import ROOT
 
@@ -28,8 +28,9 @@ LER = Rectangle(40, 60, -10, 10).sample(1.0)  # straight ahead of the array, 40-
 )
 def test_the_ray_from_the_array_to_the_user_crosses_the_ler_or_not(user, shadow, in_front):
     u = np.array(user)
-    assert on_ray(ELEMENTS, LER, u, 1.0) is shadow
-    assert on_ray(ELEMENTS, LER, u, 1.0, beyond=True) is in_front
+    between, beyond = ray_samples(ELEMENTS, LER, u, 1.0)
+    assert between is shadow
+    assert beyond is in_front
 
 
 def test_ray_samples_agrees_with_a_direct_evaluation():

@@ -74,6 +74,16 @@ def _wait_answers(page, count: int) -> None:
     page.wait_for_function(f"document.body.dataset.answers === '{count}'", timeout=30_000)
 
 
+def _open_on_dosp(browser, url: str) -> tuple:
+    """Return ``(page, log)`` of the operator's page at ``url``, its first answer, then DoSP's."""
+    page = browser.new_page(viewport={"width": 1280, "height": 1000})
+    log = RequestLog(page)
+    page.goto(f"{url}/")
+    _wait_answers(page, 1)
+    page.select_option("#method", "dosp")
+    return page, log
+
+
 def _where_drawn(page, axes: tuple[float, ...], extent: tuple[float, ...], at) -> tuple:
     """Return the page's (css_x, css_y) of position ``at``, the map's box, natural size."""
     left, top, width, height = axes
@@ -222,11 +232,7 @@ def test_the_page_maps_a_banded_planar_ler_in_w_per_m2_and_places_a_clicked_user
 ):
     url = panel_server.url
     with chromium() as browser:
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
-        log = RequestLog(page)
-        page.goto(f"{url}/")
-        _wait_answers(page, 1)
-        page.select_option("#method", "dosp")
+        page, log = _open_on_dosp(browser, url)
         _wait_answers(page, 2)
         # A map, not a broken image: the PNG decoded, and the page's status is no error.
         assert page.evaluate("document.getElementById('map').naturalWidth") > 0
@@ -287,11 +293,7 @@ def test_the_page_maps_every_scenario_of_the_matrix(matrix_server: ServerProcess
 
     url = matrix_server.url
     with chromium() as browser:
-        page = browser.new_page(viewport={"width": 1280, "height": 1000})
-        log = RequestLog(page)
-        page.goto(f"{url}/")
-        _wait_answers(page, 1)
-        page.select_option("#method", "dosp")
+        page, log = _open_on_dosp(browser, url)
         answers = 2
         _wait_answers(page, answers)
         assert page.locator("#lers tbody tr").count() == len(SCENARIOS)

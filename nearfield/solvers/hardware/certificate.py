@@ -46,6 +46,7 @@ from __future__ import annotations
 import math
 import weakref
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit
@@ -98,9 +99,6 @@ class EmissionTiles:
         The float32 rounding factor of the bound.
     largest_column : float
         ``max_q ||S_q||``.
-    basis_re, basis_im : ndarray, shape (N, r), float32
-        :meth:`nearfield.basis.LerBasis.float32_rows` (``B`` rounded to float32,
-        C-ordered rows), for :func:`codes_bound`.
     basis_error : float
         ``||B - B32||_2``, the spectral norm of that rounding (float64).
     """
@@ -116,14 +114,20 @@ class EmissionTiles:
     rounding: NDArray[np.float64]
     gamma: float
     largest_column: float
-    basis_re: NDArray[np.float32]
-    basis_im: NDArray[np.float32]
     basis_error: float
 
     @property
     def n_tiles(self) -> int:
         """Number of tiles G."""
         return int(self.column_start.size - 1)
+
+    @property
+    def kernel_arrays(self) -> tuple[NDArray[Any], ...]:
+        """Return the arrays :func:`_tile_peak` reads after ``x``, in its order."""
+        return (
+            self.projection_re, self.projection_im, self.t_real, self.t_imag,
+            self.row_start, self.column_start, self.residual, self.rounding,
+        )  # fmt: skip
 
     @property
     def work(self) -> int:
@@ -261,8 +265,6 @@ def emission_tiles(
         rounding=rounding,
         gamma=gamma,
         largest_column=largest,
-        basis_re=basis.float32_rows()[0],
-        basis_im=basis.float32_rows()[1],
         basis_error=_rounding_norm(basis.B),
     )
     cached[key] = tiles
@@ -434,11 +436,8 @@ def emitted_bound(
         tiles = emission_tiles(basis)
     x_conj = np.dot(np.conj(w), basis.B)  # conj(B^H w): amplitudes are x_conj^T S
     w_norm = math.sqrt(float(np.vdot(w, w).real))
-    evaluated = _tile_peak(
-        np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
-        tiles.projection_re, tiles.projection_im, tiles.t_real, tiles.t_imag,
-        tiles.row_start, tiles.column_start, tiles.residual, tiles.rounding,
-    )  # fmt: skip
+    x_re, x_im = np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag)
+    evaluated = _tile_peak(x_re, x_im, *tiles.kernel_arrays)
     return _bound(basis, tiles, evaluated, w_norm, _accumulation_error(basis, tiles, w_norm))
 
 
@@ -452,16 +451,11 @@ def _codes_peak(
     sin: NDArray[np.float64],
     basis_re: NDArray[np.float32],
     basis_im: NDArray[np.float32],
-    projection_re: NDArray[np.float32],
-    projection_im: NDArray[np.float32],
-    t_real: NDArray[np.float32],
-    t_imag: NDArray[np.float32],
-    row_start: NDArray[np.intp],
-    column_start: NDArray[np.intp],
-    residual: NDArray[np.float64],
-    rounding: NDArray[np.float64],
+    *tile_arrays: NDArray[Any],
 ) -> tuple[bool, tuple[float, float, float, float], tuple[float, int, float, float]]:
     """Return ``(in range, norms, _tile_peak(scale conj(B32^H q)))`` for the codes' ``q``.
+
+    ``tile_arrays`` is :attr:`EmissionTiles.kernel_arrays`.
 
     ``q_n = levels[gain_n] exp(j 2 pi phase_n / P)``; float32 basis rows, float64
     sums (in any order: the bound allows it). ``norms`` are ``sum g_n``, ``||q||``,
@@ -488,10 +482,7 @@ def _codes_peak(
     x = float32_rows_product(q, basis_re, basis_im)
     x_re = x.real * scale
     x_im = x.imag * scale
-    evaluated = _tile_peak(
-        x_re, x_im, projection_re, projection_im, t_real, t_imag, row_start, column_start,
-        residual, rounding,
-    )  # fmt: skip
+    evaluated = _tile_peak(x_re, x_im, *tile_arrays)
     return True, (total, math.sqrt(power), math.sqrt(fourth), largest), evaluated
 
 
@@ -526,11 +517,10 @@ def codes_certificate(
     if codes.phase.shape != (basis.n_elements,):
         raise ValueError(f"codes must be for {basis.n_elements} elements, got {codes.phase.shape}")
     cos, sin = hardware.phase_tables()
+    b_re, b_im = basis.float32_rows()
     in_range, sums, evaluated = _codes_peak(
-        codes.phase, codes.gain, codes.scale, hardware.gain_levels(), cos, sin,
-        tiles.basis_re, tiles.basis_im, tiles.projection_re, tiles.projection_im,
-        tiles.t_real, tiles.t_imag, tiles.row_start, tiles.column_start, tiles.residual,
-        tiles.rounding,
+        codes.phase, codes.gain, codes.scale, hardware.gain_levels(), cos, sin, b_re, b_im,
+        *tiles.kernel_arrays,
     )  # fmt: skip
     if not in_range:
         check_codes(hardware, codes)  # raises, naming the range
