@@ -280,10 +280,10 @@ class LerBasis:
     def float32_rows(self) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
         """Return ``B`` rounded to float32: its real and imaginary parts, ``(N, r)`` C-ordered.
 
-        One element's row is contiguous: what compiled passes element by element
-        read (a radio with hardware: the quantiser's target and the certificate of
-        its codes). Made on first use and kept (``8 N r`` bytes, 1.2 MB on the
-        paper's basis), shared by every copy of the basis.
+        One element's row is contiguous: what a compiled pass element by element
+        reads (a radio with hardware: the certificate of its codes' ``B^H q``). Made
+        on first use and kept (``8 N r`` bytes, 1.2 MB on the paper's basis), shared
+        by every copy of the basis.
         """
         cached = self._derived.get("float32_rows")
         if cached is None:
@@ -292,6 +292,20 @@ class LerBasis:
                 frozen(np.ascontiguousarray(self.B.imag, dtype=np.float32)),
             )
             self._derived["float32_rows"] = cached
+        return cached
+
+    def complex64_columns(self) -> NDArray[np.complex64]:
+        """Return ``B`` rounded to complex64, ``(N, r)`` Fortran-ordered (each column contiguous).
+
+        What BLAS' single-precision products read fastest, both ``B^H a`` and
+        ``B[:, :k] c``: a radio with hardware designs its quantiser's target with
+        them (:func:`nearfield.solvers.dosp.design`). Made on first use and kept
+        (``8 N r`` bytes, 1.2 MB on the paper's basis), shared by every copy of the basis.
+        """
+        cached = self._derived.get("complex64_columns")
+        if cached is None:
+            cached = frozen(np.asfortranarray(self.B, dtype=np.complex64))
+            self._derived["complex64_columns"] = cached
         return cached
 
     @property

@@ -611,14 +611,25 @@ _ON_ARRAY_WL = 0.5
 
 @dataclass(frozen=True)
 class _Surroundings:
-    """What :func:`position_warnings` needs of an LER, computed once per site."""
+    """What :func:`position_warnings` needs of an LER, computed once per site.
+
+    The boxes are ``(2, 3)`` arrays for many users at once and tuples of floats
+    (``*_lo``, ``*_hi``) for one user, whose plain float tests cost a tenth of the
+    array operations'.
+    """
 
     region_box: np.ndarray  # (2, 3): the LER's shapes' bounding box, wavelengths
     array_box: np.ndarray  # (2, 3): the elements' bounding box grown by _ON_ARRAY_WL
     centre: np.ndarray  # the array's centre, near enough for "hundreds of metres"
+    element_centre: np.ndarray  # the elements' mean: where the radiating half-space starts
+    normal: np.ndarray | None  # the elements' normal; None for isotropic elements
     wavelength_m: float | None
     far_wl: float
     fraunhofer_wl: float
+    region_lo: tuple[float, ...]
+    region_hi: tuple[float, ...]
+    array_lo: tuple[float, ...]
+    array_hi: tuple[float, ...]
 
 
 #: Per served site (a reload makes new sites; the old ones' entries go with them).
@@ -632,14 +643,22 @@ def _surroundings(site: LerSite) -> _Surroundings:
     radio = site.radio
     wavelength_m = SPEED_OF_LIGHT_M_PER_S / site.frequency_hz if site.frequency_hz else None
     far_wl, fraunhofer_wl = far_distance_wl(radio.element_box, wavelength_m)
-    bounds = np.asarray(site.region.bounds, dtype=np.float64)  # (3, 2)
+    region_box = np.asarray(site.region.bounds, dtype=np.float64).T.copy()  # (2, 3)
+    array_box = radio.element_box + np.array([[-_ON_ARRAY_WL], [_ON_ARRAY_WL]])
+    normal = None if radio.pattern.isotropic else np.asarray(radio.pattern.normal, dtype=float)
     found = _Surroundings(
-        region_box=bounds.T.copy(),
-        array_box=radio.element_box + np.array([[-_ON_ARRAY_WL], [_ON_ARRAY_WL]]),
+        region_box=region_box,
+        array_box=array_box,
         centre=radio.element_box.mean(axis=0),
+        element_centre=radio.elements_wl.mean(axis=0),
+        normal=normal,
         wavelength_m=wavelength_m,
         far_wl=far_wl,
         fraunhofer_wl=fraunhofer_wl,
+        region_lo=tuple(region_box[0].tolist()),
+        region_hi=tuple(region_box[1].tolist()),
+        array_lo=tuple(array_box[0].tolist()),
+        array_hi=tuple(array_box[1].tolist()),
     )
     _SURROUNDINGS[site] = found
     return found
@@ -650,10 +669,13 @@ def _within(users_wl: np.ndarray, box: np.ndarray) -> np.ndarray:
     return np.flatnonzero(np.all((users_wl >= box[0]) & (users_wl <= box[1]), axis=1))
 
 
-def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ...]]:
-    """Return, per user, the warnings its position deserves (inside the LER, on the array, ...)."""
-    where = _surroundings(site)
-    radio = site.radio
+#: One user's position facts: inside the LER, distance to the nearest element (inf when
+#: outside the array's box), behind the array, distance to the array's centre (wavelengths).
+_Facts = tuple[bool, float, bool, float]
+
+
+def _users_facts(site: LerSite, where: _Surroundings, users_wl: np.ndarray) -> list[_Facts]:
+    """Return every user's :data:`_Facts`, as array operations over the users."""
     # The exact tests only for the users inside the boxes they need (usually none).
     inside = np.zeros(users_wl.shape[0], dtype=bool)
     candidates = _within(users_wl, where.region_box)
@@ -662,15 +684,44 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
     nearest = np.full(users_wl.shape[0], np.inf)
     near = _within(users_wl, where.array_box)
     if near.size:  # distances only for users within the array's bounding box
-        nearest[near] = distances_wl(radio.elements_wl, users_wl[near]).min(axis=0)
+        nearest[near] = distances_wl(site.radio.elements_wl, users_wl[near]).min(axis=0)
     behind = _behind(site, users_wl)
     away = np.sqrt(((users_wl - where.centre) ** 2).sum(axis=1))
+    return list(zip(inside.tolist(), nearest.tolist(), behind.tolist(), away.tolist(), strict=True))
+
+
+def _one_user_facts(site: LerSite, where: _Surroundings, users_wl: np.ndarray) -> _Facts:
+    """Return the one user's :data:`_Facts` (``users_wl`` (1, 3)): the same tests, in floats."""
+    user = users_wl[0].tolist()
+
+    def within(lo: tuple[float, ...], hi: tuple[float, ...]) -> bool:
+        return all(low <= value <= high for value, low, high in zip(user, lo, hi, strict=True))
+
+    inside = within(where.region_lo, where.region_hi) and bool(site.region.contains(users_wl)[0])
+    nearest = math.inf
+    if within(where.array_lo, where.array_hi):
+        nearest = float(distances_wl(site.radio.elements_wl, users_wl).min())
+    behind = False
+    if where.normal is not None:
+        behind = bool(float((users_wl[0] - where.element_centre) @ where.normal) <= 0.0)
+    away = math.dist(user, where.centre.tolist())
+    return inside, nearest, behind, away
+
+
+def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ...]]:
+    """Return, per user, the warnings its position deserves (inside the LER, on the array, ...)."""
+    where = _surroundings(site)
+    if users_wl.shape[0] == 1:  # the real-time path
+        facts = [_one_user_facts(site, where, users_wl)]
+    else:
+        facts = _users_facts(site, where, users_wl)
+    radio = site.radio
     wavelength_m, far_wl, fraunhofer_wl = where.wavelength_m, where.far_wl, where.fraunhofer_wl
     out = []
-    for is_inside, gap, is_behind, far in zip(inside, nearest, behind, away, strict=True):
+    for is_inside, gap, is_behind, far in facts:
         notes = []
         if far > far_wl:
-            notes.append(distance_note("the user", float(far), fraunhofer_wl, wavelength_m))
+            notes.append(distance_note("the user", far, fraunhofer_wl, wavelength_m))
         if is_inside:
             notes.append(
                 f"the user is inside LER {site.ler_id!r}: the power it can receive is limited by "
@@ -692,11 +743,10 @@ def position_warnings(site: LerSite, users_wl: np.ndarray) -> list[tuple[str, ..
 
 def _behind(site: LerSite, users_wl: np.ndarray) -> np.ndarray:
     """Return which users lie behind the elements' radiating half-space (cosine patterns)."""
-    radio = site.radio
-    if radio.pattern.isotropic:
+    where = _surroundings(site)
+    if where.normal is None:
         return np.zeros(users_wl.shape[0], dtype=bool)
-    centre = radio.elements_wl.mean(axis=0)
-    return (users_wl - centre) @ np.asarray(radio.pattern.normal) <= 0
+    return (users_wl - where.element_centre) @ where.normal <= 0
 
 
 def weak_user_note(

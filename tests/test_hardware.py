@@ -444,7 +444,7 @@ def test_the_norms_from_the_codes_are_those_of_their_weights(paper_basis, paper_
 
 
 def test_dosp_design_precision_is_dosp_to_float32(paper_site, paper_basis):
-    """The quantiser's target from float32 products: DoSP's k, its weights to 1e-6 (1e-8 seen)."""
+    """The quantiser's target from complex64 products: DoSP's k, its weights to 1e-6 (1e-7 seen)."""
     rng = np.random.default_rng(5)
     served = 0
     for x, y in zip(rng.uniform(500, 4000, 40), rng.uniform(-3000, 3000, 40), strict=True):

@@ -51,7 +51,6 @@ import math
 import weakref
 
 import numpy as np
-from numba import njit
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
@@ -342,57 +341,25 @@ def _coordinate_error(
 # --- Design precision, for a radio with hardware: the weights are the quantiser's target. ---
 
 
-@njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
-def _float32_weights(
-    a_us: NDArray[np.complex128],
-    b_re: NDArray[np.float32],
-    b_im: NDArray[np.float32],
-    c_conj: NDArray[np.complex128],
-    k: int,
-) -> NDArray[np.complex128]:
-    """Return ``(a_us - B32[:, :k] c[:k]) / ||.||`` (zero if that is zero), shape (N,)."""
-    n = b_re.shape[0]
-    c_re = np.empty(k)
-    c_im = np.empty(k)
-    for j in range(k):
-        c_re[j] = c_conj[j].real
-        c_im[j] = -c_conj[j].imag
-    w = np.empty(n, dtype=np.complex128)
-    power = 0.0
-    for i in range(n):
-        row_re = b_re[i]
-        row_im = b_im[i]
-        acc_re = 0.0
-        acc_im = 0.0
-        for j in range(k):
-            acc_re += row_re[j] * c_re[j] - row_im[j] * c_im[j]
-            acc_im += row_re[j] * c_im[j] + row_im[j] * c_re[j]
-        value = a_us[i] - complex(acc_re, acc_im)
-        w[i] = value
-        power += value.real * value.real + value.imag * value.imag
-    if power > 0.0:
-        w /= math.sqrt(power)
-    return w
-
-
 def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Solution:
     """Return DoSP's weights for a radio with hardware: :func:`solve` at design precision.
 
     On such a radio the weights are only the quantiser's target: what is
     certified is the emitted codes, from scratch
     (:mod:`nearfield.solvers.hardware.certificate`). So ``B^H a_us`` and the
-    projection are summed from ``B`` rounded to float32
-    (:meth:`nearfield.basis.LerBasis.float32_rows`: half the bytes of ``B`` read,
-    twice), whose error (about 1e-7 of ``||a_us||`` in ``c``) moves the target's
+    projection are single-precision BLAS products with ``B`` rounded to complex64
+    (:meth:`nearfield.basis.LerBasis.complex64_columns`: half the bytes of ``B``
+    read, twice, and twice the lanes: 0.55-0.6x the time of the double products
+    here), whose error (about 1e-6 of ``||a_us||`` in ``c``) moves the target's
     LER power far below the quantisation error's. The search is DoSP's own, on
     those coefficients. Users whose projection cancels (``p_perp`` under the
     cancellation floor: inside the LER or in its shadow) get :func:`solve`
     itself, whose exact ``p_perp`` they need. ``coefficients`` is not set: the
     weak-user bound computes its own exact ones.
     """
-    b_re, b_im = basis.float32_rows()
+    b32 = basis.complex64_columns()
     a_us = np.ascontiguousarray(a_us, dtype=np.complex128)
-    c_conj = kernels.float32_rows_product(a_us, b_re, b_im)
+    c_conj = np.dot(np.conj(a_us).astype(np.complex64), b32).astype(np.complex128)
     c_power = c_conj.real**2 + c_conj.imag**2
     tail = np.cumsum(c_power[::-1])[::-1]
     norm2 = float(np.vdot(a_us, a_us).real)
@@ -400,7 +367,10 @@ def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> So
     if p_perp < _CANCELLATION_FLOOR * norm2:
         return solve(basis, a_us, t_linear)
     k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
-    weights = _float32_weights(a_us, b_re, b_im, c_conj, k)
+    weights = a_us - np.dot(b32[:, :k], np.conj(c_conj[:k]).astype(np.complex64))
+    norm = vector_norm(weights)
+    if norm > 0.0:
+        weights /= norm
     return Solution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 
 

@@ -60,12 +60,13 @@ from nearfield.solvers.hardware.quantiser import QuantiserTaps, quantise, quanti
 
 
 def prepare(basis: LerBasis) -> None:
-    """Compute ``basis``'s quantiser taps, certificate tiles, float32 rows and amplitude limits now.
+    """Compute ``basis``'s quantiser taps, certificate tiles, copies of ``B`` and limits now.
 
     About 1 s on the paper's basis; without it the first request pays for it.
     """
     quantiser_taps(basis)
     basis.float32_rows()
+    basis.complex64_columns()
     emission_tiles(basis)
     amplitude_limits(basis)
 
