@@ -123,26 +123,48 @@ _LIMIT_MARGIN = 5e-4
 _PERP_FLOOR = 1e-14
 
 
+_ROWS_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
+    weakref.WeakKeyDictionary()
+)
 _COLUMNS_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
     weakref.WeakKeyDictionary()
 )
 
 
 def prepare(basis: LerBasis) -> None:
-    """Build the sample-major complex64 copy of ``S`` auto uses for ``basis`` now."""
+    """Build the complex64 copies of ``S`` auto uses for ``basis`` now (both orders)."""
     _columns_complex64(basis)
+
+
+def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
+    """Return ``S`` (``r x M``, C-ordered) as complex64, cached per basis.
+
+    Half the memory of ``S`` (12.5 MB on the paper's LER): the refinement's
+    full passes (``x @ S64``, the fastest layout for them).
+    """
+    cached = _ROWS_CACHE.get(basis)
+    if cached is None:
+        blocks = basis.S_blocks
+        width = blocks.shape[2]
+        full = np.empty((basis.rank, blocks.shape[0] * width), dtype=np.complex64)
+        for g in range(blocks.shape[0]):  # block by block: no complex128 (r, M) copy
+            full[:, g * width : (g + 1) * width] = blocks[g]
+        cached = np.ascontiguousarray(full[:, : basis.n_columns])
+        cached.setflags(write=False)
+        _ROWS_CACHE[basis] = cached
+    return cached
 
 
 def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
     """Return ``S^T`` (``M x r``, C-ordered) as complex64, cached per basis.
 
     The working set's columns are its rows: gathering them reads contiguous
-    memory (the ``r x M`` copy of RZF would be read with a stride of ``M``).
+    memory (the ``r x M`` copy would be read with a stride of ``M``).
     12.5 MB on the paper's LER.
     """
     cached = _COLUMNS_CACHE.get(basis)
     if cached is None:
-        cached = np.ascontiguousarray(rzf._rows_complex64(basis).T)
+        cached = np.ascontiguousarray(_rows_complex64(basis).T)
         cached.setflags(write=False)
         _COLUMNS_CACHE[basis] = cached
     return cached
@@ -277,7 +299,7 @@ class _SubspaceProblem:
     ) -> None:
         r = basis.rank
         self.Qx = np.conj(Qm[:r].T).astype(np.complex64)  # (m, r)
-        self.S64 = rzf._rows_complex64(basis)  # (r, M): the full passes
+        self.S64 = _rows_complex64(basis)  # (r, M): the full passes
         self.S64T = _columns_complex64(basis)  # (M, r): the working set's columns
         self.inv_limit = np.float32(1.0 / limit)
         self.g = g
@@ -495,7 +517,7 @@ def _refine(
             z[r] = np.vdot(u, w)
         return z
 
-    S64 = rzf._rows_complex64(basis)
+    S64 = _rows_complex64(basis)
     z_start = reduced(start.weights)
     power = start.powers
     if power is None:

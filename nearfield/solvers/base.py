@@ -50,6 +50,7 @@ from nearfield.solvers import kernels
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.method import DEFAULT_WEAK_USER
 from nearfield.solvers.results import BatchSolution, Coordinates, Precoder, Solution
+from nearfield.solvers.tiles import built_tiles, max_amplitude
 from nearfield.units import linear_to_db
 
 #: Weights are scaled this little further below the threshold, against rounding.
@@ -106,6 +107,9 @@ def certified_max_power(
         Weights.
     orthogonal_rows : int
         ``h``: rows ``< h`` are bounded by ``||x[:h]||`` instead of evaluated.
+        With none, and the basis' tiles built (:func:`nearfield.solvers.prepare`
+        builds them), the maximum is :func:`nearfield.solvers.tiles.max_amplitude`'s:
+        the same exact maximum, 5-10x faster for weights on every row (RZF's).
     coordinates : Coordinates, optional
         ``conj(B^H w)`` as the solver knows it, with a bound of its distance
         to the product itself: used instead of the product (an ``N x r`` pass
@@ -118,7 +122,11 @@ def certified_max_power(
     else:
         x_conj = coordinates.x_conj
         slack = coordinates.error * float(head_column_norms(basis)[-1])
-    tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
+    tiles = built_tiles(basis) if h == 0 else None
+    if tiles is not None:  # no orthogonal rows: the branch and bound would read all of S
+        tail_max = max_amplitude(basis, tiles, x_conj)
+    else:
+        tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
     head = vector_norm(x_conj[:h]) if h else 0.0
     w_norm = vector_norm(w)
     bound = basis.band_amplitude(tail_max + head + slack + w_norm * basis.residual, w_norm)

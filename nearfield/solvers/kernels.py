@@ -272,6 +272,24 @@ def float32_rows_product(
     return out
 
 
+@njit(cache=True, nogil=True)
+def gather_columns(
+    blocks: NDArray[np.complex128], columns: NDArray[np.intp]
+) -> NDArray[np.complex128]:
+    """Return the columns ``columns`` of ``S`` (stored as ``blocks``) as the rows of a (K, r) array.
+
+    A compiled loop: numpy's fancy indexing of the blocks costs several times more.
+    """
+    _, r, width = blocks.shape
+    out = np.empty((columns.size, r), dtype=np.complex128)
+    for k in range(columns.size):
+        g = columns[k] // width
+        c = columns[k] - g * width
+        for j in range(r):
+            out[k, j] = blocks[g, j, c]
+    return out
+
+
 def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -> None:
     """Compile (or load from the disk cache) both kernels for these arrays' types."""
     r = blocks.shape[1]
@@ -281,4 +299,4 @@ def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -
     tail_max(c, 0, blocks, fine_row_max)
 
 
-__all__ = ["BOUND_SLACK", "decreasing_search", "tail_max", "warm_up"]
+__all__ = ["BOUND_SLACK", "decreasing_search", "gather_columns", "tail_max", "warm_up"]

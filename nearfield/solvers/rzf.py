@@ -41,21 +41,23 @@ every amplitude) finds ``w`` below ``t`` and never has to scale it.
 scenario, increasing and close to linear in ``s`` (about 10 dB per decade near
 the crossing), so secant steps are accurate:
 
-1. ``s_0 = log(sigma_1^2 sqrt(t))``: one full pass over the ``Q`` samples
-   (a complex64 copy of ``S``, cached per basis: half the memory traffic of
-   complex128; its amplitudes are accurate to ~2e-7 relative, measured on the
-   paper's LER, against the 1e-5 margin above). Its ``_CANDIDATES`` (256)
-   strongest samples become the candidates.
-2. On the candidates only (O(r K) per evaluation), the bracket ``[s_lo, s_hi]``
+1. ``s_0 = log(sigma_1^2 sqrt(t))``: one full pass over every sample, from the
+   compressed ``S`` of :mod:`nearfield.solvers.tiles` (built once per basis:
+   3.5 MB read a pass on the paper's LER instead of ``S``'s 25 MB; each
+   amplitude within a rigorous bound, 0.03 dB at -80 dB). Its ``_CANDIDATES``
+   (256) strongest samples become the candidates, their columns of ``S``
+   gathered.
+2. On the candidates only (O(r K) per evaluation, in complex128), the bracket ``[s_lo, s_hi]``
    (``h(s_lo) <= 0 < h(s_hi)``) is found from ``s_0`` and the slope-1 step
    ``s_0 - h(s_0)`` by secant extrapolation (steps at least doubling), then
    shrunk by the Illinois variant of regula falsi until ``h(s_lo) >=
    log(1 - 1e-4)`` (the max candidate power is within 1e-4 relative below
    ``t'``) or the bracket is narrower than 1e-9 in ``log mu``.
-3. A full pass at ``s_lo`` checks the samples outside the candidates: any above
-   ``t' (1 - 1e-3)`` joins the candidates and step 2 resumes from the bracket.
-   Otherwise ``w(e^s_lo)`` is returned; :func:`nearfield.solvers.base.finalize`
-   then certifies it on every sample in complex128, as for any solver.
+3. A full pass at ``s_lo`` checks the samples outside the candidates: any whose
+   bound exceeds ``t' (1 - 1e-3)`` joins the candidates and step 2 resumes from
+   the bracket. Otherwise ``w(e^s_lo)`` is returned;
+   :func:`nearfield.solvers.base.finalize` then certifies it on every sample, as
+   for any solver.
 
 Limits: if even ``mu -> 0`` violates ``t`` (``P_us = p_perp = 0`` exactly), the
 smallest ``mu`` searched is returned with a warning and the certificate scales
@@ -65,15 +67,16 @@ monotone in ``mu`` (it was increasing on the paper's scenario over 35
 decades), so the result is the best ``mu`` of the bracket found, not a global
 guarantee.
 
-Cost on the paper's LER (``details``): 2 full complex64 passes (~0.3 ms each)
-and 7-14 candidate evaluations (~20 us each), plus ``c = B^H a_us`` and the
-weights (two N x r products): about 2 ms, and the certificate about 1 ms more.
+Cost on the paper's LER (``details``): 2 full passes over the tiles (~0.1 ms
+each) and 7-14 candidate evaluations (~10 us each), plus ``c = B^H a_us`` and
+the weights (two N x r products); the certificate
+(:func:`nearfield.solvers.tiles.max_amplitude`) about 0.2 ms more
+(docs/performance.md).
 """
 
 from __future__ import annotations
 
 import math
-import weakref
 
 import numpy as np
 from numpy.typing import NDArray
@@ -81,52 +84,32 @@ from numpy.typing import NDArray
 from nearfield.basis import LerBasis
 from nearfield.solvers.base import Solution
 from nearfield.solvers.dosp import _projection
+from nearfield.solvers.kernels import gather_columns
 from nearfield.solvers.method import Cost, Method, method_limit
+from nearfield.solvers.tiles import common_slack, sample_tiles, tile_bounds
 
-#: Strongest samples of each full pass kept as candidates of the exact search.
-_FLOAT32_MAX = float(np.finfo(np.float32).max)
-_CANDIDATES = 256
+#: Strongest samples of the first full pass kept as candidates of the exact search (64: 2.04
+#: passes a user on the paper's LER, against 2.02 with 256, whose gathering costs more).
+_CANDIDATES = 64
 #: Accept when the max candidate power is within this relative amount below the target.
 _POWER_TOLERANCE = 1e-4
-#: The target is this much (relative) below t, against complex64 rounding (~1e-7 measured).
+#: The target is this much (relative) below t, against the rounding of the candidates' sums.
 _TARGET_MARGIN = 1e-5
 #: The certificate's tail term ||w|| * residual is subtracted from sqrt(t), inflated by this.
 _RESIDUAL_SLACK = 1.01
 #: ... or when the bracket in log(mu) is this narrow.
 _S_TOLERANCE = 1e-9
-#: A non-candidate sample above target (1 - margin) in the final pass joins the candidates.
+#: A non-candidate sample whose bound exceeds target (1 - margin) in the final pass joins.
 _VERIFY_MARGIN = 1e-3
 #: Search range of mu relative to sigma_r^2 (below) and sigma_1^2 (above).
 _MU_FLOOR, _MU_CEIL = 1e-6, 1e8
 _MAX_ITERATIONS = 100
 
-_S64_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = weakref.WeakKeyDictionary()
-
 
 def prepare(basis: LerBasis) -> None:
-    """Build the complex64 copy of ``S`` RZF uses for ``basis`` now, not on the first call."""
-    _rows_complex64(basis)
-
-
-def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
-    """Return ``S`` (``r x Q``, C-ordered) as complex64, cached per basis.
-
-    Half the memory of ``S`` (12.5 MB on the paper's LER), built on the first
-    RZF call for a basis unless :func:`prepare` built it before. ``x @ S64``
-    is the fastest layout for the full passes (faster than products with
-    ``S64^T`` rows).
-    """
-    cached = _S64_CACHE.get(basis)
-    if cached is None:
-        blocks = basis.S_blocks
-        width = blocks.shape[2]
-        full = np.empty((basis.rank, blocks.shape[0] * width), dtype=np.complex64)
-        for g in range(blocks.shape[0]):  # block by block: no complex128 (r, M) copy
-            full[:, g * width : (g + 1) * width] = blocks[g]
-        cached = np.ascontiguousarray(full[:, : basis.n_columns])
-        cached.setflags(write=False)
-        _S64_CACHE[basis] = cached
-    return cached
+    """Build the compressed ``S`` of RZF's full passes for ``basis`` now, not on the first call."""
+    if basis.rank and basis.n_columns:
+        sample_tiles(basis)
 
 
 class _RzfProblem:
@@ -138,7 +121,7 @@ class _RzfProblem:
         # The certificate adds ||w|| * residual to every amplitude: aim below it.
         limit = max(math.sqrt(t_linear) - _RESIDUAL_SLACK * basis.residual, 0.0)
         self.t = max(limit * limit * (1.0 - _TARGET_MARGIN), 1e-300)
-        self.S64 = _rows_complex64(basis)
+        self.tiles = sample_tiles(basis)
         c_conj, a_perp, user_power_by_k = _projection(basis, a_us)
         self.c_conj = c_conj
         self.c_power = c_conj.real**2 + c_conj.imag**2
@@ -147,7 +130,7 @@ class _RzfProblem:
         self.sigma2 = basis.singular_values[: basis.rank] ** 2
         self.candidates = np.zeros(0, dtype=np.intp)
         self.is_candidate = np.zeros(basis.n_columns, dtype=bool)
-        self.S_candidates = np.zeros((basis.rank, 0), dtype=np.complex64)
+        self.S_candidates = np.zeros((0, basis.rank), dtype=np.complex128)
         self.full_passes = 0
         self.candidate_evaluations = 0
 
@@ -158,20 +141,33 @@ class _RzfProblem:
     def _norm2(self, f: NDArray[np.float64]) -> float:
         return float(np.dot(f * f, self.c_power)) + self.p_perp
 
-    def full_powers(self, s: float) -> NDArray[np.float32]:
-        """Return ``P_q / t`` on every sample at ``mu = e^s`` (complex64 pass)."""
+    def full_powers(self, s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Return ``P_q / t`` on every column of ``S`` at ``mu = e^s``: estimates and upper bounds.
+
+        One pass over the tiles (:func:`nearfield.solvers.tiles.tile_bounds`), in
+        the tiles' column order: the estimate is the computed amplitude's, the
+        bound the tiles' rigorous one.
+        """
         self.full_passes += 1
         f = self._f(s)
-        amp = np.dot((self.c_conj * f).astype(np.complex64), self.S64)
-        power = amp.real**2 + amp.imag**2
-        # A tiny ||w||^2 t (a user almost in the LER's subspace, f -> 0) would overflow float32:
-        # the ratio is then only compared, so its largest value serves as well as inf.
+        x = self.c_conj * f
+        tiles = self.tiles
+        lower = np.empty(tiles.columns.size)
+        upper = np.empty(tiles.columns.size)
+        _, chain = tile_bounds(
+            np.ascontiguousarray(x.real), np.ascontiguousarray(x.imag), *tiles.kernel_arrays,
+            lower, upper,
+        )  # fmt: skip
         scale = 1.0 / (self._norm2(f) * self.t)
-        power *= np.float32(min(scale, _FLOAT32_MAX))
-        return power
+        estimate = 0.5 * (lower + upper)
+        bound = upper + common_slack(tiles, chain)
+        return estimate * estimate * scale, bound * bound * scale
 
-    def add_candidates(self, power: NDArray[np.float32], above: float | None = None) -> int:
-        """Add the strongest samples of ``power`` (those ``> above`` if given); return how many."""
+    def add_candidates(self, power: NDArray[np.float64], above: float | None = None) -> int:
+        """Add the strongest columns of ``power`` (tile order; those ``> above`` if given).
+
+        Returns how many were new.
+        """
         if above is None:
             count = min(_CANDIDATES, power.size)
             new = np.argpartition(power, power.size - count)[power.size - count :]
@@ -179,20 +175,20 @@ class _RzfProblem:
             new = np.flatnonzero(power > above)
             if new.size > _CANDIDATES:
                 new = new[np.argpartition(power[new], new.size - _CANDIDATES)[-_CANDIDATES:]]
+        new = self.tiles.columns[new]
         new = new[~self.is_candidate[new]]
         if new.size:
             self.is_candidate[new] = True
             self.candidates = np.concatenate([self.candidates, new])
-            gathered = np.take(self.S64, new, axis=1)
-            self.S_candidates = np.concatenate([self.S_candidates, gathered], axis=1)
+            gathered = gather_columns(self.basis.S_blocks, new)  # (K, r)
+            self.S_candidates = np.concatenate([self.S_candidates, gathered])
         return int(new.size)
 
     def h(self, s: float) -> float:
         """Return ``log(max over candidates of P_q / t)`` at ``mu = e^s``."""
         self.candidate_evaluations += 1
         f = self._f(s)
-        amp = np.dot((self.c_conj * f).astype(np.complex64), self.S_candidates)
-        amp = amp.astype(np.complex128)
+        amp = self.S_candidates @ (self.c_conj * f)
         peak = float(np.max(amp.real**2 + amp.imag**2)) / (self._norm2(f) * self.t)
         return math.log(peak) if peak > 0 else -math.inf
 
@@ -290,7 +286,7 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
 
 def search(
     basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float
-) -> tuple[Solution, NDArray[np.float32] | None]:
+) -> tuple[Solution, NDArray[np.float64] | None]:
     """Return the RZF precoder of :func:`solve` and the sample powers of its final pass.
 
     Parameters
@@ -311,10 +307,11 @@ def search(
         ``full_passes`` (evaluations on all ``Q`` samples),
         ``candidate_evaluations`` (exact evaluations on the candidates),
         ``evaluations`` (their sum) and ``candidates``.
-    ndarray, shape (Q,), float32, or None
-        ``P_q / t'`` of the returned weights on every sample (``t'`` the
-        search's target, a little below ``t``), from the final complex64
-        pass; None when there was none (regime ``zf-infeasible``, no basis).
+    ndarray, shape (M,), float64, or None
+        ``P_q / t'`` of the returned weights on every column of ``S`` (``t'``
+        the search's target, a little below ``t``), estimated by the final
+        pass over the tiles (within 0.03 dB at the limit); None when there was
+        none (regime ``zf-infeasible``, no basis).
     """
     if not np.any(a_us):  # behind every element (a pattern's null): nothing reaches the user
         zero = np.zeros(basis.n_elements, dtype=np.complex128)
@@ -327,7 +324,7 @@ def search(
     s_max = math.log(_MU_CEIL * float(sigma2[0]))
     s0 = min(max(math.log(float(sigma2[0]) * math.sqrt(t_linear)), s_min), s_max)
 
-    power0 = problem.full_powers(s0)
+    power0, _ = problem.full_powers(s0)
     problem.add_candidates(power0)
     h0 = math.log(max(float(power0.max()), 1e-300))
     s1 = min(max(s0 - h0, s_min), s_max)
@@ -337,20 +334,24 @@ def search(
 
     regime = "rzf"
     s_best = s0
-    final_powers: NDArray[np.float32] | None = None
+    final_powers: NDArray[np.float64] | None = None
     for _ in range(_MAX_ITERATIONS):
         lo, hi = _bracket(problem, points, s_min, s_max)
         if lo is None:
             regime, s_best, final_powers = "zf-infeasible", s_min, None
             break
         s_best = lo[0] if hi is None else _illinois(problem, lo, hi)[0]
-        # Full check: samples outside the candidates near or above t join them.
-        final_powers = problem.full_powers(s_best)
-        if problem.add_candidates(final_powers, above=1.0 - _VERIFY_MARGIN) == 0:
+        # Full check: samples outside the candidates that may be near or above t join them.
+        final_powers, bounds = problem.full_powers(s_best)
+        if problem.add_candidates(bounds, above=1.0 - _VERIFY_MARGIN) == 0:
             regime = "rzf" if hi is not None else "mrt"
             break
         points = [(s, problem.h(s)) for s, _h in ([lo] if hi is None else [lo, hi])]
     weights = problem.weights(s_best)
+    if final_powers is not None:  # in the columns' own order
+        in_order = np.empty_like(final_powers)
+        in_order[problem.tiles.columns] = final_powers
+        final_powers = in_order
     mu = math.exp(s_best)
     warnings: tuple[str, ...] = ()
     if regime == "zf-infeasible":

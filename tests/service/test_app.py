@@ -17,7 +17,8 @@ from fastapi.testclient import TestClient
 
 from nearfield.decompose import build_basis
 from nearfield.parallel import default_threads
-from nearfield.solvers import rzf
+from nearfield.solvers import auto
+from nearfield.solvers.tiles import built_tiles
 from nearfield.steering import steering_matrix
 from precoder.config import LerSite, load_config, resolve_lers
 from precoder.store import open_store
@@ -515,12 +516,13 @@ def test_batch_threads_default_to_the_cores_per_worker(tiny_config):
         Settings(config=tiny_config, batch_threads=0)
 
 
-def test_a_loaded_basis_has_the_rzf_copy_built_before_any_request(tiny_config, tiny_store):
+def test_a_loaded_basis_has_the_solvers_copies_built_before_any_request(tiny_config, tiny_store):
     with client_for(tiny_config, tiny_store) as c:
         assert c.get("/readyz").status_code == 200
         served = c.app.state.engine.cache.state("box").served
         assert served is not None
-        assert served.basis in rzf._S64_CACHE
+        assert built_tiles(served.basis) is not None  # RZF's passes, the certificate
+        assert served.basis in auto._ROWS_CACHE
 
 
 @pytest.mark.parametrize(

@@ -47,16 +47,15 @@ from nearfield.solvers.hardware.calibration import (
     sample_realised,
 )
 from nearfield.solvers.hardware.certificate import (
-    EmissionTiles,
     EmittedBound,
     certified_emitted_power,
     codes_bound,
     codes_certificate,
-    emission_tiles,
     emitted_bound,
 )
 from nearfield.solvers.hardware.emission import BackOff, Emission, back_off, emit, emit_with_margin
 from nearfield.solvers.hardware.quantiser import QuantiserTaps, quantise, quantiser_taps
+from nearfield.solvers.tiles import sample_tiles
 
 
 def prepare(basis: LerBasis) -> None:
@@ -67,7 +66,7 @@ def prepare(basis: LerBasis) -> None:
     quantiser_taps(basis)
     basis.float32_rows()
     basis.complex64_columns()
-    emission_tiles(basis)
+    sample_tiles(basis)
     amplitude_limits(basis)
 
 
@@ -77,7 +76,6 @@ __all__ = [
     "CalibrationBound",
     "Codes",
     "Emission",
-    "EmissionTiles",
     "EmittedBound",
     "Hardware",
     "QuantiserTaps",
@@ -91,7 +89,6 @@ __all__ = [
     "check_codes",
     "codes_bound",
     "codes_certificate",
-    "emission_tiles",
     "emit",
     "emit_with_margin",
     "emitted_bound",
