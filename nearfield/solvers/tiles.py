@@ -183,6 +183,43 @@ def _tile_samples(
     return groups
 
 
+#: Columns of the random sketch a tile's range is first found with (its rank is ~22 on the
+#: paper's LER); a tile whose kept rank comes within _SKETCH_SLACK of it takes the full SVD.
+_SKETCH_COLUMNS = 64
+_SKETCH_SLACK = 8
+
+
+def _sketch() -> NDArray[np.complex128]:
+    """Return the fixed complex Gaussian sketch: rows for tiles up to 4x the default width."""
+    rng = np.random.default_rng(20261224)
+    shape = (4 * DEFAULT_TILE_COLUMNS, _SKETCH_COLUMNS)
+    return rng.standard_normal(shape) + 1j * rng.standard_normal(shape)
+
+
+def _truncated(
+    block: NDArray[np.complex128], floor: float, sketch: NDArray[np.complex128]
+) -> tuple[NDArray[np.complex128], NDArray[np.complex128]]:
+    """Return ``(U_p, T_p)``: ``block ~ U_p T_p`` keeping the singular values above ``floor``.
+
+    A randomized range finder first (the block times a Gaussian sketch, its QR, the SVD
+    of the block projected on it: 3x faster than the block's SVD here); the full SVD
+    when the kept rank comes near the sketch's size or the block is wider than the
+    sketch was made for. Either way the caller measures the residual exactly: the bound
+    never depends on how good this factorisation is, only its tightness does.
+    """
+    r, n = block.shape
+    columns = min(_SKETCH_COLUMNS, r, n)
+    if columns == _SKETCH_COLUMNS and n <= sketch.shape[0]:
+        basis_q, _ = np.linalg.qr(block @ sketch[:n])
+        u_small, sv, vh = np.linalg.svd(basis_q.conj().T @ block, full_matrices=False)
+        p = max(1, int(np.count_nonzero(sv > floor)))
+        if p <= columns - _SKETCH_SLACK:
+            return basis_q @ u_small[:, :p], sv[:p, None] * vh[:p]
+    u_full, sv, vh = np.linalg.svd(block, full_matrices=False)
+    p = max(1, int(np.count_nonzero(sv > floor)))
+    return u_full[:, :p], sv[:p, None] * vh[:p]
+
+
 def sample_tiles(
     basis: LerBasis,
     tile_columns: int = DEFAULT_TILE_COLUMNS,
@@ -203,7 +240,8 @@ def sample_tiles(
     Notes
     -----
     About 0.5 s on the paper's basis (64 SVDs of 152 x 160 and the exact
-    residual of every column).
+    residual of every column), 10 s over its 400 MHz band (2,048 tiles of 5
+    samples at 29 frequencies).
     """
     key = (int(tile_columns), float(tolerance))
     cached = _TILES.setdefault(basis, {})
@@ -212,8 +250,12 @@ def sample_tiles(
     r, q_count, f_count = basis.rank, basis.n_samples, basis.n_frequencies
     per_tile = max(1, int(tile_columns) // f_count)
     groups = _tile_samples(basis.radio.elements_wl, basis.points_wl, per_tile)
-    S = basis.S
-    largest = float(np.sqrt(np.max(np.sum(S.real**2 + S.imag**2, axis=0)))) if S.size else 0.0
+    largest = 0.0  # max_q ||S_q||, block by block (no (r, M) copy of S is made)
+    for block in basis.S_blocks:
+        largest = max(
+            largest, float(np.sqrt(np.max(np.sum(block.real**2 + block.imag**2, axis=0))))
+        )
+    sketch = _sketch()
     factors_u: list[NDArray[np.complex64]] = []
     factors_t: list[NDArray[np.complex64]] = []
     columns: list[NDArray[np.intp]] = []
@@ -222,11 +264,11 @@ def sample_tiles(
     widest_rank = 1
     for b, samples in enumerate(groups):
         cols = (np.arange(f_count)[:, None] * q_count + samples[None, :]).reshape(-1)
-        block = S[:, cols]
-        u_full, sv, vh = np.linalg.svd(block, full_matrices=False)
-        p = max(1, int(np.count_nonzero(sv > tolerance * largest)))
-        u32 = u_full[:, :p].astype(np.complex64)
-        t32 = (sv[:p, None] * vh[:p]).astype(np.complex64)
+        block = gather_columns(basis.S_blocks, cols).T  # (r, n)
+        u_p, t_p = _truncated(block, tolerance * largest, sketch)
+        p = u_p.shape[1]
+        u32 = u_p.astype(np.complex64)
+        t32 = t_p.astype(np.complex64)
         u64, t64 = u32.astype(np.complex128), t32.astype(np.complex128)
         difference = block - u64 @ t64
         norms = np.sqrt(np.sum(difference.real**2 + difference.imag**2, axis=0))
