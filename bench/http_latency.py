@@ -8,9 +8,10 @@ Without ``--url`` it builds the paper's basis into ``--store`` if needed
 connection (``http.client``: the client's own overhead stays small):
 
 1. sequential ``POST /precoder`` round trips (random users around the LER,
-   JSON answer read in full; 1000 weights, about 40 kB) -> p50, p99;
-2. sequential ``GET /healthz`` round trips on the same server -> p50, and the
-   ratio of the two p50s;
+   JSON answer read in full; 1000 weights, about 40 kB) -> p50, p99, each
+   followed by
+2. a ``GET /healthz`` round trip on the same server (the two in turns: both see
+   the same moments of the shared machine) -> p50, and the ratio of the two p50s;
 3. ``POST /precoder/batch`` of ``--batch-users`` users (400), JSON and binary
    answers -> round trip per user (issue 5: well under 0.25 ms);
 4. the same ``POST /precoder`` while ``--optimal-clients`` threads keep
@@ -158,8 +159,13 @@ def run(url: str, args: argparse.Namespace) -> int:
     for _ in range(args.warmup):
         client.round_trip("GET", "/healthz")
 
-    p50, p99 = _percentiles(measure_precoder(client, bodies))
-    health = [client.round_trip("GET", "/healthz")[0] for _ in range(args.requests)]
+    # One POST, then one GET /healthz, in turns: both see the same moments of the host (run
+    # one after the other, a drift of the shared machine moved their ratio by 1.9-3.2x).
+    posts, health = [], []
+    for body in bodies:
+        posts.extend(measure_precoder(client, [body]))
+        health.append(client.round_trip("GET", "/healthz")[0])
+    p50, p99 = _percentiles(posts)
     h50, h99 = _percentiles(health)
     ratio = p50 / h50
     ok = p50 <= TARGET_P50_MS and p99 <= TARGET_P99_MS and ratio <= TARGET_RATIO
