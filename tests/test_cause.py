@@ -70,21 +70,24 @@ def test_causes_in_their_order():
 
 
 def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
-    """A server's prepare() leaves the weak-user cause's kernel ready: no compile in a request.
+    """A server's prepare() leaves the weak-user cause's and the tiles' kernels ready.
 
-    In a fresh process (nothing compiled yet in it), prepare() alone must leave the
-    kernel with a signature.
+    No compile in a request (its compute time teaches the cost model): in a fresh
+    process (nothing compiled yet in it), prepare() alone must leave each kernel
+    with a signature.
     """
     script = (
         "from nearfield.cause import _ray_samples\n"
+        "from nearfield.solvers.kernels import gather_columns\n"
+        "from nearfield.solvers.tiles import tile_bounds\n"
         "from nearfield.decompose import build_basis\n"
         "from nearfield.geometry import ArrayGeometry, Rectangle\n"
         "from nearfield.solvers import prepare\n"
         "elements = ArrayGeometry.ula(16, 0.5, 'y').positions_wl\n"
         "basis = build_basis(elements, Rectangle(40, 60, -10, 10).sample(1.0))\n"
-        "assert not _ray_samples.signatures\n"
+        "assert not (_ray_samples.signatures or tile_bounds.signatures)\n"
         "prepare(basis)\n"
-        "print(len(_ray_samples.signatures))\n"
+        "print(min(len(k.signatures) for k in (_ray_samples, tile_bounds, gather_columns)))\n"
     )
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
     done = subprocess.run(

@@ -278,7 +278,7 @@ def gather_columns(
 ) -> NDArray[np.complex128]:
     """Return the columns ``columns`` of ``S`` (stored as ``blocks``) as the rows of a (K, r) array.
 
-    A compiled loop: numpy's fancy indexing of the blocks costs several times more.
+    A compiled loop: numpy's fancy indexing of the blocks took 1.4x its time (256 columns).
     """
     _, r, width = blocks.shape
     out = np.empty((columns.size, r), dtype=np.complex128)

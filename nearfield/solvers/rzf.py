@@ -45,7 +45,7 @@ the crossing), so secant steps are accurate:
    compressed ``S`` of :mod:`nearfield.solvers.tiles` (built once per basis:
    3.5 MB read a pass on the paper's LER instead of ``S``'s 25 MB; each
    amplitude within a rigorous bound, 0.03 dB at -80 dB). Its ``_CANDIDATES``
-   (256) strongest samples become the candidates, their columns of ``S``
+   (64) strongest samples become the candidates, their columns of ``S``
    gathered.
 2. On the candidates only (O(r K) per evaluation, in complex128), the bracket ``[s_lo, s_hi]``
    (``h(s_lo) <= 0 < h(s_hi)``) is found from ``s_0`` and the slope-1 step
@@ -86,7 +86,7 @@ from nearfield.solvers.base import Solution
 from nearfield.solvers.dosp import _projection
 from nearfield.solvers.kernels import gather_columns
 from nearfield.solvers.method import Cost, Method, method_limit
-from nearfield.solvers.tiles import common_slack, sample_tiles, tile_bounds
+from nearfield.solvers.tiles import common_slack, max_amplitude, sample_tiles, tile_bounds
 
 #: Strongest samples of the first full pass kept as candidates of the exact search (64: 2.04
 #: passes a user on the paper's LER, against 2.02 with 256, whose gathering costs more).
@@ -107,9 +107,14 @@ _MAX_ITERATIONS = 100
 
 
 def prepare(basis: LerBasis) -> None:
-    """Build the compressed ``S`` of RZF's full passes for ``basis`` now, not on the first call."""
+    """Build the compressed ``S`` of RZF's full passes for ``basis`` now, not on the first call.
+
+    And compile (or load from numba's disk cache) the kernels of its passes and of the
+    certificate's exact maximum, on the first column's own coordinates: a request's
+    compute time, which the cost model learns from, must not include that.
+    """
     if basis.rank and basis.n_columns:
-        sample_tiles(basis)
+        max_amplitude(basis, sample_tiles(basis), np.conj(basis.S_blocks[0, :, 0]))
 
 
 class _RzfProblem:

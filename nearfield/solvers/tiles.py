@@ -479,8 +479,9 @@ def max_amplitude(basis: LerBasis, tiles: SampleTiles, x_conj: NDArray[np.comple
     The tiles' bounds of every column (:func:`tile_bounds`), then the exact
     amplitude, from ``S`` itself, of the columns whose upper bound reaches the
     largest lower bound: any other column is below that column's amplitude,
-    which is at least that lower bound. On RZF's answers on the paper's LER a
-    few to tens of columns are evaluated (``r`` multiply-adds each).
+    which is at least that lower bound. On RZF's and auto's answers for 40 users
+    of the paper's LER, 1 column (the median) to 27 are evaluated, ``r``
+    multiply-adds each.
     """
     m = tiles.columns.size
     if m == 0:
