@@ -183,6 +183,37 @@ def test_batches_are_certified_on_every_scenario(world, name):
         assert_certified(site, result, user)
 
 
+POSITION_NOTES = ("inside LER", "from an element", "behind the array", "from the array's centre")
+
+
+@pytest.mark.parametrize("name", sorted(SCENARIOS))
+def test_a_batch_warns_about_positions_as_single_answers_do(world, name):
+    """One user's position tests (plain floats) and a batch's (arrays) say the same things."""
+    client, sites = world
+    site = sites[name]
+    planar = SCENARIOS[name][0] != "ula"
+    element = site.array.positions_wl[0] / site.wavelengths_per_unit
+    inside = site.points_wl[len(site.points_wl) // 2] / site.wavelengths_per_unit
+    places = [element + np.array([0.002, 0.0, 0.0]), inside, [-0.3, 0.05, 0.0], [350.0, 0.0, 0.0]]
+    users = [[float(v) for v in (p if planar else p[:2])] for p in places] + USERS[
+        SCENARIOS[name][0]
+    ]
+    batch = client.post("/precoder/batch", json={"ler_id": name, "users": users})
+    assert batch.status_code == 200, batch.text
+    said = set()
+    for result, user in zip(batch.json()["results"], users, strict=True):
+        single = client.post("/precoder", json={"ler_id": name, "user": user})
+        assert single.status_code == 200, single.text
+
+        def notes(warnings: list[str]) -> list[str]:
+            return [w for w in warnings if any(key in w for key in POSITION_NOTES)]
+
+        assert notes(result["warnings"]) == notes(single.json()["warnings"]), user
+        said.update(key for key in POSITION_NOTES for w in notes(result["warnings"]) if key in w)
+    assert {"inside LER", "from an element", "from the array's centre"} <= said
+    assert ("behind the array" in said) == (SCENARIOS[name][2] == "spherical")  # cosine elements
+
+
 @pytest.mark.parametrize("name", sorted(SCENARIOS))
 def test_multiuser_is_certified_or_refused_with_hardware(world, name):
     client, sites = world
