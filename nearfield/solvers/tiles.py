@@ -98,8 +98,6 @@ class SampleTiles:
         The float32 rounding factor of the bound.
     largest_column : float
         ``max_q ||S_q||``.
-    basis_error : float
-        ``||B - B32||_2``, the spectral norm of that rounding (float64).
     """
 
     columns: NDArray[np.intp]
@@ -113,7 +111,6 @@ class SampleTiles:
     rounding: NDArray[np.float64]
     gamma: float
     largest_column: float
-    basis_error: float
 
     @property
     def n_tiles(self) -> int:
@@ -139,14 +136,6 @@ class SampleTiles:
 _TILES: weakref.WeakKeyDictionary[LerBasis, dict[tuple[int, float], SampleTiles]] = (
     weakref.WeakKeyDictionary()
 )
-
-
-def _rounding_norm(B: NDArray[np.complex128]) -> float:
-    """Return ``||B - complex64(B)||_2`` with a margin for its own float64 evaluation."""
-    difference = B - B.astype(np.complex64).astype(np.complex128)
-    if not difference.size:
-        return 0.0
-    return float(np.linalg.norm(difference, 2)) * (1.0 + 1e-6) + 1e-300
 
 
 def _tile_samples(
@@ -306,7 +295,6 @@ def sample_tiles(
         rounding=rounding,
         gamma=factor,
         largest_column=largest,
-        basis_error=_rounding_norm(basis.B),
     )
     cached[key] = tiles
     return tiles

@@ -52,6 +52,7 @@ from nearfield.solvers.hardware.certificate import (
     codes_bound,
     codes_certificate,
     emitted_bound,
+    float32_rows_error,
 )
 from nearfield.solvers.hardware.emission import BackOff, Emission, back_off, emit, emit_with_margin
 from nearfield.solvers.hardware.quantiser import QuantiserTaps, quantise, quantiser_taps
@@ -64,7 +65,7 @@ def prepare(basis: LerBasis) -> None:
     About 1 s on the paper's basis; without it the first request pays for it.
     """
     quantiser_taps(basis)
-    basis.float32_rows()
+    float32_rows_error(basis)  # makes the float32 rows too
     basis.complex64_columns()
     sample_tiles(basis)
     amplitude_limits(basis)
@@ -93,6 +94,7 @@ __all__ = [
     "emit_with_margin",
     "emitted_bound",
     "emitted_weights",
+    "float32_rows_error",
     "floor_report",
     "floor_warning",
     "nearest_codes",

@@ -19,6 +19,7 @@ goes from the codes to the bound in one compiled pass.
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +41,26 @@ from nearfield.solvers.tiles import (
     sample_tiles,
     tile_peak,
 )
+
+_ROWS_ERRORS: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
+
+
+def float32_rows_error(basis: LerBasis) -> float:
+    """Return ``||B - B32||_2`` for ``basis.float32_rows()`` (computed once per basis).
+
+    The spectral norm of the rounding (about 4.5e-8 on the paper's basis), with a
+    margin for its own float64 evaluation; only a radio with hardware needs it
+    (:func:`nearfield.solvers.hardware.prepare` computes it).
+    """
+    cached = _ROWS_ERRORS.get(basis)
+    if cached is None:
+        b_re, b_im = basis.float32_rows()
+        difference = basis.B - (b_re.astype(np.float64) + 1j * b_im.astype(np.float64))
+        cached = 0.0
+        if difference.size:
+            cached = float(np.linalg.norm(difference, 2)) * (1.0 + 1e-6) + 1e-300
+        _ROWS_ERRORS[basis] = cached
+    return cached
 
 
 @dataclass(frozen=True)
@@ -213,7 +234,7 @@ def codes_certificate(
     norms = WeightNorms(sums[0] * scale, sums[1] * scale, sums[2] * scale * scale, sums[3] * scale)
     w_norm = norms.l2
     error = _accumulation_error(basis, tiles, w_norm)
-    error += tiles.basis_error * w_norm * tiles.largest_column
+    error += float32_rows_error(basis) * w_norm * tiles.largest_column
     # The tables' values are the formula's to a few ulps: |dw_n| <= 8 u |w_n|.
     error += 8.0 * UNIT_64 * w_norm * (tiles.largest_column + basis.residual)
     return _bound(basis, tiles, evaluated, w_norm, error), norms
