@@ -14,8 +14,8 @@ is evaluated, from a compressed ``S``.
   extent times the spread of the direction cosines over the array; with a
   band, a tile holds all the frequencies of its samples). A tile's columns
   are nearly dependent: ``S_b = U_b T_b`` with ``p_b`` of about 22 rows for
-  160 columns on the paper's LER (its SVD truncated at 1e-6 of the largest
-  column norm).
+  160 columns on the paper's LER (its singular values kept down to 1e-6 of the
+  largest column norm, found from a randomized sketch of the tile).
 - The amplitudes are ``x^T S_q`` (``x = conj(B^H w)`` for weights ``w``); per
   tile, ``zeta_b = U_b^T x`` (one float32 matrix-vector product over all tiles,
   ``sum p_b x r``) and ``amp_q = zeta_b^T T_b[:, q]`` (``sum p_b n_b``), both in
@@ -39,7 +39,9 @@ On the paper's LER the rounding terms are about 1e-9 of the amplitude and
 - :func:`max_amplitude`: the exact maximum, to float64 rounding: the bounds
   rule out every sample that cannot hold it, and the few left are evaluated
   from ``S`` itself (``certified_max_power`` for weights with no orthogonal
-  rows, once :func:`sample_tiles` has been built for the basis, and RZF's passes).
+  rows, once :func:`sample_tiles` has been built for the basis).
+
+RZF's full passes read every sample's bounds (:func:`tile_bounds`).
 """
 
 from __future__ import annotations
