@@ -135,6 +135,10 @@ def sample_statistics(
     return SampleStatistics(max(p[0] for p in parts), max(p[1] for p in parts))
 
 
+#: The basis' arrays, read-only (numba's kernels are compiled for read-only arrays).
+_READ_ONLY_FIELDS = ("B", "singular_values", "S_blocks", "block_row_max", "fine_row_max", "B_conj")
+
+
 @dataclass(frozen=True, eq=False)
 class LerBasis:
     """Dominant subspace of one LER, everything the solvers need.
@@ -250,7 +254,7 @@ class LerBasis:
         # batch of steering vectors or weights (a U x N copy).
         B_conj = np.conj(B)
         for arr in (B, singular_values, S_blocks, block_row_max, fine_row_max, B_conj):
-            arr.setflags(write=False)
+            arr.setflags(write=False)  # _READ_ONLY_FIELDS
         bound = None if band is None else BandBound.of(band, self.spread_wl, 1.0)
         for name, value in (
             ("points_wl", points),
@@ -264,6 +268,25 @@ class LerBasis:
             ("_derived", derived),
         ):
             object.__setattr__(self, name, value)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Return the pickled state: the fields, not the derived copies (made again on use)."""
+        state = dict(self.__dict__)
+        state["_derived"] = {}
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        """Restore a pickled basis, its arrays read-only again.
+
+        Unpickled arrays come back writable: a new type to numba, whose kernels would
+        compile again in the process that received the basis (a heavy-solver process,
+        within a request's deadline).
+        """
+        self.__dict__.update(state)
+        for name in _READ_ONLY_FIELDS:
+            value = state.get(name)
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
 
     def _rows(self) -> NDArray[np.complex128]:
         """Return ``S`` as one C-ordered ``(r, M)`` array (made from the blocks, then kept)."""

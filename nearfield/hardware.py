@@ -42,6 +42,10 @@ def _finite_number(value: Any, key: str) -> float:
     return number
 
 
+#: :class:`Hardware`'s cached tables (``functools.cached_property``), left out of its pickles.
+_CACHED_TABLES = frozenset({"_level_midpoints", "_phase_tables", "_gain_levels", "_phasors"})
+
+
 @dataclass(frozen=True)
 class Hardware:
     """One access point's radio hardware, as its configuration's ``hardware`` block gives it.
@@ -204,6 +208,15 @@ class Hardware:
         phasors = np.exp(1j * angles)
         phasors.flags.writeable = False
         return phasors
+
+    def __getstate__(self) -> dict[str, Any]:
+        """Return the pickled state: the settings, not the cached tables (made again on use).
+
+        Unpickled, the tables would come back writable: a new type to numba, whose
+        kernels would compile again in the process that received them (a heavy-solver
+        process: seconds within a request's deadline). Made again, they are read-only.
+        """
+        return {k: v for k, v in self.__dict__.items() if k not in _CACHED_TABLES}
 
     def as_dict(self) -> dict[str, Any]:
         """Return the configuration's ``hardware`` block (JSON-friendly) this was made of."""

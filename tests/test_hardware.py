@@ -475,3 +475,33 @@ def test_back_off_of_given_codes(paper_basis, paper_target):
     assert held.backoff_db == pytest.approx(db(held.governing_before) - db(strict), abs=1e-6)
     assert "certified LER power" in held.warning
     assert "-100.00 dB" in held.warning
+
+
+def test_a_pickled_radio_and_basis_need_no_new_compile(small_box):
+    """What a heavy-solver process receives is read-only again: the kernels' types match.
+
+    Unpickled arrays come back writable, a new numba type: the quantiser's and the
+    certificate's kernels compiled again inside the first heavy request (7-8 s with a
+    cold cache, against its 10 s deadline). Now the copies need no new signature.
+    """
+    import pickle
+
+    from nearfield.basis import with_hardware
+    from nearfield.solvers import solve
+    from nearfield.solvers.hardware.certificate import _codes_peak
+    from nearfield.solvers.hardware.quantiser import _quantise_codes
+
+    plain, _ = small_box
+    basis = with_hardware(plain, SIX_BITS)
+    a_us = basis.steering_vector((float(plain.points_wl[:, 0].max()) + 20.0, 0.0))
+    solve("dosp", basis, a_us, 1e-4)  # compiles (or loads) every kernel for the originals
+    before = (len(_quantise_codes.signatures), len(_codes_peak.signatures))
+    copy = pickle.loads(pickle.dumps(basis))
+    hardware = pickle.loads(pickle.dumps(SIX_BITS))
+    assert copy._derived == {}  # the derived copies are made again, not pickled
+    for name in ("B", "S_blocks", "fine_row_max", "B_conj"):
+        assert not getattr(copy, name).flags.writeable, name
+    assert not any(table.flags.writeable for table in hardware.phase_tables())
+    assert not hardware.gain_levels().flags.writeable
+    solve("dosp", with_hardware(copy, hardware), a_us, 1e-4)
+    assert (len(_quantise_codes.signatures), len(_codes_peak.signatures)) == before
