@@ -253,8 +253,6 @@ class LerBasis:
         # users' rows a_u): conjugating the small basis once spares conjugating every
         # batch of steering vectors or weights (a U x N copy).
         B_conj = np.conj(B)
-        for arr in (B, singular_values, S_blocks, block_row_max, fine_row_max, B_conj):
-            arr.setflags(write=False)  # _READ_ONLY_FIELDS
         bound = None if band is None else BandBound.of(band, self.spread_wl, 1.0)
         for name, value in (
             ("points_wl", points),
@@ -268,6 +266,8 @@ class LerBasis:
             ("_derived", derived),
         ):
             object.__setattr__(self, name, value)
+        for name in _READ_ONLY_FIELDS:
+            getattr(self, name).setflags(write=False)
 
     def __getstate__(self) -> dict[str, Any]:
         """Return the pickled state: the fields, not the derived copies (made again on use)."""
