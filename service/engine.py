@@ -701,9 +701,7 @@ def _one_user_facts(site: LerSite, where: _Surroundings, users_wl: np.ndarray) -
     nearest = math.inf
     if within(where.array_lo, where.array_hi):
         nearest = float(distances_wl(site.radio.elements_wl, users_wl).min())
-    behind = False
-    if where.normal is not None:
-        behind = bool(float((users_wl[0] - where.element_centre) @ where.normal) <= 0.0)
+    behind = bool(_behind(site, users_wl)[0])
     away = math.dist(user, where.centre.tolist())
     return inside, nearest, behind, away
 

@@ -65,13 +65,18 @@ _CANCELLATION_FLOOR = 1e-4
 
 
 def _coefficients(
-    basis: LerBasis, a_us: NDArray[np.complex128]
+    basis: LerBasis, a_us: NDArray[np.complex128], single: bool = False
 ) -> tuple[NDArray[np.complex128], NDArray[np.float64], float, float]:
     """Return ``(conj(c), tail, ||a_us||^2, ||a_us||^2 - ||c||^2)``.
 
-    ``tail[k] = sum_{j >= k} |c_j|^2`` for ``k = 0..r-1``.
+    ``tail[k] = sum_{j >= k} |c_j|^2`` for ``k = 0..r-1``. ``single``: ``c`` from
+    the complex64 copy of ``B`` in single precision (:func:`design`'s precision).
     """
-    c_conj = np.dot(np.conj(a_us), basis.B)
+    if single:
+        a32 = np.conj(a_us).astype(np.complex64)
+        c_conj = np.dot(a32, basis.complex64_columns()).astype(np.complex128)
+    else:
+        c_conj = np.dot(np.conj(a_us), basis.B)
     c_power = c_conj.real**2 + c_conj.imag**2
     tail = np.cumsum(c_power[::-1])[::-1]
     norm2 = float(np.vdot(a_us, a_us).real)
@@ -126,6 +131,11 @@ def _weights(
         a_proj = a_us - np.dot(basis.B[:, :k], np.conj(c_conj[:k]))
     else:
         a_proj = a_perp + np.dot(basis.B[:, k:], np.conj(c_conj[k:]))
+    return _unit(a_proj)
+
+
+def _unit(a_proj: NDArray[np.complex128]) -> tuple[NDArray[np.complex128], float]:
+    """Return ``(a_proj / ||a_proj||, ||a_proj||)``, divided in place (zero if it is zero)."""
     norm = vector_norm(a_proj)
     if norm == 0.0:
         return np.zeros_like(a_proj), 0.0
@@ -357,20 +367,13 @@ def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> So
     itself, whose exact ``p_perp`` they need. ``coefficients`` is not set: the
     weak-user bound computes its own exact ones.
     """
-    b32 = basis.complex64_columns()
     a_us = np.ascontiguousarray(a_us, dtype=np.complex128)
-    c_conj = np.dot(np.conj(a_us).astype(np.complex64), b32).astype(np.complex128)
-    c_power = c_conj.real**2 + c_conj.imag**2
-    tail = np.cumsum(c_power[::-1])[::-1]
-    norm2 = float(np.vdot(a_us, a_us).real)
-    p_perp = norm2 - float(tail[0]) if tail.size else norm2
+    c_conj, tail, norm2, p_perp = _coefficients(basis, a_us, single=True)
     if p_perp < _CANCELLATION_FLOOR * norm2:
         return solve(basis, a_us, t_linear)
     k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
-    weights = a_us - np.dot(b32[:, :k], np.conj(c_conj[:k]).astype(np.complex64))
-    norm = vector_norm(weights)
-    if norm > 0.0:
-        weights /= norm
+    kept = np.conj(c_conj[:k]).astype(np.complex64)
+    weights, _ = _unit(a_us - np.dot(basis.complex64_columns()[:, :k], kept))
     return Solution(weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank})
 
 
