@@ -7,7 +7,8 @@ import pytest
 
 from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
-from nearfield.solvers import solve
+from nearfield.solvers import rzf, solve
+from nearfield.solvers.base import certified_max_power
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import PAPER_T, PAPER_USER_WL
 
@@ -119,3 +120,52 @@ def test_paper_rzf(paper_site, paper_basis, paper_A):
     assert max_ler_power(p.weights, paper_A) <= PAPER_T
     assert 10 * np.log10(max_ler_power(p.weights, paper_A)) == pytest.approx(-80.0, abs=1e-3)
     assert p.details["evaluations"] <= 20
+
+
+def test_rzf_coordinates_bound_the_product_and_give_the_same_certificate(paper_basis, paper_A):
+    """RZF's coordinates of w (and its last pass's bounds) against B^H w and the LER itself."""
+    rng = np.random.default_rng(8)
+    users = [PAPER_USER_WL] + [
+        (float(rng.uniform(500, 3000)), float(rng.uniform(-1500, 1500))) for _ in range(8)
+    ]
+    with_coordinates = 0
+    for user in users:
+        a_us = paper_basis.steering_vector(user)
+        solution = rzf.solve(paper_basis, a_us, PAPER_T)
+        coordinates = solution.coordinates
+        direct = float(np.max(np.abs(solution.weights.conj() @ paper_A) ** 2))
+        if coordinates is None:  # in the LER's shadow, as DoSP's
+            continue
+        with_coordinates += 1
+        product = np.dot(np.conj(solution.weights), paper_basis.B)
+        assert np.linalg.norm(coordinates.x_conj - product) <= coordinates.error
+        assert coordinates.bounds is not None
+        assert coordinates.bounds.x_conj is coordinates.x_conj
+        from_solver = certified_max_power(paper_basis, solution.weights, 0, coordinates)
+        from_scratch = certified_max_power(paper_basis, solution.weights)
+        assert direct <= from_solver <= PAPER_T
+        # Both are the exact maximum plus the same tail term; the coordinates add error * ||S_q||.
+        slack = 2.0 * coordinates.error * np.sqrt(from_scratch) + 1e-12 * from_scratch
+        assert abs(from_solver - from_scratch) <= slack
+        certified = solve("rzf", paper_basis, a_us, PAPER_T).max_ler_power
+        assert abs(certified - from_solver) <= slack
+    assert with_coordinates >= 5
+
+
+def test_candidate_peak_is_the_closed_form():
+    """The compiled candidates' evaluation against the same formula in numpy."""
+    rng = np.random.default_rng(9)
+    r, k = 37, 11
+    s_rows = rng.standard_normal((k, r)) + 1j * rng.standard_normal((k, r))
+    c_conj = rng.standard_normal(r) + 1j * rng.standard_normal(r)
+    sigma2 = np.sort(rng.uniform(0.1, 50.0, r))[::-1]
+    p_perp = 0.3
+    for decay in (1e-3, 1.0, 40.0):
+        f = 1.0 / (1.0 + sigma2 * decay)
+        amp = s_rows @ (c_conj * f)
+        expected = np.max(np.abs(amp) ** 2) / (np.sum(f**2 * np.abs(c_conj) ** 2) + p_perp)
+        found = rzf._candidate_peak(
+            np.ascontiguousarray(s_rows.real), np.ascontiguousarray(s_rows.imag), c_conj,
+            sigma2, decay, np.abs(c_conj) ** 2, p_perp,
+        )  # fmt: skip
+        assert found == pytest.approx(expected, rel=1e-12)

@@ -14,6 +14,7 @@ from nearfield.solvers import kernels, rzf, solve
 from nearfield.solvers.base import certified_max_power
 from nearfield.solvers.tiles import (
     built_tiles,
+    column_bounds,
     common_slack,
     max_amplitude,
     sample_tiles,
@@ -116,3 +117,33 @@ def test_rzf_final_powers_are_in_the_columns_order(paper_basis, paper_A):
     peak = float(direct.max())
     assert np.max(np.abs(estimate - direct)) <= 2e-2 * peak
     assert int(np.argmax(estimate)) in np.flatnonzero(direct >= 0.99 * peak)
+
+
+def test_scaled_bounds_hold_the_scaled_coordinates(paper_basis):
+    """TileBounds.scaled (finalize's normalisation) against a direct evaluation of every column."""
+    tiles = sample_tiles(paper_basis)
+    rng = np.random.default_rng(6)
+    x_conj = np.dot(np.conj(weights_on_every_row(paper_basis, rng)), paper_basis.B)
+    bounds = column_bounds(tiles, x_conj)
+    for factor in (0.5, 1.0 - 2.0**-52, 1.0 / 3.0):
+        scaled_x = x_conj * factor
+        scaled = bounds.scaled(factor, scaled_x)
+        truth = exact_amplitudes(paper_basis, scaled_x)[tiles.columns]
+        scale = float(truth.max())
+        assert np.all(scaled.lower - scaled.slack <= truth + 1e-12 * scale)
+        assert np.all(truth <= scaled.upper + scaled.slack + 1e-12 * scale)
+        assert max_amplitude(paper_basis, tiles, scaled_x, scaled) == pytest.approx(
+            scale, rel=1e-12
+        )
+
+
+def test_max_amplitude_does_not_take_the_bounds_of_another_x(paper_basis):
+    """Bounds handed over for other coordinates are not used: the maximum is still exact."""
+    tiles = sample_tiles(paper_basis)
+    rng = np.random.default_rng(7)
+    x_conj, other = (
+        np.dot(np.conj(weights_on_every_row(paper_basis, rng)), paper_basis.B) for _ in range(2)
+    )
+    stale = column_bounds(tiles, other * 1e-3)  # bounds far below x's amplitudes
+    exact = float(exact_amplitudes(paper_basis, x_conj).max())
+    assert max_amplitude(paper_basis, tiles, x_conj, stale) == pytest.approx(exact, rel=1e-12)

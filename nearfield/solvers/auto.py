@@ -73,10 +73,12 @@ import scipy.linalg
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.points import vector_norm
 from nearfield.solvers import dosp, rzf
 from nearfield.solvers.base import Solution
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.method import Cost, Method
+from nearfield.solvers.results import Coordinates
 from nearfield.units import linear_to_db
 
 #: Default time budget of one solve, seconds: with the steering vector and the exposure
@@ -193,6 +195,7 @@ class _Candidate:
     k: int | None = None
     orthogonal_rows: int = 0
     powers: NDArray[np.float32] | None = None
+    coordinates: Coordinates | None = None
 
 
 def _candidate(
@@ -203,21 +206,26 @@ def _candidate(
     k: int | None = None,
     orthogonal_rows: int = 0,
     powers: NDArray[np.float32] | None = None,
+    coordinates: Coordinates | None = None,
 ) -> _Candidate:
     """Return ``weights`` as a candidate (zero if not finite), with its user power.
 
     No certificate here: the candidates meet ``t`` by construction (DoSP
     exactly, RZF and the refinement with a margin), and
-    :func:`nearfield.solvers.base.finalize` certifies the one returned.
+    :func:`nearfield.solvers.base.finalize` certifies the one returned, from
+    the solver's ``coordinates`` when it gave them (normalised weights keep
+    theirs, scaled).
     """
     w = np.asarray(weights, dtype=np.complex128)
     if w.shape != (basis.n_elements,) or not np.all(np.isfinite(w)):
         return _Candidate(name, np.zeros(basis.n_elements, dtype=np.complex128), 0.0, k)
-    norm = float(np.linalg.norm(w))
+    norm = vector_norm(w)
     if norm > 1.0:
         w = w / norm
+        if coordinates is not None:
+            coordinates = coordinates.scaled(1.0 / norm, vector_norm(w))
     power = float(abs(np.vdot(w, a_us)) ** 2)
-    return _Candidate(name, w, power, k, orthogonal_rows, powers)
+    return _Candidate(name, w, power, k, orthogonal_rows, powers, coordinates)
 
 
 #: The clock deadlines are read from (a module attribute, so that tests can drive it).
@@ -627,6 +635,7 @@ def solve(
             k=first.k,
             orthogonal_rows=first.orthogonal_rows,
             details=details,
+            coordinates=first.coordinates,
         )
     # DoSP and RZF are the floor, whatever the budget: the deadline bounds the refinement.
     rzf_start = _now()
@@ -634,8 +643,18 @@ def solve(
     rzf_s = _now() - rzf_start
     details["budget_ms"] = 1e3 * clock.cover_floor()
     candidates = [
-        _candidate(basis, a_us, "dosp", first.weights, first.k, first.orthogonal_rows),
-        _candidate(basis, a_us, "rzf", second.weights, powers=powers),
+        _candidate(
+            basis,
+            a_us,
+            "dosp",
+            first.weights,
+            first.k,
+            first.orthogonal_rows,
+            coordinates=first.coordinates,
+        ),
+        _candidate(
+            basis, a_us, "rzf", second.weights, powers=powers, coordinates=second.coordinates
+        ),
     ]
     upper = min(mrt, power_upper_bound(basis, a_us, t_linear))
     best = max(candidates, key=lambda cand: cand.power)
@@ -671,6 +690,7 @@ def solve(
         k=best.k if best.name == "dosp" else None,
         orthogonal_rows=best.orthogonal_rows,
         details=details,
+        coordinates=best.coordinates,
     )
 
 

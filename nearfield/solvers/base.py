@@ -116,15 +116,16 @@ def certified_max_power(
         over ``B``), the distance times ``max_q ||S_q||`` added to the bound.
     """
     h = min(max(int(orthogonal_rows), 0), basis.rank)
+    known = None
     if coordinates is None:
         x_conj = np.dot(np.conj(w), basis.B)  # (B^H w)^*, without copying B
         slack = 0.0
     else:
-        x_conj = coordinates.x_conj
+        x_conj, known = coordinates.x_conj, coordinates.bounds
         slack = coordinates.error * float(head_column_norms(basis)[-1])
     tiles = built_tiles(basis) if h == 0 else None
     if tiles is not None:  # no orthogonal rows: the branch and bound would read all of S
-        tail_max = max_amplitude(basis, tiles, x_conj)
+        tail_max = max_amplitude(basis, tiles, x_conj, known)
     else:
         tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
     head = vector_norm(x_conj[:h]) if h else 0.0

@@ -13,13 +13,16 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.hardware import Codes
 from nearfield.units import linear_to_db
+
+if TYPE_CHECKING:
+    from nearfield.solvers.tiles import TileBounds
 
 Details = Mapping[str, Any]
 
@@ -36,14 +39,21 @@ class Coordinates:
     error : float
         An upper bound of ``||x_conj - conj(B^H w)||_2`` for the weights ``w``
         returned (their rounding included), internal amplitude units.
+    bounds : TileBounds or None
+        Every column's bounds of ``|x_conj^T S_q|`` from the basis' tiles, when the
+        solver computed them for these very coordinates (RZF's last pass): the
+        certificate then reads them instead of making the pass again.
     """
 
     x_conj: NDArray[np.complex128]
     error: float
+    bounds: TileBounds | None = None
 
     def scaled(self, factor: float, w_norm: float) -> Coordinates:
         """Return the coordinates of the weights times ``factor`` (their norm then ``w_norm``)."""
-        return Coordinates(self.x_conj * factor, self.scaled_error(self.error, factor, w_norm))
+        x_conj = self.x_conj * factor
+        bounds = None if self.bounds is None else self.bounds.scaled(factor, x_conj)
+        return Coordinates(x_conj, self.scaled_error(self.error, factor, w_norm), bounds)
 
     @staticmethod
     def scaled_error(error: Any, factor: Any, w_norm: Any) -> Any:

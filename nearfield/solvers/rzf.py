@@ -47,17 +47,25 @@ the crossing), so secant steps are accurate:
    amplitude within a rigorous bound, 0.03 dB at -80 dB). Its ``_CANDIDATES``
    (64) strongest samples become the candidates, their columns of ``S``
    gathered.
-2. On the candidates only (O(r K) per evaluation, in complex128), the bracket ``[s_lo, s_hi]``
+2. On the candidates only (O(r K) per evaluation, in float64: one compiled
+   call, :func:`_candidate_peak`), the bracket ``[s_lo, s_hi]``
    (``h(s_lo) <= 0 < h(s_hi)``) is found from ``s_0`` and the slope-1 step
    ``s_0 - h(s_0)`` by secant extrapolation (steps at least doubling), then
    shrunk by the Illinois variant of regula falsi until ``h(s_lo) >=
    log(1 - 1e-4)`` (the max candidate power is within 1e-4 relative below
    ``t'``) or the bracket is narrower than 1e-9 in ``log mu``.
-3. A full pass at ``s_lo`` checks the samples outside the candidates: any whose
-   bound exceeds ``t' (1 - 1e-3)`` joins the candidates and step 2 resumes from
-   the bracket. Otherwise ``w(e^s_lo)`` is returned;
-   :func:`nearfield.solvers.base.finalize` then certifies it on every sample, as
-   for any solver.
+3. The weights ``w(e^s_lo)`` are made, and a full pass on their own coordinates
+   ``conj(B^H w) = f conj(c) / ||v||`` checks the samples outside the candidates:
+   any whose bound exceeds ``t' (1 - 1e-3)`` joins the candidates and step 2
+   resumes from the bracket. Otherwise ``w`` is returned with those coordinates
+   (their distance to the product ``B^H w`` bounded as DoSP's are,
+   :func:`_rzf_coordinates`: 1e-11 of the amplitude's scale on the paper's LER)
+   and the pass's bounds of every sample;
+   :func:`nearfield.solvers.base.finalize` then certifies it on every sample
+   from them, as for any solver, without a pass of its own
+   (:func:`nearfield.solvers.tiles.max_amplitude` evaluates exactly the few
+   samples the bounds cannot rule out). In the LER's shadow (``p_perp`` under
+   DoSP's cancellation floor) the coordinates are not given, as DoSP's are not.
 
 Limits: if even ``mu -> 0`` violates ``t`` (``P_us = p_perp = 0`` exactly), the
 smallest ``mu`` searched is returned with a warning and the certificate scales
@@ -68,10 +76,9 @@ decades), so the result is the best ``mu`` of the bracket found, not a global
 guarantee.
 
 Cost on the paper's LER (``details``): 2 full passes over the tiles (~0.1 ms
-each) and 7-14 candidate evaluations (~10 us each), plus ``c = B^H a_us`` and
-the weights (two N x r products); the certificate
-(:func:`nearfield.solvers.tiles.max_amplitude`) about 0.2 ms more
-(docs/performance.md).
+each), 7-14 candidate evaluations (~5 us each), gathering the 64 candidates'
+columns of ``S`` (~0.05 ms), ``c = B^H a_us`` and the weights (two N x r
+products); the certificate about 0.03 ms more (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -79,14 +86,23 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.points import vector_norm
 from nearfield.solvers.base import Solution
-from nearfield.solvers.dosp import _projection
+from nearfield.solvers.dosp import _UNIT_ROUNDOFF, _coordinate_error, _projection, _unit
 from nearfield.solvers.kernels import gather_columns
 from nearfield.solvers.method import Cost, Method, method_limit
-from nearfield.solvers.tiles import common_slack, max_amplitude, sample_tiles, tile_bounds
+from nearfield.solvers.results import Coordinates
+from nearfield.solvers.tiles import (
+    FASTMATH,
+    TileBounds,
+    column_bounds,
+    max_amplitude,
+    sample_tiles,
+)
 
 #: Strongest samples of the first full pass kept as candidates of the exact search (64: 2.04
 #: passes a user on the paper's LER, against 2.02 with 256, whose gathering costs more).
@@ -114,7 +130,50 @@ def prepare(basis: LerBasis) -> None:
     compute time, which the cost model learns from, must not include that.
     """
     if basis.rank and basis.n_columns:
-        max_amplitude(basis, sample_tiles(basis), np.conj(basis.S_blocks[0, :, 0]))
+        x_conj = np.conj(basis.S_blocks[0, :, 0])
+        max_amplitude(basis, sample_tiles(basis), x_conj)
+        sigma2 = basis.singular_values[: basis.rank] ** 2
+        row = np.ascontiguousarray(basis.S_blocks[0, :, :1].T)
+        _candidate_peak(row.real.copy(), row.imag.copy(), x_conj, sigma2, 1.0, np.abs(x_conj) ** 2,
+                        0.0)  # fmt: skip
+
+
+@njit(cache=True, nogil=True, fastmath=FASTMATH)
+def _candidate_peak(
+    s_re: NDArray[np.float64],
+    s_im: NDArray[np.float64],
+    c_conj: NDArray[np.complex128],
+    sigma2: NDArray[np.float64],
+    decay: float,
+    c_power: NDArray[np.float64],
+    p_perp: float,
+) -> float:
+    """Return ``max_k |x^T S_k|^2 / ||v||^2`` over the candidates at ``mu = 1 / decay``.
+
+    ``S_k = s_re[k] + j s_im[k]``, ``x = f conj(c)``, ``f_j = 1 / (1 + sigma_j^2 decay)``,
+    ``||v||^2 = sum_j f_j^2 |c_j|^2 + p_perp``. One compiled call: the same sums in numpy
+    were ten calls, 26 us an evaluation on the paper's LER (about 5 us here).
+    """
+    r = c_conj.size
+    x_re = np.empty(r)
+    x_im = np.empty(r)
+    norm2 = p_perp
+    for j in range(r):
+        f = 1.0 / (1.0 + sigma2[j] * decay)
+        x_re[j] = c_conj[j].real * f
+        x_im[j] = c_conj[j].imag * f
+        norm2 += f * f * c_power[j]
+    peak = 0.0
+    for k in range(s_re.shape[0]):
+        row_re = s_re[k]
+        row_im = s_im[k]
+        acc_re = 0.0
+        acc_im = 0.0
+        for j in range(r):
+            acc_re += row_re[j] * x_re[j] - row_im[j] * x_im[j]
+            acc_im += row_re[j] * x_im[j] + row_im[j] * x_re[j]
+        peak = max(peak, acc_re * acc_re + acc_im * acc_im)
+    return peak / norm2 if norm2 > 0.0 else math.inf
 
 
 class _RzfProblem:
@@ -135,7 +194,10 @@ class _RzfProblem:
         self.sigma2 = basis.singular_values[: basis.rank] ** 2
         self.candidates = np.zeros(0, dtype=np.intp)
         self.is_candidate = np.zeros(basis.n_columns, dtype=bool)
-        self.S_candidates = np.zeros((0, basis.rank), dtype=np.complex128)
+        # The candidates' columns of S, as rows, real and imaginary parts apart (compiled loops
+        # over floats vectorise; over complex numbers they did not: 11 us an evaluation, not 5).
+        self.S_re = np.zeros((0, basis.rank))
+        self.S_im = np.zeros((0, basis.rank))
         self.full_passes = 0
         self.candidate_evaluations = 0
 
@@ -146,27 +208,17 @@ class _RzfProblem:
     def _norm2(self, f: NDArray[np.float64]) -> float:
         return float(np.dot(f * f, self.c_power)) + self.p_perp
 
-    def full_powers(self, s: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Return ``P_q / t`` on every column of ``S`` at ``mu = e^s``: estimates and upper bounds.
+    def full_powers(self, s: float) -> NDArray[np.float64]:
+        """Return estimates of ``P_q / t`` on every column of ``S`` at ``mu = e^s`` (tile order).
 
-        One pass over the tiles (:func:`nearfield.solvers.tiles.tile_bounds`), in
-        the tiles' column order: the estimate is the computed amplitude's, the
-        bound the tiles' rigorous one.
+        One pass over the tiles (:func:`nearfield.solvers.tiles.column_bounds`): the
+        computed amplitude's, the middle of its bounds.
         """
         self.full_passes += 1
         f = self._f(s)
-        x = self.c_conj * f
-        tiles = self.tiles
-        lower = np.empty(tiles.columns.size)
-        upper = np.empty(tiles.columns.size)
-        _, chain = tile_bounds(
-            np.ascontiguousarray(x.real), np.ascontiguousarray(x.imag), *tiles.kernel_arrays,
-            lower, upper,
-        )  # fmt: skip
-        scale = 1.0 / (self._norm2(f) * self.t)
-        estimate = 0.5 * (lower + upper)
-        bound = upper + common_slack(tiles, chain)
-        return estimate * estimate * scale, bound * bound * scale
+        bounds = column_bounds(self.tiles, self.c_conj * f)
+        estimate = 0.5 * (bounds.lower + bounds.upper)
+        return estimate * estimate / (self._norm2(f) * self.t)
 
     def add_candidates(self, power: NDArray[np.float64], above: float | None = None) -> int:
         """Add the strongest columns of ``power`` (tile order; those ``> above`` if given).
@@ -186,34 +238,93 @@ class _RzfProblem:
             self.is_candidate[new] = True
             self.candidates = np.concatenate([self.candidates, new])
             gathered = gather_columns(self.basis.S_blocks, new)  # (K, r)
-            self.S_candidates = np.concatenate([self.S_candidates, gathered])
+            self.S_re = np.concatenate([self.S_re, gathered.real])
+            self.S_im = np.concatenate([self.S_im, gathered.imag])
         return int(new.size)
 
     def h(self, s: float) -> float:
         """Return ``log(max over candidates of P_q / t)`` at ``mu = e^s``."""
         self.candidate_evaluations += 1
-        f = self._f(s)
-        amp = self.S_candidates @ (self.c_conj * f)
-        peak = float(np.max(amp.real**2 + amp.imag**2)) / (self._norm2(f) * self.t)
+        ratio = _candidate_peak(
+            self.S_re, self.S_im, self.c_conj, self.sigma2, math.exp(-s), self.c_power, self.p_perp
+        )
+        peak = ratio / self.t
         return math.log(peak) if peak > 0 else -math.inf
 
     def weights(self, s: float | None) -> NDArray[np.complex128]:
         """Return ``w(e^s)`` (MRT when ``s`` is None), unit norm."""
         if s is None:
             return self.a_us / np.linalg.norm(self.a_us)
-        f = self._f(s)
+        return self._weights(self._f(s))[0]
+
+    def _weights(self, f: NDArray[np.float64]) -> tuple[NDArray[np.complex128], float, float]:
+        """Return ``(w, ||v||, ||d||)`` for ``f``: ``v`` as computed, ``d`` its product's factor.
+
+        Without ``a_perp``, ``v = a_us - B d`` with ``d = c (1 - f)``; with it, ``v = a_perp + B d``
+        with ``d = c f``.
+        """
         if self.a_perp is None:
-            v = self.a_us - np.dot(self.basis.B, np.conj(self.c_conj * (1.0 - f)))
+            d_conj = self.c_conj * (1.0 - f)
+            v = self.a_us - np.dot(self.basis.B, np.conj(d_conj))
         else:
-            v = self.a_perp + np.dot(self.basis.B, np.conj(self.c_conj * f))
-        norm = float(np.linalg.norm(v))
-        return v / norm if norm > 0 else np.zeros_like(v)
+            d_conj = self.c_conj * f
+            v = self.a_perp + np.dot(self.basis.B, np.conj(d_conj))
+        w, norm = _unit(v)
+        return w, norm, vector_norm(d_conj)
+
+    def final_pass(
+        self, s: float
+    ) -> tuple[NDArray[np.complex128], Coordinates | None, TileBounds, float]:
+        """Return ``(w, coordinates, bounds, scale)`` at ``mu = e^s``: the check of every sample.
+
+        ``bounds`` are the tiles' bounds of every column for ``x``, and ``P_q / t' <=
+        (upper + slack)^2 scale``. Off the LER's shadow (no ``a_perp``), ``x`` is the
+        weights' own coordinates ``conj(B^H w) = f conj(c) / ||v||`` (:func:`_rzf_coordinates`:
+        the certificate then reads these bounds instead of its own pass); in it, ``x = f
+        conj(c)``, and ``coordinates`` is None, as DoSP's there.
+        """
+        self.full_passes += 1
+        f = self._f(s)
+        w, norm, d_norm = self._weights(f)
+        coordinates = None
+        if self.a_perp is None and norm > 0.0:
+            coordinates = _rzf_coordinates(self, f, norm, d_norm, w)
+            x_conj, scale = coordinates.x_conj, 1.0 / self.t
+        else:
+            x_conj, scale = self.c_conj * f, 1.0 / (self._norm2(f) * self.t)
+        bounds = column_bounds(self.tiles, x_conj)
+        if coordinates is not None:
+            coordinates = Coordinates(coordinates.x_conj, coordinates.error, bounds)
+        return w, coordinates, bounds, scale
 
     def user_power(self, s: float) -> float:
         """Return ``P_us(e^s)`` from the closed form, linear."""
         f = self._f(s)
         gain = float(np.dot(f, self.c_power)) + self.p_perp
         return gain * gain / self._norm2(f)
+
+
+def _rzf_coordinates(
+    problem: _RzfProblem,
+    f: NDArray[np.float64],
+    norm: float,
+    d_norm: float,
+    w: NDArray[np.complex128],
+) -> Coordinates:
+    """Return ``conj(B^H w) = f conj(c) / ||v||`` of ``w = fl(a_us - B d) / ||v||``, bounded.
+
+    As DoSP's (:func:`nearfield.solvers.dosp._coordinates`: the rounding of ``c``, of the
+    product with all ``r`` columns, of the subtraction and the division, and ``B``'s
+    orthonormality), with ``||d||`` for ``||c_k||``; and ``d = c fl(1 - f)`` where
+    ``x`` has ``c f``: ``c - d`` is off ``c f`` by at most ``u ||d||``, over ``||v||``, times 4
+    for complex arithmetic.
+    """
+    x_conj = problem.c_conj * f / norm
+    a_norm = math.sqrt(float(np.vdot(problem.a_us, problem.a_us).real))
+    r = problem.basis.rank
+    error = _coordinate_error(problem.basis, a_norm, d_norm, r, norm, vector_norm(w),
+                              vector_norm(x_conj))  # fmt: skip
+    return Coordinates(x_conj, float(error) + 4.0 * _UNIT_ROUNDOFF * d_norm / norm)
 
 
 def _bracket(
@@ -286,11 +397,11 @@ def solve(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> Sol
 
     As :func:`search`, without the last pass's sample powers.
     """
-    return search(basis, a_us, t_linear)[0]
+    return search(basis, a_us, t_linear, with_powers=False)[0]
 
 
 def search(
-    basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float
+    basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float, with_powers: bool = True
 ) -> tuple[Solution, NDArray[np.float64] | None]:
     """Return the RZF precoder of :func:`solve` and the sample powers of its final pass.
 
@@ -302,6 +413,8 @@ def search(
         The user's unit-norm steering vector.
     t_linear : float
         Threshold ``t`` on ``|w^H a_q|^2``, linear.
+    with_powers : bool
+        Whether to return the last pass's sample powers (None otherwise).
 
     Returns
     -------
@@ -329,7 +442,7 @@ def search(
     s_max = math.log(_MU_CEIL * float(sigma2[0]))
     s0 = min(max(math.log(float(sigma2[0]) * math.sqrt(t_linear)), s_min), s_max)
 
-    power0, _ = problem.full_powers(s0)
+    power0 = problem.full_powers(s0)
     problem.add_candidates(power0)
     h0 = math.log(max(float(power0.max()), 1e-300))
     s1 = min(max(s0 - h0, s_min), s_max)
@@ -339,30 +452,39 @@ def search(
 
     regime = "rzf"
     s_best = s0
-    final_powers: NDArray[np.float64] | None = None
+    last: tuple[TileBounds, float] | None = None  # the last full check's bounds and scale
+    weights: NDArray[np.complex128] | None = None  # and weights
+    coordinates: Coordinates | None = None
     for _ in range(_MAX_ITERATIONS):
         lo, hi = _bracket(problem, points, s_min, s_max)
         if lo is None:
-            regime, s_best, final_powers = "zf-infeasible", s_min, None
+            regime, s_best, last = "zf-infeasible", s_min, None
             break
         s_best = lo[0] if hi is None else _illinois(problem, lo, hi)[0]
-        # Full check: samples outside the candidates that may be near or above t join them.
-        final_powers, bounds = problem.full_powers(s_best)
-        if problem.add_candidates(bounds, above=1.0 - _VERIFY_MARGIN) == 0:
+        # Full check: samples outside the candidates whose bound reaches t' (1 - margin) join
+        # them: (upper + slack)^2 scale > 1 - margin, compared on the amplitudes.
+        weights, coordinates, bounds, scale = problem.final_pass(s_best)
+        last = bounds, scale
+        reach = math.sqrt((1.0 - _VERIFY_MARGIN) / scale) - bounds.slack
+        if problem.add_candidates(bounds.upper, above=reach) == 0:
             regime = "rzf" if hi is not None else "mrt"
             break
         points = [(s, problem.h(s)) for s, _h in ([lo] if hi is None else [lo, hi])]
-    weights = problem.weights(s_best)
-    if final_powers is not None:  # in the columns' own order
-        in_order = np.empty_like(final_powers)
-        in_order[problem.tiles.columns] = final_powers
-        final_powers = in_order
+    if weights is None or regime == "zf-infeasible":
+        weights, coordinates = problem.weights(s_best), None
+    final_powers: NDArray[np.float64] | None = None
+    if last is not None and with_powers:  # the estimates, in the columns' own order
+        bounds, scale = last
+        estimate = 0.5 * (bounds.lower + bounds.upper)
+        final_powers = np.empty_like(estimate)
+        final_powers[problem.tiles.columns] = estimate * estimate * scale
     mu = math.exp(s_best)
     warnings: tuple[str, ...] = ()
     if regime == "zf-infeasible":
         warnings = ("even the smallest regularisation violates the threshold on the LER",)
     solution = Solution(
         weights=weights,
+        coordinates=coordinates,
         details={
             "mu": mu,
             "log10_mu": math.log10(mu),

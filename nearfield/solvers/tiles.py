@@ -463,27 +463,71 @@ def common_slack(tiles: SampleTiles, chain: float) -> float:
     )
 
 
-def max_amplitude(basis: LerBasis, tiles: SampleTiles, x_conj: NDArray[np.complex128]) -> float:
-    """Return ``max_m |x_conj^T S_m|`` over every column of ``S``, to float64 rounding.
+@dataclass(frozen=True, eq=False)
+class TileBounds:
+    """Every column's amplitude bounds for one ``x`` (:func:`column_bounds`), in tile order.
 
-    The tiles' bounds of every column (:func:`tile_bounds`), then the exact
-    amplitude, from ``S`` itself, of the columns whose upper bound reaches the
-    largest lower bound: any other column is below that column's amplitude,
-    which is at least that lower bound. On RZF's and auto's answers for 40 users
-    of the paper's LER, 1 column (the median) to 27 are evaluated, ``r``
-    multiply-adds each.
+    ``lower - slack <= |x^T S_q| <= upper + slack`` for the column ``columns[i]`` of
+    entry ``i``; ``tiles`` and ``x_conj`` (its own array) are what they were computed from.
     """
-    m = tiles.columns.size
-    if m == 0:
-        return 0.0
+
+    tiles: SampleTiles
+    x_conj: NDArray[np.complex128]
+    lower: NDArray[np.float64]
+    upper: NDArray[np.float64]
+    slack: float
+
+    def scaled(self, factor: float, x_conj: NDArray[np.complex128]) -> TileBounds:
+        """Return the bounds for ``x_conj = fl(factor * self.x_conj)``, ``factor > 0``.
+
+        ``|x'^T S_q|`` is within ``||x' - factor x|| ||S_q||`` of ``factor |x^T S_q|``, and
+        ``||x' - factor x|| <= 2u factor ||x||`` (each part rounded once); the products
+        ``factor * lower`` and ``factor * upper`` are off by at most ``u`` of the largest
+        upper bound each. Both go into the new slack (``u = 2^-53``): a product of
+        ``M`` numbers instead of a pass (finalize's normalisation of a ``w`` whose norm
+        rounds above 1).
+        """
+        top = float(self.upper.max()) if self.upper.size else 0.0
+        x_norm = float(np.linalg.norm(self.x_conj))
+        rounding = 2.0 * UNIT_64 * (x_norm * self.tiles.largest_column + 2.0 * top)
+        slack = factor * (self.slack + rounding) * (1.0 + 4.0 * UNIT_64)
+        return TileBounds(self.tiles, x_conj, self.lower * factor, self.upper * factor, slack)
+
+
+def column_bounds(tiles: SampleTiles, x_conj: NDArray[np.complex128]) -> TileBounds:
+    """Return every column's bounds of ``|x_conj^T S_q|`` (one :func:`tile_bounds` pass)."""
     x_conj = np.ascontiguousarray(x_conj, dtype=np.complex128)
-    lower = np.empty(m)
-    upper = np.empty(m)
+    lower = np.empty(tiles.columns.size)
+    upper = np.empty(tiles.columns.size)
     _, chain = tile_bounds(
         np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
         *tiles.kernel_arrays, lower, upper,
     )  # fmt: skip
-    slack = common_slack(tiles, chain)
+    return TileBounds(tiles, x_conj, lower, upper, common_slack(tiles, chain))
+
+
+def max_amplitude(
+    basis: LerBasis,
+    tiles: SampleTiles,
+    x_conj: NDArray[np.complex128],
+    known: TileBounds | None = None,
+) -> float:
+    """Return ``max_m |x_conj^T S_m|`` over every column of ``S``, to float64 rounding.
+
+    The tiles' bounds of every column (:func:`column_bounds`; ``known`` when the
+    caller has them for this very ``x_conj``, as RZF's last pass does), then the
+    exact amplitude, from ``S`` itself, of the columns whose upper bound reaches
+    the largest lower bound: any other column is below that column's amplitude,
+    which is at least that lower bound. On RZF's and auto's answers for 40 users
+    of the paper's LER, 1 column (the median) to 27 are evaluated, ``r``
+    multiply-adds each.
+    """
+    if tiles.columns.size == 0:
+        return 0.0
+    x_conj = np.ascontiguousarray(x_conj, dtype=np.complex128)
+    if known is None or known.tiles is not tiles or not np.array_equal(known.x_conj, x_conj):
+        known = column_bounds(tiles, x_conj)
+    lower, upper, slack = known.lower, known.upper, known.slack
     if not np.all(np.isfinite(upper)):
         return math.inf
     flagged = tiles.columns[upper + slack >= lower.max() - slack]
