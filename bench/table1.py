@@ -84,6 +84,22 @@ def _timed_solves(method: str, basis, elements, t: float, repeats: int) -> tuple
     return precoder, times
 
 
+def _interleaved_ratio(basis, elements, t: float, pairs: int) -> float:
+    """Return RZF's median real time over DoSP's, the two solved in turns ``pairs`` times."""
+    times: dict[str, list[float]] = {"dosp": [], "rzf": []}
+    for _ in range(pairs):
+        for method, out in times.items():
+            start = time.perf_counter()
+            solve(method, basis, steering_vector(elements, PAPER_USER_WL), t)
+            out.append(time.perf_counter() - start)
+    dosp_s, rzf_s = (float(np.median(v)) for v in times.values())
+    print(
+        f"interleaved, {pairs} pairs: DoSP median {_format_seconds(dosp_s)}, RZF median "
+        f"{_format_seconds(rzf_s)}: RZF / DoSP = {rzf_s / dosp_s:.2f} (target <= 3)"
+    )
+    return rzf_s / dosp_s
+
+
 def markdown_table(measured: dict[str, Measured], precompute_s: float, notes: list[str]) -> str:
     """Return Table I as Markdown: the paper's value / this machine's value per cell."""
     columns = [c for c in PAPER]
@@ -184,6 +200,13 @@ def main(argv: list[str] | None = None) -> None:
                 f"{column.method}: user power {100 * precoder.user_power:.3f} % of MRT, "
                 f"max LER power {precoder.max_ler_power_db:.2f} dB, "
                 f"real-time median {_format_seconds(float(np.median(times)))} (n={repeats})"
+            )
+        if {"dosp", "rzf"} <= measured.keys():
+            ratio = _interleaved_ratio(basis, elements, t, 10 * args.repeats)
+            notes.append(
+                f"RZF's real time is {ratio:.2f}x DoSP's, the two timed call by call in turns "
+                f"({10 * args.repeats} pairs: the host's drift between the columns' own runs "
+                "cancels)."
             )
     start = time.perf_counter()
     grid = max_power_on_grid(
