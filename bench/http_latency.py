@@ -182,6 +182,11 @@ def run(url: str, args: argparse.Namespace) -> int:
                   f"< {TARGET_BATCH_MS_PER_USER})")  # fmt: skip
         ok = ok and min(per_user.values()) < TARGET_BATCH_MS_PER_USER
 
+    if args.optimal_clients <= 0 or args.optimal_seconds <= 0:
+        print("POST /precoder beside optimal solves: skipped (--optimal-clients 0 or "
+              "--optimal-seconds 0)")  # fmt: skip
+        print("all targets met" if ok else "some target missed (see above)")
+        return 0 if ok else 1
     stop = threading.Event()
     outcome: dict[str, list] = {"status": [], "compute_ms": []}
     threads = [

@@ -146,10 +146,16 @@ def test_batch_coordinates_are_the_products_to_their_error_and_certify(scene):
     batch = dosp.solve_rows(basis, rows, 1e-7)
     product = np.conj(batch.weights @ basis.B_conj)
     known = np.isfinite(batch.coordinate_errors)
-    assert 20 <= known.sum() < rows.shape[0]  # users inside the LER and in its shadow: none
+    assert known.sum() >= 20
     distance = np.linalg.norm(batch.coordinates - product, axis=1)
     assert np.all(distance[known] <= batch.coordinate_errors[known])
-    assert np.all(batch.coordinate_errors[known] <= 1e-9)
+    # Rounding's error off the shadow; in it (inside the LER too), at most 1e-3 of the
+    # limit's amplitude (dosp._SHADOW_SLACK), or no coordinates at all.
+    cancelled = np.array([p < dosp._CANCELLATION_FLOOR * n for _, _, n, p in
+                          (dosp._coefficients(basis, row) for row in rows)])  # fmt: skip
+    assert cancelled.any()
+    assert np.all(batch.coordinate_errors[known & ~cancelled] <= 1e-9)
+    assert np.all(batch.coordinate_errors[known & cancelled] <= 1e-3 * np.sqrt(1e-7))
     precoders = finalize_batch(basis, rows, batch, 1e-7, "dosp")
     for u, p in enumerate(precoders):
         direct = float(np.max(np.abs(p.weights.conj() @ A) ** 2))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -13,7 +14,8 @@ from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, solve
 from nearfield.solvers import dosp as dosp_module
-from nearfield.solvers.base import certified_max_power
+from nearfield.solvers.base import certified_max_power, finalize, finalize_batch
+from nearfield.solvers.results import Coordinates
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import PAPER_T, random_array
 
@@ -267,12 +269,68 @@ def test_the_certificate_from_dosp_coordinates_bounds_the_true_power(paper_basis
         w = solution.weights
         product = np.conj(w) @ paper_basis.B
         distance = float(np.linalg.norm(coordinates.x_conj - product))
-        assert distance <= coordinates.error <= 1e-9
+        _, _, norm2, p_perp = dosp_module._coefficients(paper_basis, a_us)
+        shadowed = p_perp < dosp_module._CANCELLATION_FLOOR * norm2
+        # Off the shadow the error is rounding's; in it, at most 1e-3 of the limit's amplitude.
+        assert distance <= coordinates.error <= (1e-3 * math.sqrt(PAPER_T) if shadowed else 1e-9)
         assert np.all(coordinates.x_conj[: solution.k] == 0)
         from_coordinates = certified_max_power(paper_basis, w, solution.k, coordinates)
         from_product = certified_max_power(paper_basis, w, solution.k)
         true = float(np.max(np.abs(np.conj(w) @ paper_A) ** 2))
         assert true <= from_coordinates
-        # The same bound to its slack: amplitudes within 1e-9 (units of ||w|| max ||a_q|| = 1).
-        assert abs(math.sqrt(from_coordinates) - math.sqrt(from_product)) <= 1e-9
+        # The same bound to its slack (units of ||w|| max ||a_q|| = 1).
+        gap = abs(math.sqrt(from_coordinates) - math.sqrt(from_product))
+        assert gap <= 2.0 * coordinates.error + 1e-12
     assert checked >= 20
+
+
+def test_a_shadowed_users_coordinates_bound_the_product_and_the_true_power():
+    """In the shadow, coordinates are given only while their error costs little, and hold."""
+    given = withheld = 0
+    for seed in range(6):
+        elements, points, users = shadow_case(seed)
+        basis = build_basis(elements, points)
+        A = steering_matrix(elements, points)
+        largest = float(np.sqrt(np.max(np.sum(np.abs(basis.S_blocks) ** 2, axis=1))))
+        for t in (1e-3, 1e-6, 1e-9):
+            for user in users:
+                a_us = steering_vector(elements, user)
+                _, _, norm2, p_perp = dosp_module._coefficients(basis, a_us)
+                if p_perp >= dosp_module._CANCELLATION_FLOOR * norm2:
+                    continue
+                solution = dosp_module.solve(basis, a_us, t)
+                true = float(np.max(np.abs(np.conj(solution.weights) @ A) ** 2))
+                assert true <= solve("dosp", basis, a_us, t).max_ler_power
+                coordinates = solution.coordinates
+                if coordinates is None:
+                    withheld += 1
+                    continue
+                given += 1
+                product = np.conj(solution.weights) @ basis.B
+                assert np.linalg.norm(coordinates.x_conj - product) <= coordinates.error
+                assert coordinates.error * largest <= 1e-3 * np.sqrt(t)
+    assert given > 0
+    assert withheld > 0
+
+
+def test_a_loose_coordinate_error_never_scales_an_answer(paper_basis):
+    """Where the coordinates' bound is over t but the product's is not, nothing is scaled."""
+    a_us = paper_basis.steering_vector((2200.0, -200.0))
+    solution = dosp_module.solve(paper_basis, a_us, PAPER_T)
+    exact = certified_max_power(paper_basis, solution.weights, solution.k)
+    t = exact * (1.0 + 1e-6)  # the weights meet this threshold, with no room to spare
+    # Still a true bound of the distance to B^H w, only far looser than the real one.
+    loose = Coordinates(solution.coordinates.x_conj, 1e-3 * math.sqrt(t))
+    single = finalize(paper_basis, a_us, dataclasses.replace(solution, coordinates=loose), t,
+                      "dosp")  # fmt: skip
+    batch = dosp_module.solve_rows(paper_basis, a_us[None, :], PAPER_T)
+    loose_batch = dataclasses.replace(batch, coordinate_errors=np.array([loose.error]))
+    (many,) = finalize_batch(paper_basis, a_us[None, :], loose_batch, t, "dosp")
+    # Against the same answers certified with their true coordinates: not scaled either.
+    reference = finalize(paper_basis, a_us, solution, t, "dosp")
+    (reference_many,) = finalize_batch(paper_basis, a_us[None, :], batch, t, "dosp")
+    for precoder, expected in ((single, reference), (many, reference_many)):
+        assert precoder.max_ler_power == pytest.approx(exact, rel=1e-12)
+        np.testing.assert_array_equal(precoder.weights, expected.weights)
+        assert np.linalg.norm(precoder.weights) == pytest.approx(1.0, abs=1e-12)
+        assert precoder.warnings == ()

@@ -163,6 +163,9 @@ def finalize(
         # (invalid weights): none.
         coordinates = coordinates.scaled(scale, vector_norm(w)) if scale != 1.0 else None
     bound = certified_max_power(basis, w, solution.orthogonal_rows, coordinates)
+    if bound > t_linear and coordinates is not None:
+        # The coordinates' error bound must never be what scales an answer: the product decides.
+        bound = certified_max_power(basis, w, solution.orthogonal_rows)
     factor = _threshold_factor(bound, t_linear)
     if factor != 1.0:
         w = w * factor
@@ -498,6 +501,10 @@ def _finalize_rows(
     bounds = certified_max_power_many(
         basis, weights, orthogonal_rows, norms, coordinates, coordinate_errors
     )
+    if coordinates is not None and coordinate_errors is not None:
+        # As finalize: where the coordinates' bound is over t, the product's decides.
+        for u in np.flatnonzero((bounds > t_linear) & np.isfinite(coordinate_errors)).tolist():
+            bounds[u] = certified_max_power(basis, weights[u], int(orthogonal_rows[u]))
     factors = np.ones(n_users)
     over = np.flatnonzero(bounds > t_linear)
     if over.size:

@@ -62,6 +62,9 @@ from nearfield.solvers.results import BatchSolution, Coordinates, Solution
 
 _EXHAUSTIVE_BLOCK = 16
 _CANCELLATION_FLOOR = 1e-4
+#: In the shadow, a user's coordinates are given when their error adds at most this share of
+#: the limit's amplitude to the certificate (0.009 dB); else the certificate makes B^H w.
+_SHADOW_SLACK = 1e-3
 
 
 def _coefficients(
@@ -261,9 +264,11 @@ def _solve_one(
     there). ``w`` is ``a_perp + B[:, k:] c[k:]`` when ``a_perp`` is known,
     ``a_us - B[:, :k] c[:k]`` otherwise: both have rounding errors of the order
     of ``u ||a_us||``, whatever ``||a_proj||`` (the certificate bounds their
-    leak into the LER exactly, through ``B^H w``). Off the shadow,
-    ``coordinates`` is ``conj(B^H w)`` without the product (:func:`_coordinates`);
-    in it, None (``||a_proj||`` too small for them to be of use).
+    leak into the LER exactly, through ``B^H w``). ``coordinates`` is ``conj(B^H
+    w)`` without the product (:func:`_coordinates`); in the shadow only when
+    ``a_perp`` was not needed and their error bound, which grows as ``||a_proj||``
+    shrinks, adds at most ``_SHADOW_SLACK`` of the limit's amplitude (None
+    otherwise: the certificate makes the product).
     """
     c_conj, tail, norm2, p_perp = _coefficients(basis, a_us)
     user_power_by_k = _powers_by_k(tail, p_perp)
@@ -275,11 +280,19 @@ def _solve_one(
         return w, k, c_conj, coordinates
     uncertainty = projection_uncertainty(basis, norm2)
     k, certain = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
-    a_perp = None
     if not certain:
         a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
         k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
-    return _weights(basis, a_us, c_conj, a_perp, k)[0], k, c_conj, None
+        return _weights(basis, a_us, c_conj, a_perp, k)[0], k, c_conj, None
+    w, projected_norm = _weights(basis, a_us, c_conj, None, k)
+    coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w))
+    if coordinates is not None:
+        # Their error grows as ||a_proj|| shrinks; they serve while the certificate's share of
+        # it (times max_q ||S_q||) stays below _SHADOW_SLACK of the limit's amplitude.
+        slack = coordinates.error * float(head_column_norms(basis)[-1])
+        if not slack <= _SHADOW_SLACK * math.sqrt(t_linear):
+            coordinates = None
+    return w, k, c_conj, coordinates
 
 
 FloatLike = float | NDArray[np.float64]
@@ -528,7 +541,9 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         errors[start:stop][(norms == 0) | cancelled] = np.nan
         coordinates[start:stop] = x_part
         for u in np.flatnonzero(cancelled):
-            out[u], k_part[u], _, _ = _solve_one(basis, part[u], t_linear)
+            out[u], k_part[u], _, known = _solve_one(basis, part[u], t_linear)
+            if known is not None:  # as solve() gives them, so the certificate is the same
+                coordinates[start + u], errors[start + u] = known.x_conj, known.error
         k[start:stop] = k_part
     return BatchSolution(
         weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank},
