@@ -239,3 +239,26 @@ def test_paper_shadow_users_get_within_1_5_db_of_the_optimum(paper_site, paper_b
         assert direct_max_power(p.weights, paper_A) <= t * (1 + 1e-9)
         assert p.user_power_db >= optimum_db - 1.5
         assert p.user_power_db <= optimum_db + 1e-3
+
+
+def test_the_refinements_checks_bound_every_sample(paper_basis, paper_A):
+    """The checks' powers (from the tiles) against w^H a_q itself; their maximum bounds it."""
+    from nearfield.solvers.tiles import sample_tiles
+
+    rng = np.random.default_rng(12)
+    tiles = sample_tiles(paper_basis)
+    for _ in range(3):
+        w = rng.standard_normal(paper_basis.n_elements) + 1j * rng.standard_normal(
+            paper_basis.n_elements
+        )
+        w /= np.linalg.norm(w)
+        x_conj = np.dot(np.conj(w), paper_basis.B)
+        scale = 1.0 / 3e-4
+        power, top = auto._sample_powers(tiles, x_conj, scale)
+        # The basis' own amplitudes (what the tiles compress), and the LER's true ones.
+        in_basis = np.abs(x_conj @ np.concatenate(list(paper_basis.S_blocks), axis=1))
+        in_basis = in_basis[: paper_basis.n_columns] ** 2 * scale**2
+        true = np.abs(np.conj(w) @ paper_A) ** 2 * scale**2
+        assert np.max(np.abs(power - in_basis)) <= 1e-3 * in_basis.max()
+        assert in_basis.max() <= top <= in_basis.max() * (1 + 1e-2)
+        assert np.max(true) <= (np.sqrt(top) + paper_basis.residual * scale) ** 2

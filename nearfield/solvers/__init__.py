@@ -68,7 +68,7 @@ def prepare(basis: LerBasis) -> None:
     vector is computed; with hardware, one emitted answer) and ``B``'s orthonormality error (one
     ``r x r`` Gram matrix), the compressed ``S`` of RZF's passes and of the certificate of
     weights on every row (:mod:`nearfield.solvers.tiles`: 0.5 s and 3.5 MB on the paper's
-    LER), auto's two complex64 copies of ``S`` (12.5 MB each) and the multi-user
+    LER), auto's sample-major complex64 copy of ``S`` (12.5 MB) and the multi-user
     certificate's column norms of ``S`` (r + 1 floats), and the answers'
     compiled ray test of a weak user's cause: a server calls this when it loads
     a basis, so that no request pays for it.

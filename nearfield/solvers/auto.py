@@ -79,6 +79,7 @@ from nearfield.solvers.base import Solution
 from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.method import Cost, Method
 from nearfield.solvers.results import Coordinates
+from nearfield.solvers.tiles import SampleTiles, column_bounds, sample_tiles
 from nearfield.units import linear_to_db
 
 #: Default time budget of one solve, seconds: with the steering vector and the exposure
@@ -125,51 +126,54 @@ _LIMIT_MARGIN = 5e-4
 _PERP_FLOOR = 1e-14
 
 
-_ROWS_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
-    weakref.WeakKeyDictionary()
-)
 _COLUMNS_CACHE: weakref.WeakKeyDictionary[LerBasis, NDArray[np.complex64]] = (
     weakref.WeakKeyDictionary()
 )
 
 
 def prepare(basis: LerBasis) -> None:
-    """Build the complex64 copies of ``S`` auto uses for ``basis`` now (both orders)."""
+    """Build auto's complex64 copy of ``S`` (sample-major) and the tiles it checks on, now."""
     _columns_complex64(basis)
-
-
-def _rows_complex64(basis: LerBasis) -> NDArray[np.complex64]:
-    """Return ``S`` (``r x M``, C-ordered) as complex64, cached per basis.
-
-    Half the memory of ``S`` (12.5 MB on the paper's LER): the refinement's
-    full passes (``x @ S64``, the fastest layout for them).
-    """
-    cached = _ROWS_CACHE.get(basis)
-    if cached is None:
-        blocks = basis.S_blocks
-        width = blocks.shape[2]
-        full = np.empty((basis.rank, blocks.shape[0] * width), dtype=np.complex64)
-        for g in range(blocks.shape[0]):  # block by block: no complex128 (r, M) copy
-            full[:, g * width : (g + 1) * width] = blocks[g]
-        cached = np.ascontiguousarray(full[:, : basis.n_columns])
-        cached.setflags(write=False)
-        _ROWS_CACHE[basis] = cached
-    return cached
+    sample_tiles(basis)
 
 
 def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
     """Return ``S^T`` (``M x r``, C-ordered) as complex64, cached per basis.
 
     The working set's columns are its rows: gathering them reads contiguous
-    memory (the ``r x M`` copy would be read with a stride of ``M``).
+    memory (``S``'s own blocks would be read with a stride of their width).
     12.5 MB on the paper's LER.
     """
     cached = _COLUMNS_CACHE.get(basis)
     if cached is None:
-        cached = np.ascontiguousarray(_rows_complex64(basis).T)
+        blocks = basis.S_blocks
+        width = blocks.shape[2]
+        cached = np.empty((basis.n_columns, basis.rank), dtype=np.complex64)
+        for g in range(blocks.shape[0]):  # block by block: no complex128 (r, M) copy
+            part = blocks[g, :, : max(min(width, basis.n_columns - g * width), 0)]
+            cached[g * width : g * width + part.shape[1]] = part.T
         cached.setflags(write=False)
         _COLUMNS_CACHE[basis] = cached
     return cached
+
+
+def _sample_powers(
+    tiles: SampleTiles, x_conj: NDArray[np.complex128], scale: float
+) -> tuple[NDArray[np.float64], float]:
+    """Return ``(|x^T S_q|^2 scale^2`` for every column, in its order, ``a bound of their max)``.
+
+    One pass over the tiles (:func:`nearfield.solvers.tiles.column_bounds`: 3.5 MB read on
+    the paper's LER, where a complex64 copy of ``S`` is 12.5 MB): the powers are the
+    estimates (the middle of each column's bounds, within 3e-7 ``||x||`` of the amplitude),
+    the maximum is the rigorous upper bound, so that what the refinement keeps and scales up
+    to it stays below the limit.
+    """
+    bounds = column_bounds(tiles, x_conj)
+    estimate = 0.5 * (bounds.lower + bounds.upper) * scale
+    power = np.empty(estimate.size)
+    power[tiles.columns] = estimate * estimate
+    top = (float(bounds.upper.max()) + bounds.slack) * scale if estimate.size else 0.0
+    return power, top * top
 
 
 @cache
@@ -290,10 +294,10 @@ class _SubspaceProblem:
     m``, orthonormal). The barrier works on a working set of columns, ``A``
     (``m x K``, complex64): at first the :data:`WORKING_SAMPLES` strongest
     under the start's beam. Each stage ends with a pass over all ``M``
-    columns in the full space (``x^H S`` for ``x = Qm theta``, one complex64
-    product): the columns within 3 dB of their limit join the working set,
-    ``theta`` is scaled down if any column is above it, and only such checked
-    iterates are kept as answers. ``eta = theta^H A`` are the (conjugated)
+    columns in the full space (``x^H S`` for ``x = Qm theta``, from the tiles:
+    :func:`_sample_powers`): the columns within 3 dB of their limit join the
+    working set, ``theta`` is scaled down if any column's bound is above it, and
+    only such checked iterates are kept as answers. ``eta = theta^H A`` are the (conjugated)
     normalised amplitudes on the working set.
     """
 
@@ -307,9 +311,11 @@ class _SubspaceProblem:
     ) -> None:
         r = basis.rank
         self.Qx = np.conj(Qm[:r].T).astype(np.complex64)  # (m, r)
-        self.S64 = _rows_complex64(basis)  # (r, M): the full passes
+        self.Qx128 = np.conj(Qm[:r].T)  # the checks' x, as the answer's own weights have it
+        self.tiles = sample_tiles(basis)  # the full passes
         self.S64T = _columns_complex64(basis)  # (M, r): the working set's columns
         self.inv_limit = np.float32(1.0 / limit)
+        self.scale = 1.0 / limit
         self.g = g
         self.m = g.size
         self.in_working = np.zeros(basis.n_columns, dtype=bool)  # of S: F Q with a band
@@ -325,12 +331,12 @@ class _SubspaceProblem:
         self.A = np.concatenate([self.A, block.T], axis=1)
         self.in_working[columns] = True
 
-    def all_powers(self, theta: NDArray[np.complex128]) -> NDArray[np.float32]:
-        """Return ``|a_q^H theta|^2`` for every column (one pass in the full space)."""
-        x_conj = np.dot(np.conj(theta).astype(np.complex64), self.Qx)
-        amp = np.dot(x_conj, self.S64)
-        amp *= self.inv_limit
-        return amp.real**2 + amp.imag**2
+    def all_powers(self, theta: NDArray[np.complex128]) -> tuple[NDArray[np.float64], float]:
+        """Return ``|a_q^H theta|^2`` for every column and a bound of their max (one pass).
+
+        In the full space, from the basis' tiles (:func:`_sample_powers`).
+        """
+        return _sample_powers(self.tiles, np.dot(np.conj(theta), self.Qx128), self.scale)
 
     def newton_direction(
         self,
@@ -390,14 +396,13 @@ class _SubspaceProblem:
         then scaled down until every column meets its limit and the working
         set meets the smooth one.
         """
-        power_all = self.all_powers(theta)
+        power_all, top = self.all_powers(theta)
         join = np.flatnonzero((power_all > _JOIN_LEVEL) & ~self.in_working)
         if join.size > _JOIN_MAX:
             cut = join.size - _JOIN_MAX
             join = join[np.argpartition(power_all[join], cut)[cut:]]
         if join.size:
             self.add_columns(join)
-        top = float(power_all.max())
         if top >= _CHECK_LEVEL:
             theta = theta * math.sqrt(_CHECK_LEVEL / top)
             top = _CHECK_LEVEL
@@ -498,7 +503,7 @@ class _SubspaceProblem:
                 best, best_objective, best_peak = theta, objective, peak
             self.trace.append((steps, best_objective, temperature))
         if best_peak is None:
-            best_peak = float(self.all_powers(best).max())
+            best_peak = self.all_powers(best)[1]
         return best, steps, stopped, best_peak
 
 
@@ -525,12 +530,10 @@ def _refine(
             z[r] = np.vdot(u, w)
         return z
 
-    S64 = _rows_complex64(basis)
     z_start = reduced(start.weights)
     power = start.powers
     if power is None:
-        amp = np.dot(np.conj(z_start[:r]).astype(np.complex64), S64)
-        power = amp.real**2 + amp.imag**2
+        power = _sample_powers(sample_tiles(basis), np.conj(z_start[:r]), 1.0)[0]
     hot_count = min(HOT_SAMPLES, power.size)
     hot = np.argpartition(power, power.size - hot_count)[power.size - hot_count :]
     columns = [np.concatenate([c, [beta]]), z_start, *(reduced(o.weights) for o in others)]

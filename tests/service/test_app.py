@@ -521,8 +521,8 @@ def test_a_loaded_basis_has_the_solvers_copies_built_before_any_request(tiny_con
         assert c.get("/readyz").status_code == 200
         served = c.app.state.engine.cache.state("box").served
         assert served is not None
-        assert built_tiles(served.basis) is not None  # RZF's passes, the certificate
-        assert served.basis in auto._ROWS_CACHE
+        assert built_tiles(served.basis) is not None  # RZF's and auto's passes, certificate
+        assert served.basis in auto._COLUMNS_CACHE
 
 
 @pytest.mark.parametrize(
