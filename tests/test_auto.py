@@ -262,3 +262,34 @@ def test_the_refinements_checks_bound_every_sample(paper_basis, paper_A):
         assert np.max(np.abs(power - in_basis)) <= 1e-3 * in_basis.max()
         assert in_basis.max() <= top <= in_basis.max() * (1 + 1e-2)
         assert np.max(true) <= (np.sqrt(top) + paper_basis.residual * scale) ** 2
+
+
+def test_the_newton_hessian_is_the_barriers_formula():
+    """The compiled Hessian from BLAS's triangles against the formula with full products."""
+    from scipy.linalg import blas
+
+    rng = np.random.default_rng(13)
+    m, heavy = 7, 40
+    As = rng.standard_normal((m, heavy)) + 1j * rng.standard_normal((m, heavy))
+    ps = rng.uniform(0.0, 1.0, heavy)
+    ps /= ps.sum()
+    xs = rng.standard_normal(heavy) + 1j * rng.standard_normal(heavy)
+    temperature, h, n = 0.02, -0.3, -0.4
+    gs = 2.0 * (As @ (ps * xs))
+    grad_h, grad_n = (rng.standard_normal(m) + 1j * rng.standard_normal(m) for _ in range(2))
+    w1 = ps * (2.0 + (2.0 / temperature) * np.abs(xs) ** 2)
+    w2 = ps * (2.0 / temperature) * xs * xs
+    P = (As * w1) @ As.conj().T - np.outer(gs, gs.conj()) / (2.0 * temperature)
+    T = (As * w2) @ As.T - np.outer(gs, gs) / (2.0 * temperature)
+    P = P / -h + np.outer(grad_h, grad_h.conj()) / (2 * h * h) + np.eye(m) * 2.0 / -n
+    P += np.outer(grad_n, grad_n.conj()) / (2 * n * n)
+    T = T / -h + np.outer(grad_h, grad_h) / (2 * h * h) + np.outer(grad_n, grad_n) / (2 * n * n)
+    expected = np.block([[P.real + T.real, T.imag - P.imag], [P.imag + T.imag, P.real - T.real]])
+    root = np.sqrt(ps * 2.0 / temperature)
+    upper_p = blas.zherk(1.0, As * np.sqrt(ps * 2.0 + (root * np.abs(xs)) ** 2))
+    upper_t = blas.zsyrk(1.0, As * (root * xs))
+    found = auto._barrier_hessian(upper_p, upper_t, gs, grad_h, grad_n, h, n, temperature)
+    scale = float(np.abs(expected).max())
+    assert np.max(np.abs(found - expected)) <= 1e-12 * scale
+    # The real form of a Hermitian P and symmetric T is symmetric: Cholesky can take it.
+    assert np.max(np.abs(found - found.T)) <= 1e-12 * scale

@@ -70,7 +70,9 @@ from functools import cache
 
 import numpy as np
 import scipy.linalg
+from numba import njit
 from numpy.typing import NDArray
+from scipy.linalg import blas
 
 from nearfield.basis import LerBasis
 from nearfield.points import vector_norm
@@ -135,6 +137,11 @@ def prepare(basis: LerBasis) -> None:
     """Build auto's complex64 copy of ``S`` (sample-major) and the tiles it checks on, now."""
     _columns_complex64(basis)
     sample_tiles(basis)
+    # The Newton step's compiled Hessian, for BLAS's (Fortran-ordered) triangles: compiled or
+    # loaded from numba's cache now, not inside a request's deadline.
+    rows = np.eye(2, 3, dtype=np.complex128)  # 2 x 2 results: Fortran-ordered only
+    two = np.ones(2, dtype=np.complex128)
+    _barrier_hessian(blas.zherk(1.0, rows), blas.zsyrk(1.0, rows), two, two, two, -1.0, -1.0, 1.0)
 
 
 def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
@@ -268,15 +275,49 @@ class _Refined:
     stopped: str
 
 
-def _real_form(P: NDArray[np.complex128], T: NDArray[np.complex128]) -> NDArray[np.float64]:
-    """Return the real ``2m x 2m`` matrix of ``theta -> P theta + T conj(theta)``."""
-    m = P.shape[0]
-    H = np.empty((2 * m, 2 * m))
-    H[:m, :m] = P.real + T.real
-    H[:m, m:] = T.imag - P.imag
-    H[m:, :m] = P.imag + T.imag
-    H[m:, m:] = P.real - T.real
-    return H
+@njit(cache=True, nogil=True)
+def _barrier_hessian(
+    P: NDArray[np.complex128],
+    T: NDArray[np.complex128],
+    gs: NDArray[np.complex128],
+    grad_h: NDArray[np.complex128],
+    grad_n: NDArray[np.complex128],
+    h: float,
+    n: float,
+    temperature: float,
+) -> NDArray[np.float64]:
+    """Return the barrier's real ``2m x 2m`` Hessian, ``theta -> P' theta + T' conj(theta)``.
+
+    ``P``, ``T``: the upper triangles of the heavy samples' ``As diag(w1) As^H`` and
+    ``As diag(w2) As^T`` (Hermitian and symmetric). ``P' = (P - gs gs^H / 2T) / -h + grad_h
+    grad_h^H / 2h^2 + (2 / -n) I + grad_n grad_n^H / 2n^2``, ``T'`` likewise with plain
+    transposes and no identity: the smooth limit's covariance, the barrier's rank-one terms
+    and the norm ball's, in one compiled pass (fourteen numpy calls before).
+    """
+    m = gs.size
+    out = np.empty((2 * m, 2 * m))
+    spread = 1.0 / (2.0 * temperature)
+    bh = 1.0 / (2.0 * h * h)
+    bn = 1.0 / (2.0 * n * n)
+    for i in range(m):
+        for j in range(m):
+            if j >= i:
+                p_ij = P[i, j]
+                t_ij = T[i, j]
+            else:
+                p_ij = np.conj(P[j, i])
+                t_ij = T[j, i]
+            p_ij = (p_ij - gs[i] * np.conj(gs[j]) * spread) / -h
+            p_ij += grad_h[i] * np.conj(grad_h[j]) * bh + grad_n[i] * np.conj(grad_n[j]) * bn
+            if i == j:
+                p_ij += 2.0 / -n
+            t_ij = (t_ij - gs[i] * gs[j] * spread) / -h
+            t_ij += grad_h[i] * grad_h[j] * bh + grad_n[i] * grad_n[j] * bn
+            out[i, j] = p_ij.real + t_ij.real
+            out[i, m + j] = t_ij.imag - p_ij.imag
+            out[m + i, j] = p_ij.imag + t_ij.imag
+            out[m + i, m + j] = p_ij.real - t_ij.real
+    return out
 
 
 def _log_sum_exp(power: NDArray[np.float32], temperature: float) -> tuple[float, NDArray]:
@@ -364,23 +405,16 @@ class _SubspaceProblem:
         ps /= ps.sum()
         xs = np.conj(eta[heavy]).astype(np.complex128)  # xi_q = a_q^H theta
         gs = 2.0 * (As @ (ps * xs))
-        # P = As diag(w1) As^H and T = As diag(w2) As^T in one product.
-        w1 = ps * (2.0 + (2.0 / temperature) * (xs.real**2 + xs.imag**2))
-        w2 = ps * (2.0 / temperature) * xs * xs
-        PT = As @ np.concatenate([(As.conj() * w1).T, (As * w2).T], axis=1)
-        P, T = PT[:, :m], PT[:, m:]
-        P -= np.outer(gs, gs.conj()) / (2.0 * temperature)
-        T -= np.outer(gs, gs) / (2.0 * temperature)
-        P /= -h
-        T /= -h
-        P += np.outer(grad_h, grad_h.conj()) / (2.0 * h * h)
-        T += np.outer(grad_h, grad_h) / (2.0 * h * h)
-        P[np.diag_indices(m)] += 2.0 / (-n)
-        P += np.outer(grad_n, grad_n.conj()) / (2.0 * n * n)
-        T += np.outer(grad_n, grad_n) / (2.0 * n * n)
+        # P = As diag(w1) As^H and T = As diag(w2) As^T, w1 = ps (2 + (2 / T) |xs|^2) and
+        # w2 = ps (2 / T) xs^2: one triangle each, from As scaled by their square roots (BLAS
+        # herk and syrk: half the multiply-adds of the full products).
+        root = np.sqrt(ps * (2.0 / temperature))
+        P = blas.zherk(1.0, As * np.sqrt(ps * 2.0 + (root * np.abs(xs)) ** 2))
+        T = blas.zsyrk(1.0, As * (root * xs))
         g_real = np.concatenate([grad.real, grad.imag])
+        hessian = _barrier_hessian(P, T, gs, grad_h, grad_n, h, n, temperature)
         try:
-            factor = scipy.linalg.cho_factor(_real_form(P, T), check_finite=False)
+            factor = scipy.linalg.cho_factor(hessian, check_finite=False)
             d = -scipy.linalg.cho_solve(factor, g_real, check_finite=False)
         except np.linalg.LinAlgError:  # not positive definite to rounding: a gradient step
             d = -g_real
