@@ -167,7 +167,7 @@ def _columns_complex64(basis: LerBasis) -> NDArray[np.complex64]:
 def _sample_powers(
     tiles: SampleTiles, x_conj: NDArray[np.complex128], scale: float
 ) -> tuple[NDArray[np.float64], float]:
-    """Return ``(|x^T S_q|^2 scale^2`` for every column, in its order, ``a bound of their max)``.
+    """Return ``(power, top)``: ``|x^T S_q|^2 scale^2`` of every column, and a bound of their max.
 
     One pass over the tiles (:func:`nearfield.solvers.tiles.column_bounds`: 3.5 MB read on
     the paper's LER, where a complex64 copy of ``S`` is 12.5 MB): the powers are the
@@ -338,8 +338,8 @@ class _SubspaceProblem:
     columns in the full space (``x^H S`` for ``x = Qm theta``, from the tiles:
     :func:`_sample_powers`): the columns within 3 dB of their limit join the
     working set, ``theta`` is scaled down if any column's bound is above it, and
-    only such checked iterates are kept as answers. ``eta = theta^H A`` are the (conjugated)
-    normalised amplitudes on the working set.
+    only such checked iterates are kept as answers. ``eta = theta^H A`` are the
+    (conjugated) normalised amplitudes on the working set.
     """
 
     def __init__(
