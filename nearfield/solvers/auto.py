@@ -69,10 +69,9 @@ from dataclasses import dataclass
 from functools import cache
 
 import numpy as np
-import scipy.linalg
 from numba import njit
 from numpy.typing import NDArray
-from scipy.linalg import blas
+from scipy.linalg import blas, lapack
 
 from nearfield.basis import LerBasis
 from nearfield.points import vector_norm
@@ -413,11 +412,11 @@ class _SubspaceProblem:
         T = blas.zsyrk(1.0, As * (root * xs))
         g_real = np.concatenate([grad.real, grad.imag])
         hessian = _barrier_hessian(P, T, gs, grad_h, grad_n, h, n, temperature)
-        try:
-            factor = scipy.linalg.cho_factor(hessian, check_finite=False)
-            d = -scipy.linalg.cho_solve(factor, g_real, check_finite=False)
-        except np.linalg.LinAlgError:  # not positive definite to rounding: a gradient step
-            d = -g_real
+        # LAPACK's Cholesky itself (scipy.linalg's wrappers were 15 of its 25 us a step).
+        factor, info = lapack.dpotrf(hessian, overwrite_a=True)
+        d = -lapack.dpotrs(factor, g_real)[0] if info == 0 else None
+        if d is None or not np.all(np.isfinite(d)):
+            d = -g_real  # not positive definite to rounding: a gradient step
         return d[:m] + 1j * d[m:], float(-(g_real @ d))
 
     def _checked(
