@@ -28,6 +28,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import PAPER_USER_WL, ROOT, paper_site
+from nearfield.basis import LerBasis
 from nearfield.decompose import build_basis
 from nearfield.pattern import max_power_on_grid
 from nearfield.solvers import SOLVERS, Precoder, solve
@@ -84,7 +85,7 @@ def _timed_solves(method: str, basis, elements, t: float, repeats: int) -> tuple
     return precoder, times
 
 
-def _interleaved_ratio(basis, elements, t: float, pairs: int) -> float:
+def _interleaved_ratio(basis: LerBasis, elements: np.ndarray, t: float, pairs: int) -> float:
     """Return RZF's median real time over DoSP's, the two solved in turns ``pairs`` times."""
     times: dict[str, list[float]] = {"dosp": [], "rzf": []}
     for _ in range(pairs):

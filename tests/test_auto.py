@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.linalg import blas
 from threadpoolctl import threadpool_limits
 
 from nearfield.decompose import build_basis
@@ -18,6 +19,7 @@ from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, auto, solve, solve_many
 from nearfield.solvers.base import finalize
 from nearfield.solvers.bound import power_upper_bound
+from nearfield.solvers.tiles import sample_tiles
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import random_array
 
@@ -243,8 +245,6 @@ def test_paper_shadow_users_get_within_1_5_db_of_the_optimum(paper_site, paper_b
 
 def test_the_refinements_checks_bound_every_sample(paper_basis, paper_A):
     """The checks' powers (from the tiles) against w^H a_q itself; their maximum bounds it."""
-    from nearfield.solvers.tiles import sample_tiles
-
     rng = np.random.default_rng(12)
     tiles = sample_tiles(paper_basis)
     for _ in range(3):
@@ -266,8 +266,6 @@ def test_the_refinements_checks_bound_every_sample(paper_basis, paper_A):
 
 def test_the_newton_hessian_is_the_barriers_formula():
     """The compiled Hessian from BLAS's triangles against the formula with full products."""
-    from scipy.linalg import blas
-
     rng = np.random.default_rng(13)
     m, heavy = 7, 40
     As = rng.standard_normal((m, heavy)) + 1j * rng.standard_normal((m, heavy))

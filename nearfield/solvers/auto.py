@@ -350,11 +350,10 @@ class _SubspaceProblem:
         working: NDArray[np.intp],
     ) -> None:
         r = basis.rank
-        self.Qx = np.conj(Qm[:r].T).astype(np.complex64)  # (m, r)
-        self.Qx128 = np.conj(Qm[:r].T)  # the checks' x, as the answer's own weights have it
+        self.Qx128 = np.conj(Qm[:r].T)  # (m, r): the checks' x, as the answer's weights have it
+        self.Qx = self.Qx128.astype(np.complex64)  # the working set's products
         self.tiles = sample_tiles(basis)  # the full passes
         self.S64T = _columns_complex64(basis)  # (M, r): the working set's columns
-        self.inv_limit = np.float32(1.0 / limit)
         self.scale = 1.0 / limit
         self.g = g
         self.m = g.size
@@ -367,7 +366,7 @@ class _SubspaceProblem:
     def add_columns(self, columns: NDArray[np.intp]) -> None:
         """Add ``columns`` (sample indices, not yet in the working set) to the working set."""
         block = np.dot(self.S64T[columns], self.Qx.T)  # (K, m): row k is a_k^T
-        block *= self.inv_limit
+        block *= np.float32(self.scale)
         self.A = np.concatenate([self.A, block.T], axis=1)
         self.in_working[columns] = True
 

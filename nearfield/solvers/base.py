@@ -64,6 +64,7 @@ def max_abs(values: NDArray[np.complex128]) -> float:
     return float(np.abs(values).max())
 
 
+FloatOrArray = float | NDArray[np.float64]
 SolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], Solution]
 #: ``solve_rows(basis, a_rows (U, N), t_linear) -> BatchSolution``.
 BatchSolverFunction = Callable[[LerBasis, NDArray[np.complex128], float], BatchSolution]
@@ -89,6 +90,14 @@ def head_column_norms(basis: LerBasis) -> NDArray[np.float64]:
         cached.setflags(write=False)
         _COLUMN_NORMS[basis] = cached
     return cached
+
+
+def coordinate_slack(basis: LerBasis, error: FloatOrArray) -> FloatOrArray:
+    """Return what coordinates off ``B^H w`` by at most ``error`` add to every amplitude.
+
+    ``error`` times ``max_q ||S_q||`` (floats, or arrays of them).
+    """
+    return error * float(head_column_norms(basis)[-1])
 
 
 def certified_max_power(
@@ -122,7 +131,7 @@ def certified_max_power(
         slack = 0.0
     else:
         x_conj, known = coordinates.x_conj, coordinates.bounds
-        slack = coordinates.error * float(head_column_norms(basis)[-1])
+        slack = coordinate_slack(basis, coordinates.error)
     tiles = built_tiles(basis) if h == 0 else None
     if tiles is not None:  # no orthogonal rows: the branch and bound would read all of S
         tail_max = max_amplitude(basis, tiles, x_conj, known)
@@ -344,7 +353,7 @@ def certified_max_power_many(
         unknown = np.flatnonzero(~known)
         if unknown.size:
             x_conj[unknown] = np.conj(weights[unknown] @ basis.B_conj)
-        slack[known] = coordinate_errors[known] * float(head_column_norms(basis)[-1])
+        slack[known] = coordinate_slack(basis, coordinate_errors[known])
     in_tail = np.arange(r)[None, :] >= h[:, None]
     head = np.sqrt(np.sum(np.where(in_tail, 0.0, x_conj.real**2 + x_conj.imag**2), axis=1))
     n_users = weights.shape[0]

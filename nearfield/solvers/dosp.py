@@ -56,7 +56,7 @@ from numpy.typing import NDArray
 from nearfield.basis import LerBasis
 from nearfield.points import vector_norm
 from nearfield.solvers import kernels
-from nearfield.solvers.base import head_column_norms, row_norms_squared
+from nearfield.solvers.base import coordinate_slack, head_column_norms, row_norms_squared
 from nearfield.solvers.method import Cost, Method, method_limit
 from nearfield.solvers.results import BatchSolution, Coordinates, Solution
 
@@ -286,12 +286,11 @@ def _solve_one(
         return _weights(basis, a_us, c_conj, a_perp, k)[0], k, c_conj, None
     w, projected_norm = _weights(basis, a_us, c_conj, None, k)
     coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w))
-    if coordinates is not None:
-        # Their error grows as ||a_proj|| shrinks; they serve while the certificate's share of
-        # it (times max_q ||S_q||) stays below _SHADOW_SLACK of the limit's amplitude.
-        slack = coordinates.error * float(head_column_norms(basis)[-1])
-        if not slack <= _SHADOW_SLACK * math.sqrt(t_linear):
-            coordinates = None
+    # Their error grows as ||a_proj|| shrinks; they serve while the certificate's share of it
+    # (times max_q ||S_q||) stays below _SHADOW_SLACK of the limit's amplitude.
+    allowed = _SHADOW_SLACK * math.sqrt(t_linear)
+    if coordinates is not None and not coordinate_slack(basis, coordinates.error) <= allowed:
+        coordinates = None
     return w, k, c_conj, coordinates
 
 

@@ -59,7 +59,7 @@ the crossing), so secant steps are accurate:
    any whose bound exceeds ``t' (1 - 1e-3)`` joins the candidates and step 2
    resumes from the bracket. Otherwise ``w`` is returned with those coordinates
    (their distance to the product ``B^H w`` bounded as DoSP's are,
-   :func:`_rzf_coordinates`: 1e-11 of the amplitude's scale on the paper's LER)
+   :func:`_coordinate_error_rzf`: 1e-11 of the amplitude's scale on the paper's LER)
    and the pass's bounds of every sample;
    :func:`nearfield.solvers.base.finalize` then certifies it on every sample
    from them, as for any solver, without a pass of its own
@@ -279,23 +279,20 @@ class _RzfProblem:
 
         ``bounds`` are the tiles' bounds of every column for ``x``, and ``P_q / t' <=
         (upper + slack)^2 scale``. Off the LER's shadow (no ``a_perp``), ``x`` is the
-        weights' own coordinates ``conj(B^H w) = f conj(c) / ||v||`` (:func:`_rzf_coordinates`:
+        weights' own coordinates ``conj(B^H w) = f conj(c) / ||v||`` (:func:`_coordinate_error_rzf`:
         the certificate then reads these bounds instead of its own pass); in it, ``x = f
         conj(c)``, and ``coordinates`` is None, as DoSP's there.
         """
         self.full_passes += 1
         f = self._f(s)
         w, norm, d_norm = self._weights(f)
-        coordinates = None
         if self.a_perp is None and norm > 0.0:
-            coordinates = _rzf_coordinates(self, f, norm, d_norm, w)
-            x_conj, scale = coordinates.x_conj, 1.0 / self.t
-        else:
-            x_conj, scale = self.c_conj * f, 1.0 / (self._norm2(f) * self.t)
-        bounds = column_bounds(self.tiles, x_conj)
-        if coordinates is not None:
-            coordinates = Coordinates(coordinates.x_conj, coordinates.error, bounds)
-        return w, coordinates, bounds, scale
+            x_conj = self.c_conj * f / norm
+            bounds = column_bounds(self.tiles, x_conj)
+            error = _coordinate_error_rzf(self, norm, d_norm, w, x_conj)
+            return w, Coordinates(x_conj, error, bounds), bounds, 1.0 / self.t
+        bounds = column_bounds(self.tiles, self.c_conj * f)
+        return w, None, bounds, 1.0 / (self._norm2(f) * self.t)
 
     def user_power(self, s: float) -> float:
         """Return ``P_us(e^s)`` from the closed form, linear."""
@@ -304,27 +301,25 @@ class _RzfProblem:
         return gain * gain / self._norm2(f)
 
 
-def _rzf_coordinates(
+def _coordinate_error_rzf(
     problem: _RzfProblem,
-    f: NDArray[np.float64],
     norm: float,
     d_norm: float,
     w: NDArray[np.complex128],
-) -> Coordinates:
-    """Return ``conj(B^H w) = f conj(c) / ||v||`` of ``w = fl(a_us - B d) / ||v||``, bounded.
+    x_conj: NDArray[np.complex128],
+) -> float:
+    """Return a bound of ``||x_conj - conj(B^H w)||`` for ``x_conj = f conj(c) / ||v||``.
 
-    As DoSP's (:func:`nearfield.solvers.dosp._coordinates`: the rounding of ``c``, of the
-    product with all ``r`` columns, of the subtraction and the division, and ``B``'s
-    orthonormality), with ``||d||`` for ``||c_k||``; and ``d = c fl(1 - f)`` where
-    ``x`` has ``c f``: ``c - d`` is off ``c f`` by at most ``u ||d||``, over ``||v||``, times 4
-    for complex arithmetic.
+    ``w = fl(a_us - B d) / ||v||``. As DoSP's (:func:`nearfield.solvers.dosp._coordinates`:
+    the rounding of ``c``, of the product with all ``r`` columns, of the subtraction and the
+    division, and ``B``'s orthonormality), with ``||d||`` for ``||c_k||``; and ``d = c fl(1 -
+    f)`` where ``x`` has ``c f``: ``c - d`` is off ``c f`` by at most ``u ||d||``, over
+    ``||v||``, times 4 for complex arithmetic.
     """
-    x_conj = problem.c_conj * f / norm
     a_norm = math.sqrt(float(np.vdot(problem.a_us, problem.a_us).real))
-    r = problem.basis.rank
-    error = _coordinate_error(problem.basis, a_norm, d_norm, r, norm, vector_norm(w),
-                              vector_norm(x_conj))  # fmt: skip
-    return Coordinates(x_conj, float(error) + 4.0 * _UNIT_ROUNDOFF * d_norm / norm)
+    error = _coordinate_error(problem.basis, a_norm, d_norm, problem.basis.rank, norm,
+                              vector_norm(w), vector_norm(x_conj))  # fmt: skip
+    return float(error) + 4.0 * _UNIT_ROUNDOFF * d_norm / norm
 
 
 def _bracket(
