@@ -84,6 +84,27 @@ def test_emitted_weights_follow_the_contract_formula():
         emitted_weights(hw, Codes(np.array([8, 0]), np.zeros(2, int), 1.0))
 
 
+@pytest.mark.parametrize("bits", [1, 2, 3, 5, 6, 7, 8, 12, 16])
+def test_each_element_takes_the_nearest_phase_code(bits):
+    """The quantiser's phase decision against a brute force over every code, boundaries included."""
+    from nearfield.solvers.hardware.quantiser import _nearest_phase, octant_boundaries
+
+    hw = Hardware(phase_bits=bits)
+    cos, sin = hw.phase_tables()
+    codes = 1 << bits
+    rng = np.random.default_rng(bits)
+    # Random points, points 1e-9 rad either side of (up to 256 of) the boundaries, the codes.
+    edges = (rng.permutation(codes)[:256] + 0.5) * (2 * np.pi / codes)
+    angles = np.concatenate(
+        [rng.uniform(-np.pi, np.pi, 1000), edges - 1e-9, edges + 1e-9, edges - np.pi / codes]
+    )
+    points = rng.uniform(0.1, 3.0, angles.size) * np.exp(1j * angles)
+    boundaries = octant_boundaries(bits)
+    chosen = np.array([_nearest_phase(z.real, z.imag, cos, sin, boundaries) for z in points])
+    best = np.argmax(points.real[:, None] * cos + points.imag[:, None] * sin, axis=1)
+    assert np.array_equal(chosen, best)
+
+
 def test_phase_only_codes_emit_equal_amplitudes_at_full_power(paper_basis):
     hw = Hardware(phase_bits=6)
     a = paper_basis.steering_vector(PAPER_USER_WL)

@@ -52,6 +52,7 @@ designs stay near -57 dB, far above the gain-stepped ones.
 
 from __future__ import annotations
 
+import functools
 import math
 import weakref
 from dataclasses import dataclass
@@ -203,7 +204,7 @@ def quantiser_taps(
 
 @njit(cache=True, nogil=True)
 def _angle(re: float, im: float) -> float:
-    """Return ``atan2(im, re)`` to about 1e-5 rad (a polynomial: 4x cheaper than libm's).
+    """Return ``atan2(im, re)`` to 1.2e-5 rad (a polynomial: 4x cheaper than libm's).
 
     Written with selects, not branches: the quadrant of a target is random
     element to element, and a mispredicted branch costs more than the sum.
@@ -219,29 +220,99 @@ def _angle(re: float, im: float) -> float:
     return -a if im < 0.0 else a
 
 
-#: Where the approximate angle is this close (in codes) to a decision boundary, the
-#: neighbouring codes are compared exactly (the angle is good to 1e-5 rad: 1e-4 code at 16 bits).
-_BOUNDARY = 1e-3
+#: Bound of :func:`_angle`'s error, rad (measured 1.15e-5): where the approximate angle is
+#: this close to a decision boundary, the neighbouring codes are compared exactly (0.21 code
+#: at 16 bits).
+_ANGLE_ERROR = 2e-5
+#: Phase resolutions decided by comparisons within the first octant (a code per boundary
+#: there: 1 to 16); the others by the polynomial angle.
+_OCTANT_BITS = range(3, 8)
+
+
+@functools.cache
+def octant_boundaries(phase_bits: int) -> NDArray[np.float64]:
+    """Return ``tan((k + 1/2) 2 pi / P)`` for ``k < P / 8`` (``P = 2**phase_bits``), or none.
+
+    The decision boundaries between the phase codes of the first octant, as
+    tangents: :func:`_nearest_phase` counts those below ``min(|re|, |im|) /
+    max(|re|, |im|)`` without dividing. Empty outside :data:`_OCTANT_BITS`
+    (the polynomial angle decides there). Read-only.
+    """
+    if phase_bits not in _OCTANT_BITS:
+        out = np.empty(0)
+    else:
+        codes = 1 << phase_bits
+        out = np.tan((np.arange(codes // 8) + 0.5) * (2.0 * math.pi / codes))
+    out.flags.writeable = False
+    return out
 
 
 @njit(cache=True, nogil=True)
-def _nearest_phase(re: float, im: float, cos: NDArray[np.float64], sin: NDArray[np.float64]) -> int:
-    """Return the phase code nearest to ``re + j im`` (largest ``Re(z conj(phasor))``).
+def _polynomial_phase(
+    re: float, im: float, cos: NDArray[np.float64], sin: NDArray[np.float64]
+) -> int:
+    """Return the phase code nearest to ``re + j im`` from :func:`_angle` (any resolution).
 
     The rounded approximate angle, except near a decision boundary, where the
-    two codes around it are compared exactly: the answer is always the nearest.
-    The number of codes is a power of two: the wrap is a mask.
+    two codes around it are compared exactly. The number of codes is a power
+    of two: the wrap is a mask.
     """
     mask = cos.size - 1
-    position = _angle(re, im) * (cos.size / (2.0 * math.pi)) + 0.5
+    per_radian = cos.size / (2.0 * math.pi)
+    position = _angle(re, im) * per_radian + 0.5
     floor = math.floor(position)
     offset = position - floor
     p = int(floor) & mask
-    if offset < _BOUNDARY or offset > 1.0 - _BOUNDARY:
+    near = _ANGLE_ERROR * per_radian
+    if offset < near or offset > 1.0 - near:
         other = (p - 1) & mask if offset < 0.5 else (p + 1) & mask
         if re * cos[other] + im * sin[other] > re * cos[p] + im * sin[p]:
             p = other
     return p
+
+
+@njit(cache=True, nogil=True)
+def _octant_phase(re: float, im: float, boundaries: NDArray[np.float64], codes: int) -> int:
+    """Return the phase code nearest to ``re + j im`` by :func:`octant_boundaries`.
+
+    The point is folded into the first octant (the code grid is symmetric
+    about every multiple of 45 degrees when ``codes`` is a multiple of 8) and
+    the boundaries below it counted, with selects, not branches (the quadrant
+    is random element to element); no angle is computed. The nearest code but
+    for points within rounding of a boundary, where both are.
+    """
+    ax = abs(re)
+    ay = abs(im)
+    swap = ay > ax
+    large = ay if swap else ax
+    small = ax if swap else ay
+    c = 0
+    for k in range(boundaries.size):
+        c += small > boundaries[k] * large
+    quarter = codes >> 2
+    c = quarter - c if swap else c
+    c = 2 * quarter - c if re < 0.0 else c
+    c = -c if im < 0.0 else c
+    return c & (codes - 1)
+
+
+@njit(cache=True, nogil=True)
+def _nearest_phase(
+    re: float,
+    im: float,
+    cos: NDArray[np.float64],
+    sin: NDArray[np.float64],
+    boundaries: NDArray[np.float64],
+) -> int:
+    """Return the phase code nearest to ``re + j im`` (largest ``Re(z conj(phasor))``).
+
+    :func:`_octant_phase` where :func:`octant_boundaries` has boundaries,
+    :func:`_polynomial_phase` otherwise. (The element loops make this choice
+    once, outside the loop, and call the two directly: 15 % of the pass.)
+    """
+    if boundaries.size:
+        return _octant_phase(re, im, boundaries, cos.size)
+    return _polynomial_phase(re, im, cos, sin)
 
 
 @njit(cache=True, nogil=True)
@@ -252,6 +323,7 @@ def _shape_with_gain(
     taps_im: NDArray[np.float64],
     cos: NDArray[np.float64],
     sin: NDArray[np.float64],
+    boundaries: NDArray[np.float64],
     levels: NDArray[np.float64],
     midpoints: NDArray[np.float64],
     phase_out: NDArray[np.int64],
@@ -269,11 +341,16 @@ def _shape_with_gain(
     top = levels.size - 1
     u_re = target.real * inverse_reference
     u_im = target.imag * inverse_reference
+    octant = boundaries.size > 0
+    codes = cos.size
     a = 0
     for i in range(n):
         re = u_re[i]
         im = u_im[i]
-        p = _nearest_phase(re, im, cos, sin)
+        if octant:
+            p = _octant_phase(re, im, boundaries, codes)
+        else:
+            p = _polynomial_phase(re, im, cos, sin)
         along = re * cos[p] + im * sin[p]
         while a > 0 and along >= midpoints[a - 1]:
             a -= 1
@@ -301,6 +378,7 @@ def _shape_phase_only(
     column_power: NDArray[np.float64],
     cos: NDArray[np.float64],
     sin: NDArray[np.float64],
+    boundaries: NDArray[np.float64],
     phase_out: NDArray[np.int64],
 ) -> None:
     """Quantise ``target * inverse_reference`` (relative to 1) to unit phasors, feedback tangential.
@@ -318,7 +396,7 @@ def _shape_phase_only(
     turn = np.empty(length, dtype=np.complex128)
     for i in range(n):
         z = u[i]
-        p = _nearest_phase(z.real, z.imag, cos, sin)
+        p = _nearest_phase(z.real, z.imag, cos, sin, boundaries)
         phase_out[i] = p
         error = complex(cos[p], sin[p]) - z
         m = min(length, n - 1 - i)
@@ -432,6 +510,7 @@ def _quantise_codes(
     column_power: NDArray[np.float64],
     cos: NDArray[np.float64],
     sin: NDArray[np.float64],
+    boundaries: NDArray[np.float64],
     levels: NDArray[np.float64],
     midpoints: NDArray[np.float64],
     end_gram: NDArray[np.complex128],
@@ -460,7 +539,7 @@ def _quantise_codes(
         _shape_phase_only(
             target, 1.0 / math.sqrt(total / n), gram, cross,
             min(PHASE_ONLY_FEEDBACK_LENGTH, taps_re.shape[1]), PHASE_ONLY_REGULARISATION,
-            column_power, cos, sin, phase_out,
+            column_power, cos, sin, boundaries, phase_out,
         )  # fmt: skip
         gain_out[:] = 0
         _refine_end(phase_out, gain_out, _UNIT_LEVEL, cos, sin, end_gram, _END_SWEEPS)
@@ -471,8 +550,8 @@ def _quantise_codes(
     headroom_db = min(HEADROOM_DB, max(room, 0.0))
     inverse_reference = 1.0 / (math.sqrt(peak) * 10.0 ** (headroom_db / 20.0))
     _shape_with_gain(
-        target, inverse_reference, taps_re, taps_im, cos, sin, levels, midpoints, phase_out,
-        gain_out,
+        target, inverse_reference, taps_re, taps_im, cos, sin, boundaries, levels, midpoints,
+        phase_out, gain_out,
     )  # fmt: skip
     _refine_end(phase_out, gain_out, levels, cos, sin, end_gram, _END_SWEEPS)
     power = 0.0
@@ -518,7 +597,8 @@ def quantise(
     power = _quantise_codes(
         target, hardware.phase_only, float(hardware.gain_range_db or 0.0), taps.taps_re,
         taps.taps_im, taps.gram, taps.cross, taps.column_power, cos, sin,
-        hardware.gain_levels(), hardware.level_midpoints(), taps.end_gram, phase, gain,
+        octant_boundaries(hardware.phase_bits), hardware.gain_levels(), hardware.level_midpoints(),
+        taps.end_gram, phase, gain,
     )  # fmt: skip
     if not power > 0.0:
         raise ValueError("cannot quantise weights that are all zero or not finite")
