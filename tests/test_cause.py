@@ -79,7 +79,7 @@ def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
     script = (
         "from nearfield.cause import _ray_samples\n"
         "from nearfield.solvers.kernels import gather_columns\n"
-        "from nearfield.solvers.tiles import tile_bounds\n"
+        "from nearfield.solvers.tiles import tile_bounds, tile_strongest\n"
         "from nearfield.solvers.rzf import _candidate_peak\n"
         "from nearfield.solvers.auto import _barrier_hessian\n"
         "from nearfield.decompose import build_basis\n"
@@ -87,7 +87,8 @@ def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
         "from nearfield.solvers import prepare, solve\n"
         "elements = ArrayGeometry.ula(16, 0.5, 'y').positions_wl\n"
         "basis = build_basis(elements, Rectangle(40, 60, -10, 10).sample(1.0))\n"
-        "kernels = (_ray_samples, tile_bounds, gather_columns, _candidate_peak, _barrier_hessian)\n"
+        "kernels = (_ray_samples, tile_bounds, tile_strongest, gather_columns, _candidate_peak,\n"
+        "           _barrier_hessian)\n"
         "assert not any(k.signatures for k in kernels)\n"
         "prepare(basis)\n"
         "ready = [len(k.signatures) for k in kernels]\n"

@@ -19,6 +19,7 @@ from nearfield.solvers.tiles import (
     max_amplitude,
     sample_tiles,
     tile_bounds,
+    tile_strongest,
 )
 from nearfield.steering import steering_matrix
 from tests.conftest import PAPER_T
@@ -84,6 +85,31 @@ def test_max_amplitude_is_the_exact_maximum(which, paper_basis, banded):
         assert abs(found - float(exact.max())) <= 1e-12 * float(exact.max())
         branch_and_bound = kernels.tail_max(x_conj, 0, basis.S_blocks, basis.fine_row_max)
         assert abs(found - branch_and_bound) <= 1e-12 * float(exact.max())
+
+
+@pytest.mark.parametrize("which", ["paper", "banded"])
+def test_the_strongest_columns_are_the_largest_amplitudes(which, paper_basis, banded):
+    """RZF's first pass: the count largest computed amplitudes, against every column's exact one."""
+    basis = paper_basis if which == "paper" else banded
+    tiles = sample_tiles(basis)
+    rng = np.random.default_rng(6)
+    for count in (1, 64, tiles.columns.size + 5):
+        x_conj = np.dot(np.conj(weights_on_every_row(basis, rng)), basis.B)
+        positions, powers = tile_strongest(
+            np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
+            *tiles.kernel_arrays, count,
+        )  # fmt: skip
+        kept = min(count, tiles.columns.size)
+        assert positions.shape == powers.shape == (kept,)
+        assert np.unique(positions).size == kept
+        exact = exact_amplitudes(basis, x_conj)[tiles.columns]  # the tiles' column order
+        scale = float(exact.max())
+        # Each value is its column's amplitude squared, to the tiles' 1e-6 (as the bounds).
+        assert np.max(np.abs(np.sqrt(powers) - exact[positions])) <= 1e-5 * scale
+        # And no column left out is stronger than the weakest kept, beyond that.
+        left = np.setdiff1d(np.arange(exact.size), positions)
+        if left.size:
+            assert float(exact[left].max()) <= float(exact[positions].min()) + 2e-5 * scale
 
 
 def test_the_certificate_is_the_same_with_and_without_the_tiles():

@@ -102,6 +102,7 @@ from nearfield.solvers.tiles import (
     column_bounds,
     max_amplitude,
     sample_tiles,
+    tile_strongest,
 )
 
 #: Strongest samples of the first full pass kept as candidates of the exact search (64: 2.04
@@ -131,7 +132,12 @@ def prepare(basis: LerBasis) -> None:
     """
     if basis.rank and basis.n_columns:
         x_conj = np.conj(basis.S_blocks[0, :, 0])
-        max_amplitude(basis, sample_tiles(basis), x_conj)
+        tiles = sample_tiles(basis)
+        max_amplitude(basis, tiles, x_conj)
+        tile_strongest(
+            np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
+            *tiles.kernel_arrays, _CANDIDATES,
+        )  # fmt: skip
         sigma2 = basis.singular_values[: basis.rank] ** 2
         row = np.ascontiguousarray(basis.S_blocks[0, :, :1].T)
         _candidate_peak(row.real.copy(), row.imag.copy(), x_conj, sigma2, 1.0, np.abs(x_conj) ** 2,
@@ -208,31 +214,33 @@ class _RzfProblem:
     def _norm2(self, f: NDArray[np.float64]) -> float:
         return float(np.dot(f * f, self.c_power)) + self.p_perp
 
-    def full_powers(self, s: float) -> NDArray[np.float64]:
-        """Return estimates of ``P_q / t`` on every column of ``S`` at ``mu = e^s`` (tile order).
+    def strongest(self, s: float) -> float:
+        """Make the columns of the largest estimates of ``P_q / t`` at ``mu = e^s`` the candidates.
 
-        One pass over the tiles (:func:`nearfield.solvers.tiles.column_bounds`): the
-        computed amplitude's, the middle of its bounds.
+        One pass over the tiles (:func:`nearfield.solvers.tiles.tile_strongest`: the
+        computed amplitudes', the middle of their bounds, without writing them).
+        Returns the largest estimate.
         """
         self.full_passes += 1
         f = self._f(s)
-        bounds = column_bounds(self.tiles, self.c_conj * f)
-        estimate = 0.5 * (bounds.lower + bounds.upper)
-        return estimate * estimate / (self._norm2(f) * self.t)
+        x_conj = self.c_conj * f
+        positions, powers = tile_strongest(
+            np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
+            *self.tiles.kernel_arrays, _CANDIDATES,
+        )  # fmt: skip
+        self._add(positions)
+        return float(powers.max()) / (self._norm2(f) * self.t) if powers.size else 0.0
 
-    def add_candidates(self, power: NDArray[np.float64], above: float | None = None) -> int:
-        """Add the strongest columns of ``power`` (tile order; those ``> above`` if given).
+    def add_candidates(self, power: NDArray[np.float64], above: float) -> int:
+        """Add the strongest columns of ``power`` (tile order) above ``above``; return the new."""
+        new = np.flatnonzero(power > above)
+        if new.size > _CANDIDATES:
+            new = new[np.argpartition(power[new], new.size - _CANDIDATES)[-_CANDIDATES:]]
+        return self._add(new)
 
-        Returns how many were new.
-        """
-        if above is None:
-            count = min(_CANDIDATES, power.size)
-            new = np.argpartition(power, power.size - count)[power.size - count :]
-        else:
-            new = np.flatnonzero(power > above)
-            if new.size > _CANDIDATES:
-                new = new[np.argpartition(power[new], new.size - _CANDIDATES)[-_CANDIDATES:]]
-        new = self.tiles.columns[new]
+    def _add(self, positions: NDArray[np.intp]) -> int:
+        """Add the columns at tile-order ``positions`` not yet candidates; return how many."""
+        new = self.tiles.columns[positions]
         new = new[~self.is_candidate[new]]
         if new.size:
             self.is_candidate[new] = True
@@ -437,9 +445,7 @@ def search(
     s_max = math.log(_MU_CEIL * float(sigma2[0]))
     s0 = min(max(math.log(float(sigma2[0]) * math.sqrt(t_linear)), s_min), s_max)
 
-    power0 = problem.full_powers(s0)
-    problem.add_candidates(power0)
-    h0 = math.log(max(float(power0.max()), 1e-300))
+    h0 = math.log(max(problem.strongest(s0), 1e-300))
     s1 = min(max(s0 - h0, s_min), s_max)
     points = [(s0, problem.h(s0))]
     if s1 != s0:

@@ -452,6 +452,64 @@ def tile_bounds(
     return x_norm, chain
 
 
+@njit(cache=True, nogil=True, fastmath=FASTMATH)
+def tile_strongest(
+    x_re: NDArray[np.float64],
+    x_im: NDArray[np.float64],
+    projection_re: NDArray[np.float32],
+    projection_im: NDArray[np.float32],
+    t_real: NDArray[np.float32],
+    t_imag: NDArray[np.float32],
+    row_start: NDArray[np.intp],
+    column_start: NDArray[np.intp],
+    residual: NDArray[np.float64],
+    rounding: NDArray[np.float64],
+    count: int,
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Return the tile-order positions of the ``count`` largest ``|amp'_q|^2``, and those values.
+
+    The computed amplitudes of :func:`tile_bounds` (the middle of its bounds),
+    without the bounds: a min-heap of ``count`` entries is kept while the tiles
+    are evaluated, so no per-sample array is written (RZF's first pass, which
+    only picks its candidates). Fewer entries if there are fewer samples; the
+    values are in heap order, not sorted.
+    """
+    zeta_re, zeta_im, _, _ = _projected(x_re, x_im, projection_re, projection_im, rounding)
+    width = t_real.shape[1]
+    amp_re = np.empty(width, dtype=np.float32)
+    amp_im = np.empty(width, dtype=np.float32)
+    size = min(count, column_start[-1])
+    heap = np.full(size, -1.0)
+    where = np.zeros(size, dtype=np.intp)
+    if size == 0:
+        return where, heap
+    for b in range(row_start.size - 1):
+        n = _tile_amplitudes(
+            b, zeta_re, zeta_im, t_real, t_imag, row_start, column_start, amp_re, amp_im
+        )
+        start = column_start[b]
+        for k in range(n):
+            power = float(amp_re[k] * amp_re[k] + amp_im[k] * amp_im[k])
+            if power <= heap[0]:
+                continue
+            # Replace the heap's least and sift it down.
+            i = 0
+            while True:
+                child = 2 * i + 1
+                if child >= size:
+                    break
+                if child + 1 < size and heap[child + 1] < heap[child]:
+                    child += 1
+                if heap[child] >= power:
+                    break
+                heap[i] = heap[child]
+                where[i] = where[child]
+                i = child
+            heap[i] = power
+            where[i] = start + k
+    return where, heap
+
+
 def common_slack(tiles: SampleTiles, chain: float) -> float:
     """Return the bound's term common to every sample, from the kernels' ``chain``.
 
