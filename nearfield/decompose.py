@@ -60,7 +60,7 @@ from nearfield.basis import (
 from nearfield.parallel import default_threads, executor
 from nearfield.points import FloatArray, as_points, row_norms_squared
 from nearfield.radio import Radio
-from nearfield.steering import distances_wl
+from nearfield.steering import distances_wl, unit_phasors
 
 DEFAULT_MEMORY_LIMIT_BYTES = 1 << 30
 """Largest steering matrix (complex128 bytes) a build holds whole; larger ones are streamed."""
@@ -192,8 +192,7 @@ class ColumnSource:
             phase -= np.rint(phase)
             phase *= -2.0 * np.pi
             turn = out_high[rows]
-            np.cos(phase, out=turn.real)
-            np.sin(phase, out=turn.imag)
+            unit_phasors(phase, turn)
             np.multiply(carrier[rows], np.conj(turn), out=out_low[rows])
             turn *= carrier[rows]
             if eps != 0.0:
@@ -212,8 +211,7 @@ class ColumnSource:
             phase = d[rows] * ratio if ratio != 1.0 else d[rows].copy()
             phase -= np.rint(phase)
             phase *= -2.0 * np.pi
-            np.cos(phase, out=out[rows].real)
-            np.sin(phase, out=out[rows].imag)
+            unit_phasors(phase, out[rows])
             if amplitude is None:
                 out[rows] *= self.scale / math.sqrt(self.n_rows)
             else:

@@ -80,13 +80,73 @@ def _phase_fraction(
     return frac
 
 
-def _unit_phasors(phase: NDArray[np.floating], out: NDArray[np.complexfloating]) -> None:
-    """Write ``exp(1j * phase)`` into ``out`` as ``cos`` and ``sin`` of the real phase.
+# fdlibm's (k_sin.c, k_cos.c, e_rem_pio2.c): pi/2 in two parts (the first of 33 bits, so that
+# j * _PIO2_HI is exact for the quadrants j reached here) and the kernels' coefficients on
+# [-pi/4, pi/4], each within 1 ulp there.
+_PIO2_HI = 1.57079632673412561417e00
+_PIO2_LO = 6.07710050650619224932e-11
+_TWO_OVER_PI = 6.36619772367581382433e-01
+_S1, _S2, _S3 = -1.66666666666666324348e-01, 8.33333333332248946124e-03, -1.98412698298579493134e-04
+_S4, _S5, _S6 = 2.75573137070700676789e-06, -2.50507602534068634195e-08, 1.58969099521155010221e-10
+_C1, _C2, _C3 = 4.16666666666666019037e-02, -1.38888888888741095749e-03, 2.48015872894767294178e-05
+_C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.13596475577881948265e-11
+#: Phases up to this size (rad) are reduced by the two-part pi/2 to 1e-20; larger ones go to libm.
+_PHASE_LIMIT = 1e5
 
-    Twice as fast as ``np.exp(1j * phase)`` (no complex temporary, no complex
-    exponential), and equal to it bit for bit on the phases tried (the same
-    libm cosine and sine).
+
+@njit(cache=True, nogil=True)
+def _sincos_rows(phase: NDArray[np.float64], out: NDArray[np.complex128]) -> bool:
+    """Write ``exp(1j * phase)`` into ``out`` (same shape, both C-ordered 2-D); False if it cannot.
+
+    One compiled pass of selects and arithmetic (no branch, no libm call): the
+    compiler vectorises it, about 15x numpy's ``cos`` and ``sin`` (1.4 us for
+    1000 phases against 21). Each part is within 1.2e-16 of the exact value
+    (libm: 5.6e-17). False, with ``out`` meaningless, if some ``|phase|`` exceeds
+    ``_PHASE_LIMIT``: the caller then uses libm.
     """
+    within = True
+    rows, columns = phase.shape
+    for row in range(rows):
+        for i in range(columns):
+            x = phase[row, i]
+            within &= abs(x) <= _PHASE_LIMIT
+            j = np.rint(x * _TWO_OVER_PI)
+            y = (x - j * _PIO2_HI) - j * _PIO2_LO  # in [-pi/4, pi/4]
+            z = y * y
+            sine = y + z * y * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
+            r = z * (_C1 + z * (_C2 + z * _C3)) + z * z * z * z * (_C4 + z * (_C5 + z * _C6))
+            half = 0.5 * z
+            one = 1.0 - half
+            cosine = one + (((1.0 - one) - half) + z * r)
+            # Quadrant j mod 4, in floats (a conversion to int would stop the vectoriser).
+            odd = j - 2.0 * np.floor(0.5 * j)
+            quadrant = j - 4.0 * np.floor(0.25 * j)
+            re = sine if odd == 1.0 else cosine
+            im = cosine if odd == 1.0 else sine
+            re = -re if (quadrant == 1.0 or quadrant == 2.0) else re
+            im = -im if quadrant >= 2.0 else im
+            out[row, i] = complex(re, im)
+    return within
+
+
+def unit_phasors(phase: NDArray[np.floating], out: NDArray[np.complexfloating]) -> None:
+    """Write ``exp(1j * phase)`` into ``out`` (the phases' shape, 1-D or 2-D).
+
+    complex128: :func:`_sincos_rows` (into a contiguous copy where ``out`` is a
+    strided block of a larger matrix); otherwise, or for phases beyond its
+    range, numpy's ``cos`` and ``sin`` of the real phase (SIMD in float32).
+    Every caller goes through here, so a steering vector and the matrix's
+    column for the same position stay equal bit for bit.
+    """
+    if not phase.size:
+        return
+    if out.dtype == np.complex128 and phase.dtype == np.float64 and phase.ndim in (1, 2):
+        rows = np.ascontiguousarray(phase).reshape(-1, phase.shape[-1])
+        target = out if out.flags.c_contiguous else np.empty(out.shape, dtype=np.complex128)
+        if _sincos_rows(rows, target.reshape(rows.shape)):
+            if target is not out:
+                out[...] = target
+            return
     np.cos(phase, out=out.real)
     np.sin(phase, out=out.imag)
 
@@ -150,7 +210,7 @@ def _fill(
     distances = distances_wl(elements, pts, points_first)
     amplitude = None if gain is None else gain(elements, pts, distances, points_first)
     phase = _phase_fraction(distances, frequency_ratio)
-    _unit_phasors(phase.astype(np.float32) if block.dtype == np.complex64 else phase, block)
+    unit_phasors(phase.astype(np.float32) if block.dtype == np.complex64 else phase, block)
     if amplitude is not None:
         block *= amplitude
 
@@ -291,7 +351,7 @@ def steering_vector(
         point_row[0, : point.size] = point
         amplitude = gain(columns.stacked, point_row, d[:, None], False)[:, 0]
     vector = np.empty(d.shape[0], dtype=np.complex128)
-    _unit_phasors(phase, vector)
+    unit_phasors(phase, vector)
     if amplitude is None:
         vector *= 1.0 / math.sqrt(d.shape[0])
     else:

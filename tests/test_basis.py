@@ -81,7 +81,11 @@ def test_a_streamed_build_bounds_its_residual_and_keeps_the_rank(band):
         [steering_matrix(elements, points, frequency_ratio=float(f)) for f in ratios], axis=1
     )
     direct = np.max(np.linalg.norm(A - streamed.B @ streamed.S, axis=0))
-    assert direct <= streamed.residual <= 10 * direct + 1e-13
+    # The streamed build makes a band's columns as the carrier's times a turn (mirrored
+    # offsets), which agree with steering_matrix's direct ones to about 1e-15 of a unit column:
+    # its residual bounds its own columns' error, so the direct one's up to that.
+    assert direct <= streamed.residual + 1e-14
+    assert streamed.residual <= 10 * direct + 1e-13
     np.testing.assert_allclose(streamed.B.conj().T @ streamed.B, np.eye(streamed.rank), atol=1e-12)
     sigma = np.linalg.svd(A, compute_uv=False)
     assert streamed.rank == truncation_rank(sigma, 1e-10)

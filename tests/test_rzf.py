@@ -8,7 +8,7 @@ import pytest
 from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import rzf, solve
-from nearfield.solvers.base import certified_max_power
+from nearfield.solvers.base import certified_max_power, coordinate_slack
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import PAPER_T, PAPER_USER_WL
 
@@ -144,8 +144,10 @@ def test_rzf_coordinates_bound_the_product_and_give_the_same_certificate(paper_b
         from_solver = certified_max_power(paper_basis, solution.weights, 0, coordinates)
         from_scratch = certified_max_power(paper_basis, solution.weights)
         assert direct <= from_solver <= PAPER_T
-        # Both are the exact maximum plus the same tail term; the coordinates add error * ||S_q||.
-        slack = 2.0 * coordinates.error * np.sqrt(from_scratch) + 1e-12 * from_scratch
+        # Both are an exact maximum plus the same tail term. The coordinates add e = error *
+        # max ||S_q|| to the amplitude, and their own maximum is within e of the product's.
+        e = coordinate_slack(paper_basis, coordinates.error)
+        slack = 4.0 * e * np.sqrt(from_scratch) + 4.0 * e * e + 1e-12 * from_scratch
         assert abs(from_solver - from_scratch) <= slack
         certified = solve("rzf", paper_basis, a_us, PAPER_T).max_ler_power
         assert abs(certified - from_solver) <= slack

@@ -228,3 +228,39 @@ def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind, mo
 def test_a_steering_vector_of_a_malformed_position_is_refused(bad):
     with pytest.raises(ValueError, match="position"):
         Radio(ArrayGeometry.ula(4, 0.5, "y").positions_wl).steering_vector(bad)
+
+
+def test_unit_phasors_are_exp_of_the_phase_to_an_ulp():
+    """The compiled cosine and sine against extended-precision ones, every path and layout."""
+    from nearfield.steering import unit_phasors
+
+    rng = np.random.default_rng(12)
+    quarter = np.pi / 4
+    edges = np.concatenate([k * quarter + np.array([-1e-12, 0.0, 1e-12]) for k in range(-4, 5)])
+    phase = np.concatenate([rng.uniform(-np.pi, np.pi, 20_000), edges, rng.uniform(-1e5, 1e5, 500)])
+    truth = np.cos(phase.astype(np.longdouble)), np.sin(phase.astype(np.longdouble))
+    out = np.empty(phase.size, dtype=np.complex128)
+    unit_phasors(phase, out)
+    # Within 1.2e-16 of the exact value for a unit phasor (libm: 5.6e-17); at most 2.5e-16 here.
+    assert float(np.max(np.abs(out.real - truth[0]))) <= 2.5e-16
+    assert float(np.max(np.abs(out.imag - truth[1]))) <= 2.5e-16
+    # A 2-D block written through a strided view of a larger matrix: the same values.
+    matrix = np.zeros((40, 60), dtype=np.complex128)
+    block = phase[: 40 * 30].reshape(40, 30)
+    unit_phasors(block, matrix[:, 10:40])
+    assert np.array_equal(matrix[:, 10:40], out[: 40 * 30].reshape(40, 30))
+    assert not matrix[:, :10].any()
+    assert not matrix[:, 40:].any()
+    # Beyond the compiled range, and for float32, numpy's own cosine and sine.
+    far = np.array([1e7, -3e9, 0.5])
+    unit_phasors(far, wide := np.empty(3, dtype=np.complex128))
+    assert np.array_equal(wide, np.cos(far) + 1j * np.sin(far))
+    single = phase[:100].astype(np.float32)
+    unit_phasors(single, narrow := np.empty(100, dtype=np.complex64))
+    assert np.array_equal(narrow.real, np.cos(single))
+    assert np.array_equal(narrow.imag, np.sin(single))
+    # Not finite: not a number, as numpy's.
+    with np.errstate(invalid="ignore"):
+        unit_phasors(np.array([np.nan, np.inf]), odd := np.empty(2, dtype=np.complex128))
+    assert np.isnan(odd.real).all()
+    assert np.isnan(odd.imag).all()
