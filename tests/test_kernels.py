@@ -82,3 +82,14 @@ def test_strided_coefficients_are_refused_not_misread():
         kernels.tail_max(strided, 0, basis.S_blocks, basis.fine_row_max)
     with pytest.raises(ValueError, match="c_conj must be contiguous"):
         kernels.decreasing_search(strided, limit, limit, basis.S_blocks, basis.fine_row_max)
+
+
+def test_tail_powers_are_the_suffix_sums_of_the_powers():
+    """``tail[k] = sum_{j >= k} |c_j|^2``: numpy's reversed cumsum, bit for bit; the definition."""
+    rng = np.random.default_rng(21)
+    for size in (0, 1, 7, 152):
+        c = rng.standard_normal(size) + 1j * rng.standard_normal(size)
+        tail = kernels.tail_powers(c)
+        assert np.array_equal(tail, np.cumsum((c.real**2 + c.imag**2)[::-1])[::-1])
+        for k in range(size):
+            assert abs(tail[k] - sum(abs(z) ** 2 for z in c[k:])) <= 1e-12 * tail[0]

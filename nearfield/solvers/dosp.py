@@ -80,8 +80,7 @@ def _coefficients(
         c_conj = np.dot(a32, basis.complex64_columns()).astype(np.complex128)
     else:
         c_conj = np.dot(np.conj(a_us), basis.B)
-    c_power = c_conj.real**2 + c_conj.imag**2
-    tail = np.cumsum(c_power[::-1])[::-1]
+    tail = kernels.tail_powers(c_conj)
     norm2 = float(np.vdot(a_us, a_us).real)
     return c_conj, tail, norm2, norm2 - float(tail[0]) if tail.size else norm2
 

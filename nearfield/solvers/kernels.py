@@ -132,6 +132,21 @@ def _raise_bounds(
 
 
 @njit(cache=True, nogil=True)
+def tail_powers(c: NDArray[np.complex128]) -> NDArray[np.float64]:
+    """Return ``tail[k] = sum_{j >= k} |c_j|^2`` (``k = 0..r-1``), summed from the end.
+
+    numpy's ``cumsum(|c|^2 reversed)`` reversed, bit for bit (the same sequential
+    sums), in one pass instead of five array operations.
+    """
+    out = np.empty(c.size)
+    total = 0.0
+    for j in range(c.size - 1, -1, -1):
+        total += c[j].real * c[j].real + c[j].imag * c[j].imag
+        out[j] = total
+    return out
+
+
+@njit(cache=True, nogil=True)
 def decreasing_search(
     c_conj: NDArray[np.complex128],
     limit: NDArray[np.float64],
