@@ -105,9 +105,10 @@ from nearfield.solvers.tiles import (
     tile_strongest,
 )
 
-#: Strongest samples of the first full pass kept as candidates of the exact search (64: 2.04
-#: passes a user on the paper's LER, against 2.02 with 256, whose gathering costs more).
-_CANDIDATES = 64
+#: Strongest samples of the first full pass kept as candidates of the exact search. On the
+#: paper's LER, 200 users: 16 make 2.13 passes a user and take 0.88x the time of 64 (2.07
+#: passes), whose columns cost more to gather from S (a column's entries lie 8 kB apart).
+_CANDIDATES = 16
 #: Accept when the max candidate power is within this relative amount below the target.
 _POWER_TOLERANCE = 1e-4
 #: The target is this much (relative) below t, against the rounding of the candidates' sums.
