@@ -113,8 +113,9 @@ def _sincos_rows(phase: NDArray[np.float64], out: NDArray[np.complex128]) -> boo
             j = np.rint(x * _TWO_OVER_PI)
             y = (x - j * _PIO2_HI) - j * _PIO2_LO  # in [-pi/4, pi/4]
             z = y * y
+            w = z * z
             sine = y + z * y * (_S1 + z * (_S2 + z * (_S3 + z * (_S4 + z * (_S5 + z * _S6)))))
-            r = z * (_C1 + z * (_C2 + z * _C3)) + z * z * z * z * (_C4 + z * (_C5 + z * _C6))
+            r = z * (_C1 + z * (_C2 + z * _C3)) + w * w * (_C4 + z * (_C5 + z * _C6))
             half = 0.5 * z
             one = 1.0 - half
             cosine = one + (((1.0 - one) - half) + z * r)

@@ -307,8 +307,9 @@ def _nearest_phase(
     """Return the phase code nearest to ``re + j im`` (largest ``Re(z conj(phasor))``).
 
     :func:`_octant_phase` where :func:`octant_boundaries` has boundaries,
-    :func:`_polynomial_phase` otherwise. (The element loops make this choice
-    once, outside the loop, and call the two directly: 15 % of the pass.)
+    :func:`_polynomial_phase` otherwise. (The pass with gain steps makes this
+    choice once, outside its loop, and calls the two directly: this call in
+    its loop cost 15 % of the pass.)
     """
     if boundaries.size:
         return _octant_phase(re, im, boundaries, cos.size)
