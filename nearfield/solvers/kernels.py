@@ -306,12 +306,20 @@ def gather_columns(
 
 
 def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -> None:
-    """Compile (or load from the disk cache) both kernels for these arrays' types."""
+    """Compile (or load from the disk cache) DoSP's kernels for these arrays' types."""
     r = blocks.shape[1]
     c = np.zeros(r, dtype=np.complex128)
     limit = np.ones(r + 1)
+    tail_powers(c)
     decreasing_search(c, limit, limit, blocks, fine_row_max)
     tail_max(c, 0, blocks, fine_row_max)
 
 
-__all__ = ["BOUND_SLACK", "decreasing_search", "gather_columns", "tail_max", "warm_up"]
+__all__ = [
+    "BOUND_SLACK",
+    "decreasing_search",
+    "gather_columns",
+    "tail_max",
+    "tail_powers",
+    "warm_up",
+]
