@@ -288,7 +288,8 @@ def emit_with_margin(
         If none does, the emission that needed the smallest back-off; the
         margins stop early for a user (``a_us`` given) whose emitted power does
         not exceed ``t`` even before the back-off (in the LER's shadow: a
-        deeper margin serves it less still).
+        deeper margin serves it less still). A margin whose ideal weights are
+        those of the margin before is not emitted again (the same codes).
 
     Other parameters as :func:`emit`. On the paper's scenario the first margin
     (3 dB) suffices for 40 of 40 users served above -3 dB with 5 to 7-bit phases
@@ -298,11 +299,17 @@ def emit_with_margin(
         raise ValueError("margins_db needs at least one margin")
     best: Emission | None = None
     base = design_threshold(basis, hardware, t_linear)
+    previous: NDArray[np.complex128] | None = None
     for margin in margins_db:
+        target = np.asarray(solve(base * 10.0 ** (-margin / 10.0)), dtype=np.complex128)
+        if previous is not None and np.array_equal(target, previous):
+            # The same ideal weights (the method cannot go deeper: DoSP at k = r, say) make the
+            # same emission: 30 of 69 further attempts on 400 users of the paper's LER.
+            continue
+        previous = target
         emission = emit(
-            basis, hardware, solve(base * 10.0 ** (-margin / 10.0)), t_linear,
-            a_us=a_us, taps=taps, margin_db=float(margin),
-        )  # fmt: skip
+            basis, hardware, target, t_linear, a_us=a_us, taps=taps, margin_db=float(margin)
+        )
         undone = emission.max_ler_power / emission.backoff
         if undone <= t_linear:
             return emission
