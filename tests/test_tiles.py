@@ -18,8 +18,8 @@ from nearfield.solvers.tiles import (
     common_slack,
     max_amplitude,
     sample_tiles,
+    strongest_columns,
     tile_bounds,
-    tile_strongest,
 )
 from nearfield.steering import steering_matrix
 from tests.conftest import PAPER_T
@@ -95,10 +95,7 @@ def test_the_strongest_columns_are_the_largest_amplitudes(which, paper_basis, ba
     rng = np.random.default_rng(6)
     for count in (1, 64, tiles.columns.size + 5):
         x_conj = np.dot(np.conj(weights_on_every_row(basis, rng)), basis.B)
-        positions, powers = tile_strongest(
-            np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
-            *tiles.kernel_arrays, count,
-        )  # fmt: skip
+        positions, powers = strongest_columns(tiles, x_conj, count)
         kept = min(count, tiles.columns.size)
         assert positions.shape == powers.shape == (kept,)
         assert np.unique(positions).size == kept

@@ -102,7 +102,7 @@ from nearfield.solvers.tiles import (
     column_bounds,
     max_amplitude,
     sample_tiles,
-    tile_strongest,
+    strongest_columns,
 )
 
 #: Strongest samples of the first full pass kept as candidates of the exact search. On the
@@ -135,10 +135,7 @@ def prepare(basis: LerBasis) -> None:
         x_conj = np.conj(basis.S_blocks[0, :, 0])
         tiles = sample_tiles(basis)
         max_amplitude(basis, tiles, x_conj)
-        tile_strongest(
-            np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
-            *tiles.kernel_arrays, _CANDIDATES,
-        )  # fmt: skip
+        strongest_columns(tiles, x_conj, _CANDIDATES)
         sigma2 = basis.singular_values[: basis.rank] ** 2
         row = np.ascontiguousarray(basis.S_blocks[0, :, :1].T)
         _candidate_peak(row.real.copy(), row.imag.copy(), x_conj, sigma2, 1.0, np.abs(x_conj) ** 2,
@@ -218,17 +215,13 @@ class _RzfProblem:
     def strongest(self, s: float) -> float:
         """Make the columns of the largest estimates of ``P_q / t`` at ``mu = e^s`` the candidates.
 
-        One pass over the tiles (:func:`nearfield.solvers.tiles.tile_strongest`: the
+        One pass over the tiles (:func:`nearfield.solvers.tiles.strongest_columns`: the
         computed amplitudes', the middle of their bounds, without writing them).
         Returns the largest estimate.
         """
         self.full_passes += 1
         f = self._f(s)
-        x_conj = self.c_conj * f
-        positions, powers = tile_strongest(
-            np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
-            *self.tiles.kernel_arrays, _CANDIDATES,
-        )  # fmt: skip
+        positions, powers = strongest_columns(self.tiles, self.c_conj * f, _CANDIDATES)
         self._add(positions)
         return float(powers.max()) / (self._norm2(f) * self.t) if powers.size else 0.0
 

@@ -564,6 +564,20 @@ def column_bounds(tiles: SampleTiles, x_conj: NDArray[np.complex128]) -> TileBou
     return TileBounds(tiles, x_conj, lower, upper, common_slack(tiles, chain))
 
 
+def strongest_columns(
+    tiles: SampleTiles, x_conj: NDArray[np.complex128], count: int
+) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
+    """Return the tile-order positions of the ``count`` largest ``|x_conj^T S_q|^2``, and those.
+
+    The computed amplitudes, squared (one :func:`tile_strongest` pass, in heap order).
+    """
+    x_conj = np.ascontiguousarray(x_conj, dtype=np.complex128)
+    return tile_strongest(
+        np.ascontiguousarray(x_conj.real), np.ascontiguousarray(x_conj.imag),
+        *tiles.kernel_arrays, count,
+    )  # fmt: skip
+
+
 def max_amplitude(
     basis: LerBasis,
     tiles: SampleTiles,
