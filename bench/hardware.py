@@ -20,7 +20,9 @@ On the paper's LER (t = -80 dB), with the basis prebuilt:
    certificate of the emitted codes, calibration bound, margins) against DoSP
    without (the same call on the basis as built, its own certificate
    included), one BLAS thread, the same users, interleaved call by call in one
-   process: medians and their ratio; then the hardware path's stages.
+   process: medians and their ratio; then the hardware path's stages, and its floor
+   (the products and compiled calls no implementation of this design avoids) against
+   DoSP in the same loop.
 """
 
 from __future__ import annotations
@@ -215,30 +217,55 @@ def timing(basis: LerBasis, users: np.ndarray, t: float, repeats: int) -> None:
         p99 = np.percentile(times, 99, axis=1) * 1e3
         print(f"   {name}: DoSP median {p:.3f} ms (p99 {p99[0]:.3f}), with hardware median "
               f"{h:.3f} ms (p99 {p99[1]:.3f}): ratio {h / p:.2f}x")  # fmt: skip
-    stages(with_hardware(basis, radios()[1][1]), users, t)
+    stages(basis, with_hardware(basis, radios()[1][1]), users, t)
 
 
-def stages(basis: LerBasis, users: np.ndarray, t: float) -> None:
-    """Print the medians of the hardware path's stages, run one after another as a request does."""
+def stages(plain: LerBasis, basis: LerBasis, users: np.ndarray, t: float) -> None:
+    """Print the hardware path's stages (medians), and its floor against DoSP in the same run.
+
+    The stages run one after another as a request does, after DoSP without hardware on
+    ``plain`` for the same user (so its median is of the same moments). The floor is what
+    no implementation of this design avoids: the steering vector, the design's two
+    single-precision products (``B^H a``, ``B_k c_k``), the quantiser's compiled call and
+    the certificate's (``B^H q`` and the tiles' two products); what 1.5x DoSP leaves
+    beyond them is for the design's search, the margins, the back-off and the answer.
+    """
     hw = basis.radio.hardware
     assert hw is not None
+    columns = basis.complex64_columns()
     names = ("steering vector", "DoSP at t - 3 dB", "quantiser", "certificate of the codes")
     spent = np.empty((len(names), len(users)))
+    products = np.empty(len(users))
+    baseline = np.empty(len(users))
     for i, u in enumerate(users):
+        start = time.perf_counter()
+        solve("dosp", plain, plain.steering_vector(u), t)
+        baseline[i] = time.perf_counter() - start
         marks = [time.perf_counter()]
         a_us = basis.steering_vector(u)
         marks.append(time.perf_counter())
-        w = dosp.design(basis, a_us, t * MARGIN).weights
+        design = dosp.design(basis, a_us, t * MARGIN)
         marks.append(time.perf_counter())
-        codes = quantise(basis, hw, w)
+        codes = quantise(basis, hw, design.weights)
         marks.append(time.perf_counter())
         codes_bound(basis, hw, codes)
         marks.append(time.perf_counter())
         spent[:, i] = np.diff(marks)
+        k = design.k if design.k is not None else basis.rank
+        start = time.perf_counter()
+        np.dot(np.conj(a_us).astype(np.complex64), columns)
+        np.dot(columns[:, :k], np.ones(k, dtype=np.complex64))
+        products[i] = time.perf_counter() - start
     medians = np.median(spent, axis=1) * 1e3
     print("   stages (6-bit + 0.5 dB): " + ", ".join(
         f"{name} {value:.3f} ms" for name, value in zip(names, medians, strict=True)
     ))  # fmt: skip
+    dosp_ms = float(np.median(baseline)) * 1e3
+    floor_ms = float(np.median(spent[0] + products + spent[2] + spent[3])) * 1e3
+    print(f"   floor: steering vector + the design's two products {np.median(products) * 1e3:.3f}"
+          f" ms + quantiser + certificate = {floor_ms:.3f} ms, {floor_ms / dosp_ms:.2f}x DoSP's"
+          f" median {dosp_ms:.3f} ms in the same loop; 1.5x leaves"
+          f" {1.5 * dosp_ms - floor_ms:.3f} ms for the rest")  # fmt: skip
 
 
 FIGURE = ROOT / "docs" / "figures" / "hardware_pattern.png"
