@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,6 +80,47 @@ def time_each(func: Callable[[np.ndarray], object], inputs: np.ndarray, warmup: 
         samples[i] = time.perf_counter() - start
     ms = samples * 1e3
     return Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms))
+
+
+def search_and_peak(
+    basis: LerBasis, a_users: Sequence[np.ndarray], t: float, rounds: int = 3
+) -> tuple[float, float]:
+    """Return the medians (ms) of DoSP's search with its certificate's maximum, in one and in two.
+
+    One: ``kernels.search_with_peak`` (the maximum at ``k_opt`` found from where the
+    search stopped), what ``dosp.solve`` runs; two: ``kernels.decreasing_search`` then
+    ``kernels.tail_max`` from scratch at its ``k``, as the certificate did before.
+    Taking turns user by user (``rounds`` passes, the order swapped each pass), on the
+    users whose projection does not cancel.
+    """
+    from nearfield.solvers import kernels
+
+    blocks, row_max = basis.S_blocks, basis.fine_row_max
+    cases = []
+    for a_us in a_users:
+        c_conj = np.dot(np.conj(a_us), basis.B)
+        tail = kernels.tail_powers(c_conj)
+        p_perp = float(np.vdot(a_us, a_us).real) - float(tail[0])
+        if p_perp >= 1e-4 * float(np.vdot(a_us, a_us).real):
+            cases.append((c_conj, np.sqrt(t * np.append(tail + p_perp, p_perp))))
+
+    def one(c_conj: np.ndarray, limit: np.ndarray) -> None:
+        kernels.search_with_peak(c_conj, limit, limit, blocks, row_max)
+
+    def two(c_conj: np.ndarray, limit: np.ndarray) -> None:
+        k, _ = kernels.decreasing_search(c_conj, limit, limit, blocks, row_max)
+        kernels.tail_max(c_conj, k, blocks, row_max)
+
+    spent = np.empty((2, rounds * len(cases)))
+    for i in range(spent.shape[1]):
+        case = cases[i % len(cases)]
+        turns = ((0, one), (1, two)) if (i // len(cases)) % 2 == 0 else ((1, two), (0, one))
+        for row, func in turns:
+            start = time.perf_counter()
+            func(*case)
+            spent[row, i] = time.perf_counter() - start
+    one_ms, two_ms = np.median(spent, axis=1) * 1e3
+    return float(one_ms), float(two_ms)
 
 
 MEASURED_RUN = """

@@ -13,7 +13,9 @@ same DoSP without ``finalize`` (the raw solver, whose ``w`` is never returned
 by the service), ``finalize`` alone on those raw solutions, a brute-force
 check of ``max_q |w^H a_q|^2`` over the full steering matrix for comparison, and
 the products no DoSP can avoid (the steering vector, ``c = B^H a``, ``w = a -
-B_k c_k`` with DoSP's ``k``) as the floor DoSP's compute is compared with.
+B_k c_k`` with DoSP's ``k``) as the floor DoSP's compute is compared with; then the
+search with its certificate's maximum in one pass against the search then the maximum
+from scratch, in turns (``bench._common.search_and_peak``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,13 @@ import argparse
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_USER_WL, paper_basis, time_each, user_positions
+from bench._common import (
+    PAPER_USER_WL,
+    paper_basis,
+    search_and_peak,
+    time_each,
+    user_positions,
+)
 from nearfield.basis import LerBasis
 from nearfield.solvers import dosp, solve
 from nearfield.solvers.base import finalize
@@ -128,6 +136,12 @@ def certificate_cost(basis: LerBasis, site: LerSite, users: np.ndarray, t: float
         f"certificate cost: {alone.median_ms:.3f} ms median, {share:.0f} % of DoSP's "
         f"{with_it.median_ms:.3f} ms; {brute.median_ms / alone.median_ms:.0f}x cheaper than "
         f"the brute-force check"
+    )
+    one, two = search_and_peak(basis, list(a_users.values())[:400], t)
+    print(
+        f"the search with its certificate's maximum: {one:.4f} ms median in one pass, "
+        f"{two:.4f} ms as the search then the maximum from scratch, in turns "
+        f"({one / two:.2f}x)"
     )
 
 

@@ -41,7 +41,14 @@ import numpy as np
 import orjson
 from threadpoolctl import threadpool_limits
 
-from bench._common import PAPER_CONFIG, PAPER_USER_WL, MeasuredRun, measured_run, time_each
+from bench._common import (
+    PAPER_CONFIG,
+    PAPER_USER_WL,
+    MeasuredRun,
+    measured_run,
+    search_and_peak,
+    time_each,
+)
 from nearfield.solvers import prepare, solve
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
@@ -178,6 +185,13 @@ def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
         f"{one_read.median_ms:.3f} ms; DoSP median = {reads:.2f} reads"
     )
     print(f"DoSP compute with two BLAS threads (one pass): {two}")
+    with threadpool_limits(1):
+        one, two = search_and_peak(basis, vectors, t)
+    print(
+        f"the search with its certificate's maximum: {one:.4f} ms median in one pass, "
+        f"{two:.4f} ms as the search then the maximum from scratch, in turns "
+        f"({one / two:.2f}x)"
+    )
 
 
 def http_latency(config: Path, store: str, paper_store: str, requests: int = 1000) -> None:

@@ -10,7 +10,7 @@ from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import kernels
 from nearfield.solvers.base import certified_max_power
-from nearfield.steering import steering_matrix
+from nearfield.steering import steering_matrix, steering_vector
 from tests.tolerance import assert_close
 
 
@@ -55,6 +55,30 @@ def test_tail_max_is_the_maximum_over_every_sample(step):
             got = kernels.tail_max(x, h, basis.S_blocks, basis.fine_row_max)
             direct = float(np.abs(x[h:] @ S[h:]).max()) if h < basis.rank else 0.0
             assert got == pytest.approx(direct, rel=1e-13, abs=1e-300)
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_the_search_ends_with_the_maximum_amplitude_at_its_k(step):
+    """``search_with_peak``: ``decreasing_search``'s ``k``, and the direct maximum at that ``k``."""
+    elements, _, basis = basis_with_samples(step)
+    S = basis.S
+    scale = float(np.sqrt(np.max(np.sum(np.abs(S) ** 2, axis=0))))  # max_q ||S_q||
+    rng = np.random.default_rng(int(step * 1000))
+    kinds = set()
+    for _ in range(40):
+        user = [rng.uniform(5.0, 80.0), rng.uniform(-40.0, 50.0)]
+        a = steering_vector(elements, user)
+        c_conj = np.dot(np.conj(a), basis.B)
+        tail = np.cumsum(np.abs(c_conj[::-1]) ** 2)[::-1]
+        p_perp = max(float(np.vdot(a, a).real) - float(tail[0]), 0.0)
+        limit = np.sqrt(10 ** rng.uniform(-9, 0) * np.append(tail + p_perp, p_perp))
+        args = (c_conj, limit, limit, basis.S_blocks, basis.fine_row_max)
+        k, certain, peak = kernels.search_with_peak(*args)
+        assert (k, certain) == kernels.decreasing_search(*args)
+        direct = float(np.abs(c_conj[k:] @ S[k:]).max()) if k < basis.rank else 0.0
+        assert abs(peak - direct) <= 1e-13 * np.linalg.norm(c_conj) * scale
+        kinds.add("0" if k == 0 else "r" if k == basis.rank else "inside")
+    assert "inside" in kinds
 
 
 @pytest.mark.parametrize("step", STEPS)

@@ -122,7 +122,8 @@ def certified_max_power(
     coordinates : Coordinates, optional
         ``conj(B^H w)`` as the solver knows it, with a bound of its distance
         to the product itself: used instead of the product (an ``N x r`` pass
-        over ``B``), the distance times ``max_q ||S_q||`` added to the bound.
+        over ``B``), the distance times ``max_q ||S_q||`` added to the bound;
+        their ``peak``, when the solver found it, instead of the maximum.
     """
     h = min(max(int(orthogonal_rows), 0), basis.rank)
     known = None
@@ -132,12 +133,15 @@ def certified_max_power(
     else:
         x_conj, known = coordinates.x_conj, coordinates.bounds
         slack = coordinate_slack(basis, coordinates.error)
+    head = 0.0
     tiles = built_tiles(basis) if h == 0 else None
-    if tiles is not None:  # no orthogonal rows: the branch and bound would read all of S
+    if coordinates is not None and coordinates.peak is not None:
+        tail_max = coordinates.peak  # the solver's maximum over every column (DoSP's search)
+    elif tiles is not None:  # no orthogonal rows: the branch and bound would read all of S
         tail_max = max_amplitude(basis, tiles, x_conj, known)
     else:
         tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
-    head = vector_norm(x_conj[:h]) if h else 0.0
+        head = vector_norm(x_conj[:h]) if h else 0.0
     w_norm = vector_norm(w)
     bound = basis.band_amplitude(tail_max + head + slack + w_norm * basis.residual, w_norm)
     return bound * bound

@@ -164,24 +164,17 @@ def decreasing_search(
     t_linear : float
         Threshold ``t``, linear.
     """
-    return _search(basis, c_conj, user_power_by_k, t_linear)[0]
+    k, _certain = kernels.decreasing_search(
+        np.ascontiguousarray(c_conj), *_limits(user_power_by_k, t_linear, 0.0),
+        basis.S_blocks, basis.fine_row_max,
+    )  # fmt: skip
+    return int(k)
 
 
-def _search(
-    basis: LerBasis,
-    c_conj: NDArray[np.complex128],
-    user_power_by_k: NDArray[np.float64],
-    t_linear: float,
-    uncertainty: float = 0.0,
-) -> tuple[int, bool]:
-    """Return ``(k_opt, certain)``: the search with ``p_perp`` known to ``+- uncertainty``.
-
-    Feasibility is decided against the pessimistic ``P_us(k) - min(uncertainty,
-    p_perp)`` (the exact ``p_perp`` is a norm, at least 0), so every step above
-    ``k_opt`` is feasible for the exact powers too; ``certain``
-    says the step that stopped the search is infeasible for the optimistic
-    ``P_us(k) + uncertainty`` as well, i.e. ``k_opt`` is the exact powers' own.
-    """
+def _limits(
+    user_power_by_k: NDArray[np.float64], t_linear: float, uncertainty: float
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Return the search's pessimistic and optimistic amplitude limits (see :func:`_search`)."""
     if uncertainty:
         # P_us(k) = p_perp + tail[k], and the exact p_perp is a norm: at least 0 and at least
         # the computed one less the uncertainty. Only the p_perp part is lowered, so that the
@@ -190,12 +183,34 @@ def _search(
         low = user_power_by_k - min(uncertainty, p_perp)
         limit = np.sqrt(t_linear * low)
         high = np.sqrt(t_linear * np.maximum(user_power_by_k + uncertainty, 0.0))
-    else:
-        limit = high = np.sqrt(t_linear * user_power_by_k)
-    k, certain = kernels.decreasing_search(
-        np.ascontiguousarray(c_conj), limit, high, basis.S_blocks, basis.fine_row_max
-    )
-    return int(k), bool(certain)
+        return limit, high
+    limit = np.sqrt(t_linear * user_power_by_k)
+    return limit, limit
+
+
+def _search(
+    basis: LerBasis,
+    c_conj: NDArray[np.complex128],
+    user_power_by_k: NDArray[np.float64],
+    t_linear: float,
+    uncertainty: float = 0.0,
+) -> tuple[int, bool, float]:
+    """Return ``(k_opt, certain, peak)``: the search with ``p_perp`` known to ``+- uncertainty``.
+
+    Feasibility is decided against the pessimistic ``P_us(k) - min(uncertainty,
+    p_perp)`` (the exact ``p_perp`` is a norm, at least 0), so every step above
+    ``k_opt`` is feasible for the exact powers too; ``certain``
+    says the step that stopped the search is infeasible for the optimistic
+    ``P_us(k) + uncertainty`` as well, i.e. ``k_opt`` is the exact powers' own.
+    ``peak`` is ``max_q |sum_{j >= k_opt} conj(c_j) S[j, q]|`` (-1 when not ``certain``),
+    found from where the search stopped, for the certificate of the weights.
+    """
+    c_conj = np.ascontiguousarray(c_conj)
+    k, certain, peak = kernels.search_with_peak(
+        c_conj, *_limits(user_power_by_k, t_linear, uncertainty),
+        basis.S_blocks, basis.fine_row_max,
+    )  # fmt: skip
+    return int(k), bool(certain), float(peak)
 
 
 def max_amplitude_by_k(basis: LerBasis, c_conj: NDArray[np.complex128]) -> NDArray[np.float64]:
@@ -273,18 +288,18 @@ def _solve_one(
     user_power_by_k = _powers_by_k(tail, p_perp)
     floor = _CANCELLATION_FLOOR * norm2
     if p_perp >= floor:
-        k = decreasing_search(basis, c_conj, user_power_by_k, t_linear)
+        k, _, peak = _search(basis, c_conj, user_power_by_k, t_linear)
         w, projected_norm = _weights(basis, a_us, c_conj, None, k)
-        coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w))
+        coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w), peak)
         return w, k, c_conj, coordinates
     uncertainty = projection_uncertainty(basis, norm2)
-    k, certain = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
+    k, certain, peak = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
     if not certain:
         a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
         k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)
         return _weights(basis, a_us, c_conj, a_perp, k)[0], k, c_conj, None
     w, projected_norm = _weights(basis, a_us, c_conj, None, k)
-    coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w))
+    coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w), peak)
     # Their error grows as ||a_proj|| shrinks; they serve while the certificate's share of it
     # (times max_q ||S_q||) stays below _SHADOW_SLACK of the limit's amplitude.
     allowed = _SHADOW_SLACK * math.sqrt(t_linear)
@@ -309,6 +324,7 @@ def _coordinates(
     norm2: float,
     projected_norm: float,
     w_norm: float,
+    peak: float | None = None,
 ) -> Coordinates | None:
     """Return ``conj(B^H w)`` of ``w = fl(a_us - B_k c_k) / n`` (``n = projected_norm``), bounded.
 
@@ -320,7 +336,10 @@ def _coordinates(
     ``n``, then the division's ``u ||w||`` and the quotient's own ``u ||x||``;
     times 4 for complex arithmetic and ``1 + eta`` for ``||B||``. On the paper's
     basis 1.4e-11 of ``||a||`` (4e-16 seen): 4e-7 of the amplitude at -88 dB.
-    None when ``n`` is 0.
+    None when ``n`` is 0. ``peak``: the search's maximum amplitude at ``k``
+    (:func:`_search`), whose quotient by ``n`` is kept as theirs for the certificate:
+    it is of ``c / n``, not of the rounded quotients, and the two differ by at most
+    ``u ||x|| ||S_q||``, which the error's ``u ||x||`` term covers.
     """
     if not projected_norm > 0.0:
         return None
@@ -330,7 +349,8 @@ def _coordinates(
     error = _coordinate_error(
         basis, math.sqrt(norm2), head, k, projected_norm, w_norm, vector_norm(x_conj)
     )
-    return Coordinates(x_conj, float(error))
+    scaled_peak = None if peak is None or peak < 0.0 else peak / projected_norm
+    return Coordinates(x_conj, float(error), peak=scaled_peak)
 
 
 def _coordinate_error(

@@ -171,16 +171,68 @@ def decreasing_search(
     stopped the search lies between the two, i.e. when the limits' own
     uncertainty could decide the step.
     """
-    n_blocks, r, width = blocks.shape
+    bound, evaluated_at, amplitudes = _search_arrays(blocks, fine_row_max)
+    k, certain = _search_into(
+        c_conj, limit, limit_high, blocks, fine_row_max, bound, evaluated_at, amplitudes
+    )
+    return k, certain
+
+
+@njit(cache=True, nogil=True)
+def search_with_peak(
+    c_conj: NDArray[np.complex128],
+    limit: NDArray[np.float64],
+    limit_high: NDArray[np.float64],
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+) -> tuple[int, bool, float]:
+    """Return :func:`decreasing_search`'s ``(k_opt, certain)`` and ``max_q |amp_(k_opt)[q]|``.
+
+    The maximum is :func:`tail_max`'s of ``c_conj`` at ``h = k_opt`` (to rounding),
+    found from where the search stopped (:func:`_resumed_max`), for the certificate
+    of the weights; -1.0 when ``certain`` is False (the caller then solves again).
+    """
+    bound, evaluated_at, amplitudes = _search_arrays(blocks, fine_row_max)
+    k, certain = _search_into(
+        c_conj, limit, limit_high, blocks, fine_row_max, bound, evaluated_at, amplitudes
+    )
+    if not certain:
+        return k, certain, -1.0
+    peak = _resumed_max(c_conj, k, blocks, fine_row_max, bound, evaluated_at, amplitudes)
+    return k, certain, peak
+
+
+@njit(cache=True, nogil=True)
+def _search_arrays(
+    blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.complex128]]:
+    """Return the search's state arrays, as it starts (no block evaluated)."""
     n_fine = fine_row_max.shape[1]
-    if r == 0 or n_blocks == 0:
+    fine = _fine_layout(blocks, fine_row_max)[1] if blocks.shape[0] else 0
+    bound = np.zeros(n_fine)
+    evaluated_at = np.full(n_fine, blocks.shape[1], dtype=np.int64)  # r: never evaluated
+    return bound, evaluated_at, np.empty((n_fine, fine), dtype=np.complex128)
+
+
+@njit(cache=True, nogil=True)
+def _search_into(
+    c_conj: NDArray[np.complex128],
+    limit: NDArray[np.float64],
+    limit_high: NDArray[np.float64],
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    evaluated_at: NDArray[np.int64],
+    amplitudes: NDArray[np.complex128],
+) -> tuple[int, bool]:
+    """Run :func:`decreasing_search` in the given state arrays (:func:`_search_arrays`)."""
+    if blocks.shape[1] == 0 or blocks.shape[0] == 0:
         return 0, True
     if c_conj.strides[0] != c_conj.itemsize:
         raise ValueError("c_conj must be contiguous (BLAS reads it with unit stride)")
+    r, width = blocks.shape[1], blocks.shape[2]
+    n_fine = fine_row_max.shape[1]
     per, fine = _fine_layout(blocks, fine_row_max)
-    bound = np.zeros(n_fine)
-    evaluated_at = np.full(n_fine, r)  # r: never evaluated (its amplitudes not yet zeroed)
-    amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
     scalars = _gemv_scalars()
     for k in range(r - 1, -1, -1):
         lim = limit[k]
@@ -235,7 +287,7 @@ def tail_max(
             upper[b] += weight * row_max[b]
     best = 0.0
     amp = np.empty(fine, dtype=np.complex128)
-    rest = np.empty(r + 1)  # rest[j]: the triangle bound of rows j.. of the block evaluated
+    rest = np.empty(r + 1)  # the scratch of _block_peak
     scalars = _gemv_scalars()
     for _ in range(n_fine):
         b = np.argmax(upper)  # a few are evaluated: selecting beats sorting them all
@@ -243,19 +295,107 @@ def tail_max(
             break
         upper[b] = -1.0
         g, start, stop = _fine_block(b, per, fine, width)
-        rest[r] = 0.0
-        for j in range(r - 1, h - 1, -1):
-            rest[j] = rest[j + 1] + abs(x_conj[j]) * fine_row_max[j, b]
-        amp[:] = 0.0
-        lo = h
-        while lo < r:
-            hi = min(lo + _CERTIFICATE_ROWS, r)
-            peak = _accumulate(amp, x_conj, blocks[g], lo, hi, start, stop, scalars)
-            lo = hi
-            if (peak + rest[hi]) * BOUND_SLACK <= best:
-                break  # this block cannot hold the maximum
-        else:
+        best = _block_peak(x_conj, h, blocks[g], fine_row_max, b, start, stop, best, amp, rest,
+                           scalars)  # fmt: skip
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _block_peak(
+    x_conj: NDArray[np.complex128],
+    h: int,
+    block: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+    b: int,
+    start: int,
+    stop: int,
+    best: float,
+    amp: NDArray[np.complex128],
+    rest: NDArray[np.float64],
+    scalars: tuple[NDArray[np.int32], NDArray[np.complex128], NDArray[np.uint8]],
+) -> float:
+    """Return ``max(best, max |x[h:]^H S[h:, q]|)`` over fine block ``b`` (columns ``start:stop``).
+
+    Summed :data:`_CERTIFICATE_ROWS` rows at a time into ``amp``, and dropped (``best``
+    returned) as soon as its partial maximum plus the triangle bound of its remaining
+    rows (``rest``, scratch of ``r + 1``) cannot exceed ``best``.
+    """
+    r = x_conj.size
+    rest[r] = 0.0
+    for j in range(r - 1, h - 1, -1):
+        rest[j] = rest[j + 1] + abs(x_conj[j]) * fine_row_max[j, b]
+    amp[:] = 0.0
+    peak = 0.0
+    lo = h
+    while lo < r:
+        hi = min(lo + _CERTIFICATE_ROWS, r)
+        peak = _accumulate(amp, x_conj, block, lo, hi, start, stop, scalars)
+        lo = hi
+        if (peak + rest[hi]) * BOUND_SLACK <= best:
+            return best  # this block cannot hold the maximum
+    return max(best, peak)
+
+
+@njit(cache=True, nogil=True)
+def _resumed_max(
+    c_conj: NDArray[np.complex128],
+    h: int,
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    evaluated_at: NDArray[np.int64],
+    amplitudes: NDArray[np.complex128],
+) -> float:
+    """Return :func:`tail_max` of ``c_conj`` at ``h`` from the search's state (``k_opt = h``).
+
+    The search stopped at step ``f = h - 1`` (or ran through, ``h = 0``), so a fine
+    block's amplitudes are summed from row ``evaluated_at[b]``: ``f`` for those it
+    evaluated in that step (row ``f`` is taken off again, one row), ``h`` or above
+    for the others (the rows down to ``h`` are added), none for blocks it never
+    evaluated (summed as :func:`tail_max` does). The bounds it kept are valid at
+    ``h`` once row ``f``'s share is taken off them (a block evaluated at ``f``:
+    added, as its bound is then its maximum at ``f``); the branch and bound then
+    runs on those (docs/performance.md has its cost against :func:`tail_max`'s).
+    The state is used up (amplitudes and bounds change).
+    """
+    n_blocks, r, width = blocks.shape
+    n_fine = fine_row_max.shape[1]
+    if h >= r or n_blocks == 0:
+        return 0.0
+    per, fine = _fine_layout(blocks, fine_row_max)
+    failed = h - 1
+    upper = bound
+    undo = np.zeros(r, dtype=np.complex128)
+    if failed >= 0:
+        weight = abs(c_conj[failed])
+        row = fine_row_max[failed]
+        undo[failed] = -c_conj[failed]
+        for b in range(n_fine):
+            if evaluated_at[b] == failed:
+                upper[b] += weight * row[b]
+            else:  # a sum less its last term, inflated against the subtraction's rounding
+                upper[b] = (upper[b] - weight * row[b]) * BOUND_SLACK
+    best = 0.0
+    amp = np.empty(fine, dtype=np.complex128)
+    rest = np.empty(r + 1)  # the scratch of _block_peak, for blocks never evaluated
+    scalars = _gemv_scalars()
+    for _ in range(n_fine):
+        b = np.argmax(upper)
+        if upper[b] * BOUND_SLACK <= best:
+            break
+        upper[b] = -1.0
+        g, start, stop = _fine_block(b, per, fine, width)
+        at = evaluated_at[b]
+        if at < r:
+            kept = amplitudes[b]
+            if at == failed:
+                peak = _accumulate(kept, undo, blocks[g], failed, h, start, stop, scalars)
+            else:
+                peak = _accumulate(kept, c_conj, blocks[g], h, at, start, stop, scalars)
             best = max(best, peak)
+        else:
+            best = _block_peak(c_conj, h, blocks[g], fine_row_max, b, start, stop, best, amp,
+                               rest, scalars)  # fmt: skip
     return best
 
 
@@ -312,6 +452,7 @@ def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -
     limit = np.ones(r + 1)
     tail_powers(c)
     decreasing_search(c, limit, limit, blocks, fine_row_max)
+    search_with_peak(c, limit, limit, blocks, fine_row_max)
     tail_max(c, 0, blocks, fine_row_max)
 
 
@@ -319,6 +460,7 @@ __all__ = [
     "BOUND_SLACK",
     "decreasing_search",
     "gather_columns",
+    "search_with_peak",
     "tail_max",
     "tail_powers",
     "warm_up",

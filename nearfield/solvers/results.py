@@ -43,17 +43,24 @@ class Coordinates:
         Every column's bounds of ``|x_conj^T S_q|`` from the basis' tiles, when the
         solver computed them for these very coordinates (RZF's last pass): the
         certificate then reads them instead of making the pass again.
+    peak : float or None
+        ``max_q |x_conj^T S_q|`` over every column of ``S`` (to rounding, the
+        quotients' own included in ``error``), when the solver found it (DoSP's
+        search ends with it: ``kernels.search_with_peak``): the certificate takes it
+        instead of evaluating the amplitudes again.
     """
 
     x_conj: NDArray[np.complex128]
     error: float
     bounds: TileBounds | None = None
+    peak: float | None = None
 
     def scaled(self, factor: float, w_norm: float) -> Coordinates:
         """Return the coordinates of the weights times ``factor`` (their norm then ``w_norm``)."""
         x_conj = self.x_conj * factor
         bounds = None if self.bounds is None else self.bounds.scaled(factor, x_conj)
-        return Coordinates(x_conj, self.scaled_error(self.error, factor, w_norm), bounds)
+        peak = None if self.peak is None else self.peak * abs(factor)
+        return Coordinates(x_conj, self.scaled_error(self.error, factor, w_norm), bounds, peak)
 
     @staticmethod
     def scaled_error(error: Any, factor: Any, w_norm: Any) -> Any:
