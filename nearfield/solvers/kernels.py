@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 BOUND_SLACK = 1.0 + 1e-12
 #: Rows of a fine block the certificate adds before it checks whether the block can be dropped.
 _CERTIFICATE_ROWS = 16
+_UNIT = 2.0**-53
 
 # SciPy's Fortran-convention zgemv (all arguments by address, 32-bit integers), registered
 # under a name of ours: the kernels refer to it by that name, so numba can cache them.
@@ -373,8 +374,11 @@ def _resumed_max(
         for b in range(n_fine):
             if evaluated_at[b] == failed:
                 upper[b] += weight * row[b]
-            else:  # a sum less its last term, inflated against the subtraction's rounding
-                upper[b] = (upper[b] - weight * row[b]) * BOUND_SLACK
+            else:
+                # A sum less its last term: the subtraction's rounding is relative to the sum,
+                # not to the difference, hence the absolute term (4 u of the sum).
+                total = upper[b]
+                upper[b] = (total - weight * row[b]) * BOUND_SLACK + 4.0 * _UNIT * total
     best = 0.0
     amp = np.empty(fine, dtype=np.complex128)
     rest = np.empty(r + 1)  # the scratch of _block_peak, for blocks never evaluated
