@@ -244,7 +244,7 @@ def test_search_with_uncertain_powers_decides_against_the_pessimistic_limits(see
         amplitude = dosp_module.max_amplitude_by_k(basis, c_conj)  # exhaustive, every k
         t = 10 ** rng.uniform(-8, -2)
         uncertainty = float(rng.uniform(0.0, 2.0) * powers[basis.rank // 2])
-        k, certain, _state = dosp_module._search(basis, c_conj, powers, t, uncertainty)
+        k, certain, _peak = dosp_module._search(basis, c_conj, powers, t, uncertainty)
         # Only p_perp (powers[-1]) is uncertain, and it is a norm: never below 0.
         low = np.sqrt(t * (powers - min(uncertainty, powers[-1])))
         high = np.sqrt(t * (powers + uncertainty))

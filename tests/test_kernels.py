@@ -78,7 +78,15 @@ def test_the_search_ends_with_the_maximum_amplitude_at_its_k(step):
         direct = float(np.abs(c_conj[k:] @ S[k:]).max()) if k < basis.rank else 0.0
         assert abs(peak - direct) <= 1e-13 * np.linalg.norm(c_conj) * scale
         kinds.add("0" if k == 0 else "r" if k == basis.rank else "inside")
-    assert "inside" in kinds
+        # With an optimistic limit above it, the search may be uncertain: no maximum then.
+        loose = (c_conj, limit, 2.0 * limit, basis.S_blocks, basis.fine_row_max)
+        k_loose, certain_loose, peak_loose = kernels.search_with_peak(*loose)
+        assert (k_loose, certain_loose) == kernels.decreasing_search(*loose)
+        assert k_loose == k
+        assert peak_loose == (peak if certain_loose else -1.0)
+        kinds.add("certain" if certain_loose else "uncertain")
+    # Searches stopped inside and run through to k = 0, certain and not.
+    assert {"inside", "0", "certain", "uncertain"} <= kinds
 
 
 @pytest.mark.parametrize("step", STEPS)
