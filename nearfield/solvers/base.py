@@ -462,6 +462,7 @@ def finalize_batch(
         weak_user,
         batch.coordinates,
         batch.coordinate_errors,
+        batch.coefficients,
     )
 
 
@@ -479,11 +480,14 @@ def _finalize_rows(
     weak_user: str = DEFAULT_WEAK_USER,
     coordinates: NDArray[np.complex128] | None = None,
     coordinate_errors: NDArray[np.float64] | None = None,
+    coefficients: NDArray[np.complex128] | None = None,
 ) -> list[Precoder]:
     """Return :func:`finalize_batch` of raw weights rows, with each row's notes, k and details.
 
     ``coordinates`` and ``coordinate_errors`` as :func:`certified_max_power_many` takes
     them, for the raw rows: normalised rows get them scaled, replaced rows none.
+    ``coefficients``: the users' ``conj(B^H a_u)`` rows, if the solver made them (the
+    weak-user bound then needs no product with ``B``).
     """
     weights = raw
     n_users = weights.shape[0]
@@ -526,10 +530,12 @@ def _finalize_rows(
             weights = weights.copy()
         weights[over] *= factors[over, None]
     user_power = np.abs(np.vecdot(weights, a_rows)) ** 2
-    # One user at a time, as finalize does: the same bits, so the same warning text.
+    # One user at a time, as finalize does; from the solver's coefficients where it gave them,
+    # as finalize does too, rather than a product with B each.
     best_possible: list[float | None] = [None] * n_users
     for u in np.flatnonzero(user_power <= t_linear).tolist():
-        best_possible[u] = power_upper_bound(basis, a_rows[u], t_linear)
+        known = None if coefficients is None else coefficients[u]
+        best_possible[u] = power_upper_bound(basis, a_rows[u], t_linear, known)
     return [
         _precoder(
             basis, w, warnings[u], float(scales[u]), float(factors[u]), float(bounds[u]),

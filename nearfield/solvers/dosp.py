@@ -530,12 +530,14 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     weights = np.empty((n_users, basis.n_elements), dtype=np.complex128)
     k = np.zeros(n_users, dtype=np.intp)
     coordinates = np.empty((n_users, basis.rank), dtype=np.complex128)
+    coefficients = np.empty((n_users, basis.rank), dtype=np.complex128)
     errors = np.empty(n_users)
     chunk = BATCH_USERS
     for start in range(0, n_users, chunk):
         stop = min(start + chunk, n_users)
         part, out = rows[start:stop], weights[start:stop]
         c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
+        coefficients[start:stop] = c_conj.T
         k_part = np.zeros(stop - start, dtype=np.intp)
         # The compiled search, user by user: on every LER measured it is as fast as a
         # lock-step search over users with matrix products, or faster (0.004 against 0.014
@@ -559,13 +561,13 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         errors[start:stop][(norms == 0) | cancelled] = np.nan
         coordinates[start:stop] = x_part
         for u in np.flatnonzero(cancelled):
-            out[u], k_part[u], _, known = _solve_one(basis, part[u], t_linear)
+            out[u], k_part[u], coefficients[start + u], known = _solve_one(basis, part[u], t_linear)
             if known is not None:  # as solve() gives them, so the certificate is the same
                 coordinates[start + u], errors[start + u] = known.x_conj, known.error
         k[start:stop] = k_part
     return BatchSolution(
         weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank},
-        coordinates=coordinates, coordinate_errors=errors,
+        coordinates=coordinates, coordinate_errors=errors, coefficients=coefficients,
     )  # fmt: skip
 
 

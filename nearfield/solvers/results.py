@@ -126,6 +126,9 @@ class BatchSolution:
         Row ``u`` is :attr:`Coordinates.x_conj` of user ``u`` (see :class:`Solution`).
     coordinate_errors : ndarray, shape (U,), optional
         Their :attr:`Coordinates.error`; NaN for a user whose coordinates are not known.
+    coefficients : ndarray, shape (U, r), complex128, optional
+        Row ``u`` is :attr:`Solution.coefficients` of user ``u`` (``conj(B^H a_u)``),
+        when the solver computed them: the weak-user bound then reads them.
     """
 
     weights: NDArray[np.complex128]
@@ -135,6 +138,7 @@ class BatchSolution:
     warnings: Sequence[tuple[str, ...]] | None = None
     coordinates: NDArray[np.complex128] | None = None
     coordinate_errors: NDArray[np.float64] | None = None
+    coefficients: NDArray[np.complex128] | None = None
 
     def solutions(self) -> list[Solution]:
         """Return one :class:`Solution` per user (its weights a view of the row)."""
@@ -147,9 +151,14 @@ class BatchSolution:
             for u, error in enumerate(self.coordinate_errors.tolist()):
                 if math.isfinite(error):
                     coordinates[u] = Coordinates(self.coordinates[u], error)
+        known: Sequence[NDArray[np.complex128] | None] = (
+            [None] * n_users if self.coefficients is None else list(self.coefficients)
+        )
         return [
-            Solution(w, k, h, self.details, n, coordinates=x)
-            for w, k, h, n, x in zip(self.weights, ks, rows, notes, coordinates, strict=True)
+            Solution(w, k, h, self.details, n, coefficients=c, coordinates=x)
+            for w, k, h, n, c, x in zip(
+                self.weights, ks, rows, notes, known, coordinates, strict=True
+            )
         ]
 
 
