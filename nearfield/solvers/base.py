@@ -319,6 +319,7 @@ def certified_max_power_many(
     norms: NDArray[np.float64] | None = None,
     coordinates: NDArray[np.complex128] | None = None,
     coordinate_errors: NDArray[np.float64] | None = None,
+    coordinate_peaks: NDArray[np.float64] | None = None,
 ) -> NDArray[np.float64]:
     """Return :func:`certified_max_power` of every row of ``weights``, vectorised, linear.
 
@@ -335,6 +336,8 @@ def certified_max_power_many(
     coordinates, coordinate_errors : ndarray, shape (U, r) and (U,), optional
         The rows' :class:`~nearfield.solvers.results.Coordinates` (errors NaN
         where not known: those rows' products are computed).
+    coordinate_peaks : ndarray, shape (U,), optional
+        Their ``peak`` (NaN where not known), used instead of the maximum.
 
     Notes
     -----
@@ -362,8 +365,13 @@ def certified_max_power_many(
     head = np.sqrt(np.sum(np.where(in_tail, 0.0, x_conj.real**2 + x_conj.imag**2), axis=1))
     n_users = weights.shape[0]
     tail_max = np.zeros(n_users)
+    peaked = np.zeros(n_users, dtype=bool)
+    if coordinates is not None and coordinate_errors is not None and coordinate_peaks is not None:
+        peaked = np.isfinite(coordinate_errors) & np.isfinite(coordinate_peaks)
+        tail_max[peaked] = coordinate_peaks[peaked]  # the solver's maximum over every column
+        head[peaked] = 0.0
     if r:
-        for u in range(n_users):
+        for u in np.flatnonzero(~peaked).tolist():
             tail_max[u] = kernels.tail_max(x_conj[u], int(h[u]), basis.S_blocks,
                                            basis.fine_row_max)  # fmt: skip
     if norms is None:
@@ -463,6 +471,7 @@ def finalize_batch(
         batch.coordinates,
         batch.coordinate_errors,
         batch.coefficients,
+        batch.coordinate_peaks,
     )
 
 
@@ -481,13 +490,14 @@ def _finalize_rows(
     coordinates: NDArray[np.complex128] | None = None,
     coordinate_errors: NDArray[np.float64] | None = None,
     coefficients: NDArray[np.complex128] | None = None,
+    coordinate_peaks: NDArray[np.float64] | None = None,
 ) -> list[Precoder]:
     """Return :func:`finalize_batch` of raw weights rows, with each row's notes, k and details.
 
     ``coordinates`` and ``coordinate_errors`` as :func:`certified_max_power_many` takes
-    them, for the raw rows: normalised rows get them scaled, replaced rows none.
-    ``coefficients``: the users' ``conj(B^H a_u)`` rows, if the solver made them (the
-    weak-user bound then needs no product with ``B``).
+    them (and ``coordinate_peaks``), for the raw rows: normalised rows get them scaled,
+    replaced rows none. ``coefficients``: the users' ``conj(B^H a_u)`` rows, if the
+    solver made them (the weak-user bound then needs no product with ``B``).
     """
     weights = raw
     n_users = weights.shape[0]
@@ -515,8 +525,12 @@ def _finalize_rows(
             coordinate_errors[big], scales[big], norms[big]
         )
         coordinate_errors[bad] = np.nan
+        if coordinate_peaks is not None:
+            coordinate_peaks = coordinate_peaks.copy()
+            coordinate_peaks[big] *= scales[big]
+            coordinate_peaks[bad] = np.nan
     bounds = certified_max_power_many(
-        basis, weights, orthogonal_rows, norms, coordinates, coordinate_errors
+        basis, weights, orthogonal_rows, norms, coordinates, coordinate_errors, coordinate_peaks
     )
     if coordinates is not None and coordinate_errors is not None:
         # As finalize: where the coordinates' bound is over t, the product's decides.

@@ -532,6 +532,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     coordinates = np.empty((n_users, basis.rank), dtype=np.complex128)
     coefficients = np.empty((n_users, basis.rank), dtype=np.complex128)
     errors = np.empty(n_users)
+    peaks = np.full(n_users, np.nan)  # the search's maxima, as _coordinates keeps them
     chunk = BATCH_USERS
     for start in range(0, n_users, chunk):
         stop = min(start + chunk, n_users)
@@ -543,8 +544,11 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         # lock-step search over users with matrix products, or faster (0.004 against 0.014
         # ms/user on the paper's LER; 7.7 against 23 ms/user for 5 users of a 15-frequency
         # band), and it releases the GIL for a batch shared among threads.
+        peak_part = np.full(stop - start, np.nan)
         for u in np.flatnonzero(~cancelled):
-            k_part[u] = decreasing_search(basis, c_conj[:, u], user_power_by_k[:, u], t_linear)
+            k_part[u], _, peak_part[u] = _search(
+                basis, c_conj[:, u], user_power_by_k[:, u], t_linear
+            )
         # w = (a - B c_kept) / ||.||, written straight into the output rows.
         kept = np.arange(basis.rank)[None, :] < k_part[:, None]
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
@@ -560,14 +564,17 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         )  # fmt: skip
         errors[start:stop][(norms == 0) | cancelled] = np.nan
         coordinates[start:stop] = x_part
+        peaks[start:stop] = peak_part / np.where(norms > 0, norms, np.nan)
         for u in np.flatnonzero(cancelled):
             out[u], k_part[u], coefficients[start + u], known = _solve_one(basis, part[u], t_linear)
             if known is not None:  # as solve() gives them, so the certificate is the same
                 coordinates[start + u], errors[start + u] = known.x_conj, known.error
+                peaks[start + u] = np.nan if known.peak is None else known.peak
         k[start:stop] = k_part
     return BatchSolution(
         weights=weights, k=k, orthogonal_rows=k, details={"k_init": basis.rank},
-        coordinates=coordinates, coordinate_errors=errors, coefficients=coefficients,
+        coordinates=coordinates, coordinate_errors=errors, coordinate_peaks=peaks,
+        coefficients=coefficients,
     )  # fmt: skip
 
 

@@ -126,6 +126,8 @@ class BatchSolution:
         Row ``u`` is :attr:`Coordinates.x_conj` of user ``u`` (see :class:`Solution`).
     coordinate_errors : ndarray, shape (U,), optional
         Their :attr:`Coordinates.error`; NaN for a user whose coordinates are not known.
+    coordinate_peaks : ndarray, shape (U,), optional
+        Their :attr:`Coordinates.peak`; NaN where not known.
     coefficients : ndarray, shape (U, r), complex128, optional
         Row ``u`` is :attr:`Solution.coefficients` of user ``u`` (``conj(B^H a_u)``),
         when the solver computed them: the weak-user bound then reads them.
@@ -138,6 +140,7 @@ class BatchSolution:
     warnings: Sequence[tuple[str, ...]] | None = None
     coordinates: NDArray[np.complex128] | None = None
     coordinate_errors: NDArray[np.float64] | None = None
+    coordinate_peaks: NDArray[np.float64] | None = None
     coefficients: NDArray[np.complex128] | None = None
 
     def solutions(self) -> list[Solution]:
@@ -148,9 +151,17 @@ class BatchSolution:
         rows = self.orthogonal_rows.tolist()
         coordinates: list[Coordinates | None] = [None] * n_users
         if self.coordinates is not None and self.coordinate_errors is not None:
-            for u, error in enumerate(self.coordinate_errors.tolist()):
+            peaks = (
+                [math.nan] * n_users
+                if self.coordinate_peaks is None
+                else self.coordinate_peaks.tolist()
+            )
+            for u, (error, peak) in enumerate(
+                zip(self.coordinate_errors.tolist(), peaks, strict=True)
+            ):
                 if math.isfinite(error):
-                    coordinates[u] = Coordinates(self.coordinates[u], error)
+                    known = peak if math.isfinite(peak) else None
+                    coordinates[u] = Coordinates(self.coordinates[u], error, peak=known)
         known: Sequence[NDArray[np.complex128] | None] = (
             [None] * n_users if self.coefficients is None else list(self.coefficients)
         )
