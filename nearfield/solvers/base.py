@@ -342,8 +342,8 @@ def certified_max_power_many(
     Notes
     -----
     The same bound: ``x = B^H w`` for all rows at once (as ``conj(W conj(B))``: no
-    copy of ``W``), then the same compiled branch and bound over blocks
-    (:func:`~nearfield.solvers.kernels.tail_max`) user by user, which measured
+    copy of ``W``), then, for rows without a ``peak``, the same compiled branch and
+    bound over blocks (:func:`~nearfield.solvers.kernels.tail_max`) user by user, which measured
     faster than a lock-step one over users with matrix products on every LER
     tried (0.022 against 0.023 ms/user for 400 users on the paper's LER; 1.8
     against 7.8 ms/user for 5 users of a 15-frequency band). Equal to the
