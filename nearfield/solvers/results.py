@@ -160,15 +160,15 @@ class BatchSolution:
                 zip(self.coordinate_errors.tolist(), peaks, strict=True)
             ):
                 if math.isfinite(error):
-                    known = peak if math.isfinite(peak) else None
-                    coordinates[u] = Coordinates(self.coordinates[u], error, peak=known)
-        known: Sequence[NDArray[np.complex128] | None] = (
+                    found = peak if math.isfinite(peak) else None
+                    coordinates[u] = Coordinates(self.coordinates[u], error, peak=found)
+        coefficient_rows: Sequence[NDArray[np.complex128] | None] = (
             [None] * n_users if self.coefficients is None else list(self.coefficients)
         )
         return [
             Solution(w, k, h, self.details, n, coefficients=c, coordinates=x)
             for w, k, h, n, c, x in zip(
-                self.weights, ks, rows, notes, known, coordinates, strict=True
+                self.weights, ks, rows, notes, coefficient_rows, coordinates, strict=True
             )
         ]
 
