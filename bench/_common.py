@@ -93,15 +93,16 @@ def search_and_peak(
     Taking turns user by user (``rounds`` passes, the order swapped each pass), on the
     users whose projection does not cancel.
     """
-    from nearfield.solvers import kernels
+    from nearfield.solvers import dosp, kernels
 
     blocks, row_max = basis.S_blocks, basis.fine_row_max
     cases = []
     for a_us in a_users:
         c_conj = np.dot(np.conj(a_us), basis.B)
         tail = kernels.tail_powers(c_conj)
-        p_perp = float(np.vdot(a_us, a_us).real) - float(tail[0])
-        if p_perp >= 1e-4 * float(np.vdot(a_us, a_us).real):
+        norm2 = float(np.vdot(a_us, a_us).real)
+        p_perp = norm2 - float(tail[0])
+        if p_perp >= dosp._CANCELLATION_FLOOR * norm2:  # the users DoSP searches as they are
             cases.append((c_conj, np.sqrt(t * np.append(tail + p_perp, p_perp))))
 
     def one(c_conj: np.ndarray, limit: np.ndarray) -> None:
