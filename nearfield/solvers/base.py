@@ -25,7 +25,10 @@ The maximum over ``q`` of the evaluated part is exact, found by branch and
 bound over the basis' fine blocks of 128 samples
 (:func:`nearfield.solvers.kernels.tail_max`): they are evaluated in decreasing
 order of their triangle-inequality bound until no remaining bound exceeds the
-maximum found (on the paper's LER, a few of 80 for a typical DoSP ``w``).
+maximum found (on the paper's LER, a few of 80 for a typical DoSP ``w``). DoSP's
+search runs that branch and bound itself as it ends, from the blocks it evaluated
+(:func:`nearfield.solvers.kernels.search_with_peak`), and hands the maximum over with
+its coordinates (``Coordinates.peak``).
 
 With a frequency band the columns of ``S`` are every sample at every node of
 the band, and the maximum over them becomes a bound over the whole band
