@@ -98,10 +98,9 @@ _PHASE_LIMIT = 1e5
 def _sincos_rows(phase: NDArray[np.float64], out: NDArray[np.complex128]) -> bool:
     """Write ``exp(1j * phase)`` into ``out`` (same shape, both C-ordered 2-D); False if it cannot.
 
-    One compiled pass of selects and arithmetic (no branch, no libm call): the
-    compiler vectorises it, about 15x numpy's ``cos`` and ``sin`` (1.4 us for
-    1000 phases against 21). Each part is within 1.2e-16 of the exact value
-    (libm: 5.6e-17). False, with ``out`` meaningless, if some ``|phase|`` exceeds
+    One compiled pass of selects and arithmetic (no branch, no libm call), so
+    that the compiler vectorises it (its speed and accuracy: docs/design.md).
+    False, with ``out`` meaningless, if some ``|phase|`` exceeds
     ``_PHASE_LIMIT``: the caller then uses libm.
     """
     within = True

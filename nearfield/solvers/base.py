@@ -137,10 +137,10 @@ def certified_max_power(
         x_conj, known = coordinates.x_conj, coordinates.bounds
         slack = coordinate_slack(basis, coordinates.error)
     head = 0.0
-    tiles = built_tiles(basis) if h == 0 else None
     if coordinates is not None and coordinates.peak is not None:
         tail_max = coordinates.peak  # the solver's maximum over every column (DoSP's search)
-    elif tiles is not None:  # no orthogonal rows: the branch and bound would read all of S
+    elif h == 0 and (tiles := built_tiles(basis)) is not None:
+        # No orthogonal rows: the branch and bound would read all of S.
         tail_max = max_amplitude(basis, tiles, x_conj, known)
     else:
         tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))

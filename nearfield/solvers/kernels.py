@@ -38,7 +38,8 @@ from numpy.typing import NDArray
 BOUND_SLACK = 1.0 + 1e-12
 #: Rows of a fine block the certificate adds before it checks whether the block can be dropped.
 _CERTIFICATE_ROWS = 16
-_UNIT = 2.0**-53
+#: float64's unit roundoff.
+UNIT_64 = 2.0**-53
 
 # SciPy's Fortran-convention zgemv (all arguments by address, 32-bit integers), registered
 # under a name of ours: the kernels refer to it by that name, so numba can cache them.
@@ -172,10 +173,7 @@ def decreasing_search(
     stopped the search lies between the two, i.e. when the limits' own
     uncertainty could decide the step.
     """
-    bound, evaluated_at, amplitudes = _search_arrays(blocks, fine_row_max)
-    k, certain = _search_into(
-        c_conj, limit, limit_high, blocks, fine_row_max, bound, evaluated_at, amplitudes
-    )
+    k, certain, _, _, _ = _searched(c_conj, limit, limit_high, blocks, fine_row_max)
     return k, certain
 
 
@@ -193,9 +191,8 @@ def search_with_peak(
     found from where the search stopped (:func:`_resumed_max`), for the certificate
     of the weights; -1.0 when ``certain`` is False (the caller then solves again).
     """
-    bound, evaluated_at, amplitudes = _search_arrays(blocks, fine_row_max)
-    k, certain = _search_into(
-        c_conj, limit, limit_high, blocks, fine_row_max, bound, evaluated_at, amplitudes
+    k, certain, bound, evaluated_at, amplitudes = _searched(
+        c_conj, limit, limit_high, blocks, fine_row_max
     )
     if not certain:
         return k, certain, -1.0
@@ -204,31 +201,25 @@ def search_with_peak(
 
 
 @njit(cache=True, nogil=True)
-def _search_arrays(
-    blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]
-) -> tuple[NDArray[np.float64], NDArray[np.int64], NDArray[np.complex128]]:
-    """Return the search's state arrays, as it starts (no block evaluated)."""
-    n_fine = fine_row_max.shape[1]
-    fine = _fine_layout(blocks, fine_row_max)[1] if blocks.shape[0] else 0
-    bound = np.zeros(n_fine)
-    evaluated_at = np.full(n_fine, blocks.shape[1], dtype=np.int64)  # r: never evaluated
-    return bound, evaluated_at, np.empty((n_fine, fine), dtype=np.complex128)
-
-
-@njit(cache=True, nogil=True)
-def _search_into(
+def _searched(
     c_conj: NDArray[np.complex128],
     limit: NDArray[np.float64],
     limit_high: NDArray[np.float64],
     blocks: NDArray[np.complex128],
     fine_row_max: NDArray[np.float64],
-    bound: NDArray[np.float64],
-    evaluated_at: NDArray[np.int64],
-    amplitudes: NDArray[np.complex128],
-) -> tuple[int, bool]:
-    """Run :func:`decreasing_search` in the given state arrays (:func:`_search_arrays`)."""
+) -> tuple[int, bool, NDArray[np.float64], NDArray[np.int64], NDArray[np.complex128]]:
+    """Run :func:`decreasing_search`; return ``(k_opt, certain)`` and its state where it stopped.
+
+    The state: each fine block's bound, the step it was last evaluated at (``r``:
+    never) and its amplitudes summed since.
+    """
+    n_fine = fine_row_max.shape[1]
+    fine = _fine_layout(blocks, fine_row_max)[1] if blocks.shape[0] else 0
+    bound = np.zeros(n_fine)
+    evaluated_at = np.full(n_fine, blocks.shape[1], dtype=np.int64)  # r: never evaluated
+    amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
     if blocks.shape[1] == 0 or blocks.shape[0] == 0:
-        return 0, True
+        return 0, True, bound, evaluated_at, amplitudes
     if c_conj.strides[0] != c_conj.itemsize:
         raise ValueError("c_conj must be contiguous (BLAS reads it with unit stride)")
     r, width = blocks.shape[1], blocks.shape[2]
@@ -250,9 +241,9 @@ def _search_into(
             )
             evaluated_at[b] = k
             if peak > lim:
-                return k + 1, peak > limit_high[k]
+                return k + 1, peak > limit_high[k], bound, evaluated_at, amplitudes
             bound[b] = peak
-    return 0, True
+    return 0, True, bound, evaluated_at, amplitudes
 
 
 @njit(cache=True, nogil=True)
@@ -378,7 +369,7 @@ def _resumed_max(
                 # A sum less its last term: the subtraction's rounding is relative to the sum,
                 # not to the difference, hence the absolute term (4 u of the sum).
                 total = upper[b]
-                upper[b] = (total - weight * row[b]) * BOUND_SLACK + 4.0 * _UNIT * total
+                upper[b] = (total - weight * row[b]) * BOUND_SLACK + 4.0 * UNIT_64 * total
     best = 0.0
     amp = np.empty(fine, dtype=np.complex128)
     rest = np.empty(r + 1)  # the scratch of _block_peak, for blocks never evaluated
@@ -462,6 +453,7 @@ def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -
 
 __all__ = [
     "BOUND_SLACK",
+    "UNIT_64",
     "decreasing_search",
     "gather_columns",
     "search_with_peak",

@@ -105,9 +105,9 @@ from nearfield.solvers.tiles import (
     strongest_columns,
 )
 
-#: Strongest samples of the first full pass kept as candidates of the exact search. On the
-#: paper's LER, 200 users: 16 make 2.13 passes a user and take 0.88x the time of 64 (2.07
-#: passes), whose columns cost more to gather from S (a column's entries lie 8 kB apart).
+#: Strongest samples of the first full pass kept as candidates of the exact search: few,
+#: since each is a column gathered from S's blocks (its entries lie 8 kB apart), which costs
+#: more than the further pass a larger set sometimes saves (docs/performance.md).
 _CANDIDATES = 16
 #: Accept when the max candidate power is within this relative amount below the target.
 _POWER_TOLERANCE = 1e-4

@@ -56,7 +56,7 @@ from numba import njit
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.solvers.kernels import gather_columns
+from nearfield.solvers.kernels import UNIT_64, gather_columns
 
 #: Columns per tile, at most (all frequencies of a tile's samples count). On the paper's LER
 #: 256 (tiles of 160 samples, 22 rows each) reads 3.5 MB an evaluation, 128 read 4.6 MB.
@@ -65,7 +65,6 @@ DEFAULT_TILE_COLUMNS = 256
 #: residual it leaves is added to the bound (about 1e-6 ||B^H w||: 0.03 dB at -80 dB here).
 DEFAULT_TILE_TOLERANCE = 1e-6
 UNIT_32 = 2.0**-24
-UNIT_64 = 2.0**-53
 UNDERFLOW_32 = 2.0**-126
 
 

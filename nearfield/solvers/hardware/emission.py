@@ -304,7 +304,7 @@ def emit_with_margin(
         target = np.asarray(solve(base * 10.0 ** (-margin / 10.0)), dtype=np.complex128)
         if previous is not None and np.array_equal(target, previous):
             # The same ideal weights (the method cannot go deeper: DoSP at k = r, say) make the
-            # same emission: 30 of 69 further attempts on 400 users of the paper's LER.
+            # same emission (how often: docs/performance.md).
             continue
         previous = target
         emission = emit(

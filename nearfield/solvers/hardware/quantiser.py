@@ -308,8 +308,8 @@ def _nearest_phase(
 
     :func:`_octant_phase` where :func:`octant_boundaries` has boundaries,
     :func:`_polynomial_phase` otherwise. (The pass with gain steps makes this
-    choice once, outside its loop, and calls the two directly: this call in
-    its loop cost 15 % of the pass.)
+    choice once, outside its loop, and calls the two directly: made in the
+    loop, it was a measured share of the pass, docs/performance.md.)
     """
     if boundaries.size:
         return _octant_phase(re, im, boundaries, cos.size)
