@@ -361,14 +361,23 @@ def run_distributed(
         jobs[job_id] = task
         progress.stage(task.ler_id, f"{'joined' if joined else 'queued'} job {job_id[:8]}")
 
+    # Which (worker, attempt) each job was last announced on. The records are polled, so a
+    # fast build can be seen first at a stage, or finished: the worker is announced whenever
+    # it is new, whatever state the poll caught.
+    announced: dict[str, tuple[str, int]] = {}
+
     def on_change(report: JobReport) -> None:
         task = jobs[report.job_id]
+        ran_on = (report.worker, report.attempts)
+        if report.worker and announced.get(report.job_id) != ran_on:
+            announced[report.job_id] = ran_on
+            again = f", attempt {report.attempts}" if report.attempts > 1 else ""
+            progress.stage(task.ler_id, f"started on {report.worker}{again}")
         if report.finished:
             outcomes[task.ler_id] = _outcome(task, report)
             progress.done(outcomes[task.ler_id])
-        elif report.state == "running":
-            again = f", attempt {report.attempts}" if report.attempts > 1 else ""
-            progress.stage(task.ler_id, report.stage or f"started on {report.worker}{again}")
+        elif report.state == "running" and report.stage:
+            progress.stage(task.ler_id, report.stage)
 
     queue.wait(jobs, on_change)
     return [outcomes[task.ler_id] for task in tasks]

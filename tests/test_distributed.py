@@ -264,10 +264,14 @@ def test_a_duplicate_job_is_joined_not_built_twice(config, queue_url, tmp_path):
     args = ("--config", str(config), "--store", url, "--distributed", "--force", "--ler", "room-a")
     with running_workers(config, paused(url, 2), tmp_path):
         first = _precompute(*args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        # Caught at a stage (the paused write): the joining client's first poll sees a stage,
+        # not the start, and must still say which worker runs the job.
         running = wait_for(
-            lambda: (r := queue.latest("room-a")) is not None and r.state == "running" and r,
+            lambda: (
+                (r := queue.latest("room-a")) is not None and r.state == "running" and r.stage and r
+            ),
             60,
-            "the first job to run",
+            "the first job to reach a stage",
         )
         second = _precompute(*args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         site = resolve_lers(load_config(config))["room-a"]
@@ -276,6 +280,7 @@ def test_a_duplicate_job_is_joined_not_built_twice(config, queue_url, tmp_path):
         (out1, err1), (out2, err2) = first.communicate(timeout=60), second.communicate(timeout=60)
         assert (first.returncode, second.returncode) == (0, 0), (err1, err2)
         assert f"room-a: joined job {running.job_id[:8]}" in err2
+        assert f"room-a: started on {running.worker}\n" in err2
         assert out1 == out2  # the same build, the same version
         assert queue.report(running.job_id).attempts == 1
 
