@@ -57,12 +57,17 @@ def test_tail_max_is_the_maximum_over_every_sample(step):
             assert got == pytest.approx(direct, rel=1e-13, abs=1e-300)
 
 
+def _largest_column_norm(S: np.ndarray) -> float:
+    """Return ``max_q ||S_q||``, the scale of an amplitude's rounding error."""
+    return float(np.sqrt(np.max(np.sum(np.abs(S) ** 2, axis=0))))
+
+
 @pytest.mark.parametrize("step", STEPS)
 def test_the_search_ends_with_the_maximum_amplitude_at_its_k(step):
     """``search_with_peak``: ``decreasing_search``'s ``k``, and the direct maximum at that ``k``."""
     elements, _, basis = basis_with_samples(step)
     S = basis.S
-    scale = float(np.sqrt(np.max(np.sum(np.abs(S) ** 2, axis=0))))  # max_q ||S_q||
+    scale = _largest_column_norm(S)
     rng = np.random.default_rng(int(step * 1000))
     kinds = set()
     for _ in range(40):
@@ -87,6 +92,36 @@ def test_the_search_ends_with_the_maximum_amplitude_at_its_k(step):
         kinds.add("certain" if certain_loose else "uncertain")
     # Searches stopped inside and run through to k = 0, certain and not.
     assert {"inside", "0", "certain", "uncertain"} <= kinds
+
+
+@pytest.mark.parametrize("step", STEPS)
+def test_one_call_over_many_users_searches_as_one_call_each(step):
+    """``search_many``: every active user's ``search_with_peak`` at ``sqrt(t P_us(k))``, bitwise."""
+    elements, _, basis = basis_with_samples(step)
+    S = basis.S
+    scale = _largest_column_norm(S)
+    rng = np.random.default_rng(int(step * 77))
+    users = np.column_stack([rng.uniform(5.0, 80.0, 30), rng.uniform(-40.0, 50.0, 30)])
+    rows = np.array([np.dot(np.conj(steering_vector(elements, u)), basis.B) for u in users])
+    tails = np.cumsum(np.abs(rows[:, ::-1]) ** 2, axis=1)[:, ::-1]
+    p_perp = np.maximum(1.0 - tails[:, 0], 0.0)
+    powers = np.vstack([tails.T + p_perp, p_perp])  # (r + 1, U)
+    active = np.ones(len(users), dtype=bool)
+    active[[3, 17]] = False
+    for t in (1e-9, 1e-4, 1e-2):
+        k, peaks = kernels.search_many(rows, powers, t, active, basis.S_blocks, basis.fine_row_max)
+        for u in range(len(users)):
+            if not active[u]:
+                assert (k[u], np.isnan(peaks[u])) == (0, True)
+                continue
+            limit = np.sqrt(t * powers[:, u])
+            one = kernels.search_with_peak(
+                rows[u], limit, limit, basis.S_blocks, basis.fine_row_max
+            )
+            assert (k[u], True, peaks[u]) == one
+            direct = float(np.abs(rows[u, k[u] :] @ S[k[u] :]).max()) if k[u] < basis.rank else 0
+            assert abs(peaks[u] - direct) <= 1e-13 * np.linalg.norm(rows[u]) * scale
+    assert len(set(k[active].tolist())) > 1  # the users stop at different steps
 
 
 @pytest.mark.parametrize("step", STEPS)

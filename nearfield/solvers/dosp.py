@@ -539,16 +539,14 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         part, out = rows[start:stop], weights[start:stop]
         c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
         coefficients[start:stop] = c_conj.T
-        k_part = np.zeros(stop - start, dtype=np.intp)
-        # The compiled search, user by user: on every LER measured it is as fast as a
-        # lock-step search over users with matrix products, or faster (0.004 against 0.014
-        # ms/user on the paper's LER; 7.7 against 23 ms/user for 5 users of a 15-frequency
-        # band), and it releases the GIL for a batch shared among threads.
-        peak_part = np.full(stop - start, np.nan)
-        for u in np.flatnonzero(~cancelled):
-            k_part[u], _, peak_part[u] = _search(
-                basis, c_conj[:, u], user_power_by_k[:, u], t_linear
-            )
+        # The compiled search, user by user, in one call over the users (their rows of
+        # coefficients contiguous): a lock-step search over users with matrix products is
+        # slower on every LER measured (docs/design.md), and the one call holds no GIL.
+        k_found, peak_part = kernels.search_many(
+            coefficients[start:stop], user_power_by_k, t_linear, ~cancelled,
+            basis.S_blocks, basis.fine_row_max,
+        )  # fmt: skip
+        k_part = k_found.astype(np.intp)
         # w = (a - B c_kept) / ||.||, written straight into the output rows.
         kept = np.arange(basis.rank)[None, :] < k_part[:, None]
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)

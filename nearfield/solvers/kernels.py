@@ -201,6 +201,42 @@ def search_with_peak(
 
 
 @njit(cache=True, nogil=True)
+def search_many(
+    c_conj_rows: NDArray[np.complex128],
+    user_power_by_k: NDArray[np.float64],
+    t_linear: float,
+    active: NDArray[np.bool_],
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Return :func:`search_with_peak`'s ``k_opt`` and maximum for many users, in one call.
+
+    ``c_conj_rows`` is ``(U, r)``, C-ordered (row ``u``: ``conj(B^H a_u)``);
+    ``user_power_by_k`` is ``(r + 1, U)`` (column ``u``: ``P_us(k)``, known
+    exactly: the limits are ``sqrt(t P_us(k))``, so every search is certain).
+    Users not ``active`` get ``k = 0`` and a maximum of NaN. The same search as
+    one call per user (the same limits to the bit, the same kernel), without a
+    Python call per user, and without the GIL for the whole batch.
+    """
+    n_users = c_conj_rows.shape[0]
+    k_out = np.zeros(n_users, dtype=np.int64)
+    peaks = np.full(n_users, np.nan)
+    limit = np.empty(user_power_by_k.shape[0])
+    for u in range(n_users):
+        if not active[u]:
+            continue
+        for j in range(limit.size):
+            limit[j] = math.sqrt(t_linear * user_power_by_k[j, u])
+        c_conj = c_conj_rows[u]
+        k, _, bound, evaluated_at, amplitudes = _searched(
+            c_conj, limit, limit, blocks, fine_row_max
+        )
+        k_out[u] = k
+        peaks[u] = _resumed_max(c_conj, k, blocks, fine_row_max, bound, evaluated_at, amplitudes)
+    return k_out, peaks
+
+
+@njit(cache=True, nogil=True)
 def _searched(
     c_conj: NDArray[np.complex128],
     limit: NDArray[np.float64],
@@ -448,6 +484,10 @@ def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -
     tail_powers(c)
     decreasing_search(c, limit, limit, blocks, fine_row_max)
     search_with_peak(c, limit, limit, blocks, fine_row_max)
+    search_many(
+        np.zeros((1, r), dtype=np.complex128), np.ones((r + 1, 1)), 1.0,
+        np.ones(1, dtype=np.bool_), blocks, fine_row_max,
+    )  # fmt: skip
     tail_max(c, 0, blocks, fine_row_max)
 
 
@@ -456,6 +496,7 @@ __all__ = [
     "UNIT_64",
     "decreasing_search",
     "gather_columns",
+    "search_many",
     "search_with_peak",
     "tail_max",
     "tail_powers",
