@@ -53,6 +53,17 @@ def row_norms_squared(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
     return np.einsum("ij,ij->i", flat, flat)
 
 
+def divide_in_place(values: NDArray[np.complex128], divisors: float | FloatArray) -> None:
+    """Divide a contiguous complex array in place by real ``divisors`` (a scalar, or ``(U, 1)``).
+
+    Numpy's ``values /= divisors`` divides a complex by a real as ``(re, im) * (1 /
+    d)``: this is the same product, bit for bit (but for the sign of a zero), made on
+    the float64 view, without numpy's complex division (docs/performance.md).
+    """
+    flat = values.view(np.float64)
+    flat *= 1.0 / np.asarray(divisors, dtype=np.float64)
+
+
 def vector_norm(vector: NDArray[np.complex128]) -> float:
     """Return ``||vector||`` of a 1-D array, from one BLAS dot.
 

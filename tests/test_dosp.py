@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.points import divide_in_place
 from nearfield.solvers import SOLVERS, solve
 from nearfield.solvers import dosp as dosp_module
 from nearfield.solvers.base import certified_max_power, finalize, finalize_batch
@@ -334,3 +335,18 @@ def test_a_loose_coordinate_error_never_scales_an_answer(paper_basis):
         np.testing.assert_array_equal(precoder.weights, expected.weights)
         assert np.linalg.norm(precoder.weights) == pytest.approx(1.0, abs=1e-12)
         assert precoder.warnings == ()
+
+
+def test_the_weights_are_divided_by_their_norm_as_numpy_divides_them():
+    """``divide_in_place``: numpy's complex ``/=`` by real divisors, bit for bit, rows or one."""
+    rng = np.random.default_rng(12)
+    rows = rng.standard_normal((40, 300)) + 1j * rng.standard_normal((40, 300))
+    rows *= 10.0 ** rng.uniform(-150, 150, (40, 1))  # every scale the weights can take
+    divisors = np.sqrt(np.sum(np.abs(rows) ** 2, axis=1))[:, None] * rng.uniform(0.5, 2, (40, 1))
+    expected = rows / divisors
+    got = rows.copy()
+    divide_in_place(got, divisors)
+    assert np.array_equal(got.view(np.uint64), expected.view(np.uint64))
+    one = rows[7].copy()
+    divide_in_place(one, float(divisors[7, 0]))
+    assert np.array_equal(one.view(np.uint64), expected[7].view(np.uint64))

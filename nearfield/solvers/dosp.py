@@ -54,7 +54,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.points import vector_norm
+from nearfield.points import divide_in_place, vector_norm
 from nearfield.solvers import kernels
 from nearfield.solvers.base import coordinate_slack, head_column_norms, row_norms_squared
 from nearfield.solvers.method import Cost, Method, method_limit
@@ -141,7 +141,7 @@ def _unit(a_proj: NDArray[np.complex128]) -> tuple[NDArray[np.complex128], float
     norm = vector_norm(a_proj)
     if norm == 0.0:
         return np.zeros_like(a_proj), 0.0
-    a_proj /= norm
+    divide_in_place(a_proj, norm)
     return a_proj, norm
 
 
@@ -552,7 +552,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
         out += part
         norms = np.sqrt(row_norms_squared(out))
-        out /= np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
+        divide_in_place(out, np.where(norms > 0, norms, 1.0)[:, None])  # a zero row stays 0
         # The coordinates of B^H w, as _coordinates makes them one user at a time.
         x_part = np.where(kept, 0.0, c_conj.T) / np.where(norms > 0, norms, 1.0)[:, None]
         heads = np.sqrt(np.sum(np.where(kept, np.abs(c_conj.T) ** 2, 0.0), axis=1))
