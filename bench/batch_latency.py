@@ -8,18 +8,21 @@ times the users' steering vectors plus ``nearfield.solvers.solve_many("dosp",
 what ``POST /precoder/batch`` computes, HTTP excluded) with the batch shared
 among ``--threads`` threads (``PRECODER_BATCH_THREADS``; one BLAS thread each),
 and the same users one by one with ``solve`` in the same process. Reports medians over repeats and
-checks that both give the same ``k``.
+checks that both give the same ``k``. Then the division of the weights by their norms, on
+the float64 view (``points.divide_in_place``) and as numpy's complex division, in turns.
 """
 
 from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import paper_basis, user_positions
+from nearfield.points import divide_in_place, row_norms_squared
 from nearfield.solvers import solve, solve_many
 from nearfield.steering import steering_matrix
 
@@ -64,6 +67,40 @@ def main(argv: list[str] | None = None) -> None:
                 f"(median of {len(times)}), {np.median(single) / per_user:.1f}x one by one; "
                 f"same k: {same}"
             )
+        weights = np.array([p.weights for p in one])
+        divisors = np.sqrt(row_norms_squared(weights))[:, None]
+        for name, values, by in (("a batch's", weights, divisors), ("one user's", weights[0], 1.0)):
+            view, numpy_div = _in_turns(
+                lambda v=values, d=by: divide_in_place(v.copy(), d),
+                lambda v=values, d=by: _numpy_divide(v.copy(), d),
+                lambda v=values: v.copy(),
+            )
+            print(f"the division of {name} weights by their norms ({values.size:,} entries): "
+                  f"{1e3 * view:.4f} ms on the float64 view (points.divide_in_place), "
+                  f"{1e3 * numpy_div:.4f} ms as numpy's complex division, in turns "
+                  f"({view / numpy_div:.2f}x)")  # fmt: skip
+
+
+def _numpy_divide(values: np.ndarray, divisors: float | np.ndarray) -> None:
+    """Divide ``values`` in place by ``divisors`` with numpy's complex division."""
+    values /= divisors
+
+
+def _in_turns(
+    first: Callable[[], object],
+    second: Callable[[], object],
+    overhead: Callable[[], object],
+    rounds: int = 400,
+) -> tuple[float, float]:
+    """Return the median seconds of ``first()`` and ``second()`` in turns, less ``overhead()``'s."""
+    times = np.empty((3, rounds))
+    for i in range(rounds):
+        for j, func in enumerate((first, second, overhead)):
+            start = time.perf_counter()
+            func()
+            times[j, i] = time.perf_counter() - start
+    base = float(np.median(times[2]))
+    return float(np.median(times[0])) - base, float(np.median(times[1])) - base
 
 
 if __name__ == "__main__":
