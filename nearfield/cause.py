@@ -17,6 +17,7 @@ from typing import Literal
 
 import numpy as np
 from numba import njit
+from numpy.typing import NDArray
 
 from nearfield.points import FloatArray
 
@@ -54,6 +55,28 @@ def _ray_samples(
     return between, beyond
 
 
+@njit(cache=True, nogil=True)
+def _ray_samples_many(
+    points_wl: FloatArray, centre: FloatArray, rays: FloatArray, tolerance_wl: float
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Return :func:`_ray_samples` of every ray (row of ``rays``), in one compiled call."""
+    between = np.zeros(rays.shape[0], dtype=np.bool_)
+    beyond = np.zeros(rays.shape[0], dtype=np.bool_)
+    for u in range(rays.shape[0]):
+        between[u], beyond[u] = _ray_samples(points_wl, centre, rays[u], tolerance_wl)
+    return between, beyond
+
+
+def ray_samples_many(
+    elements_wl: FloatArray, points_wl: FloatArray, users_wl: FloatArray, tolerance_wl: float
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Return :func:`ray_samples` of every user of ``users_wl`` ``(U, 3)``: two ``(U,)`` arrays."""
+    centre = np.ascontiguousarray(elements_wl.mean(axis=0))
+    rays = np.ascontiguousarray(np.asarray(users_wl, dtype=np.float64).reshape(-1, 3) - centre)
+    points = np.ascontiguousarray(points_wl, dtype=np.float64)
+    return _ray_samples_many(points, centre, rays, float(tolerance_wl))
+
+
 def ray_samples(
     elements_wl: FloatArray, points_wl: FloatArray, user_wl: FloatArray, tolerance_wl: float
 ) -> tuple[bool, bool]:
@@ -64,12 +87,11 @@ def ray_samples(
     front of the LER as the array sees it). A sample within ``tolerance_wl`` of
     the ray counts (the LER's sampling step, so that a ray crossing the sampled
     region is seen). Positions ``(N, 3)``, ``(Q, 3)`` and ``(3,)`` in wavelengths.
-    One compiled pass over the samples (35,301 of them in 0.05 ms).
+    One compiled pass over the samples (35,301 of them in 0.05 ms);
+    :func:`ray_samples_many` for many users in one call.
     """
-    centre = np.ascontiguousarray(elements_wl.mean(axis=0))
-    ray = np.asarray(user_wl, dtype=np.float64).reshape(3) - centre
-    points = np.ascontiguousarray(points_wl, dtype=np.float64)
-    return _ray_samples(points, centre, ray, float(tolerance_wl))
+    between, beyond = ray_samples_many(elements_wl, points_wl, user_wl, tolerance_wl)
+    return bool(between[0]), bool(beyond[0])
 
 
 def weak_user_cause(

@@ -32,7 +32,13 @@ import numpy as np
 from starlette.concurrency import run_in_threadpool
 
 from nearfield.basis import LerBasis
-from nearfield.cause import distance_note, far_distance_wl, ray_samples, weak_user_cause
+from nearfield.cause import (
+    Cause,
+    distance_note,
+    far_distance_wl,
+    ray_samples_many,
+    weak_user_cause,
+)
 from nearfield.pattern import band_power
 from nearfield.points import as_points
 from nearfield.solvers import (
@@ -372,24 +378,33 @@ class Engine:
         site = plan.served.site
         basis = plan.served.basis
         notes = position_warnings(site, plan.users_wl)
-        results = []
-        for precoder, user_wl, user_notes in zip(precoders, plan.users_wl, notes, strict=True):
+        for precoder, user_wl in zip(precoders, plan.users_wl, strict=True):
             figures = (precoder.user_power, precoder.max_ler_power, precoder.scale)
             if not all(math.isfinite(v) for v in figures):
                 raise PositionNotComputable(
                     f"no finite precoder for user position {tuple(user_wl.tolist())} (wavelengths)"
                 )
+        # The users served at or below the threshold get their position's cause, all at once.
+        weak = [u for u, p in enumerate(precoders) if p.user_power <= plan.t_linear]
+        causes: dict[int, str | None] = {}
+        if weak:
+            weak_wl = plan.users_wl[weak]
+            mrt = [_mrt_power(basis, user_wl) for user_wl in weak_wl]
+            causes = dict(zip(weak, weak_user_notes(site, basis, weak_wl, mrt, plan.t_linear),
+                              strict=True))  # fmt: skip
+        results = []
+        for u, (precoder, user_wl, user_notes) in enumerate(
+            zip(precoders, plan.users_wl, notes, strict=True)
+        ):
             band = None
             if basis.radio.band is not None:
                 band = band_power_db(basis, precoder.weights, user_wl)
             # The LER's configuration warnings are GET /lers' (and the precompute's), not
             # every answer's: an answer warns about what is true of this request.
             warnings = (*user_notes, *precoder.warnings)
-            if precoder.user_power <= plan.t_linear:
-                mrt = _mrt_power(basis, user_wl)
-                cause = weak_user_note(site, basis, user_wl, mrt, plan.t_linear)
-                if cause is not None:
-                    warnings = (*warnings, cause)
+            cause = causes.get(u)
+            if cause is not None:
+                warnings = (*warnings, cause)
             warnings = tuple(dict.fromkeys(warnings))  # each once, in order
             results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings, band))
         return results
@@ -747,27 +762,43 @@ def _behind(site: LerSite, users_wl: np.ndarray) -> np.ndarray:
     return (users_wl - where.element_centre) @ where.normal <= 0
 
 
-def weak_user_note(
-    site: LerSite, basis: LerBasis, user_wl: np.ndarray, a_us_norm2: float, t_linear: float
-) -> str | None:
-    """Return why a user served at or below the threshold is (its position, not the method's).
+def weak_user_notes(
+    site: LerSite,
+    basis: LerBasis,
+    users_wl: np.ndarray,
+    a_us_norm2: Sequence[float],
+    t_linear: float,
+) -> list[str | None]:
+    """Return why each user served at or below the threshold is (its position, not the method's).
 
-    ``a_us_norm2`` is ``||a_us||^2`` (what MRT would deliver) and ``t_linear`` the
-    threshold, both internal. None where :func:`position_warnings` says it already
-    (inside the LER, behind the array): each cause is said once.
+    ``users_wl`` is ``(W, 3)``; ``a_us_norm2`` their ``||a_us||^2`` (what MRT
+    would deliver) and ``t_linear`` the threshold, all internal. None where
+    :func:`position_warnings` says it already (inside the LER, behind the array):
+    each cause is said once. The ray tests of all the users are one compiled call.
     """
-    user = user_wl.reshape(1, 3)
-    shadow, in_front = ray_samples(
-        site.radio.elements_wl, basis.points_wl, user_wl, site.sampling_step_wl
+    shadow, in_front = ray_samples_many(
+        site.radio.elements_wl, basis.points_wl, users_wl, site.sampling_step_wl
     )
-    cause = weak_user_cause(
-        inside=bool(site.region.contains(user)[0]),
-        behind=bool(_behind(site, user)[0]),
-        shadow=shadow,
-        in_front=in_front,
-        mrt_power=a_us_norm2,
-        threshold=t_linear,
-    )
+    inside = site.region.contains(users_wl)
+    behind = _behind(site, users_wl)
+    notes = []
+    for u, mrt in enumerate(a_us_norm2):
+        cause = weak_user_cause(
+            inside=bool(inside[u]),
+            behind=bool(behind[u]),
+            shadow=bool(shadow[u]),
+            in_front=bool(in_front[u]),
+            mrt_power=mrt,
+            threshold=t_linear,
+        )
+        notes.append(_weak_user_text(site, basis, cause, mrt, t_linear))
+    return notes
+
+
+def _weak_user_text(
+    site: LerSite, basis: LerBasis, cause: Cause, a_us_norm2: float, t_linear: float
+) -> str | None:
+    """Return the note of a weak user's ``cause`` (None for those said elsewhere)."""
     ler = f"LER {site.ler_id!r}"
     if cause in ("inside", "behind"):
         return None

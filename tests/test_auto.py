@@ -18,7 +18,7 @@ from nearfield.decompose import build_basis
 from nearfield.geometry import ArrayGeometry, Rectangle
 from nearfield.solvers import SOLVERS, auto, solve, solve_many
 from nearfield.solvers.base import finalize
-from nearfield.solvers.bound import power_upper_bound
+from nearfield.solvers.bound import power_upper_bound, power_upper_bounds
 from nearfield.solvers.tiles import sample_tiles
 from nearfield.steering import steering_matrix, steering_vector
 from tests.conftest import random_array
@@ -115,6 +115,21 @@ def test_the_energy_bound_holds_for_every_method(seed):
         assert bound <= float(np.vdot(a_us, a_us).real) * (1 + 1e-12)  # at most MRT
         for method in ("dosp", "rzf", "optimal"):
             assert solve(method, basis, a_us, t).user_power <= bound * (1 + 1e-9)
+        # Each rho_E of the dual is a bound (its formula, in numpy); the least is at most any.
+        c_power = np.abs(np.conj(a_us) @ basis.B) ** 2
+        beta2 = max(float(np.vdot(a_us, a_us).real) - c_power.sum(), 0.0)  # ||a - B c||^2
+        sigma2 = basis.singular_values[: basis.rank] ** 2
+        energy = basis.n_columns * (np.sqrt(t) + basis.residual) ** 2
+        for rho in 10.0 ** np.linspace(-6, 16, 23) / sigma2[0]:
+            dual = (np.sum(c_power / (1 + rho * sigma2)) + beta2) * (1 + rho * energy)
+            assert bound <= dual * (1 + 1e-12)
+    # All the users in one call, from the same coefficients: the single answers, to the bit.
+    rows = np.array([steering_vector(elements, user) for user in users])
+    coefficients = np.array([np.dot(np.conj(row), basis.B) for row in rows])
+    singles = [power_upper_bound(basis, a, t, c) for a, c in zip(rows, coefficients, strict=True)]
+    assert power_upper_bounds(basis, rows, t, coefficients).tolist() == singles
+    from_products = power_upper_bounds(basis, rows, t)  # c from one product over the users
+    assert np.allclose(from_products, singles, rtol=1e-12, atol=0)
 
 
 def test_auto_in_the_shadow_beats_dosp_and_rzf_by_far(shadow_scene):

@@ -9,7 +9,7 @@ import sys
 import numpy as np
 import pytest
 
-from nearfield.cause import ray_samples, weak_user_cause
+from nearfield.cause import ray_samples, ray_samples_many, weak_user_cause
 from nearfield.geometry import ArrayGeometry, Rectangle
 from tests.conftest import ROOT
 
@@ -39,7 +39,9 @@ def test_ray_samples_agrees_with_a_direct_evaluation():
     box = rng.uniform([30, -20, -5], [70, 20, 5], size=(3000, 3))
     centre = ELEMENTS.mean(axis=0)
     seen = set()
-    for user in rng.uniform([-40, -60, -10], [120, 60, 10], size=(200, 3)):
+    users = rng.uniform([-40, -60, -10], [120, 60, 10], size=(200, 3))
+    every = []
+    for user in users:
         ray = user - centre
         along = (box - centre) @ ray / (ray @ ray)
         distance = np.linalg.norm(box - centre - along[:, None] * ray, axis=1)
@@ -50,7 +52,11 @@ def test_ray_samples_agrees_with_a_direct_evaluation():
         )
         assert ray_samples(ELEMENTS, box, user, 1.5) == expected
         seen.add(expected)
+        every.append(expected)
     assert len(seen) >= 3  # shadowed, in front, neither (and both) all met
+    # All the users in one compiled call: the same answers, in order.
+    between, beyond = ray_samples_many(ELEMENTS, box, users, 1.5)
+    assert list(zip(between.tolist(), beyond.tolist(), strict=True)) == every
 
 
 def test_causes_in_their_order():
@@ -77,18 +83,20 @@ def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
     with a signature.
     """
     script = (
-        "from nearfield.cause import _ray_samples\n"
+        "from nearfield.cause import _ray_samples, _ray_samples_many\n"
         "from nearfield.solvers.kernels import gather_columns, tail_powers\n"
         "from nearfield.solvers.tiles import tile_bounds, tile_strongest\n"
         "from nearfield.solvers.rzf import _candidate_peak\n"
         "from nearfield.solvers.auto import _barrier_hessian\n"
+        "from nearfield.solvers.bound import _least_bounds\n"
         "from nearfield.decompose import build_basis\n"
         "from nearfield.geometry import ArrayGeometry, Rectangle\n"
         "from nearfield.solvers import prepare, solve\n"
         "elements = ArrayGeometry.ula(16, 0.5, 'y').positions_wl\n"
         "basis = build_basis(elements, Rectangle(40, 60, -10, 10).sample(1.0))\n"
-        "kernels = (_ray_samples, tile_bounds, tile_strongest, gather_columns, tail_powers,\n"
-        "           _candidate_peak, _barrier_hessian)\n"
+        "kernels = (_ray_samples, _ray_samples_many, tile_bounds, tile_strongest,\n"
+        "           gather_columns, tail_powers, _candidate_peak, _barrier_hessian,\n"
+        "           _least_bounds)\n"
         "assert not any(k.signatures for k in kernels)\n"
         "prepare(basis)\n"
         "ready = [len(k.signatures) for k in kernels]\n"

@@ -32,6 +32,7 @@ from nearfield.solvers.base import (
     finalize_batch,
     finalize_many,
 )
+from nearfield.solvers.bound import power_upper_bound
 from nearfield.solvers.emitted import solve_emitted
 from nearfield.solvers.method import Cost, Method
 from nearfield.solvers.multiuser import MULTIUSER_METHODS, MULTIUSER_SOLVERS, solve_multiuser
@@ -76,6 +77,8 @@ def prepare(basis: LerBasis) -> None:
     basis.steering_vector(np.ones(3))
     # The answers' weak-user cause (nearfield.cause): its compiled ray test, once.
     ray_samples(basis.elements_wl, basis.points_wl[:1], basis.points_wl[0] + 1.0, 1.0)
+    # And the weak user's bound (nearfield.solvers.bound): its compiled minimisation.
+    power_upper_bound(basis, basis.steering_vector(basis.points_wl[0]), 1e-8)
     if basis.radio.hardware is not None:
         hardware.prepare(basis)
         # The hardware path's compiled kernels (DoSP's design, the quantiser, the codes'

@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from nearfield.basis import LerBasis
 from nearfield.points import row_norms_squared, vector_norm
 from nearfield.solvers import kernels
-from nearfield.solvers.bound import power_upper_bound
+from nearfield.solvers.bound import power_upper_bound, power_upper_bounds
 from nearfield.solvers.method import DEFAULT_WEAK_USER
 from nearfield.solvers.results import BatchSolution, Coordinates, Precoder, Solution
 from nearfield.solvers.tiles import built_tiles, max_amplitude
@@ -547,12 +547,15 @@ def _finalize_rows(
             weights = weights.copy()
         weights[over] *= factors[over, None]
     user_power = np.abs(np.vecdot(weights, a_rows)) ** 2
-    # One user at a time, as finalize does; from the solver's coefficients where it gave them,
-    # as finalize does too, rather than a product with B each.
+    # The weak users' bounds in one call (the same loops as the single answer's); from the
+    # solver's coefficients where it gave them, as finalize does, not a product with B each.
     best_possible: list[float | None] = [None] * n_users
-    for u in np.flatnonzero(user_power <= t_linear).tolist():
-        known = None if coefficients is None else coefficients[u]
-        best_possible[u] = power_upper_bound(basis, a_rows[u], t_linear, known)
+    weak = np.flatnonzero(user_power <= t_linear)
+    if weak.size:
+        known = None if coefficients is None else coefficients[weak]
+        bests = power_upper_bounds(basis, a_rows[weak], t_linear, known)
+        for u, best in zip(weak.tolist(), bests.tolist(), strict=True):
+            best_possible[u] = best
     return [
         _precoder(
             basis, w, warnings[u], float(scales[u]), float(factors[u]), float(bounds[u]),

@@ -18,7 +18,8 @@ eliminated in closed form, is
 Every ``rho_E`` gives an upper bound of the user amplitude ``|w^H a_us|``
 (weak duality); ``rho_E = 0`` is MRT's ``||a_us||``. :func:`power_upper_bound`
 minimises ``U`` over a log grid of ``rho_E`` and refines around the best
-point: O(r) work per point, about 0.1 ms in all. It is the dual of the
+point: O(r) work per point, in one compiled call for one user or many
+(:func:`power_upper_bounds`). It is the dual of the
 problem's uniform-multiplier relaxation (the family RZF belongs to), so it is
 tight where the exposure is spread over the LER and loose where a few samples
 bind: on the paper's LER at t = -40 dB it is 1.6-10 dB above the exact optimum
@@ -31,9 +32,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
+from nearfield.points import row_norms_squared
 
 #: Grid of ``rho_E sigma_1^2`` searched for the least bound (1e-4 to 1e14), then refined once.
 _GRID = 10.0 ** np.linspace(-4.0, 14.0, 37)
@@ -41,16 +44,80 @@ _GRID = 10.0 ** np.linspace(-4.0, 14.0, 37)
 _STEPS = np.linspace(0.0, 1.0, 13)
 
 
-def _amplitude_bounds(
+@njit(cache=True, nogil=True)
+def _least_bounds(
     c_power: NDArray[np.float64],
+    beta2: NDArray[np.float64],
     sigma2: NDArray[np.float64],
-    beta2: float,
     energy: float,
-    rho: NDArray[np.float64],
+    grid: NDArray[np.float64],
+    steps: NDArray[np.float64],
 ) -> NDArray[np.float64]:
-    """Return ``U(rho_E)`` for each ``rho_E`` of ``rho`` (1-D)."""
-    inner = np.dot(1.0 / (1.0 + rho[:, None] * sigma2[None, :]), c_power) + beta2
-    return np.sqrt(inner * (1.0 + rho * energy))
+    """Return each user's least ``U(rho_E)`` over ``grid``, refined between its neighbours.
+
+    ``c_power`` ``(W, r)``: the users' ``|c_j|^2``; ``beta2`` ``(W,)``. The grid's
+    ``1 / (1 + rho_E sigma_j^2)`` are shared by the users; the same loops for one
+    user as for many: from the same coefficients, a batch's bounds are the single
+    answers' to the bit.
+    """
+    n_users, r = c_power.shape
+    shrink = np.empty((grid.size, r))
+    for g in range(grid.size):
+        for j in range(r):
+            shrink[g, j] = 1.0 / (1.0 + grid[g] * sigma2[j])
+    out = np.empty(n_users)
+    for u in range(n_users):
+        best, least = 0, math.inf
+        for g in range(grid.size):
+            inner = 0.0
+            for j in range(r):
+                inner += shrink[g, j] * c_power[u, j]
+            bound = math.sqrt((inner + beta2[u]) * (1.0 + grid[g] * energy))
+            if bound < least:
+                best, least = g, bound
+        # Refine between the grid neighbours of the best point (geometric steps).
+        low = grid[best - 1] if best > 1 else 0.1 * grid[1]
+        high = grid[min(best + 1, grid.size - 1)]
+        for step in steps:
+            rho = low * (high / low) ** step
+            inner = 0.0
+            for j in range(r):
+                inner += c_power[u, j] / (1.0 + rho * sigma2[j])
+            least = min(least, math.sqrt((inner + beta2[u]) * (1.0 + rho * energy)))
+        out[u] = least
+    return out
+
+
+def power_upper_bounds(
+    basis: LerBasis,
+    a_rows: NDArray[np.complex128],
+    t_linear: float,
+    c_conj_rows: NDArray[np.complex128] | None = None,
+) -> NDArray[np.float64]:
+    """Return :func:`power_upper_bound` of every user, ``a_rows`` ``(W, N)``, linear.
+
+    ``c_conj_rows`` ``(W, r)``: the users' ``conj(B^H a_us)`` if already computed.
+    The minimisation over ``rho_E`` of every user is one compiled call.
+    """
+    a_rows = np.asarray(a_rows, dtype=np.complex128).reshape(-1, basis.n_elements)
+    mrt = row_norms_squared(a_rows)
+    r = basis.rank
+    served = np.isfinite(mrt) & (mrt > 0.0)
+    if r == 0 or not served.any():
+        return mrt
+    c = np.conj(a_rows[served]) @ basis.B if c_conj_rows is None else c_conj_rows[served]
+    c_power = np.ascontiguousarray(c.real**2 + c.imag**2)
+    beta2 = np.maximum(mrt[served] - c_power.sum(axis=1), 0.0)
+    sigma2 = np.ascontiguousarray(basis.singular_values[:r] ** 2)
+    limit = math.sqrt(t_linear) + basis.residual
+    energy = basis.n_columns * limit * limit  # M = F Q: every frequency of a band counts
+    grid = np.concatenate([[0.0], _GRID / float(sigma2[0])])
+    amplitude = np.minimum(
+        _least_bounds(c_power, beta2, sigma2, energy, grid, _STEPS), np.sqrt(mrt[served])
+    )
+    out = mrt.copy()
+    out[served] = amplitude * amplitude
+    return out
 
 
 def power_upper_bound(
@@ -77,26 +144,8 @@ def power_upper_bound(
         ``conj(B^H a_us)`` if already computed (spares a product with ``B``;
         only its magnitudes are used).
     """
-    a_us = np.asarray(a_us, dtype=np.complex128)
-    mrt = float(np.vdot(a_us, a_us).real)
-    r = basis.rank
-    if r == 0 or not (math.isfinite(mrt) and mrt > 0.0):
-        return mrt
-    c = np.dot(np.conj(a_us), basis.B) if c_conj is None else np.asarray(c_conj)
-    c_power = c.real**2 + c.imag**2
-    beta2 = max(mrt - float(c_power.sum()), 0.0)
-    sigma2 = basis.singular_values[:r] ** 2
-    limit = math.sqrt(t_linear) + basis.residual
-    energy = basis.n_columns * limit * limit  # M = F Q: every frequency of a band counts
-    grid = np.concatenate([[0.0], _GRID / float(sigma2[0])])
-    bounds = _amplitude_bounds(c_power, sigma2, beta2, energy, grid)
-    best = int(np.argmin(bounds))
-    # Refine between the grid neighbours of the best point (geometric steps).
-    low = float(grid[best - 1]) if best > 1 else 0.1 * float(grid[1])
-    high = float(grid[min(best + 1, grid.size - 1)])
-    refined = _amplitude_bounds(c_power, sigma2, beta2, energy, low * (high / low) ** _STEPS)
-    amplitude = min(float(bounds.min()), float(refined.min()), math.sqrt(mrt))
-    return amplitude * amplitude
+    rows = None if c_conj is None else np.asarray(c_conj).reshape(1, -1)
+    return float(power_upper_bounds(basis, a_us, t_linear, rows)[0])
 
 
-__all__ = ["power_upper_bound"]
+__all__ = ["power_upper_bound", "power_upper_bounds"]
