@@ -390,8 +390,8 @@ class Engine:
         if weak:
             weak_wl = plan.users_wl[weak]
             mrt = [_mrt_power(basis, user_wl) for user_wl in weak_wl]
-            causes = dict(zip(weak, weak_user_notes(site, basis, weak_wl, mrt, plan.t_linear),
-                              strict=True))  # fmt: skip
+            weak_notes = weak_user_notes(site, basis, weak_wl, mrt, plan.t_linear)
+            causes = dict(zip(weak, weak_notes, strict=True))
         results = []
         for u, (precoder, user_wl, user_notes) in enumerate(
             zip(precoders, plan.users_wl, notes, strict=True)
