@@ -30,13 +30,14 @@ users far from it.
 from __future__ import annotations
 
 import math
+import weakref
 
 import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.points import row_norms_squared
+from nearfield.points import frozen, row_norms_squared
 
 #: Grid of ``rho_E sigma_1^2`` searched for the least bound (1e-4 to 1e14), then refined once.
 _GRID = 10.0 ** np.linspace(-4.0, 14.0, 37)
@@ -51,20 +52,17 @@ def _least_bounds(
     sigma2: NDArray[np.float64],
     energy: float,
     grid: NDArray[np.float64],
+    shrink: NDArray[np.float64],
     steps: NDArray[np.float64],
 ) -> NDArray[np.float64]:
     """Return each user's least ``U(rho_E)`` over ``grid``, refined between its neighbours.
 
-    ``c_power`` ``(W, r)``: the users' ``|c_j|^2``; ``beta2`` ``(W,)``. The grid's
-    ``1 / (1 + rho_E sigma_j^2)`` are shared by the users; the same loops for one
-    user as for many: from the same coefficients, a batch's bounds are the single
-    answers' to the bit.
+    ``c_power`` ``(W, r)``: the users' ``|c_j|^2``; ``beta2`` ``(W,)``; ``shrink``
+    the grid's ``1 / (1 + rho_E sigma_j^2)`` (:func:`_grid`). The same loops for
+    one user as for many: from the same coefficients, a batch's bounds are the
+    single answers' to the bit.
     """
     n_users, r = c_power.shape
-    shrink = np.empty((grid.size, r))
-    for g in range(grid.size):
-        for j in range(r):
-            shrink[g, j] = 1.0 / (1.0 + grid[g] * sigma2[j])
     out = np.empty(n_users)
     for u in range(n_users):
         best, least = 0, math.inf
@@ -88,6 +86,29 @@ def _least_bounds(
     return out
 
 
+_GRIDS: weakref.WeakKeyDictionary[
+    LerBasis, tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]
+] = weakref.WeakKeyDictionary()
+
+
+def _grid(
+    basis: LerBasis,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Return ``(sigma^2, the grid of rho_E, 1 / (1 + rho_E sigma_j^2) on it)`` (cached per basis).
+
+    They depend on the basis alone (not on the user or the threshold): made once, not
+    ``len(grid) x r`` divisions a call.
+    """
+    cached = _GRIDS.get(basis)
+    if cached is None:
+        sigma2 = np.ascontiguousarray(basis.singular_values[: basis.rank] ** 2)
+        grid = np.concatenate([[0.0], _GRID / float(sigma2[0])])
+        shrink = np.ascontiguousarray(1.0 / (1.0 + grid[:, None] * sigma2[None, :]))
+        cached = (frozen(sigma2), frozen(grid), frozen(shrink))
+        _GRIDS[basis] = cached
+    return cached
+
+
 def power_upper_bounds(
     basis: LerBasis,
     a_rows: NDArray[np.complex128],
@@ -108,12 +129,11 @@ def power_upper_bounds(
     c = np.conj(a_rows[served]) @ basis.B if c_conj_rows is None else c_conj_rows[served]
     c_power = np.ascontiguousarray(c.real**2 + c.imag**2)
     beta2 = np.maximum(mrt[served] - c_power.sum(axis=1), 0.0)
-    sigma2 = np.ascontiguousarray(basis.singular_values[:r] ** 2)
+    sigma2, grid, shrink = _grid(basis)
     limit = math.sqrt(t_linear) + basis.residual
     energy = basis.n_columns * limit * limit  # M = F Q: every frequency of a band counts
-    grid = np.concatenate([[0.0], _GRID / float(sigma2[0])])
     amplitude = np.minimum(
-        _least_bounds(c_power, beta2, sigma2, energy, grid, _STEPS), np.sqrt(mrt[served])
+        _least_bounds(c_power, beta2, sigma2, energy, grid, shrink, _STEPS), np.sqrt(mrt[served])
     )
     out = mrt.copy()
     out[served] = amplitude * amplitude
