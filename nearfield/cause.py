@@ -13,7 +13,9 @@ the array cannot separate from it at this limit.
 from __future__ import annotations
 
 import math
-from typing import Literal
+import weakref
+from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 from numba import njit
@@ -55,30 +57,120 @@ def _ray_samples(
     return between, beyond
 
 
+#: Samples per block of the ray test: each block's bounding sphere lets it be skipped whole.
+RAY_BLOCK = 64
+
+
+@dataclass(frozen=True)
+class RayBlocks:
+    """Bounding spheres of consecutive blocks of :data:`RAY_BLOCK` LER samples (wavelengths).
+
+    Samples come in grid order, so consecutive ones lie close together: a ray far
+    from a block's sphere is far from every sample in it.
+    """
+
+    centres: FloatArray
+    radii: FloatArray
+
+
+def ray_blocks(points_wl: FloatArray) -> RayBlocks:
+    """Return the :class:`RayBlocks` of the samples ``points_wl`` ``(Q, 3)``, in their order."""
+    points = np.asarray(points_wl, dtype=np.float64)
+    count = -(-points.shape[0] // RAY_BLOCK)
+    centres = np.empty((count, 3))
+    radii = np.empty(count)
+    for b in range(count):
+        block = points[b * RAY_BLOCK : (b + 1) * RAY_BLOCK]
+        centres[b] = block.mean(axis=0)
+        radii[b] = np.sqrt(np.max(np.sum((block - centres[b]) ** 2, axis=1)))
+    return RayBlocks(np.ascontiguousarray(centres), radii)
+
+
+_BLOCKS: weakref.WeakKeyDictionary[Any, RayBlocks] = weakref.WeakKeyDictionary()
+
+
+def basis_ray_blocks(basis: Any) -> RayBlocks:
+    """Return the :class:`RayBlocks` of a basis' samples (``basis.points_wl``), made once."""
+    cached = _BLOCKS.get(basis)
+    if cached is None:
+        cached = ray_blocks(basis.points_wl)
+        _BLOCKS[basis] = cached
+    return cached
+
+
 @njit(cache=True, nogil=True)
 def _ray_samples_many(
-    points_wl: FloatArray, centre: FloatArray, rays: FloatArray, tolerance_wl: float
+    points_wl: FloatArray,
+    centres: FloatArray,
+    radii: FloatArray,
+    centre: FloatArray,
+    rays: FloatArray,
+    tolerance_wl: float,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Return :func:`_ray_samples` of every ray (row of ``rays``), in one compiled call."""
-    between = np.zeros(rays.shape[0], dtype=np.bool_)
-    beyond = np.zeros(rays.shape[0], dtype=np.bool_)
-    for u in range(rays.shape[0]):
-        between[u], beyond[u] = _ray_samples(points_wl, centre, rays[u], tolerance_wl)
+    """Return :func:`_ray_samples` of every ray (row of ``rays``), in one compiled call.
+
+    A block of samples whose bounding sphere (``centres``, ``radii``) lies farther
+    than the tolerance from the ray's line holds no sample within it, and is
+    skipped: by the triangle inequality, with a margin (1e-9 of the distances) far
+    above the rounding of either distance, so the answers are the full pass's.
+    """
+    n_rays, n_points = rays.shape[0], points_wl.shape[0]
+    between = np.zeros(n_rays, dtype=np.bool_)
+    beyond = np.zeros(n_rays, dtype=np.bool_)
+    for u in range(n_rays):
+        ray = rays[u]
+        length2 = ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]
+        if length2 == 0.0:
+            continue
+        for b in range(radii.size):
+            ox = centres[b, 0] - centre[0]
+            oy = centres[b, 1] - centre[1]
+            oz = centres[b, 2] - centre[2]
+            along = (ox * ray[0] + oy * ray[1] + oz * ray[2]) / length2
+            dx = ox - along * ray[0]
+            dy = oy - along * ray[1]
+            dz = oz - along * ray[2]
+            reach = radii[b] + tolerance_wl
+            reach += 1e-9 * (math.sqrt(ox * ox + oy * oy + oz * oz) + reach)
+            if dx * dx + dy * dy + dz * dz > reach * reach:
+                continue
+            start = b * RAY_BLOCK
+            stop = min(start + RAY_BLOCK, n_points)
+            near, far = _ray_samples(points_wl[start:stop], centre, ray, tolerance_wl)
+            between[u] |= near
+            beyond[u] |= far
+            if between[u] and beyond[u]:
+                break
     return between, beyond
 
 
 def ray_samples_many(
-    elements_wl: FloatArray, points_wl: FloatArray, users_wl: FloatArray, tolerance_wl: float
+    elements_wl: FloatArray,
+    points_wl: FloatArray,
+    users_wl: FloatArray,
+    tolerance_wl: float,
+    blocks: RayBlocks | None = None,
 ) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
-    """Return :func:`ray_samples` of every user of ``users_wl`` ``(U, 3)``: two ``(U,)`` arrays."""
+    """Return :func:`ray_samples` of every user of ``users_wl`` ``(U, 3)``: two ``(U,)`` arrays.
+
+    ``blocks``: the samples' :class:`RayBlocks` if already made (:func:`basis_ray_blocks`).
+    """
     centre = np.ascontiguousarray(elements_wl.mean(axis=0))
     rays = np.ascontiguousarray(np.asarray(users_wl, dtype=np.float64).reshape(-1, 3) - centre)
     points = np.ascontiguousarray(points_wl, dtype=np.float64)
-    return _ray_samples_many(points, centre, rays, float(tolerance_wl))
+    if blocks is None:
+        blocks = ray_blocks(points)
+    return _ray_samples_many(
+        points, blocks.centres, blocks.radii, centre, rays, float(tolerance_wl)
+    )
 
 
 def ray_samples(
-    elements_wl: FloatArray, points_wl: FloatArray, user_wl: FloatArray, tolerance_wl: float
+    elements_wl: FloatArray,
+    points_wl: FloatArray,
+    user_wl: FloatArray,
+    tolerance_wl: float,
+    blocks: RayBlocks | None = None,
 ) -> tuple[bool, bool]:
     """Return whether LER samples lie on the ray from the array's centre to the user.
 
@@ -87,10 +179,10 @@ def ray_samples(
     front of the LER as the array sees it). A sample within ``tolerance_wl`` of
     the ray counts (the LER's sampling step, so that a ray crossing the sampled
     region is seen). Positions ``(N, 3)``, ``(Q, 3)`` and ``(3,)`` in wavelengths.
-    One compiled pass over the samples (35,301 of them in 0.05 ms);
+    One compiled pass over the blocks of samples near the ray (:class:`RayBlocks`);
     :func:`ray_samples_many` for many users in one call.
     """
-    between, beyond = ray_samples_many(elements_wl, points_wl, user_wl, tolerance_wl)
+    between, beyond = ray_samples_many(elements_wl, points_wl, user_wl, tolerance_wl, blocks)
     return bool(between[0]), bool(beyond[0])
 
 

@@ -34,6 +34,7 @@ from starlette.concurrency import run_in_threadpool
 from nearfield.basis import LerBasis
 from nearfield.cause import (
     Cause,
+    basis_ray_blocks,
     distance_note,
     far_distance_wl,
     ray_samples_many,
@@ -777,8 +778,9 @@ def weak_user_notes(
     each cause is said once. The ray tests of all the users are one compiled call.
     """
     shadow, in_front = ray_samples_many(
-        site.radio.elements_wl, basis.points_wl, users_wl, site.sampling_step_wl
-    )
+        site.radio.elements_wl, basis.points_wl, users_wl, site.sampling_step_wl,
+        basis_ray_blocks(basis),
+    )  # fmt: skip
     inside = site.region.contains(users_wl)
     behind = _behind(site, users_wl)
     notes = []

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from nearfield.cause import ray_samples, ray_samples_many, weak_user_cause
-from nearfield.geometry import ArrayGeometry, Rectangle
+from nearfield.cause import ray_blocks, ray_samples, ray_samples_many, weak_user_cause
+from nearfield.geometry import ArrayGeometry, Box, Rectangle
 from tests.conftest import ROOT
 
 ELEMENTS = ArrayGeometry.ula(16, 0.5, "y").positions_wl
@@ -57,6 +57,27 @@ def test_ray_samples_agrees_with_a_direct_evaluation():
     # All the users in one compiled call: the same answers, in order.
     between, beyond = ray_samples_many(ELEMENTS, box, users, 1.5)
     assert list(zip(between.tolist(), beyond.tolist(), strict=True)) == every
+
+
+def test_the_ray_test_skips_far_blocks_of_samples_and_answers_as_the_full_pass():
+    """Grid-ordered samples (compact blocks, most skipped) against the numpy evaluation."""
+    rng = np.random.default_rng(9)
+    box = Box(30, 70, -20, 20, -5, 5).sample(1.0)  # x-major: consecutive samples close
+    blocks = ray_blocks(box)
+    assert float(np.median(blocks.radii)) < 8.0  # compact: a fifth of the box, skippable alone
+    centre = ELEMENTS.mean(axis=0)
+    users = rng.uniform([-40, -60, -10], [120, 60, 10], size=(300, 3))
+    expected = []
+    for user in users:
+        ray = user - centre
+        along = (box - centre) @ ray / (ray @ ray)
+        distance = np.linalg.norm(box - centre - along[:, None] * ray, axis=1)
+        close = distance <= 1.0
+        expected.append((bool(np.any(close & (along > 0) & (along < 1))),
+                         bool(np.any(close & (along > 1)))))  # fmt: skip
+    between, beyond = ray_samples_many(ELEMENTS, box, users, 1.0, blocks)
+    assert list(zip(between.tolist(), beyond.tolist(), strict=True)) == expected
+    assert len(set(expected)) >= 3
 
 
 def test_causes_in_their_order():

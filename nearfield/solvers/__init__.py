@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from nearfield.basis import LerBasis
-from nearfield.cause import ray_samples
+from nearfield.cause import basis_ray_blocks, ray_samples
 from nearfield.parallel import executor
 from nearfield.solvers import auto, dosp, hardware, multiuser_base, optimal, rzf
 from nearfield.solvers.base import (
@@ -75,8 +75,10 @@ def prepare(basis: LerBasis) -> None:
     a basis, so that no request pays for it.
     """
     basis.steering_vector(np.ones(3))
-    # The answers' weak-user cause (nearfield.cause): its compiled ray test, once.
-    ray_samples(basis.elements_wl, basis.points_wl[:1], basis.points_wl[0] + 1.0, 1.0)
+    # The answers' weak-user cause (nearfield.cause): its compiled ray test, and the blocks
+    # of samples it skips by, once.
+    ray_samples(basis.elements_wl, basis.points_wl, basis.points_wl[0] + 1.0, 1.0,
+                basis_ray_blocks(basis))  # fmt: skip
     # And the weak user's bound (nearfield.solvers.bound): its compiled minimisation.
     power_upper_bound(basis, basis.steering_vector(basis.points_wl[0]), 1e-8)
     if basis.radio.hardware is not None:
