@@ -33,27 +33,25 @@ def test_the_ray_from_the_array_to_the_user_crosses_the_ler_or_not(user, shadow,
     assert beyond is in_front
 
 
+def _direct(points: np.ndarray, user: np.ndarray, tolerance: float) -> tuple[bool, bool]:
+    """Return ``(between, beyond)`` from every sample's distance to the ray, in numpy."""
+    centre = ELEMENTS.mean(axis=0)
+    ray = user - centre
+    along = (points - centre) @ ray / (ray @ ray)
+    distance = np.linalg.norm(points - centre - along[:, None] * ray, axis=1)
+    close = distance <= tolerance
+    return bool(np.any(close & (along > 0) & (along < 1))), bool(np.any(close & (along > 1)))
+
+
 def test_ray_samples_agrees_with_a_direct_evaluation():
     """The compiled pass against the distance of every sample to the segment, in numpy."""
     rng = np.random.default_rng(4)
     box = rng.uniform([30, -20, -5], [70, 20, 5], size=(3000, 3))
-    centre = ELEMENTS.mean(axis=0)
-    seen = set()
     users = rng.uniform([-40, -60, -10], [120, 60, 10], size=(200, 3))
-    every = []
-    for user in users:
-        ray = user - centre
-        along = (box - centre) @ ray / (ray @ ray)
-        distance = np.linalg.norm(box - centre - along[:, None] * ray, axis=1)
-        close = distance <= 1.5
-        expected = (
-            bool(np.any(close & (along > 0) & (along < 1))),
-            bool(np.any(close & (along > 1))),
-        )
+    every = [_direct(box, user, 1.5) for user in users]
+    for user, expected in zip(users, every, strict=True):
         assert ray_samples(ELEMENTS, box, user, 1.5) == expected
-        seen.add(expected)
-        every.append(expected)
-    assert len(seen) >= 3  # shadowed, in front, neither (and both) all met
+    assert len(set(every)) >= 3  # shadowed, in front, neither (and both) all met
     # All the users in one compiled call: the same answers, in order.
     between, beyond = ray_samples_many(ELEMENTS, box, users, 1.5)
     assert list(zip(between.tolist(), beyond.tolist(), strict=True)) == every
@@ -65,16 +63,8 @@ def test_the_ray_test_skips_far_blocks_of_samples_and_answers_as_the_full_pass()
     box = Box(30, 70, -20, 20, -5, 5).sample(1.0)  # x-major: consecutive samples close
     blocks = ray_blocks(box)
     assert float(np.median(blocks.radii)) < 8.0  # compact: a fifth of the box, skippable alone
-    centre = ELEMENTS.mean(axis=0)
     users = rng.uniform([-40, -60, -10], [120, 60, 10], size=(300, 3))
-    expected = []
-    for user in users:
-        ray = user - centre
-        along = (box - centre) @ ray / (ray @ ray)
-        distance = np.linalg.norm(box - centre - along[:, None] * ray, axis=1)
-        close = distance <= 1.0
-        expected.append((bool(np.any(close & (along > 0) & (along < 1))),
-                         bool(np.any(close & (along > 1)))))  # fmt: skip
+    expected = [_direct(box, user, 1.0) for user in users]
     between, beyond = ray_samples_many(ELEMENTS, box, users, 1.0, blocks)
     assert list(zip(between.tolist(), beyond.tolist(), strict=True)) == expected
     assert len(set(expected)) >= 3
