@@ -16,7 +16,9 @@ each in a process of its own (wall time and peak resident memory):
    pairs in alternating order;
 3. DoSP's real-time compute (steering vector, search, weights, certificate), one BLAS
    thread, for 400 users around the box, three passes over them: median and p99, and
-   beside it one read of the basis ``B`` (``conj(a)^T B``), the memory floor;
+   beside it one read of the basis ``B`` (``conj(a)^T B``), the memory floor; then the
+   weak-user ray test of the same users skipping far blocks of samples, against one full
+   pass over them, in turns;
 4. ``POST /precoder`` round trips on a started ``python -m service`` (one worker, one
    keep-alive connection), taking turns with the same on a server of the paper's LER
    started beside it: p50 and p99 of both, and the ratio of the p50s.
@@ -49,6 +51,8 @@ from bench._common import (
     search_and_peak,
     time_each,
 )
+from nearfield.basis import LerBasis
+from nearfield.cause import _ray_samples, basis_ray_blocks, ray_samples_many
 from nearfield.solvers import prepare, solve
 from precoder.config import load_config, resolve_lers
 from precoder.store import open_store
@@ -192,6 +196,40 @@ def dosp_latency(config: Path, store: str, passes: int = 3) -> None:
         f"{two:.4f} ms as the search then the maximum from scratch, in turns "
         f"({one / two:.2f}x)"
     )
+    blocked, full = ray_test_in_turns(basis, users, site.sampling_step_wl)
+    print(
+        f"a weak user's ray test over the {site.n_samples:,} samples: {blocked:.4f} ms a user "
+        f"skipping far blocks (cause.RayBlocks), {full:.4f} ms as one full pass, in turns "
+        f"({blocked / full:.2f}x)"
+    )
+
+
+def ray_test_in_turns(
+    basis: LerBasis, users: np.ndarray, tolerance_wl: float
+) -> tuple[float, float]:
+    """Return the ray test's ms a user, skipping far blocks and as a full pass, in turns.
+
+    Both answers are checked equal, user by user.
+    """
+    points = np.ascontiguousarray(basis.points_wl)
+    elements = basis.elements_wl
+    centre = np.ascontiguousarray(elements.mean(axis=0))
+    blocks = basis_ray_blocks(basis)
+    rays = [np.ascontiguousarray(u - centre) for u in users]
+    ray_samples_many(elements, points, users[:1], tolerance_wl, blocks)  # compiled
+    _ray_samples(points, centre, rays[0], tolerance_wl)
+    times = np.empty((2, 3))
+    for turn in range(3):
+        start = time.perf_counter()
+        between, beyond = ray_samples_many(elements, points, users, tolerance_wl, blocks)
+        times[0, turn] = time.perf_counter() - start
+        start = time.perf_counter()
+        full = [_ray_samples(points, centre, ray, tolerance_wl) for ray in rays]
+        times[1, turn] = time.perf_counter() - start
+        if list(zip(between.tolist(), beyond.tolist(), strict=True)) != full:
+            raise RuntimeError("the ray test skipping blocks disagrees with the full pass")
+    per_user = np.median(times, axis=1) * 1e3 / len(users)
+    return float(per_user[0]), float(per_user[1])
 
 
 def http_latency(config: Path, store: str, paper_store: str, requests: int = 1000) -> None:
