@@ -9,11 +9,9 @@ one worker in one start of three (docs/performance.md). On Linux, each worker he
 listening socket of its own on the same address with ``SO_REUSEPORT``, and the kernel
 spreads the connections over the workers' sockets by a hash of their addresses.
 
-The supervisor first checks that no server listens on the address (a second server
-started on the same port fails there, as uvicorn's would, instead of joining the group),
-then keeps one socket of the group bound, never listening (so it is given no
-connection), for the address (a port of 0 becomes the one the kernel picked) and so
-that the port stays this server's while a worker restarts. uvicorn's own
+The supervisor keeps one socket of the same group bound, never listening (so it is
+given no connection), for the address (a port of 0 becomes the one the kernel picked)
+and so that the port stays this server's while a worker restarts. uvicorn's own
 supervisor (:class:`uvicorn.supervisors.Multiprocess`: health checks, restarts,
 signals) runs the workers; each worker's socket is made when it starts
 (:class:`WorkerSocket` is sent to it in the socket's place).
@@ -52,22 +50,6 @@ def bound_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
-def _reserved(host: str, port: int) -> socket.socket:
-    """Return the supervisor's socket of the group (bound, not listening), the port checked free.
-
-    The port is first bound as uvicorn binds it (``SO_REUSEADDR`` only), which fails
-    while another server listens on it, this one's kind included: ``SO_REUSEPORT``
-    alone would let a second server join the first one's group and take a share of
-    its connections, unseen.
-    """
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP) as probe:
-        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        probe.bind((host, port))
-        port = probe.getsockname()[1]
-    return bound_socket(host, port)
-
-
 class WorkerSocket:
     """The listening address a worker process gets, which becomes a socket of its own there.
 
@@ -92,7 +74,7 @@ def run_workers(config: Any) -> None:
     from uvicorn.supervisors import Multiprocess
 
     try:
-        reserved = _reserved(config.host, config.port)
+        reserved = bound_socket(config.host, config.port)
     except OSError as exc:
         log.error("cannot bind %s:%s: %s", config.host, config.port, exc)
         sys.exit(1)

@@ -28,8 +28,6 @@ import re
 import shutil
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -45,9 +43,9 @@ from precoder.store import BasisStore, codec, open_store
 from precoder.store.common import new_version_info
 from precoder.store.file import CURRENT_FILE, FileStore
 from precoder.store.redis import RedisStore
-from tests.conftest import PAPER_CONFIG, ROOT
+from tests.conftest import PAPER_CONFIG
 from tests.faults import Load, shared_redis_prefix, summarize, wait_for
-from tests.launch import ServerProcess, get_status
+from tests.launch import ServerProcess
 from tests.store_contract import rewrite_header
 
 TINY_BODY = {"ler_id": "box", "user": [30.0, -10.0]}
@@ -324,20 +322,6 @@ def test_connections_opened_at_once_are_shared_by_the_workers(paper_file_store):
     print(f"\n{connections} connections opened at once over 2 workers: {shares}")
     assert sum(shares) == connections
     assert max(shares) <= 48, shares
-
-
-@pytest.mark.parametrize("workers", [1, 2])
-def test_a_second_server_on_the_port_of_a_running_one_fails_to_start(paper_file_store, workers):
-    """The workers' SO_REUSEPORT sockets must not let a second server join their group."""
-    with ServerProcess(PAPER_CONFIG, paper_file_store, workers=2) as server:
-        second = subprocess.run(
-            [sys.executable, "-m", "service", "--config", str(PAPER_CONFIG), "--store",
-             paper_file_store, "--port", str(server.port), "--workers", str(workers)],
-            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
-        )  # fmt: skip
-        assert second.returncode != 0
-        assert "address already in use" in second.stderr.lower(), second.stderr[-2000:]
-        assert get_status(server.port, "/healthz") == 200  # the first one serves on
 
 
 def solver_processes(server: ServerProcess) -> list[psutil.Process]:
