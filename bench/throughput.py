@@ -8,9 +8,7 @@ next request as soon as its answer is read (a closed loop, as wrk does), for ``-
 per measure, the measures taking turns in 1-second slices (a shared machine's slow moments
 then weigh on all of them alike): ``/healthz`` (the framework's floor), ``POST /precoder``
 for the paper's user (JSON), and the same with ``Accept: application/octet-stream``. Prints
-requests per second, p50 and p99, and each one's ratio to ``/healthz``. Then (``--balance``
-starts, with ``--workers`` > 1) how a burst of new connections is shared by the workers,
-against a server of ``python -m uvicorn --workers`` (one listening socket for all).
+requests per second, p50 and p99, and each one's ratio to ``/healthz``.
 
 The client is a small asyncio one over raw sockets (``asyncio.open_connection``, HTTP/1.1,
 answers framed by Content-Length), not locust or httpx: on 2 cores the client shares the
@@ -23,10 +21,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -36,7 +30,7 @@ import numpy as np
 import orjson
 
 from bench._common import PAPER_CONFIG, PAPER_USER_WL, measured_run
-from tests.launch import ServerProcess, free_port, get_status
+from tests.launch import ServerProcess
 
 BODY = orjson.dumps({"ler_id": "room-a", "user": list(PAPER_USER_WL)})
 
@@ -112,80 +106,12 @@ def measure(
     return out
 
 
-def burst_shares(port: int, server_pid: int, connections: int) -> list[int]:
-    """Return how many of ``connections`` opened at once each worker of the server holds."""
-    import psutil
-
-    clients = [socket.create_connection(("127.0.0.1", port)) for _ in range(connections)]
-    try:
-        for client in clients:
-            client.sendall(request("GET", "/healthz"))
-        for client in clients:
-            client.recv(4096)
-        shares = []
-        for child in psutil.Process(server_pid).children():
-            held = [c for c in child.net_connections(kind="tcp") if c.laddr.port == port]
-            if any(c.status == psutil.CONN_ESTABLISHED for c in held):
-                shares.append(sum(c.status == psutil.CONN_ESTABLISHED for c in held))
-    finally:
-        for client in clients:
-            client.close()
-    return sorted(shares, reverse=True)
-
-
-def balance(store: str, workers: int, connections: int, bursts: int) -> None:
-    """Print how bursts of new connections are shared by the workers, against uvicorn's own.
-
-    ``python -m service`` (a listening socket per worker, ``service.listen``) and
-    ``python -m uvicorn service.app:create_app --workers N`` (one socket shared by the
-    workers), started in turns, ``bursts`` times each; each burst opens
-    ``connections`` connections at once, 3 s after the server answers ``/readyz``.
-    """
-    env = {**os.environ, "PRECODER_CONFIG": str(PAPER_CONFIG), "PRECODER_STORE": store,
-           "PRECODER_WORKERS": str(workers)}  # fmt: skip
-    largest: dict[str, list[int]] = {"a socket per worker": [], "uvicorn's shared socket": []}
-    for _ in range(bursts):
-        for name in largest:
-            if name == "a socket per worker":
-                server = ServerProcess(PAPER_CONFIG, store, workers=workers).start()
-                process, port = server.process, server.port
-            else:
-                port = free_port()
-                process = subprocess.Popen(
-                    [sys.executable, "-m", "uvicorn", "service.app:create_app", "--factory",
-                     "--workers", str(workers), "--port", str(port), "--log-level", "warning"],
-                    env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                    start_new_session=True,
-                )  # fmt: skip
-                deadline = time.monotonic() + 120.0
-                while get_status(port, "/readyz", timeout_s=2.0) != 200:
-                    if process.poll() is not None or time.monotonic() > deadline:
-                        raise RuntimeError("the uvicorn --workers server did not start")
-                    time.sleep(0.2)
-            try:
-                time.sleep(3.0)  # every worker loaded and listening
-                assert process is not None
-                largest[name].append(burst_shares(port, process.pid, connections)[0])
-            finally:
-                if name == "a socket per worker":
-                    server.stop()
-                else:
-                    os.killpg(process.pid, signal.SIGTERM)
-                    process.wait(timeout=60)
-    for name, values in largest.items():
-        print(f"  {name}: the busiest worker held {sorted(values)} of {connections} "
-              f"connections opened at once ({bursts} starts)")  # fmt: skip
-
-
 def main(argv: list[str] | None = None) -> None:
     """Run the benchmark and print its figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, default=2, help="uvicorn workers")
     parser.add_argument("--connections", type=int, default=16, help="keep-alive connections")
     parser.add_argument("--seconds", type=float, default=5.0, help="seconds per measure")
-    parser.add_argument(
-        "--balance", type=int, default=5, help="server starts of the balance measure (0: skip)"
-    )
     args = parser.parse_args(argv)
     payloads = {
         "GET /healthz": request("GET", "/healthz"),
@@ -199,14 +125,12 @@ def main(argv: list[str] | None = None) -> None:
         with ServerProcess(PAPER_CONFIG, store, workers=args.workers) as server:
             measure(server.port, payloads, args.connections, 1.0)  # warm every worker's path
             figures = measure(server.port, payloads, args.connections, args.seconds)
-        floor = figures["GET /healthz"]["rate"]
-        print(f"--workers {args.workers}, {args.connections} keep-alive connections, closed "
-              f"loop, {args.seconds:g} s each in turns of 1 s")  # fmt: skip
-        for name, f in figures.items():
-            print(f"  {name}: {f['rate']:,.0f} req/s ({f['rate'] / floor:.2f}x /healthz), "
-                  f"p50 {f['p50']:.2f} ms, p99 {f['p99']:.2f} ms, not 200: {f['bad']}")  # fmt: skip
-        if args.balance and args.workers > 1:
-            balance(store, args.workers, args.connections, args.balance)
+    floor = figures["GET /healthz"]["rate"]
+    print(f"--workers {args.workers}, {args.connections} keep-alive connections, closed loop, "
+          f"{args.seconds:g} s each in turns of 1 s")  # fmt: skip
+    for name, f in figures.items():
+        print(f"  {name}: {f['rate']:,.0f} req/s ({f['rate'] / floor:.2f}x /healthz), "
+              f"p50 {f['p50']:.2f} ms, p99 {f['p99']:.2f} ms, not 200: {f['bad']}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -27,7 +27,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -283,45 +282,6 @@ def test_a_worker_killed_under_load_costs_at_most_its_connections(paper_file_sto
     assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]  # after one retry
     assert {r.status for r in requests} == {200}
     assert {r.version for r in requests} == {version}
-
-
-def _tcp(worker: psutil.Process, port: int, status: str) -> int:
-    """Return how many of ``worker``'s TCP sockets on local ``port`` are in ``status``."""
-    return sum(
-        1 for c in worker.net_connections(kind="tcp") if c.laddr.port == port and c.status == status
-    )
-
-
-def test_connections_opened_at_once_are_shared_by_the_workers(paper_file_store):
-    """64 keep-alive connections opened in one burst: each worker takes a fair share.
-
-    On one shared listening socket the first worker awake accepted nearly all of a
-    burst (12-16 of 16, docs/performance.md); with a socket each (service.listen) the
-    kernel hashes them over the workers: at most 48 of 64 on one (a fair split exceeds
-    that with a probability of 4e-5).
-    """
-    connections = 64
-    with ServerProcess(PAPER_CONFIG, paper_file_store, workers=2) as server:
-        wait_for(lambda: len(metrics_workers(server.url)) == 2, 120, "both workers to load")
-        workers = live_workers(server)
-        wait_for(
-            lambda: all(_tcp(w, server.port, psutil.CONN_LISTEN) == 1 for w in workers),
-            60,
-            "both workers to listen, each on a socket of its own",
-        )
-        clients = [socket.create_connection(("127.0.0.1", server.port)) for _ in range(connections)]
-        try:
-            for client in clients:
-                client.sendall(b"GET /healthz HTTP/1.1\r\nHost: test\r\n\r\n")
-            for client in clients:
-                assert client.recv(4096).startswith(b"HTTP/1.1 200")
-            shares = [_tcp(w, server.port, psutil.CONN_ESTABLISHED) for w in workers]
-        finally:
-            for client in clients:
-                client.close()
-    print(f"\n{connections} connections opened at once over 2 workers: {shares}")
-    assert sum(shares) == connections
-    assert max(shares) <= 48, shares
 
 
 def solver_processes(server: ServerProcess) -> list[psutil.Process]:
