@@ -53,6 +53,11 @@ services:
     <<: *image
     command: ["python", "-m", "service", "--config", "config/paper.yaml", "--store", "redis://redis:6379/0", "--host", "0.0.0.0", "--port", "8000", "--workers", "2"]
     restart: unless-stopped
+    # The kernel moves a closed listener's queued connections to another of its group, so
+    # the two workers listen on sockets of their own and share connections out
+    # (docs/operations.md); a namespaced setting, the container's own.
+    sysctls:
+      net.ipv4.tcp_migrate_req: 1
     environment:
       PRECODER_API_KEYS: ${PRECODER_API_KEYS:-}
     ports:

@@ -12,9 +12,12 @@ The configuration is checked here first, so a bad file fails at once with
 its message instead of inside every worker.
 
 With ``--workers N > 1``: each worker is a process with its own copy of the
-bases (reloaded independently), BLAS is limited to ``PRECODER_BLAS_THREADS``
-(default 1) threads per process, and Prometheus metrics use a shared
-multiprocess directory so that ``/metrics`` shows all workers.
+bases (reloaded independently) and, where the kernel keeps every connection of
+a closing listener (:mod:`service.listen`), a listening socket of its own: the
+kernel spreads the connections over the workers;
+BLAS is limited to ``PRECODER_BLAS_THREADS`` (default 1) threads per process,
+and Prometheus metrics use a shared multiprocess directory so that
+``/metrics`` shows all workers.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from pydantic import ValidationError
 
 from precoder.config import ConfigError, load_config
 from precoder.store import DEFAULT_STORE_URL, InvalidStoreUrl, open_store
+from service.listen import per_worker_sockets, run_workers
 from service.metrics import MULTIPROC_ENV
 from service.settings import Settings
 
@@ -92,21 +96,24 @@ def main(argv: list[str] | None = None) -> int:
     if settings.workers > 1 and not os.environ.get(MULTIPROC_ENV):
         multiproc_dir = tempfile.mkdtemp(prefix="precoder-metrics-")
         os.environ[MULTIPROC_ENV] = multiproc_dir
+    options = {
+        "factory": True,
+        "host": settings.host,
+        "port": settings.port,
+        "workers": settings.workers,
+        "log_level": settings.log_level,
+        "access_log": settings.access_log,
+        # httptools with a cap on the request head (uvicorn's own h11 setting for it).
+        "http": "service.limits:HeaderLimitedHttpToolsProtocol",
+        "h11_max_incomplete_event_size": settings.max_header_bytes,
+        "limit_concurrency": settings.limit_concurrency,
+        "timeout_keep_alive": settings.keep_alive_s,
+    }
     try:
-        uvicorn.run(
-            "service.app:create_app",
-            factory=True,
-            host=settings.host,
-            port=settings.port,
-            workers=settings.workers,
-            log_level=settings.log_level,
-            access_log=settings.access_log,
-            # httptools with a cap on the request head (uvicorn's own h11 setting for it).
-            http="service.limits:HeaderLimitedHttpToolsProtocol",
-            h11_max_incomplete_event_size=settings.max_header_bytes,
-            limit_concurrency=settings.limit_concurrency,
-            timeout_keep_alive=settings.keep_alive_s,
-        )
+        if settings.workers > 1 and per_worker_sockets():  # a socket per worker (service.listen)
+            run_workers(uvicorn.Config("service.app:create_app", **options))
+        else:
+            uvicorn.run("service.app:create_app", **options)
     finally:
         if multiproc_dir is not None:
             shutil.rmtree(multiproc_dir, ignore_errors=True)

@@ -25,8 +25,12 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import shlex
 import shutil
 import signal
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -42,9 +46,10 @@ from precoder.store import BasisStore, codec, open_store
 from precoder.store.common import new_version_info
 from precoder.store.file import CURRENT_FILE, FileStore
 from precoder.store.redis import RedisStore
-from tests.conftest import PAPER_CONFIG
+from service.listen import per_worker_sockets
+from tests.conftest import PAPER_CONFIG, ROOT
 from tests.faults import Load, shared_redis_prefix, summarize, wait_for
-from tests.launch import ServerProcess
+from tests.launch import ServerProcess, get_status
 from tests.store_contract import rewrite_header
 
 TINY_BODY = {"ler_id": "box", "user": [30.0, -10.0]}
@@ -282,6 +287,109 @@ def test_a_worker_killed_under_load_costs_at_most_its_connections(paper_file_sto
     assert all(r.ok for r in requests), [r for r in requests if not r.ok][:3]  # after one retry
     assert {r.status for r in requests} == {200}
     assert {r.version for r in requests} == {version}
+
+
+def _tcp(worker: psutil.Process, port: int, status: str) -> int:
+    """Return how many of ``worker``'s TCP sockets on local ``port`` are in ``status``."""
+    return sum(
+        1 for c in worker.net_connections(kind="tcp") if c.laddr.port == port and c.status == status
+    )
+
+
+#: Where the workers listen on sockets of their own (the kernel migrates a closed one's queue).
+needs_migrating_listeners = pytest.mark.skipif(
+    not per_worker_sockets(),
+    reason="net.ipv4.tcp_migrate_req is not 1 here: the workers share uvicorn's socket "
+    "(test_the_workers_own_sockets_in_a_namespace_that_migrates_listeners runs these)",
+)
+
+
+def _listening_socket(worker: psutil.Process, port: int) -> str:
+    """Return the ``socket:[inode]`` of ``worker``'s listening socket on ``port``."""
+    (fd,) = [c.fd for c in worker.net_connections(kind="tcp")
+             if c.laddr.port == port and c.status == psutil.CONN_LISTEN]  # fmt: skip
+    return os.readlink(f"/proc/{worker.pid}/fd/{fd}")
+
+
+@needs_migrating_listeners
+def test_connections_opened_at_once_are_shared_by_the_workers(paper_file_store):
+    """64 keep-alive connections opened in one burst: each worker takes a fair share.
+
+    On one shared listening socket the first worker awake accepted nearly all of a
+    burst (9-16 of 16, docs/operations.md); with a socket each (service.listen) the
+    kernel hashes them over the workers: at most 48 of 64 on one (a fair split exceeds
+    that with a probability of 4e-5).
+    """
+    connections = 64
+    with ServerProcess(PAPER_CONFIG, paper_file_store, workers=2) as server:
+        wait_for(lambda: len(metrics_workers(server.url)) == 2, 120, "both workers to load")
+        workers = live_workers(server)
+        wait_for(
+            lambda: all(_tcp(w, server.port, psutil.CONN_LISTEN) == 1 for w in workers),
+            60,
+            "both workers to listen",
+        )
+        # Each on a socket of its own: two sockets (inodes), not one shared.
+        assert len({_listening_socket(w, server.port) for w in workers}) == 2
+        clients = [socket.create_connection(("127.0.0.1", server.port)) for _ in range(connections)]
+        try:
+            for client in clients:
+                client.sendall(b"GET /healthz HTTP/1.1\r\nHost: test\r\n\r\n")
+            for client in clients:
+                assert client.recv(4096).startswith(b"HTTP/1.1 200")
+            shares = [_tcp(w, server.port, psutil.CONN_ESTABLISHED) for w in workers]
+        finally:
+            for client in clients:
+                client.close()
+    print(f"\n{connections} connections opened at once over 2 workers: {shares}")
+    assert sum(shares) == connections
+    assert max(shares) <= 48, shares
+
+
+@needs_migrating_listeners
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_second_server_on_the_port_of_a_running_one_fails_to_start(paper_file_store, workers):
+    """The workers' SO_REUSEPORT sockets must not let a second server join their group."""
+    with ServerProcess(PAPER_CONFIG, paper_file_store, workers=2) as server:
+        second = subprocess.run(
+            [sys.executable, "-m", "service", "--config", str(PAPER_CONFIG), "--store",
+             paper_file_store, "--port", str(server.port), "--workers", str(workers)],
+            cwd=ROOT, capture_output=True, text=True, timeout=120, check=False,
+        )  # fmt: skip
+        assert second.returncode != 0
+        assert "address already in use" in second.stderr.lower(), second.stderr[-2000:]
+        assert get_status(server.port, "/healthz") == 200  # the first one serves on
+
+
+def test_the_workers_own_sockets_in_a_namespace_that_migrates_listeners(tmp_path):
+    """The per-worker sockets' tests, and the killed worker's, where the kernel migrates.
+
+    Run in a network namespace of their own (``unshare --net``: loopback only, its own
+    ``net.ipv4.tcp_migrate_req = 1``), as a pytest of those tests alone: the balance, a
+    second server on the port, and a worker SIGKILLed under load costing at most its
+    connections with a retry that succeeds (the connections queued at its socket move to
+    the other worker's).
+    """
+    if per_worker_sockets():
+        pytest.skip("this host migrates listeners: the tests ran as they are")
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        pytest.fail("needs util-linux's unshare and iproute2's ip (a machine of this class)")
+    tests = ("shared_by_the_workers or second_server_on_the_port or "
+             "worker_killed_under_load")  # fmt: skip
+    inner = (
+        "ip link set lo up && sysctl -qw net.ipv4.tcp_migrate_req=1 && "
+        f"{shlex.quote(sys.executable)} -m pytest -q -p no:cacheprovider -rs "
+        f"--basetemp={shlex.quote(str(tmp_path / 'inner'))} "
+        f"tests/service/test_faults.py -k {shlex.quote(tests)}"
+    )
+    done = subprocess.run(
+        ["unshare", "--net", "sh", "-c", inner], cwd=ROOT, capture_output=True, text=True,
+        timeout=900, check=False,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
+    assert re.search(r"\b4 passed\b", done.stdout), done.stdout[-2000:]
+    assert "skipped" not in done.stdout, done.stdout[-2000:]
+    print("\n" + "\n".join(line for line in done.stdout.splitlines() if "connections" in line))
 
 
 def solver_processes(server: ServerProcess) -> list[psutil.Process]:
