@@ -378,7 +378,7 @@ def test_the_workers_own_sockets_in_a_namespace_that_migrates_listeners(tmp_path
              "worker_killed_under_load")  # fmt: skip
     inner = (
         "ip link set lo up && sysctl -qw net.ipv4.tcp_migrate_req=1 && "
-        f"{shlex.quote(sys.executable)} -m pytest -q -p no:cacheprovider -rs "
+        f"{shlex.quote(sys.executable)} -m pytest -q -s -p no:cacheprovider -rs "
         f"--basetemp={shlex.quote(str(tmp_path / 'inner'))} "
         f"tests/service/test_faults.py -k {shlex.quote(tests)}"
     )
@@ -389,7 +389,7 @@ def test_the_workers_own_sockets_in_a_namespace_that_migrates_listeners(tmp_path
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
     assert re.search(r"\b4 passed\b", done.stdout), done.stdout[-2000:]
     assert "skipped" not in done.stdout, done.stdout[-2000:]
-    print("\n" + "\n".join(line for line in done.stdout.splitlines() if "connections" in line))
+    print("\n" + "\n".join(line for line in done.stdout.splitlines() if "connection" in line))
 
 
 def solver_processes(server: ServerProcess) -> list[psutil.Process]:
