@@ -54,6 +54,12 @@ def per_worker_sockets() -> bool:
 log = logging.getLogger("uvicorn.error")
 
 
+def _tcp_socket(host: str) -> socket.socket:
+    """Return a new TCP socket of ``host``'s address family (IPv6 if it holds a colon)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    return socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+
+
 def bound_socket(host: str, port: int) -> socket.socket:
     """Return a TCP socket bound to ``(host, port)`` with ``SO_REUSEPORT``, not listening.
 
@@ -62,8 +68,7 @@ def bound_socket(host: str, port: int) -> socket.socket:
     OSError
         If the address cannot be bound (in use by a socket outside the group, say).
     """
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
+    sock = _tcp_socket(host)
     try:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
@@ -82,8 +87,7 @@ def _reserved(host: str, port: int) -> socket.socket:
     alone would let a second server join the first one's group and take a share of
     its connections, unseen.
     """
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    with socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP) as probe:
+    with _tcp_socket(host) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         probe.bind((host, port))
         port = probe.getsockname()[1]

@@ -129,7 +129,8 @@ def test_the_energy_bound_holds_for_every_method(seed):
     singles = [power_upper_bound(basis, a, t, c) for a, c in zip(rows, coefficients, strict=True)]
     assert power_upper_bounds(basis, rows, t, coefficients).tolist() == singles
     from_products = power_upper_bounds(basis, rows, t)  # c from one product over the users
-    assert np.allclose(from_products, singles, rtol=1e-12, atol=0)
+    mrt = np.sum(np.abs(rows) ** 2, axis=1)  # the bounds' scale: they are at most MRT's
+    assert np.all(np.abs(from_products - np.array(singles)) <= 1e-12 * mrt)
 
 
 def test_auto_in_the_shadow_beats_dosp_and_rzf_by_far(shadow_scene):

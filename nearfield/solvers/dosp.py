@@ -552,9 +552,10 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
         out += part
         norms = np.sqrt(row_norms_squared(out))
-        divide_in_place(out, np.where(norms > 0, norms, 1.0)[:, None])  # a zero row stays 0
+        divisors = np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
+        divide_in_place(out, divisors)
         # The coordinates of B^H w, as _coordinates makes them one user at a time.
-        x_part = np.where(kept, 0.0, c_conj.T) / np.where(norms > 0, norms, 1.0)[:, None]
+        x_part = np.where(kept, 0.0, c_conj.T) / divisors
         heads = np.sqrt(np.sum(np.where(kept, np.abs(c_conj.T) ** 2, 0.0), axis=1))
         errors[start:stop] = _coordinate_error(
             basis, np.sqrt(row_norms_squared(part)), heads, k_part, norms,

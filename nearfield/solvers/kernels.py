@@ -227,12 +227,7 @@ def search_many(
             continue
         for j in range(limit.size):
             limit[j] = math.sqrt(t_linear * user_power_by_k[j, u])
-        c_conj = c_conj_rows[u]
-        k, _, bound, evaluated_at, amplitudes = _searched(
-            c_conj, limit, limit, blocks, fine_row_max
-        )
-        k_out[u] = k
-        peaks[u] = _resumed_max(c_conj, k, blocks, fine_row_max, bound, evaluated_at, amplitudes)
+        k_out[u], _, peaks[u] = search_with_peak(c_conj_rows[u], limit, limit, blocks, fine_row_max)
     return k_out, peaks
 
 
@@ -249,18 +244,16 @@ def _searched(
     The state: each fine block's bound, the step it was last evaluated at (``r``:
     never) and its amplitudes summed since.
     """
+    n_blocks, r, width = blocks.shape
     n_fine = fine_row_max.shape[1]
-    fine = _fine_layout(blocks, fine_row_max)[1] if blocks.shape[0] else 0
+    per, fine = _fine_layout(blocks, fine_row_max) if r and n_blocks else (1, 0)
     bound = np.zeros(n_fine)
-    evaluated_at = np.full(n_fine, blocks.shape[1], dtype=np.int64)  # r: never evaluated
+    evaluated_at = np.full(n_fine, r, dtype=np.int64)  # r: never evaluated
     amplitudes = np.empty((n_fine, fine), dtype=np.complex128)
-    if blocks.shape[1] == 0 or blocks.shape[0] == 0:
+    if r == 0 or n_blocks == 0:
         return 0, True, bound, evaluated_at, amplitudes
     if c_conj.strides[0] != c_conj.itemsize:
         raise ValueError("c_conj must be contiguous (BLAS reads it with unit stride)")
-    r, width = blocks.shape[1], blocks.shape[2]
-    n_fine = fine_row_max.shape[1]
-    per, fine = _fine_layout(blocks, fine_row_max)
     scalars = _gemv_scalars()
     for k in range(r - 1, -1, -1):
         lim = limit[k]
