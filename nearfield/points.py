@@ -47,6 +47,21 @@ def as_points(values: ArrayLike, name: str = "points") -> FloatArray:
     return np.ascontiguousarray(arr)
 
 
+#: Up to this many values, :func:`all_finite` checks them one by one in Python.
+_FEW_VALUES = 8
+
+
+def all_finite(values: NDArray[np.float64]) -> bool:
+    """Return whether every entry of the float array ``values`` is finite.
+
+    A few values (a position) are checked one by one: a numpy reduction's call
+    costs several times more than that (the real-time path checks every request's).
+    """
+    if values.size <= _FEW_VALUES:
+        return all(map(math.isfinite, values.ravel().tolist()))
+    return bool(np.isfinite(values).all())
+
+
 def row_norms_squared(rows: NDArray[np.complex128]) -> NDArray[np.float64]:
     """Return ``||row||^2`` of every row of a complex ``(U, N)`` array (one pass, no temporary)."""
     flat = np.ascontiguousarray(rows).view(np.float64)

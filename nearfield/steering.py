@@ -24,7 +24,7 @@ from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
 from nearfield.parallel import default_threads, executor
-from nearfield.points import DIM, FloatArray, as_points
+from nearfield.points import DIM, FloatArray, all_finite, as_points
 
 _CHUNK_POINTS = 256
 """Points per chunk: keeps each chunk's temporaries in cache (about 4x faster than one pass)."""
@@ -332,7 +332,7 @@ def steering_vector(
     """
     columns = elements_wl if isinstance(elements_wl, ElementColumns) else None
     point = np.asarray(point_wl, dtype=np.float64).reshape(-1)
-    if point.shape not in ((2,), (DIM,)) or not np.all(np.isfinite(point)):
+    if point.shape not in ((2,), (DIM,)) or not all_finite(point):
         raise ValueError(f"position must be 2 or 3 finite numbers, got {point_wl!r}")
     if columns is None:
         columns = element_columns(elements_wl)

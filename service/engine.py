@@ -41,7 +41,7 @@ from nearfield.cause import (
     weak_user_cause,
 )
 from nearfield.pattern import band_power
-from nearfield.points import as_points
+from nearfield.points import all_finite, as_points
 from nearfield.solvers import (
     METHODS,
     MIN_SIR_DB,
@@ -617,8 +617,15 @@ def users_in_wavelengths(
     users: Sequence[Sequence[float]], wavelengths_per_unit: float
 ) -> np.ndarray:
     """Return positions ``[x, y]`` or ``[x, y, z]`` (the LER's unit) as ``(U, 3)`` wavelengths."""
-    rows = [list(u) + [0.0] * (3 - len(u)) for u in users]
-    return as_points(np.asarray(rows, dtype=np.float64).reshape(-1, 3)) * wavelengths_per_unit
+    rows = np.array([[*u, *_NO_Z[len(u) :]] for u in users], dtype=np.float64).reshape(-1, 3)
+    if not all_finite(rows):
+        as_points(rows)  # refuses them, its error naming what is wrong
+    rows *= wavelengths_per_unit
+    return rows
+
+
+#: What ``[x, y]`` lacks: ``z = 0``.
+_NO_Z = (0.0, 0.0, 0.0)
 
 
 #: A user closer than this to an element (wavelengths) is "on the array".

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from nearfield.geometry import ArrayGeometry, Box, Polygon, Prism, Rectangle, RegionUnion
+from nearfield.points import all_finite
 
 
 def test_ula_is_ordered_along_its_axis_and_centred():
@@ -154,3 +155,16 @@ def test_horizontal_slices_contain_only_points_at_their_height():
     assert Rectangle(0, 2, 0, 2).contains([[1, 1]]).tolist() == [True]
     union = RegionUnion((Box(0, 1, 0, 1, 0, 1), Rectangle(0, 1, 0, 1, z=1)))
     assert len(union.sample(0.5)) == 27  # the slice at z = 1 is the box's top face
+
+
+@pytest.mark.parametrize("size", [0, 1, 3, 8, 9, 400])
+def test_all_finite_finds_a_nan_or_an_infinity_anywhere(size):
+    """A few values are checked one by one, many by numpy: both find any non-finite entry."""
+    rng = np.random.default_rng(size)
+    values = (rng.standard_normal(size) * 1e307).reshape(-1, 1) if size else np.zeros((0, 3))
+    assert all_finite(values)
+    for bad in (np.nan, np.inf, -np.inf):
+        for where in {0, size // 2, size - 1} if size else ():
+            spoilt = values.copy()
+            spoilt.flat[where] = bad
+            assert not all_finite(spoilt)

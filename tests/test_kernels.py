@@ -160,3 +160,19 @@ def test_tail_powers_are_the_suffix_sums_of_the_powers():
         assert np.array_equal(tail, np.cumsum((c.real**2 + c.imag**2)[::-1])[::-1])
         for k in range(size):
             assert abs(tail[k] - sum(abs(z) ** 2 for z in c[k:])) <= 1e-12 * tail[0]
+
+
+def test_projected_coordinates_are_numpys_quotients_and_their_norms():
+    """``conj(c)`` without its first ``k`` entries, over ``n``: numpy's bits; norms as defined."""
+    rng = np.random.default_rng(22)
+    cases = ((1, 0, 0.5), (1, 1, 0.5), (152, 0, 1.0), (152, 134, 0.9846), (152, 152, 3e-7),
+             (369, 188, 1e-11))  # fmt: skip
+    for size, k, n in cases:
+        c = (rng.standard_normal(size) + 1j * rng.standard_normal(size)) * 1e-3
+        x, head, x_norm = kernels.projected_coordinates(c, k, n)
+        expected = np.zeros(size, dtype=np.complex128)
+        expected[k:] = c[k:] / n
+        assert np.array_equal(x.view(np.float64), expected.view(np.float64))
+        scale = np.sqrt(np.sum(np.abs(c) ** 2))
+        assert abs(head - np.sqrt(sum(abs(z) ** 2 for z in c[:k]))) <= 1e-14 * scale
+        assert abs(x_norm - np.sqrt(sum(abs(z) ** 2 for z in expected))) <= 1e-14 * scale / n

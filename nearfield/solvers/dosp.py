@@ -343,12 +343,8 @@ def _coordinates(
     """
     if not projected_norm > 0.0:
         return None
-    x_conj = np.zeros(basis.rank, dtype=np.complex128)
-    x_conj[k:] = c_conj[k:] / projected_norm
-    head = vector_norm(c_conj[:k])
-    error = _coordinate_error(
-        basis, math.sqrt(norm2), head, k, projected_norm, w_norm, vector_norm(x_conj)
-    )
+    x_conj, head, x_norm = kernels.projected_coordinates(c_conj, k, projected_norm)
+    error = _coordinate_error(basis, math.sqrt(norm2), head, k, projected_norm, w_norm, x_norm)
     scaled_peak = None if peak is None or peak < 0.0 else peak / projected_norm
     return Coordinates(x_conj, float(error), peak=scaled_peak)
 
@@ -369,10 +365,12 @@ def _coordinate_error(
     same bound holds for them.
     """
     eta = orthonormality_error(basis)
+    # One user's figures are Python floats: math.sqrt keeps them so (numpy scalars cost more).
+    root_k = np.sqrt(k) if isinstance(k, np.ndarray) else math.sqrt(k)
     rounding = (
         math.sqrt(basis.rank) * _gamma(basis.n_elements) * a_norm
         + eta * head
-        + (np.sqrt(k) * _gamma(k + 1) + _UNIT_ROUNDOFF) * head
+        + (root_k * _gamma(k + 1) + _UNIT_ROUNDOFF) * head
         + _UNIT_ROUNDOFF * a_norm
     )
     error = 4.0 * (1.0 + eta) * rounding / projected_norm

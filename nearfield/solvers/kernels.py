@@ -423,6 +423,32 @@ def _resumed_max(
     return best
 
 
+@njit(cache=True, nogil=True)
+def projected_coordinates(
+    c_conj: NDArray[np.complex128], k: int, projected_norm: float
+) -> tuple[NDArray[np.complex128], float, float]:
+    """Return ``(x_conj, ||c[:k]||, ||x_conj||)`` of DoSP's weights' coordinates, in one pass.
+
+    ``x_conj`` is ``c_conj`` with its first ``k`` entries 0, the others divided by
+    ``projected_norm`` as numpy divides a complex by a real (each part times ``1 / n``:
+    the same bits). One compiled call instead of six numpy ones on ``r`` numbers (the
+    real-time path).
+    """
+    r = c_conj.size
+    x_conj = np.zeros(r, dtype=np.complex128)
+    head = 0.0
+    for j in range(min(k, r)):
+        head += c_conj[j].real * c_conj[j].real + c_conj[j].imag * c_conj[j].imag
+    x_norm = 0.0
+    reciprocal = 1.0 / projected_norm
+    for j in range(max(k, 0), r):
+        re = c_conj[j].real * reciprocal
+        im = c_conj[j].imag * reciprocal
+        x_conj[j] = complex(re, im)
+        x_norm += re * re + im * im
+    return x_conj, math.sqrt(head), math.sqrt(x_norm)
+
+
 @njit(cache=True, nogil=True, fastmath={"reassoc", "contract", "nsz"})
 def float32_rows_product(
     v: NDArray[np.complex128], b_re: NDArray[np.float32], b_im: NDArray[np.float32]
@@ -482,6 +508,7 @@ def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -
         np.ones(1, dtype=np.bool_), blocks, fine_row_max,
     )  # fmt: skip
     tail_max(c, 0, blocks, fine_row_max)
+    projected_coordinates(c, 0, 1.0)
 
 
 __all__ = [
@@ -489,6 +516,7 @@ __all__ = [
     "UNIT_64",
     "decreasing_search",
     "gather_columns",
+    "projected_coordinates",
     "search_many",
     "search_with_peak",
     "tail_max",
