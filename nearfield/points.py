@@ -76,7 +76,10 @@ def divide_in_place(values: NDArray[np.complex128], divisors: float | FloatArray
     the float64 view, without numpy's complex division (docs/performance.md).
     """
     flat = values.view(np.float64)
-    flat *= 1.0 / np.asarray(divisors, dtype=np.float64)
+    if isinstance(divisors, float):  # one user's: no 0-d array to make
+        flat *= 1.0 / divisors
+    else:
+        flat *= 1.0 / np.asarray(divisors, dtype=np.float64)
 
 
 def vector_norm(vector: NDArray[np.complex128]) -> float:

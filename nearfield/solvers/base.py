@@ -145,7 +145,9 @@ def certified_max_power(
     else:
         tail_max = float(kernels.tail_max(x_conj, h, basis.S_blocks, basis.fine_row_max))
         head = vector_norm(x_conj[:h]) if h else 0.0
-    w_norm = vector_norm(w)
+    w_norm = (
+        vector_norm(w) if coordinates is None or coordinates.w_norm is None else coordinates.w_norm
+    )
     bound = basis.band_amplitude(tail_max + head + slack + w_norm * basis.residual, w_norm)
     return bound * bound
 
@@ -172,8 +174,11 @@ def finalize(
       giving the factor. A returned ``w`` therefore always meets ``t`` on every
       sample, whatever the solver did.
     """
-    w, warnings, scale = _checked_weights(basis, solution.weights, solution.warnings, method)
     coordinates = solution.coordinates
+    known_norm = None if coordinates is None else coordinates.w_norm
+    w, warnings, scale = _checked_weights(
+        basis, solution.weights, solution.warnings, method, known_norm
+    )
     if coordinates is not None and w is not solution.weights:
         # Normalised (||w|| was above 1 by rounding): the same coordinates, scaled; replaced
         # (invalid weights): none.
@@ -198,14 +203,24 @@ def finalize(
 
 
 def _checked_weights(
-    basis: LerBasis, weights: ArrayLike, notes: Sequence[str], method: str
+    basis: LerBasis,
+    weights: ArrayLike,
+    notes: Sequence[str],
+    method: str,
+    known_norm: float | None = None,
 ) -> tuple[NDArray[np.complex128], list[str], float]:
-    """Return ``(w, warnings, scale)``: the solver's ``w`` made finite and ``||w|| <= 1``."""
+    """Return ``(w, warnings, scale)``: the solver's ``w`` made finite and ``||w|| <= 1``.
+
+    ``known_norm`` is ``||weights||`` when the solver computed it (its coordinates').
+    """
     w = np.asarray(weights, dtype=np.complex128)
     warnings = list(notes)
     scale = 1.0
     right_shape = w.shape == (basis.n_elements,)
-    norm = vector_norm(w) if right_shape else math.nan
+    if not right_shape:
+        norm = math.nan
+    else:
+        norm = vector_norm(w) if known_norm is None or w is not weights else known_norm
     # A finite norm means finite entries; an infinite one may also come of huge finite ones.
     if not right_shape or (not math.isfinite(norm) and not np.all(np.isfinite(w))):
         warnings.append(f"{method} produced invalid weights; returning zero weights (no power)")

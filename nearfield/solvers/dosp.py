@@ -346,7 +346,7 @@ def _coordinates(
     x_conj, head, x_norm = kernels.projected_coordinates(c_conj, k, projected_norm)
     error = _coordinate_error(basis, math.sqrt(norm2), head, k, projected_norm, w_norm, x_norm)
     scaled_peak = None if peak is None or peak < 0.0 else peak / projected_norm
-    return Coordinates(x_conj, float(error), peak=scaled_peak)
+    return Coordinates(x_conj, float(error), peak=scaled_peak, w_norm=w_norm)
 
 
 def _coordinate_error(
@@ -364,11 +364,11 @@ def _coordinate_error(
     The products of a batch are sums of the same terms (in another order), so the
     same bound holds for them.
     """
-    eta = orthonormality_error(basis)
+    eta, product_rounding = _coordinate_constants(basis)
     # One user's figures are Python floats: math.sqrt keeps them so (numpy scalars cost more).
     root_k = np.sqrt(k) if isinstance(k, np.ndarray) else math.sqrt(k)
     rounding = (
-        math.sqrt(basis.rank) * _gamma(basis.n_elements) * a_norm
+        product_rounding * a_norm
         + eta * head
         + (root_k * _gamma(k + 1) + _UNIT_ROUNDOFF) * head
         + _UNIT_ROUNDOFF * a_norm
@@ -409,6 +409,24 @@ def design(basis: LerBasis, a_us: NDArray[np.complex128], t_linear: float) -> So
 #: :func:`orthonormality_error` of each basis (computed once).
 _ORTHONORMALITY: weakref.WeakKeyDictionary[LerBasis, float] = weakref.WeakKeyDictionary()
 _UNIT_ROUNDOFF = 2.0**-53
+
+
+#: :func:`_coordinate_constants` of each basis (computed once).
+_COORDINATE_CONSTANTS: weakref.WeakKeyDictionary[LerBasis, tuple[float, float]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _coordinate_constants(basis: LerBasis) -> tuple[float, float]:
+    """Return ``(eta, sqrt(r) gamma_N)``: :func:`_coordinate_error`'s figures of the basis."""
+    constants = _COORDINATE_CONSTANTS.get(basis)
+    if constants is None:
+        constants = (
+            orthonormality_error(basis),
+            math.sqrt(basis.rank) * _gamma(basis.n_elements),
+        )
+        _COORDINATE_CONSTANTS[basis] = constants
+    return constants
 
 
 def projection_uncertainty(basis: LerBasis, norm2: float) -> float:

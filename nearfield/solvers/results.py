@@ -48,19 +48,24 @@ class Coordinates:
         quotients' own included in ``error``), when the solver found it (DoSP's
         search ends with it: ``kernels.search_with_peak``): the certificate takes it
         instead of evaluating the amplitudes again.
+    w_norm : float or None
+        ``||w||`` of the weights returned, when the solver computed it (DoSP): the
+        checks and the certificate of those very weights reuse it.
     """
 
     x_conj: NDArray[np.complex128]
     error: float
     bounds: TileBounds | None = None
     peak: float | None = None
+    w_norm: float | None = None
 
     def scaled(self, factor: float, w_norm: float) -> Coordinates:
         """Return the coordinates of the weights times ``factor`` (their norm then ``w_norm``)."""
         x_conj = self.x_conj * factor
         bounds = None if self.bounds is None else self.bounds.scaled(factor, x_conj)
         peak = None if self.peak is None else self.peak * abs(factor)
-        return Coordinates(x_conj, self.scaled_error(self.error, factor, w_norm), bounds, peak)
+        error = self.scaled_error(self.error, factor, w_norm)
+        return Coordinates(x_conj, error, bounds, peak, w_norm)
 
     @staticmethod
     def scaled_error(error: Any, factor: Any, w_norm: Any) -> Any:
