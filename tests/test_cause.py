@@ -95,7 +95,8 @@ def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
     """
     script = (
         "from nearfield.cause import _ray_samples, _ray_samples_many\n"
-        "from nearfield.solvers.kernels import gather_columns, projected_coordinates, tail_powers\n"
+        "from nearfield.solvers.kernels import gather_columns, projected_coordinates, search_user\n"
+        "from nearfield.solvers.kernels import tail_powers\n"
         "from nearfield.solvers.tiles import tile_bounds, tile_strongest\n"
         "from nearfield.solvers.rzf import _candidate_peak\n"
         "from nearfield.solvers.auto import _barrier_hessian\n"
@@ -107,7 +108,7 @@ def test_prepare_compiles_the_ray_test_before_any_answer(tmp_path):
         "basis = build_basis(elements, Rectangle(40, 60, -10, 10).sample(1.0))\n"
         "kernels = (_ray_samples, _ray_samples_many, tile_bounds, tile_strongest,\n"
         "           gather_columns, tail_powers, _candidate_peak, _barrier_hessian,\n"
-        "           _least_bounds, projected_coordinates)\n"
+        "           _least_bounds, projected_coordinates, search_user)\n"
         "assert not any(k.signatures for k in kernels)\n"
         "prepare(basis)\n"
         "ready = [len(k.signatures) for k in kernels]\n"

@@ -210,8 +210,7 @@ def test_a_shadowed_users_k_is_the_exact_powers_own_whether_or_not_a_perp_is_com
             k_exact = dosp_module.decreasing_search(basis, c_conj, exact, t)
             assert solve("dosp", basis, a_us, t).k == k_exact
             uncertainty = dosp_module.projection_uncertainty(basis, norm2)
-            powers = dosp_module._powers_by_k(tail, p_perp)
-            decided = dosp_module._search(basis, c_conj, powers, t, uncertainty)[1]
+            decided = dosp_module._search(basis, c_conj, tail, p_perp, t, uncertainty)[1]
             certain += decided
             undecided += not decided
     assert certain > 0  # both paths were taken
@@ -241,11 +240,12 @@ def test_search_with_uncertain_powers_decides_against_the_pessimistic_limits(see
     for user in users[::3]:
         a_us = steering_vector(elements, user)
         c_conj, tail, _, p_perp = dosp_module._coefficients(basis, a_us)
-        powers = dosp_module._powers_by_k(tail, max(p_perp, 0.0))
+        p_perp = max(p_perp, 0.0)
+        powers = dosp_module._powers_by_k(tail, p_perp)
         amplitude = dosp_module.max_amplitude_by_k(basis, c_conj)  # exhaustive, every k
         t = 10 ** rng.uniform(-8, -2)
         uncertainty = float(rng.uniform(0.0, 2.0) * powers[basis.rank // 2])
-        k, certain, _peak = dosp_module._search(basis, c_conj, powers, t, uncertainty)
+        k, certain, _peak = dosp_module._search(basis, c_conj, tail, p_perp, t, uncertainty)
         # Only p_perp (powers[-1]) is uncertain, and it is a norm: never below 0.
         low = np.sqrt(t * (powers - min(uncertainty, powers[-1])))
         high = np.sqrt(t * (powers + uncertainty))

@@ -95,6 +95,31 @@ def test_the_search_ends_with_the_maximum_amplitude_at_its_k(step):
 
 
 @pytest.mark.parametrize("step", STEPS)
+def test_one_users_search_makes_numpys_limits_of_its_powers(step):
+    """``search_user``: ``search_with_peak`` at the limits numpy makes of ``p_perp + tail[k]``."""
+    elements, _, basis = basis_with_samples(step)
+    rng = np.random.default_rng(int(step * 55))
+    for _ in range(30):
+        a = steering_vector(elements, [rng.uniform(5.0, 80.0), rng.uniform(-40.0, 50.0)])
+        c_conj = np.dot(np.conj(a), basis.B)
+        tail = kernels.tail_powers(c_conj)
+        p_perp = max(float(np.vdot(a, a).real) - float(tail[0]), 0.0) * rng.uniform(0.5, 2.0)
+        powers = np.append(p_perp + tail, p_perp)
+        t = 10 ** rng.uniform(-9, 0)
+        blocks = (basis.S_blocks, basis.fine_row_max)
+        limit = np.sqrt(t * powers)
+        assert kernels.search_user(c_conj, tail, p_perp, t, 0.0, *blocks) == (
+            kernels.search_with_peak(c_conj, limit, limit, *blocks)
+        )
+        uncertainty = float(rng.uniform(0.0, 2.0) * p_perp)
+        low = np.sqrt(t * (powers - min(uncertainty, p_perp)))
+        high = np.sqrt(t * np.maximum(powers + uncertainty, 0.0))
+        assert kernels.search_user(c_conj, tail, p_perp, t, uncertainty, *blocks) == (
+            kernels.search_with_peak(c_conj, low, high, *blocks)
+        )
+
+
+@pytest.mark.parametrize("step", STEPS)
 def test_one_call_over_many_users_searches_as_one_call_each(step):
     """``search_many``: every active user's ``search_with_peak`` at ``sqrt(t P_us(k))``, bitwise."""
     elements, _, basis = basis_with_samples(step)

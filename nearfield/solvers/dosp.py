@@ -191,13 +191,17 @@ def _limits(
 def _search(
     basis: LerBasis,
     c_conj: NDArray[np.complex128],
-    user_power_by_k: NDArray[np.float64],
+    tail: NDArray[np.float64],
+    p_perp: float,
     t_linear: float,
     uncertainty: float = 0.0,
 ) -> tuple[int, bool, float]:
     """Return ``(k_opt, certain, peak)``: the search with ``p_perp`` known to ``+- uncertainty``.
 
-    Feasibility is decided against the pessimistic ``P_us(k) - min(uncertainty,
+    ``P_us(k) = p_perp + tail[k]`` (:func:`_coefficients`' ``tail``), the limits made
+    in the search's own compiled call (:func:`kernels.search_user`: those of
+    :func:`_limits`, bit for bit). Feasibility is decided against the pessimistic
+    ``P_us(k) - min(uncertainty,
     p_perp)`` (the exact ``p_perp`` is a norm, at least 0), so every step above
     ``k_opt`` is feasible for the exact powers too; ``certain``
     says the step that stopped the search is infeasible for the optimistic
@@ -205,12 +209,11 @@ def _search(
     ``peak`` is ``max_q |sum_{j >= k_opt} conj(c_j) S[j, q]|`` (-1 when not ``certain``),
     found from where the search stopped, for the certificate of the weights.
     """
-    c_conj = np.ascontiguousarray(c_conj)
-    k, certain, peak = kernels.search_with_peak(
-        c_conj, *_limits(user_power_by_k, t_linear, uncertainty),
+    k, certain, peak = kernels.search_user(
+        np.ascontiguousarray(c_conj), tail, p_perp, t_linear, uncertainty,
         basis.S_blocks, basis.fine_row_max,
     )  # fmt: skip
-    return int(k), bool(certain), float(peak)
+    return k, certain, peak
 
 
 def max_amplitude_by_k(basis: LerBasis, c_conj: NDArray[np.complex128]) -> NDArray[np.float64]:
@@ -285,15 +288,14 @@ def _solve_one(
     otherwise: the certificate makes the product).
     """
     c_conj, tail, norm2, p_perp = _coefficients(basis, a_us)
-    user_power_by_k = _powers_by_k(tail, p_perp)
     floor = _CANCELLATION_FLOOR * norm2
     if p_perp >= floor:
-        k, _, peak = _search(basis, c_conj, user_power_by_k, t_linear)
+        k, _, peak = _search(basis, c_conj, tail, p_perp, t_linear)
         w, projected_norm = _weights(basis, a_us, c_conj, None, k)
         coordinates = _coordinates(basis, c_conj, k, norm2, projected_norm, vector_norm(w), peak)
         return w, k, c_conj, coordinates
     uncertainty = projection_uncertainty(basis, norm2)
-    k, certain, peak = _search(basis, c_conj, user_power_by_k, t_linear, uncertainty)
+    k, certain, peak = _search(basis, c_conj, tail, p_perp, t_linear, uncertainty)
     if not certain:
         a_perp, p_perp = _exact_perp(basis, a_us, c_conj)
         k = decreasing_search(basis, c_conj, _powers_by_k(tail, p_perp), t_linear)

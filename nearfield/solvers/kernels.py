@@ -201,6 +201,39 @@ def search_with_peak(
 
 
 @njit(cache=True, nogil=True)
+def search_user(
+    c_conj: NDArray[np.complex128],
+    tail: NDArray[np.float64],
+    p_perp: float,
+    t_linear: float,
+    uncertainty: float,
+    blocks: NDArray[np.complex128],
+    fine_row_max: NDArray[np.float64],
+) -> tuple[int, bool, float]:
+    """Return :func:`search_with_peak`'s ``(k_opt, certain, maximum)`` for one user's powers.
+
+    ``P_us(k) = p_perp + tail[k]`` (``p_perp`` at ``k = r``; ``tail`` as
+    :func:`tail_powers` gives it), with ``p_perp`` known to ``+- uncertainty``:
+    the limits ``sqrt(t P_us(k))``, or with an uncertainty the pessimistic
+    ``sqrt(t (P_us(k) - min(uncertainty, p_perp)))`` and the optimistic
+    ``sqrt(t max(P_us(k) + uncertainty, 0))``, are made here, with the very
+    operations numpy made them with (the same bits), in the call that searches.
+    """
+    r = tail.size
+    limit = np.empty(r + 1)
+    high = np.empty(r + 1) if uncertainty else limit
+    lowered = min(uncertainty, p_perp)
+    for j in range(r + 1):
+        power = p_perp + tail[j] if j < r else p_perp
+        if uncertainty:
+            limit[j] = math.sqrt(t_linear * (power - lowered))
+            high[j] = math.sqrt(t_linear * max(power + uncertainty, 0.0))
+        else:
+            limit[j] = math.sqrt(t_linear * power)
+    return search_with_peak(c_conj, limit, high, blocks, fine_row_max)
+
+
+@njit(cache=True, nogil=True)
 def search_many(
     c_conj_rows: NDArray[np.complex128],
     user_power_by_k: NDArray[np.float64],
@@ -503,6 +536,8 @@ def warm_up(blocks: NDArray[np.complex128], fine_row_max: NDArray[np.float64]) -
     tail_powers(c)
     decreasing_search(c, limit, limit, blocks, fine_row_max)
     search_with_peak(c, limit, limit, blocks, fine_row_max)
+    search_user(c, np.zeros(r), 1.0, 1.0, 0.0, blocks, fine_row_max)
+    search_user(c, np.zeros(r), 1.0, 1.0, 1e-9, blocks, fine_row_max)
     search_many(
         np.zeros((1, r), dtype=np.complex128), np.ones((r + 1, 1)), 1.0,
         np.ones(1, dtype=np.bool_), blocks, fine_row_max,
@@ -518,6 +553,7 @@ __all__ = [
     "gather_columns",
     "projected_coordinates",
     "search_many",
+    "search_user",
     "search_with_peak",
     "tail_max",
     "tail_powers",
