@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -80,6 +80,35 @@ def time_each(func: Callable[[np.ndarray], object], inputs: np.ndarray, warmup: 
         samples[i] = time.perf_counter() - start
     ms = samples * 1e3
     return Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms))
+
+
+def time_in_turns(
+    funcs: Mapping[str, Callable[[np.ndarray], object]], inputs: np.ndarray, warmup: int = 20
+) -> dict[str, Timing]:
+    """Return each ``func(x)``'s latency over every ``x`` in ``inputs``, the funcs taking turns.
+
+    For each input every func runs once, in an order rotated from one input to the
+    next, so that a shared machine's slow moments weigh on all of them alike: their
+    ratios are of the same moments.
+    """
+    names = list(funcs)
+    for x in inputs[:warmup]:
+        for name in names:
+            funcs[name](x)
+    samples = {name: np.empty(len(inputs)) for name in names}
+    for i, x in enumerate(inputs):
+        for j in range(len(names)):
+            name = names[(i + j) % len(names)]
+            start = time.perf_counter()
+            funcs[name](x)
+            samples[name][i] = time.perf_counter() - start
+    out = {}
+    for name, seconds in samples.items():
+        ms = seconds * 1e3
+        out[name] = Timing(
+            float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms)
+        )
+    return out
 
 
 def search_and_peak(

@@ -13,7 +13,8 @@ same DoSP without ``finalize`` (the raw solver, whose ``w`` is never returned
 by the service), ``finalize`` alone on those raw solutions, a brute-force
 check of ``max_q |w^H a_q|^2`` over the full steering matrix for comparison, and
 the products no DoSP can avoid (the steering vector, ``c = B^H a``, ``w = a -
-B_k c_k`` with DoSP's ``k``) as the floor DoSP's compute is compared with; then the
+B_k c_k`` with DoSP's ``k``) as the floor DoSP's compute is compared with (DoSP with
+and without the certificate and the products timed user by user in turns); then the
 search with its certificate's maximum in one pass against the search then the maximum
 from scratch, in turns (``bench._common.search_and_peak``).
 """
@@ -30,6 +31,7 @@ from bench._common import (
     paper_basis,
     search_and_peak,
     time_each,
+    time_in_turns,
     user_positions,
 )
 from nearfield.basis import LerBasis
@@ -104,13 +106,11 @@ def certificate_cost(basis: LerBasis, site: LerSite, users: np.ndarray, t: float
     elements = site.array.positions_wl
     a_users = {tuple(u): steering_vector(elements, u) for u in users}
     raw = {key: dosp.solve(basis, a_us, t) for key, a_us in a_users.items()}
-    without = time_each(lambda u: dosp.solve(basis, steering_vector(elements, u), t), users)
     alone = time_each(lambda u: finalize(basis, a_users[tuple(u)], raw[tuple(u)], t, "dosp"), users)
     A = steering_matrix(elements, site.points_wl)
     brute = time_each(
         lambda u: np.max(np.abs(raw[tuple(u)].weights.conj() @ A) ** 2), users[:200], warmup=5
     )
-    with_it = time_each(lambda u: solve("dosp", basis, steering_vector(elements, u), t), users)
     # The products no DoSP can avoid: the steering vector, c = B^H a, w = a - B_k c_k.
     kept = {key: solution.k for key, solution in raw.items()}
 
@@ -120,7 +120,16 @@ def certificate_cost(basis: LerBasis, site: LerSite, users: np.ndarray, t: float
         k = kept[tuple(u)]
         return a_us - np.dot(basis.B[:, :k], c[:k])
 
-    floor = time_each(products, users)
+    # DoSP with and without its certificate and the products, user by user in turns.
+    turns = time_in_turns(
+        {
+            "with": lambda u: solve("dosp", basis, steering_vector(elements, u), t),
+            "without": lambda u: dosp.solve(basis, steering_vector(elements, u), t),
+            "floor": products,
+        },
+        users,
+    )
+    with_it, without, floor = turns["with"], turns["without"], turns["floor"]
     share = 100 * alone.median_ms / with_it.median_ms
     print(f"DoSP without the certificate (raw solver):                 {without}")
     print(f"DoSP with it (what POST /precoder runs):                   {with_it}")
