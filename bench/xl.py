@@ -21,7 +21,10 @@ each in a process of its own (wall time and peak resident memory):
    pass over them, in turns;
 4. ``POST /precoder`` round trips on a started ``python -m service`` (one worker, one
    keep-alive connection), taking turns with the same on a server of the paper's LER
-   started beside it: p50 and p99 of both, and the ratio of the p50s.
+   started beside it: p50 and p99 of both, and the ratio of the p50s;
+5. DoSP's compute and its two products with ``B`` on both LERs, in turns, back to back
+   and after idle gaps of 0.5 ms (a sequential client's requests: what the round trips
+   of 4 pay), with the bandwidth ``B`` is read at.
 
 Targets for C = 32: precompute <= 0.6x the plain script, peak <= 6 GiB, DoSP median
 <= 1 ms, POST /precoder p50 <= 3 ms and <= 1.3x the paper's LER's. ``--also 64`` then
@@ -270,6 +273,57 @@ def http_latency(config: Path, store: str, paper_store: str, requests: int = 100
           f"p50 ratio {xl_p50 / paper_p50:.2f}x")  # fmt: skip
 
 
+def after_idle(store: str, paper_store: str, count: int = 300, idle_s: float = 5e-4) -> None:
+    """Print DoSP's compute and its two products with ``B``, back to back and after idle gaps.
+
+    The XL basis (users around the box) and the paper's (its user) take turns call by
+    call; each call follows an idle gap of ``idle_s`` (as a server's between a
+    sequential client's requests) or none. One BLAS thread. The products are ``B^H
+    a`` and ``B_k c_k`` at DoSP's ``k``: their bytes of ``B`` over their time is
+    the bandwidth ``B`` is read at.
+    """
+    cases = {
+        "XL": (open_store(store).get("box").basis, users_around(count, 1)),
+        "paper's": (open_store(paper_store).get("room-a").basis, np.array([PAPER_USER_WL] * count)),
+    }
+    t = 10 ** (T_DB / 10)
+
+    def products(basis: LerBasis, a_us: np.ndarray, k: int) -> np.ndarray:
+        c_conj = np.dot(np.conj(a_us), basis.B)
+        return a_us - np.dot(basis.B[:, :k], np.conj(c_conj[:k]))
+
+    with threadpool_limits(1):
+        kept = {}
+        for name, (basis, users) in cases.items():
+            prepare(basis)
+            kept[name] = [solve("dosp", basis, basis.steering_vector(u), t).k for u in users]
+        for gap in (0.0, idle_s):
+            times: dict[tuple[str, str], list[float]] = {}
+            for i in range(count):
+                for name, (basis, users) in cases.items():
+                    for what in ("dosp", "products"):
+                        if gap:
+                            time.sleep(gap)
+                        a_us = basis.steering_vector(users[i])
+                        start = time.perf_counter()
+                        if what == "dosp":
+                            solve("dosp", basis, a_us, t)
+                        else:
+                            products(basis, a_us, kept[name][i])
+                        times.setdefault((name, what), []).append(time.perf_counter() - start)
+            parts = []
+            for name, (basis, _) in cases.items():
+                dosp_ms = float(np.median(times[(name, "dosp")])) * 1e3
+                products_ms = float(np.median(times[(name, "products")])) * 1e3
+                read = basis.B.nbytes * (1 + float(np.median(kept[name])) / basis.rank)
+                parts.append(
+                    f"{name} DoSP {dosp_ms:.3f} ms, its products {products_ms:.3f} ms "
+                    f"({read / 2**20:.1f} MiB of B at {read / 2**30 / products_ms * 1e3:.0f} GiB/s)"
+                )
+            when = f"after {gap * 1e3:g} ms idle" if gap else "back to back"
+            print(f"{when}: " + "; ".join(parts))
+
+
 def main(argv: list[str] | None = None) -> None:
     """Print the benchmark's figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -297,6 +351,7 @@ def main(argv: list[str] | None = None) -> None:
                 measured_run([sys.executable, "-m", "precompute", "--config", str(PAPER_CONFIG),
                               "--store", paper_store])  # fmt: skip
                 http_latency(config, store, paper_store)
+                after_idle(store, paper_store)
     print(f"load average {os.getloadavg()[0]:.2f} at end")
 
 
