@@ -8,7 +8,10 @@ times the users' steering vectors plus ``nearfield.solvers.solve_many("dosp",
 what ``POST /precoder/batch`` computes, HTTP excluded) with the batch shared
 among ``--threads`` threads (``PRECODER_BATCH_THREADS``; one BLAS thread each),
 and the same users one by one with ``solve`` in the same process. Reports medians over repeats and
-checks that both give the same ``k``. Then the division of the weights by their norms, on
+checks that both give the same ``k``. In turns with each batch, its unavoidable products
+on the same threads: the steering vectors, ``B^H a`` and ``B_k c_k`` of every user (two
+matrix products of ``r x N`` per user, with each user's own ``k``): the floor of a
+batch's compute. Then the division of the weights by their norms, on
 the float64 view (``points.divide_in_place``) and as numpy's complex division, in turns.
 """
 
@@ -22,8 +25,10 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from bench._common import paper_basis, user_positions
+from nearfield.basis import LerBasis
+from nearfield.parallel import executor
 from nearfield.points import divide_in_place, row_norms_squared
-from nearfield.solvers import solve, solve_many
+from nearfield.solvers import _MIN_USERS_PER_THREAD, solve, solve_many
 from nearfield.steering import steering_matrix
 
 
@@ -55,17 +60,22 @@ def main(argv: list[str] | None = None) -> None:
                 return solve_many("dosp", basis, a, t, threads=threads)
 
             batch(users[:64])  # warm-up
-            times = []
+            k = np.array([o.k for o in one])
+            times, floor = [], []
             for _ in range(args.repeats):
                 start = time.perf_counter()
                 many = batch(users)
                 times.append((time.perf_counter() - start) / len(users))
+                start = time.perf_counter()
+                _products(basis, elements, users, k, threads)
+                floor.append((time.perf_counter() - start) / len(users))
             same = all(m.k == o.k for m, o in zip(many, one, strict=True))
-            per_user = np.median(times)
+            per_user, products = np.median(times), np.median(floor)
             print(
                 f"batched, {threads} thread(s), {len(users)} users: {1e3 * per_user:.3f} ms/user "
                 f"(median of {len(times)}), {np.median(single) / per_user:.1f}x one by one; "
-                f"same k: {same}"
+                f"same k: {same}; its products in turns {1e3 * products:.3f} ms/user "
+                f"({per_user / products:.2f}x)"
             )
         weights = np.array([p.weights for p in one])
         divisors = np.sqrt(row_norms_squared(weights))[:, None]
@@ -79,6 +89,25 @@ def main(argv: list[str] | None = None) -> None:
                   f"{1e3 * view:.4f} ms on the float64 view (points.divide_in_place), "
                   f"{1e3 * numpy_div:.4f} ms as numpy's complex division, in turns "
                   f"({view / numpy_div:.2f}x)")  # fmt: skip
+
+
+def _products(
+    basis: LerBasis, elements: np.ndarray, users: np.ndarray, k: np.ndarray, threads: int
+) -> np.ndarray:
+    """Return ``B_k c_k`` of each user (rows), after the steering vectors and ``B^H a``.
+
+    The users shared among ``threads`` threads as ``solve_many`` shares them.
+    """
+    rows = steering_matrix(elements, users, threads=threads, order="F").T
+    kept = np.arange(basis.rank)[None, :] < k[:, None]
+
+    def run(lo: int, hi: int) -> np.ndarray:
+        c = rows[lo:hi] @ basis.B_conj
+        return np.where(kept[lo:hi], c, 0.0) @ basis.B.T
+
+    parts = max(min(threads, len(users) // _MIN_USERS_PER_THREAD), 1)
+    bounds = np.linspace(0, len(users), parts + 1).astype(int)
+    return np.concatenate(list(executor(parts).map(run, bounds[:-1], bounds[1:])))
 
 
 def _numpy_divide(values: np.ndarray, divisors: float | np.ndarray) -> None:
