@@ -62,6 +62,12 @@ class Timing:
     mean_ms: float
     count: int
 
+    @classmethod
+    def of(cls, seconds: Sequence[float] | np.ndarray) -> Timing:
+        """Return the statistics of the latencies ``seconds``."""
+        ms = np.asarray(seconds, dtype=np.float64) * 1e3
+        return cls(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms))
+
     def __str__(self) -> str:
         return (
             f"median {self.median_ms:.3f} ms, p99 {self.p99_ms:.3f} ms, "
@@ -78,8 +84,7 @@ def time_each(func: Callable[[np.ndarray], object], inputs: np.ndarray, warmup: 
         start = time.perf_counter()
         func(x)
         samples[i] = time.perf_counter() - start
-    ms = samples * 1e3
-    return Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms))
+    return Timing.of(samples)
 
 
 def time_in_turns(
@@ -102,13 +107,17 @@ def time_in_turns(
             start = time.perf_counter()
             funcs[name](x)
             samples[name][i] = time.perf_counter() - start
-    out = {}
-    for name, seconds in samples.items():
-        ms = seconds * 1e3
-        out[name] = Timing(
-            float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()), len(ms)
-        )
-    return out
+    return {name: Timing.of(seconds) for name, seconds in samples.items()}
+
+
+def unavoidable_products(basis: LerBasis, a_us: np.ndarray, k: int) -> np.ndarray:
+    """Return ``a - B_k c_k`` after ``c = B^H a``: the products no DoSP answer can avoid.
+
+    Two reads of ``B`` (all its ``r`` columns, then the first ``k``): the floor a
+    DoSP compute is compared with, for the steering vector ``a_us`` at DoSP's ``k``.
+    """
+    c = np.dot(a_us, basis.B_conj)
+    return a_us - np.dot(basis.B[:, :k], c[:k])
 
 
 def search_and_peak(

@@ -32,6 +32,7 @@ from bench._common import (
     search_and_peak,
     time_each,
     time_in_turns,
+    unavoidable_products,
     user_positions,
 )
 from nearfield.basis import LerBasis
@@ -115,10 +116,7 @@ def certificate_cost(basis: LerBasis, site: LerSite, users: np.ndarray, t: float
     kept = {key: solution.k for key, solution in raw.items()}
 
     def products(u: np.ndarray) -> np.ndarray:
-        a_us = steering_vector(elements, u)
-        c = np.dot(a_us, basis.B_conj)
-        k = kept[tuple(u)]
-        return a_us - np.dot(basis.B[:, :k], c[:k])
+        return unavoidable_products(basis, steering_vector(elements, u), kept[tuple(u)])
 
     # DoSP with and without its certificate and the products, user by user in turns.
     turns = time_in_turns(

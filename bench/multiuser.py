@@ -152,12 +152,7 @@ def _interleaved(calls: dict[str, tuple], sets: int) -> dict[str, Timing]:
                 start = time.perf_counter()
                 func(x)
                 times[name].append(time.perf_counter() - start)
-    out = {}
-    for name, seconds in times.items():
-        ms = np.asarray(seconds) * 1e3
-        out[name] = Timing(float(np.median(ms)), float(np.percentile(ms, 99)), float(ms.mean()),
-                           len(ms))  # fmt: skip
-    return out
+    return {name: Timing.of(seconds) for name, seconds in times.items()}
 
 
 def compute_times(site: LerSite, basis: LerBasis, sets: int) -> bool:

@@ -53,6 +53,7 @@ from bench._common import (
     measured_run,
     search_and_peak,
     time_each,
+    unavoidable_products,
 )
 from nearfield.basis import LerBasis
 from nearfield.cause import _ray_samples, basis_ray_blocks, ray_samples_many
@@ -288,10 +289,6 @@ def after_idle(store: str, paper_store: str, count: int = 300, idle_s: float = 5
     }
     t = 10 ** (T_DB / 10)
 
-    def products(basis: LerBasis, a_us: np.ndarray, k: int) -> np.ndarray:
-        c_conj = np.dot(np.conj(a_us), basis.B)
-        return a_us - np.dot(basis.B[:, :k], np.conj(c_conj[:k]))
-
     with threadpool_limits(1):
         kept = {}
         for name, (basis, users) in cases.items():
@@ -309,7 +306,7 @@ def after_idle(store: str, paper_store: str, count: int = 300, idle_s: float = 5
                         if what == "dosp":
                             solve("dosp", basis, a_us, t)
                         else:
-                            products(basis, a_us, kept[name][i])
+                            unavoidable_products(basis, a_us, kept[name][i])
                         times.setdefault((name, what), []).append(time.perf_counter() - start)
             parts = []
             for name, (basis, _) in cases.items():
