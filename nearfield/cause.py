@@ -113,6 +113,11 @@ def _ray_samples_many(
     than the tolerance from the ray's line holds no sample within it, and is
     skipped: by the triangle inequality, with a margin (1e-9 of the distances) far
     above the rounding of either distance, so the answers are the full pass's.
+    So is a block that can only give the answer already found: its samples' positions
+    along the ray (1 at the user) lie within ``radius / |ray|`` of its centre's, so a
+    block wholly before the user can only be ``between`` and one wholly past it only
+    ``beyond`` (a user in the LER's shadow, whose ray crosses it, is then decided by
+    the first block that shadows it, not by every block near the ray).
     """
     n_rays, n_points = rays.shape[0], points_wl.shape[0]
     between = np.zeros(n_rays, dtype=np.bool_)
@@ -122,11 +127,17 @@ def _ray_samples_many(
         length2 = ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]
         if length2 == 0.0:
             continue
+        length = math.sqrt(length2)
         for b in range(radii.size):
             ox = centres[b, 0] - centre[0]
             oy = centres[b, 1] - centre[1]
             oz = centres[b, 2] - centre[2]
             along = (ox * ray[0] + oy * ray[1] + oz * ray[2]) / length2
+            if between[u] or beyond[u]:
+                spread = radii[b] + 1e-9 * (math.sqrt(ox * ox + oy * oy + oz * oz) + radii[b])
+                spread = spread / length + 1e-9 * (abs(along) + 1.0)
+                if (between[u] or along - spread >= 1.0) and (beyond[u] or along + spread <= 1.0):
+                    continue
             dx = ox - along * ray[0]
             dy = oy - along * ray[1]
             dz = oz - along * ray[2]

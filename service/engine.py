@@ -379,11 +379,12 @@ class Engine:
         site = plan.served.site
         basis = plan.served.basis
         notes = position_warnings(site, plan.users_wl)
-        for precoder, user_wl in zip(precoders, plan.users_wl, strict=True):
-            figures = (precoder.user_power, precoder.max_ler_power, precoder.scale)
-            if not all(math.isfinite(v) for v in figures):
+        isfinite = math.isfinite
+        for u, p in enumerate(precoders):
+            if not (isfinite(p.user_power) and isfinite(p.max_ler_power) and isfinite(p.scale)):
                 raise PositionNotComputable(
-                    f"no finite precoder for user position {tuple(user_wl.tolist())} (wavelengths)"
+                    f"no finite precoder for user position {tuple(plan.users_wl[u].tolist())} "
+                    f"(wavelengths)"
                 )
         # The users served at or below the threshold get their position's cause, all at once.
         weak = [u for u, p in enumerate(precoders) if p.user_power <= plan.t_linear]
@@ -393,21 +394,19 @@ class Engine:
             mrt = [_mrt_power(basis, user_wl) for user_wl in weak_wl]
             weak_notes = weak_user_notes(site, basis, weak_wl, mrt, plan.t_linear)
             causes = dict(zip(weak, weak_notes, strict=True))
+        served, threshold_db, banded = plan.served, plan.threshold_db, basis.radio.band is not None
         results = []
-        for u, (precoder, user_wl, user_notes) in enumerate(
-            zip(precoders, plan.users_wl, notes, strict=True)
-        ):
-            band = None
-            if basis.radio.band is not None:
-                band = band_power_db(basis, precoder.weights, user_wl)
+        for u, (precoder, user_notes) in enumerate(zip(precoders, notes, strict=True)):
+            band = band_power_db(basis, precoder.weights, plan.users_wl[u]) if banded else None
             # The LER's configuration warnings are GET /lers' (and the precompute's), not
             # every answer's: an answer warns about what is true of this request.
             warnings = (*user_notes, *precoder.warnings)
             cause = causes.get(u)
             if cause is not None:
                 warnings = (*warnings, cause)
-            warnings = tuple(dict.fromkeys(warnings))  # each once, in order
-            results.append(Computed(precoder, plan.served, plan.threshold_db, ms, warnings, band))
+            if len(warnings) > 1:
+                warnings = tuple(dict.fromkeys(warnings))  # each once, in order
+            results.append(Computed(precoder, served, threshold_db, ms, warnings, band))
         return results
 
     def _solve_inline(self, plan: _Plan) -> list[Computed]:

@@ -70,6 +70,22 @@ def test_the_ray_test_skips_far_blocks_of_samples_and_answers_as_the_full_pass()
     assert len(set(expected)) >= 3
 
 
+def test_users_inside_behind_and_in_front_of_the_ler_answer_as_the_full_pass():
+    """Blocks that can only repeat a found answer are skipped: users whose rays end inside
+    the box (blocks on both sides of the user), behind it and in front of it."""
+    rng = np.random.default_rng(11)
+    box = Box(30, 70, -20, 20, -5, 5).sample(1.0)
+    blocks = ray_blocks(box)
+    inside = rng.uniform([30, -20, -5], [70, 20, 5], size=(150, 3))
+    behind = rng.uniform([70, -25, -6], [160, 25, 6], size=(100, 3))
+    in_front = rng.uniform([2, -8, -3], [30, 8, 3], size=(100, 3))
+    users = np.vstack([inside, behind, in_front])
+    expected = [_direct(box, user, 1.0) for user in users]
+    between, beyond = ray_samples_many(ELEMENTS, box, users, 1.0, blocks)
+    assert list(zip(between.tolist(), beyond.tolist(), strict=True)) == expected
+    assert {(True, True), (True, False), (False, True)} <= set(expected)
+
+
 def test_causes_in_their_order():
     base = {"inside": False, "behind": False, "shadow": False, "in_front": False}
     assert weak_user_cause(**base, mrt_power=1.0, threshold=1e-8) == "near"
