@@ -198,6 +198,27 @@ def _point_phase(
         phase[n] = frac * (-2.0 * np.pi)
 
 
+@njit(cache=True, nogil=True)
+def _points_phase(
+    x: NDArray[np.float64],
+    y: NDArray[np.float64],
+    z: NDArray[np.float64],
+    pts: NDArray[np.float64],
+    frequency_ratio: float,
+    distances: NDArray[np.float64],
+    phase: NDArray[np.float64],
+) -> None:
+    """Write :func:`_point_phase` of every point (rows of ``pts``) into rows of the outputs.
+
+    ``distances`` is ``(P, N)``, or one ``(1, N)`` row reused for every point when
+    only the phases are wanted.
+    """
+    reuse = distances.shape[0] == 1
+    for p in range(pts.shape[0]):
+        row = distances[0] if reuse else distances[p]
+        _point_phase(x, y, z, pts[p, 0], pts[p, 1], pts[p, 2], frequency_ratio, row, phase[p])
+
+
 def _fill(
     elements: NDArray[np.float64],
     pts: NDArray[np.float64],
@@ -205,11 +226,25 @@ def _fill(
     points_first: bool,
     frequency_ratio: float,
     gain: GainFunction | None,
+    columns: ElementColumns | None = None,
 ) -> None:
-    """Write the steering vectors of ``pts`` into ``block`` (layout as :func:`distances_wl`)."""
-    distances = distances_wl(elements, pts, points_first)
-    amplitude = None if gain is None else gain(elements, pts, distances, points_first)
-    phase = _phase_fraction(distances, frequency_ratio)
+    """Write the steering vectors of ``pts`` into ``block`` (layout as :func:`distances_wl`).
+
+    With ``points_first`` and ``columns`` (the elements' :func:`element_columns`), the
+    distances and phases come from one compiled pass over the points (the operations of
+    :func:`distances_wl` and :func:`_phase_fraction`, the same bits) instead of numpy's
+    temporaries.
+    """
+    if points_first and columns is not None:
+        z = _NO_Z if columns.z is None else columns.z
+        phase = np.empty((pts.shape[0], elements.shape[0]))
+        distances = np.empty((pts.shape[0] if gain is not None else 1, elements.shape[0]))
+        _points_phase(columns.x, columns.y, z, pts, frequency_ratio, distances, phase)
+        amplitude = None if gain is None else gain(elements, pts, distances, points_first)
+    else:
+        distances = distances_wl(elements, pts, points_first)
+        amplitude = None if gain is None else gain(elements, pts, distances, points_first)
+        phase = _phase_fraction(distances, frequency_ratio)  # in place: the gain has them
     unit_phasors(phase.astype(np.float32) if block.dtype == np.complex64 else phase, block)
     if amplitude is not None:
         block *= amplitude
@@ -274,13 +309,19 @@ def steering_matrix(
     buffer = np.empty(shape, dtype=dtype)
     out = buffer.T if rows else buffer
 
-    def fill(start: int) -> None:
-        stop = min(start + _CHUNK_POINTS, pts.shape[0])
-        block = buffer[start:stop] if rows else buffer[:, start:stop]
-        _fill(elements, pts[start:stop], block, rows, frequency_ratio, gain)
+    columns = element_columns(elements) if rows else None
+    wanted = default_threads() if threads is None else max(int(threads), 1)
+    # Chunks of at most _CHUNK_POINTS, as even as the threads want: 400 points on two
+    # threads are two chunks of 200, not 256 and 144.
+    chunk = min(_CHUNK_POINTS, -(-pts.shape[0] // wanted)) if pts.shape[0] else _CHUNK_POINTS
 
-    starts = range(0, pts.shape[0], _CHUNK_POINTS)
-    workers = min(default_threads() if threads is None else max(int(threads), 1), len(starts))
+    def fill(start: int) -> None:
+        stop = min(start + chunk, pts.shape[0])
+        block = buffer[start:stop] if rows else buffer[:, start:stop]
+        _fill(elements, pts[start:stop], block, rows, frequency_ratio, gain, columns)
+
+    starts = range(0, pts.shape[0], chunk)
+    workers = min(wanted, len(starts))
     if workers > 1 and len(starts) >= _PARALLEL_MIN_CHUNKS:
         list(executor(workers).map(fill, starts))
     else:

@@ -192,7 +192,8 @@ def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind, mo
     """The radio's one-position path (cached element columns) against the matrix's column,
     for planar and non-planar arrays, points in and out of z = 0, another frequency, and
     the absolute model (spherical spreading and a cosine pattern: amplitudes per element),
-    a point on an element and one behind the pattern's normal included."""
+    a point on an element and one behind the pattern's normal included; and the matrix
+    made rows first (a batch's layout) against it."""
     geometry = ARRAYS_3D.get(kind) or ArrayGeometry.ula(33, 0.5, "y")
     if model == "phase":
         radio = Radio(geometry.positions_wl)
@@ -205,6 +206,11 @@ def test_the_real_time_steering_vector_is_the_matrix_column_bit_for_bit(kind, mo
     points[5] = -points[5]  # behind the normal: every amplitude 0 for a pattern
     for ratio in (1.0, 1.05):
         A = radio.steering_matrix(points, frequency_ratio=ratio)
+        # The rows-first layout (the batches') is made by its own compiled pass: the same bits.
+        for threads in (1, 2):
+            np.testing.assert_array_equal(
+                radio.steering_matrix(points, frequency_ratio=ratio, order="F", threads=threads), A
+            )
         for j, point in enumerate(points):
             a = radio.steering_vector(point, ratio)
             np.testing.assert_array_equal(a, A[:, j])
