@@ -13,7 +13,8 @@ connection (``http.client``: the client's own overhead stays small):
 2. a ``GET /healthz`` round trip on the same server (the two in turns: both see
    the same moments of the shared machine) -> p50, and the ratio of the two p50s;
 3. ``POST /precoder/batch`` of ``--batch-users`` users (400), JSON and binary
-   answers -> round trip per user (issue 5: well under 0.25 ms);
+   answers, in turns with single ``POST /precoder`` round trips -> round trip per
+   user (well under 0.25 ms), and its ratio to the single round trip's p50;
 4. the same ``POST /precoder`` while ``--optimal-clients`` threads keep
    ``POST /precoder/optimal`` busy (each optimal solve takes seconds in the
    heavy-solver process) -> p99. If the server answers 501 (no ``optimal``
@@ -46,6 +47,9 @@ TARGET_P50_MS = 2.0
 TARGET_P99_MS = 10.0
 TARGET_RATIO = 4.0
 TARGET_BATCH_MS_PER_USER = 0.25
+#: Batches per answer format, and the single requests sent after each pair of them.
+BATCH_REPEATS = 15
+SINGLES_PER_BATCH = 40
 
 
 class Client:
@@ -129,13 +133,22 @@ def optimal_load(url: str, ler_id: str, stop: threading.Event, outcome: dict[str
             return
 
 
-def measure_batch(client: Client, ler_id: str, users: int, repeats: int) -> dict[str, float]:
-    """Return the median round trip per user of POST /precoder/batch, by answer format (ms)."""
+def measure_batch(
+    client: Client, ler_id: str, users: int, repeats: int
+) -> tuple[dict[str, float], float]:
+    """Return the median round trip per user of POST /precoder/batch by answer format (ms),
+    and the p50 of the single POST /precoder round trips made in turns with them (ms).
+
+    Each repeat sends the batch once per format, then :data:`SINGLES_PER_BATCH` single
+    requests: the ratio of the two sees the same moments of the shared machine (measured
+    one after the other, the single p50 moved by 0.78-1.19 ms between runs of minutes).
+    """
     body = orjson.dumps({"ler_id": ler_id, "users": user_positions(paper_site(), users).tolist()})
-    out = {}
-    for accept in ("application/json", "application/octet-stream"):
-        times = []
-        for _ in range(repeats):
+    singles = _bodies(ler_id, repeats * SINGLES_PER_BATCH, seed=4)
+    times: dict[str, list[float]] = {}
+    single_times: list[float] = []
+    for repeat in range(repeats):
+        for accept in ("application/json", "application/octet-stream"):
             start = time.perf_counter()
             client.conn.request(
                 "POST", "/precoder/batch", body=body,
@@ -143,11 +156,13 @@ def measure_batch(client: Client, ler_id: str, users: int, repeats: int) -> dict
             )  # fmt: skip
             response = client.conn.getresponse()
             data = response.read()
-            times.append(time.perf_counter() - start)
+            times.setdefault(accept, []).append(time.perf_counter() - start)
             if response.status != 200:
                 raise RuntimeError(f"POST /precoder/batch: {response.status} {data[:300]!r}")
-        out[accept] = float(np.median(times)) * 1e3 / users
-    return out
+        chunk = singles[repeat * SINGLES_PER_BATCH : (repeat + 1) * SINGLES_PER_BATCH]
+        single_times.extend(measure_precoder(client, chunk))
+    per_user = {accept: float(np.median(t)) * 1e3 / users for accept, t in times.items()}
+    return per_user, float(np.median(single_times)) * 1e3
 
 
 def run(url: str, args: argparse.Namespace) -> int:
@@ -175,11 +190,12 @@ def run(url: str, args: argparse.Namespace) -> int:
     print(f"p50 ratio /precoder : /healthz = {ratio:.2f} (target <= {TARGET_RATIO})")
 
     if args.batch_users:
-        per_user = measure_batch(client, args.ler, args.batch_users, repeats=7)
+        per_user, single = measure_batch(client, args.ler, args.batch_users, BATCH_REPEATS)
         for accept, ms in per_user.items():
             print(f"POST /precoder/batch of {args.batch_users} users, {accept} answer: "
-                  f"{ms:.3f} ms per user, round trip (median of 7; target "
-                  f"< {TARGET_BATCH_MS_PER_USER})")  # fmt: skip
+                  f"{ms:.3f} ms per user, round trip (median of {BATCH_REPEATS}; target "
+                  f"< {TARGET_BATCH_MS_PER_USER}); {ms / single:.3f}x the p50 of single "
+                  f"POST /precoder in turns with the batches, {single:.3f} ms")  # fmt: skip
         ok = ok and min(per_user.values()) < TARGET_BATCH_MS_PER_USER
 
     if args.optimal_clients <= 0 or args.optimal_seconds <= 0:
