@@ -11,8 +11,11 @@ and the same users one by one with ``solve`` in the same process. Reports median
 checks that both give the same ``k``. In turns with each batch, its unavoidable products
 on the same threads: the steering vectors, ``B^H a`` and ``B_k c_k`` of every user (two
 matrix products of ``r x N`` per user, with each user's own ``k``): the floor of a
-batch's compute. Then the division of the weights by their norms, on
-the float64 view (``points.divide_in_place``) and as numpy's complex division, in turns.
+batch's compute. Then, in turns: the batch's steering vectors rows first, by the
+compiled pass over the points (``steering_matrix(..., order="F")``) and by numpy's
+distances and phases in chunks of 256 points (the code before it), on the same threads;
+the division of the weights by their norms, on the float64 view
+(``points.divide_in_place``) and as numpy's complex division.
 """
 
 from __future__ import annotations
@@ -29,7 +32,12 @@ from nearfield.basis import LerBasis
 from nearfield.parallel import executor
 from nearfield.points import divide_in_place, row_norms_squared
 from nearfield.solvers import _MIN_USERS_PER_THREAD, solve, solve_many
-from nearfield.steering import steering_matrix
+from nearfield.steering import (
+    _phase_fraction,
+    distances_wl,
+    steering_matrix,
+    unit_phasors,
+)
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -77,6 +85,20 @@ def main(argv: list[str] | None = None) -> None:
                 f"same k: {same}; its products in turns {1e3 * products:.3f} ms/user "
                 f"({per_user / products:.2f}x)"
             )
+            compiled, numpy_rows = _in_turns(
+                lambda th=threads: steering_matrix(elements, users, threads=th, order="F"),
+                lambda th=threads: _numpy_rows(elements, users, th),
+                lambda: None,
+                rounds=100,
+            )
+            same_bits = np.array_equal(
+                steering_matrix(elements, users, threads=threads, order="F"),
+                _numpy_rows(elements, users, threads),
+            )
+            print(f"the batch's steering vectors rows first, {threads} thread(s): "
+                  f"{1e3 * compiled:.3f} ms by the compiled pass, {1e3 * numpy_rows:.3f} ms by "
+                  f"numpy in chunks of 256, in turns ({compiled / numpy_rows:.2f}x; the same "
+                  f"bits: {same_bits})")  # fmt: skip
         weights = np.array([p.weights for p in one])
         divisors = np.sqrt(row_norms_squared(weights))[:, None]
         for name, values, by in (("a batch's", weights, divisors), ("one user's", weights[0], 1.0)):
@@ -108,6 +130,29 @@ def _products(
     parts = max(min(threads, len(users) // _MIN_USERS_PER_THREAD), 1)
     bounds = np.linspace(0, len(users), parts + 1).astype(int)
     return np.concatenate(list(executor(parts).map(run, bounds[:-1], bounds[1:])))
+
+
+def _numpy_rows(elements: np.ndarray, points: np.ndarray, threads: int) -> np.ndarray:
+    """Return the steering vectors of ``points`` rows first (``(N, P)``, F-ordered) by numpy.
+
+    ``distances_wl``'s and ``_phase_fraction``'s array operations in chunks of 256
+    points, the chunks shared among ``threads`` threads from two chunks on: how
+    ``steering_matrix`` made them before its compiled pass over the points.
+    """
+    out = np.empty((points.shape[0], elements.shape[0]), dtype=np.complex128)
+
+    def fill(lo: int) -> None:
+        hi = min(lo + 256, points.shape[0])
+        unit_phasors(_phase_fraction(distances_wl(elements, points[lo:hi], True)), out[lo:hi])
+
+    starts = range(0, points.shape[0], 256)
+    if threads > 1 and len(starts) >= 2:
+        list(executor(min(threads, len(starts))).map(fill, starts))
+    else:
+        for lo in starts:
+            fill(lo)
+    out *= 1.0 / np.sqrt(elements.shape[0])
+    return out.T
 
 
 def _numpy_divide(values: np.ndarray, divisors: float | np.ndarray) -> None:
