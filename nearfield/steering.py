@@ -271,15 +271,17 @@ def steering_matrix(
     dtype : {numpy.complex128, numpy.complex64}
         Output precision.
     threads : int, optional
-        Threads computing chunks of 256 points at once (numpy releases the GIL
-        in its ufuncs: 2 threads make the paper's A 1.9x faster). Default
-        :func:`default_threads`; a server running one process per core passes 1.
-        The result does not depend on it.
+        Threads computing chunks of at most 256 points at once (numpy releases
+        the GIL in its ufuncs, the compiled pass of the "F" layout too: 2
+        threads make the paper's A 1.9x faster). Default :func:`default_threads`;
+        a server running one process per core passes 1. The result does not
+        depend on it.
     order : {"C", "F"}
         Memory layout of the result, the values being the same: "C" (rows
         contiguous) suits products with the sample points (``w^H A``); "F"
         keeps each steering vector contiguous, as the batched solvers want
-        (``A.T`` is then a C-ordered ``(P, N)`` array, no copy).
+        (``A.T`` is then a C-ordered ``(P, N)`` array, no copy), and is made
+        by one compiled pass over the points (:func:`_points_phase`).
     frequency_ratio : float
         ``f / fc``: the frequency, relative to the centre frequency whose
         wavelength the positions are in (1: the carrier).
