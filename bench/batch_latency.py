@@ -13,7 +13,7 @@ on the same threads: the steering vectors, ``B^H a`` and ``B_k c_k`` of every us
 matrix products of ``r x N`` per user, with each user's own ``k``): the floor of a
 batch's compute. Then, in turns: the batch's steering vectors rows first, by the
 compiled pass over the points (``steering_matrix(..., order="F")``) and by numpy's
-distances and phases in chunks of 256 points (the code before it), on the same threads;
+distances and phases in chunks of 256 points, on the same threads;
 the division of the weights by their norms, on the float64 view
 (``points.divide_in_place``) and as numpy's complex division.
 """
@@ -32,12 +32,7 @@ from nearfield.basis import LerBasis
 from nearfield.parallel import executor
 from nearfield.points import divide_in_place, row_norms_squared
 from nearfield.solvers import _MIN_USERS_PER_THREAD, solve, solve_many
-from nearfield.steering import (
-    _phase_fraction,
-    distances_wl,
-    steering_matrix,
-    unit_phasors,
-)
+from nearfield.steering import _fill, steering_matrix
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -135,15 +130,15 @@ def _products(
 def _numpy_rows(elements: np.ndarray, points: np.ndarray, threads: int) -> np.ndarray:
     """Return the steering vectors of ``points`` rows first (``(N, P)``, F-ordered) by numpy.
 
-    ``distances_wl``'s and ``_phase_fraction``'s array operations in chunks of 256
-    points, the chunks shared among ``threads`` threads from two chunks on: how
-    ``steering_matrix`` made them before its compiled pass over the points.
+    ``steering._fill`` without the element columns (``distances_wl``'s and
+    ``_phase_fraction``'s array operations) in chunks of 256 points, shared among
+    ``threads`` threads from two chunks on.
     """
     out = np.empty((points.shape[0], elements.shape[0]), dtype=np.complex128)
 
     def fill(lo: int) -> None:
         hi = min(lo + 256, points.shape[0])
-        unit_phasors(_phase_fraction(distances_wl(elements, points[lo:hi], True)), out[lo:hi])
+        _fill(elements, points[lo:hi], out[lo:hi], True, 1.0, None)
 
     starts = range(0, points.shape[0], 256)
     if threads > 1 and len(starts) >= 2:

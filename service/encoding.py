@@ -30,7 +30,6 @@ import numpy as np
 import orjson
 from starlette.responses import Response, StreamingResponse
 
-from nearfield.units import linear_to_db
 from service.engine import Computed, MultiuserComputed
 
 JSON = "application/json"
@@ -129,22 +128,19 @@ def precoder_json(result: Computed, weights: bool = True) -> dict[str, Any]:
     """Return the precoder object (docs/api.md) of ``result`` (without ``weights`` if False)."""
     p = result.precoder
     w = p.weights
-    served = result.served
-    scale = served.basis.power_scale
-    # One dict, each figure read once: a batch makes hundreds of these on the event loop.
-    item: dict[str, Any] = {"ler_id": served.site.ler_id, "method": p.method}
+    # One dict, no merges: a batch makes hundreds of these on the event loop.
+    item: dict[str, Any] = {"ler_id": result.served.site.ler_id, "method": p.method}
     if weights:
         item["weights"] = {"re": np.ascontiguousarray(w.real), "im": np.ascontiguousarray(w.imag)}
-    user_power = p.user_power * scale
     item.update(
         k=p.k,
         rank=p.rank,
-        user_power=user_power,
-        user_power_db=linear_to_db(user_power),
+        user_power=result.user_power,
+        user_power_db=result.user_power_db,
         user_power_band_db=result.user_power_band_db,
-        max_ler_power_db=linear_to_db(p.max_ler_power * scale),
+        max_ler_power_db=result.max_ler_power_db,
         threshold_db=result.threshold_db,
-        basis_version=served.version,
+        basis_version=result.served.version,
         compute_ms=result.compute_ms,
         warnings=list(result.warnings),
         elements=w.shape[0],
