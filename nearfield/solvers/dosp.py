@@ -495,8 +495,8 @@ BATCH_USERS = 512
 
 def _projection_batch(
     basis: LerBasis, rows: NDArray[np.complex128]
-) -> tuple[NDArray[np.complex128], NDArray[np.bool_], NDArray[np.float64]]:
-    """Return ``(conj(c), cancelled, P_us(k))`` for the users' steering vectors ``rows`` (U, N).
+) -> tuple[NDArray[np.complex128], NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]]:
+    """Return ``(conj(c), cancelled, P_us(k), ||a_u||^2)`` for the steering vectors ``rows`` (U, N).
 
     ``conj(c)`` and ``P_us(k)`` have one column per user (shapes ``(r, U)`` and
     ``(r + 1, U)``). ``cancelled`` flags the users whose ``1 - ||c||^2`` is below
@@ -513,7 +513,7 @@ def _projection_batch(
     user_power_by_k = np.empty((basis.rank + 1, rows.shape[0]))
     user_power_by_k[-1] = p_perp
     user_power_by_k[:-1] = (tail + p_perp[:, None]).T
-    return np.conj(c.T), p_perp < _CANCELLATION_FLOOR * norms, user_power_by_k
+    return np.conj(c.T), p_perp < _CANCELLATION_FLOOR * norms, user_power_by_k, norms
 
 
 def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -> BatchSolution:
@@ -555,7 +555,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
     for start in range(0, n_users, chunk):
         stop = min(start + chunk, n_users)
         part, out = rows[start:stop], weights[start:stop]
-        c_conj, cancelled, user_power_by_k = _projection_batch(basis, part)
+        c_conj, cancelled, user_power_by_k, row_norms = _projection_batch(basis, part)
         coefficients[start:stop] = c_conj.T
         # The compiled search, user by user, in one call over the users (their rows of
         # coefficients contiguous): a lock-step search over users with matrix products is
@@ -565,9 +565,14 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
             basis.S_blocks, basis.fine_row_max,
         )  # fmt: skip
         k_part = k_found.astype(np.intp)
-        # w = (a - B c_kept) / ||.||, written straight into the output rows.
+        # w = (a - B c_kept) / ||.||, written straight into the output rows; the product
+        # stops at the part's largest k (the columns past it are kept by no user).
         kept = np.arange(basis.rank)[None, :] < k_part[:, None]
-        np.matmul(np.where(kept, -np.conj(c_conj.T), 0.0), basis.B.T, out=out)
+        widest = int(k_part.max(initial=0))
+        np.matmul(
+            np.where(kept[:, :widest], -np.conj(c_conj.T[:, :widest]), 0.0),
+            basis.B.T[:widest], out=out,
+        )  # fmt: skip
         out += part
         norms = np.sqrt(row_norms_squared(out))
         divisors = np.where(norms > 0, norms, 1.0)[:, None]  # a zero row stays zero
@@ -576,7 +581,7 @@ def solve_rows(basis: LerBasis, rows: NDArray[np.complex128], t_linear: float) -
         x_part = np.where(kept, 0.0, c_conj.T) / divisors
         heads = np.sqrt(np.sum(np.where(kept, np.abs(c_conj.T) ** 2, 0.0), axis=1))
         errors[start:stop] = _coordinate_error(
-            basis, np.sqrt(row_norms_squared(part)), heads, k_part, norms,
+            basis, np.sqrt(row_norms), heads, k_part, norms,
             np.sqrt(row_norms_squared(out)), np.sqrt(row_norms_squared(x_part)),
         )  # fmt: skip
         errors[start:stop][(norms == 0) | cancelled] = np.nan
