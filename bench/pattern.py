@@ -14,20 +14,28 @@ starts ``python -m service`` (one worker) and measures:
    largest difference;
 3. with Debian's Chromium (if installed; Playwright): the page loaded until it
    shows its first answer, then clicks on the map until each click's figures and
-   map are shown (target: both within 1 s).
+   map are shown (target: both within 1 s);
+4. an AP controller's ``POST /precoder`` round trips (one connection, a request
+   every 2 ms) while an operator's connection asks for maps back to back, as PNG
+   (drawn in the worker's painter process) and, the baseline, as JSON (no drawing),
+   in turns of ``--slice`` seconds: p50, p99, p99.9, the maximum and the requests
+   over 50 ms (target: the PNG's p99.9 within 2x the JSON's, none over 50 ms).
 """
 
 from __future__ import annotations
 
 import argparse
+import http.client
 import sys
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
+import orjson
 import requests
 
-from bench._common import PAPER_CONFIG, PAPER_USER_WL, paper_basis
+from bench._common import PAPER_CONFIG, PAPER_USER_WL, paper_basis, paper_site, user_positions
 from bench.http_latency import ensure_basis
 from nearfield.mapgrid import map_power, plan_map
 from nearfield.pattern import received_power
@@ -40,6 +48,10 @@ from tests.launch import ServerProcess
 TARGET_SERVER_S = 0.5
 TARGET_PAGE_S = 1.0
 POINTS = 400
+#: The real-time path beside maps drawn back to back: p99.9 within this many times the baseline's.
+TARGET_BESIDE_RATIO = 2.0
+#: ... and no round trip above this, ms.
+TARGET_BESIDE_MAX_MS = 50.0
 
 
 def _server_timing(header: str) -> dict[str, float]:
@@ -84,6 +96,65 @@ def measure_endpoint(url: str, repeats: int) -> float:
             split = {k: np.median([p[k] for p in parts]) for k in parts[0]}
             print("  of which (medians) " + ", ".join(f"{k} {v:.0f} ms" for k, v in split.items()))
     return png_median
+
+
+def _maps_back_to_back(port: int, accept: str, stop: threading.Event, count: list[int]) -> None:
+    """Ask for maps of users beside the paper's one, one after the other, until ``stop``."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+    i = 0
+    while not stop.is_set():
+        user = f"{PAPER_USER_WL[0] - 200 + (i % 40) * 10:g},{PAPER_USER_WL[1]:g}"
+        conn.request("GET", f"/ler/room-a/pattern?user={user}", headers={"Accept": accept})
+        response = conn.getresponse()
+        response.read()
+        if response.status != 200:
+            raise RuntimeError(f"pattern: {response.status}")
+        count[0] += 1
+        i += 1
+
+
+def measure_beside_maps(port: int, slice_s: float, slices: int) -> bool:
+    """Print the real-time round trips while maps are drawn, PNG against JSON; return ok."""
+    bodies = [
+        orjson.dumps({"ler_id": "room-a", "user": u.tolist()})
+        for u in user_positions(paper_site(), 500, seed=5)
+    ]
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+    headers = {"Content-Type": "application/json"}
+    times: dict[str, list[float]] = {"image/png": [], "application/json": []}
+    maps = {accept: [0] for accept in times}
+    i = 0
+    for turn in range(2 * slices):
+        accept = ("image/png", "application/json")[turn % 2]
+        stop = threading.Event()
+        operator = threading.Thread(
+            target=_maps_back_to_back, args=(port, accept, stop, maps[accept]), daemon=True
+        )
+        operator.start()
+        end = time.perf_counter() + slice_s
+        while time.perf_counter() < end:
+            start = time.perf_counter()
+            conn.request("POST", "/precoder", body=bodies[i % len(bodies)], headers=headers)
+            response = conn.getresponse()
+            response.read()
+            times[accept].append(time.perf_counter() - start)
+            i += 1
+            time.sleep(0.002)
+        stop.set()
+        operator.join()
+    figures = {}
+    for accept, seconds in times.items():
+        ms = np.asarray(seconds) * 1e3
+        p50, p99, p999 = np.percentile(ms, [50, 99, 99.9])
+        figures[accept] = (p999, ms.max())
+        over = int((ms > TARGET_BESIDE_MAX_MS).sum())
+        print(f"POST /precoder beside maps as {accept} ({maps[accept][0]} maps): n={ms.size}, "
+              f"p50 {p50:.2f} ms, p99 {p99:.2f} ms, p99.9 {p999:.2f} ms, max {ms.max():.1f} ms, "
+              f"over {TARGET_BESIDE_MAX_MS:g} ms: {over}")  # fmt: skip
+    ratio = figures["image/png"][0] / figures["application/json"][0]
+    print(f"  p99.9 beside PNG maps / beside JSON maps: {ratio:.2f}x "
+          f"(target <= {TARGET_BESIDE_RATIO:g}x, max <= {TARGET_BESIDE_MAX_MS:g} ms)")  # fmt: skip
+    return ratio <= TARGET_BESIDE_RATIO and figures["image/png"][1] <= TARGET_BESIDE_MAX_MS
 
 
 def measure_in_process() -> None:
@@ -166,15 +237,19 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--clicks", type=int, default=8)
     parser.add_argument("--screenshot", type=Path, default=None, help="PNG of the page")
+    parser.add_argument("--slice", type=float, default=5.0, help="seconds of each turn of 4.")
+    parser.add_argument("--slices", type=int, default=3, help="turns of 4. for each format")
     args = parser.parse_args()
     ensure_basis(args.store)
     with ServerProcess(PAPER_CONFIG, args.store) as server:
         server_s = measure_endpoint(server.url, args.repeats)
         page_s = measure_page(server.url, args.clicks, args.screenshot)
+        beside_ok = measure_beside_maps(server.port, args.slice, args.slices)
     measure_in_process()
-    ok = server_s <= TARGET_SERVER_S and (page_s is None or page_s <= TARGET_PAGE_S)
+    ok = server_s <= TARGET_SERVER_S and (page_s is None or page_s <= TARGET_PAGE_S) and beside_ok
+    verdict = "met" if ok else "NOT met"
     print(f"targets: PNG server time <= {TARGET_SERVER_S} s, page load and click <= "
-          f"{TARGET_PAGE_S} s: {'met' if ok else 'NOT met'}")  # fmt: skip
+          f"{TARGET_PAGE_S} s, the real-time path beside maps: {verdict}")  # fmt: skip
     return 0 if ok else 1
 
 

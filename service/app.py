@@ -4,7 +4,8 @@ At startup the lifespan loads the configuration, opens the store, loads the
 current basis of every configured and runtime LER (:mod:`service.runtime`; the
 first poll starts the builds a runtime LER needs; an LER without one answers 409
 ``basis_not_built`` until it is written), starts the reloader thread and prepares the
-heavy-solver pool and the sampler of runtime definitions (:mod:`service.sampler`); at
+heavy-solver pool, the sampler of runtime definitions (:mod:`service.sampler`) and the
+painter of the pattern maps (:mod:`service.painter`), whose processes start on first use; at
 shutdown it stops and closes them. The OpenAPI
 document does not depend on the settings, so ``openapi.yaml`` is the same
 for every deployment.
@@ -29,6 +30,7 @@ from service.engine import Engine
 from service.errors import install_error_handlers
 from service.heavy import HeavyPool
 from service.limits import BodySizeLimitMiddleware
+from service.painter import Painter
 from service.routes import install_routes
 from service.runtime import RuntimeLers
 from service.sampler import Sampler
@@ -102,6 +104,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         sites = resolve_lers(config)
         store = open_store(settings.store)
         sampler = Sampler(retry_after_s=settings.retry_after_s)
+        painter = Painter(retry_after_s=settings.retry_after_s)
         runtime = RuntimeLers(
             config,
             sites,
@@ -124,6 +127,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         cache.start()
         app.state.engine = Engine(settings, cache, heavy)
         app.state.runtime = runtime
+        app.state.painter = painter
         states = ", ".join(f"{k}: {s.status}" for k, s in cache.states().items())
         log.info("serving %s from %s (%s)", settings.config, settings.store, states)
         try:
@@ -132,6 +136,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             cache.stop()
             await run_in_threadpool(heavy.close)
             await run_in_threadpool(sampler.close)
+            await run_in_threadpool(painter.close)
             store.close()
             metrics.mark_worker_dead()
             blas_limits.restore_original_limits()

@@ -33,15 +33,9 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import multiprocessing
-import multiprocessing.connection
-import multiprocessing.process
-import os
-import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -52,12 +46,11 @@ from nearfield.solvers import Precoder, solve_many
 from precoder.store.base import BasisStore, StoreError
 from service import metrics
 from service.errors import SolverBusy, SolverFailed, SolverTimeout
+from service.processes import ProcessDied, ProcessSlot
 
 _BASES_KEPT = 2
 HEAVY_NICENESS = 10
 """How much lower than the server's the solver processes' CPU priority is (``os.nice``)."""
-_KILL_GRACE_S = 10.0
-"""How long to wait for a killed solver process to be reaped, seconds."""
 
 
 @dataclass(frozen=True)
@@ -83,10 +76,6 @@ class HeavyJob:
         return run_job(self)
 
 
-class ProcessDied(Exception):
-    """The worker process exited before answering a job."""
-
-
 @dataclass(frozen=True, eq=False)
 class HeavyResult:
     """The certified precoders of a job, in user order, and their compute time (ms)."""
@@ -99,30 +88,6 @@ class HeavyResult:
 
 _worker_store: BasisStore | None = None
 _worker_bases: OrderedDict[tuple[str, str, str], LerBasis] = OrderedDict()
-
-
-def _serve(conn: multiprocessing.connection.Connection, blas_threads: int, niceness: int) -> None:
-    """Run the jobs received on ``conn`` (``job.run()``) until it closes (the server went)."""
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(blas_threads)
-    if niceness:
-        os.nice(niceness)
-    while True:
-        try:
-            job = conn.recv()
-        except (EOFError, OSError):
-            return
-        try:
-            reply: tuple[object, BaseException | None] = (job.run(), None)
-        except Exception as exc:  # the server turns it into the request's error
-            reply = (None, exc)
-        try:
-            conn.send(reply)
-        except (EOFError, OSError):
-            return
-        except Exception as exc:  # an error that does not pickle: send its text
-            conn.send((None, RuntimeError(f"{type(exc).__name__}: {exc}")))
 
 
 def _worker_basis(job: HeavyJob) -> LerBasis:
@@ -170,84 +135,6 @@ def run_job(job: HeavyJob) -> HeavyResult:
 # --- in the server process ----------------------------------------------------------------
 
 
-class ProcessSlot:
-    """One worker process and the pipe to it: started on first use, killed on timeout.
-
-    A job is any picklable object with a ``run()`` method (a :class:`HeavyJob`,
-    :class:`service.sampler.SampleJob`); the process runs at niceness
-    ``niceness`` (default :data:`HEAVY_NICENESS`) with ``blas_threads`` BLAS threads.
-    """
-
-    def __init__(self, blas_threads: int, niceness: int = HEAVY_NICENESS) -> None:
-        self._blas_threads = blas_threads
-        self._niceness = niceness
-        self._process: multiprocessing.process.BaseProcess | None = None
-        self._conn: multiprocessing.connection.Connection | None = None
-        self._lock = threading.Lock()
-
-    def _started(
-        self,
-    ) -> tuple[multiprocessing.process.BaseProcess, multiprocessing.connection.Connection]:
-        """Return the live process and its pipe, spawning a new one if there is none."""
-        with self._lock:
-            if self._process is None or not self._process.is_alive():
-                self._drop()
-                context = multiprocessing.get_context("spawn")
-                ours, theirs = context.Pipe()
-                process = context.Process(
-                    target=_serve, args=(theirs, self._blas_threads, self._niceness), daemon=True
-                )
-                process.start()
-                theirs.close()
-                self._process, self._conn = process, ours
-            assert self._conn is not None
-            return self._process, self._conn
-
-    def run(self, job: Any, timeout_s: float | None = None) -> Any:
-        """Return ``job.run()`` from the slot's process (blocking; call it in a thread).
-
-        Raises the job's own error, ProcessDied if the process exits first, or
-        TimeoutError past ``timeout_s`` seconds (the process killed: it stops at once).
-        """
-        process, conn = self._started()
-        try:
-            conn.send(job)
-            answered = multiprocessing.connection.wait([conn, process.sentinel], timeout_s)
-            if answered:
-                result, error = conn.recv()  # an answer, or EOF if the process died
-        except (EOFError, OSError):
-            process.join(_KILL_GRACE_S)
-            raise ProcessDied(f"exit status {process.exitcode}") from None
-        if not answered:
-            self.kill()
-            raise TimeoutError(f"no answer within {timeout_s:g} s")
-        if error is not None:
-            raise error
-        assert result is not None
-        return result
-
-    def _drop(self) -> None:
-        """Kill and forget the process (the caller holds the lock)."""
-        process, conn = self._process, self._conn
-        self._process = self._conn = None
-        if process is not None:
-            process.kill()
-            process.join(_KILL_GRACE_S)
-        if conn is not None:
-            conn.close()
-
-    @property
-    def pid(self) -> int | None:
-        """The live process' id, or None before its first job and after a kill."""
-        process = self._process
-        return process.pid if process is not None and process.is_alive() else None
-
-    def kill(self) -> None:
-        """Kill the process (a solve waiting on it returns at once); the next use spawns anew."""
-        with self._lock:
-            self._drop()
-
-
 class HeavyPool:
     """Run heavy jobs in worker processes, with a deadline and bounded concurrency and queue."""
 
@@ -256,7 +143,7 @@ class HeavyPool:
     ) -> None:
         self.timeout_s = timeout_s
         self.queue_limit = queue_limit
-        self._all = [ProcessSlot(blas_threads) for _ in range(concurrency)]
+        self._all = [ProcessSlot(blas_threads, HEAVY_NICENESS) for _ in range(concurrency)]
         self._free = list(self._all)
         self._slots: asyncio.Semaphore | None = None
         self._waiting = 0

@@ -27,14 +27,16 @@ Decisions (also in the OpenAPI document):
   propagation (the colour bar says which).
 - One map at a time per worker (:func:`map_limiter`): a map takes a core for a
   few tenths of a second, and operators clicking must not take both cores from
-  the real-time path. The map and the PNG are computed in a worker thread, off
-  the event loop.
+  the real-time path. The map is computed in a worker thread, off the event
+  loop, and the PNG drawn in the worker's painter process (:mod:`service.painter`:
+  matplotlib in the worker itself paused its real-time requests).
 """
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from typing import Any
 
 import anyio
@@ -50,10 +52,7 @@ from precoder.config import LerSite
 from service.encoding import json_response, precoder_json
 from service.engine import Computed
 from service.errors import InvalidRequest
-from service.render import (
-    fitted_height,
-    render_power_map,
-)
+from service.render import PaintJob, RenderedMap, fitted_height
 from service.schemas import (
     MAX_ABS_COORDINATE,
 )
@@ -245,8 +244,13 @@ def draw_map(
     height: int | None,
     workers: int,
     precoder_ms: float,
+    paint: Callable[[PaintJob], RenderedMap],
 ) -> Response:
-    """Evaluate the map of ``result``'s ``w`` and return it as PNG or JSON (a worker thread)."""
+    """Evaluate the map of ``result``'s ``w`` and return it as PNG or JSON (a worker thread).
+
+    The PNG is drawn by ``paint`` (:meth:`service.painter.Painter.paint`: in the
+    painter's process, not in this one).
+    """
     site = result.served.site
     scale = site.wavelengths_per_unit
     precoder = result.precoder
@@ -304,20 +308,21 @@ def draw_map(
     where_map = _map_line(site, user)
     if where_map:
         title += f"\n{where_map}"
-    rendered = render_power_map(
-        power_db,
-        extent,
-        width=width,
-        height=height,
-        outlines=_outlines(site),
-        elements=site.array.positions_wl[:, :2] / scale,
-        user=(user[0], user[1]),
-        threshold_db=result.threshold_db,
-        title=title,
-        unit=site.unit,
-        colorbar_label="power density, dBW/m^2" if site.absolute else "P(r), dB relative to MRT",
-        db_unit=db,
-    )
+    options = {
+        "width": width,
+        "height": height,
+        "outlines": _outlines(site),
+        "elements": site.array.positions_wl[:, :2] / scale,
+        "user": (user[0], user[1]),
+        "threshold_db": result.threshold_db,
+        "title": title,
+        "unit": site.unit,
+        "colorbar_label": (
+            "power density, dBW/m^2" if site.absolute else "P(r), dB relative to MRT"
+        ),
+        "db_unit": db,
+    }
+    rendered = paint(PaintJob(power_db, extent, options))
     render_ms = (time.perf_counter() - start) * 1e3
     box = rendered.axes
     headers = {

@@ -20,6 +20,7 @@ import io
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import matplotlib
 
@@ -229,4 +230,33 @@ def render_power_map(
     return RenderedMap(buffer.getvalue(), width, height, box)
 
 
-__all__ = ["AxesBox", "RenderedMap", "fitted_height", "render_power_map"]
+@dataclass(frozen=True)
+class PaintJob:
+    """One :func:`render_power_map` call, to run in the painter's process (:mod:`service.painter`).
+
+    ``options`` are the function's keyword arguments. Picklable, and this module
+    imports only numpy and matplotlib: the painter's process imports nothing else.
+    """
+
+    power_db: NDArray[np.float64]
+    extent: tuple[float, float, float, float]
+    options: dict[str, Any]
+
+    def run(self) -> RenderedMap:
+        """Return the drawn map."""
+        return render_power_map(self.power_db, self.extent, **self.options)
+
+
+#: A map drawn once when the painter's process starts: matplotlib's imports, fonts and caches.
+WARM_UP = PaintJob(
+    np.zeros((2, 2)),
+    (0.0, 1.0, 0.0, 1.0),
+    {
+        "width": MIN_WIDTH, "height": MIN_HEIGHT, "outlines": [np.zeros((3, 2))],
+        "elements": np.zeros((1, 2)), "user": (0.5, 0.5), "threshold_db": -1.0,
+        "title": "warm-up", "unit": "m",
+    },
+)  # fmt: skip
+
+
+__all__ = ["WARM_UP", "AxesBox", "PaintJob", "RenderedMap", "fitted_height", "render_power_map"]

@@ -11,7 +11,7 @@ of CPU and a few hundred MB at its peak. A server worker does none of it itself:
   polygon work and the build's memory from the geometry and refuses what is over
   a limit in milliseconds;
 - then it is resolved (sampled) by :class:`Sampler`: one process per server
-  worker (:class:`service.heavy.ProcessSlot`, spawned on first use, at the
+  worker (:class:`service.processes.ProcessSlot`, spawned on first use, at the
   server's CPU priority with one BLAS thread), which sends back the resolved
   :class:`~precoder.config.LerSite` (its points: at most 48 MB) and keeps nothing;
 - the definitions the worker finds in the store at each poll are resolved there too.
@@ -33,7 +33,7 @@ from typing import Any
 
 from precoder.config import AccessPointSpec, LerSite, resolve_runtime_ler
 from service.errors import ServerOverloaded
-from service.heavy import ProcessDied, ProcessSlot
+from service.processes import ProcessDied, ProcessSlot
 
 SAMPLER_NICENESS = 0
 """The sampler's CPU priority against the server's (``os.nice``): the same, because a PUT

@@ -213,6 +213,7 @@ async def get_ler_pattern(
         height,
         engine.batch_threads,
         precoder_ms,
+        request.app.state.painter.paint,
     )
     return await anyio.to_thread.run_sync(draw, limiter=map_limiter(request))
 
@@ -254,7 +255,8 @@ def install_ui(app: FastAPI) -> None:
     index = (STATIC_DIR / "index.html").read_bytes()
 
     @app.get("/", include_in_schema=False)
-    async def operator_page() -> Response:
+    async def operator_page(request: Request) -> Response:
+        request.app.state.painter.warm_up()  # the page's first map comes next
         return HTMLResponse(index, headers={"Cache-Control": "no-cache"})
 
     @app.get(DOCS_URL, include_in_schema=False)
