@@ -14,7 +14,10 @@ thread. Printed, as medians of ``--requests`` calls each, in ms:
   check), the steering vector, DoSP (search and weights), the certificate, the
   answer's assembly (position warnings, figures), and the JSON encoding of the answer;
 - what is left of ``POST /precoder`` after them: FastAPI's dependencies, the
-  middleware and routing beyond ``/healthz``'s.
+  middleware and routing beyond ``/healthz``'s;
+- a full garbage collection of the app's process, with what start-up made frozen (as
+  the app's lifespan leaves it) and unfrozen, in turns: the pause the freeze saves each
+  time the collector's full collection comes.
 
 Over HTTP, uvicorn's parsing and the socket writes come on top of both routes
 (``python -m bench.http_latency``).
@@ -24,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import tempfile
 import time
 from collections.abc import Awaitable, Callable
@@ -129,7 +133,30 @@ async def profile(store_url: str, count: int) -> dict[str, float]:
                 lambda: json_response(precoder_json(computed)), count
             ),
         }
+        out |= full_collections()
     return out
+
+
+def full_collections(rounds: int = 3) -> dict[str, float]:
+    """Return the medians (ms) of a full garbage collection, frozen as the app leaves it and not.
+
+    In turns: ``gc.collect()`` with what start-up made frozen (the app's lifespan freezes
+    it), then with it unfrozen (every object scanned, as without the freeze).
+    """
+    times: dict[str, list[float]] = {"frozen": [], "unfrozen": []}
+    for _ in range(rounds):
+        for state in ("frozen", "unfrozen"):
+            if state == "unfrozen":
+                gc.unfreeze()
+            start = time.perf_counter()
+            gc.collect()
+            times[state].append((time.perf_counter() - start) * 1e3)
+            gc.freeze()  # as the app leaves it
+    return {f"{GC_PREFIX}{state}": float(np.median(t)) for state, t in times.items()}
+
+
+#: The keys of full_collections' figures (not stages of a request).
+GC_PREFIX = "full garbage collection, start-up objects "
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -145,6 +172,7 @@ def main(argv: list[str] | None = None) -> None:
         figures = asyncio.run(profile(store_url, args.requests))
     floor = figures["GET /healthz"]
     total = figures["POST /precoder"]
+    collections = {k: figures.pop(k) for k in list(figures) if k.startswith(GC_PREFIX)}
     stages = {k: v for k, v in figures.items() if k not in ("GET /healthz", "POST /precoder")}
     rest = total - floor - sum(stages.values())
     print(f"{'GET /healthz (the framework floor)':48} {floor:7.3f} ms")
@@ -152,6 +180,10 @@ def main(argv: list[str] | None = None) -> None:
     for name, value in stages.items():
         print(f"  {name:46} {value:7.3f} ms")
     print(f"  {'the rest beyond /healthz (FastAPI, middleware)':46} {rest:7.3f} ms")
+    frozen, unfrozen = (collections[f"{GC_PREFIX}{s}"] for s in ("frozen", "unfrozen"))
+    print(f"a full garbage collection of the worker: {frozen:.3f} ms with what start-up made "
+          f"frozen (the app's lifespan), {unfrozen:.1f} ms unfrozen, in turns "
+          f"({frozen / unfrozen:.5f}x)")  # fmt: skip
 
 
 if __name__ == "__main__":

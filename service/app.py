@@ -13,6 +13,7 @@ for every deployment.
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -130,9 +131,18 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.painter = painter
         states = ", ".join(f"{k}: {s.status}" for k, s in cache.states().items())
         log.info("serving %s from %s (%s)", settings.config, settings.store, states)
+        # What start-up made (modules, routes, compiled kernels, the first bases: about 230,000
+        # objects) lives as long as the worker: frozen, the garbage collector's full
+        # collections no longer go through it, and they stop pausing every request of the
+        # worker (they come every hundred batches or so; docs/performance.md). Objects frozen
+        # are still freed by reference counting (a replaced basis is); unfrozen at shutdown.
+        # No collection first: it would cost a test process a fifth of a second an app, and
+        # start-up's own cyclic garbage is small and kept only until then.
+        gc.freeze()
         try:
             yield
         finally:
+            gc.unfreeze()
             cache.stop()
             await run_in_threadpool(heavy.close)
             await run_in_threadpool(sampler.close)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import functools
+import gc
 import shutil
 import time
+import weakref
 
 import httpx
 
@@ -12,6 +14,7 @@ from precoder.store import open_store
 from tests.conftest import PAPER_CONFIG
 from tests.launch import ServerProcess, workers_serving
 from tests.service.conftest import run_precompute
+from tests.service.test_app import USER, client_for
 
 PAPER_BODY = {"ler_id": "room-a", "user": [2200.0, -200.0]}
 
@@ -53,3 +56,25 @@ def test_force_rebuild_is_served_by_every_worker(paper_file_store, tmp_path):
         print(f"both workers served {new} {took:.1f} s after the precompute ended")
         assert len(serving()) == 2
         assert versions_answered(server.url, 30) == {new}
+
+
+def test_startup_objects_are_frozen_and_a_replaced_basis_is_still_freed(tiny_config, tmp_path):
+    # The lifespan freezes what start-up made (service/app.py); a frozen object is freed by
+    # reference counting only, so a basis version replaced by a new one must not sit in a
+    # reference cycle: this would keep its tens of megabytes for the worker's life.
+    store = str(tmp_path / "store")
+    run_precompute(store, config=tiny_config)
+    with client_for(tiny_config, store) as client:
+        assert gc.get_freeze_count() > 10_000
+        engine = client.app.state.engine  # type: ignore[attr-defined]
+        served = engine.plan("box", [USER], None, "dosp").served
+        old, old_version = weakref.ref(served.basis), served.version
+        assert client.post("/precoder", json={"ler_id": "box", "user": USER}).status_code == 200
+        del served
+        run_precompute(store, "--force", config=tiny_config)
+        engine.cache.refresh()
+        assert engine.plan("box", [USER], None, "dosp").served.version != old_version
+        assert client.post("/precoder", json={"ler_id": "box", "user": USER}).status_code == 200
+        gc.collect()
+        assert old() is None
+    assert gc.get_freeze_count() == 0  # unfrozen at shutdown
