@@ -240,7 +240,7 @@ class Radio:
     ) -> NDArray[np.complexfloating]:
         """Return the steering vectors of ``points_wl`` at ``f = frequency_ratio fc``, (N, P)."""
         return steering_matrix(
-            self.elements_wl,
+            self._columns,  # type: ignore[attr-defined]
             points_wl,
             dtype=dtype,
             threads=threads,

@@ -251,7 +251,7 @@ def _fill(
 
 
 def steering_matrix(
-    elements_wl: ArrayLike,
+    elements_wl: ArrayLike | ElementColumns,
     points_wl: ArrayLike,
     dtype: type[np.complexfloating] = np.complex128,
     threads: int | None = None,
@@ -264,8 +264,9 @@ def steering_matrix(
 
     Parameters
     ----------
-    elements_wl : array_like, shape (N, 3) or (N, 2)
-        Antenna positions, in wavelengths.
+    elements_wl : array_like, shape (N, 3) or (N, 2), or ElementColumns
+        Antenna positions, in wavelengths (or :func:`element_columns`' result, as
+        :func:`steering_vector` takes it: not made again for the "F" layout).
     points_wl : array_like, shape (P, 3) or (P, 2)
         Positions, in wavelengths.
     dtype : {numpy.complex128, numpy.complex64}
@@ -303,7 +304,8 @@ def steering_matrix(
         raise ValueError(f"order must be 'C' or 'F', got {order!r}")
     if not (math.isfinite(frequency_ratio) and frequency_ratio > 0):
         raise ValueError(f"frequency_ratio must be finite and > 0, got {frequency_ratio!r}")
-    elements = _points3(elements_wl, "elements")
+    known = elements_wl if isinstance(elements_wl, ElementColumns) else None
+    elements = known.stacked if known is not None else _points3(elements_wl, "elements")
     pts = _points3(points_wl, "points")
     n_elements = elements.shape[0]
     rows = order == "F"  # fill the (P, N) C-ordered array whose transpose is returned
@@ -311,7 +313,7 @@ def steering_matrix(
     buffer = np.empty(shape, dtype=dtype)
     out = buffer.T if rows else buffer
 
-    columns = element_columns(elements) if rows else None
+    columns = (known if known is not None else element_columns(elements)) if rows else None
     wanted = default_threads() if threads is None else max(int(threads), 1)
     # Chunks of at most _CHUNK_POINTS, as even as the threads want: 400 points on two
     # threads are two chunks of 200, not 256 and 144.
